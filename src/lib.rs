@@ -1,0 +1,11 @@
+//! relce-gpu: ReLCE (residual learning and context encoding for adaptive offline-to-online RL) and its
+//! baselines, with every neural-network op written as a WGSL compute shader (wgpu) and twinned by a native
+//! CPU backend.
+//!
+//! Data flows one way: `cli` → pipeline → algorithms → `nn` layers → `compute` ops → backends.
+//! Nothing below `compute` knows about layers, and nothing in `compute` knows about RL.
+
+pub mod cli;
+pub mod error;
+
+pub use error::{Error, Result};

@@ -1,0 +1,965 @@
+//! The native CPU backend: every `Kernel` in plain f32 Rust, matrix products through
+//! `matrixmultiply`'s blocked, threaded sgemm (via ndarray's safe strided views). This is the
+//! executable definition of each kernel's semantics and the fast choice on machines without a GPU.
+//! Loops run in the order `kernel.rs` documents, so results are deterministic.
+
+use ndarray::{ArrayView2, ArrayViewMut2, ShapeBuilder};
+
+use super::device::{Backend, BackendInfo, DType, TensorInfo};
+use super::kernel::{
+    Activation, BinaryOp, Broadcast, BufferId, Distribution, Kernel, Matmul, ReduceOp, UnaryOp,
+};
+use super::rng;
+use crate::Result;
+
+/// Buffers are 32-bit words; f32 tensors are viewed through bytemuck.
+pub(crate) struct CpuBackend {
+    buffers: Vec<Vec<u32>>,
+    programs: Vec<Vec<Kernel>>,
+}
+
+impl CpuBackend {
+    pub(crate) fn new() -> Self {
+        CpuBackend {
+            buffers: Vec::new(),
+            programs: Vec::new(),
+        }
+    }
+
+    fn f(&self, id: BufferId) -> &[f32] {
+        bytemuck::cast_slice(&self.buffers[id as usize])
+    }
+
+    /// Takes an output buffer out of the table so inputs can be borrowed beside it (outputs never
+    /// alias inputs); `put` returns it.
+    fn take(&mut self, id: BufferId) -> Vec<u32> {
+        std::mem::take(&mut self.buffers[id as usize])
+    }
+
+    fn put(&mut self, id: BufferId, words: Vec<u32>) {
+        self.buffers[id as usize] = words;
+    }
+
+    fn execute(&mut self, kernel: &Kernel) {
+        match *kernel {
+            Kernel::Matmul(ref m) => {
+                let mut c = self.take(m.c);
+                let mut pre = m.pre.map(|p| self.take(p));
+                matmul(
+                    m,
+                    self.f(m.a),
+                    self.f(m.b),
+                    m.bias.map(|b| self.f(b)),
+                    bytemuck::cast_slice_mut(&mut c),
+                    pre.as_mut().map(|p| bytemuck::cast_slice_mut(p)),
+                );
+                self.put(m.c, c);
+                if let (Some(id), Some(p)) = (m.pre, pre) {
+                    self.put(id, p);
+                }
+            }
+            Kernel::Unary {
+                x,
+                y,
+                len,
+                op,
+                p0,
+                p1,
+                accumulate,
+            } => {
+                let mut out = self.take(y);
+                let (xs, ys): (&[f32], &mut [f32]) =
+                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                for i in 0..len as usize {
+                    store(&mut ys[i], unary(op, xs[i], p0, p1), accumulate);
+                }
+                self.put(y, out);
+            }
+            Kernel::Binary {
+                a,
+                b,
+                y,
+                len,
+                op,
+                a_bcast,
+                b_bcast,
+                scale,
+                accumulate,
+            } => {
+                let mut out = self.take(y);
+                let (av, bv, ys): (&[f32], &[f32], &mut [f32]) =
+                    (self.f(a), self.f(b), bytemuck::cast_slice_mut(&mut out));
+                for i in 0..len as usize {
+                    let v = scale * binary(op, av[at(a_bcast, i)], bv[at(b_bcast, i)]);
+                    store(&mut ys[i], v, accumulate);
+                }
+                self.put(y, out);
+            }
+            Kernel::ActivationBackward {
+                dy,
+                saved,
+                dx,
+                len,
+                act,
+                accumulate,
+            } => {
+                let mut out = self.take(dx);
+                let (g, s, d): (&[f32], &[f32], &mut [f32]) = (
+                    self.f(dy),
+                    self.f(saved),
+                    bytemuck::cast_slice_mut(&mut out),
+                );
+                for i in 0..len as usize {
+                    store(
+                        &mut d[i],
+                        g[i] * activation_derivative(act, s[i]),
+                        accumulate,
+                    );
+                }
+                self.put(dx, out);
+            }
+            Kernel::Reduce {
+                x,
+                y,
+                outer,
+                n,
+                inner,
+                op,
+                accumulate,
+            } => {
+                let mut out = self.take(y);
+                let (xs, ys): (&[f32], &mut [f32]) =
+                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (n, inner) = (n as usize, inner as usize);
+                for o in 0..outer as usize {
+                    for j in 0..inner {
+                        let mut acc = xs[o * n * inner + j];
+                        for k in 1..n {
+                            let v = xs[(o * n + k) * inner + j];
+                            acc = match op {
+                                ReduceOp::Sum | ReduceOp::Mean => acc + v,
+                                ReduceOp::Max => acc.max(v),
+                                ReduceOp::Min => acc.min(v),
+                            };
+                        }
+                        if op == ReduceOp::Mean {
+                            acc /= n as f32;
+                        }
+                        store(&mut ys[o * inner + j], acc, accumulate);
+                    }
+                }
+                self.put(y, out);
+            }
+            Kernel::ReduceBackward {
+                x,
+                y,
+                dy,
+                dx,
+                outer,
+                n,
+                inner,
+                op,
+                accumulate,
+            } => {
+                let mut out = self.take(dx);
+                let (xs, ysv, g, d): (&[f32], &[f32], &[f32], &mut [f32]) = (
+                    self.f(x),
+                    self.f(y),
+                    self.f(dy),
+                    bytemuck::cast_slice_mut(&mut out),
+                );
+                let (n, inner) = (n as usize, inner as usize);
+                for o in 0..outer as usize {
+                    for j in 0..inner {
+                        let up = g[o * inner + j];
+                        let chosen =
+                            (0..n).find(|&k| xs[(o * n + k) * inner + j] == ysv[o * inner + j]);
+                        for k in 0..n {
+                            let v = match op {
+                                ReduceOp::Sum => up,
+                                ReduceOp::Mean => up / n as f32,
+                                ReduceOp::Max | ReduceOp::Min => {
+                                    if chosen == Some(k) {
+                                        up
+                                    } else {
+                                        0.0
+                                    }
+                                }
+                            };
+                            store(&mut d[(o * n + k) * inner + j], v, accumulate);
+                        }
+                    }
+                }
+                self.put(dx, out);
+            }
+            Kernel::Conv1d {
+                x,
+                w,
+                bias,
+                y,
+                pre,
+                batch,
+                c_in,
+                c_out,
+                len_in,
+                kernel,
+                act,
+            } => {
+                let mut out = self.take(y);
+                let mut pre_out = pre.map(|p| self.take(p));
+                let (xs, ws, bs): (&[f32], &[f32], Option<&[f32]>) =
+                    (self.f(x), self.f(w), bias.map(|b| self.f(b)));
+                let ys: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
+                let (ci_n, co_n, l_in, kk) = (
+                    c_in as usize,
+                    c_out as usize,
+                    len_in as usize,
+                    kernel as usize,
+                );
+                let l_out = l_in - kk + 1;
+                for b in 0..batch as usize {
+                    for o in 0..co_n {
+                        for l in 0..l_out {
+                            let mut acc = 0.0f32;
+                            for i in 0..ci_n {
+                                for k in 0..kk {
+                                    acc += xs[(b * ci_n + i) * l_in + l + k]
+                                        * ws[(o * ci_n + i) * kk + k];
+                                }
+                            }
+                            if let Some(bs) = bs {
+                                acc += bs[o];
+                            }
+                            let idx = (b * co_n + o) * l_out + l;
+                            if let Some(p) = pre_out.as_mut() {
+                                bytemuck::cast_slice_mut::<u32, f32>(p)[idx] = acc;
+                            }
+                            ys[idx] = activate(act, acc);
+                        }
+                    }
+                }
+                self.put(y, out);
+                if let (Some(id), Some(p)) = (pre, pre_out) {
+                    self.put(id, p);
+                }
+            }
+            Kernel::Conv1dBackwardInput {
+                dy,
+                w,
+                dx,
+                batch,
+                c_in,
+                c_out,
+                len_in,
+                kernel,
+                accumulate,
+            } => {
+                let mut out = self.take(dx);
+                let (g, ws, d): (&[f32], &[f32], &mut [f32]) =
+                    (self.f(dy), self.f(w), bytemuck::cast_slice_mut(&mut out));
+                let (ci_n, co_n, l_in, kk) = (
+                    c_in as usize,
+                    c_out as usize,
+                    len_in as usize,
+                    kernel as usize,
+                );
+                let l_out = l_in - kk + 1;
+                for b in 0..batch as usize {
+                    for i in 0..ci_n {
+                        for l in 0..l_in {
+                            let mut acc = 0.0f32;
+                            for o in 0..co_n {
+                                for k in 0..kk {
+                                    if l >= k && l - k < l_out {
+                                        acc += g[(b * co_n + o) * l_out + l - k]
+                                            * ws[(o * ci_n + i) * kk + k];
+                                    }
+                                }
+                            }
+                            store(&mut d[(b * ci_n + i) * l_in + l], acc, accumulate);
+                        }
+                    }
+                }
+                self.put(dx, out);
+            }
+            Kernel::Conv1dBackwardWeight {
+                dy,
+                x,
+                dw,
+                d_bias,
+                batch,
+                c_in,
+                c_out,
+                len_in,
+                kernel,
+                accumulate,
+            } => {
+                let mut out = self.take(dw);
+                let mut db_out = d_bias.map(|b| self.take(b));
+                let (g, xs, d): (&[f32], &[f32], &mut [f32]) =
+                    (self.f(dy), self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (ci_n, co_n, l_in, kk) = (
+                    c_in as usize,
+                    c_out as usize,
+                    len_in as usize,
+                    kernel as usize,
+                );
+                let l_out = l_in - kk + 1;
+                for o in 0..co_n {
+                    for i in 0..ci_n {
+                        for k in 0..kk {
+                            let mut acc = 0.0f32;
+                            for b in 0..batch as usize {
+                                for l in 0..l_out {
+                                    acc += g[(b * co_n + o) * l_out + l]
+                                        * xs[(b * ci_n + i) * l_in + l + k];
+                                }
+                            }
+                            store(&mut d[(o * ci_n + i) * kk + k], acc, accumulate);
+                        }
+                    }
+                    if let Some(db) = db_out.as_mut() {
+                        let mut acc = 0.0f32;
+                        for b in 0..batch as usize {
+                            for l in 0..l_out {
+                                acc += g[(b * co_n + o) * l_out + l];
+                            }
+                        }
+                        store(
+                            &mut bytemuck::cast_slice_mut::<u32, f32>(db)[o],
+                            acc,
+                            accumulate,
+                        );
+                    }
+                }
+                self.put(dw, out);
+                if let (Some(id), Some(db)) = (d_bias, db_out) {
+                    self.put(id, db);
+                }
+            }
+            Kernel::TanhGaussian {
+                head,
+                noise,
+                action,
+                log_prob,
+                rows,
+                cols,
+                ls_min,
+                ls_max,
+            } => {
+                let (mut act_out, mut lp_out) = (self.take(action), self.take(log_prob));
+                let (h, e): (&[f32], &[f32]) = (self.f(head), self.f(noise));
+                let (a, lp): (&mut [f32], &mut [f32]) = (
+                    bytemuck::cast_slice_mut(&mut act_out),
+                    bytemuck::cast_slice_mut(&mut lp_out),
+                );
+                let c = cols as usize;
+                for r in 0..rows as usize {
+                    let mut sum = 0.0f32;
+                    for j in 0..c {
+                        let mean = h[r * 2 * c + j];
+                        let ls = h[r * 2 * c + c + j].clamp(ls_min, ls_max);
+                        let eps = e[r * c + j];
+                        let t = (mean + ls.exp() * eps).tanh();
+                        a[r * c + j] = t;
+                        sum += -0.5 * eps * eps - ls - HALF_LN_TAU - (1.0 - t * t + TANH_EPS).ln();
+                    }
+                    lp[r] = sum;
+                }
+                self.put(action, act_out);
+                self.put(log_prob, lp_out);
+            }
+            Kernel::TanhGaussianBackward {
+                head,
+                noise,
+                action,
+                d_action,
+                d_log_prob,
+                d_head,
+                rows,
+                cols,
+                ls_min,
+                ls_max,
+                accumulate,
+            } => {
+                let mut out = self.take(d_head);
+                let (h, e, a) = (self.f(head), self.f(noise), self.f(action));
+                let (da, dl) = (d_action.map(|t| self.f(t)), d_log_prob.map(|t| self.f(t)));
+                let dh: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
+                let c = cols as usize;
+                for r in 0..rows as usize {
+                    let g_lp = dl.map_or(0.0, |dl| dl[r]);
+                    for j in 0..c {
+                        let raw = h[r * 2 * c + c + j];
+                        let ls = raw.clamp(ls_min, ls_max);
+                        let (eps, t) = (e[r * c + j], a[r * c + j]);
+                        let g_a = da.map_or(0.0, |da| da[r * c + j]);
+                        let one_minus = 1.0 - t * t;
+                        // d/du of −ln(1 − tanh²u + ε) = 2t(1 − t²)/(1 − t² + ε)
+                        let du =
+                            g_a * one_minus + g_lp * 2.0 * t * one_minus / (one_minus + TANH_EPS);
+                        let inside = raw > ls_min && raw < ls_max;
+                        let dls = if inside {
+                            du * eps * ls.exp() - g_lp
+                        } else {
+                            0.0
+                        };
+                        store(&mut dh[r * 2 * c + j], du, accumulate);
+                        store(&mut dh[r * 2 * c + c + j], dls, accumulate);
+                    }
+                }
+                self.put(d_head, out);
+            }
+            Kernel::SoftClamp {
+                x,
+                lo,
+                hi,
+                y,
+                rows,
+                cols,
+            } => {
+                let mut out = self.take(y);
+                let (xs, l, h, ys): (&[f32], &[f32], &[f32], &mut [f32]) = (
+                    self.f(x),
+                    self.f(lo),
+                    self.f(hi),
+                    bytemuck::cast_slice_mut(&mut out),
+                );
+                let c = cols as usize;
+                for i in 0..(rows as usize * c) {
+                    let (lo, hi) = (l[i % c], h[i % c]);
+                    let t = hi - softplus(hi - xs[i]);
+                    ys[i] = lo + softplus(t - lo);
+                }
+                self.put(y, out);
+            }
+            Kernel::SoftClampBackward {
+                x,
+                lo,
+                hi,
+                dy,
+                dx,
+                dlo,
+                dhi,
+                rows,
+                cols,
+                accumulate,
+            } => {
+                let (mut dx_out, mut dlo_out, mut dhi_out) =
+                    (self.take(dx), self.take(dlo), self.take(dhi));
+                let (xs, l, h, g) = (self.f(x), self.f(lo), self.f(hi), self.f(dy));
+                let (dxs, dls, dhs): (&mut [f32], &mut [f32], &mut [f32]) = (
+                    bytemuck::cast_slice_mut(&mut dx_out),
+                    bytemuck::cast_slice_mut(&mut dlo_out),
+                    bytemuck::cast_slice_mut(&mut dhi_out),
+                );
+                let c = cols as usize;
+                for j in 0..c {
+                    let (mut sum_lo, mut sum_hi) = (0.0f32, 0.0f32);
+                    for r in 0..rows as usize {
+                        let i = r * c + j;
+                        let (dxv, dlov, dhiv) = soft_clamp_grads(xs[i], l[j], h[j], g[i]);
+                        store(&mut dxs[i], dxv, accumulate);
+                        sum_lo += dlov;
+                        sum_hi += dhiv;
+                    }
+                    store(&mut dls[j], sum_lo, accumulate);
+                    store(&mut dhs[j], sum_hi, accumulate);
+                }
+                self.put(dx, dx_out);
+                self.put(dlo, dlo_out);
+                self.put(dhi, dhi_out);
+            }
+            Kernel::GaussianNll {
+                mean,
+                logvar,
+                target,
+                loss,
+                len,
+                target_len,
+            } => {
+                let mut out = self.take(loss);
+                let (m, lv, t, ls): (&[f32], &[f32], &[f32], &mut [f32]) = (
+                    self.f(mean),
+                    self.f(logvar),
+                    self.f(target),
+                    bytemuck::cast_slice_mut(&mut out),
+                );
+                for i in 0..len as usize {
+                    let diff = m[i] - t[i % target_len as usize];
+                    ls[i] = diff * diff * (-lv[i]).exp() + lv[i];
+                }
+                self.put(loss, out);
+            }
+            Kernel::GaussianNllBackward {
+                mean,
+                logvar,
+                target,
+                d_loss,
+                d_mean,
+                d_logvar,
+                len,
+                target_len,
+                d_loss_len,
+                accumulate,
+            } => {
+                let (mut dm_out, mut dlv_out) = (self.take(d_mean), self.take(d_logvar));
+                let (m, lv, t, g) = (self.f(mean), self.f(logvar), self.f(target), self.f(d_loss));
+                let (dm, dlv): (&mut [f32], &mut [f32]) = (
+                    bytemuck::cast_slice_mut(&mut dm_out),
+                    bytemuck::cast_slice_mut(&mut dlv_out),
+                );
+                for i in 0..len as usize {
+                    let diff = m[i] - t[i % target_len as usize];
+                    let inv_var = (-lv[i]).exp();
+                    let up = g[i % d_loss_len as usize];
+                    store(&mut dm[i], 2.0 * diff * inv_var * up, accumulate);
+                    store(&mut dlv[i], (1.0 - diff * diff * inv_var) * up, accumulate);
+                }
+                self.put(d_mean, dm_out);
+                self.put(d_logvar, dlv_out);
+            }
+            Kernel::LogSumExp {
+                x,
+                y,
+                rows,
+                cols,
+                temperature,
+            } => {
+                let mut out = self.take(y);
+                let (xs, ys): (&[f32], &mut [f32]) =
+                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let c = cols as usize;
+                for r in 0..rows as usize {
+                    let row = &xs[r * c..(r + 1) * c];
+                    let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v)) / temperature;
+                    let sum: f32 = row.iter().map(|&v| (v / temperature - max).exp()).sum();
+                    ys[r] = temperature * (max + sum.ln());
+                }
+                self.put(y, out);
+            }
+            Kernel::LogSumExpBackward {
+                x,
+                y,
+                dy,
+                dx,
+                rows,
+                cols,
+                temperature,
+                accumulate,
+            } => {
+                let mut out = self.take(dx);
+                let (xs, ys, g, d): (&[f32], &[f32], &[f32], &mut [f32]) = (
+                    self.f(x),
+                    self.f(y),
+                    self.f(dy),
+                    bytemuck::cast_slice_mut(&mut out),
+                );
+                let c = cols as usize;
+                for r in 0..rows as usize {
+                    for j in 0..c {
+                        let i = r * c + j;
+                        store(
+                            &mut d[i],
+                            g[r] * ((xs[i] - ys[r]) / temperature).exp(),
+                            accumulate,
+                        );
+                    }
+                }
+                self.put(dx, out);
+            }
+            Kernel::L2Normalize { x, y, rows, cols } => {
+                let mut out = self.take(y);
+                let (xs, ys): (&[f32], &mut [f32]) =
+                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let c = cols as usize;
+                for r in 0..rows as usize {
+                    let norm = row_norm(&xs[r * c..(r + 1) * c]).max(L2_EPS);
+                    for j in 0..c {
+                        ys[r * c + j] = xs[r * c + j] / norm;
+                    }
+                }
+                self.put(y, out);
+            }
+            Kernel::L2NormalizeBackward {
+                x,
+                y,
+                dy,
+                dx,
+                rows,
+                cols,
+                accumulate,
+            } => {
+                let mut out = self.take(dx);
+                let (xs, ys, g, d): (&[f32], &[f32], &[f32], &mut [f32]) = (
+                    self.f(x),
+                    self.f(y),
+                    self.f(dy),
+                    bytemuck::cast_slice_mut(&mut out),
+                );
+                let c = cols as usize;
+                for r in 0..rows as usize {
+                    let norm = row_norm(&xs[r * c..(r + 1) * c]);
+                    let row = r * c..(r + 1) * c;
+                    if norm > L2_EPS {
+                        let dot: f32 = ys[row.clone()]
+                            .iter()
+                            .zip(&g[row])
+                            .map(|(a, b)| a * b)
+                            .sum();
+                        for j in 0..c {
+                            store(
+                                &mut d[r * c + j],
+                                (g[r * c + j] - ys[r * c + j] * dot) / norm,
+                                accumulate,
+                            );
+                        }
+                    } else {
+                        for j in 0..c {
+                            store(&mut d[r * c + j], g[r * c + j] / L2_EPS, accumulate);
+                        }
+                    }
+                }
+                self.put(dx, out);
+            }
+            Kernel::CopyColumns {
+                x,
+                y,
+                rows,
+                width,
+                x_stride,
+                x_off,
+                y_stride,
+                y_off,
+                accumulate,
+            } => {
+                let mut out = self.take(y);
+                let (xs, ys): (&[f32], &mut [f32]) =
+                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                for r in 0..rows as usize {
+                    for j in 0..width as usize {
+                        let v = xs[r * x_stride as usize + x_off as usize + j];
+                        store(
+                            &mut ys[r * y_stride as usize + y_off as usize + j],
+                            v,
+                            accumulate,
+                        );
+                    }
+                }
+                self.put(y, out);
+            }
+            Kernel::GatherRows {
+                x,
+                index,
+                y,
+                rows,
+                cols,
+                x_rows,
+            } => {
+                let mut out = self.take(y);
+                let (xs, idx, ys): (&[f32], &[u32], &mut [f32]) = (
+                    self.f(x),
+                    &self.buffers[index as usize],
+                    bytemuck::cast_slice_mut(&mut out),
+                );
+                let c = cols as usize;
+                for r in 0..rows as usize {
+                    let src = idx[r];
+                    for j in 0..c {
+                        ys[r * c + j] = if src < x_rows {
+                            xs[src as usize * c + j]
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+                self.put(y, out);
+            }
+            Kernel::Random {
+                y,
+                counter,
+                len,
+                key,
+                stream,
+                dist,
+            } => {
+                let draw = self.buffers[counter as usize][0];
+                let out = &mut self.buffers[y as usize];
+                for i in 0..len {
+                    let block = rng::device_block(key, stream, draw, i);
+                    out[i as usize] = match dist {
+                        Distribution::Normal { mean, std } => {
+                            (mean + std * rng::normal_from_block(block)).to_bits()
+                        }
+                        Distribution::Uniform { lo, hi } => {
+                            (lo + (hi - lo) * rng::unit_f32(block[0])).to_bits()
+                        }
+                        Distribution::Index { n } => rng::index_from_word(block[0], n),
+                    };
+                }
+            }
+            Kernel::Increment { counter } => {
+                let c = &mut self.buffers[counter as usize][0];
+                *c = c.wrapping_add(1);
+            }
+            Kernel::Adam {
+                param,
+                grad,
+                m,
+                v,
+                step,
+                len,
+                lr,
+                beta1,
+                beta2,
+                eps,
+                weight_decay,
+            } => {
+                let t = self.buffers[step as usize][0] as i32;
+                let (bc1, bc2) = (1.0 - beta1.powi(t), 1.0 - beta2.powi(t));
+                let (mut p_out, mut m_out, mut v_out) =
+                    (self.take(param), self.take(m), self.take(v));
+                let g = self.f(grad);
+                let (ps, ms, vs): (&mut [f32], &mut [f32], &mut [f32]) = (
+                    bytemuck::cast_slice_mut(&mut p_out),
+                    bytemuck::cast_slice_mut(&mut m_out),
+                    bytemuck::cast_slice_mut(&mut v_out),
+                );
+                for i in 0..len as usize {
+                    let gi = g[i] + weight_decay * ps[i];
+                    ms[i] = beta1 * ms[i] + (1.0 - beta1) * gi;
+                    vs[i] = beta2 * vs[i] + (1.0 - beta2) * gi * gi;
+                    ps[i] -= lr * (ms[i] / bc1) / ((vs[i] / bc2).sqrt() + eps);
+                }
+                self.put(param, p_out);
+                self.put(m, m_out);
+                self.put(v, v_out);
+            }
+            Kernel::Polyak {
+                target,
+                source,
+                len,
+                tau,
+            } => {
+                let mut out = self.take(target);
+                let (s, t): (&[f32], &mut [f32]) =
+                    (self.f(source), bytemuck::cast_slice_mut(&mut out));
+                for i in 0..len as usize {
+                    t[i] = (1.0 - tau) * t[i] + tau * s[i];
+                }
+                self.put(target, out);
+            }
+            Kernel::Fill { y, len, bits } => {
+                self.buffers[y as usize][..len as usize].fill(bits);
+            }
+        }
+    }
+}
+
+impl Backend for CpuBackend {
+    fn info(&self) -> BackendInfo {
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+        BackendInfo {
+            backend: "cpu".into(),
+            adapter: format!("native f32, {threads} threads available, matrixmultiply sgemm"),
+            api: String::new(),
+            driver: String::new(),
+            software: false,
+        }
+    }
+
+    fn create(&mut self, id: BufferId, info: &TensorInfo) -> Result<()> {
+        debug_assert_eq!(id as usize, self.buffers.len(), "ids are assigned densely");
+        debug_assert!(matches!(info.dtype, DType::F32 | DType::U32));
+        self.buffers.push(vec![0; info.len()]);
+        Ok(())
+    }
+
+    fn write(&mut self, id: BufferId, offset: usize, words: &[u32]) -> Result<()> {
+        self.buffers[id as usize][offset..offset + words.len()].copy_from_slice(words);
+        Ok(())
+    }
+
+    fn read(&mut self, id: BufferId) -> Result<Vec<u32>> {
+        Ok(self.buffers[id as usize].clone())
+    }
+
+    fn compile(
+        &mut self,
+        _label: &str,
+        kernels: &[Kernel],
+        _tensors: &[TensorInfo],
+    ) -> Result<usize> {
+        self.programs.push(kernels.to_vec());
+        Ok(self.programs.len() - 1)
+    }
+
+    fn run(&mut self, program: usize) -> Result<()> {
+        let kernels = std::mem::take(&mut self.programs[program]);
+        for kernel in &kernels {
+            self.execute(kernel);
+        }
+        self.programs[program] = kernels;
+        Ok(())
+    }
+
+    fn sync(&mut self) -> Result<()> {
+        Ok(())
+    }
+}
+
+// -------------------------------------------------------------------------------------------------
+// Scalar definitions shared by the kernels above
+// -------------------------------------------------------------------------------------------------
+
+/// ln(2π)/2, the Gaussian log-density constant per dimension.
+pub(crate) const HALF_LN_TAU: f32 = 0.918_938_5;
+/// The ε inside ln(1 − tanh² + ε) of the tanh-Gaussian log-probability (SPEC §5.1).
+pub(crate) const TANH_EPS: f32 = 1e-6;
+/// Norm floor of `L2Normalize`.
+pub(crate) const L2_EPS: f32 = 1e-12;
+
+fn store(slot: &mut f32, value: f32, accumulate: bool) {
+    if accumulate {
+        *slot += value;
+    } else {
+        *slot = value;
+    }
+}
+
+fn at(b: Broadcast, i: usize) -> usize {
+    (i / b.div as usize) % b.len as usize
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+fn softplus(x: f32) -> f32 {
+    x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+fn row_norm(row: &[f32]) -> f32 {
+    row.iter().map(|v| v * v).sum::<f32>().sqrt()
+}
+
+fn activate(act: Activation, x: f32) -> f32 {
+    match act {
+        Activation::Identity => x,
+        Activation::Relu => x.max(0.0),
+        Activation::Swish => x * sigmoid(x),
+        Activation::Tanh => x.tanh(),
+    }
+}
+
+/// act'(·) from what `ActivationBackward` is given: the pre-activation for swish, else the output.
+fn activation_derivative(act: Activation, saved: f32) -> f32 {
+    match act {
+        Activation::Identity => 1.0,
+        Activation::Relu => {
+            if saved > 0.0 {
+                1.0
+            } else {
+                0.0
+            }
+        }
+        Activation::Swish => {
+            let s = sigmoid(saved);
+            s + saved * s * (1.0 - s)
+        }
+        Activation::Tanh => 1.0 - saved * saved,
+    }
+}
+
+fn unary(op: UnaryOp, x: f32, p0: f32, p1: f32) -> f32 {
+    match op {
+        UnaryOp::Affine => p0 * x + p1,
+        UnaryOp::Exp => x.exp(),
+        UnaryOp::Log => x.ln(),
+        UnaryOp::Tanh => x.tanh(),
+        UnaryOp::Relu => x.max(0.0),
+        UnaryOp::Sigmoid => sigmoid(x),
+        UnaryOp::Softplus => softplus(x),
+        UnaryOp::Clamp => x.clamp(p0, p1),
+        UnaryOp::Abs => x.abs(),
+        UnaryOp::Sqrt => x.sqrt(),
+        UnaryOp::Square => x * x,
+    }
+}
+
+fn binary(op: BinaryOp, a: f32, b: f32) -> f32 {
+    match op {
+        BinaryOp::Add => a + b,
+        BinaryOp::Sub => a - b,
+        BinaryOp::Mul => a * b,
+        BinaryOp::Div => a / b,
+        BinaryOp::Min => a.min(b),
+        BinaryOp::Max => a.max(b),
+        BinaryOp::SquaredDiff => (a - b) * (a - b),
+        BinaryOp::Greater => {
+            if a > b {
+                1.0
+            } else {
+                0.0
+            }
+        }
+    }
+}
+
+/// (dx, dlo, dhi) of `y = lo + softplus(hi − softplus(hi − x) − lo)` times the upstream gradient.
+fn soft_clamp_grads(x: f32, lo: f32, hi: f32, dy: f32) -> (f32, f32, f32) {
+    let t = hi - softplus(hi - x);
+    let s_outer = sigmoid(t - lo); // dy/dt
+    let s_inner = sigmoid(hi - x); // dt/dx; dt/dhi = 1 − s_inner
+    let dt = dy * s_outer;
+    (dt * s_inner, dy * (1.0 - s_outer), dt * (1.0 - s_inner))
+}
+
+fn matmul(
+    m: &Matmul,
+    a: &[f32],
+    b: &[f32],
+    bias: Option<&[f32]>,
+    c: &mut [f32],
+    mut pre: Option<&mut [f32]>,
+) {
+    let (rows, cols, depth) = (m.rows as usize, m.cols as usize, m.depth as usize);
+    let epilogue = bias.is_some() || m.act != Activation::Identity || pre.is_some();
+    for e in 0..m.batch as usize {
+        let a_base = m.a_off as usize + e * m.a_se as usize;
+        let b_base = m.b_off as usize + e * m.b_se as usize;
+        let c_base = m.c_off as usize + e * m.c_se as usize;
+        let a_extent = (rows - 1) * m.a_sm as usize + (depth - 1) * m.a_sk as usize + 1;
+        let b_extent = (depth - 1) * m.b_sk as usize + (cols - 1) * m.b_sn as usize + 1;
+        let av = ArrayView2::from_shape(
+            (rows, depth).strides((m.a_sm as usize, m.a_sk as usize)),
+            &a[a_base..a_base + a_extent],
+        )
+        .expect("the builder checked the operand extents");
+        let bv = ArrayView2::from_shape(
+            (depth, cols).strides((m.b_sk as usize, m.b_sn as usize)),
+            &b[b_base..b_base + b_extent],
+        )
+        .expect("the builder checked the operand extents");
+        let c_block = &mut c[c_base..c_base + rows * cols];
+        let mut cv =
+            ArrayViewMut2::from_shape((rows, cols), &mut *c_block).expect("c is a dense block");
+        let beta = if m.accumulate { 1.0 } else { 0.0 };
+        ndarray::linalg::general_mat_mul(1.0, &av, &bv, beta, &mut cv);
+        if epilogue {
+            for r in 0..rows {
+                for n in 0..cols {
+                    let i = r * cols + n;
+                    let mut v = c_block[i];
+                    if let Some(bias) = bias {
+                        v += bias[e * cols + n];
+                    }
+                    if let Some(p) = pre.as_mut() {
+                        p[c_base + i] = v;
+                    }
+                    c_block[i] = activate(m.act, v);
+                }
+            }
+        }
+    }
+}

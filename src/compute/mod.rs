@@ -1,0 +1,17 @@
+//! The compute core: tensors on a device, programs of validated ops, and two backends that run
+//! them — WGSL compute shaders through wgpu (`wgpu_backend.rs`, `shaders/`) and native f32 code
+//! (`cpu.rs`). Nothing here knows about layers or RL; `nn` builds layers from these ops.
+//!
+//! Use: open a `Device`, create tensors, record a `Program` once with `Device::program`, then
+//! `run` it every step (one submission on wgpu, nothing read back) and `read` only what you log.
+
+pub mod cpu;
+pub mod device;
+pub mod kernel;
+pub mod program;
+pub mod rng;
+pub mod wgpu_backend;
+
+pub use device::{BackendInfo, DType, Device, DeviceChoice, Program, Tensor, TensorInfo};
+pub use kernel::{Activation, BinaryOp, Distribution, Kernel, ReduceOp, UnaryOp};
+pub use program::{AdamConfig, ProgramBuilder};

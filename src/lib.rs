@@ -8,5 +8,6 @@
 pub mod cli;
 pub mod compute;
 pub mod error;
+pub mod nn;
 
 pub use error::{Error, Result};

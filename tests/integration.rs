@@ -1,1 +1,4 @@
 //! The single integration-test binary: each `mod` below is one area of the suite.
+
+/// Compute core: ops vs f64 reference on cpu and the software adapter, layers, determinism, errors.
+mod compute;

@@ -360,9 +360,12 @@ impl CpuBackend {
                         let mean = h[r * 2 * c + j];
                         let ls = h[r * 2 * c + c + j].clamp(ls_min, ls_max);
                         let eps = e[r * c + j];
-                        let t = (mean + ls.exp() * eps).tanh();
-                        a[r * c + j] = t;
-                        sum += -0.5 * eps * eps - ls - HALF_LN_TAU - (1.0 - t * t + TANH_EPS).ln();
+                        let u = mean + ls.exp() * eps;
+                        a[r * c + j] = u.tanh();
+                        sum += -0.5 * eps * eps
+                            - ls
+                            - HALF_LN_TAU
+                            - (one_minus_tanh_squared(u) + TANH_EPS).ln();
                     }
                     lp[r] = sum;
                 }
@@ -394,7 +397,7 @@ impl CpuBackend {
                         let ls = raw.clamp(ls_min, ls_max);
                         let (eps, t) = (e[r * c + j], a[r * c + j]);
                         let g_a = da.map_or(0.0, |da| da[r * c + j]);
-                        let one_minus = 1.0 - t * t;
+                        let one_minus = one_minus_tanh_squared(h[r * 2 * c + j] + ls.exp() * eps);
                         // d/du of −ln(1 − tanh²u + ε) = 2t(1 − t²)/(1 − t² + ε)
                         let du =
                             g_a * one_minus + g_lp * 2.0 * t * one_minus / (one_minus + TANH_EPS);
@@ -837,6 +840,12 @@ fn sigmoid(x: f32) -> f32 {
 
 fn softplus(x: f32) -> f32 {
     x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+/// 1 − tanh²(u) = 4e^{−2|u|}/(1 + e^{−2|u|})², exact where 1 − tanh(u)² in f32 rounds to 0.
+fn one_minus_tanh_squared(u: f32) -> f32 {
+    let e = (-2.0 * u.abs()).exp();
+    4.0 * e / ((1.0 + e) * (1.0 + e))
 }
 
 fn row_norm(row: &[f32]) -> f32 {

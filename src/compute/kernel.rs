@@ -257,7 +257,9 @@ pub enum Kernel {
     },
     /// head: (rows, 2·cols) = [mean | raw log-std], noise ε: (rows, cols). With
     /// ls = clamp(raw, ls_min, ls_max), u = mean + e^ls·ε, the kernel writes action = tanh(u)
-    /// (rows, cols) and log_prob (rows) = Σ_j [−ε²/2 − ls − ln(2π)/2 − ln(1 − action² + 1e-6)].
+    /// (rows, cols) and log_prob (rows) = Σ_j [−ε²/2 − ls − ln(2π)/2 − ln(1 − action² + 1e-6)],
+    /// with 1 − action² computed as sech²(u) = 4e^{−2|u|}/(1 + e^{−2|u|})² (1 − tanh² in f32 rounds
+    /// to 0 once |u| > 9; the backward uses the same form).
     TanhGaussian {
         head: BufferId,
         noise: BufferId,

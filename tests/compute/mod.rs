@@ -1,0 +1,8 @@
+//! The compute core: every op against the f64 reference on both backends, nn layer stacks,
+//! determinism, and error paths.
+
+mod errors;
+mod layers;
+mod ops;
+mod reference;
+mod util;

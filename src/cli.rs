@@ -1,5 +1,7 @@
 //! Command-line interface: clap definitions and dispatch to the library. This module parses and
-//! prints; it computes nothing itself.
+//! prints; it computes nothing itself. Each command area has its own file under `cli/`.
+
+mod bench;
 
 use std::process::ExitCode;
 
@@ -17,12 +19,18 @@ pub struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-enum Command {}
+enum Command {
+    /// Microbenchmarks (kernels on a device).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
 
 /// Parses the process arguments and runs the chosen command.
 pub fn run() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
-    match cli.command {}
+    match cli.command {
+        Command::Bench(command) => bench::run(command),
+    }
 }
 
 /// The exit code for an error that reached `main`.

@@ -207,37 +207,18 @@ impl CpuBackend {
             } => {
                 let mut out = self.take(y);
                 let mut pre_out = pre.map(|p| self.take(p));
-                let (xs, ws, bs): (&[f32], &[f32], Option<&[f32]>) =
-                    (self.f(x), self.f(w), bias.map(|b| self.f(b)));
                 let ys: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
-                let (ci_n, co_n, l_in, kk) = (
-                    c_in as usize,
-                    c_out as usize,
-                    len_in as usize,
-                    kernel as usize,
-                );
-                let l_out = l_in - kk + 1;
-                for b in 0..batch as usize {
-                    for o in 0..co_n {
-                        for l in 0..l_out {
-                            let mut acc = 0.0f32;
-                            for i in 0..ci_n {
-                                for k in 0..kk {
-                                    acc += xs[(b * ci_n + i) * l_in + l + k]
-                                        * ws[(o * ci_n + i) * kk + k];
-                                }
-                            }
-                            if let Some(bs) = bs {
-                                acc += bs[o];
-                            }
-                            let idx = (b * co_n + o) * l_out + l;
-                            if let Some(p) = pre_out.as_mut() {
-                                bytemuck::cast_slice_mut::<u32, f32>(p)[idx] = acc;
-                            }
-                            ys[idx] = activate(act, acc);
-                        }
+                let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
+                // y[b] (C_out, L_out) = Σ_k W[:, :, k] · x[b][:, k..k + L_out], one gemm per (b, k).
+                for b in 0..conv.batch {
+                    for k in 0..conv.kernel {
+                        conv.tap_forward(b, k, k > 0).run(self.f(w), self.f(x), ys);
                     }
                 }
+                let pre_slice = pre_out
+                    .as_mut()
+                    .map(|p| bytemuck::cast_slice_mut::<u32, f32>(p));
+                epilogue(ys, bias.map(|b| self.f(b)), conv.l_out, pre_slice, act);
                 self.put(y, out);
                 if let (Some(id), Some(p)) = (pre, pre_out) {
                     self.put(id, p);
@@ -255,29 +236,15 @@ impl CpuBackend {
                 accumulate,
             } => {
                 let mut out = self.take(dx);
-                let (g, ws, d): (&[f32], &[f32], &mut [f32]) =
-                    (self.f(dy), self.f(w), bytemuck::cast_slice_mut(&mut out));
-                let (ci_n, co_n, l_in, kk) = (
-                    c_in as usize,
-                    c_out as usize,
-                    len_in as usize,
-                    kernel as usize,
-                );
-                let l_out = l_in - kk + 1;
-                for b in 0..batch as usize {
-                    for i in 0..ci_n {
-                        for l in 0..l_in {
-                            let mut acc = 0.0f32;
-                            for o in 0..co_n {
-                                for k in 0..kk {
-                                    if l >= k && l - k < l_out {
-                                        acc += g[(b * co_n + o) * l_out + l - k]
-                                            * ws[(o * ci_n + i) * kk + k];
-                                    }
-                                }
-                            }
-                            store(&mut d[(b * ci_n + i) * l_in + l], acc, accumulate);
-                        }
+                let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
+                let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
+                if !accumulate {
+                    d.fill(0.0);
+                }
+                // dx[b][:, k..k + L_out] += W[:, :, k]ᵀ · dy[b].
+                for b in 0..conv.batch {
+                    for k in 0..conv.kernel {
+                        conv.tap_backward_input(b, k).run(self.f(w), self.f(dy), d);
                     }
                 }
                 self.put(dx, out);
@@ -296,40 +263,28 @@ impl CpuBackend {
             } => {
                 let mut out = self.take(dw);
                 let mut db_out = d_bias.map(|b| self.take(b));
-                let (g, xs, d): (&[f32], &[f32], &mut [f32]) =
-                    (self.f(dy), self.f(x), bytemuck::cast_slice_mut(&mut out));
-                let (ci_n, co_n, l_in, kk) = (
-                    c_in as usize,
-                    c_out as usize,
-                    len_in as usize,
-                    kernel as usize,
-                );
-                let l_out = l_in - kk + 1;
-                for o in 0..co_n {
-                    for i in 0..ci_n {
-                        for k in 0..kk {
-                            let mut acc = 0.0f32;
-                            for b in 0..batch as usize {
-                                for l in 0..l_out {
-                                    acc += g[(b * co_n + o) * l_out + l]
-                                        * xs[(b * ci_n + i) * l_in + l + k];
-                                }
-                            }
-                            store(&mut d[(o * ci_n + i) * kk + k], acc, accumulate);
-                        }
-                    }
-                    if let Some(db) = db_out.as_mut() {
-                        let mut acc = 0.0f32;
-                        for b in 0..batch as usize {
-                            for l in 0..l_out {
-                                acc += g[(b * co_n + o) * l_out + l];
-                            }
-                        }
-                        store(
-                            &mut bytemuck::cast_slice_mut::<u32, f32>(db)[o],
-                            acc,
-                            accumulate,
+                let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
+                let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
+                // dw[:, :, k] (+)= Σ_b dy[b] · x[b][:, k..k + L_out]ᵀ, b increasing.
+                for b in 0..conv.batch {
+                    for k in 0..conv.kernel {
+                        conv.tap_backward_weight(b, k, accumulate || b > 0).run(
+                            self.f(dy),
+                            self.f(x),
+                            d,
                         );
+                    }
+                }
+                if let Some(db) = db_out.as_mut() {
+                    let g = self.f(dy);
+                    let db: &mut [f32] = bytemuck::cast_slice_mut(db);
+                    for o in 0..conv.c_out {
+                        let mut acc = 0.0f32;
+                        for b in 0..conv.batch {
+                            let row = (b * conv.c_out + o) * conv.l_out;
+                            acc += g[row..row + conv.l_out].iter().sum::<f32>();
+                        }
+                        store(&mut db[o], acc, accumulate);
                     }
                 }
                 self.put(dw, out);
@@ -924,6 +879,43 @@ fn soft_clamp_grads(x: f32, lo: f32, hi: f32, dy: f32) -> (f32, f32, f32) {
     (dt * s_inner, dy * (1.0 - s_outer), dt * (1.0 - s_inner))
 }
 
+/// One strided product `c = a·b` (or `c += a·b`): a (m, k), b (k, n), c (m, n), each operand
+/// given as (base offset, row stride, column stride) into its buffer.
+struct Gemm {
+    m: usize,
+    k: usize,
+    n: usize,
+    a: (usize, usize, usize),
+    b: (usize, usize, usize),
+    c: (usize, usize, usize),
+    accumulate: bool,
+}
+
+impl Gemm {
+    fn run(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
+        let span = |(off, rs, cs): (usize, usize, usize), rows: usize, cols: usize| {
+            off..off + (rows - 1) * rs + (cols - 1) * cs + 1
+        };
+        let av = ArrayView2::from_shape(
+            (self.m, self.k).strides((self.a.1, self.a.2)),
+            &a[span(self.a, self.m, self.k)],
+        )
+        .expect("the builder checked the operand extents");
+        let bv = ArrayView2::from_shape(
+            (self.k, self.n).strides((self.b.1, self.b.2)),
+            &b[span(self.b, self.k, self.n)],
+        )
+        .expect("the builder checked the operand extents");
+        let mut cv = ArrayViewMut2::from_shape(
+            (self.m, self.n).strides((self.c.1, self.c.2)),
+            &mut c[span(self.c, self.m, self.n)],
+        )
+        .expect("the builder checked the output extent");
+        let beta = if self.accumulate { 1.0 } else { 0.0 };
+        ndarray::linalg::general_mat_mul(1.0, &av, &bv, beta, &mut cv);
+    }
+}
+
 fn matmul(
     m: &Matmul,
     a: &[f32],
@@ -932,43 +924,122 @@ fn matmul(
     c: &mut [f32],
     mut pre: Option<&mut [f32]>,
 ) {
-    let (rows, cols, depth) = (m.rows as usize, m.cols as usize, m.depth as usize);
-    let epilogue = bias.is_some() || m.act != Activation::Identity || pre.is_some();
+    let (rows, cols) = (m.rows as usize, m.cols as usize);
     for e in 0..m.batch as usize {
-        let a_base = m.a_off as usize + e * m.a_se as usize;
-        let b_base = m.b_off as usize + e * m.b_se as usize;
         let c_base = m.c_off as usize + e * m.c_se as usize;
-        let a_extent = (rows - 1) * m.a_sm as usize + (depth - 1) * m.a_sk as usize + 1;
-        let b_extent = (depth - 1) * m.b_sk as usize + (cols - 1) * m.b_sn as usize + 1;
-        let av = ArrayView2::from_shape(
-            (rows, depth).strides((m.a_sm as usize, m.a_sk as usize)),
-            &a[a_base..a_base + a_extent],
-        )
-        .expect("the builder checked the operand extents");
-        let bv = ArrayView2::from_shape(
-            (depth, cols).strides((m.b_sk as usize, m.b_sn as usize)),
-            &b[b_base..b_base + b_extent],
-        )
-        .expect("the builder checked the operand extents");
-        let c_block = &mut c[c_base..c_base + rows * cols];
-        let mut cv =
-            ArrayViewMut2::from_shape((rows, cols), &mut *c_block).expect("c is a dense block");
-        let beta = if m.accumulate { 1.0 } else { 0.0 };
-        ndarray::linalg::general_mat_mul(1.0, &av, &bv, beta, &mut cv);
-        if epilogue {
-            for r in 0..rows {
-                for n in 0..cols {
-                    let i = r * cols + n;
-                    let mut v = c_block[i];
-                    if let Some(bias) = bias {
-                        v += bias[e * cols + n];
-                    }
-                    if let Some(p) = pre.as_mut() {
-                        p[c_base + i] = v;
-                    }
-                    c_block[i] = activate(m.act, v);
-                }
-            }
+        Gemm {
+            m: rows,
+            k: m.depth as usize,
+            n: cols,
+            a: (
+                m.a_off as usize + e * m.a_se as usize,
+                m.a_sm as usize,
+                m.a_sk as usize,
+            ),
+            b: (
+                m.b_off as usize + e * m.b_se as usize,
+                m.b_sk as usize,
+                m.b_sn as usize,
+            ),
+            c: (c_base, cols, 1),
+            accumulate: m.accumulate,
+        }
+        .run(a, b, c);
+        let block = c_base..c_base + rows * cols;
+        let member_bias = bias.map(|b| &b[e * cols..(e + 1) * cols]);
+        epilogue(
+            &mut c[block.clone()],
+            member_bias,
+            1,
+            pre.as_mut().map(|p| &mut p[block]),
+            m.act,
+        );
+    }
+}
+
+/// Adds the bias (`bias[(i / every) % len]`: per column for matmul, per channel for conv), stores
+/// the pre-activation and applies the activation, in place.
+fn epilogue(
+    block: &mut [f32],
+    bias: Option<&[f32]>,
+    every: usize,
+    mut pre: Option<&mut [f32]>,
+    act: Activation,
+) {
+    if bias.is_none() && pre.is_none() && act == Activation::Identity {
+        return;
+    }
+    for (i, v) in block.iter_mut().enumerate() {
+        if let Some(bias) = bias {
+            *v += bias[(i / every) % bias.len()];
+        }
+        if let Some(p) = pre.as_mut() {
+            p[i] = *v;
+        }
+        *v = activate(act, *v);
+    }
+}
+
+/// Conv1d sizes and the gemm of each (batch element, kernel tap): x (B, C_in, L), w (C_out, C_in,
+/// K), y (B, C_out, L_out). Tap k of w is the (C_out, C_in) matrix with strides (C_in·K, K).
+struct ConvDims {
+    batch: usize,
+    c_in: usize,
+    c_out: usize,
+    len: usize,
+    kernel: usize,
+    l_out: usize,
+}
+
+impl ConvDims {
+    fn new(batch: u32, c_in: u32, c_out: u32, len: u32, kernel: u32) -> Self {
+        let (len, kernel) = (len as usize, kernel as usize);
+        ConvDims {
+            batch: batch as usize,
+            c_in: c_in as usize,
+            c_out: c_out as usize,
+            len,
+            kernel,
+            l_out: len - kernel + 1,
+        }
+    }
+
+    /// y[b] (+)= W_k · x[b][:, k..]: a = w, b = x, c = y.
+    fn tap_forward(&self, b: usize, k: usize, accumulate: bool) -> Gemm {
+        Gemm {
+            m: self.c_out,
+            k: self.c_in,
+            n: self.l_out,
+            a: (k, self.c_in * self.kernel, self.kernel),
+            b: (b * self.c_in * self.len + k, self.len, 1),
+            c: (b * self.c_out * self.l_out, self.l_out, 1),
+            accumulate,
+        }
+    }
+
+    /// dx[b][:, k..] += W_kᵀ · dy[b]: a = w, b = dy, c = dx.
+    fn tap_backward_input(&self, b: usize, k: usize) -> Gemm {
+        Gemm {
+            m: self.c_in,
+            k: self.c_out,
+            n: self.l_out,
+            a: (k, self.kernel, self.c_in * self.kernel),
+            b: (b * self.c_out * self.l_out, self.l_out, 1),
+            c: (b * self.c_in * self.len + k, self.len, 1),
+            accumulate: true,
+        }
+    }
+
+    /// dW_k (+)= dy[b] · x[b][:, k..]ᵀ: a = dy, b = x, c = dw.
+    fn tap_backward_weight(&self, b: usize, k: usize, accumulate: bool) -> Gemm {
+        Gemm {
+            m: self.c_out,
+            k: self.l_out,
+            n: self.c_in,
+            a: (b * self.c_out * self.l_out, self.l_out, 1),
+            b: (b * self.c_in * self.len + k, 1, self.len),
+            c: (k, self.c_in * self.kernel, self.kernel),
+            accumulate,
         }
     }
 }

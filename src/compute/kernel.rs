@@ -214,8 +214,8 @@ pub enum Kernel {
         accumulate: bool,
     },
     /// x: (batch, c_in, len_in), w: (c_out, c_in, kernel), bias: (c_out), y: (batch, c_out, len_out)
-    /// with len_out = len_in − kernel + 1: `y[b,o,l] = act(Σ_{i,k} x[b,i,l+k] · w[o,i,k] + bias[o])`
-    /// (sum over i then k, increasing); `pre` as in `Matmul`.
+    /// with len_out = len_in − kernel + 1: `y[b,o,l] = act(Σ_{i,k} x[b,i,l+k] · w[o,i,k] + bias[o])`;
+    /// `pre` as in `Matmul`. Each backend fixes its own summation order (the CPU sums per kernel tap).
     Conv1d {
         x: BufferId,
         w: BufferId,
@@ -229,7 +229,7 @@ pub enum Kernel {
         kernel: u32,
         act: Activation,
     },
-    /// `dx[b,i,l] (+)= Σ_{o,k: 0 ≤ l−k < len_out} dy[b,o,l−k] · w[o,i,k]` (o then k increasing).
+    /// `dx[b,i,l] (+)= Σ_{o,k: 0 ≤ l−k < len_out} dy[b,o,l−k] · w[o,i,k]`.
     Conv1dBackwardInput {
         dy: BufferId,
         w: BufferId,
@@ -241,7 +241,7 @@ pub enum Kernel {
         kernel: u32,
         accumulate: bool,
     },
-    /// `dw[o,i,k] (+)= Σ_{b,l} dy[b,o,l] · x[b,i,l+k]` (b then l increasing), and when `d_bias`
+    /// `dw[o,i,k] (+)= Σ_{b,l} dy[b,o,l] · x[b,i,l+k]`, and when `d_bias`
     /// is set, `d_bias[o] (+)= Σ_{b,l} dy[b,o,l]`.
     Conv1dBackwardWeight {
         dy: BufferId,

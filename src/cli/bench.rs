@@ -37,38 +37,20 @@ pub fn run(command: BenchCommand) -> anyhow::Result<ExitCode> {
 
 fn kernels(args: KernelsArgs) -> anyhow::Result<ExitCode> {
     if !(args.seconds > 0.0 && args.seconds.is_finite()) {
-        return Err(crate::Error::Input(format!(
-            "--seconds must be a positive number, got {}",
-            args.seconds
-        ))
-        .into());
+        return Err(crate::Error::Input(format!("--seconds must be a positive number, got {}", args.seconds)).into());
     }
     let mut device = Device::new(args.device)?;
     eprintln!("device: {}", device.info());
-    let records = bench::run_all(
-        &mut device,
-        &args.filter,
-        Duration::from_secs_f64(args.seconds),
-    )?;
+    let records = bench::run_all(&mut device, &args.filter, Duration::from_secs_f64(args.seconds))?;
     if args.json {
         for r in &records {
             println!("{}", serde_json::to_string(r)?);
         }
     } else {
-        println!(
-            "{:<24} {:<22} {:>12} {:>10} {:>8}",
-            "op", "shape", "µs/run", "GFLOP/s", "runs"
-        );
+        println!("{:<24} {:<22} {:>12} {:>10} {:>8}", "op", "shape", "µs/run", "GFLOP/s", "runs");
         for r in &records {
-            let gflops = if r.flops > 0.0 {
-                format!("{:.2}", r.gflops)
-            } else {
-                "-".into()
-            };
-            println!(
-                "{:<24} {:<22} {:>12.1} {:>10} {:>8}",
-                r.op, r.shape, r.us, gflops, r.runs
-            );
+            let gflops = if r.flops > 0.0 { format!("{:.2}", r.gflops) } else { "-".into() };
+            println!("{:<24} {:<22} {:>12.1} {:>10} {:>8}", r.op, r.shape, r.us, gflops, r.runs);
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -58,30 +58,10 @@ pub struct Record {
     pub runs: usize,
 }
 
-fn linear(
-    op: &'static str,
-    members: usize,
-    batch: usize,
-    d_in: usize,
-    d_out: usize,
-    backward: bool,
-) -> Case {
-    let shape = if members == 1 {
-        format!("{batch}x{d_in}->{d_out}")
-    } else {
-        format!("{members}x({batch}x{d_in}->{d_out})")
-    };
-    Case {
-        op,
-        shape,
-        kind: CaseKind::Linear {
-            members,
-            batch,
-            d_in,
-            d_out,
-            backward,
-        },
-    }
+fn linear(op: &'static str, members: usize, batch: usize, d_in: usize, d_out: usize, backward: bool) -> Case {
+    let shape =
+        if members == 1 { format!("{batch}x{d_in}->{d_out}") } else { format!("{members}x({batch}x{d_in}->{d_out})") };
+    Case { op, shape, kind: CaseKind::Linear { members, batch, d_in, d_out, backward } }
 }
 
 /// The benchmark table: linear layers at the SAC/COMBO/ReLCE shapes (batch 256 and 64), the
@@ -90,11 +70,7 @@ fn linear(
 pub fn cases() -> Vec<Case> {
     let mut cases = Vec::new();
     for backward in [false, true] {
-        let op = if backward {
-            "linear_fwd_bwd"
-        } else {
-            "linear_fwd"
-        };
+        let op = if backward { "linear_fwd_bwd" } else { "linear_fwd" };
         for batch in [256, 64] {
             for (d_in, d_out) in [(11, 256), (256, 256), (256, 1), (23, 256)] {
                 cases.push(linear(op, 1, batch, d_in, d_out, backward));
@@ -108,21 +84,9 @@ pub fn cases() -> Vec<Case> {
         shape: "256x16x20,k4-2-1".into(),
         kind: CaseKind::ConvEncoder { batch: 256 },
     });
-    cases.push(Case {
-        op: "adam",
-        shape: "100000".into(),
-        kind: CaseKind::Adam { params: 100_000 },
-    });
-    cases.push(Case {
-        op: "dispatch",
-        shape: "1 kernel".into(),
-        kind: CaseKind::Dispatch { kernels: 1 },
-    });
-    cases.push(Case {
-        op: "dispatch",
-        shape: "101 kernels".into(),
-        kind: CaseKind::Dispatch { kernels: 101 },
-    });
+    cases.push(Case { op: "adam", shape: "100000".into(), kind: CaseKind::Adam { params: 100_000 } });
+    cases.push(Case { op: "dispatch", shape: "1 kernel".into(), kind: CaseKind::Dispatch { kernels: 1 } });
+    cases.push(Case { op: "dispatch", shape: "101 kernels".into(), kind: CaseKind::Dispatch { kernels: 101 } });
     cases
 }
 
@@ -136,13 +100,7 @@ pub struct Prepared {
 pub fn prepare(device: &mut Device, case: &Case) -> Result<Prepared> {
     let mut init = HostStream::new(0, "bench.init");
     match case.kind {
-        CaseKind::Linear {
-            members,
-            batch,
-            d_in,
-            d_out,
-            backward,
-        } => {
+        CaseKind::Linear { members, batch, d_in, d_out, backward } => {
             let mlp = Mlp::new(
                 device,
                 "bench",
@@ -168,10 +126,7 @@ pub fn prepare(device: &mut Device, case: &Case) -> Result<Prepared> {
                 Ok(())
             })?;
             let forward = 2.0 * (members * batch * d_in * d_out) as f64;
-            Ok(Prepared {
-                program,
-                flops: if backward { 3.0 * forward } else { forward },
-            })
+            Ok(Prepared { program, flops: if backward { 3.0 * forward } else { forward } })
         }
         CaseKind::ConvEncoder { batch } => {
             let stack = Conv1dStack::new(
@@ -184,11 +139,7 @@ pub fn prepare(device: &mut Device, case: &Case) -> Result<Prepared> {
                 Init::UniformFanIn,
                 &mut init,
             )?;
-            let x = device.tensor_from(
-                "bench.tokens",
-                &[batch, 16, 20],
-                &init_data(&mut init, batch * 16 * 20),
-            )?;
+            let x = device.tensor_from("bench.tokens", &[batch, 16, 20], &init_data(&mut init, batch * 16 * 20))?;
             let acts = stack.activations(device, "bench.enc.acts", x, true)?;
             let program = device.program("bench/conv1d_encoder", |p| {
                 stack.forward(p, &acts)?;
@@ -200,32 +151,19 @@ pub fn prepare(device: &mut Device, case: &Case) -> Result<Prepared> {
             Ok(Prepared { program, flops })
         }
         CaseKind::Adam { params } => {
-            let p = crate::nn::Param::new(
-                device,
-                "bench.param",
-                &[params],
-                &init_data(&mut init, params),
-            )?;
+            let p = crate::nn::Param::new(device, "bench.param", &[params], &init_data(&mut init, params))?;
             device.write(p.grad, &init_data(&mut init, params))?;
             let step = device.tensor_u32("bench.adam.step", &[1])?;
             let program = device.program("bench/adam", |b| {
                 b.increment(step)?;
                 b.adam(p.value, p.grad, p.m, p.v, step, AdamConfig::new(1e-4))
             })?;
-            Ok(Prepared {
-                program,
-                flops: 0.0,
-            })
+            Ok(Prepared { program, flops: 0.0 })
         }
         CaseKind::Dispatch { kernels } => {
             let t = device.tensor("bench.scalar", &[1])?;
-            let program = device.program("bench/dispatch", |b| {
-                (0..kernels).try_for_each(|k| b.fill(t, k as f32))
-            })?;
-            Ok(Prepared {
-                program,
-                flops: 0.0,
-            })
+            let program = device.program("bench/dispatch", |b| (0..kernels).try_for_each(|k| b.fill(t, k as f32)))?;
+            Ok(Prepared { program, flops: 0.0 })
         }
     }
 }
@@ -257,10 +195,7 @@ pub fn time(device: &mut Device, prepared: &Prepared, budget: Duration) -> Resul
 pub fn run_all(device: &mut Device, filter: &str, budget: Duration) -> Result<Vec<Record>> {
     let info = device.info();
     let mut records = Vec::new();
-    for case in cases()
-        .into_iter()
-        .filter(|c| c.op.contains(filter) || c.shape.contains(filter))
-    {
+    for case in cases().into_iter().filter(|c| c.op.contains(filter) || c.shape.contains(filter)) {
         let prepared = prepare(device, &case)?;
         let (us, runs) = time(device, &prepared, budget)?;
         records.push(Record {
@@ -270,11 +205,7 @@ pub fn run_all(device: &mut Device, filter: &str, budget: Duration) -> Result<Ve
             adapter: info.adapter.clone(),
             flops: prepared.flops,
             us,
-            gflops: if prepared.flops > 0.0 {
-                prepared.flops / us / 1e3
-            } else {
-                0.0
-            },
+            gflops: if prepared.flops > 0.0 { prepared.flops / us / 1e3 } else { 0.0 },
             runs,
         });
     }

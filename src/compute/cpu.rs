@@ -6,9 +6,7 @@
 use ndarray::{ArrayView2, ArrayViewMut2, ShapeBuilder};
 
 use super::device::{Backend, BackendInfo, DType, TensorInfo};
-use super::kernel::{
-    Activation, BinaryOp, Broadcast, BufferId, Distribution, Kernel, Matmul, ReduceOp, UnaryOp,
-};
+use super::kernel::{Activation, BinaryOp, Broadcast, BufferId, Distribution, Kernel, Matmul, ReduceOp, UnaryOp};
 use super::rng;
 use crate::Result;
 
@@ -20,10 +18,7 @@ pub(crate) struct CpuBackend {
 
 impl CpuBackend {
     pub(crate) fn new() -> Self {
-        CpuBackend {
-            buffers: Vec::new(),
-            programs: Vec::new(),
-        }
+        CpuBackend { buffers: Vec::new(), programs: Vec::new() }
     }
 
     fn f(&self, id: BufferId) -> &[f32] {
@@ -58,34 +53,15 @@ impl CpuBackend {
                     self.put(id, p);
                 }
             }
-            Kernel::Unary {
-                x,
-                y,
-                len,
-                op,
-                p0,
-                p1,
-                accumulate,
-            } => {
+            Kernel::Unary { x, y, len, op, p0, p1, accumulate } => {
                 let mut out = self.take(y);
-                let (xs, ys): (&[f32], &mut [f32]) =
-                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 for i in 0..len as usize {
                     store(&mut ys[i], unary(op, xs[i], p0, p1), accumulate);
                 }
                 self.put(y, out);
             }
-            Kernel::Binary {
-                a,
-                b,
-                y,
-                len,
-                op,
-                a_bcast,
-                b_bcast,
-                scale,
-                accumulate,
-            } => {
+            Kernel::Binary { a, b, y, len, op, a_bcast, b_bcast, scale, accumulate } => {
                 let mut out = self.take(y);
                 let (av, bv, ys): (&[f32], &[f32], &mut [f32]) =
                     (self.f(a), self.f(b), bytemuck::cast_slice_mut(&mut out));
@@ -95,41 +71,18 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::ActivationBackward {
-                dy,
-                saved,
-                dx,
-                len,
-                act,
-                accumulate,
-            } => {
+            Kernel::ActivationBackward { dy, saved, dx, len, act, accumulate } => {
                 let mut out = self.take(dx);
-                let (g, s, d): (&[f32], &[f32], &mut [f32]) = (
-                    self.f(dy),
-                    self.f(saved),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (g, s, d): (&[f32], &[f32], &mut [f32]) =
+                    (self.f(dy), self.f(saved), bytemuck::cast_slice_mut(&mut out));
                 for i in 0..len as usize {
-                    store(
-                        &mut d[i],
-                        g[i] * activation_derivative(act, s[i]),
-                        accumulate,
-                    );
+                    store(&mut d[i], g[i] * activation_derivative(act, s[i]), accumulate);
                 }
                 self.put(dx, out);
             }
-            Kernel::Reduce {
-                x,
-                y,
-                outer,
-                n,
-                inner,
-                op,
-                accumulate,
-            } => {
+            Kernel::Reduce { x, y, outer, n, inner, op, accumulate } => {
                 let mut out = self.take(y);
-                let (xs, ys): (&[f32], &mut [f32]) =
-                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 let (n, inner) = (n as usize, inner as usize);
                 for o in 0..outer as usize {
                     for j in 0..inner {
@@ -150,30 +103,15 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::ReduceBackward {
-                x,
-                y,
-                dy,
-                dx,
-                outer,
-                n,
-                inner,
-                op,
-                accumulate,
-            } => {
+            Kernel::ReduceBackward { x, y, dy, dx, outer, n, inner, op, accumulate } => {
                 let mut out = self.take(dx);
-                let (xs, ysv, g, d): (&[f32], &[f32], &[f32], &mut [f32]) = (
-                    self.f(x),
-                    self.f(y),
-                    self.f(dy),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (xs, ysv, g, d): (&[f32], &[f32], &[f32], &mut [f32]) =
+                    (self.f(x), self.f(y), self.f(dy), bytemuck::cast_slice_mut(&mut out));
                 let (n, inner) = (n as usize, inner as usize);
                 for o in 0..outer as usize {
                     for j in 0..inner {
                         let up = g[o * inner + j];
-                        let chosen =
-                            (0..n).find(|&k| xs[(o * n + k) * inner + j] == ysv[o * inner + j]);
+                        let chosen = (0..n).find(|&k| xs[(o * n + k) * inner + j] == ysv[o * inner + j]);
                         for k in 0..n {
                             let v = match op {
                                 ReduceOp::Sum => up,
@@ -192,19 +130,7 @@ impl CpuBackend {
                 }
                 self.put(dx, out);
             }
-            Kernel::Conv1d {
-                x,
-                w,
-                bias,
-                y,
-                pre,
-                batch,
-                c_in,
-                c_out,
-                len_in,
-                kernel,
-                act,
-            } => {
+            Kernel::Conv1d { x, w, bias, y, pre, batch, c_in, c_out, len_in, kernel, act } => {
                 let mut out = self.take(y);
                 let mut pre_out = pre.map(|p| self.take(p));
                 let ys: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
@@ -215,26 +141,14 @@ impl CpuBackend {
                         conv.tap_forward(b, k, k > 0).run(self.f(w), self.f(x), ys);
                     }
                 }
-                let pre_slice = pre_out
-                    .as_mut()
-                    .map(|p| bytemuck::cast_slice_mut::<u32, f32>(p));
+                let pre_slice = pre_out.as_mut().map(|p| bytemuck::cast_slice_mut::<u32, f32>(p));
                 epilogue(ys, bias.map(|b| self.f(b)), conv.l_out, pre_slice, act);
                 self.put(y, out);
                 if let (Some(id), Some(p)) = (pre, pre_out) {
                     self.put(id, p);
                 }
             }
-            Kernel::Conv1dBackwardInput {
-                dy,
-                w,
-                dx,
-                batch,
-                c_in,
-                c_out,
-                len_in,
-                kernel,
-                accumulate,
-            } => {
+            Kernel::Conv1dBackwardInput { dy, w, dx, batch, c_in, c_out, len_in, kernel, accumulate } => {
                 let mut out = self.take(dx);
                 let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
                 let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
@@ -249,18 +163,7 @@ impl CpuBackend {
                 }
                 self.put(dx, out);
             }
-            Kernel::Conv1dBackwardWeight {
-                dy,
-                x,
-                dw,
-                d_bias,
-                batch,
-                c_in,
-                c_out,
-                len_in,
-                kernel,
-                accumulate,
-            } => {
+            Kernel::Conv1dBackwardWeight { dy, x, dw, d_bias, batch, c_in, c_out, len_in, kernel, accumulate } => {
                 let mut out = self.take(dw);
                 let mut db_out = d_bias.map(|b| self.take(b));
                 let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
@@ -268,11 +171,7 @@ impl CpuBackend {
                 // dw[:, :, k] (+)= Σ_b dy[b] · x[b][:, k..k + L_out]ᵀ, b increasing.
                 for b in 0..conv.batch {
                     for k in 0..conv.kernel {
-                        conv.tap_backward_weight(b, k, accumulate || b > 0).run(
-                            self.f(dy),
-                            self.f(x),
-                            d,
-                        );
+                        conv.tap_backward_weight(b, k, accumulate || b > 0).run(self.f(dy), self.f(x), d);
                     }
                 }
                 if let Some(db) = db_out.as_mut() {
@@ -292,22 +191,11 @@ impl CpuBackend {
                     self.put(id, db);
                 }
             }
-            Kernel::TanhGaussian {
-                head,
-                noise,
-                action,
-                log_prob,
-                rows,
-                cols,
-                ls_min,
-                ls_max,
-            } => {
+            Kernel::TanhGaussian { head, noise, action, log_prob, rows, cols, ls_min, ls_max } => {
                 let (mut act_out, mut lp_out) = (self.take(action), self.take(log_prob));
                 let (h, e): (&[f32], &[f32]) = (self.f(head), self.f(noise));
-                let (a, lp): (&mut [f32], &mut [f32]) = (
-                    bytemuck::cast_slice_mut(&mut act_out),
-                    bytemuck::cast_slice_mut(&mut lp_out),
-                );
+                let (a, lp): (&mut [f32], &mut [f32]) =
+                    (bytemuck::cast_slice_mut(&mut act_out), bytemuck::cast_slice_mut(&mut lp_out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     let mut sum = 0.0f32;
@@ -317,10 +205,7 @@ impl CpuBackend {
                         let eps = e[r * c + j];
                         let u = mean + ls.exp() * eps;
                         a[r * c + j] = u.tanh();
-                        sum += -0.5 * eps * eps
-                            - ls
-                            - HALF_LN_TAU
-                            - (one_minus_tanh_squared(u) + TANH_EPS).ln();
+                        sum += -0.5 * eps * eps - ls - HALF_LN_TAU - (one_minus_tanh_squared(u) + TANH_EPS).ln();
                     }
                     lp[r] = sum;
                 }
@@ -354,35 +239,19 @@ impl CpuBackend {
                         let g_a = da.map_or(0.0, |da| da[r * c + j]);
                         let one_minus = one_minus_tanh_squared(h[r * 2 * c + j] + ls.exp() * eps);
                         // d/du of −ln(1 − tanh²u + ε) = 2t(1 − t²)/(1 − t² + ε)
-                        let du =
-                            g_a * one_minus + g_lp * 2.0 * t * one_minus / (one_minus + TANH_EPS);
+                        let du = g_a * one_minus + g_lp * 2.0 * t * one_minus / (one_minus + TANH_EPS);
                         let inside = raw > ls_min && raw < ls_max;
-                        let dls = if inside {
-                            du * eps * ls.exp() - g_lp
-                        } else {
-                            0.0
-                        };
+                        let dls = if inside { du * eps * ls.exp() - g_lp } else { 0.0 };
                         store(&mut dh[r * 2 * c + j], du, accumulate);
                         store(&mut dh[r * 2 * c + c + j], dls, accumulate);
                     }
                 }
                 self.put(d_head, out);
             }
-            Kernel::SoftClamp {
-                x,
-                lo,
-                hi,
-                y,
-                rows,
-                cols,
-            } => {
+            Kernel::SoftClamp { x, lo, hi, y, rows, cols } => {
                 let mut out = self.take(y);
-                let (xs, l, h, ys): (&[f32], &[f32], &[f32], &mut [f32]) = (
-                    self.f(x),
-                    self.f(lo),
-                    self.f(hi),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (xs, l, h, ys): (&[f32], &[f32], &[f32], &mut [f32]) =
+                    (self.f(x), self.f(lo), self.f(hi), bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for i in 0..(rows as usize * c) {
                     let (lo, hi) = (l[i % c], h[i % c]);
@@ -391,20 +260,8 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::SoftClampBackward {
-                x,
-                lo,
-                hi,
-                dy,
-                dx,
-                dlo,
-                dhi,
-                rows,
-                cols,
-                accumulate,
-            } => {
-                let (mut dx_out, mut dlo_out, mut dhi_out) =
-                    (self.take(dx), self.take(dlo), self.take(dhi));
+            Kernel::SoftClampBackward { x, lo, hi, dy, dx, dlo, dhi, rows, cols, accumulate } => {
+                let (mut dx_out, mut dlo_out, mut dhi_out) = (self.take(dx), self.take(dlo), self.take(dhi));
                 let (xs, l, h, g) = (self.f(x), self.f(lo), self.f(hi), self.f(dy));
                 let (dxs, dls, dhs): (&mut [f32], &mut [f32], &mut [f32]) = (
                     bytemuck::cast_slice_mut(&mut dx_out),
@@ -428,21 +285,10 @@ impl CpuBackend {
                 self.put(dlo, dlo_out);
                 self.put(dhi, dhi_out);
             }
-            Kernel::GaussianNll {
-                mean,
-                logvar,
-                target,
-                loss,
-                len,
-                target_len,
-            } => {
+            Kernel::GaussianNll { mean, logvar, target, loss, len, target_len } => {
                 let mut out = self.take(loss);
-                let (m, lv, t, ls): (&[f32], &[f32], &[f32], &mut [f32]) = (
-                    self.f(mean),
-                    self.f(logvar),
-                    self.f(target),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (m, lv, t, ls): (&[f32], &[f32], &[f32], &mut [f32]) =
+                    (self.f(mean), self.f(logvar), self.f(target), bytemuck::cast_slice_mut(&mut out));
                 for i in 0..len as usize {
                     let diff = m[i] - t[i % target_len as usize];
                     ls[i] = diff * diff * (-lv[i]).exp() + lv[i];
@@ -463,10 +309,8 @@ impl CpuBackend {
             } => {
                 let (mut dm_out, mut dlv_out) = (self.take(d_mean), self.take(d_logvar));
                 let (m, lv, t, g) = (self.f(mean), self.f(logvar), self.f(target), self.f(d_loss));
-                let (dm, dlv): (&mut [f32], &mut [f32]) = (
-                    bytemuck::cast_slice_mut(&mut dm_out),
-                    bytemuck::cast_slice_mut(&mut dlv_out),
-                );
+                let (dm, dlv): (&mut [f32], &mut [f32]) =
+                    (bytemuck::cast_slice_mut(&mut dm_out), bytemuck::cast_slice_mut(&mut dlv_out));
                 for i in 0..len as usize {
                     let diff = m[i] - t[i % target_len as usize];
                     let inv_var = (-lv[i]).exp();
@@ -477,16 +321,9 @@ impl CpuBackend {
                 self.put(d_mean, dm_out);
                 self.put(d_logvar, dlv_out);
             }
-            Kernel::LogSumExp {
-                x,
-                y,
-                rows,
-                cols,
-                temperature,
-            } => {
+            Kernel::LogSumExp { x, y, rows, cols, temperature } => {
                 let mut out = self.take(y);
-                let (xs, ys): (&[f32], &mut [f32]) =
-                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     let row = &xs[r * c..(r + 1) * c];
@@ -496,40 +333,22 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::LogSumExpBackward {
-                x,
-                y,
-                dy,
-                dx,
-                rows,
-                cols,
-                temperature,
-                accumulate,
-            } => {
+            Kernel::LogSumExpBackward { x, y, dy, dx, rows, cols, temperature, accumulate } => {
                 let mut out = self.take(dx);
-                let (xs, ys, g, d): (&[f32], &[f32], &[f32], &mut [f32]) = (
-                    self.f(x),
-                    self.f(y),
-                    self.f(dy),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (xs, ys, g, d): (&[f32], &[f32], &[f32], &mut [f32]) =
+                    (self.f(x), self.f(y), self.f(dy), bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     for j in 0..c {
                         let i = r * c + j;
-                        store(
-                            &mut d[i],
-                            g[r] * ((xs[i] - ys[r]) / temperature).exp(),
-                            accumulate,
-                        );
+                        store(&mut d[i], g[r] * ((xs[i] - ys[r]) / temperature).exp(), accumulate);
                     }
                 }
                 self.put(dx, out);
             }
             Kernel::L2Normalize { x, y, rows, cols } => {
                 let mut out = self.take(y);
-                let (xs, ys): (&[f32], &mut [f32]) =
-                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     let norm = row_norm(&xs[r * c..(r + 1) * c]).max(L2_EPS);
@@ -539,38 +358,18 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::L2NormalizeBackward {
-                x,
-                y,
-                dy,
-                dx,
-                rows,
-                cols,
-                accumulate,
-            } => {
+            Kernel::L2NormalizeBackward { x, y, dy, dx, rows, cols, accumulate } => {
                 let mut out = self.take(dx);
-                let (xs, ys, g, d): (&[f32], &[f32], &[f32], &mut [f32]) = (
-                    self.f(x),
-                    self.f(y),
-                    self.f(dy),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (xs, ys, g, d): (&[f32], &[f32], &[f32], &mut [f32]) =
+                    (self.f(x), self.f(y), self.f(dy), bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     let norm = row_norm(&xs[r * c..(r + 1) * c]);
                     let row = r * c..(r + 1) * c;
                     if norm > L2_EPS {
-                        let dot: f32 = ys[row.clone()]
-                            .iter()
-                            .zip(&g[row])
-                            .map(|(a, b)| a * b)
-                            .sum();
+                        let dot: f32 = ys[row.clone()].iter().zip(&g[row]).map(|(a, b)| a * b).sum();
                         for j in 0..c {
-                            store(
-                                &mut d[r * c + j],
-                                (g[r * c + j] - ys[r * c + j] * dot) / norm,
-                                accumulate,
-                            );
+                            store(&mut d[r * c + j], (g[r * c + j] - ys[r * c + j] * dot) / norm, accumulate);
                         }
                     } else {
                         for j in 0..c {
@@ -580,78 +379,38 @@ impl CpuBackend {
                 }
                 self.put(dx, out);
             }
-            Kernel::CopyColumns {
-                x,
-                y,
-                rows,
-                width,
-                x_stride,
-                x_off,
-                y_stride,
-                y_off,
-                accumulate,
-            } => {
+            Kernel::CopyColumns { x, y, rows, width, x_stride, x_off, y_stride, y_off, accumulate } => {
                 let mut out = self.take(y);
-                let (xs, ys): (&[f32], &mut [f32]) =
-                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 for r in 0..rows as usize {
                     for j in 0..width as usize {
                         let v = xs[r * x_stride as usize + x_off as usize + j];
-                        store(
-                            &mut ys[r * y_stride as usize + y_off as usize + j],
-                            v,
-                            accumulate,
-                        );
+                        store(&mut ys[r * y_stride as usize + y_off as usize + j], v, accumulate);
                     }
                 }
                 self.put(y, out);
             }
-            Kernel::GatherRows {
-                x,
-                index,
-                y,
-                rows,
-                cols,
-                x_rows,
-            } => {
+            Kernel::GatherRows { x, index, y, rows, cols, x_rows } => {
                 let mut out = self.take(y);
-                let (xs, idx, ys): (&[f32], &[u32], &mut [f32]) = (
-                    self.f(x),
-                    &self.buffers[index as usize],
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (xs, idx, ys): (&[f32], &[u32], &mut [f32]) =
+                    (self.f(x), &self.buffers[index as usize], bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     let src = idx[r];
                     for j in 0..c {
-                        ys[r * c + j] = if src < x_rows {
-                            xs[src as usize * c + j]
-                        } else {
-                            0.0
-                        };
+                        ys[r * c + j] = if src < x_rows { xs[src as usize * c + j] } else { 0.0 };
                     }
                 }
                 self.put(y, out);
             }
-            Kernel::Random {
-                y,
-                counter,
-                len,
-                key,
-                stream,
-                dist,
-            } => {
+            Kernel::Random { y, counter, len, key, stream, dist } => {
                 let draw = self.buffers[counter as usize][0];
                 let out = &mut self.buffers[y as usize];
                 for i in 0..len {
                     let block = rng::device_block(key, stream, draw, i);
                     out[i as usize] = match dist {
-                        Distribution::Normal { mean, std } => {
-                            (mean + std * rng::normal_from_block(block)).to_bits()
-                        }
-                        Distribution::Uniform { lo, hi } => {
-                            (lo + (hi - lo) * rng::unit_f32(block[0])).to_bits()
-                        }
+                        Distribution::Normal { mean, std } => (mean + std * rng::normal_from_block(block)).to_bits(),
+                        Distribution::Uniform { lo, hi } => (lo + (hi - lo) * rng::unit_f32(block[0])).to_bits(),
                         Distribution::Index { n } => rng::index_from_word(block[0], n),
                     };
                 }
@@ -660,23 +419,10 @@ impl CpuBackend {
                 let c = &mut self.buffers[counter as usize][0];
                 *c = c.wrapping_add(1);
             }
-            Kernel::Adam {
-                param,
-                grad,
-                m,
-                v,
-                step,
-                len,
-                lr,
-                beta1,
-                beta2,
-                eps,
-                weight_decay,
-            } => {
+            Kernel::Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps, weight_decay } => {
                 let t = self.buffers[step as usize][0] as i32;
                 let (bc1, bc2) = (1.0 - beta1.powi(t), 1.0 - beta2.powi(t));
-                let (mut p_out, mut m_out, mut v_out) =
-                    (self.take(param), self.take(m), self.take(v));
+                let (mut p_out, mut m_out, mut v_out) = (self.take(param), self.take(m), self.take(v));
                 let g = self.f(grad);
                 let (ps, ms, vs): (&mut [f32], &mut [f32], &mut [f32]) = (
                     bytemuck::cast_slice_mut(&mut p_out),
@@ -693,15 +439,9 @@ impl CpuBackend {
                 self.put(m, m_out);
                 self.put(v, v_out);
             }
-            Kernel::Polyak {
-                target,
-                source,
-                len,
-                tau,
-            } => {
+            Kernel::Polyak { target, source, len, tau } => {
                 let mut out = self.take(target);
-                let (s, t): (&[f32], &mut [f32]) =
-                    (self.f(source), bytemuck::cast_slice_mut(&mut out));
+                let (s, t): (&[f32], &mut [f32]) = (self.f(source), bytemuck::cast_slice_mut(&mut out));
                 for i in 0..len as usize {
                     t[i] = (1.0 - tau) * t[i] + tau * s[i];
                 }
@@ -742,12 +482,7 @@ impl Backend for CpuBackend {
         Ok(self.buffers[id as usize].clone())
     }
 
-    fn compile(
-        &mut self,
-        _label: &str,
-        kernels: &[Kernel],
-        _tensors: &[TensorInfo],
-    ) -> Result<usize> {
+    fn compile(&mut self, _label: &str, kernels: &[Kernel], _tensors: &[TensorInfo]) -> Result<usize> {
         self.programs.push(kernels.to_vec());
         Ok(self.programs.len() - 1)
     }
@@ -896,16 +631,12 @@ impl Gemm {
         let span = |(off, rs, cs): (usize, usize, usize), rows: usize, cols: usize| {
             off..off + (rows - 1) * rs + (cols - 1) * cs + 1
         };
-        let av = ArrayView2::from_shape(
-            (self.m, self.k).strides((self.a.1, self.a.2)),
-            &a[span(self.a, self.m, self.k)],
-        )
-        .expect("the builder checked the operand extents");
-        let bv = ArrayView2::from_shape(
-            (self.k, self.n).strides((self.b.1, self.b.2)),
-            &b[span(self.b, self.k, self.n)],
-        )
-        .expect("the builder checked the operand extents");
+        let av =
+            ArrayView2::from_shape((self.m, self.k).strides((self.a.1, self.a.2)), &a[span(self.a, self.m, self.k)])
+                .expect("the builder checked the operand extents");
+        let bv =
+            ArrayView2::from_shape((self.k, self.n).strides((self.b.1, self.b.2)), &b[span(self.b, self.k, self.n)])
+                .expect("the builder checked the operand extents");
         let mut cv = ArrayViewMut2::from_shape(
             (self.m, self.n).strides((self.c.1, self.c.2)),
             &mut c[span(self.c, self.m, self.n)],
@@ -916,14 +647,7 @@ impl Gemm {
     }
 }
 
-fn matmul(
-    m: &Matmul,
-    a: &[f32],
-    b: &[f32],
-    bias: Option<&[f32]>,
-    c: &mut [f32],
-    mut pre: Option<&mut [f32]>,
-) {
+fn matmul(m: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32], mut pre: Option<&mut [f32]>) {
     let (rows, cols) = (m.rows as usize, m.cols as usize);
     for e in 0..m.batch as usize {
         let c_base = m.c_off as usize + e * m.c_se as usize;
@@ -931,41 +655,21 @@ fn matmul(
             m: rows,
             k: m.depth as usize,
             n: cols,
-            a: (
-                m.a_off as usize + e * m.a_se as usize,
-                m.a_sm as usize,
-                m.a_sk as usize,
-            ),
-            b: (
-                m.b_off as usize + e * m.b_se as usize,
-                m.b_sk as usize,
-                m.b_sn as usize,
-            ),
+            a: (m.a_off as usize + e * m.a_se as usize, m.a_sm as usize, m.a_sk as usize),
+            b: (m.b_off as usize + e * m.b_se as usize, m.b_sk as usize, m.b_sn as usize),
             c: (c_base, cols, 1),
             accumulate: m.accumulate,
         }
         .run(a, b, c);
         let block = c_base..c_base + rows * cols;
         let member_bias = bias.map(|b| &b[e * cols..(e + 1) * cols]);
-        epilogue(
-            &mut c[block.clone()],
-            member_bias,
-            1,
-            pre.as_mut().map(|p| &mut p[block]),
-            m.act,
-        );
+        epilogue(&mut c[block.clone()], member_bias, 1, pre.as_mut().map(|p| &mut p[block]), m.act);
     }
 }
 
 /// Adds the bias (`bias[(i / every) % len]`: per column for matmul, per channel for conv), stores
 /// the pre-activation and applies the activation, in place.
-fn epilogue(
-    block: &mut [f32],
-    bias: Option<&[f32]>,
-    every: usize,
-    mut pre: Option<&mut [f32]>,
-    act: Activation,
-) {
+fn epilogue(block: &mut [f32], bias: Option<&[f32]>, every: usize, mut pre: Option<&mut [f32]>, act: Activation) {
     if bias.is_none() && pre.is_none() && act == Activation::Identity {
         return;
     }

@@ -68,9 +68,7 @@ impl std::str::FromStr for DeviceChoice {
             "gpu" => Ok(DeviceChoice::Gpu),
             "software" => Ok(DeviceChoice::Software),
             "cpu" => Ok(DeviceChoice::Cpu),
-            other => Err(Error::Input(format!(
-                "unknown device `{other}`: expected one of auto, gpu, software, cpu"
-            ))),
+            other => Err(Error::Input(format!("unknown device `{other}`: expected one of auto, gpu, software, cpu"))),
         }
     }
 }
@@ -95,11 +93,7 @@ impl fmt::Display for BackendInfo {
         if self.backend == "cpu" {
             write!(f, "cpu ({})", self.adapter)
         } else {
-            write!(
-                f,
-                "wgpu {} adapter `{}`, driver `{}`",
-                self.api, self.adapter, self.driver
-            )
+            write!(f, "wgpu {} adapter `{}`, driver `{}`", self.api, self.adapter, self.driver)
         }
     }
 }
@@ -114,8 +108,7 @@ pub(crate) trait Backend {
     /// Reads the whole tensor back as 32-bit words (waits for queued work).
     fn read(&mut self, id: BufferId) -> Result<Vec<u32>>;
     /// Prepares a program once; returns its index for `run`.
-    fn compile(&mut self, label: &str, kernels: &[Kernel], tensors: &[TensorInfo])
-    -> Result<usize>;
+    fn compile(&mut self, label: &str, kernels: &[Kernel], tensors: &[TensorInfo]) -> Result<usize>;
     /// Queues one run of a program (one submission on wgpu; executed at once on cpu).
     fn run(&mut self, program: usize) -> Result<()>;
     /// Waits until all queued work has finished (benchmarks only).
@@ -170,11 +163,7 @@ impl Device {
             },
         };
         let device_id = NEXT_DEVICE_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        Ok(Device {
-            backend,
-            tensors: Vec::new(),
-            device_id,
-        })
+        Ok(Device { backend, tensors: Vec::new(), device_id })
     }
 
     pub fn info(&self) -> BackendInfo {
@@ -182,21 +171,13 @@ impl Device {
     }
 
     fn new_tensor(&mut self, label: &str, shape: &[usize], dtype: DType) -> Result<Tensor> {
-        let info = TensorInfo {
-            label: label.to_string(),
-            shape: shape.to_vec(),
-            dtype,
-        };
+        let info = TensorInfo { label: label.to_string(), shape: shape.to_vec(), dtype };
         if info.is_empty() {
-            return Err(Error::Tensor {
-                label: label.into(),
-                detail: format!("shape {shape:?} has no elements"),
-            });
+            return Err(Error::Tensor { label: label.into(), detail: format!("shape {shape:?} has no elements") });
         }
         if info.len() > u32::MAX as usize {
             return Err(Error::Tensor {
-                label: label.into(),
-                detail: format!("shape {shape:?} exceeds 2³² elements"),
+                label: label.into(), detail: format!("shape {shape:?} exceeds 2³² elements")
             });
         }
         let id = self.tensors.len() as BufferId;
@@ -227,13 +208,10 @@ impl Device {
     }
 
     fn check_dtype(&self, t: Tensor, dtype: DType) -> Result<&TensorInfo> {
-        let info = self
-            .tensors
-            .get(t.id() as usize)
-            .ok_or_else(|| Error::Tensor {
-                label: format!("#{}", t.id()),
-                detail: "tensor does not belong to this device".into(),
-            })?;
+        let info = self.tensors.get(t.id() as usize).ok_or_else(|| Error::Tensor {
+            label: format!("#{}", t.id()),
+            detail: "tensor does not belong to this device".into(),
+        })?;
         if info.dtype != dtype {
             return Err(Error::Tensor {
                 label: info.label.clone(),
@@ -252,8 +230,7 @@ impl Device {
     pub fn write_at(&mut self, t: Tensor, offset: usize, data: &[f32]) -> Result<()> {
         let info = self.check_dtype(t, DType::F32)?;
         check_range(info, offset, data.len())?;
-        self.backend
-            .write(t.id(), offset, bytemuck::cast_slice(data))
+        self.backend.write(t.id(), offset, bytemuck::cast_slice(data))
     }
 
     /// Overwrites a whole u32 tensor.
@@ -263,11 +240,7 @@ impl Device {
         if data.len() != info.len() {
             return Err(Error::Tensor {
                 label: info.label.clone(),
-                detail: format!(
-                    "write of {} values into {} elements",
-                    data.len(),
-                    info.len()
-                ),
+                detail: format!("write of {} values into {} elements", data.len(), info.len()),
             });
         }
         self.backend.write(t.id(), 0, data)
@@ -293,12 +266,7 @@ impl Device {
     /// Compiles recorded kernels once: on wgpu this builds pipelines, bind groups and parameter buffers.
     pub fn compile(&mut self, label: &str, kernels: Vec<Kernel>) -> Result<Program> {
         let index = self.backend.compile(label, &kernels, &self.tensors)?;
-        Ok(Program {
-            index,
-            device_id: self.device_id,
-            label: label.to_string(),
-            kernels: kernels.len(),
-        })
+        Ok(Program { index, device_id: self.device_id, label: label.to_string(), kernels: kernels.len() })
     }
 
     /// Records and compiles in one call: `device.program("sac.update", |b| { b.fill(..)?; Ok(()) })`.
@@ -316,10 +284,7 @@ impl Device {
     /// Queues one run of a program; nothing is read back.
     pub fn run(&mut self, program: &Program) -> Result<()> {
         if program.device_id != self.device_id {
-            return Err(Error::Input(format!(
-                "program `{}` was compiled for another device",
-                program.label
-            )));
+            return Err(Error::Input(format!("program `{}` was compiled for another device", program.label)));
         }
         self.backend.run(program.index)
     }

@@ -8,9 +8,7 @@
 //! leading axis may be dropped everywhere. Row-wise ops view a tensor as (rows, last axis).
 
 use super::device::{DType, Tensor, TensorInfo};
-use super::kernel::{
-    Activation, BinaryOp, Broadcast, Distribution, Kernel, Matmul, ReduceOp, UnaryOp,
-};
+use super::kernel::{Activation, BinaryOp, Broadcast, Distribution, Kernel, Matmul, ReduceOp, UnaryOp};
 use super::rng;
 use crate::{Error, Result};
 
@@ -28,20 +26,11 @@ pub struct AdamConfig {
 impl AdamConfig {
     /// PyTorch's defaults (β 0.9/0.999, ε 1e-8) at learning rate `lr`.
     pub fn new(lr: f32) -> Self {
-        AdamConfig {
-            lr,
-            beta1: 0.9,
-            beta2: 0.999,
-            eps: 1e-8,
-            weight_decay: 0.0,
-        }
+        AdamConfig { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 }
     }
 
     pub fn with_weight_decay(self, weight_decay: f32) -> Self {
-        AdamConfig {
-            weight_decay,
-            ..self
-        }
+        AdamConfig { weight_decay, ..self }
     }
 }
 
@@ -61,11 +50,7 @@ struct Ebd {
 
 impl<'d> ProgramBuilder<'d> {
     pub(crate) fn new(label: &str, tensors: &'d [TensorInfo]) -> Self {
-        ProgramBuilder {
-            label: label.to_string(),
-            tensors,
-            kernels: Vec::new(),
-        }
+        ProgramBuilder { label: label.to_string(), tensors, kernels: Vec::new() }
     }
 
     /// The recorded kernels.
@@ -78,19 +63,14 @@ impl<'d> ProgramBuilder<'d> {
     }
 
     fn info(&self, t: Tensor) -> Result<&'d TensorInfo> {
-        self.tensors
-            .get(t.id() as usize)
-            .ok_or_else(|| Error::Tensor {
-                label: format!("#{}", t.id()),
-                detail: "tensor does not belong to this device".into(),
-            })
+        self.tensors.get(t.id() as usize).ok_or_else(|| Error::Tensor {
+            label: format!("#{}", t.id()),
+            detail: "tensor does not belong to this device".into(),
+        })
     }
 
     fn err(&self, op: &str, detail: String) -> Error {
-        Error::Shape {
-            op: format!("{}/{op}", self.label),
-            detail,
-        }
+        Error::Shape { op: format!("{}/{op}", self.label), detail }
     }
 
     fn describe(&self, t: Tensor) -> String {
@@ -105,25 +85,14 @@ impl<'d> ProgramBuilder<'d> {
         for &t in inputs.iter().chain(outputs) {
             let info = self.info(t)?;
             if info.dtype != dtype {
-                return Err(self.err(
-                    op,
-                    format!(
-                        "{} is {:?}, expected {dtype:?}",
-                        self.describe(t),
-                        info.dtype
-                    ),
-                ));
+                return Err(self.err(op, format!("{} is {:?}, expected {dtype:?}", self.describe(t), info.dtype)));
             }
         }
         for &o in outputs {
             if inputs.contains(&o) {
-                return Err(self.err(
-                    op,
-                    format!(
-                        "{} is both an input and an output; use a separate tensor",
-                        self.describe(o)
-                    ),
-                ));
+                return Err(
+                    self.err(op, format!("{} is both an input and an output; use a separate tensor", self.describe(o)))
+                );
             }
         }
         Ok(())
@@ -141,11 +110,7 @@ impl<'d> ProgramBuilder<'d> {
         if self.len(a) != self.len(b) {
             return Err(self.err(
                 op,
-                format!(
-                    "{} and {} must have the same number of elements",
-                    self.describe(a),
-                    self.describe(b)
-                ),
+                format!("{} and {} must have the same number of elements", self.describe(a), self.describe(b)),
             ));
         }
         Ok(self.len(a) as u32)
@@ -155,13 +120,10 @@ impl<'d> ProgramBuilder<'d> {
         match *self.shape(t) {
             [b, d] => Ok(Ebd { e: 1, b, d }),
             [e, b, d] => Ok(Ebd { e, b, d }),
-            _ => Err(self.err(
-                op,
-                format!(
-                    "{} must have rank 2 (rows, cols) or 3 (members, rows, cols)",
-                    self.describe(t)
-                ),
-            )),
+            _ => {
+                Err(self
+                    .err(op, format!("{} must have rank 2 (rows, cols) or 3 (members, rows, cols)", self.describe(t))))
+            }
         }
     }
 
@@ -178,24 +140,13 @@ impl<'d> ProgramBuilder<'d> {
         let cols = *out_shape.last().expect("rank ≥ 1");
         let opnd = self.shape(operand);
         if l == n {
-            Ok(Broadcast {
-                div: 1,
-                len: l as u32,
-            })
+            Ok(Broadcast { div: 1, len: l as u32 })
         } else if l == 1 {
             Ok(Broadcast { div: 1, len: 1 })
-        } else if out_shape.ends_with(opnd)
-            || (opnd.len() > 1 && opnd[0] == 1 && out_shape.ends_with(&opnd[1..]))
-        {
-            Ok(Broadcast {
-                div: 1,
-                len: l as u32,
-            })
+        } else if out_shape.ends_with(opnd) || (opnd.len() > 1 && opnd[0] == 1 && out_shape.ends_with(&opnd[1..])) {
+            Ok(Broadcast { div: 1, len: l as u32 })
         } else if opnd.last() == Some(&1) && l * cols == n {
-            Ok(Broadcast {
-                div: cols as u32,
-                len: l as u32,
-            })
+            Ok(Broadcast { div: cols as u32, len: l as u32 })
         } else {
             Err(self.err(
                 op,
@@ -244,34 +195,17 @@ impl<'d> ProgramBuilder<'d> {
         {
             return Err(self.err(
                 OP,
-                format!(
-                    "bias {} must have E·O = {} elements for w {}",
-                    self.describe(b),
-                    e * o,
-                    self.describe(w)
-                ),
+                format!("bias {} must have E·O = {} elements for w {}", self.describe(b), e * o, self.describe(w)),
             ));
         }
         if let Some(p) = pre
             && self.len(p) != self.len(y)
         {
-            return Err(self.err(
-                OP,
-                format!(
-                    "pre-activation {} must match y {}",
-                    self.describe(p),
-                    self.describe(y)
-                ),
-            ));
+            return Err(self.err(OP, format!("pre-activation {} must match y {}", self.describe(p), self.describe(y))));
         }
         if act.backward_needs_pre() && pre.is_none() {
-            return Err(self.err(
-                OP,
-                format!(
-                    "{act:?} into {} needs a pre-activation tensor for its backward",
-                    self.describe(y)
-                ),
-            ));
+            return Err(self
+                .err(OP, format!("{act:?} into {} needs a pre-activation tensor for its backward", self.describe(y))));
         }
         let bsz = xs.b;
         self.kernels.push(Kernel::Matmul(Matmul {
@@ -302,13 +236,7 @@ impl<'d> ProgramBuilder<'d> {
 
     /// Gradient of a linear layer w.r.t. its input: `dx[e] (+)= dy[e]·w[e]ᵀ`, summed over members
     /// when one x fed them all.
-    pub fn linear_backward_input(
-        &mut self,
-        dy: Tensor,
-        w: Tensor,
-        dx: Tensor,
-        accumulate: bool,
-    ) -> Result<()> {
+    pub fn linear_backward_input(&mut self, dy: Tensor, w: Tensor, dx: Tensor, accumulate: bool) -> Result<()> {
         const OP: &str = "linear_backward_input";
         self.check(OP, &[dy, w], &[dx], DType::F32)?;
         let (dys, ws, dxs) = (self.ebd(OP, dy)?, self.ebd(OP, w)?, self.ebd(OP, dx)?);
@@ -355,25 +283,14 @@ impl<'d> ProgramBuilder<'d> {
         } else {
             // One x fed every member: dx = Σ_e dy[e]·w[e]ᵀ, as E accumulating products in member order.
             for member in 0..e {
-                self.kernels.push(member_product(
-                    1,
-                    member * bsz * o,
-                    member * i * o,
-                    accumulate || member > 0,
-                ));
+                self.kernels.push(member_product(1, member * bsz * o, member * i * o, accumulate || member > 0));
             }
         }
         Ok(())
     }
 
     /// Gradient of a linear layer w.r.t. its weights: `dw[e] (+)= x[e]ᵀ·dy[e]`.
-    pub fn linear_backward_weight(
-        &mut self,
-        x: Tensor,
-        dy: Tensor,
-        dw: Tensor,
-        accumulate: bool,
-    ) -> Result<()> {
+    pub fn linear_backward_weight(&mut self, x: Tensor, dy: Tensor, dw: Tensor, accumulate: bool) -> Result<()> {
         const OP: &str = "linear_backward_weight";
         self.check(OP, &[x, dy], &[dw], DType::F32)?;
         let (xs, dys, dws) = (self.ebd(OP, x)?, self.ebd(OP, dy)?, self.ebd(OP, dw)?);
@@ -473,27 +390,11 @@ impl<'d> ProgramBuilder<'d> {
     // ---------------------------------------------------------------------------------------------
 
     /// `y (+)= f(x)` elementwise; see `UnaryOp` for the meaning of p0, p1.
-    pub fn unary(
-        &mut self,
-        x: Tensor,
-        y: Tensor,
-        op: UnaryOp,
-        p0: f32,
-        p1: f32,
-        accumulate: bool,
-    ) -> Result<()> {
+    pub fn unary(&mut self, x: Tensor, y: Tensor, op: UnaryOp, p0: f32, p1: f32, accumulate: bool) -> Result<()> {
         let name = "unary";
         self.check(name, &[x], &[y], DType::F32)?;
         let len = self.same_len(name, x, y)?;
-        self.kernels.push(Kernel::Unary {
-            x: x.id(),
-            y: y.id(),
-            len,
-            op,
-            p0,
-            p1,
-            accumulate,
-        });
+        self.kernels.push(Kernel::Unary { x: x.id(), y: y.id(), len, op, p0, p1, accumulate });
         Ok(())
     }
 
@@ -532,10 +433,7 @@ impl<'d> ProgramBuilder<'d> {
     fn reduce_view(&self, op: &str, x: Tensor, axis: usize, y: Tensor) -> Result<(u32, u32, u32)> {
         let shape = self.shape(x);
         if axis >= shape.len() {
-            return Err(self.err(
-                op,
-                format!("axis {axis} out of range for {}", self.describe(x)),
-            ));
+            return Err(self.err(op, format!("axis {axis} out of range for {}", self.describe(x))));
         }
         let outer: usize = shape[..axis].iter().product();
         let inner: usize = shape[axis + 1..].iter().product();
@@ -555,44 +453,20 @@ impl<'d> ProgramBuilder<'d> {
     }
 
     /// `y (+)= op over axis of x`, in a fixed order.
-    pub fn reduce(
-        &mut self,
-        x: Tensor,
-        axis: usize,
-        y: Tensor,
-        op: ReduceOp,
-        accumulate: bool,
-    ) -> Result<()> {
+    pub fn reduce(&mut self, x: Tensor, axis: usize, y: Tensor, op: ReduceOp, accumulate: bool) -> Result<()> {
         const OP: &str = "reduce";
         self.check(OP, &[x], &[y], DType::F32)?;
         let (outer, n, inner) = self.reduce_view(OP, x, axis, y)?;
-        self.kernels.push(Kernel::Reduce {
-            x: x.id(),
-            y: y.id(),
-            outer,
-            n,
-            inner,
-            op,
-            accumulate,
-        });
+        self.kernels.push(Kernel::Reduce { x: x.id(), y: y.id(), outer, n, inner, op, accumulate });
         Ok(())
     }
 
     /// Sum or mean of all elements into a one-element tensor.
-    pub fn reduce_all(
-        &mut self,
-        x: Tensor,
-        y: Tensor,
-        op: ReduceOp,
-        accumulate: bool,
-    ) -> Result<()> {
+    pub fn reduce_all(&mut self, x: Tensor, y: Tensor, op: ReduceOp, accumulate: bool) -> Result<()> {
         const OP: &str = "reduce_all";
         self.check(OP, &[x], &[y], DType::F32)?;
         if self.len(y) != 1 {
-            return Err(self.err(
-                OP,
-                format!("output {} must have one element", self.describe(y)),
-            ));
+            return Err(self.err(OP, format!("output {} must have one element", self.describe(y))));
         }
         self.kernels.push(Kernel::Reduce {
             x: x.id(),
@@ -651,14 +525,9 @@ impl<'d> ProgramBuilder<'d> {
         self.check(OP, &[x, y, dy], &[dx], DType::F32)?;
         self.same_len(OP, x, dx)?;
         if self.len(y) != 1 || self.len(dy) != 1 {
-            return Err(self.err(
-                OP,
-                format!(
-                    "y {} and dy {} must have one element",
-                    self.describe(y),
-                    self.describe(dy)
-                ),
-            ));
+            return Err(
+                self.err(OP, format!("y {} and dy {} must have one element", self.describe(y), self.describe(dy)))
+            );
         }
         let n = self.len(x) as u32;
         self.kernels.push(Kernel::ReduceBackward {
@@ -698,13 +567,7 @@ impl<'d> ProgramBuilder<'d> {
                 ),
             ));
         }
-        Ok([
-            xs[0] as u32,
-            xs[1] as u32,
-            ws[0] as u32,
-            xs[2] as u32,
-            ws[2] as u32,
-        ])
+        Ok([xs[0] as u32, xs[1] as u32, ws[0] as u32, xs[2] as u32, ws[2] as u32])
     }
 
     /// `y = act(conv1d(x, w) + b)`.
@@ -725,25 +588,13 @@ impl<'d> ProgramBuilder<'d> {
         if let Some(b) = b
             && self.len(b) != c_out as usize
         {
-            return Err(self.err(
-                OP,
-                format!(
-                    "bias {} must have C_out = {c_out} elements",
-                    self.describe(b)
-                ),
-            ));
+            return Err(self.err(OP, format!("bias {} must have C_out = {c_out} elements", self.describe(b))));
         }
         if let Some(p) = pre {
             self.same_len(OP, p, y)?;
         }
         if act.backward_needs_pre() && pre.is_none() {
-            return Err(self.err(
-                OP,
-                format!(
-                    "{act:?} into {} needs a pre-activation tensor",
-                    self.describe(y)
-                ),
-            ));
+            return Err(self.err(OP, format!("{act:?} into {} needs a pre-activation tensor", self.describe(y))));
         }
         self.kernels.push(Kernel::Conv1d {
             x: x.id(),
@@ -762,13 +613,7 @@ impl<'d> ProgramBuilder<'d> {
     }
 
     /// Gradient of conv1d w.r.t. its input.
-    pub fn conv1d_backward_input(
-        &mut self,
-        dy: Tensor,
-        w: Tensor,
-        dx: Tensor,
-        accumulate: bool,
-    ) -> Result<()> {
+    pub fn conv1d_backward_input(&mut self, dy: Tensor, w: Tensor, dx: Tensor, accumulate: bool) -> Result<()> {
         const OP: &str = "conv1d_backward_input";
         self.check(OP, &[dy, w], &[dx], DType::F32)?;
         let [batch, c_in, c_out, len_in, kernel] = self.conv_dims(OP, dx, w, dy)?;
@@ -802,13 +647,7 @@ impl<'d> ProgramBuilder<'d> {
         if let Some(db) = d_bias
             && self.len(db) != c_out as usize
         {
-            return Err(self.err(
-                OP,
-                format!(
-                    "d_bias {} must have C_out = {c_out} elements",
-                    self.describe(db)
-                ),
-            ));
+            return Err(self.err(OP, format!("d_bias {} must have C_out = {c_out} elements", self.describe(db))));
         }
         self.kernels.push(Kernel::Conv1dBackwardWeight {
             dy: dy.id(),
@@ -900,10 +739,8 @@ impl<'d> ProgramBuilder<'d> {
         accumulate: bool,
     ) -> Result<()> {
         const OP: &str = "tanh_gaussian_backward";
-        let inputs: Vec<Tensor> = [Some(head), Some(noise), Some(action), d_action, d_log_prob]
-            .into_iter()
-            .flatten()
-            .collect();
+        let inputs: Vec<Tensor> =
+            [Some(head), Some(noise), Some(action), d_action, d_log_prob].into_iter().flatten().collect();
         self.check(OP, &inputs, &[d_head], DType::F32)?;
         let (rows, cols) = self.gaussian_dims(OP, head, noise, action, log_prob_shape)?;
         self.same_len(OP, head, d_head)?;
@@ -954,14 +791,7 @@ impl<'d> ProgramBuilder<'d> {
         self.check(OP, &[x, lo, hi], &[y], DType::F32)?;
         let (rows, cols) = self.clamp_dims(OP, x, lo, hi)?;
         self.same_len(OP, x, y)?;
-        self.kernels.push(Kernel::SoftClamp {
-            x: x.id(),
-            lo: lo.id(),
-            hi: hi.id(),
-            y: y.id(),
-            rows,
-            cols,
-        });
+        self.kernels.push(Kernel::SoftClamp { x: x.id(), lo: lo.id(), hi: hi.id(), y: y.id(), rows, cols });
         Ok(())
     }
 
@@ -1002,10 +832,7 @@ impl<'d> ProgramBuilder<'d> {
 
     fn trailing_len(&self, op: &str, operand: Tensor, full: Tensor) -> Result<u32> {
         let (l, n) = (self.len(operand), self.len(full));
-        if l == n
-            || (l > 0 && n % l == 0 && self.shape(full).ends_with(self.shape(operand)))
-            || l == 1
-        {
+        if l == n || (l > 0 && n % l == 0 && self.shape(full).ends_with(self.shape(operand))) || l == 1 {
             Ok(l as u32)
         } else {
             Err(self.err(
@@ -1020,13 +847,7 @@ impl<'d> ProgramBuilder<'d> {
     }
 
     /// Elementwise Gaussian negative log-likelihood (without constants) with learned log-variance.
-    pub fn gaussian_nll(
-        &mut self,
-        mean: Tensor,
-        logvar: Tensor,
-        target: Tensor,
-        loss: Tensor,
-    ) -> Result<()> {
+    pub fn gaussian_nll(&mut self, mean: Tensor, logvar: Tensor, target: Tensor, loss: Tensor) -> Result<()> {
         const OP: &str = "gaussian_nll";
         self.check(OP, &[mean, logvar, target], &[loss], DType::F32)?;
         let len = self.same_len(OP, mean, logvar)?;
@@ -1056,12 +877,7 @@ impl<'d> ProgramBuilder<'d> {
         accumulate: bool,
     ) -> Result<()> {
         const OP: &str = "gaussian_nll_backward";
-        self.check(
-            OP,
-            &[mean, logvar, target, d_loss],
-            &[d_mean, d_logvar],
-            DType::F32,
-        )?;
+        self.check(OP, &[mean, logvar, target, d_loss], &[d_mean, d_logvar], DType::F32)?;
         let len = self.same_len(OP, mean, logvar)?;
         self.same_len(OP, mean, d_mean)?;
         self.same_len(OP, mean, d_logvar)?;
@@ -1087,11 +903,7 @@ impl<'d> ProgramBuilder<'d> {
         if self.len(y) != rows {
             return Err(self.err(
                 op,
-                format!(
-                    "{} must have one value per row of {} ({rows})",
-                    self.describe(y),
-                    self.describe(x)
-                ),
+                format!("{} must have one value per row of {} ({rows})", self.describe(y), self.describe(x)),
             ));
         }
         Ok((rows as u32, cols as u32))
@@ -1102,13 +914,7 @@ impl<'d> ProgramBuilder<'d> {
         const OP: &str = "logsumexp";
         self.check(OP, &[x], &[y], DType::F32)?;
         let (rows, cols) = self.row_reduce_dims(OP, x, y)?;
-        self.kernels.push(Kernel::LogSumExp {
-            x: x.id(),
-            y: y.id(),
-            rows,
-            cols,
-            temperature,
-        });
+        self.kernels.push(Kernel::LogSumExp { x: x.id(), y: y.id(), rows, cols, temperature });
         Ok(())
     }
 
@@ -1146,12 +952,7 @@ impl<'d> ProgramBuilder<'d> {
         self.check(OP, &[x], &[y], DType::F32)?;
         self.same_len(OP, x, y)?;
         let (rows, cols) = self.rows_cols(x);
-        self.kernels.push(Kernel::L2Normalize {
-            x: x.id(),
-            y: y.id(),
-            rows: rows as u32,
-            cols: cols as u32,
-        });
+        self.kernels.push(Kernel::L2Normalize { x: x.id(), y: y.id(), rows: rows as u32, cols: cols as u32 });
         Ok(())
     }
 
@@ -1259,27 +1060,13 @@ impl<'d> ProgramBuilder<'d> {
 
     /// Fills y from the named stream of `seed` at the draw given by the device counter (a one-element
     /// u32 tensor; advance it with `increment`, so each run of the program draws new numbers).
-    pub fn random(
-        &mut self,
-        y: Tensor,
-        counter: Tensor,
-        seed: u64,
-        stream: &str,
-        dist: Distribution,
-    ) -> Result<()> {
+    pub fn random(&mut self, y: Tensor, counter: Tensor, seed: u64, stream: &str, dist: Distribution) -> Result<()> {
         const OP: &str = "random";
-        let dtype = if matches!(dist, Distribution::Index { .. }) {
-            DType::U32
-        } else {
-            DType::F32
-        };
+        let dtype = if matches!(dist, Distribution::Index { .. }) { DType::U32 } else { DType::F32 };
         self.check(OP, &[], &[y], dtype)?;
         self.check(OP, &[counter], &[], DType::U32)?;
         if let Distribution::Index { n: 0 } = dist {
-            return Err(self.err(
-                OP,
-                format!("index range of {} is empty (n = 0)", self.describe(y)),
-            ));
+            return Err(self.err(OP, format!("index range of {} is empty (n = 0)", self.describe(y))));
         }
         self.kernels.push(Kernel::Random {
             y: y.id(),
@@ -1295,9 +1082,7 @@ impl<'d> ProgramBuilder<'d> {
     /// `counter[0] += 1` on a u32 tensor.
     pub fn increment(&mut self, counter: Tensor) -> Result<()> {
         self.check("increment", &[], &[counter], DType::U32)?;
-        self.kernels.push(Kernel::Increment {
-            counter: counter.id(),
-        });
+        self.kernels.push(Kernel::Increment { counter: counter.id() });
         Ok(())
     }
 
@@ -1318,13 +1103,9 @@ impl<'d> ProgramBuilder<'d> {
         self.same_len(OP, param, m)?;
         self.same_len(OP, param, v)?;
         if param == m || param == v || m == v {
-            return Err(self.err(
-                OP,
-                format!(
-                    "param {}, m and v must be three different tensors",
-                    self.describe(param)
-                ),
-            ));
+            return Err(
+                self.err(OP, format!("param {}, m and v must be three different tensors", self.describe(param)))
+            );
         }
         self.kernels.push(Kernel::Adam {
             param: param.id(),
@@ -1347,34 +1128,21 @@ impl<'d> ProgramBuilder<'d> {
         const OP: &str = "polyak";
         self.check(OP, &[source], &[target], DType::F32)?;
         let len = self.same_len(OP, target, source)?;
-        self.kernels.push(Kernel::Polyak {
-            target: target.id(),
-            source: source.id(),
-            len,
-            tau,
-        });
+        self.kernels.push(Kernel::Polyak { target: target.id(), source: source.id(), len, tau });
         Ok(())
     }
 
     /// `y[:] = value` (f32).
     pub fn fill(&mut self, y: Tensor, value: f32) -> Result<()> {
         self.check("fill", &[], &[y], DType::F32)?;
-        self.kernels.push(Kernel::Fill {
-            y: y.id(),
-            len: self.len(y) as u32,
-            bits: value.to_bits(),
-        });
+        self.kernels.push(Kernel::Fill { y: y.id(), len: self.len(y) as u32, bits: value.to_bits() });
         Ok(())
     }
 
     /// `y[:] = value` (u32).
     pub fn fill_u32(&mut self, y: Tensor, value: u32) -> Result<()> {
         self.check("fill_u32", &[], &[y], DType::U32)?;
-        self.kernels.push(Kernel::Fill {
-            y: y.id(),
-            len: self.len(y) as u32,
-            bits: value,
-        });
+        self.kernels.push(Kernel::Fill { y: y.id(), len: self.len(y) as u32, bits: value });
         Ok(())
     }
 }

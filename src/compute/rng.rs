@@ -40,9 +40,7 @@ pub fn key_of_seed(seed: u64) -> [u32; 2] {
 
 /// A stable 32-bit id for a stream name (FNV-1a), so streams are named, not numbered.
 pub fn stream_id(name: &str) -> u32 {
-    name.bytes().fold(0x811C_9DC5u32, |h, b| {
-        (h ^ u32::from(b)).wrapping_mul(0x0100_0193)
-    })
+    name.bytes().fold(0x811C_9DC5u32, |h, b| (h ^ u32::from(b)).wrapping_mul(0x0100_0193))
 }
 
 /// Uniform in [0, 1) from the top 24 bits of a word.
@@ -82,21 +80,12 @@ pub struct HostStream {
 impl HostStream {
     /// The stream `name` of master seed `seed`.
     pub fn new(seed: u64, name: &str) -> Self {
-        HostStream {
-            key: key_of_seed(seed),
-            stream: stream_id(name),
-            block: 0,
-            used: 4,
-            current: [0; 4],
-        }
+        HostStream { key: key_of_seed(seed), stream: stream_id(name), block: 0, used: 4, current: [0; 4] }
     }
 
     pub fn next_u32(&mut self) -> u32 {
         if self.used == 4 {
-            self.current = philox4x32_10(
-                [self.block as u32, (self.block >> 32) as u32, self.stream, 1],
-                self.key,
-            );
+            self.current = philox4x32_10([self.block as u32, (self.block >> 32) as u32, self.stream, 1], self.key);
             self.block += 1;
             self.used = 0;
         }
@@ -150,19 +139,10 @@ mod tests {
     /// Known-answer vectors from the Random123 distribution (kat_vectors, philox4x32_10).
     #[test]
     fn philox_matches_random123_known_answers() {
+        assert_eq!(philox4x32_10([0; 4], [0; 2]), [0x6627_e8d5, 0xe169_c58d, 0xbc57_ac4c, 0x9b00_dbd8]);
+        assert_eq!(philox4x32_10([u32::MAX; 4], [u32::MAX; 2]), [0x408f_276d, 0x41c8_3b0e, 0xa20b_c7c6, 0x6d54_51fd]);
         assert_eq!(
-            philox4x32_10([0; 4], [0; 2]),
-            [0x6627_e8d5, 0xe169_c58d, 0xbc57_ac4c, 0x9b00_dbd8]
-        );
-        assert_eq!(
-            philox4x32_10([u32::MAX; 4], [u32::MAX; 2]),
-            [0x408f_276d, 0x41c8_3b0e, 0xa20b_c7c6, 0x6d54_51fd]
-        );
-        assert_eq!(
-            philox4x32_10(
-                [0x243f_6a88, 0x85a3_08d3, 0x1319_8a2e, 0x0370_7344],
-                [0xa409_3822, 0x299f_31d0]
-            ),
+            philox4x32_10([0x243f_6a88, 0x85a3_08d3, 0x1319_8a2e, 0x0370_7344], [0xa409_3822, 0x299f_31d0]),
             [0xd16c_fe09, 0x94fd_cceb, 0x5001_e420, 0x2412_6ea1]
         );
     }

@@ -25,12 +25,7 @@ impl Backend for WgpuBackend {
     fn read(&mut self, _id: BufferId) -> Result<Vec<u32>> {
         unreachable!()
     }
-    fn compile(
-        &mut self,
-        _label: &str,
-        _kernels: &[Kernel],
-        _tensors: &[TensorInfo],
-    ) -> Result<usize> {
+    fn compile(&mut self, _label: &str, _kernels: &[Kernel], _tensors: &[TensorInfo]) -> Result<usize> {
         unreachable!()
     }
     fn run(&mut self, _program: usize) -> Result<()> {

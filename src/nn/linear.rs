@@ -1,7 +1,8 @@
 //! Linear layers and MLPs over an ensemble dimension E (E = 1: a plain MLP; E = 7: the dynamics
 //! ensemble; E = 2: twin critics in one dispatch per layer). Forward and explicit backward are
-//! recorded into a program; the per-batch intermediates live in `MlpActivations`.
+//! recorded into a program; the per-batch intermediates live in `Activations`.
 
+use super::activations::Activations;
 use super::param::{Init, Param, init_bias, init_weight};
 use crate::Result;
 use crate::compute::rng::HostStream;
@@ -33,31 +34,14 @@ impl Linear {
         stream: &mut HostStream,
     ) -> Result<Linear> {
         let w = init_weight(init, stream, members * d_in * d_out, d_in);
-        let weight = Param::new(
-            device,
-            &format!("{name}.weight"),
-            &[members, d_in, d_out],
-            &w,
-        )?;
+        let weight = Param::new(device, &format!("{name}.weight"), &[members, d_in, d_out], &w)?;
         let bias = if bias {
             let b = init_bias(init, stream, members * d_out, d_in);
-            Some(Param::new(
-                device,
-                &format!("{name}.bias"),
-                &[members, d_out],
-                &b,
-            )?)
+            Some(Param::new(device, &format!("{name}.bias"), &[members, d_out], &b)?)
         } else {
             None
         };
-        Ok(Linear {
-            weight,
-            bias,
-            members,
-            d_in,
-            d_out,
-            act,
-        })
+        Ok(Linear { weight, bias, members, d_in, d_out, act })
     }
 
     pub fn params(&self) -> impl Iterator<Item = &Param> {
@@ -70,35 +54,6 @@ impl Linear {
 pub struct Mlp {
     pub name: String,
     pub layers: Vec<Linear>,
-}
-
-/// The tensors one batch size needs: each layer's output (and pre-activation when its backward
-/// needs it), the gradients flowing back, and optionally the gradient w.r.t. the input.
-#[derive(Clone, Debug)]
-pub struct MlpActivations {
-    pub input: Tensor,
-    pub outputs: Vec<Tensor>,
-    pub pres: Vec<Option<Tensor>>,
-    /// Gradient w.r.t. each layer's output; the caller fills the last one (dL/dy) before `backward`.
-    pub d_outputs: Vec<Tensor>,
-    /// Gradient w.r.t. each layer's pre-activation (absent for identity layers: it equals d_output).
-    pub d_pres: Vec<Option<Tensor>>,
-    /// Gradient w.r.t. the input, when requested.
-    pub d_input: Option<Tensor>,
-}
-
-impl MlpActivations {
-    pub fn output(&self) -> Tensor {
-        *self.outputs.last().expect("an MLP has at least one layer")
-    }
-
-    /// Where the caller writes dL/d(output) before recording `Mlp::backward`.
-    pub fn d_output(&self) -> Tensor {
-        *self
-            .d_outputs
-            .last()
-            .expect("an MLP has at least one layer")
-    }
 }
 
 impl Mlp {
@@ -118,11 +73,7 @@ impl Mlp {
         assert!(sizes.len() >= 2, "an MLP needs an input and an output size");
         let mut layers = Vec::with_capacity(sizes.len() - 1);
         for (k, pair) in sizes.windows(2).enumerate() {
-            let act = if k + 2 == sizes.len() {
-                out_act
-            } else {
-                hidden_act
-            };
+            let act = if k + 2 == sizes.len() { out_act } else { hidden_act };
             layers.push(Linear::new(
                 device,
                 &format!("{name}.l{k}"),
@@ -135,10 +86,7 @@ impl Mlp {
                 stream,
             )?);
         }
-        Ok(Mlp {
-            name: name.to_string(),
-            layers,
-        })
+        Ok(Mlp { name: name.to_string(), layers })
     }
 
     pub fn members(&self) -> usize {
@@ -157,7 +105,7 @@ impl Mlp {
         self.layers.iter().flat_map(Linear::params)
     }
 
-    /// Allocates the intermediates for inputs of `batch` rows held in `input` ((E or 1, batch, d_in)).
+    /// Allocates the intermediates for `input` ((E or 1, batch, d_in)).
     pub fn activations(
         &self,
         device: &mut Device,
@@ -165,43 +113,16 @@ impl Mlp {
         input: Tensor,
         batch: usize,
         input_grad: bool,
-    ) -> Result<MlpActivations> {
-        let e = self.members();
-        let (mut outputs, mut pres, mut d_outputs, mut d_pres) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    ) -> Result<Activations> {
+        let mut acts = Activations::new(device, label, input, input_grad)?;
         for (k, layer) in self.layers.iter().enumerate() {
-            let shape = [e, batch, layer.d_out];
-            outputs.push(device.tensor(&format!("{label}.l{k}.out"), &shape)?);
-            pres.push(if layer.act.backward_needs_pre() {
-                Some(device.tensor(&format!("{label}.l{k}.pre"), &shape)?)
-            } else {
-                None
-            });
-            d_outputs.push(device.tensor(&format!("{label}.l{k}.d_out"), &shape)?);
-            d_pres.push(if layer.act == Activation::Identity {
-                None
-            } else {
-                Some(device.tensor(&format!("{label}.l{k}.d_pre"), &shape)?)
-            });
+            acts.push_layer(device, &format!("{label}.l{k}"), &[self.members(), batch, layer.d_out], layer.act)?;
         }
-        let d_input = if input_grad {
-            let shape = device.tensor_info(input).shape.clone();
-            Some(device.tensor(&format!("{label}.d_in"), &shape)?)
-        } else {
-            None
-        };
-        Ok(MlpActivations {
-            input,
-            outputs,
-            pres,
-            d_outputs,
-            d_pres,
-            d_input,
-        })
+        Ok(acts)
     }
 
     /// Records the forward pass.
-    pub fn forward(&self, b: &mut ProgramBuilder<'_>, acts: &MlpActivations) -> Result<()> {
+    pub fn forward(&self, b: &mut ProgramBuilder<'_>, acts: &Activations) -> Result<()> {
         let mut x = acts.input;
         for (k, layer) in self.layers.iter().enumerate() {
             b.linear(
@@ -219,36 +140,14 @@ impl Mlp {
 
     /// Records the backward pass from `acts.d_output()`: parameter gradients (overwritten, or
     /// added when `accumulate`) and, when allocated, the input gradient (overwritten).
-    pub fn backward(
-        &self,
-        b: &mut ProgramBuilder<'_>,
-        acts: &MlpActivations,
-        accumulate: bool,
-    ) -> Result<()> {
+    pub fn backward(&self, b: &mut ProgramBuilder<'_>, acts: &Activations, accumulate: bool) -> Result<()> {
         for (k, layer) in self.layers.iter().enumerate().rev() {
-            let d_pre = match acts.d_pres[k] {
-                Some(d_pre) => {
-                    let saved = acts.pres[k].unwrap_or(acts.outputs[k]);
-                    b.activation_backward(acts.d_outputs[k], saved, d_pre, layer.act, false)?;
-                    d_pre
-                }
-                None => acts.d_outputs[k],
-            };
-            let x = if k == 0 {
-                acts.input
-            } else {
-                acts.outputs[k - 1]
-            };
-            b.linear_backward_weight(x, d_pre, layer.weight.grad, accumulate)?;
+            let d_pre = acts.record_d_pre(b, k, layer.act)?;
+            b.linear_backward_weight(acts.layer_input(k), d_pre, layer.weight.grad, accumulate)?;
             if let Some(bias) = &layer.bias {
                 b.bias_backward(d_pre, bias.grad, accumulate)?;
             }
-            let d_x = if k == 0 {
-                acts.d_input
-            } else {
-                Some(acts.d_outputs[k - 1])
-            };
-            if let Some(d_x) = d_x {
+            if let Some(d_x) = acts.d_layer_input(k) {
                 b.linear_backward_input(d_pre, layer.weight.value, d_x, false)?;
             }
         }

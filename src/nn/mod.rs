@@ -6,14 +6,16 @@
 //! kernels needed, allocates every intermediate once at build time, and reads top to bottom next
 //! to the math. A tape would add a graph structure and dynamic allocation for no extra capability.
 //! Each layer's forward keeps what its backward needs (its input, output and, for swish, the
-//! pre-activation) in tensors owned by an activations struct sized for one batch.
+//! pre-activation) in an `Activations` struct sized for one batch.
 
+pub mod activations;
 pub mod conv;
 pub mod linear;
 pub mod optim;
 pub mod param;
 
-pub use conv::{Conv1d, Conv1dActivations, Conv1dStack};
-pub use linear::{Linear, Mlp, MlpActivations};
+pub use activations::Activations;
+pub use conv::{Conv1d, Conv1dStack};
+pub use linear::{Linear, Mlp};
 pub use optim::{Adam, record_polyak};
 pub use param::{Init, Param};

@@ -15,16 +15,12 @@ pub struct Adam {
 
 impl Adam {
     pub fn new(device: &mut Device, name: &str) -> Result<Adam> {
-        Ok(Adam {
-            step: device.tensor_u32(&format!("{name}.step"), &[1])?,
-            entries: Vec::new(),
-        })
+        Ok(Adam { step: device.tensor_u32(&format!("{name}.step"), &[1])?, entries: Vec::new() })
     }
 
     /// Adds parameters updated with `config` (per-tensor weight decay goes in `config`).
     pub fn add<'a>(&mut self, params: impl IntoIterator<Item = &'a Param>, config: AdamConfig) {
-        self.entries
-            .extend(params.into_iter().map(|p| (p.clone(), config)));
+        self.entries.extend(params.into_iter().map(|p| (p.clone(), config)));
     }
 
     pub fn params(&self) -> impl Iterator<Item = &Param> {

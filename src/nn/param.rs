@@ -28,12 +28,7 @@ pub struct Param {
 
 impl Param {
     /// Creates the four tensors and uploads `init_values`.
-    pub fn new(
-        device: &mut Device,
-        name: &str,
-        shape: &[usize],
-        init_values: &[f32],
-    ) -> Result<Param> {
+    pub fn new(device: &mut Device, name: &str, shape: &[usize], init_values: &[f32]) -> Result<Param> {
         Ok(Param {
             name: name.to_string(),
             value: device.tensor_from(name, shape, init_values)?,

@@ -14,19 +14,10 @@ fn linear_shape_mismatch_names_op_labels_and_shapes() {
     let x = dev.tensor("obs", &[37, 11]).unwrap();
     let w = dev.tensor("actor.l0.weight", &[1, 12, 256]).unwrap();
     let y = dev.tensor("h0", &[37, 256]).unwrap();
-    let err = dev
-        .program("sac.update", |p| {
-            p.linear(x, w, None, y, None, Activation::Relu)
-        })
-        .unwrap_err();
+    let err = dev.program("sac.update", |p| p.linear(x, w, None, y, None, Activation::Relu)).unwrap_err();
     let msg = err.to_string();
     assert!(matches!(err, Error::Shape { .. }), "{err:?}");
-    for needle in [
-        "sac.update/linear",
-        "`obs` [37, 11]",
-        "`actor.l0.weight` [1, 12, 256]",
-        "`h0` [37, 256]",
-    ] {
+    for needle in ["sac.update/linear", "`obs` [37, 11]", "`actor.l0.weight` [1, 12, 256]", "`h0` [37, 256]"] {
         assert!(msg.contains(needle), "message `{msg}` lacks `{needle}`");
     }
 }
@@ -37,9 +28,7 @@ fn swish_without_pre_activation_is_an_error() {
     let x = dev.tensor("x", &[4, 3]).unwrap();
     let w = dev.tensor("w", &[3, 2]).unwrap();
     let y = dev.tensor("y", &[4, 2]).unwrap();
-    let err = dev
-        .program("p", |p| p.linear(x, w, None, y, None, Activation::Swish))
-        .unwrap_err();
+    let err = dev.program("p", |p| p.linear(x, w, None, y, None, Activation::Swish)).unwrap_err();
     assert!(err.to_string().contains("pre-activation"), "{err}");
 }
 
@@ -49,16 +38,10 @@ fn conv_and_reduce_shape_errors() {
     let x = dev.tensor("tokens", &[8, 16, 3]).unwrap();
     let w = dev.tensor("conv.weight", &[16, 16, 4]).unwrap();
     let y = dev.tensor("out", &[8, 16, 1]).unwrap();
-    let err = dev
-        .program("enc", |p| p.conv1d(x, w, None, y, None, Activation::Relu))
-        .unwrap_err();
+    let err = dev.program("enc", |p| p.conv1d(x, w, None, y, None, Activation::Relu)).unwrap_err();
     assert!(err.to_string().contains("K ≤ L"), "{err}");
     let r = dev.tensor("r", &[5]).unwrap();
-    let err = dev
-        .program("enc", |p| {
-            p.reduce(x, 3, r, relce_gpu::compute::ReduceOp::Sum, false)
-        })
-        .unwrap_err();
+    let err = dev.program("enc", |p| p.reduce(x, 3, r, relce_gpu::compute::ReduceOp::Sum, false)).unwrap_err();
     assert!(err.to_string().contains("axis 3 out of range"), "{err}");
 }
 
@@ -67,13 +50,8 @@ fn output_aliasing_an_input_is_rejected() {
     let mut dev = cpu();
     let x = dev.tensor("x", &[4, 4]).unwrap();
     let w = dev.tensor("w", &[4, 4]).unwrap();
-    let err = dev
-        .program("p", |p| p.linear(x, w, None, x, None, Activation::Identity))
-        .unwrap_err();
-    assert!(
-        err.to_string().contains("both an input and an output"),
-        "{err}"
-    );
+    let err = dev.program("p", |p| p.linear(x, w, None, x, None, Activation::Identity)).unwrap_err();
+    assert!(err.to_string().contains("both an input and an output"), "{err}");
 }
 
 #[test]
@@ -81,22 +59,9 @@ fn dtype_and_write_errors() {
     let mut dev = cpu();
     let f = dev.tensor("values", &[3]).unwrap();
     let counter = dev.tensor("counter_f32", &[1]).unwrap();
-    let err = dev
-        .program("p", |p| {
-            p.random(
-                f,
-                counter,
-                0,
-                "s",
-                Distribution::Uniform { lo: 0.0, hi: 1.0 },
-            )
-        })
-        .unwrap_err();
-    assert!(
-        err.to_string()
-            .contains("`counter_f32` [1] is F32, expected U32"),
-        "{err}"
-    );
+    let err =
+        dev.program("p", |p| p.random(f, counter, 0, "s", Distribution::Uniform { lo: 0.0, hi: 1.0 })).unwrap_err();
+    assert!(err.to_string().contains("`counter_f32` [1] is F32, expected U32"), "{err}");
     let err = dev.write_at(f, 2, &[1.0, 2.0]).unwrap_err();
     assert!(err.to_string().contains("overruns shape [3]"), "{err}");
     assert!(dev.read_u32(f).is_err());
@@ -107,27 +72,17 @@ fn dtype_and_write_errors() {
 fn unknown_device_is_an_error() {
     let err = "tpu".parse::<DeviceChoice>().unwrap_err();
     assert!(err.to_string().contains("unknown device `tpu`"), "{err}");
-    assert_eq!(
-        "software".parse::<DeviceChoice>().unwrap(),
-        DeviceChoice::Software
-    );
+    assert_eq!("software".parse::<DeviceChoice>().unwrap(), DeviceChoice::Software);
 }
 
 #[test]
 fn gpu_without_hardware_adapter_is_a_clear_error() {
     // CI machines have only lavapipe: `gpu` must refuse with a message, `auto` must fall back to cpu.
     match Device::new(DeviceChoice::Gpu) {
-        Ok(dev) => assert!(
-            !dev.info().software,
-            "`gpu` chose a software adapter: {}",
-            dev.info()
-        ),
+        Ok(dev) => assert!(!dev.info().software, "`gpu` chose a software adapter: {}", dev.info()),
         Err(err) => {
             assert!(matches!(err, Error::Device(_)), "{err:?}");
-            assert!(
-                err.to_string().contains("--device"),
-                "message should say what to do: {err}"
-            );
+            assert!(err.to_string().contains("--device"), "message should say what to do: {err}");
             let auto = Device::new(DeviceChoice::Auto).unwrap();
             assert_eq!(auto.info().backend, "cpu");
         }
@@ -139,11 +94,7 @@ fn software_device_reports_lavapipe() {
     let dev = Device::new(DeviceChoice::Software).unwrap();
     let info = dev.info();
     assert!(info.software && info.backend == "wgpu", "{info}");
-    assert!(
-        info.adapter.contains("llvmpipe"),
-        "software adapter is `{}`, expected lavapipe's llvmpipe",
-        info.adapter
-    );
+    assert!(info.adapter.contains("llvmpipe"), "software adapter is `{}`, expected lavapipe's llvmpipe", info.adapter);
 }
 
 #[test]

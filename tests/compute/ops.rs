@@ -5,17 +5,10 @@
 use relce_gpu::compute::{Activation, BinaryOp, DeviceChoice, Distribution, ReduceOp, UnaryOp};
 
 use super::reference as refr;
-use super::util::{
-    Tolerance, assert_close, device, dot, finite_difference, random, read, stream, upload,
-};
+use super::util::{Tolerance, assert_close, device, dot, finite_difference, random, read, stream, upload};
 use crate::on_every_backend;
 
-const ACTIVATIONS: [Activation; 4] = [
-    Activation::Identity,
-    Activation::Relu,
-    Activation::Swish,
-    Activation::Tanh,
-];
+const ACTIVATIONS: [Activation; 4] = [Activation::Identity, Activation::Relu, Activation::Swish, Activation::Tanh];
 
 fn linear_case(
     choice: DeviceChoice,
@@ -58,21 +51,10 @@ fn linear_case(
     dev.run(&program).unwrap();
     let bias_ref = bias.then_some(b.as_slice());
     let (y_ref, pre_ref) = refr::linear(&x, x_members, &w, bias_ref, e, bsz, i, o, act);
-    assert_close(
-        &format!("{name}: y"),
-        &read(&mut dev, y),
-        &y_ref,
-        Tolerance::FORWARD,
-    );
-    assert_close(
-        &format!("{name}: pre"),
-        &read(&mut dev, pre),
-        &pre_ref,
-        Tolerance::FORWARD,
-    );
-    let loss = |x: &[f64], w: &[f64], b: Option<&[f64]>| {
-        dot(&g, &refr::linear(x, x_members, w, b, e, bsz, i, o, act).0)
-    };
+    assert_close(&format!("{name}: y"), &read(&mut dev, y), &y_ref, Tolerance::FORWARD);
+    assert_close(&format!("{name}: pre"), &read(&mut dev, pre), &pre_ref, Tolerance::FORWARD);
+    let loss =
+        |x: &[f64], w: &[f64], b: Option<&[f64]>| dot(&g, &refr::linear(x, x_members, w, b, e, bsz, i, o, act).0);
     assert_close(
         &format!("{name}: dx"),
         &read(&mut dev, dx),
@@ -118,31 +100,16 @@ fn linear_large_values(choice: DeviceChoice) {
     // ±1e4 inputs: the forward must keep relative accuracy far from unit scale.
     let mut s = stream("large");
     let (bsz, i, o) = (19, 23, 7);
-    let x: Vec<f64> = random(&mut s, bsz * i, -1.0, 1.0)
-        .iter()
-        .map(|v| v.signum() * 1e4)
-        .collect();
+    let x: Vec<f64> = random(&mut s, bsz * i, -1.0, 1.0).iter().map(|v| v.signum() * 1e4).collect();
     let w = random(&mut s, i * o, -1.0, 1.0);
     let mut dev = device(choice);
     let xt = upload(&mut dev, "x", &[bsz, i], &x);
     let wt = upload(&mut dev, "w", &[i, o], &w);
     let y = dev.tensor("y", &[bsz, o]).unwrap();
-    let program = dev
-        .program("large", |p| {
-            p.linear(xt, wt, None, y, None, Activation::Identity)
-        })
-        .unwrap();
+    let program = dev.program("large", |p| p.linear(xt, wt, None, y, None, Activation::Identity)).unwrap();
     dev.run(&program).unwrap();
     let (want, _) = refr::linear(&x, 1, &w, None, 1, bsz, i, o, Activation::Identity);
-    assert_close(
-        "linear ±1e4",
-        &read(&mut dev, y),
-        &want,
-        Tolerance {
-            abs: 1e-1,
-            rel: 1e-4,
-        },
-    );
+    assert_close("linear ±1e4", &read(&mut dev, y), &want, Tolerance { abs: 1e-1, rel: 1e-4 });
 }
 
 fn conv1d_case(
@@ -176,13 +143,7 @@ fn conv1d_case(
     let program = dev
         .program("conv", |p| {
             p.conv1d(xt, wt, bias.then_some(bt), y, Some(pre), act)?;
-            p.activation_backward(
-                gt,
-                if act.backward_needs_pre() { pre } else { y },
-                dpre,
-                act,
-                false,
-            )?;
+            p.activation_backward(gt, if act.backward_needs_pre() { pre } else { y }, dpre, act, false)?;
             p.conv1d_backward_input(dpre, wt, dx, false)?;
             p.conv1d_backward_weight(dpre, xt, dw, bias.then_some(db), false)
         })
@@ -195,9 +156,8 @@ fn conv1d_case(
         &refr::conv1d(&x, &w, bref, batch, c_in, c_out, len, k, act),
         Tolerance::FORWARD,
     );
-    let loss = |x: &[f64], w: &[f64], b: Option<&[f64]>| {
-        dot(&g, &refr::conv1d(x, w, b, batch, c_in, c_out, len, k, act))
-    };
+    let loss =
+        |x: &[f64], w: &[f64], b: Option<&[f64]>| dot(&g, &refr::conv1d(x, w, b, batch, c_in, c_out, len, k, act));
     assert_close(
         &format!("{name}: dx"),
         &read(&mut dev, dx),
@@ -262,12 +222,7 @@ fn reduce_every_axis(choice: DeviceChoice) {
                 Tolerance::FORWARD,
             );
             let fd = finite_difference(|v| dot(&g, &refr::reduce(v, outer, n, inner, op)), &x);
-            assert_close(
-                &format!("{name}: dx"),
-                &read(&mut dev, dx),
-                &fd,
-                Tolerance::GRADIENT,
-            );
+            assert_close(&format!("{name}: dx"), &read(&mut dev, dx), &fd, Tolerance::GRADIENT);
         }
     }
 }
@@ -288,18 +243,8 @@ fn reduce_all_and_accumulate(choice: DeviceChoice) {
         .unwrap();
     dev.run(&program).unwrap();
     let mean = x.iter().sum::<f64>() / 1001.0;
-    assert_close(
-        "mean of all, accumulated onto 0.5",
-        &read(&mut dev, y),
-        &[0.5 + mean],
-        Tolerance::FORWARD,
-    );
-    assert_close(
-        "d mean / dx",
-        &read(&mut dev, dx),
-        &vec![2.0 / 1001.0; 1001],
-        Tolerance::FORWARD,
-    );
+    assert_close("mean of all, accumulated onto 0.5", &read(&mut dev, y), &[0.5 + mean], Tolerance::FORWARD);
+    assert_close("d mean / dx", &read(&mut dev, dx), &vec![2.0 / 1001.0; 1001], Tolerance::FORWARD);
 }
 
 fn unary_every_op(choice: DeviceChoice) {
@@ -309,13 +254,7 @@ fn unary_every_op(choice: DeviceChoice) {
         (UnaryOp::Log, 0.0, 0.0, f64::ln, 0.01),
         (UnaryOp::Tanh, 0.0, 0.0, f64::tanh, -3.0),
         (UnaryOp::Relu, 0.0, 0.0, |x| x.max(0.0), -3.0),
-        (
-            UnaryOp::Sigmoid,
-            0.0,
-            0.0,
-            |x| 1.0 / (1.0 + (-x).exp()),
-            -3.0,
-        ),
+        (UnaryOp::Sigmoid, 0.0, 0.0, |x| 1.0 / (1.0 + (-x).exp()), -3.0),
         (UnaryOp::Softplus, 0.0, 0.0, |x| x.exp().ln_1p(), -3.0),
         (UnaryOp::Clamp, -0.5, 1.0, |x| x.clamp(-0.5, 1.0), -3.0),
         (UnaryOp::Abs, 0.0, 0.0, f64::abs, -3.0),
@@ -338,19 +277,9 @@ fn unary_every_op(choice: DeviceChoice) {
             .unwrap();
         dev.run(&program).unwrap();
         let want: Vec<f64> = x.iter().map(|&v| f(v)).collect();
-        assert_close(
-            &format!("unary {op:?}"),
-            &read(&mut dev, y),
-            &want,
-            Tolerance::TRANSCENDENTAL,
-        );
+        assert_close(&format!("unary {op:?}"), &read(&mut dev, y), &want, Tolerance::TRANSCENDENTAL);
         let want_acc: Vec<f64> = want.iter().zip(&acc).map(|(a, b)| a + b).collect();
-        assert_close(
-            &format!("unary {op:?} accumulate"),
-            &read(&mut dev, ya),
-            &want_acc,
-            Tolerance::TRANSCENDENTAL,
-        );
+        assert_close(&format!("unary {op:?} accumulate"), &read(&mut dev, ya), &want_acc, Tolerance::TRANSCENDENTAL);
     }
 }
 
@@ -378,9 +307,7 @@ fn binary_every_op_and_broadcast(choice: DeviceChoice) {
             let at = upload(&mut dev, "a", &[e, r, c], &a);
             let bt = upload(&mut dev, "b", shape, &b);
             let y = dev.tensor("y", &[e, r, c]).unwrap();
-            let program = dev
-                .program("binary", |p| p.binary(at, bt, y, op, 0.5, false))
-                .unwrap();
+            let program = dev.program("binary", |p| p.binary(at, bt, y, op, 0.5, false)).unwrap();
             dev.run(&program).unwrap();
             let want: Vec<f64> = (0..e * r * c)
                 .map(|i| {
@@ -393,12 +320,7 @@ fn binary_every_op_and_broadcast(choice: DeviceChoice) {
                     0.5 * f(a[i], b[bi])
                 })
                 .collect();
-            assert_close(
-                &format!("binary {op:?} b{shape:?}"),
-                &read(&mut dev, y),
-                &want,
-                Tolerance::FORWARD,
-            );
+            assert_close(&format!("binary {op:?} b{shape:?}"), &read(&mut dev, y), &want, Tolerance::FORWARD);
         }
     }
 }
@@ -425,41 +347,13 @@ fn tanh_gaussian_forward_and_gradients(choice: DeviceChoice) {
     let program = dev
         .program("tanh_gaussian", |p| {
             p.tanh_gaussian(ht, nt, action, logp, ls_min, ls_max)?;
-            p.tanh_gaussian_backward(
-                ht,
-                nt,
-                action,
-                logp,
-                Some(gat),
-                Some(glt),
-                dh,
-                ls_min,
-                ls_max,
-                false,
-            )
+            p.tanh_gaussian_backward(ht, nt, action, logp, Some(gat), Some(glt), dh, ls_min, ls_max, false)
         })
         .unwrap();
     dev.run(&program).unwrap();
-    let (a_ref, lp_ref) = refr::tanh_gaussian(
-        &head,
-        &noise,
-        rows,
-        cols,
-        f64::from(ls_min),
-        f64::from(ls_max),
-    );
-    assert_close(
-        "tanh_gaussian action",
-        &read(&mut dev, action),
-        &a_ref,
-        Tolerance::TRANSCENDENTAL,
-    );
-    assert_close(
-        "tanh_gaussian log_prob",
-        &read(&mut dev, logp),
-        &lp_ref,
-        Tolerance::TRANSCENDENTAL,
-    );
+    let (a_ref, lp_ref) = refr::tanh_gaussian(&head, &noise, rows, cols, f64::from(ls_min), f64::from(ls_max));
+    assert_close("tanh_gaussian action", &read(&mut dev, action), &a_ref, Tolerance::TRANSCENDENTAL);
+    assert_close("tanh_gaussian log_prob", &read(&mut dev, logp), &lp_ref, Tolerance::TRANSCENDENTAL);
     let fd = finite_difference(
         |h| {
             let (a, lp) = refr::tanh_gaussian(h, &noise, rows, cols, -5.0, 2.0);
@@ -467,12 +361,7 @@ fn tanh_gaussian_forward_and_gradients(choice: DeviceChoice) {
         },
         &head,
     );
-    assert_close(
-        "tanh_gaussian d_head",
-        &read(&mut dev, dh),
-        &fd,
-        Tolerance::GRADIENT,
-    );
+    assert_close("tanh_gaussian d_head", &read(&mut dev, dh), &fd, Tolerance::GRADIENT);
 }
 
 fn soft_clamp_forward_and_gradients(choice: DeviceChoice) {
@@ -500,12 +389,7 @@ fn soft_clamp_forward_and_gradients(choice: DeviceChoice) {
         })
         .unwrap();
     dev.run(&program).unwrap();
-    assert_close(
-        "soft_clamp y",
-        &read(&mut dev, y),
-        &refr::soft_clamp(&x, &lo, &hi, cols),
-        Tolerance::TRANSCENDENTAL,
-    );
+    assert_close("soft_clamp y", &read(&mut dev, y), &refr::soft_clamp(&x, &lo, &hi, cols), Tolerance::TRANSCENDENTAL);
     let loss = |x: &[f64], lo: &[f64], hi: &[f64]| dot(&g, &refr::soft_clamp(x, lo, hi, cols));
     assert_close(
         "soft_clamp dx",
@@ -552,25 +436,10 @@ fn gaussian_nll_forward_and_gradients(choice: DeviceChoice) {
         })
         .unwrap();
     dev.run(&program).unwrap();
-    assert_close(
-        "nll",
-        &read(&mut dev, loss),
-        &refr::gaussian_nll(&mean, &logvar, &target),
-        Tolerance::TRANSCENDENTAL,
-    );
+    assert_close("nll", &read(&mut dev, loss), &refr::gaussian_nll(&mean, &logvar, &target), Tolerance::TRANSCENDENTAL);
     let f = |m: &[f64], l: &[f64]| dot(&g, &refr::gaussian_nll(m, l, &target));
-    assert_close(
-        "nll dmean",
-        &read(&mut dev, dm),
-        &finite_difference(|v| f(v, &logvar), &mean),
-        Tolerance::GRADIENT,
-    );
-    assert_close(
-        "nll dlogvar",
-        &read(&mut dev, dl),
-        &finite_difference(|v| f(&mean, v), &logvar),
-        Tolerance::GRADIENT,
-    );
+    assert_close("nll dmean", &read(&mut dev, dm), &finite_difference(|v| f(v, &logvar), &mean), Tolerance::GRADIENT);
+    assert_close("nll dlogvar", &read(&mut dev, dl), &finite_difference(|v| f(&mean, v), &logvar), Tolerance::GRADIENT);
 }
 
 fn mse_from_elementwise_ops(choice: DeviceChoice) {
@@ -580,10 +449,7 @@ fn mse_from_elementwise_ops(choice: DeviceChoice) {
     let a = random(&mut s, n, -1.0, 1.0);
     let b = random(&mut s, n, -1.0, 1.0);
     let mut dev = device(choice);
-    let (at, bt) = (
-        upload(&mut dev, "a", &[37, 3], &a),
-        upload(&mut dev, "b", &[37, 3], &b),
-    );
+    let (at, bt) = (upload(&mut dev, "a", &[37, 3], &a), upload(&mut dev, "b", &[37, 3], &b));
     let sq = dev.tensor("sq", &[37, 3]).unwrap();
     let mse = dev.tensor("mse", &[1]).unwrap();
     let da = dev.tensor("da", &[37, 3]).unwrap();
@@ -595,29 +461,15 @@ fn mse_from_elementwise_ops(choice: DeviceChoice) {
         })
         .unwrap();
     dev.run(&program).unwrap();
-    let f = |a: &[f64]| {
-        a.iter()
-            .zip(&b)
-            .map(|(x, y)| (x - y) * (x - y))
-            .sum::<f64>()
-            / n as f64
-    };
+    let f = |a: &[f64]| a.iter().zip(&b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>() / n as f64;
     assert_close("mse", &read(&mut dev, mse), &[f(&a)], Tolerance::FORWARD);
-    assert_close(
-        "mse da",
-        &read(&mut dev, da),
-        &finite_difference(f, &a),
-        Tolerance::GRADIENT,
-    );
+    assert_close("mse da", &read(&mut dev, da), &finite_difference(f, &a), Tolerance::GRADIENT);
 }
 
 fn logsumexp_forward_and_gradients(choice: DeviceChoice) {
     let (rows, cols) = (37, 31);
     let mut s = stream("lse");
-    let x: Vec<f64> = random(&mut s, rows * cols, -5.0, 5.0)
-        .iter()
-        .map(|v| v * 20.0)
-        .collect(); // large logits: needs the max shift
+    let x: Vec<f64> = random(&mut s, rows * cols, -5.0, 5.0).iter().map(|v| v * 20.0).collect(); // large logits: needs the max shift
     let g = random(&mut s, rows, -1.0, 1.0);
     for t in [1.0, 0.5] {
         let mut dev = device(choice);
@@ -633,19 +485,9 @@ fn logsumexp_forward_and_gradients(choice: DeviceChoice) {
             .unwrap();
         dev.run(&program).unwrap();
         let lse = |x: &[f64]| refr::logsumexp(x, rows, cols, t);
-        assert_close(
-            &format!("logsumexp T={t}"),
-            &read(&mut dev, y),
-            &lse(&x),
-            Tolerance::FORWARD,
-        );
+        assert_close(&format!("logsumexp T={t}"), &read(&mut dev, y), &lse(&x), Tolerance::FORWARD);
         let fd = finite_difference(|v| dot(&g, &lse(v)), &x);
-        assert_close(
-            &format!("logsumexp T={t} dx"),
-            &read(&mut dev, dx),
-            &fd,
-            Tolerance::GRADIENT,
-        );
+        assert_close(&format!("logsumexp T={t} dx"), &read(&mut dev, dx), &fd, Tolerance::GRADIENT);
     }
 }
 
@@ -661,10 +503,7 @@ fn l2_normalize_and_cosine(choice: DeviceChoice) {
         upload(&mut dev, "b", &[rows, cols], &b),
         upload(&mut dev, "g", &[rows, 1], &g),
     );
-    let (na, nb) = (
-        dev.tensor("na", &[rows, cols]).unwrap(),
-        dev.tensor("nb", &[rows, cols]).unwrap(),
-    );
+    let (na, nb) = (dev.tensor("na", &[rows, cols]).unwrap(), dev.tensor("nb", &[rows, cols]).unwrap());
     let prod = dev.tensor("prod", &[rows, cols]).unwrap();
     let cos = dev.tensor("cos", &[rows, 1]).unwrap();
     let dna = dev.tensor("dna", &[rows, cols]).unwrap();
@@ -681,31 +520,12 @@ fn l2_normalize_and_cosine(choice: DeviceChoice) {
         })
         .unwrap();
     dev.run(&program).unwrap();
-    assert_close(
-        "l2_normalize",
-        &read(&mut dev, na),
-        &refr::l2_normalize(&a, rows, cols),
-        Tolerance::FORWARD,
-    );
+    assert_close("l2_normalize", &read(&mut dev, na), &refr::l2_normalize(&a, rows, cols), Tolerance::FORWARD);
     let cosine = |a: &[f64]| {
-        let (na, nb) = (
-            refr::l2_normalize(a, rows, cols),
-            refr::l2_normalize(&b, rows, cols),
-        );
-        (0..rows)
-            .map(|r| {
-                (0..cols)
-                    .map(|j| na[r * cols + j] * nb[r * cols + j])
-                    .sum::<f64>()
-            })
-            .collect::<Vec<_>>()
+        let (na, nb) = (refr::l2_normalize(a, rows, cols), refr::l2_normalize(&b, rows, cols));
+        (0..rows).map(|r| (0..cols).map(|j| na[r * cols + j] * nb[r * cols + j]).sum::<f64>()).collect::<Vec<_>>()
     };
-    assert_close(
-        "cosine similarity",
-        &read(&mut dev, cos),
-        &cosine(&a),
-        Tolerance::FORWARD,
-    );
+    assert_close("cosine similarity", &read(&mut dev, cos), &cosine(&a), Tolerance::FORWARD);
     assert_close(
         "cosine d a",
         &read(&mut dev, da),
@@ -722,10 +542,7 @@ fn copy_columns_and_gather(choice: DeviceChoice) {
     let table = random(&mut s, 50 * 4, -1.0, 1.0);
     let index: Vec<u32> = (0..rows as u32).map(|r| (r * 7 + 3) % 50).collect();
     let mut dev = device(choice);
-    let (at, bt) = (
-        upload(&mut dev, "a", &[rows, ca], &a),
-        upload(&mut dev, "b", &[rows, cb], &b),
-    );
+    let (at, bt) = (upload(&mut dev, "a", &[rows, ca], &a), upload(&mut dev, "b", &[rows, cb], &b));
     let cat = dev.tensor("concat", &[rows, ca + cb]).unwrap();
     let back = dev.tensor("split_b", &[rows, cb]).unwrap();
     let tt = upload(&mut dev, "table", &[50, 4], &table);
@@ -743,37 +560,13 @@ fn copy_columns_and_gather(choice: DeviceChoice) {
         .unwrap();
     dev.run(&program).unwrap();
     let want_cat: Vec<f64> = (0..rows)
-        .flat_map(|r| {
-            a[r * ca..(r + 1) * ca]
-                .iter()
-                .chain(&b[r * cb..(r + 1) * cb])
-                .copied()
-                .collect::<Vec<_>>()
-        })
+        .flat_map(|r| a[r * ca..(r + 1) * ca].iter().chain(&b[r * cb..(r + 1) * cb]).copied().collect::<Vec<_>>())
         .collect();
-    assert_close(
-        "concat",
-        &read(&mut dev, cat),
-        &want_cat,
-        Tolerance { abs: 0.0, rel: 0.0 },
-    );
+    assert_close("concat", &read(&mut dev, cat), &want_cat, Tolerance { abs: 0.0, rel: 0.0 });
     let twice: Vec<f64> = b.iter().map(|v| 2.0 * v).collect();
-    assert_close(
-        "split + accumulate",
-        &read(&mut dev, back),
-        &twice,
-        Tolerance { abs: 0.0, rel: 0.0 },
-    );
-    let want_g: Vec<f64> = index
-        .iter()
-        .flat_map(|&i| table[i as usize * 4..i as usize * 4 + 4].to_vec())
-        .collect();
-    assert_close(
-        "gather_rows",
-        &read(&mut dev, gathered),
-        &want_g,
-        Tolerance { abs: 0.0, rel: 0.0 },
-    );
+    assert_close("split + accumulate", &read(&mut dev, back), &twice, Tolerance { abs: 0.0, rel: 0.0 });
+    let want_g: Vec<f64> = index.iter().flat_map(|&i| table[i as usize * 4..i as usize * 4 + 4].to_vec()).collect();
+    assert_close("gather_rows", &read(&mut dev, gathered), &want_g, Tolerance { abs: 0.0, rel: 0.0 });
 }
 
 fn adam_polyak_fill(choice: DeviceChoice) {
@@ -786,10 +579,7 @@ fn adam_polyak_fill(choice: DeviceChoice) {
     let mut dev = device(choice);
     let p = upload(&mut dev, "p", &[n], &p0);
     let g = dev.tensor("g", &[n]).unwrap();
-    let (m, v) = (
-        dev.tensor("m", &[n]).unwrap(),
-        dev.tensor("v", &[n]).unwrap(),
-    );
+    let (m, v) = (dev.tensor("m", &[n]).unwrap(), dev.tensor("v", &[n]).unwrap());
     let step = dev.tensor_u32("step", &[1]).unwrap();
     let target = upload(&mut dev, "target", &[n], &p0);
     let source = upload(&mut dev, "source", &[n], &src);
@@ -814,35 +604,17 @@ fn adam_polyak_fill(choice: DeviceChoice) {
             let gi = grad[i] + wd * pr[i];
             mr[i] = 0.9 * mr[i] + 0.1 * gi;
             vr[i] = 0.999 * vr[i] + 0.001 * gi * gi;
-            let (mh, vh) = (
-                mr[i] / (1.0 - 0.9f64.powi(t)),
-                vr[i] / (1.0 - 0.999f64.powi(t)),
-            );
+            let (mh, vh) = (mr[i] / (1.0 - 0.9f64.powi(t)), vr[i] / (1.0 - 0.999f64.powi(t)));
             pr[i] -= lr * mh / (vh.sqrt() + 1e-8);
             tr[i] = 0.995 * tr[i] + 0.005 * src[i];
         }
     }
     assert_eq!(dev.read_u32(step).unwrap(), vec![3]);
-    assert_close(
-        "adam param after 3 steps",
-        &read(&mut dev, p),
-        &pr,
-        Tolerance::FORWARD,
-    );
+    assert_close("adam param after 3 steps", &read(&mut dev, p), &pr, Tolerance::FORWARD);
     assert_close("adam m", &read(&mut dev, m), &mr, Tolerance::FORWARD);
     assert_close("adam v", &read(&mut dev, v), &vr, Tolerance::FORWARD);
-    assert_close(
-        "polyak after 3 steps",
-        &read(&mut dev, target),
-        &tr,
-        Tolerance::FORWARD,
-    );
-    assert_close(
-        "fill",
-        &read(&mut dev, filled),
-        &vec![-2.5; n],
-        Tolerance { abs: 0.0, rel: 0.0 },
-    );
+    assert_close("polyak after 3 steps", &read(&mut dev, target), &tr, Tolerance::FORWARD);
+    assert_close("fill", &read(&mut dev, filled), &vec![-2.5; n], Tolerance { abs: 0.0, rel: 0.0 });
 }
 
 fn random_distributions(choice: DeviceChoice) {
@@ -854,41 +626,16 @@ fn random_distributions(choice: DeviceChoice) {
     let index = dev.tensor_u32("index", &[n]).unwrap();
     let program = dev
         .program("random", |p| {
-            p.random(
-                normal,
-                counter,
-                7,
-                "noise",
-                Distribution::Normal {
-                    mean: 1.0,
-                    std: 2.0,
-                },
-            )?;
-            p.random(
-                uniform,
-                counter,
-                7,
-                "actions",
-                Distribution::Uniform { lo: -1.0, hi: 1.0 },
-            )?;
-            p.random(
-                index,
-                counter,
-                7,
-                "minibatch",
-                Distribution::Index { n: 1000 },
-            )?;
+            p.random(normal, counter, 7, "noise", Distribution::Normal { mean: 1.0, std: 2.0 })?;
+            p.random(uniform, counter, 7, "actions", Distribution::Uniform { lo: -1.0, hi: 1.0 })?;
+            p.random(index, counter, 7, "minibatch", Distribution::Index { n: 1000 })?;
             p.increment(counter)
         })
         .unwrap();
     dev.run(&program).unwrap();
     let z = read(&mut dev, normal);
     let mean = z.iter().map(|&v| f64::from(v)).sum::<f64>() / n as f64;
-    let var = z
-        .iter()
-        .map(|&v| (f64::from(v) - mean).powi(2))
-        .sum::<f64>()
-        / n as f64;
+    let var = z.iter().map(|&v| (f64::from(v) - mean).powi(2)).sum::<f64>() / n as f64;
     // 40k samples: the standard error of the mean is 0.01, of the std about 0.007.
     assert!(
         (mean - 1.0).abs() < 0.05 && (var.sqrt() - 2.0).abs() < 0.05,
@@ -896,26 +643,16 @@ fn random_distributions(choice: DeviceChoice) {
         var.sqrt()
     );
     let u = read(&mut dev, uniform);
-    assert!(
-        u.iter().all(|&v| (-1.0..1.0).contains(&v)),
-        "uniform values outside [-1, 1)"
-    );
+    assert!(u.iter().all(|&v| (-1.0..1.0).contains(&v)), "uniform values outside [-1, 1)");
     let u_mean = u.iter().map(|&v| f64::from(v)).sum::<f64>() / n as f64;
     assert!(u_mean.abs() < 0.02, "uniform mean {u_mean}");
     let idx = dev.read_u32(index).unwrap();
     assert!(idx.iter().all(|&i| i < 1000), "index ≥ n");
     let distinct = idx.iter().collect::<std::collections::HashSet<_>>().len();
-    assert!(
-        distinct > 990,
-        "only {distinct} of 1000 indices drawn in 40k tries"
-    );
+    assert!(distinct > 990, "only {distinct} of 1000 indices drawn in 40k tries");
     // The next run draws new numbers (the counter advanced) …
     dev.run(&program).unwrap();
-    assert_ne!(
-        read(&mut dev, normal),
-        z,
-        "a second draw repeated the first"
-    );
+    assert_ne!(read(&mut dev, normal), z, "a second draw repeated the first");
     assert_eq!(dev.read_u32(counter).unwrap(), vec![2]);
 }
 

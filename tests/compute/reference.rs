@@ -110,10 +110,7 @@ pub fn tanh_gaussian(
             action[r * cols + j] = a;
             // log N(u; mean, σ) − ln(1 − a² + 1e-6)
             let z = (u - mean) / ls.exp();
-            log_prob[r] += -0.5 * z * z
-                - ls
-                - 0.5 * (2.0 * std::f64::consts::PI).ln()
-                - (1.0 - a * a + 1e-6).ln();
+            log_prob[r] += -0.5 * z * z - ls - 0.5 * (2.0 * std::f64::consts::PI).ln() - (1.0 - a * a + 1e-6).ln();
         }
     }
     (action, log_prob)

@@ -11,9 +11,7 @@ pub fn device(choice: DeviceChoice) -> Device {
 
 /// Values uniform in [lo, hi), rounded to f32 so the reference sees exactly what the device sees.
 pub fn random(stream: &mut HostStream, n: usize, lo: f64, hi: f64) -> Vec<f64> {
-    (0..n)
-        .map(|_| f64::from(stream.uniform(lo as f32, hi as f32)))
-        .collect()
+    (0..n).map(|_| f64::from(stream.uniform(lo as f32, hi as f32))).collect()
 }
 
 pub fn stream(name: &str) -> HostStream {
@@ -38,31 +36,16 @@ pub struct Tolerance {
 
 impl Tolerance {
     /// f32 forward math against f64 (a few hundred ulps of accumulation).
-    pub const FORWARD: Tolerance = Tolerance {
-        abs: 2e-5,
-        rel: 2e-4,
-    };
+    pub const FORWARD: Tolerance = Tolerance { abs: 2e-5, rel: 2e-4 };
     /// f32 gradients against f64 central differences.
-    pub const GRADIENT: Tolerance = Tolerance {
-        abs: 1e-4,
-        rel: 1e-3,
-    };
+    pub const GRADIENT: Tolerance = Tolerance { abs: 1e-4, rel: 1e-3 };
     /// Transcendental functions that may differ by a few ulps across backends.
-    pub const TRANSCENDENTAL: Tolerance = Tolerance {
-        abs: 1e-5,
-        rel: 1e-4,
-    };
+    pub const TRANSCENDENTAL: Tolerance = Tolerance { abs: 1e-5, rel: 1e-4 };
 }
 
 /// Asserts closeness and on failure prints the worst element, its index and how many failed.
 pub fn assert_close(name: &str, got: &[f32], want: &[f64], tol: Tolerance) {
-    assert_eq!(
-        got.len(),
-        want.len(),
-        "{name}: length {} vs reference {}",
-        got.len(),
-        want.len()
-    );
+    assert_eq!(got.len(), want.len(), "{name}: length {} vs reference {}", got.len(), want.len());
     let mut worst: Option<(usize, f64)> = None;
     let mut failures = 0;
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
@@ -70,11 +53,7 @@ pub fn assert_close(name: &str, got: &[f32], want: &[f64], tol: Tolerance) {
         let allowed = tol.abs + tol.rel * w.abs();
         if err > allowed || !g.is_finite() {
             failures += 1;
-            let excess = if g.is_finite() {
-                err / allowed
-            } else {
-                f64::INFINITY
-            };
+            let excess = if g.is_finite() { err / allowed } else { f64::INFINITY };
             if worst.is_none_or(|(_, e)| excess > e) {
                 worst = Some((i, excess));
             }

@@ -1,12 +1,21 @@
 //! Command-line interface: clap definitions and dispatch to the library. This module parses and
 //! prints; it computes nothing itself.
 
+mod config;
+
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+use crate::error::Error;
+
 /// Exit code for bad input: an invalid flag, config, file or an unusable device.
 pub const EXIT_BAD_INPUT: u8 = 2;
+/// Exit code of a run stopped by SIGINT/SIGTERM/SIGUSR1 after writing its checkpoint (requeue it
+/// with `--resume auto`).
+pub const EXIT_INTERRUPTED: u8 = 3;
+/// Exit code of a run stopped because a loss or parameter became NaN or infinite.
+pub const EXIT_DIVERGED: u8 = 4;
 
 /// relce-gpu: adaptive offline-to-online RL (ReLCE) on WGSL compute shaders and a native CPU backend.
 #[derive(Debug, Parser)]
@@ -17,15 +26,32 @@ pub struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-enum Command {}
+enum Command {
+    /// Check or print run configs.
+    #[command(subcommand)]
+    Config(config::ConfigCommand),
+    /// A small deterministic job that exercises the run machinery (checkpoints, resume, logs); for tests.
+    #[command(hide = true)]
+    Toy(crate::run::RunArgs),
+}
 
 /// Parses the process arguments and runs the chosen command.
 pub fn run() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
-    match cli.command {}
+    match cli.command {
+        Command::Config(cmd) => config::run(&cmd),
+        Command::Toy(args) => {
+            crate::toy::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+    }
 }
 
 /// The exit code for an error that reached `main`.
-pub fn exit_code_for(_err: &anyhow::Error) -> u8 {
-    EXIT_BAD_INPUT
+pub fn exit_code_for(err: &anyhow::Error) -> u8 {
+    match err.downcast_ref::<Error>() {
+        Some(Error::Interrupted { .. }) => EXIT_INTERRUPTED,
+        Some(Error::Diverged { .. }) => EXIT_DIVERGED,
+        _ => EXIT_BAD_INPUT,
+    }
 }

@@ -1,6 +1,9 @@
 //! The library's error type. Every variant says what was wrong, where (op, tensor labels, shapes, file,
-//! key) and, where it helps, what to do. The CLI maps all of them to exit code 2 (bad input or an
-//! unusable machine); panics are reserved for broken internal invariants.
+//! key) and, where it helps, what to do. The CLI maps `Interrupted` and `Diverged` to their own exit
+//! codes (see `cli::exit_code_for`) and everything else to exit code 2 (bad input or an unusable
+//! machine); panics are reserved for broken internal invariants.
+
+use std::path::PathBuf;
 
 use thiserror::Error as ThisError;
 
@@ -32,6 +35,92 @@ pub enum Error {
     /// A user-supplied value (flag, config entry) is invalid.
     #[error("{0}")]
     Input(String),
+    /// A config file or a command-line override is malformed or breaks a rule.
+    #[error("{}", config_message(file, *line, key, detail))]
+    Config {
+        /// The config file (also for errors in `--set` overrides, which `detail` then names).
+        file: PathBuf,
+        /// 1-based line in `file`, when the key or value is written there.
+        line: Option<usize>,
+        /// The dotted key, e.g. `run.keep_last`.
+        key: String,
+        /// What is wrong and what was expected (with a "did you mean" for a typo).
+        detail: String,
+    },
+    /// Reading or writing a file or directory of a run failed.
+    #[error("{action} `{}`: {source}", path.display())]
+    Io {
+        /// What was being done, e.g. "writing", "creating directory".
+        action: &'static str,
+        /// The file or directory.
+        path: PathBuf,
+        /// The operating system's error.
+        source: std::io::Error,
+    },
+    /// A run directory cannot be used as asked (exists without `--resume`, holds another run, ...).
+    #[error("run directory `{}`: {detail}", path.display())]
+    RunDir {
+        /// The run directory.
+        path: PathBuf,
+        /// What is wrong and what to do.
+        detail: String,
+    },
+    /// A checkpoint is missing, incomplete, of another format version or does not fit the job.
+    #[error("checkpoint `{}`: {detail}", path.display())]
+    Checkpoint {
+        /// The checkpoint directory or file.
+        path: PathBuf,
+        /// What is wrong.
+        detail: String,
+    },
+    /// A run stopped on SIGINT/SIGTERM/SIGUSR1 after writing a checkpoint (exit code 3).
+    #[error(
+        "interrupted by {signal} at step {step}; checkpoint written to `{}` (continue with `--resume auto`)",
+        checkpoint.display()
+    )]
+    Interrupted {
+        /// The signal's name, e.g. `SIGTERM`.
+        signal: String,
+        /// The global step the checkpoint holds.
+        step: u64,
+        /// The checkpoint directory.
+        checkpoint: PathBuf,
+    },
+    /// A loss or parameter became NaN or infinite (exit code 4); the last good checkpoint is kept.
+    #[error(
+        "`{metric}` is {value} at step {step}; stopped without checkpointing. Last good checkpoint: {}",
+        last_good.as_ref().map(|p| format!("`{}`", p.display())).unwrap_or_else(|| "none".to_string())
+    )]
+    Diverged {
+        /// The metric or tensor name, e.g. `losses/critic` or `actor.l0.weight`.
+        metric: String,
+        /// The global step at which it was seen.
+        step: u64,
+        /// The offending value (NaN, inf or -inf).
+        value: f64,
+        /// The newest complete checkpoint, if any.
+        last_good: Option<PathBuf>,
+    },
+}
+
+fn config_message(file: &std::path::Path, line: Option<usize>, key: &str, detail: &str) -> String {
+    let line = line.map(|l| format!(":{l}")).unwrap_or_default();
+    if key.is_empty() {
+        format!("{}{line}: {detail}", file.display())
+    } else {
+        format!("{}{line}: `{key}`: {detail}", file.display())
+    }
+}
+
+impl Error {
+    /// An `Io` error for `path`.
+    pub fn io(action: &'static str, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            action,
+            path: path.into(),
+            source,
+        }
+    }
 }
 
 /// Result with the library's error type.

@@ -7,5 +7,7 @@
 
 pub mod cli;
 pub mod error;
+pub mod run;
+pub mod toy;
 
 pub use error::{Error, Result};

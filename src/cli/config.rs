@@ -1,0 +1,59 @@
+//! `relce-gpu config check|print FILE`: resolves a run config (file, then overrides, then typed
+//! parsing and validation) and reports problems or prints the result. The config type is chosen by
+//! the file's `run.algo` through [`ALGO_CONFIGS`]: adding an algorithm's config is one line there.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Subcommand};
+
+use crate::run::OverrideArgs;
+use crate::run::config::{self, AlgoEntry, ConfigSource, Format};
+
+/// Every config type, by the `run.algo` value that selects it.
+pub const ALGO_CONFIGS: &[AlgoEntry] = &[AlgoEntry::of::<crate::toy::ToyConfig>("toy")];
+
+#[derive(Debug, Subcommand)]
+pub enum ConfigCommand {
+    /// Validate a config (with overrides); prints `ok` or the problems, with file, line and key.
+    Check(ConfigArgs),
+    /// Print the resolved config: defaults filled in, overrides applied.
+    Print {
+        #[command(flatten)]
+        args: ConfigArgs,
+        /// Output format.
+        #[arg(long, value_enum, default_value = "toml")]
+        format: Format,
+    },
+}
+
+#[derive(Debug, Args)]
+pub struct ConfigArgs {
+    /// The config file (TOML).
+    file: PathBuf,
+    #[command(flatten)]
+    overrides: OverrideArgs,
+}
+
+fn source(args: &ConfigArgs) -> crate::Result<ConfigSource> {
+    let mut src = ConfigSource::read(&args.file)?;
+    src.overrides = args.overrides.overrides()?;
+    Ok(src)
+}
+
+pub fn run(cmd: &ConfigCommand) -> anyhow::Result<ExitCode> {
+    match cmd {
+        ConfigCommand::Check(args) => {
+            let src = source(args)?;
+            let entry = config::select(&src, ALGO_CONFIGS)?;
+            (entry.render)(&src, Format::Toml)?;
+            println!("{}: ok (algo `{}`)", args.file.display(), entry.algo);
+        }
+        ConfigCommand::Print { args, format } => {
+            let src = source(args)?;
+            let entry = config::select(&src, ALGO_CONFIGS)?;
+            print!("{}", (entry.render)(&src, *format)?);
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,454 @@
+//! Checkpoints on disk: `ckpt/step_<10 digits>/` holding `model.safetensors` (named f32 tensors:
+//! weights, targets, optimizer moments, dotted names like `actor.l0.weight`), `buffers.safetensors`
+//! (optional large buffers: replay, trajectories) and `state.json` (format version, step, evaluation
+//! score, log offsets, and the job's own serde state: counters, scalars, RNG stream states). Writes are
+//! atomic: everything goes into a hidden temporary directory, each file and the directory are fsynced,
+//! then one `rename` publishes it, so a crash at any moment leaves either the old set of checkpoints or
+//! the new one. Keeps the newest N plus the best by evaluation score. Knows nothing of what the tensors
+//! or the state mean.
+
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use super::log::LogOffsets;
+use crate::error::{Error, Result};
+
+/// Version of the checkpoint layout and `state.json` envelope; bumped on incompatible changes.
+pub const FORMAT_VERSION: u32 = 1;
+/// Weights, targets and optimizer state.
+pub const MODEL_FILE: &str = "model.safetensors";
+/// Optional large buffers.
+pub const BUFFERS_FILE: &str = "buffers.safetensors";
+/// The JSON state.
+pub const STATE_FILE: &str = "state.json";
+
+/// A named f32 tensor on the host, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NamedTensor {
+    /// Dotted name, e.g. `critic1.l2.bias` or `actor.l0.weight.adam_m`.
+    pub name: String,
+    /// Shape (row-major).
+    pub shape: Vec<usize>,
+    /// Elements; `shape.iter().product()` of them.
+    pub data: Vec<f32>,
+}
+
+/// What a job hands over to be checkpointed.
+#[derive(Debug, Clone, Default)]
+pub struct Snapshot {
+    /// The job's serde state (counters, learned scalars, scaler statistics, RNG stream states).
+    pub state: serde_json::Value,
+    /// Weights and optimizer tensors, always written.
+    pub tensors: Vec<NamedTensor>,
+    /// Large buffers, written when `run.checkpoint_buffers` is on.
+    pub buffers: Vec<NamedTensor>,
+}
+
+impl Snapshot {
+    /// A snapshot holding `state`, with no tensors yet.
+    pub fn new<S: Serialize>(state: &S) -> Result<Self> {
+        let state = serde_json::to_value(state)
+            .map_err(|e| Error::Input(format!("checkpoint state is not serialisable: {e}")))?;
+        Ok(Self {
+            state,
+            tensors: Vec::new(),
+            buffers: Vec::new(),
+        })
+    }
+
+    /// Adds a weight/optimizer tensor.
+    pub fn tensor(&mut self, name: impl Into<String>, shape: &[usize], data: &[f32]) -> &mut Self {
+        self.tensors.push(NamedTensor {
+            name: name.into(),
+            shape: shape.to_vec(),
+            data: data.to_vec(),
+        });
+        self
+    }
+
+    /// Adds a large buffer.
+    pub fn buffer(&mut self, name: impl Into<String>, shape: &[usize], data: &[f32]) -> &mut Self {
+        self.buffers.push(NamedTensor {
+            name: name.into(),
+            shape: shape.to_vec(),
+            data: data.to_vec(),
+        });
+        self
+    }
+}
+
+/// What a job implements so the run can checkpoint it; restoring is the job's own constructor,
+/// which reads a [`Checkpoint`].
+pub trait Checkpointable {
+    /// Everything needed to continue exactly; `with_buffers` says whether the large buffers are wanted.
+    fn snapshot(&self, with_buffers: bool) -> Result<Snapshot>;
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct StateFile {
+    format_version: u32,
+    relce_gpu_version: String,
+    step: u64,
+    eval_score: Option<f64>,
+    has_buffers: bool,
+    logs: LogOffsets,
+    state: serde_json::Value,
+}
+
+/// A loaded checkpoint.
+#[derive(Debug)]
+pub struct Checkpoint {
+    /// Its directory.
+    pub dir: PathBuf,
+    /// The global step it holds (steps completed).
+    pub step: u64,
+    /// The evaluation score recorded with it, if it was taken right after an evaluation.
+    pub eval_score: Option<f64>,
+    /// The log lengths at that step.
+    pub logs: LogOffsets,
+    state: serde_json::Value,
+    tensors: BTreeMap<String, NamedTensor>,
+    buffers: Option<BTreeMap<String, NamedTensor>>,
+}
+
+impl Checkpoint {
+    /// Loads and checks a checkpoint directory.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let bad = |detail: String| Error::Checkpoint {
+            path: dir.to_path_buf(),
+            detail,
+        };
+        let head = read_state(dir)?;
+        let tensors = read_tensors(&dir.join(MODEL_FILE))?;
+        let buffers = if head.has_buffers {
+            Some(read_tensors(&dir.join(BUFFERS_FILE))?)
+        } else {
+            None
+        };
+        if head.step != step_of(dir).unwrap_or(head.step) {
+            return Err(bad(format!(
+                "state.json says step {}, the directory name another",
+                head.step
+            )));
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            step: head.step,
+            eval_score: head.eval_score,
+            logs: head.logs,
+            state: head.state,
+            tensors,
+            buffers,
+        })
+    }
+
+    /// The job's state, deserialised.
+    pub fn state<S: DeserializeOwned>(&self) -> Result<S> {
+        S::deserialize(&self.state).map_err(|e| Error::Checkpoint {
+            path: self.dir.join(STATE_FILE),
+            detail: format!("job state does not fit this job: {e}"),
+        })
+    }
+
+    /// The names of the weight/optimizer tensors.
+    pub fn tensor_names(&self) -> impl Iterator<Item = &str> {
+        self.tensors.keys().map(String::as_str)
+    }
+
+    /// The tensor `name`, checked to have `shape`.
+    pub fn tensor(&self, name: &str, shape: &[usize]) -> Result<&[f32]> {
+        lookup(&self.tensors, &self.dir.join(MODEL_FILE), name, shape)
+    }
+
+    /// Whether the large buffers were checkpointed.
+    pub fn has_buffers(&self) -> bool {
+        self.buffers.is_some()
+    }
+
+    /// The buffer `name`, checked to have `shape`.
+    pub fn buffer(&self, name: &str, shape: &[usize]) -> Result<&[f32]> {
+        match &self.buffers {
+            Some(b) => lookup(b, &self.dir.join(BUFFERS_FILE), name, shape),
+            None => Err(Error::Checkpoint {
+                path: self.dir.clone(),
+                detail: "holds no buffers (run.checkpoint_buffers was off)".into(),
+            }),
+        }
+    }
+}
+
+fn lookup<'a>(
+    map: &'a BTreeMap<String, NamedTensor>,
+    file: &Path,
+    name: &str,
+    shape: &[usize],
+) -> Result<&'a [f32]> {
+    let t = map.get(name).ok_or_else(|| Error::Checkpoint {
+        path: file.to_path_buf(),
+        detail: format!("no tensor `{name}`"),
+    })?;
+    if t.shape != shape {
+        return Err(Error::Checkpoint {
+            path: file.to_path_buf(),
+            detail: format!(
+                "tensor `{name}` has shape {:?}, expected {shape:?}",
+                t.shape
+            ),
+        });
+    }
+    Ok(&t.data)
+}
+
+fn read_state(dir: &Path) -> Result<StateFile> {
+    let path = dir.join(STATE_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::io("reading", &path, e))?;
+    let head: StateFile = serde_json::from_str(&text).map_err(|e| Error::Checkpoint {
+        path: path.clone(),
+        detail: format!("not a relce-gpu state.json: {e}"),
+    })?;
+    if head.format_version != FORMAT_VERSION {
+        return Err(Error::Checkpoint {
+            path,
+            detail: format!(
+                "format version {} (this relce-gpu reads {FORMAT_VERSION})",
+                head.format_version
+            ),
+        });
+    }
+    Ok(head)
+}
+
+fn read_tensors(path: &Path) -> Result<BTreeMap<String, NamedTensor>> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io("reading", path, e))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| Error::Checkpoint {
+        path: path.to_path_buf(),
+        detail: format!("not a safetensors file: {e}"),
+    })?;
+    let mut out = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        if view.dtype() != safetensors::Dtype::F32 {
+            return Err(Error::Checkpoint {
+                path: path.to_path_buf(),
+                detail: format!("tensor `{name}` is {:?}, expected F32", view.dtype()),
+            });
+        }
+        let data: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        out.insert(
+            name.clone(),
+            NamedTensor {
+                name,
+                shape: view.shape().to_vec(),
+                data,
+            },
+        );
+    }
+    Ok(out)
+}
+
+fn write_tensors(path: &Path, tensors: &[NamedTensor]) -> Result<()> {
+    let mut bytes: Vec<(String, Vec<u8>, &NamedTensor)> = Vec::with_capacity(tensors.len());
+    for t in tensors {
+        if t.shape.iter().product::<usize>() != t.data.len() {
+            return Err(Error::Checkpoint {
+                path: path.to_path_buf(),
+                detail: format!(
+                    "tensor `{}` has {} elements, its shape {:?} needs {}",
+                    t.name,
+                    t.data.len(),
+                    t.shape,
+                    t.shape.iter().product::<usize>()
+                ),
+            });
+        }
+        let raw: Vec<u8> = t.data.iter().flat_map(|v| v.to_le_bytes()).collect();
+        bytes.push((t.name.clone(), raw, t));
+    }
+    let mut views = Vec::with_capacity(bytes.len());
+    for (name, raw, t) in &bytes {
+        let view =
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, t.shape.clone(), raw)
+                .map_err(|e| Error::Checkpoint {
+                    path: path.to_path_buf(),
+                    detail: format!("tensor `{name}`: {e}"),
+                })?;
+        views.push((name.clone(), view));
+    }
+    // A single metadata entry keeps the header's bytes deterministic (safetensors keeps it in a HashMap).
+    let meta = HashMap::from([("format".to_string(), format!("relce-gpu/{FORMAT_VERSION}"))]);
+    safetensors::serialize_to_file(views, Some(meta), path).map_err(|e| Error::Checkpoint {
+        path: path.to_path_buf(),
+        detail: format!("writing: {e}"),
+    })?;
+    // safetensors writes through a private temporary file (mode 0600); make it readable like the rest.
+    {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))
+            .map_err(|e| Error::io("setting permissions of", path, e))?;
+    }
+    fsync_file(path)
+}
+
+fn fsync_file(path: &Path) -> Result<()> {
+    File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| Error::io("syncing", path, e))
+}
+
+fn fsync_dir(path: &Path) -> Result<()> {
+    File::open(path)
+        .and_then(|f| f.sync_all())
+        .map_err(|e| Error::io("syncing directory", path, e))
+}
+
+/// The directory name of the checkpoint at `step`.
+pub fn dir_name(step: u64) -> String {
+    format!("step_{step:010}")
+}
+
+/// The step of a checkpoint directory named by [`dir_name`].
+pub fn step_of(dir: &Path) -> Option<u64> {
+    let name = dir.file_name()?.to_str()?;
+    let digits = name.strip_prefix("step_")?;
+    if digits.len() == 10 && digits.bytes().all(|b| b.is_ascii_digit()) {
+        digits.parse().ok()
+    } else {
+        None
+    }
+}
+
+/// The complete checkpoints under `root`, oldest first.
+pub fn list(root: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    let mut out = Vec::new();
+    if !root.exists() {
+        return Ok(out);
+    }
+    for entry in std::fs::read_dir(root)
+        .map_err(|e| Error::io("listing", root, e))?
+        .flatten()
+    {
+        let path = entry.path();
+        if let Some(step) = step_of(&path) {
+            if path.is_dir() {
+                out.push((step, path));
+            }
+        }
+    }
+    out.sort();
+    Ok(out)
+}
+
+/// The newest complete checkpoint under `root`.
+pub fn latest(root: &Path) -> Result<Option<PathBuf>> {
+    Ok(list(root)?.pop().map(|(_, p)| p))
+}
+
+/// Removes temporary directories left by a writer that died.
+pub fn remove_stale_temporaries(root: &Path) -> Result<()> {
+    if !root.exists() {
+        return Ok(());
+    }
+    for entry in std::fs::read_dir(root)
+        .map_err(|e| Error::io("listing", root, e))?
+        .flatten()
+    {
+        if entry.file_name().to_string_lossy().starts_with(".tmp-") {
+            std::fs::remove_dir_all(entry.path())
+                .map_err(|e| Error::io("removing", entry.path(), e))?;
+        }
+    }
+    Ok(())
+}
+
+/// Writes `snapshot` as the checkpoint of `step` under `root`, atomically. The caller has checked the
+/// tensors are finite. Returns the checkpoint's directory. An existing checkpoint of the same step is
+/// kept as it is (it holds the same state).
+pub fn write(
+    root: &Path,
+    step: u64,
+    eval_score: Option<f64>,
+    logs: &LogOffsets,
+    snapshot: &Snapshot,
+    with_buffers: bool,
+) -> Result<PathBuf> {
+    let final_dir = root.join(dir_name(step));
+    if final_dir.exists() {
+        return Ok(final_dir);
+    }
+    std::fs::create_dir_all(root).map_err(|e| Error::io("creating directory", root, e))?;
+    let tmp = root.join(format!(".tmp-{}-{}", dir_name(step), std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| Error::io("removing", &tmp, e))?;
+    }
+    std::fs::create_dir(&tmp).map_err(|e| Error::io("creating directory", &tmp, e))?;
+
+    write_tensors(&tmp.join(MODEL_FILE), &snapshot.tensors)?;
+    let has_buffers = with_buffers && !snapshot.buffers.is_empty();
+    if has_buffers {
+        write_tensors(&tmp.join(BUFFERS_FILE), &snapshot.buffers)?;
+    }
+    let head = StateFile {
+        format_version: FORMAT_VERSION,
+        relce_gpu_version: env!("CARGO_PKG_VERSION").to_string(),
+        step,
+        eval_score,
+        has_buffers,
+        logs: logs.clone(),
+        state: snapshot.state.clone(),
+    };
+    let state_path = tmp.join(STATE_FILE);
+    let json = serde_json::to_string_pretty(&head)
+        .map_err(|e| Error::Input(format!("checkpoint state: {e}")))?
+        + "\n";
+    std::fs::write(&state_path, json).map_err(|e| Error::io("writing", &state_path, e))?;
+    fsync_file(&state_path)?;
+    fsync_dir(&tmp)?;
+
+    std::fs::rename(&tmp, &final_dir)
+        .map_err(|e| Error::io("publishing checkpoint", &final_dir, e))?;
+    fsync_dir(root)?;
+    Ok(final_dir)
+}
+
+/// Deletes checkpoints except the newest `keep_last` and the best by evaluation score (ties: the
+/// earliest). Returns the best one's directory, if any checkpoint has a score.
+pub fn prune(root: &Path, keep_last: usize) -> Result<Option<PathBuf>> {
+    let all = list(root)?;
+    let mut best: Option<(f64, u64)> = None;
+    for (step, dir) in &all {
+        if let Some(score) = read_state(dir).ok().and_then(|h| h.eval_score) {
+            if best.is_none_or(|(b, _)| score > b) {
+                best = Some((score, *step));
+            }
+        }
+    }
+    let keep_from = all.len().saturating_sub(keep_last);
+    for (i, (step, dir)) in all.iter().enumerate() {
+        let is_best = best.is_some_and(|(_, s)| s == *step);
+        if i < keep_from && !is_best {
+            std::fs::remove_dir_all(dir)
+                .map_err(|e| Error::io("removing old checkpoint", dir, e))?;
+        }
+    }
+    Ok(best.map(|(_, s)| root.join(dir_name(s))))
+}
+
+/// Removes checkpoints newer than `step` (when a run resumes from an older one, they belong to the
+/// abandoned continuation).
+pub fn remove_newer_than(root: &Path, step: u64) -> Result<Vec<PathBuf>> {
+    let mut removed = Vec::new();
+    for (s, dir) in list(root)? {
+        if s > step {
+            std::fs::remove_dir_all(&dir).map_err(|e| Error::io("removing", &dir, e))?;
+            removed.push(dir);
+        }
+    }
+    Ok(removed)
+}

@@ -1,0 +1,670 @@
+//! Typed run configs: TOML file → `--set`/`--seed`/`--device`/`--run-dir` overrides → a typed,
+//! `deny_unknown_fields` struct → cross-field validation → the resolved config. Owns the common `[run]`
+//! section that every run has and the error messages (file, line, key, what was expected, "did you
+//! mean"). It knows no algorithm: an algorithm adds its sections by implementing [`RunConfig`] on a
+//! struct that holds a `run: RunSection` plus its own sections, and registers it with one
+//! [`AlgoEntry`] line in `cli/config.rs`.
+
+use std::fmt::Display;
+use std::ops::Range;
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+use toml::Spanned;
+use toml::de::{DeTable, DeValue};
+
+use crate::error::{Error, Result};
+
+/// A complete config of one kind of run: the common `[run]` section plus the algorithm's own
+/// sections. Implementors derive `Serialize`/`Deserialize` with `#[serde(deny_unknown_fields)]`.
+pub trait RunConfig: Serialize + DeserializeOwned {
+    /// The common `[run]` section.
+    fn run(&self) -> &RunSection;
+    /// The common `[run]` section, mutable (the run machinery fills in the chosen run directory).
+    fn run_mut(&mut self) -> &mut RunSection;
+    /// Cross-field and range rules that serde's types cannot express, reported through `v`
+    /// (e.g. `v.rule("dynamics.n_elites", n_elites <= n_ensemble, "must be ≤ dynamics.n_ensemble")`).
+    /// The `[run]` section's own rules are checked before this is called.
+    fn validate(&self, v: &mut Validator<'_>) {
+        let _ = v;
+    }
+}
+
+/// Where the math runs (see README "Devices").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum DeviceChoice {
+    /// A hardware GPU adapter if one exists, else the native CPU backend.
+    #[default]
+    Auto,
+    /// A hardware GPU adapter; an error if only a software adapter exists.
+    Gpu,
+    /// wgpu's software fallback adapter (lavapipe).
+    Software,
+    /// The native CPU backend.
+    Cpu,
+}
+
+impl DeviceChoice {
+    /// The config spelling (`auto`, `gpu`, `software`, `cpu`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Gpu => "gpu",
+            Self::Software => "software",
+            Self::Cpu => "cpu",
+        }
+    }
+}
+
+/// The `[run]` section every run has: what runs, where its files go, and how often it logs and
+/// checkpoints. Steps are the job's global step (gradient steps for offline training, environment
+/// steps for online training and collection).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    /// Task name, e.g. `hopper-medium-v2`; part of the run directory's name. Letters, digits, `.`, `_`, `-`.
+    pub task: String,
+    /// Algorithm, e.g. `combo`; selects which config type the rest of the file is read as.
+    pub algo: String,
+    /// Master seed (unitless); every RNG stream of the run is derived from it.
+    #[serde(default)]
+    pub seed: u64,
+    /// Device: `auto`, `gpu`, `software` or `cpu`.
+    #[serde(default)]
+    pub device: DeviceChoice,
+    /// Directory holding datasets (path, relative to the working directory).
+    #[serde(default = "default_data_dir")]
+    pub data_dir: PathBuf,
+    /// Parent directory of automatically named run directories (path).
+    #[serde(default = "default_runs_root")]
+    pub runs_root: PathBuf,
+    /// The exact run directory (path); empty: `<runs_root>/<task>__<algo>__s<seed>__<YYYYmmdd-HHMMSS>`.
+    #[serde(default)]
+    pub run_dir: PathBuf,
+    /// Steps between two rows of progress.csv / metrics.jsonl / TensorBoard (steps, ≥ 1).
+    #[serde(default = "default_log_interval")]
+    pub log_interval: u64,
+    /// Steps between two checkpoints (steps; 0: only at the end and on a signal).
+    #[serde(default = "default_checkpoint_interval")]
+    pub checkpoint_interval: u64,
+    /// How many of the newest checkpoints to keep, besides the best by evaluation score (count, ≥ 1).
+    #[serde(default = "default_keep_last")]
+    pub keep_last: usize,
+    /// Also checkpoint the large buffers (replay, trajectories), so a resume continues exactly (bool).
+    #[serde(default = "default_true")]
+    pub checkpoint_buffers: bool,
+    /// Write TensorBoard event files (bool).
+    #[serde(default = "default_true")]
+    pub tensorboard: bool,
+    /// Seconds between two plain progress lines when stderr is not a terminal (seconds, > 0).
+    #[serde(default = "default_console_interval_s")]
+    pub console_interval_s: f64,
+}
+
+fn default_data_dir() -> PathBuf {
+    PathBuf::from("data")
+}
+fn default_runs_root() -> PathBuf {
+    PathBuf::from("runs")
+}
+fn default_log_interval() -> u64 {
+    1000
+}
+fn default_checkpoint_interval() -> u64 {
+    10_000
+}
+fn default_keep_last() -> usize {
+    3
+}
+fn default_true() -> bool {
+    true
+}
+fn default_console_interval_s() -> f64 {
+    30.0
+}
+
+impl RunSection {
+    fn validate(&self, v: &mut Validator<'_>) {
+        let name_ok = !self.task.is_empty()
+            && self
+                .task
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || "._-".contains(c));
+        v.rule(
+            "run.task",
+            name_ok,
+            "expected a non-empty name of letters, digits, `.`, `_`, `-`",
+        );
+        v.rule(
+            "run.log_interval",
+            self.log_interval >= 1,
+            "expected ≥ 1 step",
+        );
+        v.rule(
+            "run.keep_last",
+            self.keep_last >= 1,
+            "expected ≥ 1 checkpoint",
+        );
+        v.rule(
+            "run.console_interval_s",
+            self.console_interval_s.is_finite() && self.console_interval_s > 0.0,
+            "expected a number of seconds > 0",
+        );
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Sources: the file text plus the command-line overrides, in the order they apply.
+// ---------------------------------------------------------------------------
+
+/// One `key=value` override from the command line.
+#[derive(Debug, Clone)]
+pub struct Override {
+    /// Dotted key, e.g. `run.seed`.
+    pub key: String,
+    /// The value as TOML (`3`, `"gpu"`, `[1, 2]`); text that is not valid TOML is taken as a string.
+    pub value: String,
+    /// How the user wrote it, for messages (`--set run.seed=3`, `--seed 3`).
+    pub origin: String,
+}
+
+impl Override {
+    /// Parses `--set section.key=value`.
+    pub fn parse_set(arg: &str) -> Result<Self> {
+        let (key, value) = arg
+            .split_once('=')
+            .ok_or_else(|| Error::Input(format!("--set `{arg}`: expected `section.key=value`")))?;
+        let key = key.trim();
+        if key.is_empty() || key.split('.').any(|s| s.is_empty()) {
+            return Err(Error::Input(format!(
+                "--set `{arg}`: expected `section.key=value`"
+            )));
+        }
+        Ok(Self {
+            key: key.to_string(),
+            value: value.trim().to_string(),
+            origin: format!("--set {arg}"),
+        })
+    }
+
+    /// An override of `key` with a plain string value (quoted as a TOML string).
+    pub fn string(key: &str, value: &str, origin: String) -> Self {
+        let quoted = toml::Value::String(value.to_string()).to_string();
+        Self {
+            key: key.to_string(),
+            value: quoted,
+            origin,
+        }
+    }
+}
+
+/// A config file's text and the overrides that apply on top of it.
+#[derive(Debug, Clone)]
+pub struct ConfigSource {
+    /// The file, as named by the user (used in messages).
+    pub file: PathBuf,
+    /// Its text.
+    pub text: String,
+    /// Overrides in the order they apply (later wins).
+    pub overrides: Vec<Override>,
+}
+
+impl ConfigSource {
+    /// Reads `file`; overrides are added by the caller.
+    pub fn read(file: &Path) -> Result<Self> {
+        let text =
+            std::fs::read_to_string(file).map_err(|e| Error::io("reading config", file, e))?;
+        Ok(Self {
+            file: file.to_path_buf(),
+            text,
+            overrides: Vec::new(),
+        })
+    }
+
+    /// A source from text (tests, configs stored in a run directory).
+    pub fn from_text(file: impl Into<PathBuf>, text: impl Into<String>) -> Self {
+        Self {
+            file: file.into(),
+            text: text.into(),
+            overrides: Vec::new(),
+        }
+    }
+
+    /// The value of `run.algo` as the file and overrides give it, before any typed parsing; it
+    /// selects the config type (see `cli/config.rs`).
+    pub fn algo(&self) -> Result<String> {
+        let merged = self.merged()?;
+        let index = KeyIndex::build(self, &merged);
+        let algo = merged
+            .get_ref()
+            .iter()
+            .find(|(k, _)| k.get_ref() == "run")
+            .and_then(|(_, v)| {
+                v.get_ref()
+                    .as_table()?
+                    .iter()
+                    .find(|(k, _)| k.get_ref() == "algo")
+                    .map(|(_, v)| v)
+            });
+        match algo.map(|v| v.get_ref()) {
+            Some(DeValue::String(s)) => Ok(s.to_string()),
+            Some(_) => Err(index.error("run.algo", "expected a string, e.g. `algo = \"combo\"`")),
+            None => Err(index.error(
+                "run.algo",
+                "missing: every config needs `[run]` with `algo = \"…\"`",
+            )),
+        }
+    }
+
+    fn origin_of(&self, pos: usize) -> Origin<'_> {
+        let base = self.text.len() + 1;
+        if pos >= base {
+            match self.overrides.get(pos - base) {
+                Some(o) => Origin::Override(&o.origin),
+                None => Origin::Default,
+            }
+        } else {
+            let line = self.text.as_bytes()[..pos.min(self.text.len())]
+                .iter()
+                .filter(|&&b| b == b'\n')
+                .count()
+                + 1;
+            Origin::Line(line)
+        }
+    }
+
+    /// The file's table with every override inserted; override values carry a span past the end of
+    /// the file text (one position per override) so errors can be traced back to them.
+    fn merged(&self) -> Result<Spanned<DeTable<'_>>> {
+        let mut root = DeTable::parse(&self.text).map_err(|e| {
+            let line = e.span().map(|s| self.line_of(s.start));
+            Error::Config {
+                file: self.file.clone(),
+                line,
+                key: String::new(),
+                detail: format!("TOML syntax: {}", e.message().trim()),
+            }
+        })?;
+        let base = self.text.len() + 1;
+        for (i, o) in self.overrides.iter().enumerate() {
+            let span = base + i..base + i + 1;
+            let value = match DeValue::parse(&o.value) {
+                Ok(v) => respan(v.into_inner(), &span),
+                // Not TOML: take it as a bare string (`--set run.device=gpu`).
+                Err(_) => Spanned::new(span.clone(), DeValue::String(o.value.as_str().into())),
+            };
+            insert_at(root.get_mut(), &o.key, value, &span).map_err(|detail| Error::Config {
+                file: self.file.clone(),
+                line: None,
+                key: o.key.clone(),
+                detail: format!("{detail} (from `{}`)", o.origin),
+            })?;
+        }
+        Ok(root)
+    }
+
+    fn line_of(&self, pos: usize) -> usize {
+        match self.origin_of(pos) {
+            Origin::Line(l) => l,
+            _ => 0,
+        }
+    }
+}
+
+enum Origin<'a> {
+    Line(usize),
+    Override(&'a str),
+    Default,
+}
+
+fn respan<'i>(value: DeValue<'i>, span: &Range<usize>) -> Spanned<DeValue<'i>> {
+    let value = match value {
+        DeValue::Array(items) => {
+            let mut out = toml::de::DeArray::new();
+            for item in items.iter() {
+                out.push(respan(item.get_ref().clone(), span));
+            }
+            DeValue::Array(out)
+        }
+        DeValue::Table(table) => {
+            let mut out = DeTable::new();
+            for (k, v) in table.iter() {
+                out.insert(
+                    Spanned::new(span.clone(), k.get_ref().clone()),
+                    respan(v.get_ref().clone(), span),
+                );
+            }
+            DeValue::Table(out)
+        }
+        other => other,
+    };
+    Spanned::new(span.clone(), value)
+}
+
+fn insert_at<'i>(
+    table: &mut DeTable<'i>,
+    key: &str,
+    value: Spanned<DeValue<'i>>,
+    span: &Range<usize>,
+) -> std::result::Result<(), String> {
+    let (head, rest) = match key.split_once('.') {
+        Some((h, r)) => (h, Some(r)),
+        None => (key, None),
+    };
+    let existing = table
+        .iter_mut()
+        .find(|(k, _)| k.get_ref() == head)
+        .map(|(_, v)| v);
+    match (rest, existing) {
+        (None, Some(slot)) => {
+            *slot = value;
+            Ok(())
+        }
+        (None, None) => {
+            table.insert(Spanned::new(span.clone(), head.to_string().into()), value);
+            Ok(())
+        }
+        (Some(rest), Some(slot)) => match slot.get_mut() {
+            DeValue::Table(sub) => insert_at(sub, rest, value, span),
+            other => Err(format!("`{head}` is a {}, not a section", other.type_str())),
+        },
+        (Some(rest), None) => {
+            let mut sub = DeTable::new();
+            insert_at(&mut sub, rest, value, span)?;
+            table.insert(
+                Spanned::new(span.clone(), head.to_string().into()),
+                Spanned::new(span.clone(), DeValue::Table(sub)),
+            );
+            Ok(())
+        }
+    }
+}
+
+/// Every dotted key of the merged table with the spans of its key and its value.
+struct KeyIndex<'s> {
+    src: &'s ConfigSource,
+    entries: Vec<(String, Range<usize>, Range<usize>)>,
+}
+
+impl<'s> KeyIndex<'s> {
+    fn build(src: &'s ConfigSource, root: &Spanned<DeTable<'_>>) -> Self {
+        fn walk(
+            prefix: &str,
+            table: &DeTable<'_>,
+            out: &mut Vec<(String, Range<usize>, Range<usize>)>,
+        ) {
+            for (k, v) in table.iter() {
+                let path = if prefix.is_empty() {
+                    k.get_ref().to_string()
+                } else {
+                    format!("{prefix}.{}", k.get_ref())
+                };
+                out.push((path.clone(), k.span(), v.span()));
+                if let DeValue::Table(sub) = v.get_ref() {
+                    walk(&path, sub, out);
+                }
+            }
+        }
+        let mut entries = Vec::new();
+        walk("", root.get_ref(), &mut entries);
+        Self { src, entries }
+    }
+
+    /// The deepest key whose key span equals, or whose value span contains, `span`.
+    fn key_for_span(&self, span: &Range<usize>) -> Option<&str> {
+        let mut best: Option<&(String, Range<usize>, Range<usize>)> = None;
+        for e in &self.entries {
+            let hit = e.1 == *span || (e.2.start <= span.start && span.end <= e.2.end);
+            let deeper = best.is_none_or(|b| e.0.matches('.').count() >= b.0.matches('.').count());
+            if hit && deeper {
+                best = Some(e);
+            }
+        }
+        best.map(|e| e.0.as_str())
+    }
+
+    fn value_span(&self, key: &str) -> Option<Range<usize>> {
+        self.entries
+            .iter()
+            .find(|e| e.0 == key)
+            .map(|e| e.2.clone())
+    }
+
+    /// A config error at `key`, located by where its value was written.
+    fn error(&self, key: &str, detail: impl Display) -> Error {
+        let (line, detail) = match self.value_span(key).map(|s| self.src.origin_of(s.start)) {
+            Some(Origin::Line(l)) => (Some(l), detail.to_string()),
+            Some(Origin::Override(o)) => (None, format!("{detail} (from `{o}`)")),
+            Some(Origin::Default) | None => (None, format!("{detail} (the default value)")),
+        };
+        Error::Config {
+            file: self.src.file.clone(),
+            line,
+            key: key.to_string(),
+            detail,
+        }
+    }
+}
+
+/// Collects the rule violations of the second (validation) stage, each located at its key.
+pub struct Validator<'a> {
+    index: &'a KeyIndex<'a>,
+    errors: Vec<Error>,
+}
+
+impl Validator<'_> {
+    /// Records an error at `key` unless `ok`; `expected` says what the value must be.
+    pub fn rule(&mut self, key: &str, ok: bool, expected: impl Display) {
+        if !ok {
+            self.errors.push(self.index.error(key, expected));
+        }
+    }
+
+    /// Records an error unless `lo ≤ value ≤ hi`.
+    pub fn in_range<T: PartialOrd + Display>(&mut self, key: &str, value: T, lo: T, hi: T) {
+        let ok = lo <= value && value <= hi;
+        self.rule(
+            key,
+            ok,
+            format_args!("expected a value in [{lo}, {hi}], got {value}"),
+        );
+    }
+
+    /// Records an error unless `lo < value ≤ hi`.
+    pub fn in_range_open_low<T: PartialOrd + Display>(
+        &mut self,
+        key: &str,
+        value: T,
+        lo: T,
+        hi: T,
+    ) {
+        let ok = lo < value && value <= hi;
+        self.rule(
+            key,
+            ok,
+            format_args!("expected a value in ({lo}, {hi}], got {value}"),
+        );
+    }
+
+    fn finish(mut self) -> Result<()> {
+        let line = |e: &Error| match e {
+            Error::Config { line, .. } => line.unwrap_or(usize::MAX),
+            _ => usize::MAX,
+        };
+        self.errors.sort_by_key(line);
+        let mut errors = self.errors.into_iter();
+        let Some(first) = errors.next() else {
+            return Ok(());
+        };
+        let rest: Vec<String> = errors.map(|e| e.to_string()).collect();
+        if rest.is_empty() {
+            return Err(first);
+        }
+        match first {
+            Error::Config {
+                file,
+                line,
+                key,
+                detail,
+            } => Err(Error::Config {
+                file,
+                line,
+                key,
+                detail: format!(
+                    "{detail}\nand {} more:\n  {}",
+                    rest.len(),
+                    rest.join("\n  ")
+                ),
+            }),
+            other => Err(other),
+        }
+    }
+}
+
+/// Reads `src` as config type `C`: overrides applied, typed parsing, then `[run]` and `C`'s rules.
+pub fn resolve<C: RunConfig>(src: &ConfigSource) -> Result<C> {
+    let merged = src.merged()?;
+    let index = KeyIndex::build(src, &merged);
+    let config: C = C::deserialize(toml::de::Deserializer::from(merged))
+        .map_err(|e| serde_error(src, &index, &e))?;
+    let mut v = Validator {
+        index: &index,
+        errors: Vec::new(),
+    };
+    config.run().validate(&mut v);
+    config.validate(&mut v);
+    v.finish()?;
+    Ok(config)
+}
+
+/// The resolved config as TOML (defaults filled in), as written to a run's `config.toml`.
+pub fn to_toml<C: RunConfig>(config: &C) -> Result<String> {
+    toml::to_string(config)
+        .map_err(|e| Error::Input(format!("config cannot be written as TOML: {e}")))
+}
+
+fn serde_error(src: &ConfigSource, index: &KeyIndex<'_>, e: &toml::de::Error) -> Error {
+    let message = e.message().trim().to_string();
+    let span = e.span();
+    let mut key = span
+        .as_ref()
+        .and_then(|s| index.key_for_span(s))
+        .unwrap_or("")
+        .to_string();
+    let mut detail = message.clone();
+    let names = backticked(&message);
+    if message.starts_with("unknown field") || message.starts_with("unknown variant") {
+        if let Some((unknown, candidates)) = names.split_first() {
+            if let Some(best) = suggest(unknown, candidates) {
+                detail = format!("{message}; did you mean `{best}`?");
+            }
+        }
+    } else if message.starts_with("missing field") {
+        if let Some(field) = names.first() {
+            key = if key.is_empty() {
+                field.clone()
+            } else {
+                format!("{key}.{field}")
+            };
+        }
+    }
+    let (line, detail) = match span.map(|s| src.origin_of(s.start)) {
+        Some(Origin::Line(l)) => (Some(l), detail),
+        Some(Origin::Override(o)) => (None, format!("{detail} (from `{o}`)")),
+        Some(Origin::Default) | None => (None, detail),
+    };
+    Error::Config {
+        file: src.file.clone(),
+        line,
+        key,
+        detail,
+    }
+}
+
+/// The `backtick-quoted` words of a serde message, in order.
+fn backticked(message: &str) -> Vec<String> {
+    message
+        .split('`')
+        .skip(1)
+        .step_by(2)
+        .map(str::to_string)
+        .collect()
+}
+
+/// The candidate closest to `word`, if it is close enough to be a likely typo.
+pub fn suggest<'a>(word: &str, candidates: &'a [String]) -> Option<&'a str> {
+    candidates
+        .iter()
+        .map(|c| (strsim::damerau_levenshtein(word, c), c))
+        .filter(|(d, c)| *d <= 2.max(c.len() / 3))
+        .min_by_key(|(d, _)| *d)
+        .map(|(_, c)| c.as_str())
+}
+
+/// One config type the CLI can read, selected by the file's `run.algo`.
+pub struct AlgoEntry {
+    /// The `run.algo` value.
+    pub algo: &'static str,
+    /// Resolves a source as this entry's type and renders it.
+    pub render: fn(&ConfigSource, Format) -> Result<String>,
+}
+
+/// Output format of `config print`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Format {
+    /// TOML, as written to a run's `config.toml`.
+    Toml,
+    /// JSON, for tools without a TOML parser.
+    Json,
+}
+
+impl AlgoEntry {
+    /// The entry for config type `C` under `algo`.
+    pub const fn of<C: RunConfig>(algo: &'static str) -> Self {
+        Self {
+            algo,
+            render: render::<C>,
+        }
+    }
+}
+
+fn render<C: RunConfig>(src: &ConfigSource, format: Format) -> Result<String> {
+    let config: C = resolve(src)?;
+    match format {
+        Format::Toml => to_toml(&config),
+        Format::Json => serde_json::to_string_pretty(&config)
+            .map(|s| s + "\n")
+            .map_err(|e| Error::Input(format!("config cannot be written as JSON: {e}"))),
+    }
+}
+
+/// Finds the entry for `src`'s `run.algo` in `entries`, or says which algorithms exist.
+pub fn select<'e>(src: &ConfigSource, entries: &'e [AlgoEntry]) -> Result<&'e AlgoEntry> {
+    let algo = src.algo()?;
+    if let Some(e) = entries.iter().find(|e| e.algo == algo) {
+        return Ok(e);
+    }
+    let names: Vec<String> = entries.iter().map(|e| e.algo.to_string()).collect();
+    let hint = suggest(&algo, &names)
+        .map(|s| format!("; did you mean `{s}`?"))
+        .unwrap_or_default();
+    let merged = src.merged()?;
+    let index = KeyIndex::build(src, &merged);
+    Err(index.error(
+        "run.algo",
+        format!(
+            "unknown algorithm `{algo}`, expected one of {}{hint}",
+            quoted_list(&names)
+        ),
+    ))
+}
+
+fn quoted_list(names: &[String]) -> String {
+    names
+        .iter()
+        .map(|n| format!("`{n}`"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}

@@ -1,0 +1,318 @@
+//! The run's log files and their fixed schemas: `progress.csv` (one row per log step: `step,epoch,
+//! wall_time` then every declared metric, empty when not set), `metrics.jsonl` (the same row as one
+//! JSON object, `null` when not set or not finite), `eval.csv` (one row per evaluation episode) and the
+//! TensorBoard event file. Rows are written whole with one `write` each; a checkpoint records every
+//! file's length, and a resume cuts the files back to those lengths, so a resumed run's logs are the
+//! bytes an uninterrupted run writes. Knows nothing of what the metrics mean.
+
+use std::fs::{File, OpenOptions};
+use std::io::{Read, Write};
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::names::Metric;
+use super::tensorboard::EventWriter;
+use crate::error::{Error, Result};
+
+/// File names inside the run directory.
+pub const PROGRESS_CSV: &str = "progress.csv";
+/// One JSON object per log step.
+pub const METRICS_JSONL: &str = "metrics.jsonl";
+/// One row per evaluation episode.
+pub const EVAL_CSV: &str = "eval.csv";
+/// The fixed header of `eval.csv`.
+pub const EVAL_HEADER: &str = "step,episode,return,length,normalized,mass_ratio,damping_ratio,seed";
+/// The leading columns of `progress.csv`, before the metrics.
+pub const PROGRESS_LEADING: [&str; 3] = ["step", "epoch", "wall_time"];
+
+/// The lengths of the log files at a checkpoint (bytes).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct LogOffsets {
+    /// `progress.csv` length.
+    pub progress: u64,
+    /// `metrics.jsonl` length.
+    pub metrics: u64,
+    /// `eval.csv` length.
+    pub eval: u64,
+    /// The TensorBoard event file's name and length, when TensorBoard is on.
+    pub events: Option<(String, u64)>,
+}
+
+/// One evaluation episode, as written to `eval.csv`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalEpisode {
+    /// Index of the episode within this evaluation (0-based).
+    pub episode: u64,
+    /// Undiscounted return.
+    pub ret: f64,
+    /// Length (environment steps).
+    pub length: u64,
+    /// D4RL-normalised score ×100, when the task has reference scores.
+    pub normalized: Option<f64>,
+    /// Body-mass scale the episode ran under (1 = unperturbed), if perturbed.
+    pub mass_ratio: Option<f64>,
+    /// Joint-damping scale the episode ran under, if perturbed.
+    pub damping_ratio: Option<f64>,
+    /// The episode's environment seed.
+    pub seed: Option<u64>,
+}
+
+/// The progress.csv header for these metrics.
+pub fn progress_header(columns: &[Metric]) -> String {
+    let mut h: Vec<&str> = PROGRESS_LEADING.to_vec();
+    h.extend(columns.iter().map(|m| m.name));
+    h.join(",")
+}
+
+struct LogFile {
+    file: File,
+    path: PathBuf,
+    len: u64,
+}
+
+impl LogFile {
+    fn create(path: PathBuf, header: Option<&str>) -> Result<Self> {
+        let file = File::create(&path).map_err(|e| Error::io("creating", &path, e))?;
+        let mut f = Self { file, path, len: 0 };
+        if let Some(h) = header {
+            f.write(&format!("{h}\n"))?;
+        }
+        Ok(f)
+    }
+
+    fn reopen(path: PathBuf, len: u64) -> Result<Self> {
+        let file = OpenOptions::new()
+            .read(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| Error::io("opening", &path, e))?;
+        let actual = file
+            .metadata()
+            .map_err(|e| Error::io("reading", &path, e))?
+            .len();
+        if actual < len {
+            return Err(Error::RunDir {
+                path: path.clone(),
+                detail: format!(
+                    "log file has {actual} bytes, the checkpoint expects at least {len}; it was changed"
+                ),
+            });
+        }
+        file.set_len(len)
+            .map_err(|e| Error::io("truncating", &path, e))?;
+        Ok(Self { file, path, len })
+    }
+
+    fn first_line(&mut self) -> Result<String> {
+        let mut s = String::new();
+        File::open(&self.path)
+            .and_then(|f| f.take(64 * 1024).read_to_string(&mut s))
+            .map_err(|e| Error::io("reading", &self.path, e))?;
+        Ok(s.lines().next().unwrap_or("").to_string())
+    }
+
+    fn write(&mut self, text: &str) -> Result<()> {
+        self.file
+            .write_all(text.as_bytes())
+            .map_err(|e| Error::io("writing", &self.path, e))?;
+        self.len += text.len() as u64;
+        Ok(())
+    }
+
+    fn sync(&self) -> Result<()> {
+        self.file
+            .sync_data()
+            .map_err(|e| Error::io("syncing", &self.path, e))
+    }
+}
+
+/// The open log files of a run.
+pub struct Logs {
+    columns: Vec<Metric>,
+    progress: LogFile,
+    metrics: LogFile,
+    eval: LogFile,
+    events: Option<EventWriter>,
+}
+
+impl Logs {
+    /// Starts fresh logs in `dir` (replacing any there, old event files included).
+    pub fn create(
+        dir: &Path,
+        columns: &[Metric],
+        tensorboard: Option<(f64, &str)>,
+    ) -> Result<Self> {
+        remove_event_files(dir)?;
+        let progress = LogFile::create(dir.join(PROGRESS_CSV), Some(&progress_header(columns)))?;
+        let metrics = LogFile::create(dir.join(METRICS_JSONL), None)?;
+        let eval = LogFile::create(dir.join(EVAL_CSV), Some(EVAL_HEADER))?;
+        let events = match tensorboard {
+            Some((wall_time, host)) => Some(EventWriter::create(dir, wall_time, host)?),
+            None => None,
+        };
+        Ok(Self {
+            columns: columns.to_vec(),
+            progress,
+            metrics,
+            eval,
+            events,
+        })
+    }
+
+    /// Reopens the logs in `dir`, cut back to a checkpoint's `offsets`.
+    pub fn reopen(dir: &Path, columns: &[Metric], offsets: &LogOffsets) -> Result<Self> {
+        let mut progress = LogFile::reopen(dir.join(PROGRESS_CSV), offsets.progress)?;
+        let header = progress_header(columns);
+        let found = progress.first_line()?;
+        if found != header {
+            return Err(Error::RunDir {
+                path: dir.to_path_buf(),
+                detail: format!(
+                    "progress.csv has columns `{found}`, this job logs `{header}`; resume with the same job"
+                ),
+            });
+        }
+        let metrics = LogFile::reopen(dir.join(METRICS_JSONL), offsets.metrics)?;
+        let eval = LogFile::reopen(dir.join(EVAL_CSV), offsets.eval)?;
+        let events = match &offsets.events {
+            Some((name, len)) => Some(EventWriter::reopen(&dir.join(name), *len)?),
+            None => None,
+        };
+        Ok(Self {
+            columns: columns.to_vec(),
+            progress,
+            metrics,
+            eval,
+            events,
+        })
+    }
+
+    /// The declared metrics, in column order.
+    pub fn columns(&self) -> &[Metric] {
+        &self.columns
+    }
+
+    /// Writes one log row; `values[i]` belongs to `columns()[i]`.
+    pub fn row(
+        &mut self,
+        step: u64,
+        epoch: Option<u64>,
+        wall_time: f64,
+        values: &[Option<f64>],
+    ) -> Result<()> {
+        debug_assert_eq!(values.len(), self.columns.len());
+        let epoch_csv = epoch.map(|e| e.to_string()).unwrap_or_default();
+        let mut csv = format!("{step},{epoch_csv},{}", csv_f64(wall_time));
+        let epoch_json = epoch
+            .map(|e| e.to_string())
+            .unwrap_or_else(|| "null".to_string());
+        let mut json = format!(
+            "{{\"step\":{step},\"epoch\":{epoch_json},\"wall_time\":{}",
+            json_f64(wall_time)
+        );
+        let mut scalars = Vec::new();
+        for (metric, value) in self.columns.iter().zip(values) {
+            csv.push(',');
+            json.push_str(&format!(",\"{}\":", metric.name));
+            match value {
+                Some(v) => {
+                    csv.push_str(&csv_f64(*v));
+                    json.push_str(&json_f64(*v));
+                    scalars.push((metric.name, *v as f32));
+                }
+                None => json.push_str("null"),
+            }
+        }
+        csv.push('\n');
+        json.push_str("}\n");
+        self.progress.write(&csv)?;
+        self.metrics.write(&json)?;
+        if let Some(events) = &mut self.events {
+            events.scalars(step as i64, wall_time, &scalars)?;
+        }
+        Ok(())
+    }
+
+    /// Writes one `eval.csv` row per episode.
+    pub fn eval(&mut self, step: u64, episodes: &[EvalEpisode]) -> Result<()> {
+        let opt = |v: Option<f64>| v.map(csv_f64).unwrap_or_default();
+        let mut text = String::new();
+        for e in episodes {
+            text.push_str(&format!(
+                "{step},{},{},{},{},{},{},{}\n",
+                e.episode,
+                csv_f64(e.ret),
+                e.length,
+                opt(e.normalized),
+                opt(e.mass_ratio),
+                opt(e.damping_ratio),
+                e.seed.map(|s| s.to_string()).unwrap_or_default()
+            ));
+        }
+        self.eval.write(&text)
+    }
+
+    /// Flushes every file to the disk (before a checkpoint records the offsets).
+    pub fn sync(&self) -> Result<()> {
+        self.progress.sync()?;
+        self.metrics.sync()?;
+        self.eval.sync()?;
+        if let Some(e) = &self.events {
+            e.sync()?;
+        }
+        Ok(())
+    }
+
+    /// The current file lengths.
+    pub fn offsets(&self) -> LogOffsets {
+        LogOffsets {
+            progress: self.progress.len,
+            metrics: self.metrics.len,
+            eval: self.eval.len,
+            events: self.events.as_ref().map(|e| {
+                let name = e
+                    .path()
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default();
+                (name, e.len())
+            }),
+        }
+    }
+}
+
+fn remove_event_files(dir: &Path) -> Result<()> {
+    let entries = std::fs::read_dir(dir).map_err(|e| Error::io("listing", dir, e))?;
+    for entry in entries.flatten() {
+        if entry
+            .file_name()
+            .to_string_lossy()
+            .starts_with("events.out.tfevents.")
+        {
+            std::fs::remove_file(entry.path())
+                .map_err(|e| Error::io("removing", entry.path(), e))?;
+        }
+    }
+    Ok(())
+}
+
+/// A number for CSV: Rust's shortest round-trip form; `NaN`, `inf`, `-inf` as pandas reads them.
+pub fn csv_f64(v: f64) -> String {
+    if v.is_nan() {
+        "NaN".to_string()
+    } else {
+        format!("{v}")
+    }
+}
+
+/// A number for JSON; not-finite values become `null` (JSON has no NaN).
+pub fn json_f64(v: f64) -> String {
+    if v.is_finite() {
+        serde_json::Number::from_f64(v)
+            .map(|n| n.to_string())
+            .unwrap_or_else(|| "null".into())
+    } else {
+        "null".to_string()
+    }
+}

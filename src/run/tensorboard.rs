@@ -1,0 +1,212 @@
+//! TensorBoard event files (`events.out.tfevents.*`) holding scalar summaries, written without
+//! TensorFlow or protobuf crates: TFRecord framing (length, masked CRC-32C of the length, data, masked
+//! CRC-32C of the data) around hand-encoded `Event`/`Summary` protobuf messages. Only what the run
+//! logger needs: the `file_version` header event and one event per log step with many scalars.
+//!
+//! Field numbers (tensorflow/core/util/event.proto, framework/summary.proto):
+//! `Event { double wall_time = 1; int64 step = 2; string file_version = 3; Summary summary = 5; }`,
+//! `Summary { repeated Value value = 1; }`, `Value { string tag = 1; float simple_value = 2; }`.
+
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+
+/// The version string TensorBoard expects in the first event of a file.
+pub const FILE_VERSION: &str = "brain.Event:2";
+
+/// Appends events to one event file.
+pub struct EventWriter {
+    file: File,
+    path: PathBuf,
+    len: u64,
+}
+
+impl EventWriter {
+    /// Creates `dir/events.out.tfevents.<unix secs>.<host>.<pid>` and writes the header event.
+    pub fn create(dir: &Path, wall_time: f64, host: &str) -> Result<Self> {
+        let name = format!(
+            "events.out.tfevents.{}.{}.{}",
+            wall_time as u64,
+            host,
+            std::process::id()
+        );
+        let path = dir.join(name);
+        let file = File::create(&path).map_err(|e| Error::io("creating", &path, e))?;
+        let mut w = Self { file, path, len: 0 };
+        w.write_event(&encode_event(
+            wall_time,
+            0,
+            EventWhat::FileVersion(FILE_VERSION),
+        ))?;
+        Ok(w)
+    }
+
+    /// Reopens an existing event file, cut back to `len` bytes (a checkpoint's log offset).
+    pub fn reopen(path: &Path, len: u64) -> Result<Self> {
+        let file = OpenOptions::new()
+            .append(true)
+            .open(path)
+            .map_err(|e| Error::io("opening", path, e))?;
+        let actual = file
+            .metadata()
+            .map_err(|e| Error::io("reading", path, e))?
+            .len();
+        if actual < len {
+            return Err(Error::RunDir {
+                path: path.to_path_buf(),
+                detail: format!(
+                    "event file has {actual} bytes, the checkpoint expects at least {len}"
+                ),
+            });
+        }
+        file.set_len(len)
+            .map_err(|e| Error::io("truncating", path, e))?;
+        Ok(Self {
+            file,
+            path: path.to_path_buf(),
+            len,
+        })
+    }
+
+    /// The file's path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Bytes written so far (the offset a checkpoint records).
+    pub fn len(&self) -> u64 {
+        self.len
+    }
+
+    /// Whether nothing has been written.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Writes one event holding a scalar summary per `(tag, value)`.
+    pub fn scalars(&mut self, step: i64, wall_time: f64, values: &[(&str, f32)]) -> Result<()> {
+        self.write_event(&encode_event(wall_time, step, EventWhat::Scalars(values)))
+    }
+
+    /// Flushes file data to the disk.
+    pub fn sync(&self) -> Result<()> {
+        self.file
+            .sync_data()
+            .map_err(|e| Error::io("syncing", &self.path, e))
+    }
+
+    fn write_event(&mut self, data: &[u8]) -> Result<()> {
+        let record = frame(data);
+        self.file
+            .write_all(&record)
+            .map_err(|e| Error::io("writing", &self.path, e))?;
+        self.len += record.len() as u64;
+        Ok(())
+    }
+}
+
+enum EventWhat<'a> {
+    FileVersion(&'a str),
+    Scalars(&'a [(&'a str, f32)]),
+}
+
+fn encode_event(wall_time: f64, step: i64, what: EventWhat<'_>) -> Vec<u8> {
+    let mut out = Vec::with_capacity(64);
+    out.push(0x09); // field 1, fixed64
+    out.extend_from_slice(&wall_time.to_le_bytes());
+    out.push(0x10); // field 2, varint
+    varint(&mut out, step as u64);
+    match what {
+        EventWhat::FileVersion(v) => bytes_field(&mut out, 3, v.as_bytes()),
+        EventWhat::Scalars(values) => {
+            let mut summary = Vec::new();
+            for (tag, value) in values {
+                let mut v = Vec::with_capacity(tag.len() + 8);
+                bytes_field(&mut v, 1, tag.as_bytes());
+                v.push(0x15); // field 2, fixed32
+                v.extend_from_slice(&value.to_le_bytes());
+                bytes_field(&mut summary, 1, &v);
+            }
+            bytes_field(&mut out, 5, &summary);
+        }
+    }
+    out
+}
+
+fn bytes_field(out: &mut Vec<u8>, field: u64, bytes: &[u8]) {
+    varint(out, (field << 3) | 2);
+    varint(out, bytes.len() as u64);
+    out.extend_from_slice(bytes);
+}
+
+fn varint(out: &mut Vec<u8>, mut v: u64) {
+    while v >= 0x80 {
+        out.push((v as u8) | 0x80);
+        v >>= 7;
+    }
+    out.push(v as u8);
+}
+
+/// TFRecord framing of one record.
+fn frame(data: &[u8]) -> Vec<u8> {
+    let len = (data.len() as u64).to_le_bytes();
+    let mut out = Vec::with_capacity(data.len() + 16);
+    out.extend_from_slice(&len);
+    out.extend_from_slice(&masked_crc32c(&len).to_le_bytes());
+    out.extend_from_slice(data);
+    out.extend_from_slice(&masked_crc32c(data).to_le_bytes());
+    out
+}
+
+/// CRC-32C (Castagnoli, reflected polynomial 0x82F63B78), bitwise table built at compile time.
+pub fn crc32c(data: &[u8]) -> u32 {
+    const TABLE: [u32; 256] = {
+        let mut table = [0u32; 256];
+        let mut i = 0;
+        while i < 256 {
+            let mut c = i as u32;
+            let mut k = 0;
+            while k < 8 {
+                c = if c & 1 != 0 {
+                    0x82F6_3B78 ^ (c >> 1)
+                } else {
+                    c >> 1
+                };
+                k += 1;
+            }
+            table[i] = c;
+            i += 1;
+        }
+        table
+    };
+    let mut crc = !0u32;
+    for &b in data {
+        crc = TABLE[((crc ^ b as u32) & 0xFF) as usize] ^ (crc >> 8);
+    }
+    !crc
+}
+
+/// TFRecord's masked CRC: rotate right by 15 and add a constant.
+pub fn masked_crc32c(data: &[u8]) -> u32 {
+    crc32c(data).rotate_right(15).wrapping_add(0xA282_EAD8)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn crc32c_matches_the_standard_check_value() {
+        // The CRC catalogue's check value for CRC-32/ISCSI over "123456789".
+        assert_eq!(crc32c(b"123456789"), 0xE306_9283);
+    }
+
+    #[test]
+    fn varint_encodes_multibyte_values() {
+        let mut out = Vec::new();
+        varint(&mut out, 300);
+        assert_eq!(out, [0xAC, 0x02]);
+    }
+}

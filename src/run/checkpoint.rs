@@ -335,10 +335,10 @@ pub fn list(root: &Path) -> Result<Vec<(u64, PathBuf)>> {
         .flatten()
     {
         let path = entry.path();
-        if let Some(step) = step_of(&path) {
-            if path.is_dir() {
-                out.push((step, path));
-            }
+        if let Some(step) = step_of(&path)
+            && path.is_dir()
+        {
+            out.push((step, path));
         }
     }
     out.sort();
@@ -423,10 +423,10 @@ pub fn prune(root: &Path, keep_last: usize) -> Result<Option<PathBuf>> {
     let all = list(root)?;
     let mut best: Option<(f64, u64)> = None;
     for (step, dir) in &all {
-        if let Some(score) = read_state(dir).ok().and_then(|h| h.eval_score) {
-            if best.is_none_or(|(b, _)| score > b) {
-                best = Some((score, *step));
-            }
+        if let Some(score) = read_state(dir).ok().and_then(|h| h.eval_score)
+            && best.is_none_or(|(b, _)| score > b)
+        {
+            best = Some((score, *step));
         }
     }
     let keep_from = all.len().saturating_sub(keep_last);

@@ -556,19 +556,19 @@ fn serde_error(src: &ConfigSource, index: &KeyIndex<'_>, e: &toml::de::Error) ->
     let mut detail = message.clone();
     let names = backticked(&message);
     if message.starts_with("unknown field") || message.starts_with("unknown variant") {
-        if let Some((unknown, candidates)) = names.split_first() {
-            if let Some(best) = suggest(unknown, candidates) {
-                detail = format!("{message}; did you mean `{best}`?");
-            }
+        if let Some((unknown, candidates)) = names.split_first()
+            && let Some(best) = suggest(unknown, candidates)
+        {
+            detail = format!("{message}; did you mean `{best}`?");
         }
-    } else if message.starts_with("missing field") {
-        if let Some(field) = names.first() {
-            key = if key.is_empty() {
-                field.clone()
-            } else {
-                format!("{key}.{field}")
-            };
-        }
+    } else if message.starts_with("missing field")
+        && let Some(field) = names.first()
+    {
+        key = if key.is_empty() {
+            field.clone()
+        } else {
+            format!("{key}.{field}")
+        };
     }
     let (line, detail) = match span.map(|s| src.origin_of(s.start)) {
         Some(Origin::Line(l)) => (Some(l), detail),

@@ -35,8 +35,10 @@ pub struct LogOffsets {
     pub metrics: u64,
     /// `eval.csv` length.
     pub eval: u64,
-    /// The TensorBoard event file's name and length, when TensorBoard is on.
-    pub events: Option<(String, u64)>,
+    /// The TensorBoard event file's length, when TensorBoard is on (the run directory holds one
+    /// event file; its name has the start time, host and pid, so it is not recorded here and
+    /// state.json stays the same bytes across a resume).
+    pub events: Option<u64>,
 }
 
 /// One evaluation episode, as written to `eval.csv`.
@@ -175,8 +177,8 @@ impl Logs {
         }
         let metrics = LogFile::reopen(dir.join(METRICS_JSONL), offsets.metrics)?;
         let eval = LogFile::reopen(dir.join(EVAL_CSV), offsets.eval)?;
-        let events = match &offsets.events {
-            Some((name, len)) => Some(EventWriter::reopen(&dir.join(name), *len)?),
+        let events = match offsets.events {
+            Some(len) => Some(EventWriter::reopen(&the_event_file(dir)?, len)?),
             None => None,
         };
         Ok(Self {
@@ -270,29 +272,47 @@ impl Logs {
             progress: self.progress.len,
             metrics: self.metrics.len,
             eval: self.eval.len,
-            events: self.events.as_ref().map(|e| {
-                let name = e
-                    .path()
-                    .file_name()
-                    .map(|n| n.to_string_lossy().into_owned())
-                    .unwrap_or_default();
-                (name, e.len())
-            }),
+            events: self.events.as_ref().map(EventWriter::len),
         }
     }
 }
 
-fn remove_event_files(dir: &Path) -> Result<()> {
+fn event_files(dir: &Path) -> Result<Vec<PathBuf>> {
     let entries = std::fs::read_dir(dir).map_err(|e| Error::io("listing", dir, e))?;
-    for entry in entries.flatten() {
-        if entry
-            .file_name()
-            .to_string_lossy()
-            .starts_with("events.out.tfevents.")
-        {
-            std::fs::remove_file(entry.path())
-                .map_err(|e| Error::io("removing", entry.path(), e))?;
-        }
+    let mut out: Vec<PathBuf> = entries
+        .flatten()
+        .filter(|e| {
+            e.file_name()
+                .to_string_lossy()
+                .starts_with("events.out.tfevents.")
+        })
+        .map(|e| e.path())
+        .collect();
+    out.sort();
+    Ok(out)
+}
+
+fn the_event_file(dir: &Path) -> Result<PathBuf> {
+    let mut files = event_files(dir)?;
+    match files.len() {
+        1 => Ok(files.remove(0)),
+        0 => Err(Error::RunDir {
+            path: dir.to_path_buf(),
+            detail: "the TensorBoard event file is missing".into(),
+        }),
+        _ => Err(Error::RunDir {
+            path: dir.to_path_buf(),
+            detail: format!(
+                "holds {} TensorBoard event files, a run writes one; move the others away",
+                files.len()
+            ),
+        }),
+    }
+}
+
+fn remove_event_files(dir: &Path) -> Result<()> {
+    for path in event_files(dir)? {
+        std::fs::remove_file(&path).map_err(|e| Error::io("removing", &path, e))?;
     }
     Ok(())
 }

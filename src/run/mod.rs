@@ -393,7 +393,7 @@ impl<C: RunConfig> Run<C> {
 
     /// Whether `step` is a log step (a multiple of `run.log_interval`).
     pub fn is_log_step(&self, step: u64) -> bool {
-        step % self.config.run().log_interval == 0
+        step.is_multiple_of(self.config.run().log_interval)
     }
 
     /// Sets the epoch written with the following log rows (`None`: empty).
@@ -423,13 +423,13 @@ impl<C: RunConfig> Run<C> {
             })?;
             row[i] = Some(*value);
         }
-        if let Some(i) = columns.iter().position(|c| *c == names::STEPS_PER_SEC) {
-            if row[i].is_none() {
-                row[i] = Some(
-                    self.clock
-                        .rate(step.saturating_sub(self.last_log.0), self.last_log.1),
-                );
-            }
+        if let Some(i) = columns.iter().position(|c| *c == names::STEPS_PER_SEC)
+            && row[i].is_none()
+        {
+            row[i] = Some(
+                self.clock
+                    .rate(step.saturating_sub(self.last_log.0), self.last_log.1),
+            );
         }
         self.last_log = (step, Instant::now());
         self.logs
@@ -506,7 +506,7 @@ impl<C: RunConfig> Run<C> {
             });
         }
         let interval = self.config.run().checkpoint_interval;
-        if interval > 0 && step % interval == 0 {
+        if interval > 0 && step.is_multiple_of(interval) {
             self.checkpoint(step, job)?;
         }
         Ok(())

@@ -1,0 +1,205 @@
+//! Tests of the run machinery (issue 4). Most drive the real binary's hidden `toy` job in a child
+//! process, so signals, SIGKILL and exit codes are the ones users see.
+
+mod checkpoint;
+mod config;
+mod logs;
+mod resume;
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// The relce-gpu binary under test.
+pub fn bin() -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_relce-gpu"));
+    cmd.env(relce_gpu::run::FIXED_CLOCK_ENV, "1");
+    cmd
+}
+
+/// A fresh, empty directory for one test.
+pub fn scratch(name: &str) -> PathBuf {
+    static N: AtomicUsize = AtomicUsize::new(0);
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join("runs-tests")
+        .join(format!(
+            "{name}-{}-{}",
+            std::process::id(),
+            N.fetch_add(1, Ordering::SeqCst)
+        ));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("should create a scratch directory");
+    dir
+}
+
+/// Writes a toy config into `dir` and returns its path.
+pub fn toy_config(dir: &Path, extra_toy: &str) -> PathBuf {
+    let path = dir.join("toy.toml");
+    let text = format!(
+        "[run]\ntask = \"toy\"\nalgo = \"toy\"\nseed = 7\nlog_interval = 5\ncheckpoint_interval = 20\nkeep_last = 2\n\n[toy]\nsteps = 120\ndim = 16\neval_interval = 30\n{extra_toy}\n"
+    );
+    std::fs::write(&path, text).expect("should write the config");
+    path
+}
+
+/// Runs the toy job to completion and asserts success.
+pub fn run_toy(config: &Path, run_dir: &Path, extra: &[&str]) -> Output {
+    bin()
+        .arg("toy")
+        .arg("--config")
+        .arg(config)
+        .arg("--run-dir")
+        .arg(run_dir)
+        .args(extra)
+        .output()
+        .expect("should start relce-gpu")
+}
+
+/// The output's stderr as text.
+pub fn stderr(out: &Output) -> String {
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// Asserts the process exited with `code`, printing its stderr otherwise.
+pub fn assert_exit(out: &Output, code: i32) {
+    assert_eq!(
+        out.status.code(),
+        Some(code),
+        "exit status {:?}, stderr:\n{}",
+        out.status,
+        stderr(out)
+    );
+}
+
+/// The one TensorBoard event file of a run directory.
+pub fn event_file(dir: &Path) -> PathBuf {
+    let files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .expect("should list the run dir")
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .is_some_and(|n| n.to_string_lossy().starts_with("events.out.tfevents."))
+        })
+        .collect();
+    assert_eq!(
+        files.len(),
+        1,
+        "expected one event file in {}, found {files:?}",
+        dir.display()
+    );
+    files[0].clone()
+}
+
+/// Asserts two files have the same bytes.
+pub fn assert_same_bytes(a: &Path, b: &Path) {
+    let (x, y) = (
+        std::fs::read(a).expect("should read"),
+        std::fs::read(b).expect("should read"),
+    );
+    assert!(
+        x == y,
+        "{} ({} bytes) and {} ({} bytes) differ{}",
+        a.display(),
+        x.len(),
+        b.display(),
+        y.len(),
+        x.iter()
+            .zip(&y)
+            .position(|(p, q)| p != q)
+            .map(|i| format!(" first at byte {i}"))
+            .unwrap_or_default()
+    );
+}
+
+/// Asserts two runs of the toy job, made in the same directory path one after the other (the first
+/// moved to `reference` afterwards), produced the same bytes: every log file, `config.toml`, the
+/// TensorBoard events, and the final and best checkpoints (weights, buffers, state.json). Only
+/// `meta.json` (times, pids, resumes) and the event file's name (start time, pid) may differ.
+pub fn assert_runs_identical(reference: &Path, run: &Path, final_step: u64) {
+    for f in ["progress.csv", "metrics.jsonl", "eval.csv", "config.toml"] {
+        assert_same_bytes(&reference.join(f), &run.join(f));
+    }
+    assert_same_bytes(&event_file(reference), &event_file(run));
+    let best = |dir: &Path| {
+        relce_gpu::run::checkpoint::prune(&dir.join("ckpt"), usize::MAX)
+            .expect("should list checkpoints")
+    };
+    let (best_ref, best_run) = (best(reference), best(run));
+    assert_eq!(
+        best_ref
+            .as_ref()
+            .and_then(|p| p.file_name().map(|n| n.to_owned())),
+        best_run
+            .as_ref()
+            .and_then(|p| p.file_name().map(|n| n.to_owned())),
+        "best checkpoints differ"
+    );
+    let mut dirs = vec![format!("ckpt/step_{final_step:010}")];
+    if let Some(b) = best_ref {
+        dirs.push(format!("ckpt/{}", b.file_name().unwrap().to_string_lossy()));
+    }
+    for ck in dirs {
+        let names = |d: &Path| {
+            let mut v: Vec<String> = std::fs::read_dir(d)
+                .unwrap_or_else(|e| panic!("{}: {e}", d.display()))
+                .flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect();
+            v.sort();
+            v
+        };
+        let files = names(&reference.join(&ck));
+        assert_eq!(files, names(&run.join(&ck)), "{ck} holds different files");
+        assert!(
+            files.contains(&"model.safetensors".to_string())
+                && files.contains(&"state.json".to_string())
+        );
+        for f in files {
+            assert_same_bytes(&reference.join(&ck).join(&f), &run.join(&ck).join(&f));
+        }
+    }
+}
+
+/// Waits until `path` exists or the child exits; returns whether it exists.
+pub fn wait_for(path: &Path, child: &mut std::process::Child) -> bool {
+    loop {
+        if path.exists() {
+            return true;
+        }
+        if child.try_wait().expect("should poll the child").is_some() {
+            return path.exists();
+        }
+        std::thread::sleep(std::time::Duration::from_micros(200));
+    }
+}
+
+/// A small deterministic generator for test randomness (xorshift64*).
+pub struct TestRng(pub u64);
+
+impl TestRng {
+    /// Uniform in `0..n`.
+    pub fn below(&mut self, n: u64) -> u64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) % n
+    }
+}
+
+/// The Python interpreter with the `tensorboard` package: `$RELCE_TEST_PYTHON` or `python3`.
+/// Fails the test (it does not skip) when the package is missing.
+pub fn python_with_tensorboard() -> String {
+    let python = std::env::var("RELCE_TEST_PYTHON").unwrap_or_else(|_| "python3".to_string());
+    let ok = Command::new(&python)
+        .args(["-c", "import tensorboard"])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
+    assert!(
+        ok,
+        "the Python `tensorboard` package is needed to read event files back: `pip install tensorboard` \
+         for `{python}` (or set RELCE_TEST_PYTHON); .ci/run installs it"
+    );
+    python
+}

@@ -9,5 +9,7 @@ pub mod cli;
 pub mod compute;
 pub mod error;
 pub mod nn;
+pub mod run;
+pub mod toy;
 
 pub use error::{Error, Result};

@@ -2,3 +2,6 @@
 
 /// Compute core: ops vs f64 reference on cpu and the software adapter, layers, determinism, errors.
 mod compute;
+
+/// Runs (issue 4): configs, run directories, logs, TensorBoard files, checkpoints, resume, signals.
+mod runs;

@@ -46,10 +46,11 @@ impl TensorInfo {
 }
 
 /// The user's device choice (`--device`, or `device` in a config).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum DeviceChoice {
     /// A hardware GPU adapter if one exists, else the native CPU backend.
+    #[default]
     Auto,
     /// A hardware GPU adapter; an error when only a software adapter exists.
     Gpu,
@@ -59,17 +60,28 @@ pub enum DeviceChoice {
     Cpu,
 }
 
+impl DeviceChoice {
+    const ALL: [DeviceChoice; 4] = [DeviceChoice::Auto, DeviceChoice::Gpu, DeviceChoice::Software, DeviceChoice::Cpu];
+
+    /// The config and command-line spelling (`auto`, `gpu`, `software`, `cpu`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DeviceChoice::Auto => "auto",
+            DeviceChoice::Gpu => "gpu",
+            DeviceChoice::Software => "software",
+            DeviceChoice::Cpu => "cpu",
+        }
+    }
+}
+
 impl std::str::FromStr for DeviceChoice {
     type Err = Error;
 
     fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "auto" => Ok(DeviceChoice::Auto),
-            "gpu" => Ok(DeviceChoice::Gpu),
-            "software" => Ok(DeviceChoice::Software),
-            "cpu" => Ok(DeviceChoice::Cpu),
-            other => Err(Error::Input(format!("unknown device `{other}`: expected one of auto, gpu, software, cpu"))),
-        }
+        DeviceChoice::ALL
+            .into_iter()
+            .find(|c| c.as_str() == s)
+            .ok_or_else(|| Error::Input(format!("unknown device `{s}`: expected one of auto, gpu, software, cpu")))
     }
 }
 

@@ -345,6 +345,16 @@ pub fn write(
     Ok(final_dir)
 }
 
+/// Deletes a checkpoint so that a crash midway never leaves a half-deleted one that looks complete:
+/// one `rename` first turns it into a temporary (which `remove_stale_temporaries` also cleans up).
+fn discard(root: &Path, dir: &Path) -> Result<()> {
+    let name = dir.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    let doomed = root.join(format!(".tmp-discard-{name}-{}", std::process::id()));
+    std::fs::rename(dir, &doomed).map_err(|e| Error::io("retiring checkpoint", dir, e))?;
+    fsync_dir(root)?;
+    std::fs::remove_dir_all(&doomed).map_err(|e| Error::io("removing", &doomed, e))
+}
+
 /// Deletes checkpoints except the newest `keep_last` and the best by evaluation score (ties: the
 /// earliest). Returns the best one's directory, if any checkpoint has a score.
 pub fn prune(root: &Path, keep_last: usize) -> Result<Option<PathBuf>> {
@@ -361,7 +371,7 @@ pub fn prune(root: &Path, keep_last: usize) -> Result<Option<PathBuf>> {
     for (i, (step, dir)) in all.iter().enumerate() {
         let is_best = best.is_some_and(|(_, s)| s == *step);
         if i < keep_from && !is_best {
-            std::fs::remove_dir_all(dir).map_err(|e| Error::io("removing old checkpoint", dir, e))?;
+            discard(root, dir)?;
         }
     }
     Ok(best.map(|(_, s)| root.join(dir_name(s))))
@@ -373,7 +383,7 @@ pub fn remove_newer_than(root: &Path, step: u64) -> Result<Vec<PathBuf>> {
     let mut removed = Vec::new();
     for (s, dir) in list(root)? {
         if s > step {
-            std::fs::remove_dir_all(&dir).map_err(|e| Error::io("removing", &dir, e))?;
+            discard(root, &dir)?;
             removed.push(dir);
         }
     }

@@ -1,1 +1,5 @@
 //! The single integration-test binary: each `mod` below is one area of the suite.
+
+/// The WGSL shaders and the wgpu backend: naga validation of `shaders/`, params layouts, adapter
+/// selection, and a cpu-vs-software comparison of every kernel (a regression guard for the shaders).
+mod shaders;

@@ -22,7 +22,8 @@ pub enum DType {
 pub struct Tensor(pub(crate) BufferId);
 
 impl Tensor {
-    pub(crate) fn id(self) -> BufferId {
+    /// The tensor's index in its device's table (what lowered `Kernel`s refer to).
+    pub fn id(self) -> BufferId {
         self.0
     }
 }

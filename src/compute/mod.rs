@@ -10,6 +10,7 @@ pub mod device;
 pub mod kernel;
 pub mod program;
 pub mod rng;
+pub mod shaders;
 pub mod wgpu_backend;
 
 pub use device::{BackendInfo, DType, Device, DeviceChoice, Program, Tensor, TensorInfo};

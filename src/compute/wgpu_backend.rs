@@ -1,42 +1,508 @@
-//! The wgpu backend (being written): adapter selection, buffers, pipelines, one submission per run.
+//! The wgpu backend: adapter selection, one storage buffer per tensor, programs compiled once into
+//! pipelines + bind groups + params uniforms, and one submission per run. What each kernel computes
+//! lives in `shaders/` (registered in `shaders.rs`); this file only moves objects around and must
+//! not allocate anything on the device in `run`.
+//!
+//! Ordering: every kernel of a program is one dispatch in a single compute pass. wgpu tracks each
+//! dispatch's bindings and inserts a pipeline barrier before a dispatch whenever a buffer it uses
+//! was written by an earlier one (on Vulkan only read-only uses are "ordered"; `read_write`
+//! storage is exclusive, so wgpu-core's `skip_barrier` never skips it), which is what dependent
+//! kernels need. The tests check dependent chains against the CPU backend.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use wgpu::util::DeviceExt;
 
 use super::device::{Backend, BackendInfo, TensorInfo};
 use super::kernel::{BufferId, Kernel};
+use super::shaders::{self, Access, Entry, Launch, Slot, Tuning};
 use crate::{Error, Result};
 
-pub(crate) struct WgpuBackend;
+/// Tensors are padded to this many bytes so vector views of a buffer cover every element.
+const BUFFER_ALIGN: u64 = 16;
+
+/// A recorded dispatch: everything was created at compile time.
+struct Dispatch {
+    pipeline: wgpu::ComputePipeline,
+    bind_group: wgpu::BindGroup,
+    groups: [u32; 3],
+    /// Kept alive for the bind group.
+    _params: wgpu::Buffer,
+}
+
+struct CompiledProgram {
+    label: String,
+    dispatches: Vec<Dispatch>,
+}
+
+/// Pipelines are shared by every program: one per (entry, override constants).
+type PipelineKey = (Entry, Vec<(&'static str, u32)>);
+
+pub(crate) struct WgpuBackend {
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    info: BackendInfo,
+    limits: wgpu::Limits,
+    tuning: Tuning,
+    buffers: Vec<wgpu::Buffer>,
+    /// Tensor lengths in 32-bit words (buffers may be padded beyond).
+    lens: Vec<usize>,
+    labels: Vec<String>,
+    dummy_read: wgpu::Buffer,
+    dummy_write: wgpu::Buffer,
+    modules: HashMap<usize, wgpu::ShaderModule>,
+    layouts: HashMap<Entry, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>,
+    pipelines: HashMap<PipelineKey, wgpu::ComputePipeline>,
+    programs: Vec<CompiledProgram>,
+    /// Readback buffers by size.
+    staging: HashMap<u64, wgpu::Buffer>,
+    /// Errors no error scope caught (reported by the next call that checks).
+    uncaptured: Arc<Mutex<Vec<String>>>,
+}
+
+/// Names the packages that provide Vulkan on Debian/Ubuntu.
+const VULKAN_HINT: &str = "install the Vulkan loader and Mesa's drivers (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers libvulkan1`)";
+
+fn describe(info: &wgpu::AdapterInfo) -> String {
+    format!(
+        "`{}` ({:?}, {:?})",
+        info.name, info.device_type, info.backend
+    )
+}
 
 impl WgpuBackend {
-    pub(crate) fn new(_software: bool) -> Result<Self> {
-        Err(Error::Device("the wgpu backend is not built yet".into()))
+    /// Opens the software adapter (lavapipe) when `software`, else a hardware GPU adapter.
+    pub(crate) fn new(software: bool) -> Result<Self> {
+        let instance =
+            wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let adapter = if software {
+            pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
+                power_preference: wgpu::PowerPreference::None,
+                force_fallback_adapter: true,
+                compatible_surface: None,
+                apply_limit_buckets: false,
+            }))
+            .map_err(|e| {
+                Error::Device(format!(
+                    "no software (fallback) Vulkan adapter found ({e}); {VULKAN_HINT}, or use --device cpu"
+                ))
+            })?
+        } else {
+            let adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+            if adapters.is_empty() {
+                return Err(Error::Device(format!(
+                    "no GPU adapter found (no Vulkan driver answered); {VULKAN_HINT}, or use --device cpu"
+                )));
+            }
+            let rank = |t: wgpu::DeviceType| match t {
+                wgpu::DeviceType::DiscreteGpu => 0,
+                wgpu::DeviceType::IntegratedGpu => 1,
+                wgpu::DeviceType::VirtualGpu => 2,
+                wgpu::DeviceType::Other => 3,
+                wgpu::DeviceType::Cpu => 4,
+            };
+            let best = adapters
+                .into_iter()
+                .filter(|a| a.get_info().device_type != wgpu::DeviceType::Cpu)
+                .min_by_key(|a| rank(a.get_info().device_type));
+            match best {
+                Some(a) => a,
+                None => {
+                    let found: Vec<String> =
+                        pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
+                            .iter()
+                            .map(|a| describe(&a.get_info()))
+                            .collect();
+                    return Err(Error::Device(format!(
+                        "no hardware GPU adapter found (only {}); install the GPU's Vulkan driver, or use --device software|cpu",
+                        found.join(", ")
+                    )));
+                }
+            }
+        };
+        let ainfo = adapter.get_info();
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("relce-gpu"),
+            required_features: wgpu::Features::empty(),
+            // The adapter's own limits: lavapipe offers 32 storage buffers per stage, the default is 8.
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| {
+            Error::Device(format!(
+                "adapter {}: request_device failed: {e}",
+                describe(&ainfo)
+            ))
+        })?;
+        let uncaptured = Arc::new(Mutex::new(Vec::new()));
+        let sink = Arc::clone(&uncaptured);
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            sink.lock()
+                .expect("error sink should not be poisoned")
+                .push(e.to_string());
+        }));
+        let is_software = ainfo.device_type == wgpu::DeviceType::Cpu;
+        let info = BackendInfo {
+            backend: "wgpu".into(),
+            adapter: ainfo.name.clone(),
+            api: format!("{:?}", ainfo.backend),
+            driver: format!("{} {}", ainfo.driver, ainfo.driver_info)
+                .trim()
+                .to_string(),
+            software: is_software,
+        };
+        let dummy = |label: &str| {
+            device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: BUFFER_ALIGN,
+                usage: wgpu::BufferUsages::STORAGE,
+                mapped_at_creation: false,
+            })
+        };
+        let dummy_read = dummy("dummy.absent_input");
+        let dummy_write = dummy("dummy.absent_output");
+        Ok(WgpuBackend {
+            tuning: if is_software {
+                Tuning::software()
+            } else {
+                Tuning::hardware()
+            },
+            device,
+            queue,
+            info,
+            limits,
+            buffers: Vec::new(),
+            lens: Vec::new(),
+            labels: Vec::new(),
+            dummy_read,
+            dummy_write,
+            modules: HashMap::new(),
+            layouts: HashMap::new(),
+            pipelines: HashMap::new(),
+            programs: Vec::new(),
+            staging: HashMap::new(),
+            uncaptured,
+        })
+    }
+
+    /// Runs `f` inside validation and out-of-memory error scopes; any error becomes `Error::Gpu`
+    /// prefixed with `what`.
+    fn scoped<T>(&mut self, what: &str, f: impl FnOnce(&mut Self) -> Result<T>) -> Result<T> {
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let out = f(self);
+        let v = pollster::block_on(validation.pop());
+        let o = pollster::block_on(oom.pop());
+        if let Some(e) = v.or(o) {
+            return Err(Error::Gpu(format!("{what}: {e}")));
+        }
+        self.check_uncaptured(what)?;
+        out
+    }
+
+    fn check_uncaptured(&self, what: &str) -> Result<()> {
+        let mut errors = self
+            .uncaptured
+            .lock()
+            .expect("error sink should not be poisoned");
+        if errors.is_empty() {
+            return Ok(());
+        }
+        let all = std::mem::take(&mut *errors).join("; ");
+        Err(Error::Gpu(format!("{what}: {all}")))
+    }
+
+    fn layout(&mut self, entry: Entry) -> &(wgpu::BindGroupLayout, wgpu::PipelineLayout) {
+        let device = &self.device;
+        self.layouts.entry(entry).or_insert_with(|| {
+            let spec = entry.spec();
+            let label = format!("{}.layout", spec.entry_point);
+            let mut entries = vec![wgpu::BindGroupLayoutEntry {
+                binding: 0,
+                visibility: wgpu::ShaderStages::COMPUTE,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: false,
+                    min_binding_size: wgpu::BufferSize::new(spec.params_size as u64),
+                },
+                count: None,
+            }];
+            for (i, access) in spec.bindings.iter().enumerate() {
+                entries.push(wgpu::BindGroupLayoutEntry {
+                    binding: i as u32 + 1,
+                    visibility: wgpu::ShaderStages::COMPUTE,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Storage {
+                            read_only: *access == Access::Read,
+                        },
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                    count: None,
+                });
+            }
+            let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+                label: Some(&label),
+                entries: &entries,
+            });
+            let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+                label: Some(&label),
+                bind_group_layouts: &[Some(&bgl)],
+                immediate_size: 0,
+            });
+            (bgl, pl)
+        })
+    }
+
+    fn pipeline(
+        &mut self,
+        entry: Entry,
+        constants: &[(&'static str, u32)],
+    ) -> wgpu::ComputePipeline {
+        let key = (entry, constants.to_vec());
+        if let Some(p) = self.pipelines.get(&key) {
+            return p.clone();
+        }
+        let spec = entry.spec();
+        let file = &shaders::FILES[spec.file];
+        let device = self.device.clone();
+        let module = self
+            .modules
+            .entry(spec.file)
+            .or_insert_with(|| {
+                device.create_shader_module(wgpu::ShaderModuleDescriptor {
+                    label: Some(file.name),
+                    source: wgpu::ShaderSource::Wgsl(file.source.into()),
+                })
+            })
+            .clone();
+        let layout = self.layout(entry).1.clone();
+        let overrides: Vec<(&str, f64)> =
+            constants.iter().map(|&(k, v)| (k, f64::from(v))).collect();
+        let label = format!(
+            "{}/{}{}",
+            file.name,
+            spec.entry_point,
+            constants
+                .iter()
+                .map(|(k, v)| format!("[{k}={v}]"))
+                .collect::<String>()
+        );
+        let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some(&label),
+            layout: Some(&layout),
+            module: &module,
+            entry_point: Some(spec.entry_point),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                constants: &overrides,
+                zero_initialize_workgroup_memory: false,
+            },
+            cache: None,
+        });
+        self.pipelines.insert(key, pipeline.clone());
+        pipeline
+    }
+
+    fn dispatch(&mut self, program: &str, index: usize, launch: &Launch) -> Dispatch {
+        let spec = launch.entry.spec();
+        let name = format!("{program}/{}#{index}", spec.entry_point);
+        let pipeline = self.pipeline(launch.entry, &launch.constants);
+        let bgl = self.layout(launch.entry).0.clone();
+        let params = self
+            .device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(&format!("{name}.params")),
+                contents: &launch.params,
+                usage: wgpu::BufferUsages::UNIFORM,
+            });
+        let mut entries = vec![wgpu::BindGroupEntry {
+            binding: 0,
+            resource: params.as_entire_binding(),
+        }];
+        for (i, slot) in launch.slots.iter().enumerate() {
+            let buffer = match *slot {
+                Slot::Tensor(id) => &self.buffers[id as usize],
+                Slot::DummyRead => &self.dummy_read,
+                Slot::DummyWrite => &self.dummy_write,
+            };
+            entries.push(wgpu::BindGroupEntry {
+                binding: i as u32 + 1,
+                resource: buffer.as_entire_binding(),
+            });
+        }
+        let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(&format!("{name}.bind_group")),
+            layout: &bgl,
+            entries: &entries,
+        });
+        Dispatch {
+            pipeline,
+            bind_group,
+            groups: launch.groups,
+            _params: params,
+        }
+    }
+
+    fn wait(&self, what: &str) -> Result<()> {
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("{what}: waiting for the device failed: {e}")))?;
+        Ok(())
+    }
+
+    /// The workgroup shapes this backend uses (chosen per adapter kind).
+    #[allow(dead_code)]
+    pub(crate) fn tuning(&self) -> Tuning {
+        self.tuning
     }
 }
 
 impl Backend for WgpuBackend {
     fn info(&self) -> BackendInfo {
-        unreachable!()
+        self.info.clone()
     }
-    fn create(&mut self, _id: BufferId, _info: &TensorInfo) -> Result<()> {
-        unreachable!()
+
+    fn create(&mut self, id: BufferId, info: &TensorInfo) -> Result<()> {
+        debug_assert_eq!(id as usize, self.buffers.len(), "ids are assigned densely");
+        let bytes = (info.len() as u64 * 4).div_ceil(BUFFER_ALIGN) * BUFFER_ALIGN;
+        let max = self
+            .limits
+            .max_storage_buffer_binding_size
+            .min(self.limits.max_buffer_size);
+        if bytes > max {
+            return Err(Error::Tensor {
+                label: info.label.clone(),
+                detail: format!(
+                    "shape {:?} needs {bytes} bytes, more than the adapter's largest storage binding ({max} bytes) on `{}`",
+                    info.shape, self.info.adapter
+                ),
+            });
+        }
+        let label = info.label.clone();
+        let buffer = self.scoped(&format!("creating buffer `{label}`"), |s| {
+            Ok(s.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(&label),
+                size: bytes,
+                usage: wgpu::BufferUsages::STORAGE
+                    | wgpu::BufferUsages::COPY_SRC
+                    | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }))
+        })?;
+        self.buffers.push(buffer);
+        self.lens.push(info.len());
+        self.labels.push(info.label.clone());
+        Ok(())
     }
-    fn write(&mut self, _id: BufferId, _offset: usize, _words: &[u32]) -> Result<()> {
-        unreachable!()
+
+    fn write(&mut self, id: BufferId, offset: usize, words: &[u32]) -> Result<()> {
+        if words.is_empty() {
+            return Ok(());
+        }
+        self.queue.write_buffer(
+            &self.buffers[id as usize],
+            offset as u64 * 4,
+            bytemuck::cast_slice(words),
+        );
+        Ok(())
     }
-    fn read(&mut self, _id: BufferId) -> Result<Vec<u32>> {
-        unreachable!()
+
+    fn read(&mut self, id: BufferId) -> Result<Vec<u32>> {
+        let len = self.lens[id as usize];
+        let size = (len as u64 * 4).div_ceil(BUFFER_ALIGN) * BUFFER_ALIGN;
+        let label = self.labels[id as usize].clone();
+        let what = format!("reading `{label}`");
+        let device = self.device.clone();
+        let staging = self
+            .staging
+            .entry(size)
+            .or_insert_with(|| {
+                device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(&format!("staging.{size}B")),
+                    size,
+                    usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+                    mapped_at_creation: false,
+                })
+            })
+            .clone();
+        let mut encoder = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some(&format!("{label}.read")),
+            });
+        encoder.copy_buffer_to_buffer(&self.buffers[id as usize], 0, &staging, 0, size);
+        self.queue.submit([encoder.finish()]);
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait(&what)?;
+        rx.recv()
+            .map_err(|_| Error::Gpu(format!("{what}: the map callback never ran")))?
+            .map_err(|e| Error::Gpu(format!("{what}: mapping failed: {e}")))?;
+        let words = {
+            let view = staging
+                .get_mapped_range(..)
+                .map_err(|e| Error::Gpu(format!("{what}: {e}")))?;
+            bytemuck::cast_slice::<u8, u32>(&view)[..len].to_vec()
+        };
+        staging.unmap();
+        self.check_uncaptured(&what)?;
+        Ok(words)
     }
+
     fn compile(
         &mut self,
-        _label: &str,
-        _kernels: &[Kernel],
+        label: &str,
+        kernels: &[Kernel],
         _tensors: &[TensorInfo],
     ) -> Result<usize> {
-        unreachable!()
+        let tuning = self.tuning;
+        let dispatches = self.scoped(&format!("compiling program `{label}`"), |s| {
+            Ok(kernels
+                .iter()
+                .enumerate()
+                .map(|(i, k)| s.dispatch(label, i, &shaders::lower(k, &tuning)))
+                .collect::<Vec<_>>())
+        })?;
+        self.programs.push(CompiledProgram {
+            label: label.to_string(),
+            dispatches,
+        });
+        Ok(self.programs.len() - 1)
     }
-    fn run(&mut self, _program: usize) -> Result<()> {
-        unreachable!()
+
+    fn run(&mut self, program: usize) -> Result<()> {
+        let label = self.programs[program].label.clone();
+        self.scoped(&format!("running program `{label}`"), |s| {
+            let p = &s.programs[program];
+            let mut encoder = s
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                    label: Some(&p.label),
+                });
+            {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some(&p.label),
+                    timestamp_writes: None,
+                });
+                for d in &p.dispatches {
+                    pass.set_pipeline(&d.pipeline);
+                    pass.set_bind_group(0, &d.bind_group, &[]);
+                    pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+                }
+            }
+            s.queue.submit([encoder.finish()]);
+            Ok(())
+        })
     }
+
     fn sync(&mut self) -> Result<()> {
-        unreachable!()
+        self.wait("sync")?;
+        self.check_uncaptured("sync")
     }
 }

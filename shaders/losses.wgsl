@@ -1,0 +1,272 @@
+// losses: the policy head and loss kernels (kernel.rs `TanhGaussian`, `TanhGaussianBackward`,
+// `SoftClamp`, `SoftClampBackward`, `GaussianNll`, `GaussianNllBackward`). R = rows, C = cols.
+//   tanh_gaussian:          head (R, 2C) = [mean | raw log-std], noise ε (R, C); ls = clamp(raw, ls_min, ls_max),
+//                           action = tanh(mean + e^ls·ε) (R, C), log_prob (R) = Σ_j [−ε²/2 − ls − ln(2π)/2
+//                           − ln(1 − action² + 1e-6)], j increasing; one invocation per row.
+//   tanh_gaussian_backward: d_head (R, 2C) from d_action (R, C) and d_log_prob (R), either optional
+//                           (flags 1 and 2); one invocation per (r, j).
+//   soft_clamp:             x (R, C), lo/hi (C): y = lo + softplus(hi − softplus(hi − x) − lo); one per element.
+//   soft_clamp_backward:    dx (R, C), dlo/dhi (C) summed over rows in increasing order; one per column.
+//   gaussian_nll:           loss[i] = (mean[i] − target[i % Tl])²·e^{−logvar[i]} + logvar[i]; one per element.
+//   gaussian_nll_backward:  d_mean, d_logvar given d_loss[i % Dl]; one per element.
+// Dispatch as in elementwise.wgsl: 2-D grid of WG-wide groups over the invocation count.
+
+override WG: u32 = 64u;
+
+const HALF_LN_TAU: f32 = 0.9189385;
+const TANH_EPS: f32 = 1e-6;
+
+fn flat_index(wid: vec3<u32>, nwg: vec3<u32>, lid: vec3<u32>) -> u32 {
+    return (wid.y * nwg.x + wid.x) * WG + lid.x;
+}
+
+fn sigmoid(x: f32) -> f32 {
+    return 1.0 / (1.0 + exp(-x));
+}
+
+// ln(1 + y) without losing the small-y digits (WGSL has no log1p).
+fn log1p(y: f32) -> f32 {
+    let u = 1.0 + y;
+    if u == 1.0 {
+        return y;
+    }
+    return log(u) * (y / (u - 1.0));
+}
+
+fn softplus(x: f32) -> f32 {
+    return max(x, 0.0) + log1p(exp(-abs(x)));
+}
+
+// tanh with full relative accuracy near 0 (lavapipe's builtin loses ~3 digits there): Cephes tanhf,
+// a minimax polynomial below 0.625 and 1 − 2/(e^{2|x|} + 1) above; saturates to ±1 past |x| = 15.
+fn tanh_f(x: f32) -> f32 {
+    let z = abs(x);
+    if z >= 0.625 {
+        let s = exp(2.0 * min(z, 15.0));
+        return sign(x) * (1.0 - 2.0 / (s + 1.0));
+    }
+    let s = x * x;
+    return ((((-5.70498872745e-3 * s + 2.06390887954e-2) * s - 5.37397155531e-2) * s
+        + 1.33314422036e-1) * s - 3.33332819422e-1) * s * x + x;
+}
+
+// ---------------------------------------------------------------------------------------------
+// tanh_gaussian, tanh_gaussian_backward
+// ---------------------------------------------------------------------------------------------
+
+struct TanhGaussianParams {
+    rows: u32,
+    cols: u32,
+    ls_min: f32,
+    ls_max: f32,
+    // backward: 1 = d_action present, 2 = d_log_prob present
+    flags: u32,
+    accumulate: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> tg_p: TanhGaussianParams;
+@group(0) @binding(1) var<storage, read> tg_head: array<f32>;
+@group(0) @binding(2) var<storage, read> tg_noise: array<f32>;
+@group(0) @binding(3) var<storage, read_write> tg_action: array<f32>;
+@group(0) @binding(4) var<storage, read_write> tg_log_prob: array<f32>;
+
+@compute @workgroup_size(WG)
+fn tanh_gaussian(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                 @builtin(local_invocation_id) lid: vec3<u32>) {
+    let r = flat_index(wid, nwg, lid);
+    if r >= tg_p.rows {
+        return;
+    }
+    let c = tg_p.cols;
+    var sum = 0.0;
+    for (var j = 0u; j < c; j++) {
+        let mean = tg_head[r * 2u * c + j];
+        let ls = clamp(tg_head[r * 2u * c + c + j], tg_p.ls_min, tg_p.ls_max);
+        let eps = tg_noise[r * c + j];
+        let t = tanh_f(mean + exp(ls) * eps);
+        tg_action[r * c + j] = t;
+        sum += -0.5 * eps * eps - ls - HALF_LN_TAU - log(1.0 - t * t + TANH_EPS);
+    }
+    tg_log_prob[r] = sum;
+}
+
+@group(0) @binding(0) var<uniform> tgb_p: TanhGaussianParams;
+@group(0) @binding(1) var<storage, read> tgb_head: array<f32>;
+@group(0) @binding(2) var<storage, read> tgb_noise: array<f32>;
+@group(0) @binding(3) var<storage, read> tgb_action: array<f32>;
+@group(0) @binding(4) var<storage, read> tgb_d_action: array<f32>;
+@group(0) @binding(5) var<storage, read> tgb_d_log_prob: array<f32>;
+@group(0) @binding(6) var<storage, read_write> tgb_d_head: array<f32>;
+
+@compute @workgroup_size(WG)
+fn tanh_gaussian_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                          @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = flat_index(wid, nwg, lid);
+    let c = tgb_p.cols;
+    if i >= tgb_p.rows * c {
+        return;
+    }
+    let r = i / c;
+    let j = i % c;
+    var g_lp = 0.0;
+    if (tgb_p.flags & 2u) != 0u {
+        g_lp = tgb_d_log_prob[r];
+    }
+    var g_a = 0.0;
+    if (tgb_p.flags & 1u) != 0u {
+        g_a = tgb_d_action[i];
+    }
+    let raw = tgb_head[r * 2u * c + c + j];
+    let ls = clamp(raw, tgb_p.ls_min, tgb_p.ls_max);
+    let eps = tgb_noise[i];
+    let t = tgb_action[i];
+    let one_minus = 1.0 - t * t;
+    // d/du of −ln(1 − tanh²u + ε) = 2t(1 − t²)/(1 − t² + ε)
+    let du = g_a * one_minus + g_lp * 2.0 * t * one_minus / (one_minus + TANH_EPS);
+    var dls = 0.0;
+    if raw > tgb_p.ls_min && raw < tgb_p.ls_max {
+        dls = du * eps * exp(ls) - g_lp;
+    }
+    let im = r * 2u * c + j;
+    let is = r * 2u * c + c + j;
+    if tgb_p.accumulate != 0u {
+        tgb_d_head[im] += du;
+        tgb_d_head[is] += dls;
+    } else {
+        tgb_d_head[im] = du;
+        tgb_d_head[is] = dls;
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// soft_clamp, soft_clamp_backward
+// ---------------------------------------------------------------------------------------------
+
+struct SoftClampParams {
+    rows: u32,
+    cols: u32,
+    accumulate: u32,
+    _pad0: u32,
+}
+
+@group(0) @binding(0) var<uniform> sc_p: SoftClampParams;
+@group(0) @binding(1) var<storage, read> sc_x: array<f32>;
+@group(0) @binding(2) var<storage, read> sc_lo: array<f32>;
+@group(0) @binding(3) var<storage, read> sc_hi: array<f32>;
+@group(0) @binding(4) var<storage, read_write> sc_y: array<f32>;
+
+@compute @workgroup_size(WG)
+fn soft_clamp(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+              @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = flat_index(wid, nwg, lid);
+    if i >= sc_p.rows * sc_p.cols {
+        return;
+    }
+    let lo = sc_lo[i % sc_p.cols];
+    let hi = sc_hi[i % sc_p.cols];
+    let t = hi - softplus(hi - sc_x[i]);
+    sc_y[i] = lo + softplus(t - lo);
+}
+
+@group(0) @binding(0) var<uniform> scb_p: SoftClampParams;
+@group(0) @binding(1) var<storage, read> scb_x: array<f32>;
+@group(0) @binding(2) var<storage, read> scb_lo: array<f32>;
+@group(0) @binding(3) var<storage, read> scb_hi: array<f32>;
+@group(0) @binding(4) var<storage, read> scb_dy: array<f32>;
+@group(0) @binding(5) var<storage, read_write> scb_dx: array<f32>;
+@group(0) @binding(6) var<storage, read_write> scb_dlo: array<f32>;
+@group(0) @binding(7) var<storage, read_write> scb_dhi: array<f32>;
+
+@compute @workgroup_size(WG)
+fn soft_clamp_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                       @builtin(local_invocation_id) lid: vec3<u32>) {
+    let j = flat_index(wid, nwg, lid);
+    let c = scb_p.cols;
+    if j >= c {
+        return;
+    }
+    let lo = scb_lo[j];
+    let hi = scb_hi[j];
+    var sum_lo = 0.0;
+    var sum_hi = 0.0;
+    for (var r = 0u; r < scb_p.rows; r++) {
+        let i = r * c + j;
+        let dy = scb_dy[i];
+        let t = hi - softplus(hi - scb_x[i]);
+        let s_outer = sigmoid(t - lo);
+        let s_inner = sigmoid(hi - scb_x[i]);
+        let dt = dy * s_outer;
+        var dx = dt * s_inner;
+        if scb_p.accumulate != 0u {
+            dx += scb_dx[i];
+        }
+        scb_dx[i] = dx;
+        sum_lo += dy * (1.0 - s_outer);
+        sum_hi += dt * (1.0 - s_inner);
+    }
+    if scb_p.accumulate != 0u {
+        sum_lo += scb_dlo[j];
+        sum_hi += scb_dhi[j];
+    }
+    scb_dlo[j] = sum_lo;
+    scb_dhi[j] = sum_hi;
+}
+
+// ---------------------------------------------------------------------------------------------
+// gaussian_nll, gaussian_nll_backward
+// ---------------------------------------------------------------------------------------------
+
+struct NllParams {
+    len: u32,
+    target_len: u32,
+    d_loss_len: u32,
+    accumulate: u32,
+}
+
+@group(0) @binding(0) var<uniform> nll_p: NllParams;
+@group(0) @binding(1) var<storage, read> nll_mean: array<f32>;
+@group(0) @binding(2) var<storage, read> nll_logvar: array<f32>;
+@group(0) @binding(3) var<storage, read> nll_target: array<f32>;
+@group(0) @binding(4) var<storage, read_write> nll_loss: array<f32>;
+
+@compute @workgroup_size(WG)
+fn gaussian_nll(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = flat_index(wid, nwg, lid);
+    if i >= nll_p.len {
+        return;
+    }
+    let diff = nll_mean[i] - nll_target[i % nll_p.target_len];
+    let lv = nll_logvar[i];
+    nll_loss[i] = diff * diff * exp(-lv) + lv;
+}
+
+@group(0) @binding(0) var<uniform> nllb_p: NllParams;
+@group(0) @binding(1) var<storage, read> nllb_mean: array<f32>;
+@group(0) @binding(2) var<storage, read> nllb_logvar: array<f32>;
+@group(0) @binding(3) var<storage, read> nllb_target: array<f32>;
+@group(0) @binding(4) var<storage, read> nllb_d_loss: array<f32>;
+@group(0) @binding(5) var<storage, read_write> nllb_d_mean: array<f32>;
+@group(0) @binding(6) var<storage, read_write> nllb_d_logvar: array<f32>;
+
+@compute @workgroup_size(WG)
+fn gaussian_nll_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                         @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = flat_index(wid, nwg, lid);
+    if i >= nllb_p.len {
+        return;
+    }
+    let diff = nllb_mean[i] - nllb_target[i % nllb_p.target_len];
+    let inv_var = exp(-nllb_logvar[i]);
+    let up = nllb_d_loss[i % nllb_p.d_loss_len];
+    var dm = 2.0 * diff * inv_var * up;
+    var dlv = (1.0 - diff * diff * inv_var) * up;
+    if nllb_p.accumulate != 0u {
+        dm += nllb_d_mean[i];
+        dlv += nllb_d_logvar[i];
+    }
+    nllb_d_mean[i] = dm;
+    nllb_d_logvar[i] = dlv;
+}

@@ -1,0 +1,90 @@
+// optim: in-place parameter updates (kernel.rs `Adam`, `Polyak`); one invocation per element i < len.
+//   adam:   t = step[0] (u32, ≥ 1); g = grad + wd·param; m = β1·m + (1−β1)g; v = β2·v + (1−β2)g²;
+//           param −= lr·(m / (1 − β1ᵗ)) / (√(v / (1 − β2ᵗ)) + ε). βᵗ by repeated squaring, the same
+//           as Rust's f32::powi (compiler-rt __powisf2), so both backends agree.
+//   polyak: target = (1 − τ)·target + τ·source.
+// Dispatch as in elementwise.wgsl: 2-D grid of WG-wide groups over the invocation count.
+
+override WG: u32 = 64u;
+
+fn flat_index(wid: vec3<u32>, nwg: vec3<u32>, lid: vec3<u32>) -> u32 {
+    return (wid.y * nwg.x + wid.x) * WG + lid.x;
+}
+
+// a^b for b ≥ 0, multiplication order of compiler-rt's __powisf2.
+fn powi(base: f32, exponent: u32) -> f32 {
+    var a = base;
+    var b = exponent;
+    var r = 1.0;
+    loop {
+        if (b & 1u) != 0u {
+            r *= a;
+        }
+        b = b / 2u;
+        if b == 0u {
+            break;
+        }
+        a *= a;
+    }
+    return r;
+}
+
+struct AdamParams {
+    len: u32,
+    lr: f32,
+    beta1: f32,
+    beta2: f32,
+    eps: f32,
+    weight_decay: f32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> adam_p: AdamParams;
+@group(0) @binding(1) var<storage, read> adam_grad: array<f32>;
+@group(0) @binding(2) var<storage, read> adam_step: array<u32>;
+@group(0) @binding(3) var<storage, read_write> adam_param: array<f32>;
+@group(0) @binding(4) var<storage, read_write> adam_m: array<f32>;
+@group(0) @binding(5) var<storage, read_write> adam_v: array<f32>;
+
+@compute @workgroup_size(WG)
+fn adam(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+        @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = flat_index(wid, nwg, lid);
+    if i >= adam_p.len {
+        return;
+    }
+    let t = adam_step[0];
+    let b1 = adam_p.beta1;
+    let b2 = adam_p.beta2;
+    let bc1 = 1.0 - powi(b1, t);
+    let bc2 = 1.0 - powi(b2, t);
+    let p = adam_param[i];
+    let g = adam_grad[i] + adam_p.weight_decay * p;
+    let m = b1 * adam_m[i] + (1.0 - b1) * g;
+    let v = b2 * adam_v[i] + (1.0 - b2) * g * g;
+    adam_m[i] = m;
+    adam_v[i] = v;
+    adam_param[i] = p - adam_p.lr * (m / bc1) / (sqrt(v / bc2) + adam_p.eps);
+}
+
+struct PolyakParams {
+    len: u32,
+    tau: f32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> polyak_p: PolyakParams;
+@group(0) @binding(1) var<storage, read> polyak_source: array<f32>;
+@group(0) @binding(2) var<storage, read_write> polyak_target: array<f32>;
+
+@compute @workgroup_size(WG)
+fn polyak(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+          @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = flat_index(wid, nwg, lid);
+    if i >= polyak_p.len {
+        return;
+    }
+    polyak_target[i] = (1.0 - polyak_p.tau) * polyak_target[i] + polyak_p.tau * polyak_source[i];
+}

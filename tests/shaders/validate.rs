@@ -1,0 +1,175 @@
+//! No-GPU checks of `shaders/` and the registry, plus adapter selection.
+
+use std::path::PathBuf;
+
+use relce_gpu::Error;
+use relce_gpu::compute::shaders::{Access, Entry, FILES};
+use relce_gpu::compute::{Device, DeviceChoice};
+
+fn shader_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("shaders")
+}
+
+fn parse(name: &str, src: &str) -> (naga::Module, naga::valid::ModuleInfo) {
+    let module = naga::front::wgsl::parse_str(src)
+        .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(src, name)));
+    let info = naga::valid::Validator::new(
+        naga::valid::ValidationFlags::all(),
+        naga::valid::Capabilities::all(),
+    )
+    .validate(&module)
+    .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(src, name)));
+    (module, info)
+}
+
+#[test]
+fn every_shader_parses_and_validates() {
+    let mut seen = 0;
+    for entry in std::fs::read_dir(shader_dir()).expect("shaders/ should exist") {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "wgsl") {
+            let src = std::fs::read_to_string(&path).unwrap();
+            parse(&path.display().to_string(), &src);
+            seen += 1;
+        }
+    }
+    assert!(seen >= FILES.len(), "found {seen} .wgsl files");
+}
+
+#[test]
+fn every_shader_file_is_registered_and_embedded_as_on_disk() {
+    for entry in std::fs::read_dir(shader_dir()).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "wgsl") {
+            let name = path.file_name().unwrap().to_str().unwrap();
+            let file = FILES.iter().find(|f| f.name == name).unwrap_or_else(|| {
+                panic!("shaders/{name} is not in the registry (shaders.rs FILES)")
+            });
+            assert_eq!(file.source, std::fs::read_to_string(&path).unwrap());
+        }
+    }
+}
+
+/// For every registry entry: the entry point exists, binding 0 is the named params struct with the
+/// Rust struct's size (a multiple of 16), and every storage binding the shader uses has the
+/// registry's access mode.
+#[test]
+fn registry_matches_shader_interfaces() {
+    for entry in Entry::ALL {
+        let spec = entry.spec();
+        assert_eq!(
+            spec.params_size % 16,
+            0,
+            "{entry:?}: params struct {} is {} bytes, not a multiple of 16",
+            spec.params_struct,
+            spec.params_size
+        );
+        let file = &FILES[spec.file];
+        let (module, info) = parse(file.name, file.source);
+        let ep_index = module
+            .entry_points
+            .iter()
+            .position(|ep| ep.name == spec.entry_point)
+            .unwrap_or_else(|| panic!("{}: no entry point `{}`", file.name, spec.entry_point));
+        let ep_info = info.get_entry_point(ep_index);
+        let mut used = Vec::new();
+        for (handle, var) in module.global_variables.iter() {
+            let Some(binding) = &var.binding else {
+                continue;
+            };
+            if ep_info[handle].is_empty() {
+                continue;
+            }
+            assert_eq!(
+                binding.group, 0,
+                "{}: {:?} not in group 0",
+                file.name, var.name
+            );
+            used.push(binding.binding);
+            if binding.binding == 0 {
+                let ty = &module.types[var.ty];
+                assert_eq!(
+                    ty.name.as_deref(),
+                    Some(spec.params_struct),
+                    "{}/{}: binding 0 type",
+                    file.name,
+                    spec.entry_point
+                );
+                let size = ty.inner.size(module.to_ctx()) as usize;
+                assert_eq!(
+                    size, spec.params_size,
+                    "{}/{}: WGSL {} is {size} bytes, Rust twin {} bytes",
+                    file.name, spec.entry_point, spec.params_struct, spec.params_size
+                );
+                continue;
+            }
+            let access = spec
+                .bindings
+                .get(binding.binding as usize - 1)
+                .unwrap_or_else(|| {
+                    panic!(
+                        "{}/{}: binding {} beyond the registry's {} storage bindings",
+                        file.name,
+                        spec.entry_point,
+                        binding.binding,
+                        spec.bindings.len()
+                    )
+                });
+            let shader_access = match var.space {
+                naga::AddressSpace::Storage { access } => {
+                    if access.contains(naga::StorageAccess::STORE) {
+                        Access::ReadWrite
+                    } else {
+                        Access::Read
+                    }
+                }
+                other => panic!("{}: binding {} is {other:?}", file.name, binding.binding),
+            };
+            assert_eq!(
+                *access, shader_access,
+                "{}/{}: binding {} ({:?})",
+                file.name, spec.entry_point, binding.binding, var.name
+            );
+        }
+        // Inputs first, then outputs (shaders/README.md).
+        let first_write = spec.bindings.iter().position(|a| *a == Access::ReadWrite);
+        if let Some(w) = first_write {
+            assert!(
+                spec.bindings[w..].iter().all(|a| *a == Access::ReadWrite),
+                "{entry:?}: read-only binding after an output"
+            );
+        }
+        assert!(used.len() > 0, "{entry:?} uses no bindings");
+    }
+}
+
+#[test]
+fn software_device_opens_lavapipe() {
+    let Some(d) = super::software() else { return };
+    let info = d.info();
+    assert_eq!(info.backend, "wgpu");
+    assert!(info.software, "{info:?}");
+    assert_eq!(info.api, "Vulkan");
+    assert!(info.adapter.contains("llvmpipe"), "{info:?}");
+    eprintln!("{info}");
+}
+
+#[test]
+fn gpu_choice_without_hardware_is_a_clear_error() {
+    match Device::new(DeviceChoice::Gpu) {
+        Ok(d) => assert!(
+            !d.info().software,
+            "gpu choice gave a software adapter: {}",
+            d.info()
+        ),
+        Err(Error::Device(msg)) => {
+            assert!(
+                msg.contains("no hardware GPU adapter") || msg.contains("no GPU adapter"),
+                "{msg}"
+            );
+            assert!(msg.contains("--device"), "{msg}");
+            eprintln!("{msg}");
+        }
+        Err(other) => panic!("expected Error::Device, got {other}"),
+    }
+}

@@ -34,8 +34,8 @@ const FLAG_PRE: u32 = 2u;
 const FLAG_ACCUMULATE: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> p: MatmulParams;
-@group(0) @binding(1) var<storage, read> a: array<f32>;
-@group(0) @binding(2) var<storage, read> b: array<f32>;
+@group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> b: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 @group(0) @binding(5) var<storage, read_write> pre: array<f32>;
@@ -96,35 +96,101 @@ fn store_tile(e: u32, m0: u32, n0: u32, acc: array<vec4<f32>, 4>) {
     }
 }
 
-// One 4×4 tile with scalar loads. Rows and columns past the edge are clamped to the last valid one
-// (so every load is in range) and dropped by `store_tile`.
-fn tile_scalar(e: u32, m0: u32, n0: u32) {
+// a and b are bound as vec4 arrays (buffers are padded to 16 bytes) because lavapipe's cost is per
+// load instruction, not per component: a vec4 load costs about what a scalar one does. Element
+// i of a is a[i >> 2][i & 3]. How the 4×4 blocks of a and b are read is specialised per pipeline:
+//   A_MODE 0: any strides, 16 element loads per block; 1: a_sk = 1, a row of 4 k is one vec4
+//   (needs a_off, a_se, a_sm multiples of 4); 2: a_sm = 1, a column of 4 rows is one vec4
+//   (needs a_off, a_se, a_sk multiples of 4).
+//   B_MODE 0: any strides; 1: b_sn = 1, a row of 4 columns is one vec4 (needs b_off, b_se, b_sk
+//   multiples of 4); 2: b_sk = 1, a column of 4 k is one vec4 (needs b_off, b_se, b_sn multiples of 4).
+// Out-of-range rows and columns of an edge tile are clamped (mode 0, 1) or read from the padded
+// tail of the vec4 that holds the last valid element (mode 2), and dropped by `store_tile`.
+override A_MODE: u32 = 0u;
+override B_MODE: u32 = 0u;
+
+fn a_at(i: u32) -> f32 {
+    return a[i >> 2u][i & 3u];
+}
+
+fn b_at(i: u32) -> f32 {
+    return b[i >> 2u][i & 3u];
+}
+
+// blk[i][kk] = a(m0 + i, k + kk) for k a multiple of 4, k + 3 < depth. r = flat row starts, clamped.
+fn a_block(a_base: u32, m0: u32, r: vec4<u32>, k: u32) -> array<vec4<f32>, 4> {
+    var blk: array<vec4<f32>, 4>;
+    if A_MODE == 1u {
+        for (var i = 0u; i < 4u; i++) {
+            blk[i] = a[(r[i] + k) >> 2u];
+        }
+    } else if A_MODE == 2u {
+        let c0 = a[(a_base + m0 + k * p.a_sk) >> 2u];
+        let c1 = a[(a_base + m0 + (k + 1u) * p.a_sk) >> 2u];
+        let c2 = a[(a_base + m0 + (k + 2u) * p.a_sk) >> 2u];
+        let c3 = a[(a_base + m0 + (k + 3u) * p.a_sk) >> 2u];
+        for (var i = 0u; i < 4u; i++) {
+            blk[i] = vec4<f32>(c0[i], c1[i], c2[i], c3[i]);
+        }
+    } else {
+        for (var i = 0u; i < 4u; i++) {
+            blk[i] = vec4<f32>(a_at(r[i] + k * p.a_sk), a_at(r[i] + (k + 1u) * p.a_sk),
+                               a_at(r[i] + (k + 2u) * p.a_sk), a_at(r[i] + (k + 3u) * p.a_sk));
+        }
+    }
+    return blk;
+}
+
+// blk[kk][j] = b(k + kk, n0 + j). c = flat column starts, clamped.
+fn b_block(b_base: u32, n0: u32, c: vec4<u32>, k: u32) -> array<vec4<f32>, 4> {
+    var blk: array<vec4<f32>, 4>;
+    if B_MODE == 1u {
+        for (var kk = 0u; kk < 4u; kk++) {
+            blk[kk] = b[(b_base + (k + kk) * p.b_sk + n0) >> 2u];
+        }
+    } else if B_MODE == 2u {
+        let r0 = b[(c[0] + k) >> 2u];
+        let r1 = b[(c[1] + k) >> 2u];
+        let r2 = b[(c[2] + k) >> 2u];
+        let r3 = b[(c[3] + k) >> 2u];
+        for (var kk = 0u; kk < 4u; kk++) {
+            blk[kk] = vec4<f32>(r0[kk], r1[kk], r2[kk], r3[kk]);
+        }
+    } else {
+        for (var kk = 0u; kk < 4u; kk++) {
+            let o = (k + kk) * p.b_sk;
+            blk[kk] = vec4<f32>(b_at(c[0] + o), b_at(c[1] + o), b_at(c[2] + o), b_at(c[3] + o));
+        }
+    }
+    return blk;
+}
+
+fn tile(e: u32, m0: u32, n0: u32) {
     let a_base = p.a_off + e * p.a_se;
     let b_base = p.b_off + e * p.b_se;
-    let r0 = a_base + min(m0, p.rows - 1u) * p.a_sm;
-    let r1 = a_base + min(m0 + 1u, p.rows - 1u) * p.a_sm;
-    let r2 = a_base + min(m0 + 2u, p.rows - 1u) * p.a_sm;
-    let r3 = a_base + min(m0 + 3u, p.rows - 1u) * p.a_sm;
-    let c0 = b_base + min(n0, p.cols - 1u) * p.b_sn;
-    let c1 = b_base + min(n0 + 1u, p.cols - 1u) * p.b_sn;
-    let c2 = b_base + min(n0 + 2u, p.cols - 1u) * p.b_sn;
-    let c3 = b_base + min(n0 + 3u, p.cols - 1u) * p.b_sn;
-    var acc0 = vec4<f32>(0.0);
-    var acc1 = vec4<f32>(0.0);
-    var acc2 = vec4<f32>(0.0);
-    var acc3 = vec4<f32>(0.0);
-    var ka = 0u;
-    var kb = 0u;
-    for (var k = 0u; k < p.depth; k++) {
-        let bv = vec4<f32>(b[c0 + kb], b[c1 + kb], b[c2 + kb], b[c3 + kb]);
-        acc0 = fma(vec4<f32>(a[r0 + ka]), bv, acc0);
-        acc1 = fma(vec4<f32>(a[r1 + ka]), bv, acc1);
-        acc2 = fma(vec4<f32>(a[r2 + ka]), bv, acc2);
-        acc3 = fma(vec4<f32>(a[r3 + ka]), bv, acc3);
-        ka += p.a_sk;
-        kb += p.b_sk;
+    let last_m = p.rows - 1u;
+    let last_n = p.cols - 1u;
+    let r = vec4<u32>(a_base) + min(vec4<u32>(m0) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(last_m)) * p.a_sm;
+    let c = vec4<u32>(b_base) + min(vec4<u32>(n0) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(last_n)) * p.b_sn;
+    var acc: array<vec4<f32>, 4>;
+    let k4 = p.depth & ~3u;
+    for (var k = 0u; k < k4; k += 4u) {
+        let ab = a_block(a_base, m0, r, k);
+        let bb = b_block(b_base, n0, c, k);
+        for (var kk = 0u; kk < 4u; kk++) {
+            for (var i = 0u; i < 4u; i++) {
+                acc[i] = fma(vec4<f32>(ab[i][kk]), bb[kk], acc[i]);
+            }
+        }
     }
-    store_tile(e, m0, n0, array<vec4<f32>, 4>(acc0, acc1, acc2, acc3));
+    for (var k = k4; k < p.depth; k++) {
+        let o = k * p.b_sk;
+        let bv = vec4<f32>(b_at(c[0] + o), b_at(c[1] + o), b_at(c[2] + o), b_at(c[3] + o));
+        for (var i = 0u; i < 4u; i++) {
+            acc[i] = fma(vec4<f32>(a_at(r[i] + k * p.a_sk)), bv, acc[i]);
+        }
+    }
+    store_tile(e, m0, n0, acc);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
@@ -141,7 +207,7 @@ fn matmul(
                 let m0 = (tm * WG_Y + lid.y) * 4u;
                 let n0 = (tn * WG_X + lid.x) * 4u;
                 if m0 < p.rows && n0 < p.cols {
-                    tile_scalar(e, m0, n0);
+                    tile(e, m0, n0);
                 }
             }
         }

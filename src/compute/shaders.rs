@@ -499,6 +499,9 @@ fn act_code(act: Activation) -> u32 {
     act.code()
 }
 
+/// Rows × columns of c each matmul invocation computes (fixed at 4×4 in `matmul.wgsl`; an 8×8 tile measured slower on lavapipe).
+pub const MATMUL_TILE: (u32, u32) = (4, 4);
+
 fn lower_matmul(m: &Matmul, tuning: &Tuning) -> Launch {
     let (wx, wy) = tuning.matmul_wg;
     let flags = u32::from(m.bias.is_some())
@@ -522,14 +525,36 @@ fn lower_matmul(m: &Matmul, tuning: &Tuning) -> Launch {
         act: act_code(m.act),
         flags,
     };
+    let aligned = |xs: &[u32]| xs.iter().all(|v| v % 4 == 0);
+    let a_se = if m.batch > 1 { m.a_se } else { 0 };
+    let b_se = if m.batch > 1 { m.b_se } else { 0 };
+    let a_mode = if m.a_sk == 1 && aligned(&[m.a_off, a_se, m.a_sm]) {
+        1
+    } else if m.a_sm == 1 && aligned(&[m.a_off, a_se, m.a_sk]) {
+        2
+    } else {
+        0
+    };
+    let b_mode = if m.b_sn == 1 && aligned(&[m.b_off, b_se, m.b_sk]) {
+        1
+    } else if m.b_sk == 1 && aligned(&[m.b_off, b_se, m.b_sn]) {
+        2
+    } else {
+        0
+    };
     let groups = [
-        m.cols.div_ceil(4 * wx).min(MAX_GROUPS),
-        m.rows.div_ceil(4 * wy).min(MAX_GROUPS),
+        m.cols.div_ceil(MATMUL_TILE.1 * wx).min(MAX_GROUPS),
+        m.rows.div_ceil(MATMUL_TILE.0 * wy).min(MAX_GROUPS),
         m.batch.min(MAX_GROUPS),
     ];
     Launch {
         entry: Entry::Matmul,
-        constants: vec![("WG_X", wx), ("WG_Y", wy)],
+        constants: vec![
+            ("WG_X", wx),
+            ("WG_Y", wy),
+            ("A_MODE", a_mode),
+            ("B_MODE", b_mode),
+        ],
         params: bytes(params),
         slots: vec![t(m.a), t(m.b), opt_in(m.bias), t(m.c), opt_out(m.pre)],
         groups,

@@ -165,12 +165,20 @@ impl WgpuBackend {
         };
         let dummy_read = dummy("dummy.absent_input");
         let dummy_write = dummy("dummy.absent_output");
+        let mut tuning = if is_software {
+            Tuning::software()
+        } else {
+            Tuning::hardware()
+        };
+        // Tuning knob: RELCE_WGPU_MATMUL_WG=<x>x<y> overrides the matmul workgroup shape.
+        if let Some((x, y)) = std::env::var("RELCE_WGPU_MATMUL_WG").ok().and_then(|v| {
+            let (x, y) = v.split_once('x')?;
+            Some((x.parse().ok()?, y.parse().ok()?))
+        }) {
+            tuning.matmul_wg = (x, y);
+        }
         Ok(WgpuBackend {
-            tuning: if is_software {
-                Tuning::software()
-            } else {
-                Tuning::hardware()
-            },
+            tuning,
             device,
             queue,
             info,
@@ -274,6 +282,7 @@ impl WgpuBackend {
             .modules
             .entry(spec.file)
             .or_insert_with(|| {
+                // Checked (bounds-clamped) modules: turning the checks off measured no faster on lavapipe.
                 device.create_shader_module(wgpu::ShaderModuleDescriptor {
                     label: Some(file.name),
                     source: wgpu::ShaderSource::Wgsl(file.source.into()),

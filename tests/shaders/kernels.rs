@@ -67,123 +67,109 @@ fn linear_backward_should_match_cpu() {
     }
 }
 
-/// The generic strided matmul, raw: transposes, offsets, broadcast members, accumulate, and tiles
-/// that do not divide any size.
+/// The generic strided matmul, raw: transposes, offsets, padded leading dimensions, broadcast
+/// members, accumulate, and tiles that do not divide any size. Aligned offsets and padded strides
+/// exercise the vec4 load paths (A_MODE/B_MODE 1 and 2), odd ones the element path.
 #[test]
 fn strided_matmul_should_match_cpu() {
-    struct Shape {
-        batch: u32,
-        rows: u32,
-        cols: u32,
-        depth: u32,
-        a_t: bool,
-        b_t: bool,
-        a_bcast: bool,
-        accumulate: bool,
-    }
+    // (batch, rows, cols, depth, a transposed, b transposed, a broadcast, accumulate)
     let shapes = [
-        Shape {
-            batch: 1,
-            rows: 37,
-            cols: 5,
-            depth: 17,
-            a_t: false,
-            b_t: false,
-            a_bcast: false,
-            accumulate: false,
-        },
-        Shape {
-            batch: 3,
-            rows: 37,
-            cols: 17,
-            depth: 5,
-            a_t: true,
-            b_t: false,
-            a_bcast: false,
-            accumulate: true,
-        },
-        Shape {
-            batch: 7,
-            rows: 9,
-            cols: 33,
-            depth: 40,
-            a_t: false,
-            b_t: true,
-            a_bcast: true,
-            accumulate: false,
-        },
-        Shape {
-            batch: 2,
-            rows: 64,
-            cols: 64,
-            depth: 64,
-            a_t: true,
-            b_t: true,
-            a_bcast: false,
-            accumulate: true,
-        },
-        Shape {
-            batch: 1,
-            rows: 1,
-            cols: 1,
-            depth: 1,
-            a_t: false,
-            b_t: false,
-            a_bcast: false,
-            accumulate: false,
-        },
-        Shape {
-            batch: 1,
-            rows: 130,
-            cols: 67,
-            depth: 3,
-            a_t: false,
-            b_t: false,
-            a_bcast: false,
-            accumulate: false,
-        },
+        (1, 37, 5, 17, false, false, false, false),
+        (3, 37, 17, 5, true, false, false, true),
+        (7, 9, 33, 40, false, true, true, false),
+        (2, 64, 64, 64, true, true, false, true),
+        (1, 1, 1, 1, false, false, false, false),
+        (1, 130, 67, 3, false, false, false, false),
+        (2, 36, 20, 44, false, false, false, false),
+        (2, 36, 20, 44, true, true, false, false),
+        (3, 38, 22, 45, true, false, true, true),
     ];
-    for s in shapes {
-        let case = format!(
-            "matmul {}×({}×{}×{}) a_t={} b_t={} bcast={} acc={}",
-            s.batch, s.rows, s.cols, s.depth, s.a_t, s.b_t, s.a_bcast, s.accumulate
-        );
-        cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
-            let (m, n, k) = (s.rows, s.cols, s.depth);
-            let (a_off, b_off, c_off) = (3u32, 5u32, 2u32);
-            let a_members = if s.a_bcast { 1 } else { s.batch };
-            let a = input(d, "a", &[(a_off + a_members * m * k) as usize], -1.0, 1.0);
-            let b = input(d, "b", &[(b_off + s.batch * k * n) as usize], -1.0, 1.0);
-            let c = input(d, "c", &[(c_off + s.batch * m * n) as usize], -1.0, 1.0);
-            let (a_sm, a_sk) = if s.a_t { (1, m) } else { (k, 1) };
-            let (b_sk, b_sn) = if s.b_t { (1, k) } else { (n, 1) };
-            let kernel = Kernel::Matmul(Matmul {
-                a: a.id(),
-                b: b.id(),
-                bias: None,
-                c: c.id(),
-                pre: None,
-                batch: s.batch,
-                rows: m,
-                cols: n,
-                depth: k,
-                a_off,
-                a_se: if s.a_bcast { 0 } else { m * k },
-                a_sm,
-                a_sk,
-                b_off,
-                b_se: k * n,
-                b_sk,
-                b_sn,
-                c_off,
-                c_se: m * n,
-                act: Activation::Identity,
-                accumulate: s.accumulate,
+    for (batch, m, n, k, a_t, b_t, a_bcast, accumulate) in shapes {
+        for (pad, offsets) in [
+            (false, [3u32, 5, 2]),
+            (true, [4, 8, 0]),
+            (true, [0, 0, 0]),
+            (false, [0, 0, 0]),
+        ] {
+            let case = format!(
+                "matmul {batch}×({m}×{n}×{k}) a_t={a_t} b_t={b_t} bcast={a_bcast} acc={accumulate} pad={pad} off={offsets:?}"
+            );
+            cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
+                let [a_off, b_off, c_off] = offsets;
+                let up = |v: u32| if pad { v.div_ceil(4) * 4 } else { v };
+                // Leading dimension (padded when `pad`), then the member stride.
+                let (a_sm, a_sk, a_se) = if a_t {
+                    (1, up(m), up(m) * k)
+                } else {
+                    (up(k), 1, m * up(k))
+                };
+                let (b_sk, b_sn, b_se) = if b_t {
+                    (1, up(k), n * up(k))
+                } else {
+                    (up(n), 1, k * up(n))
+                };
+                let a_members = if a_bcast { 1 } else { batch };
+                let a = input(d, "a", &[(a_off + a_members * a_se) as usize], -1.0, 1.0);
+                let b = input(d, "b", &[(b_off + batch * b_se) as usize], -1.0, 1.0);
+                let c = input(d, "c", &[(c_off + batch * m * n) as usize], -1.0, 1.0);
+                let kernel = Kernel::Matmul(Matmul {
+                    a: a.id(),
+                    b: b.id(),
+                    bias: None,
+                    c: c.id(),
+                    pre: None,
+                    batch,
+                    rows: m,
+                    cols: n,
+                    depth: k,
+                    a_off,
+                    a_se: if a_bcast { 0 } else { a_se },
+                    a_sm,
+                    a_sk,
+                    b_off,
+                    b_se,
+                    b_sk,
+                    b_sn,
+                    c_off,
+                    c_se: m * n,
+                    act: Activation::Identity,
+                    accumulate,
+                });
+                let p = d.compile("t", vec![kernel])?;
+                d.run(&p)?;
+                Ok(vec![c])
             });
-            let p = d.compile("t", vec![kernel])?;
-            d.run(&p)?;
-            Ok(vec![c])
-        });
+        }
+    }
+}
+
+/// Linear layers at shapes whose strides take the vec4 paths, with bias and activation epilogue.
+#[test]
+fn aligned_linear_should_match_cpu() {
+    for (e, b, i, o) in [(1, 37, 16, 8), (7, 13, 20, 12), (2, 64, 32, 36)] {
+        for act in ACTS {
+            cpu_vs_software(
+                &format!("aligned linear {e}×({b}×{i}→{o}) {act:?}"),
+                Tolerance::DEFAULT,
+                |d| {
+                    let x = input(d, "x", &[e, b, i], -2.0, 2.0);
+                    let w = input(d, "w", &[e, i, o], -0.5, 0.5);
+                    let bias = input(d, "b", &[e, o], -0.5, 0.5);
+                    let y = d.tensor("y", &[e, b, o])?;
+                    let pre = d.tensor("pre", &[e, b, o])?;
+                    let dy = input(d, "dy", &[e, b, o], -1.0, 1.0);
+                    let dx = d.tensor("dx", &[e, b, i])?;
+                    let dw = d.tensor("dw", &[e, i, o])?;
+                    let p = d.program("t", |r| {
+                        r.linear(x, w, Some(bias), y, Some(pre), act)?;
+                        r.linear_backward_input(dy, w, dx, false)?;
+                        r.linear_backward_weight(x, dy, dw, false)
+                    })?;
+                    d.run(&p)?;
+                    Ok(vec![y, pre, dx, dw])
+                },
+            );
+        }
     }
 }
 

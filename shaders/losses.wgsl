@@ -2,7 +2,9 @@
 // `SoftClamp`, `SoftClampBackward`, `GaussianNll`, `GaussianNllBackward`). R = rows, C = cols.
 //   tanh_gaussian:          head (R, 2C) = [mean | raw log-std], noise ε (R, C); ls = clamp(raw, ls_min, ls_max),
 //                           action = tanh(mean + e^ls·ε) (R, C), log_prob (R) = Σ_j [−ε²/2 − ls − ln(2π)/2
-//                           − ln(1 − action² + 1e-6)], j increasing; one invocation per row.
+//                           − ln(1 − action² + 1e-6)], j increasing, with 1 − action² computed as
+//                           sech²(u) = 4e^{−2|u|}/(1 + e^{−2|u|})² (stable where 1 − tanh² rounds to 0);
+//                           one invocation per row.
 //   tanh_gaussian_backward: d_head (R, 2C) from d_action (R, C) and d_log_prob (R), either optional
 //                           (flags 1 and 2); one invocation per (r, j).
 //   soft_clamp:             x (R, C), lo/hi (C): y = lo + softplus(hi − softplus(hi − x) − lo); one per element.
@@ -50,6 +52,12 @@ fn tanh_f(x: f32) -> f32 {
         + 1.33314422036e-1) * s - 3.33332819422e-1) * s * x + x;
 }
 
+// 1 − tanh²(u) = 4e^{−2|u|}/(1 + e^{−2|u|})², exact where 1 − tanh(u)² in f32 rounds to 0.
+fn one_minus_tanh_squared(u: f32) -> f32 {
+    let e = exp(-2.0 * abs(u));
+    return 4.0 * e / ((1.0 + e) * (1.0 + e));
+}
+
 // ---------------------------------------------------------------------------------------------
 // tanh_gaussian, tanh_gaussian_backward
 // ---------------------------------------------------------------------------------------------
@@ -85,9 +93,9 @@ fn tanh_gaussian(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups)
         let mean = tg_head[r * 2u * c + j];
         let ls = clamp(tg_head[r * 2u * c + c + j], tg_p.ls_min, tg_p.ls_max);
         let eps = tg_noise[r * c + j];
-        let t = tanh_f(mean + exp(ls) * eps);
-        tg_action[r * c + j] = t;
-        sum += -0.5 * eps * eps - ls - HALF_LN_TAU - log(1.0 - t * t + TANH_EPS);
+        let u = mean + exp(ls) * eps;
+        tg_action[r * c + j] = tanh_f(u);
+        sum += -0.5 * eps * eps - ls - HALF_LN_TAU - log(one_minus_tanh_squared(u) + TANH_EPS);
     }
     tg_log_prob[r] = sum;
 }
@@ -122,7 +130,7 @@ fn tanh_gaussian_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_wo
     let ls = clamp(raw, tgb_p.ls_min, tgb_p.ls_max);
     let eps = tgb_noise[i];
     let t = tgb_action[i];
-    let one_minus = 1.0 - t * t;
+    let one_minus = one_minus_tanh_squared(tgb_head[r * 2u * c + j] + exp(ls) * eps);
     // d/du of −ln(1 − tanh²u + ε) = 2t(1 − t²)/(1 − t² + ε)
     let du = g_a * one_minus + g_lp * 2.0 * t * one_minus / (one_minus + TANH_EPS);
     var dls = 0.0;

@@ -1,5 +1,8 @@
 //! The single integration-test binary: each `mod` below is one area of the suite.
 
+/// Compute core: ops vs f64 reference on cpu and the software adapter, layers, determinism, errors.
+mod compute;
+
 /// The WGSL shaders and the wgpu backend: naga validation of `shaders/`, params layouts, adapter
 /// selection, and a cpu-vs-software comparison of every kernel (a regression guard for the shaders).
 mod shaders;

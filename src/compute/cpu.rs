@@ -6,9 +6,7 @@
 use ndarray::{ArrayView2, ArrayViewMut2, ShapeBuilder};
 
 use super::device::{Backend, BackendInfo, DType, TensorInfo};
-use super::kernel::{
-    Activation, BinaryOp, Broadcast, BufferId, Distribution, Kernel, Matmul, ReduceOp, UnaryOp,
-};
+use super::kernel::{Activation, BinaryOp, Broadcast, BufferId, Distribution, Kernel, Matmul, ReduceOp, UnaryOp};
 use super::rng;
 use crate::Result;
 
@@ -20,10 +18,7 @@ pub(crate) struct CpuBackend {
 
 impl CpuBackend {
     pub(crate) fn new() -> Self {
-        CpuBackend {
-            buffers: Vec::new(),
-            programs: Vec::new(),
-        }
+        CpuBackend { buffers: Vec::new(), programs: Vec::new() }
     }
 
     fn f(&self, id: BufferId) -> &[f32] {
@@ -58,34 +53,15 @@ impl CpuBackend {
                     self.put(id, p);
                 }
             }
-            Kernel::Unary {
-                x,
-                y,
-                len,
-                op,
-                p0,
-                p1,
-                accumulate,
-            } => {
+            Kernel::Unary { x, y, len, op, p0, p1, accumulate } => {
                 let mut out = self.take(y);
-                let (xs, ys): (&[f32], &mut [f32]) =
-                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 for i in 0..len as usize {
                     store(&mut ys[i], unary(op, xs[i], p0, p1), accumulate);
                 }
                 self.put(y, out);
             }
-            Kernel::Binary {
-                a,
-                b,
-                y,
-                len,
-                op,
-                a_bcast,
-                b_bcast,
-                scale,
-                accumulate,
-            } => {
+            Kernel::Binary { a, b, y, len, op, a_bcast, b_bcast, scale, accumulate } => {
                 let mut out = self.take(y);
                 let (av, bv, ys): (&[f32], &[f32], &mut [f32]) =
                     (self.f(a), self.f(b), bytemuck::cast_slice_mut(&mut out));
@@ -95,41 +71,18 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::ActivationBackward {
-                dy,
-                saved,
-                dx,
-                len,
-                act,
-                accumulate,
-            } => {
+            Kernel::ActivationBackward { dy, saved, dx, len, act, accumulate } => {
                 let mut out = self.take(dx);
-                let (g, s, d): (&[f32], &[f32], &mut [f32]) = (
-                    self.f(dy),
-                    self.f(saved),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (g, s, d): (&[f32], &[f32], &mut [f32]) =
+                    (self.f(dy), self.f(saved), bytemuck::cast_slice_mut(&mut out));
                 for i in 0..len as usize {
-                    store(
-                        &mut d[i],
-                        g[i] * activation_derivative(act, s[i]),
-                        accumulate,
-                    );
+                    store(&mut d[i], g[i] * activation_derivative(act, s[i]), accumulate);
                 }
                 self.put(dx, out);
             }
-            Kernel::Reduce {
-                x,
-                y,
-                outer,
-                n,
-                inner,
-                op,
-                accumulate,
-            } => {
+            Kernel::Reduce { x, y, outer, n, inner, op, accumulate } => {
                 let mut out = self.take(y);
-                let (xs, ys): (&[f32], &mut [f32]) =
-                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 let (n, inner) = (n as usize, inner as usize);
                 for o in 0..outer as usize {
                     for j in 0..inner {
@@ -150,30 +103,15 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::ReduceBackward {
-                x,
-                y,
-                dy,
-                dx,
-                outer,
-                n,
-                inner,
-                op,
-                accumulate,
-            } => {
+            Kernel::ReduceBackward { x, y, dy, dx, outer, n, inner, op, accumulate } => {
                 let mut out = self.take(dx);
-                let (xs, ysv, g, d): (&[f32], &[f32], &[f32], &mut [f32]) = (
-                    self.f(x),
-                    self.f(y),
-                    self.f(dy),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (xs, ysv, g, d): (&[f32], &[f32], &[f32], &mut [f32]) =
+                    (self.f(x), self.f(y), self.f(dy), bytemuck::cast_slice_mut(&mut out));
                 let (n, inner) = (n as usize, inner as usize);
                 for o in 0..outer as usize {
                     for j in 0..inner {
                         let up = g[o * inner + j];
-                        let chosen =
-                            (0..n).find(|&k| xs[(o * n + k) * inner + j] == ysv[o * inner + j]);
+                        let chosen = (0..n).find(|&k| xs[(o * n + k) * inner + j] == ysv[o * inner + j]);
                         for k in 0..n {
                             let v = match op {
                                 ReduceOp::Sum => up,
@@ -192,144 +130,60 @@ impl CpuBackend {
                 }
                 self.put(dx, out);
             }
-            Kernel::Conv1d {
-                x,
-                w,
-                bias,
-                y,
-                pre,
-                batch,
-                c_in,
-                c_out,
-                len_in,
-                kernel,
-                act,
-            } => {
+            Kernel::Conv1d { x, w, bias, y, pre, batch, c_in, c_out, len_in, kernel, act } => {
                 let mut out = self.take(y);
                 let mut pre_out = pre.map(|p| self.take(p));
-                let (xs, ws, bs): (&[f32], &[f32], Option<&[f32]>) =
-                    (self.f(x), self.f(w), bias.map(|b| self.f(b)));
                 let ys: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
-                let (ci_n, co_n, l_in, kk) = (
-                    c_in as usize,
-                    c_out as usize,
-                    len_in as usize,
-                    kernel as usize,
-                );
-                let l_out = l_in - kk + 1;
-                for b in 0..batch as usize {
-                    for o in 0..co_n {
-                        for l in 0..l_out {
-                            let mut acc = 0.0f32;
-                            for i in 0..ci_n {
-                                for k in 0..kk {
-                                    acc += xs[(b * ci_n + i) * l_in + l + k]
-                                        * ws[(o * ci_n + i) * kk + k];
-                                }
-                            }
-                            if let Some(bs) = bs {
-                                acc += bs[o];
-                            }
-                            let idx = (b * co_n + o) * l_out + l;
-                            if let Some(p) = pre_out.as_mut() {
-                                bytemuck::cast_slice_mut::<u32, f32>(p)[idx] = acc;
-                            }
-                            ys[idx] = activate(act, acc);
-                        }
+                let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
+                // y[b] (C_out, L_out) = Σ_k W[:, :, k] · x[b][:, k..k + L_out], one gemm per (b, k).
+                for b in 0..conv.batch {
+                    for k in 0..conv.kernel {
+                        conv.tap_forward(b, k, k > 0).run(self.f(w), self.f(x), ys);
                     }
                 }
+                let pre_slice = pre_out.as_mut().map(|p| bytemuck::cast_slice_mut::<u32, f32>(p));
+                epilogue(ys, bias.map(|b| self.f(b)), conv.l_out, pre_slice, act);
                 self.put(y, out);
                 if let (Some(id), Some(p)) = (pre, pre_out) {
                     self.put(id, p);
                 }
             }
-            Kernel::Conv1dBackwardInput {
-                dy,
-                w,
-                dx,
-                batch,
-                c_in,
-                c_out,
-                len_in,
-                kernel,
-                accumulate,
-            } => {
+            Kernel::Conv1dBackwardInput { dy, w, dx, batch, c_in, c_out, len_in, kernel, accumulate } => {
                 let mut out = self.take(dx);
-                let (g, ws, d): (&[f32], &[f32], &mut [f32]) =
-                    (self.f(dy), self.f(w), bytemuck::cast_slice_mut(&mut out));
-                let (ci_n, co_n, l_in, kk) = (
-                    c_in as usize,
-                    c_out as usize,
-                    len_in as usize,
-                    kernel as usize,
-                );
-                let l_out = l_in - kk + 1;
-                for b in 0..batch as usize {
-                    for i in 0..ci_n {
-                        for l in 0..l_in {
-                            let mut acc = 0.0f32;
-                            for o in 0..co_n {
-                                for k in 0..kk {
-                                    if l >= k && l - k < l_out {
-                                        acc += g[(b * co_n + o) * l_out + l - k]
-                                            * ws[(o * ci_n + i) * kk + k];
-                                    }
-                                }
-                            }
-                            store(&mut d[(b * ci_n + i) * l_in + l], acc, accumulate);
-                        }
+                let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
+                let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
+                if !accumulate {
+                    d.fill(0.0);
+                }
+                // dx[b][:, k..k + L_out] += W[:, :, k]ᵀ · dy[b].
+                for b in 0..conv.batch {
+                    for k in 0..conv.kernel {
+                        conv.tap_backward_input(b, k).run(self.f(w), self.f(dy), d);
                     }
                 }
                 self.put(dx, out);
             }
-            Kernel::Conv1dBackwardWeight {
-                dy,
-                x,
-                dw,
-                d_bias,
-                batch,
-                c_in,
-                c_out,
-                len_in,
-                kernel,
-                accumulate,
-            } => {
+            Kernel::Conv1dBackwardWeight { dy, x, dw, d_bias, batch, c_in, c_out, len_in, kernel, accumulate } => {
                 let mut out = self.take(dw);
                 let mut db_out = d_bias.map(|b| self.take(b));
-                let (g, xs, d): (&[f32], &[f32], &mut [f32]) =
-                    (self.f(dy), self.f(x), bytemuck::cast_slice_mut(&mut out));
-                let (ci_n, co_n, l_in, kk) = (
-                    c_in as usize,
-                    c_out as usize,
-                    len_in as usize,
-                    kernel as usize,
-                );
-                let l_out = l_in - kk + 1;
-                for o in 0..co_n {
-                    for i in 0..ci_n {
-                        for k in 0..kk {
-                            let mut acc = 0.0f32;
-                            for b in 0..batch as usize {
-                                for l in 0..l_out {
-                                    acc += g[(b * co_n + o) * l_out + l]
-                                        * xs[(b * ci_n + i) * l_in + l + k];
-                                }
-                            }
-                            store(&mut d[(o * ci_n + i) * kk + k], acc, accumulate);
-                        }
+                let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
+                let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
+                // dw[:, :, k] (+)= Σ_b dy[b] · x[b][:, k..k + L_out]ᵀ, b increasing.
+                for b in 0..conv.batch {
+                    for k in 0..conv.kernel {
+                        conv.tap_backward_weight(b, k, accumulate || b > 0).run(self.f(dy), self.f(x), d);
                     }
-                    if let Some(db) = db_out.as_mut() {
+                }
+                if let Some(db) = db_out.as_mut() {
+                    let g = self.f(dy);
+                    let db: &mut [f32] = bytemuck::cast_slice_mut(db);
+                    for o in 0..conv.c_out {
                         let mut acc = 0.0f32;
-                        for b in 0..batch as usize {
-                            for l in 0..l_out {
-                                acc += g[(b * co_n + o) * l_out + l];
-                            }
+                        for b in 0..conv.batch {
+                            let row = (b * conv.c_out + o) * conv.l_out;
+                            acc += g[row..row + conv.l_out].iter().sum::<f32>();
                         }
-                        store(
-                            &mut bytemuck::cast_slice_mut::<u32, f32>(db)[o],
-                            acc,
-                            accumulate,
-                        );
+                        store(&mut db[o], acc, accumulate);
                     }
                 }
                 self.put(dw, out);
@@ -337,22 +191,11 @@ impl CpuBackend {
                     self.put(id, db);
                 }
             }
-            Kernel::TanhGaussian {
-                head,
-                noise,
-                action,
-                log_prob,
-                rows,
-                cols,
-                ls_min,
-                ls_max,
-            } => {
+            Kernel::TanhGaussian { head, noise, action, log_prob, rows, cols, ls_min, ls_max } => {
                 let (mut act_out, mut lp_out) = (self.take(action), self.take(log_prob));
                 let (h, e): (&[f32], &[f32]) = (self.f(head), self.f(noise));
-                let (a, lp): (&mut [f32], &mut [f32]) = (
-                    bytemuck::cast_slice_mut(&mut act_out),
-                    bytemuck::cast_slice_mut(&mut lp_out),
-                );
+                let (a, lp): (&mut [f32], &mut [f32]) =
+                    (bytemuck::cast_slice_mut(&mut act_out), bytemuck::cast_slice_mut(&mut lp_out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     let mut sum = 0.0f32;
@@ -360,9 +203,9 @@ impl CpuBackend {
                         let mean = h[r * 2 * c + j];
                         let ls = h[r * 2 * c + c + j].clamp(ls_min, ls_max);
                         let eps = e[r * c + j];
-                        let t = (mean + ls.exp() * eps).tanh();
-                        a[r * c + j] = t;
-                        sum += -0.5 * eps * eps - ls - HALF_LN_TAU - (1.0 - t * t + TANH_EPS).ln();
+                        let u = mean + ls.exp() * eps;
+                        a[r * c + j] = u.tanh();
+                        sum += -0.5 * eps * eps - ls - HALF_LN_TAU - (one_minus_tanh_squared(u) + TANH_EPS).ln();
                     }
                     lp[r] = sum;
                 }
@@ -394,37 +237,21 @@ impl CpuBackend {
                         let ls = raw.clamp(ls_min, ls_max);
                         let (eps, t) = (e[r * c + j], a[r * c + j]);
                         let g_a = da.map_or(0.0, |da| da[r * c + j]);
-                        let one_minus = 1.0 - t * t;
+                        let one_minus = one_minus_tanh_squared(h[r * 2 * c + j] + ls.exp() * eps);
                         // d/du of −ln(1 − tanh²u + ε) = 2t(1 − t²)/(1 − t² + ε)
-                        let du =
-                            g_a * one_minus + g_lp * 2.0 * t * one_minus / (one_minus + TANH_EPS);
+                        let du = g_a * one_minus + g_lp * 2.0 * t * one_minus / (one_minus + TANH_EPS);
                         let inside = raw > ls_min && raw < ls_max;
-                        let dls = if inside {
-                            du * eps * ls.exp() - g_lp
-                        } else {
-                            0.0
-                        };
+                        let dls = if inside { du * eps * ls.exp() - g_lp } else { 0.0 };
                         store(&mut dh[r * 2 * c + j], du, accumulate);
                         store(&mut dh[r * 2 * c + c + j], dls, accumulate);
                     }
                 }
                 self.put(d_head, out);
             }
-            Kernel::SoftClamp {
-                x,
-                lo,
-                hi,
-                y,
-                rows,
-                cols,
-            } => {
+            Kernel::SoftClamp { x, lo, hi, y, rows, cols } => {
                 let mut out = self.take(y);
-                let (xs, l, h, ys): (&[f32], &[f32], &[f32], &mut [f32]) = (
-                    self.f(x),
-                    self.f(lo),
-                    self.f(hi),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (xs, l, h, ys): (&[f32], &[f32], &[f32], &mut [f32]) =
+                    (self.f(x), self.f(lo), self.f(hi), bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for i in 0..(rows as usize * c) {
                     let (lo, hi) = (l[i % c], h[i % c]);
@@ -433,20 +260,8 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::SoftClampBackward {
-                x,
-                lo,
-                hi,
-                dy,
-                dx,
-                dlo,
-                dhi,
-                rows,
-                cols,
-                accumulate,
-            } => {
-                let (mut dx_out, mut dlo_out, mut dhi_out) =
-                    (self.take(dx), self.take(dlo), self.take(dhi));
+            Kernel::SoftClampBackward { x, lo, hi, dy, dx, dlo, dhi, rows, cols, accumulate } => {
+                let (mut dx_out, mut dlo_out, mut dhi_out) = (self.take(dx), self.take(dlo), self.take(dhi));
                 let (xs, l, h, g) = (self.f(x), self.f(lo), self.f(hi), self.f(dy));
                 let (dxs, dls, dhs): (&mut [f32], &mut [f32], &mut [f32]) = (
                     bytemuck::cast_slice_mut(&mut dx_out),
@@ -470,21 +285,10 @@ impl CpuBackend {
                 self.put(dlo, dlo_out);
                 self.put(dhi, dhi_out);
             }
-            Kernel::GaussianNll {
-                mean,
-                logvar,
-                target,
-                loss,
-                len,
-                target_len,
-            } => {
+            Kernel::GaussianNll { mean, logvar, target, loss, len, target_len } => {
                 let mut out = self.take(loss);
-                let (m, lv, t, ls): (&[f32], &[f32], &[f32], &mut [f32]) = (
-                    self.f(mean),
-                    self.f(logvar),
-                    self.f(target),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (m, lv, t, ls): (&[f32], &[f32], &[f32], &mut [f32]) =
+                    (self.f(mean), self.f(logvar), self.f(target), bytemuck::cast_slice_mut(&mut out));
                 for i in 0..len as usize {
                     let diff = m[i] - t[i % target_len as usize];
                     ls[i] = diff * diff * (-lv[i]).exp() + lv[i];
@@ -505,10 +309,8 @@ impl CpuBackend {
             } => {
                 let (mut dm_out, mut dlv_out) = (self.take(d_mean), self.take(d_logvar));
                 let (m, lv, t, g) = (self.f(mean), self.f(logvar), self.f(target), self.f(d_loss));
-                let (dm, dlv): (&mut [f32], &mut [f32]) = (
-                    bytemuck::cast_slice_mut(&mut dm_out),
-                    bytemuck::cast_slice_mut(&mut dlv_out),
-                );
+                let (dm, dlv): (&mut [f32], &mut [f32]) =
+                    (bytemuck::cast_slice_mut(&mut dm_out), bytemuck::cast_slice_mut(&mut dlv_out));
                 for i in 0..len as usize {
                     let diff = m[i] - t[i % target_len as usize];
                     let inv_var = (-lv[i]).exp();
@@ -519,16 +321,9 @@ impl CpuBackend {
                 self.put(d_mean, dm_out);
                 self.put(d_logvar, dlv_out);
             }
-            Kernel::LogSumExp {
-                x,
-                y,
-                rows,
-                cols,
-                temperature,
-            } => {
+            Kernel::LogSumExp { x, y, rows, cols, temperature } => {
                 let mut out = self.take(y);
-                let (xs, ys): (&[f32], &mut [f32]) =
-                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     let row = &xs[r * c..(r + 1) * c];
@@ -538,40 +333,22 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::LogSumExpBackward {
-                x,
-                y,
-                dy,
-                dx,
-                rows,
-                cols,
-                temperature,
-                accumulate,
-            } => {
+            Kernel::LogSumExpBackward { x, y, dy, dx, rows, cols, temperature, accumulate } => {
                 let mut out = self.take(dx);
-                let (xs, ys, g, d): (&[f32], &[f32], &[f32], &mut [f32]) = (
-                    self.f(x),
-                    self.f(y),
-                    self.f(dy),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (xs, ys, g, d): (&[f32], &[f32], &[f32], &mut [f32]) =
+                    (self.f(x), self.f(y), self.f(dy), bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     for j in 0..c {
                         let i = r * c + j;
-                        store(
-                            &mut d[i],
-                            g[r] * ((xs[i] - ys[r]) / temperature).exp(),
-                            accumulate,
-                        );
+                        store(&mut d[i], g[r] * ((xs[i] - ys[r]) / temperature).exp(), accumulate);
                     }
                 }
                 self.put(dx, out);
             }
             Kernel::L2Normalize { x, y, rows, cols } => {
                 let mut out = self.take(y);
-                let (xs, ys): (&[f32], &mut [f32]) =
-                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     let norm = row_norm(&xs[r * c..(r + 1) * c]).max(L2_EPS);
@@ -581,38 +358,18 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::L2NormalizeBackward {
-                x,
-                y,
-                dy,
-                dx,
-                rows,
-                cols,
-                accumulate,
-            } => {
+            Kernel::L2NormalizeBackward { x, y, dy, dx, rows, cols, accumulate } => {
                 let mut out = self.take(dx);
-                let (xs, ys, g, d): (&[f32], &[f32], &[f32], &mut [f32]) = (
-                    self.f(x),
-                    self.f(y),
-                    self.f(dy),
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (xs, ys, g, d): (&[f32], &[f32], &[f32], &mut [f32]) =
+                    (self.f(x), self.f(y), self.f(dy), bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     let norm = row_norm(&xs[r * c..(r + 1) * c]);
                     let row = r * c..(r + 1) * c;
                     if norm > L2_EPS {
-                        let dot: f32 = ys[row.clone()]
-                            .iter()
-                            .zip(&g[row])
-                            .map(|(a, b)| a * b)
-                            .sum();
+                        let dot: f32 = ys[row.clone()].iter().zip(&g[row]).map(|(a, b)| a * b).sum();
                         for j in 0..c {
-                            store(
-                                &mut d[r * c + j],
-                                (g[r * c + j] - ys[r * c + j] * dot) / norm,
-                                accumulate,
-                            );
+                            store(&mut d[r * c + j], (g[r * c + j] - ys[r * c + j] * dot) / norm, accumulate);
                         }
                     } else {
                         for j in 0..c {
@@ -622,78 +379,38 @@ impl CpuBackend {
                 }
                 self.put(dx, out);
             }
-            Kernel::CopyColumns {
-                x,
-                y,
-                rows,
-                width,
-                x_stride,
-                x_off,
-                y_stride,
-                y_off,
-                accumulate,
-            } => {
+            Kernel::CopyColumns { x, y, rows, width, x_stride, x_off, y_stride, y_off, accumulate } => {
                 let mut out = self.take(y);
-                let (xs, ys): (&[f32], &mut [f32]) =
-                    (self.f(x), bytemuck::cast_slice_mut(&mut out));
+                let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 for r in 0..rows as usize {
                     for j in 0..width as usize {
                         let v = xs[r * x_stride as usize + x_off as usize + j];
-                        store(
-                            &mut ys[r * y_stride as usize + y_off as usize + j],
-                            v,
-                            accumulate,
-                        );
+                        store(&mut ys[r * y_stride as usize + y_off as usize + j], v, accumulate);
                     }
                 }
                 self.put(y, out);
             }
-            Kernel::GatherRows {
-                x,
-                index,
-                y,
-                rows,
-                cols,
-                x_rows,
-            } => {
+            Kernel::GatherRows { x, index, y, rows, cols, x_rows } => {
                 let mut out = self.take(y);
-                let (xs, idx, ys): (&[f32], &[u32], &mut [f32]) = (
-                    self.f(x),
-                    &self.buffers[index as usize],
-                    bytemuck::cast_slice_mut(&mut out),
-                );
+                let (xs, idx, ys): (&[f32], &[u32], &mut [f32]) =
+                    (self.f(x), &self.buffers[index as usize], bytemuck::cast_slice_mut(&mut out));
                 let c = cols as usize;
                 for r in 0..rows as usize {
                     let src = idx[r];
                     for j in 0..c {
-                        ys[r * c + j] = if src < x_rows {
-                            xs[src as usize * c + j]
-                        } else {
-                            0.0
-                        };
+                        ys[r * c + j] = if src < x_rows { xs[src as usize * c + j] } else { 0.0 };
                     }
                 }
                 self.put(y, out);
             }
-            Kernel::Random {
-                y,
-                counter,
-                len,
-                key,
-                stream,
-                dist,
-            } => {
+            Kernel::Random { y, counter, len, key, stream, dist } => {
                 let draw = self.buffers[counter as usize][0];
                 let out = &mut self.buffers[y as usize];
                 for i in 0..len {
                     let block = rng::device_block(key, stream, draw, i);
                     out[i as usize] = match dist {
-                        Distribution::Normal { mean, std } => {
-                            (mean + std * rng::normal_from_block(block)).to_bits()
-                        }
-                        Distribution::Uniform { lo, hi } => {
-                            (lo + (hi - lo) * rng::unit_f32(block[0])).to_bits()
-                        }
+                        Distribution::Normal { mean, std } => (mean + std * rng::normal_from_block(block)).to_bits(),
+                        Distribution::Uniform { lo, hi } => (lo + (hi - lo) * rng::unit_f32(block[0])).to_bits(),
                         Distribution::Index { n } => rng::index_from_word(block[0], n),
                     };
                 }
@@ -702,23 +419,10 @@ impl CpuBackend {
                 let c = &mut self.buffers[counter as usize][0];
                 *c = c.wrapping_add(1);
             }
-            Kernel::Adam {
-                param,
-                grad,
-                m,
-                v,
-                step,
-                len,
-                lr,
-                beta1,
-                beta2,
-                eps,
-                weight_decay,
-            } => {
+            Kernel::Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps, weight_decay } => {
                 let t = self.buffers[step as usize][0] as i32;
                 let (bc1, bc2) = (1.0 - beta1.powi(t), 1.0 - beta2.powi(t));
-                let (mut p_out, mut m_out, mut v_out) =
-                    (self.take(param), self.take(m), self.take(v));
+                let (mut p_out, mut m_out, mut v_out) = (self.take(param), self.take(m), self.take(v));
                 let g = self.f(grad);
                 let (ps, ms, vs): (&mut [f32], &mut [f32], &mut [f32]) = (
                     bytemuck::cast_slice_mut(&mut p_out),
@@ -735,15 +439,9 @@ impl CpuBackend {
                 self.put(m, m_out);
                 self.put(v, v_out);
             }
-            Kernel::Polyak {
-                target,
-                source,
-                len,
-                tau,
-            } => {
+            Kernel::Polyak { target, source, len, tau } => {
                 let mut out = self.take(target);
-                let (s, t): (&[f32], &mut [f32]) =
-                    (self.f(source), bytemuck::cast_slice_mut(&mut out));
+                let (s, t): (&[f32], &mut [f32]) = (self.f(source), bytemuck::cast_slice_mut(&mut out));
                 for i in 0..len as usize {
                     t[i] = (1.0 - tau) * t[i] + tau * s[i];
                 }
@@ -784,12 +482,7 @@ impl Backend for CpuBackend {
         Ok(self.buffers[id as usize].clone())
     }
 
-    fn compile(
-        &mut self,
-        _label: &str,
-        kernels: &[Kernel],
-        _tensors: &[TensorInfo],
-    ) -> Result<usize> {
+    fn compile(&mut self, _label: &str, kernels: &[Kernel], _tensors: &[TensorInfo]) -> Result<usize> {
         self.programs.push(kernels.to_vec());
         Ok(self.programs.len() - 1)
     }
@@ -837,6 +530,12 @@ fn sigmoid(x: f32) -> f32 {
 
 fn softplus(x: f32) -> f32 {
     x.max(0.0) + (-x.abs()).exp().ln_1p()
+}
+
+/// 1 − tanh²(u) = 4e^{−2|u|}/(1 + e^{−2|u|})², exact where 1 − tanh(u)² in f32 rounds to 0.
+fn one_minus_tanh_squared(u: f32) -> f32 {
+    let e = (-2.0 * u.abs()).exp();
+    4.0 * e / ((1.0 + e) * (1.0 + e))
 }
 
 fn row_norm(row: &[f32]) -> f32 {
@@ -915,51 +614,136 @@ fn soft_clamp_grads(x: f32, lo: f32, hi: f32, dy: f32) -> (f32, f32, f32) {
     (dt * s_inner, dy * (1.0 - s_outer), dt * (1.0 - s_inner))
 }
 
-fn matmul(
-    m: &Matmul,
-    a: &[f32],
-    b: &[f32],
-    bias: Option<&[f32]>,
-    c: &mut [f32],
-    mut pre: Option<&mut [f32]>,
-) {
-    let (rows, cols, depth) = (m.rows as usize, m.cols as usize, m.depth as usize);
-    let epilogue = bias.is_some() || m.act != Activation::Identity || pre.is_some();
-    for e in 0..m.batch as usize {
-        let a_base = m.a_off as usize + e * m.a_se as usize;
-        let b_base = m.b_off as usize + e * m.b_se as usize;
-        let c_base = m.c_off as usize + e * m.c_se as usize;
-        let a_extent = (rows - 1) * m.a_sm as usize + (depth - 1) * m.a_sk as usize + 1;
-        let b_extent = (depth - 1) * m.b_sk as usize + (cols - 1) * m.b_sn as usize + 1;
-        let av = ArrayView2::from_shape(
-            (rows, depth).strides((m.a_sm as usize, m.a_sk as usize)),
-            &a[a_base..a_base + a_extent],
+/// One strided product `c = a·b` (or `c += a·b`): a (m, k), b (k, n), c (m, n), each operand
+/// given as (base offset, row stride, column stride) into its buffer.
+struct Gemm {
+    m: usize,
+    k: usize,
+    n: usize,
+    a: (usize, usize, usize),
+    b: (usize, usize, usize),
+    c: (usize, usize, usize),
+    accumulate: bool,
+}
+
+impl Gemm {
+    fn run(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
+        let span = |(off, rs, cs): (usize, usize, usize), rows: usize, cols: usize| {
+            off..off + (rows - 1) * rs + (cols - 1) * cs + 1
+        };
+        let av =
+            ArrayView2::from_shape((self.m, self.k).strides((self.a.1, self.a.2)), &a[span(self.a, self.m, self.k)])
+                .expect("the builder checked the operand extents");
+        let bv =
+            ArrayView2::from_shape((self.k, self.n).strides((self.b.1, self.b.2)), &b[span(self.b, self.k, self.n)])
+                .expect("the builder checked the operand extents");
+        let mut cv = ArrayViewMut2::from_shape(
+            (self.m, self.n).strides((self.c.1, self.c.2)),
+            &mut c[span(self.c, self.m, self.n)],
         )
-        .expect("the builder checked the operand extents");
-        let bv = ArrayView2::from_shape(
-            (depth, cols).strides((m.b_sk as usize, m.b_sn as usize)),
-            &b[b_base..b_base + b_extent],
-        )
-        .expect("the builder checked the operand extents");
-        let c_block = &mut c[c_base..c_base + rows * cols];
-        let mut cv =
-            ArrayViewMut2::from_shape((rows, cols), &mut *c_block).expect("c is a dense block");
-        let beta = if m.accumulate { 1.0 } else { 0.0 };
+        .expect("the builder checked the output extent");
+        let beta = if self.accumulate { 1.0 } else { 0.0 };
         ndarray::linalg::general_mat_mul(1.0, &av, &bv, beta, &mut cv);
-        if epilogue {
-            for r in 0..rows {
-                for n in 0..cols {
-                    let i = r * cols + n;
-                    let mut v = c_block[i];
-                    if let Some(bias) = bias {
-                        v += bias[e * cols + n];
-                    }
-                    if let Some(p) = pre.as_mut() {
-                        p[c_base + i] = v;
-                    }
-                    c_block[i] = activate(m.act, v);
-                }
-            }
+    }
+}
+
+fn matmul(m: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32], mut pre: Option<&mut [f32]>) {
+    let (rows, cols) = (m.rows as usize, m.cols as usize);
+    for e in 0..m.batch as usize {
+        let c_base = m.c_off as usize + e * m.c_se as usize;
+        Gemm {
+            m: rows,
+            k: m.depth as usize,
+            n: cols,
+            a: (m.a_off as usize + e * m.a_se as usize, m.a_sm as usize, m.a_sk as usize),
+            b: (m.b_off as usize + e * m.b_se as usize, m.b_sk as usize, m.b_sn as usize),
+            c: (c_base, cols, 1),
+            accumulate: m.accumulate,
+        }
+        .run(a, b, c);
+        let block = c_base..c_base + rows * cols;
+        let member_bias = bias.map(|b| &b[e * cols..(e + 1) * cols]);
+        epilogue(&mut c[block.clone()], member_bias, 1, pre.as_mut().map(|p| &mut p[block]), m.act);
+    }
+}
+
+/// Adds the bias (`bias[(i / every) % len]`: per column for matmul, per channel for conv), stores
+/// the pre-activation and applies the activation, in place.
+fn epilogue(block: &mut [f32], bias: Option<&[f32]>, every: usize, mut pre: Option<&mut [f32]>, act: Activation) {
+    if bias.is_none() && pre.is_none() && act == Activation::Identity {
+        return;
+    }
+    for (i, v) in block.iter_mut().enumerate() {
+        if let Some(bias) = bias {
+            *v += bias[(i / every) % bias.len()];
+        }
+        if let Some(p) = pre.as_mut() {
+            p[i] = *v;
+        }
+        *v = activate(act, *v);
+    }
+}
+
+/// Conv1d sizes and the gemm of each (batch element, kernel tap): x (B, C_in, L), w (C_out, C_in,
+/// K), y (B, C_out, L_out). Tap k of w is the (C_out, C_in) matrix with strides (C_in·K, K).
+struct ConvDims {
+    batch: usize,
+    c_in: usize,
+    c_out: usize,
+    len: usize,
+    kernel: usize,
+    l_out: usize,
+}
+
+impl ConvDims {
+    fn new(batch: u32, c_in: u32, c_out: u32, len: u32, kernel: u32) -> Self {
+        let (len, kernel) = (len as usize, kernel as usize);
+        ConvDims {
+            batch: batch as usize,
+            c_in: c_in as usize,
+            c_out: c_out as usize,
+            len,
+            kernel,
+            l_out: len - kernel + 1,
+        }
+    }
+
+    /// y[b] (+)= W_k · x[b][:, k..]: a = w, b = x, c = y.
+    fn tap_forward(&self, b: usize, k: usize, accumulate: bool) -> Gemm {
+        Gemm {
+            m: self.c_out,
+            k: self.c_in,
+            n: self.l_out,
+            a: (k, self.c_in * self.kernel, self.kernel),
+            b: (b * self.c_in * self.len + k, self.len, 1),
+            c: (b * self.c_out * self.l_out, self.l_out, 1),
+            accumulate,
+        }
+    }
+
+    /// dx[b][:, k..] += W_kᵀ · dy[b]: a = w, b = dy, c = dx.
+    fn tap_backward_input(&self, b: usize, k: usize) -> Gemm {
+        Gemm {
+            m: self.c_in,
+            k: self.c_out,
+            n: self.l_out,
+            a: (k, self.kernel, self.c_in * self.kernel),
+            b: (b * self.c_out * self.l_out, self.l_out, 1),
+            c: (b * self.c_in * self.len + k, self.len, 1),
+            accumulate: true,
+        }
+    }
+
+    /// dW_k (+)= dy[b] · x[b][:, k..]ᵀ: a = dy, b = x, c = dw.
+    fn tap_backward_weight(&self, b: usize, k: usize, accumulate: bool) -> Gemm {
+        Gemm {
+            m: self.c_out,
+            k: self.l_out,
+            n: self.c_in,
+            a: (b * self.c_out * self.l_out, self.l_out, 1),
+            b: (b * self.c_in * self.len + k, 1, self.len),
+            c: (k, self.c_in * self.kernel, self.kernel),
+            accumulate,
         }
     }
 }

@@ -20,38 +20,14 @@ pub struct ShaderFile {
 
 /// Every shader file, by name. Entries refer to them by index.
 pub static FILES: [ShaderFile; 8] = [
-    ShaderFile {
-        name: "matmul.wgsl",
-        source: include_str!("../../shaders/matmul.wgsl"),
-    },
-    ShaderFile {
-        name: "elementwise.wgsl",
-        source: include_str!("../../shaders/elementwise.wgsl"),
-    },
-    ShaderFile {
-        name: "reduce.wgsl",
-        source: include_str!("../../shaders/reduce.wgsl"),
-    },
-    ShaderFile {
-        name: "conv1d.wgsl",
-        source: include_str!("../../shaders/conv1d.wgsl"),
-    },
-    ShaderFile {
-        name: "losses.wgsl",
-        source: include_str!("../../shaders/losses.wgsl"),
-    },
-    ShaderFile {
-        name: "copy.wgsl",
-        source: include_str!("../../shaders/copy.wgsl"),
-    },
-    ShaderFile {
-        name: "random.wgsl",
-        source: include_str!("../../shaders/random.wgsl"),
-    },
-    ShaderFile {
-        name: "optim.wgsl",
-        source: include_str!("../../shaders/optim.wgsl"),
-    },
+    ShaderFile { name: "matmul.wgsl", source: include_str!("../../shaders/matmul.wgsl") },
+    ShaderFile { name: "elementwise.wgsl", source: include_str!("../../shaders/elementwise.wgsl") },
+    ShaderFile { name: "reduce.wgsl", source: include_str!("../../shaders/reduce.wgsl") },
+    ShaderFile { name: "conv1d.wgsl", source: include_str!("../../shaders/conv1d.wgsl") },
+    ShaderFile { name: "losses.wgsl", source: include_str!("../../shaders/losses.wgsl") },
+    ShaderFile { name: "copy.wgsl", source: include_str!("../../shaders/copy.wgsl") },
+    ShaderFile { name: "random.wgsl", source: include_str!("../../shaders/random.wgsl") },
+    ShaderFile { name: "optim.wgsl", source: include_str!("../../shaders/optim.wgsl") },
 ];
 
 const MATMUL: usize = 0;
@@ -164,12 +140,7 @@ impl Entry {
             Entry::Matmul => spec!(MATMUL, "matmul", MatmulParams, [R, R, R, W, W]),
             Entry::Unary => spec!(ELEMENTWISE, "unary", UnaryParams, [R, W]),
             Entry::Binary => spec!(ELEMENTWISE, "binary", BinaryParams, [R, R, W]),
-            Entry::ActivationBackward => spec!(
-                ELEMENTWISE,
-                "activation_backward",
-                ActivationBackwardParams,
-                [R, R, W]
-            ),
+            Entry::ActivationBackward => spec!(ELEMENTWISE, "activation_backward", ActivationBackwardParams, [R, R, W]),
             Entry::Fill => spec!(ELEMENTWISE, "fill", FillParams, [W]),
             Entry::Reduce => spec!(REDUCE, "reduce", ReduceParams, [R, W]),
             Entry::ReduceBackward => {
@@ -193,26 +164,13 @@ impl Entry {
             Entry::TanhGaussian => {
                 spec!(LOSSES, "tanh_gaussian", TanhGaussianParams, [R, R, W, W])
             }
-            Entry::TanhGaussianBackward => spec!(
-                LOSSES,
-                "tanh_gaussian_backward",
-                TanhGaussianParams,
-                [R, R, R, R, R, W]
-            ),
+            Entry::TanhGaussianBackward => {
+                spec!(LOSSES, "tanh_gaussian_backward", TanhGaussianParams, [R, R, R, R, R, W])
+            }
             Entry::SoftClamp => spec!(LOSSES, "soft_clamp", SoftClampParams, [R, R, R, W]),
-            Entry::SoftClampBackward => spec!(
-                LOSSES,
-                "soft_clamp_backward",
-                SoftClampParams,
-                [R, R, R, R, W, W, W]
-            ),
+            Entry::SoftClampBackward => spec!(LOSSES, "soft_clamp_backward", SoftClampParams, [R, R, R, R, W, W, W]),
             Entry::GaussianNll => spec!(LOSSES, "gaussian_nll", NllParams, [R, R, R, W]),
-            Entry::GaussianNllBackward => spec!(
-                LOSSES,
-                "gaussian_nll_backward",
-                NllParams,
-                [R, R, R, R, W, W]
-            ),
+            Entry::GaussianNllBackward => spec!(LOSSES, "gaussian_nll_backward", NllParams, [R, R, R, R, W, W]),
             Entry::CopyColumns => spec!(COPY, "copy_columns", CopyColumnsParams, [R, W]),
             Entry::GatherRows => spec!(COPY, "gather_rows", GatherRowsParams, [R, R, W]),
             Entry::Random => spec!(RANDOM, "random", RandomParams, [R, W]),
@@ -440,18 +398,12 @@ pub struct Tuning {
 impl Tuning {
     /// The shapes measured best on lavapipe (see `shaders/README.md`).
     pub fn software() -> Self {
-        Tuning {
-            wg: 64,
-            matmul_wg: (8, 8),
-        }
+        Tuning { wg: 64, matmul_wg: (8, 8) }
     }
 
     /// A conventional choice for hardware GPUs (not tuned on one yet).
     pub fn hardware() -> Self {
-        Tuning {
-            wg: 64,
-            matmul_wg: (16, 16),
-        }
+        Tuning { wg: 64, matmul_wg: (16, 16) }
     }
 }
 
@@ -472,11 +424,7 @@ pub const MAX_GROUPS: u32 = 65535;
 /// A 2-D grid of `wg`-wide groups covering `n` invocations (see `flat_index` in the shaders).
 pub fn flat_groups(n: u32, wg: u32) -> [u32; 3] {
     let groups = n.div_ceil(wg).max(1);
-    if groups <= MAX_GROUPS {
-        [groups, 1, 1]
-    } else {
-        [MAX_GROUPS, groups.div_ceil(MAX_GROUPS), 1]
-    }
+    if groups <= MAX_GROUPS { [groups, 1, 1] } else { [MAX_GROUPS, groups.div_ceil(MAX_GROUPS), 1] }
 }
 
 fn bytes<T: Pod>(p: T) -> Vec<u8> {
@@ -504,9 +452,7 @@ pub const MATMUL_TILE: (u32, u32) = (4, 4);
 
 fn lower_matmul(m: &Matmul, tuning: &Tuning) -> Launch {
     let (wx, wy) = tuning.matmul_wg;
-    let flags = u32::from(m.bias.is_some())
-        | (u32::from(m.pre.is_some()) << 1)
-        | (u32::from(m.accumulate) << 2);
+    let flags = u32::from(m.bias.is_some()) | (u32::from(m.pre.is_some()) << 1) | (u32::from(m.accumulate) << 2);
     let params = MatmulParams {
         rows: m.rows,
         cols: m.cols,
@@ -549,12 +495,7 @@ fn lower_matmul(m: &Matmul, tuning: &Tuning) -> Launch {
     ];
     Launch {
         entry: Entry::Matmul,
-        constants: vec![
-            ("WG_X", wx),
-            ("WG_Y", wy),
-            ("A_MODE", a_mode),
-            ("B_MODE", b_mode),
-        ],
+        constants: vec![("WG_X", wx), ("WG_Y", wy), ("A_MODE", a_mode), ("B_MODE", b_mode)],
         params: bytes(params),
         slots: vec![t(m.a), t(m.b), opt_in(m.bias), t(m.c), opt_out(m.pre)],
         groups,
@@ -573,38 +514,13 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
     };
     match *kernel {
         Kernel::Matmul(ref m) => lower_matmul(m, tuning),
-        Kernel::Unary {
-            x,
-            y,
-            len,
-            op,
-            p0,
-            p1,
-            accumulate,
-        } => flat(
+        Kernel::Unary { x, y, len, op, p0, p1, accumulate } => flat(
             Entry::Unary,
-            bytes(UnaryParams {
-                len,
-                op: op.code(),
-                p0,
-                p1,
-                accumulate: accumulate.into(),
-                _pad: [0; 3],
-            }),
+            bytes(UnaryParams { len, op: op.code(), p0, p1, accumulate: accumulate.into(), _pad: [0; 3] }),
             vec![t(x), t(y)],
             len,
         ),
-        Kernel::Binary {
-            a,
-            b,
-            y,
-            len,
-            op,
-            a_bcast,
-            b_bcast,
-            scale,
-            accumulate,
-        } => flat(
+        Kernel::Binary { a, b, y, len, op, a_bcast, b_bcast, scale, accumulate } => flat(
             Entry::Binary,
             bytes(BinaryParams {
                 len,
@@ -619,81 +535,25 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
             vec![t(a), t(b), t(y)],
             len,
         ),
-        Kernel::ActivationBackward {
-            dy,
-            saved,
-            dx,
-            len,
-            act,
-            accumulate,
-        } => flat(
+        Kernel::ActivationBackward { dy, saved, dx, len, act, accumulate } => flat(
             Entry::ActivationBackward,
-            bytes(ActivationBackwardParams {
-                len,
-                act: act_code(act),
-                accumulate: accumulate.into(),
-                _pad: 0,
-            }),
+            bytes(ActivationBackwardParams { len, act: act_code(act), accumulate: accumulate.into(), _pad: 0 }),
             vec![t(dy), t(saved), t(dx)],
             len,
         ),
-        Kernel::Reduce {
-            x,
-            y,
-            outer,
-            n,
-            inner,
-            op,
-            accumulate,
-        } => flat(
+        Kernel::Reduce { x, y, outer, n, inner, op, accumulate } => flat(
             Entry::Reduce,
-            bytes(ReduceParams {
-                outer,
-                n,
-                inner,
-                op: op.code(),
-                accumulate: accumulate.into(),
-                _pad: [0; 3],
-            }),
+            bytes(ReduceParams { outer, n, inner, op: op.code(), accumulate: accumulate.into(), _pad: [0; 3] }),
             vec![t(x), t(y)],
             outer * inner,
         ),
-        Kernel::ReduceBackward {
-            x,
-            y,
-            dy,
-            dx,
-            outer,
-            n,
-            inner,
-            op,
-            accumulate,
-        } => flat(
+        Kernel::ReduceBackward { x, y, dy, dx, outer, n, inner, op, accumulate } => flat(
             Entry::ReduceBackward,
-            bytes(ReduceParams {
-                outer,
-                n,
-                inner,
-                op: op.code(),
-                accumulate: accumulate.into(),
-                _pad: [0; 3],
-            }),
+            bytes(ReduceParams { outer, n, inner, op: op.code(), accumulate: accumulate.into(), _pad: [0; 3] }),
             vec![t(x), t(y), t(dy), t(dx)],
             outer * inner,
         ),
-        Kernel::Conv1d {
-            x,
-            w,
-            bias,
-            y,
-            pre,
-            batch,
-            c_in,
-            c_out,
-            len_in,
-            kernel,
-            act,
-        } => flat(
+        Kernel::Conv1d { x, w, bias, y, pre, batch, c_in, c_out, len_in, kernel, act } => flat(
             Entry::Conv1d,
             bytes(ConvParams {
                 batch,
@@ -708,43 +568,13 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
             vec![t(x), t(w), opt_in(bias), t(y), opt_out(pre)],
             batch * c_out * (len_in - kernel + 1),
         ),
-        Kernel::Conv1dBackwardInput {
-            dy,
-            w,
-            dx,
-            batch,
-            c_in,
-            c_out,
-            len_in,
-            kernel,
-            accumulate,
-        } => flat(
+        Kernel::Conv1dBackwardInput { dy, w, dx, batch, c_in, c_out, len_in, kernel, accumulate } => flat(
             Entry::Conv1dBackwardInput,
-            bytes(ConvParams {
-                batch,
-                c_in,
-                c_out,
-                len_in,
-                kernel,
-                act: 0,
-                flags: 0,
-                accumulate: accumulate.into(),
-            }),
+            bytes(ConvParams { batch, c_in, c_out, len_in, kernel, act: 0, flags: 0, accumulate: accumulate.into() }),
             vec![t(dy), t(w), t(dx)],
             batch * c_in * len_in,
         ),
-        Kernel::Conv1dBackwardWeight {
-            dy,
-            x,
-            dw,
-            d_bias,
-            batch,
-            c_in,
-            c_out,
-            len_in,
-            kernel,
-            accumulate,
-        } => flat(
+        Kernel::Conv1dBackwardWeight { dy, x, dw, d_bias, batch, c_in, c_out, len_in, kernel, accumulate } => flat(
             Entry::Conv1dBackwardWeight,
             bytes(ConvParams {
                 batch,
@@ -759,26 +589,9 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
             vec![t(dy), t(x), t(dw), opt_out(d_bias)],
             c_out * c_in * kernel + c_out,
         ),
-        Kernel::TanhGaussian {
-            head,
-            noise,
-            action,
-            log_prob,
-            rows,
-            cols,
-            ls_min,
-            ls_max,
-        } => flat(
+        Kernel::TanhGaussian { head, noise, action, log_prob, rows, cols, ls_min, ls_max } => flat(
             Entry::TanhGaussian,
-            bytes(TanhGaussianParams {
-                rows,
-                cols,
-                ls_min,
-                ls_max,
-                flags: 0,
-                accumulate: 0,
-                _pad: [0; 2],
-            }),
+            bytes(TanhGaussianParams { rows, cols, ls_min, ls_max, flags: 0, accumulate: 0, _pad: [0; 2] }),
             vec![t(head), t(noise), t(action), t(log_prob)],
             rows,
         ),
@@ -805,71 +618,24 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
                 accumulate: accumulate.into(),
                 _pad: [0; 2],
             }),
-            vec![
-                t(head),
-                t(noise),
-                t(action),
-                opt_in(d_action),
-                opt_in(d_log_prob),
-                t(d_head),
-            ],
+            vec![t(head), t(noise), t(action), opt_in(d_action), opt_in(d_log_prob), t(d_head)],
             rows * cols,
         ),
-        Kernel::SoftClamp {
-            x,
-            lo,
-            hi,
-            y,
-            rows,
-            cols,
-        } => flat(
+        Kernel::SoftClamp { x, lo, hi, y, rows, cols } => flat(
             Entry::SoftClamp,
-            bytes(SoftClampParams {
-                rows,
-                cols,
-                accumulate: 0,
-                _pad: 0,
-            }),
+            bytes(SoftClampParams { rows, cols, accumulate: 0, _pad: 0 }),
             vec![t(x), t(lo), t(hi), t(y)],
             rows * cols,
         ),
-        Kernel::SoftClampBackward {
-            x,
-            lo,
-            hi,
-            dy,
-            dx,
-            dlo,
-            dhi,
-            rows,
-            cols,
-            accumulate,
-        } => flat(
+        Kernel::SoftClampBackward { x, lo, hi, dy, dx, dlo, dhi, rows, cols, accumulate } => flat(
             Entry::SoftClampBackward,
-            bytes(SoftClampParams {
-                rows,
-                cols,
-                accumulate: accumulate.into(),
-                _pad: 0,
-            }),
+            bytes(SoftClampParams { rows, cols, accumulate: accumulate.into(), _pad: 0 }),
             vec![t(x), t(lo), t(hi), t(dy), t(dx), t(dlo), t(dhi)],
             cols,
         ),
-        Kernel::GaussianNll {
-            mean,
-            logvar,
-            target,
-            loss,
-            len,
-            target_len,
-        } => flat(
+        Kernel::GaussianNll { mean, logvar, target, loss, len, target_len } => flat(
             Entry::GaussianNll,
-            bytes(NllParams {
-                len,
-                target_len,
-                d_loss_len: 1,
-                accumulate: 0,
-            }),
+            bytes(NllParams { len, target_len, d_loss_len: 1, accumulate: 0 }),
             vec![t(mean), t(logvar), t(target), t(loss)],
             len,
         ),
@@ -886,100 +652,32 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
             accumulate,
         } => flat(
             Entry::GaussianNllBackward,
-            bytes(NllParams {
-                len,
-                target_len,
-                d_loss_len,
-                accumulate: accumulate.into(),
-            }),
-            vec![
-                t(mean),
-                t(logvar),
-                t(target),
-                t(d_loss),
-                t(d_mean),
-                t(d_logvar),
-            ],
+            bytes(NllParams { len, target_len, d_loss_len, accumulate: accumulate.into() }),
+            vec![t(mean), t(logvar), t(target), t(d_loss), t(d_mean), t(d_logvar)],
             len,
         ),
-        Kernel::LogSumExp {
-            x,
-            y,
-            rows,
-            cols,
-            temperature,
-        } => flat(
-            Entry::LogSumExp,
-            bytes(RowParams {
-                rows,
-                cols,
-                temperature,
-                accumulate: 0,
-            }),
-            vec![t(x), t(y)],
-            rows,
-        ),
-        Kernel::LogSumExpBackward {
-            x,
-            y,
-            dy,
-            dx,
-            rows,
-            cols,
-            temperature,
-            accumulate,
-        } => flat(
+        Kernel::LogSumExp { x, y, rows, cols, temperature } => {
+            flat(Entry::LogSumExp, bytes(RowParams { rows, cols, temperature, accumulate: 0 }), vec![t(x), t(y)], rows)
+        }
+        Kernel::LogSumExpBackward { x, y, dy, dx, rows, cols, temperature, accumulate } => flat(
             Entry::LogSumExpBackward,
-            bytes(RowParams {
-                rows,
-                cols,
-                temperature,
-                accumulate: accumulate.into(),
-            }),
+            bytes(RowParams { rows, cols, temperature, accumulate: accumulate.into() }),
             vec![t(x), t(y), t(dy), t(dx)],
             rows * cols,
         ),
         Kernel::L2Normalize { x, y, rows, cols } => flat(
             Entry::L2Normalize,
-            bytes(RowParams {
-                rows,
-                cols,
-                temperature: 1.0,
-                accumulate: 0,
-            }),
+            bytes(RowParams { rows, cols, temperature: 1.0, accumulate: 0 }),
             vec![t(x), t(y)],
             rows,
         ),
-        Kernel::L2NormalizeBackward {
-            x,
-            y,
-            dy,
-            dx,
-            rows,
-            cols,
-            accumulate,
-        } => flat(
+        Kernel::L2NormalizeBackward { x, y, dy, dx, rows, cols, accumulate } => flat(
             Entry::L2NormalizeBackward,
-            bytes(RowParams {
-                rows,
-                cols,
-                temperature: 1.0,
-                accumulate: accumulate.into(),
-            }),
+            bytes(RowParams { rows, cols, temperature: 1.0, accumulate: accumulate.into() }),
             vec![t(x), t(y), t(dy), t(dx)],
             rows,
         ),
-        Kernel::CopyColumns {
-            x,
-            y,
-            rows,
-            width,
-            x_stride,
-            x_off,
-            y_stride,
-            y_off,
-            accumulate,
-        } => flat(
+        Kernel::CopyColumns { x, y, rows, width, x_stride, x_off, y_stride, y_off, accumulate } => flat(
             Entry::CopyColumns,
             bytes(CopyColumnsParams {
                 rows,
@@ -994,32 +692,13 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
             vec![t(x), t(y)],
             rows * width,
         ),
-        Kernel::GatherRows {
-            x,
-            index,
-            y,
-            rows,
-            cols,
-            x_rows,
-        } => flat(
+        Kernel::GatherRows { x, index, y, rows, cols, x_rows } => flat(
             Entry::GatherRows,
-            bytes(GatherRowsParams {
-                rows,
-                cols,
-                x_rows,
-                _pad: 0,
-            }),
+            bytes(GatherRowsParams { rows, cols, x_rows, _pad: 0 }),
             vec![t(x), t(index), t(y)],
             rows * cols,
         ),
-        Kernel::Random {
-            y,
-            counter,
-            len,
-            key,
-            stream,
-            dist,
-        } => {
+        Kernel::Random { y, counter, len, key, stream, dist } => {
             let (dist, p0, p1, n) = match dist {
                 Distribution::Normal { mean, std } => (0, mean, std, 0),
                 Distribution::Uniform { lo, hi } => (1, lo, hi, 0),
@@ -1027,16 +706,7 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
             };
             flat(
                 Entry::Random,
-                bytes(RandomParams {
-                    len,
-                    key0: key[0],
-                    key1: key[1],
-                    stream,
-                    dist,
-                    p0,
-                    p1,
-                    n,
-                }),
+                bytes(RandomParams { len, key0: key[0], key1: key[1], stream, dist, p0, p1, n }),
                 vec![t(counter), t(y)],
                 len,
             )
@@ -1048,56 +718,17 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
             slots: vec![t(counter)],
             groups: [1, 1, 1],
         },
-        Kernel::Adam {
-            param,
-            grad,
-            m,
-            v,
-            step,
-            len,
-            lr,
-            beta1,
-            beta2,
-            eps,
-            weight_decay,
-        } => flat(
+        Kernel::Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps, weight_decay } => flat(
             Entry::Adam,
-            bytes(AdamParams {
-                len,
-                lr,
-                beta1,
-                beta2,
-                eps,
-                weight_decay,
-                _pad: [0; 2],
-            }),
+            bytes(AdamParams { len, lr, beta1, beta2, eps, weight_decay, _pad: [0; 2] }),
             vec![t(grad), t(step), t(param), t(m), t(v)],
             len,
         ),
-        Kernel::Polyak {
-            target,
-            source,
-            len,
-            tau,
-        } => flat(
-            Entry::Polyak,
-            bytes(PolyakParams {
-                len,
-                tau,
-                _pad: [0; 2],
-            }),
-            vec![t(source), t(target)],
-            len,
-        ),
-        Kernel::Fill { y, len, bits } => flat(
-            Entry::Fill,
-            bytes(FillParams {
-                len,
-                bits,
-                _pad: [0; 2],
-            }),
-            vec![t(y)],
-            len,
-        ),
+        Kernel::Polyak { target, source, len, tau } => {
+            flat(Entry::Polyak, bytes(PolyakParams { len, tau, _pad: [0; 2] }), vec![t(source), t(target)], len)
+        }
+        Kernel::Fill { y, len, bits } => {
+            flat(Entry::Fill, bytes(FillParams { len, bits, _pad: [0; 2] }), vec![t(y)], len)
+        }
     }
 }

@@ -62,20 +62,17 @@ pub(crate) struct WgpuBackend {
 }
 
 /// Names the packages that provide Vulkan on Debian/Ubuntu.
-const VULKAN_HINT: &str = "install the Vulkan loader and Mesa's drivers (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers libvulkan1`)";
+const VULKAN_HINT: &str =
+    "install the Vulkan loader and Mesa's drivers (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers libvulkan1`)";
 
 fn describe(info: &wgpu::AdapterInfo) -> String {
-    format!(
-        "`{}` ({:?}, {:?})",
-        info.name, info.device_type, info.backend
-    )
+    format!("`{}` ({:?}, {:?})", info.name, info.device_type, info.backend)
 }
 
 impl WgpuBackend {
     /// Opens the software adapter (lavapipe) when `software`, else a hardware GPU adapter.
     pub(crate) fn new(software: bool) -> Result<Self> {
-        let instance =
-            wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
         let adapter = if software {
             pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
                 power_preference: wgpu::PowerPreference::None,
@@ -109,11 +106,10 @@ impl WgpuBackend {
             match best {
                 Some(a) => a,
                 None => {
-                    let found: Vec<String> =
-                        pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
-                            .iter()
-                            .map(|a| describe(&a.get_info()))
-                            .collect();
+                    let found: Vec<String> = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()))
+                        .iter()
+                        .map(|a| describe(&a.get_info()))
+                        .collect();
                     return Err(Error::Device(format!(
                         "no hardware GPU adapter found (only {}); install the GPU's Vulkan driver, or use --device software|cpu",
                         found.join(", ")
@@ -132,27 +128,18 @@ impl WgpuBackend {
             memory_hints: wgpu::MemoryHints::Performance,
             trace: wgpu::Trace::Off,
         }))
-        .map_err(|e| {
-            Error::Device(format!(
-                "adapter {}: request_device failed: {e}",
-                describe(&ainfo)
-            ))
-        })?;
+        .map_err(|e| Error::Device(format!("adapter {}: request_device failed: {e}", describe(&ainfo))))?;
         let uncaptured = Arc::new(Mutex::new(Vec::new()));
         let sink = Arc::clone(&uncaptured);
         device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
-            sink.lock()
-                .expect("error sink should not be poisoned")
-                .push(e.to_string());
+            sink.lock().expect("error sink should not be poisoned").push(e.to_string());
         }));
         let is_software = ainfo.device_type == wgpu::DeviceType::Cpu;
         let info = BackendInfo {
             backend: "wgpu".into(),
             adapter: ainfo.name.clone(),
             api: format!("{:?}", ainfo.backend),
-            driver: format!("{} {}", ainfo.driver, ainfo.driver_info)
-                .trim()
-                .to_string(),
+            driver: format!("{} {}", ainfo.driver, ainfo.driver_info).trim().to_string(),
             software: is_software,
         };
         let dummy = |label: &str| {
@@ -165,11 +152,7 @@ impl WgpuBackend {
         };
         let dummy_read = dummy("dummy.absent_input");
         let dummy_write = dummy("dummy.absent_output");
-        let mut tuning = if is_software {
-            Tuning::software()
-        } else {
-            Tuning::hardware()
-        };
+        let mut tuning = if is_software { Tuning::software() } else { Tuning::hardware() };
         // Tuning knob: RELCE_WGPU_MATMUL_WG=<x>x<y> overrides the matmul workgroup shape.
         if let Some((x, y)) = std::env::var("RELCE_WGPU_MATMUL_WG").ok().and_then(|v| {
             let (x, y) = v.split_once('x')?;
@@ -213,10 +196,7 @@ impl WgpuBackend {
     }
 
     fn check_uncaptured(&self, what: &str) -> Result<()> {
-        let mut errors = self
-            .uncaptured
-            .lock()
-            .expect("error sink should not be poisoned");
+        let mut errors = self.uncaptured.lock().expect("error sink should not be poisoned");
         if errors.is_empty() {
             return Ok(());
         }
@@ -244,19 +224,15 @@ impl WgpuBackend {
                     binding: i as u32 + 1,
                     visibility: wgpu::ShaderStages::COMPUTE,
                     ty: wgpu::BindingType::Buffer {
-                        ty: wgpu::BufferBindingType::Storage {
-                            read_only: *access == Access::Read,
-                        },
+                        ty: wgpu::BufferBindingType::Storage { read_only: *access == Access::Read },
                         has_dynamic_offset: false,
                         min_binding_size: None,
                     },
                     count: None,
                 });
             }
-            let bgl = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some(&label),
-                entries: &entries,
-            });
+            let bgl = device
+                .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(&label), entries: &entries });
             let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
                 label: Some(&label),
                 bind_group_layouts: &[Some(&bgl)],
@@ -266,11 +242,7 @@ impl WgpuBackend {
         })
     }
 
-    fn pipeline(
-        &mut self,
-        entry: Entry,
-        constants: &[(&'static str, u32)],
-    ) -> wgpu::ComputePipeline {
+    fn pipeline(&mut self, entry: Entry, constants: &[(&'static str, u32)]) -> wgpu::ComputePipeline {
         let key = (entry, constants.to_vec());
         if let Some(p) = self.pipelines.get(&key) {
             return p.clone();
@@ -290,16 +262,12 @@ impl WgpuBackend {
             })
             .clone();
         let layout = self.layout(entry).1.clone();
-        let overrides: Vec<(&str, f64)> =
-            constants.iter().map(|&(k, v)| (k, f64::from(v))).collect();
+        let overrides: Vec<(&str, f64)> = constants.iter().map(|&(k, v)| (k, f64::from(v))).collect();
         let label = format!(
             "{}/{}{}",
             file.name,
             spec.entry_point,
-            constants
-                .iter()
-                .map(|(k, v)| format!("[{k}={v}]"))
-                .collect::<String>()
+            constants.iter().map(|(k, v)| format!("[{k}={v}]")).collect::<String>()
         );
         let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
             label: Some(&label),
@@ -321,39 +289,26 @@ impl WgpuBackend {
         let name = format!("{program}/{}#{index}", spec.entry_point);
         let pipeline = self.pipeline(launch.entry, &launch.constants);
         let bgl = self.layout(launch.entry).0.clone();
-        let params = self
-            .device
-            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(&format!("{name}.params")),
-                contents: &launch.params,
-                usage: wgpu::BufferUsages::UNIFORM,
-            });
-        let mut entries = vec![wgpu::BindGroupEntry {
-            binding: 0,
-            resource: params.as_entire_binding(),
-        }];
+        let params = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some(&format!("{name}.params")),
+            contents: &launch.params,
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
+        let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params.as_entire_binding() }];
         for (i, slot) in launch.slots.iter().enumerate() {
             let buffer = match *slot {
                 Slot::Tensor(id) => &self.buffers[id as usize],
                 Slot::DummyRead => &self.dummy_read,
                 Slot::DummyWrite => &self.dummy_write,
             };
-            entries.push(wgpu::BindGroupEntry {
-                binding: i as u32 + 1,
-                resource: buffer.as_entire_binding(),
-            });
+            entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource: buffer.as_entire_binding() });
         }
         let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(&format!("{name}.bind_group")),
             layout: &bgl,
             entries: &entries,
         });
-        Dispatch {
-            pipeline,
-            bind_group,
-            groups: launch.groups,
-            _params: params,
-        }
+        Dispatch { pipeline, bind_group, groups: launch.groups, _params: params }
     }
 
     fn wait(&self, what: &str) -> Result<()> {
@@ -378,10 +333,7 @@ impl Backend for WgpuBackend {
     fn create(&mut self, id: BufferId, info: &TensorInfo) -> Result<()> {
         debug_assert_eq!(id as usize, self.buffers.len(), "ids are assigned densely");
         let bytes = (info.len() as u64 * 4).div_ceil(BUFFER_ALIGN) * BUFFER_ALIGN;
-        let max = self
-            .limits
-            .max_storage_buffer_binding_size
-            .min(self.limits.max_buffer_size);
+        let max = self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size);
         if bytes > max {
             return Err(Error::Tensor {
                 label: info.label.clone(),
@@ -396,9 +348,7 @@ impl Backend for WgpuBackend {
             Ok(s.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some(&label),
                 size: bytes,
-                usage: wgpu::BufferUsages::STORAGE
-                    | wgpu::BufferUsages::COPY_SRC
-                    | wgpu::BufferUsages::COPY_DST,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
                 mapped_at_creation: false,
             }))
         })?;
@@ -412,11 +362,7 @@ impl Backend for WgpuBackend {
         if words.is_empty() {
             return Ok(());
         }
-        self.queue.write_buffer(
-            &self.buffers[id as usize],
-            offset as u64 * 4,
-            bytemuck::cast_slice(words),
-        );
+        self.queue.write_buffer(&self.buffers[id as usize], offset as u64 * 4, bytemuck::cast_slice(words));
         Ok(())
     }
 
@@ -440,9 +386,7 @@ impl Backend for WgpuBackend {
             .clone();
         let mut encoder = self
             .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some(&format!("{label}.read")),
-            });
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(&format!("{label}.read")) });
         encoder.copy_buffer_to_buffer(&self.buffers[id as usize], 0, &staging, 0, size);
         self.queue.submit([encoder.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -454,9 +398,7 @@ impl Backend for WgpuBackend {
             .map_err(|_| Error::Gpu(format!("{what}: the map callback never ran")))?
             .map_err(|e| Error::Gpu(format!("{what}: mapping failed: {e}")))?;
         let words = {
-            let view = staging
-                .get_mapped_range(..)
-                .map_err(|e| Error::Gpu(format!("{what}: {e}")))?;
+            let view = staging.get_mapped_range(..).map_err(|e| Error::Gpu(format!("{what}: {e}")))?;
             bytemuck::cast_slice::<u8, u32>(&view)[..len].to_vec()
         };
         staging.unmap();
@@ -464,12 +406,7 @@ impl Backend for WgpuBackend {
         Ok(words)
     }
 
-    fn compile(
-        &mut self,
-        label: &str,
-        kernels: &[Kernel],
-        _tensors: &[TensorInfo],
-    ) -> Result<usize> {
+    fn compile(&mut self, label: &str, kernels: &[Kernel], _tensors: &[TensorInfo]) -> Result<usize> {
         let tuning = self.tuning;
         let dispatches = self.scoped(&format!("compiling program `{label}`"), |s| {
             Ok(kernels
@@ -478,10 +415,7 @@ impl Backend for WgpuBackend {
                 .map(|(i, k)| s.dispatch(label, i, &shaders::lower(k, &tuning)))
                 .collect::<Vec<_>>())
         })?;
-        self.programs.push(CompiledProgram {
-            label: label.to_string(),
-            dispatches,
-        });
+        self.programs.push(CompiledProgram { label: label.to_string(), dispatches });
         Ok(self.programs.len() - 1)
     }
 
@@ -489,16 +423,11 @@ impl Backend for WgpuBackend {
         let label = self.programs[program].label.clone();
         self.scoped(&format!("running program `{label}`"), |s| {
             let p = &s.programs[program];
-            let mut encoder = s
-                .device
-                .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                    label: Some(&p.label),
-                });
+            let mut encoder =
+                s.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(&p.label) });
             {
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some(&p.label),
-                    timestamp_writes: None,
-                });
+                let mut pass = encoder
+                    .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&p.label), timestamp_writes: None });
                 for d in &p.dispatches {
                     pass.set_pipeline(&d.pipeline);
                     pass.set_bind_group(0, &d.bind_group, &[]);

@@ -2,18 +2,11 @@
 //! awkward shapes (37×17×5, E = 7, lengths not a multiple of the workgroup size).
 
 use relce_gpu::compute::kernel::Matmul;
-use relce_gpu::compute::{
-    Activation, AdamConfig, BinaryOp, Distribution, Kernel, ReduceOp, UnaryOp,
-};
+use relce_gpu::compute::{Activation, AdamConfig, BinaryOp, Distribution, Kernel, ReduceOp, UnaryOp};
 
 use super::{Tolerance, cpu_vs_software, input};
 
-const ACTS: [Activation; 4] = [
-    Activation::Identity,
-    Activation::Relu,
-    Activation::Swish,
-    Activation::Tanh,
-];
+const ACTS: [Activation; 4] = [Activation::Identity, Activation::Relu, Activation::Swish, Activation::Tanh];
 
 #[test]
 fn linear_forward_should_match_cpu() {
@@ -23,11 +16,8 @@ fn linear_forward_should_match_cpu() {
                 let case = format!("linear e={e} shared_x={shared_x} {act:?} bias={with_bias}");
                 cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                     let (b, i, o) = (37, 17, 5);
-                    let x = if shared_x {
-                        input(d, "x", &[b, i], -2.0, 2.0)
-                    } else {
-                        input(d, "x", &[e, b, i], -2.0, 2.0)
-                    };
+                    let x =
+                        if shared_x { input(d, "x", &[b, i], -2.0, 2.0) } else { input(d, "x", &[e, b, i], -2.0, 2.0) };
                     let w = input(d, "w", &[e, i, o], -0.5, 0.5);
                     let bias = with_bias.then(|| input(d, "b", &[e, o], -0.5, 0.5));
                     let y = d.tensor("y", &[e, b, o])?;
@@ -85,12 +75,7 @@ fn strided_matmul_should_match_cpu() {
         (3, 38, 22, 45, true, false, true, true),
     ];
     for (batch, m, n, k, a_t, b_t, a_bcast, accumulate) in shapes {
-        for (pad, offsets) in [
-            (false, [3u32, 5, 2]),
-            (true, [4, 8, 0]),
-            (true, [0, 0, 0]),
-            (false, [0, 0, 0]),
-        ] {
+        for (pad, offsets) in [(false, [3u32, 5, 2]), (true, [4, 8, 0]), (true, [0, 0, 0]), (false, [0, 0, 0])] {
             let case = format!(
                 "matmul {batch}×({m}×{n}×{k}) a_t={a_t} b_t={b_t} bcast={a_bcast} acc={accumulate} pad={pad} off={offsets:?}"
             );
@@ -98,16 +83,8 @@ fn strided_matmul_should_match_cpu() {
                 let [a_off, b_off, c_off] = offsets;
                 let up = |v: u32| if pad { v.div_ceil(4) * 4 } else { v };
                 // Leading dimension (padded when `pad`), then the member stride.
-                let (a_sm, a_sk, a_se) = if a_t {
-                    (1, up(m), up(m) * k)
-                } else {
-                    (up(k), 1, m * up(k))
-                };
-                let (b_sk, b_sn, b_se) = if b_t {
-                    (1, up(k), n * up(k))
-                } else {
-                    (up(n), 1, k * up(n))
-                };
+                let (a_sm, a_sk, a_se) = if a_t { (1, up(m), up(m) * k) } else { (up(k), 1, m * up(k)) };
+                let (b_sk, b_sn, b_se) = if b_t { (1, up(k), n * up(k)) } else { (up(n), 1, k * up(n)) };
                 let a_members = if a_bcast { 1 } else { batch };
                 let a = input(d, "a", &[(a_off + a_members * a_se) as usize], -1.0, 1.0);
                 let b = input(d, "b", &[(b_off + batch * b_se) as usize], -1.0, 1.0);
@@ -148,27 +125,23 @@ fn strided_matmul_should_match_cpu() {
 fn aligned_linear_should_match_cpu() {
     for (e, b, i, o) in [(1, 37, 16, 8), (7, 13, 20, 12), (2, 64, 32, 36)] {
         for act in ACTS {
-            cpu_vs_software(
-                &format!("aligned linear {e}×({b}×{i}→{o}) {act:?}"),
-                Tolerance::DEFAULT,
-                |d| {
-                    let x = input(d, "x", &[e, b, i], -2.0, 2.0);
-                    let w = input(d, "w", &[e, i, o], -0.5, 0.5);
-                    let bias = input(d, "b", &[e, o], -0.5, 0.5);
-                    let y = d.tensor("y", &[e, b, o])?;
-                    let pre = d.tensor("pre", &[e, b, o])?;
-                    let dy = input(d, "dy", &[e, b, o], -1.0, 1.0);
-                    let dx = d.tensor("dx", &[e, b, i])?;
-                    let dw = d.tensor("dw", &[e, i, o])?;
-                    let p = d.program("t", |r| {
-                        r.linear(x, w, Some(bias), y, Some(pre), act)?;
-                        r.linear_backward_input(dy, w, dx, false)?;
-                        r.linear_backward_weight(x, dy, dw, false)
-                    })?;
-                    d.run(&p)?;
-                    Ok(vec![y, pre, dx, dw])
-                },
-            );
+            cpu_vs_software(&format!("aligned linear {e}×({b}×{i}→{o}) {act:?}"), Tolerance::DEFAULT, |d| {
+                let x = input(d, "x", &[e, b, i], -2.0, 2.0);
+                let w = input(d, "w", &[e, i, o], -0.5, 0.5);
+                let bias = input(d, "b", &[e, o], -0.5, 0.5);
+                let y = d.tensor("y", &[e, b, o])?;
+                let pre = d.tensor("pre", &[e, b, o])?;
+                let dy = input(d, "dy", &[e, b, o], -1.0, 1.0);
+                let dx = d.tensor("dx", &[e, b, i])?;
+                let dw = d.tensor("dw", &[e, i, o])?;
+                let p = d.program("t", |r| {
+                    r.linear(x, w, Some(bias), y, Some(pre), act)?;
+                    r.linear_backward_input(dy, w, dx, false)?;
+                    r.linear_backward_weight(x, dy, dw, false)
+                })?;
+                d.run(&p)?;
+                Ok(vec![y, pre, dx, dw])
+            });
         }
     }
 }
@@ -194,11 +167,7 @@ fn unary_should_match_cpu() {
             cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                 let x = input(d, "x", &[37, 17, 5], lo, hi);
                 let y = input(d, "y", &[37, 17, 5], -1.0, 1.0);
-                let (p0, p1) = if op == UnaryOp::Clamp {
-                    (-0.3, 0.7)
-                } else {
-                    (0.7, -0.3)
-                };
+                let (p0, p1) = if op == UnaryOp::Clamp { (-0.3, 0.7) } else { (0.7, -0.3) };
                 let p = d.program("t", |r| r.unary(x, y, op, p0, p1, accumulate))?;
                 d.run(&p)?;
                 Ok(vec![y])
@@ -232,12 +201,8 @@ fn binary_should_match_cpu() {
         BinaryOp::Greater,
     ];
     // (a shape, b shape): same, scalar, row vector, column.
-    let shapes: [(&[usize], &[usize]); 4] = [
-        (&[37, 17], &[37, 17]),
-        (&[37, 17], &[1]),
-        (&[17], &[37, 17]),
-        (&[37, 17], &[37, 1]),
-    ];
+    let shapes: [(&[usize], &[usize]); 4] =
+        [(&[37, 17], &[37, 17]), (&[37, 17], &[1]), (&[17], &[37, 17]), (&[37, 17], &[37, 1])];
     for op in ops {
         for (sa, sb) in shapes {
             for accumulate in [false, true] {
@@ -264,9 +229,7 @@ fn activation_backward_should_match_cpu() {
                 let dy = input(d, "dy", &[37, 17], -1.0, 1.0);
                 let saved = input(d, "saved", &[37, 17], -3.0, 3.0);
                 let dx = input(d, "dx", &[37, 17], -1.0, 1.0);
-                let p = d.program("t", |r| {
-                    r.activation_backward(dy, saved, dx, act, accumulate)
-                })?;
+                let p = d.program("t", |r| r.activation_backward(dy, saved, dx, act, accumulate))?;
                 d.run(&p)?;
                 Ok(vec![dx])
             });
@@ -309,12 +272,7 @@ fn reduce_and_backward_should_match_cpu() {
 
 #[test]
 fn conv1d_and_backward_should_match_cpu() {
-    for (batch, c_in, c_out, len, k) in [
-        (5, 16, 16, 20, 4),
-        (3, 7, 5, 11, 2),
-        (37, 3, 2, 9, 1),
-        (2, 4, 6, 5, 5),
-    ] {
+    for (batch, c_in, c_out, len, k) in [(5, 16, 16, 20, 4), (3, 7, 5, 11, 2), (37, 3, 2, 9, 1), (2, 4, 6, 5, 5)] {
         for act in ACTS {
             for with_bias in [true, false] {
                 for accumulate in [false, true] {
@@ -350,13 +308,11 @@ fn conv1d_and_backward_should_match_cpu() {
 fn tanh_gaussian_and_backward_should_match_cpu() {
     for (with_da, with_dlp) in [(true, true), (true, false), (false, true)] {
         for accumulate in [false, true] {
-            let case =
-                format!("tanh_gaussian d_action={with_da} d_log_prob={with_dlp} acc={accumulate}");
-            // ln(1 − tanh²u + 1e-6) is ill-conditioned as |u| grows (one ulp of tanh moves it by
-            // 1.2e-7 / (1 − t²)), so the head stays where |u| < ~4.5 and the tolerance is 1e-3 abs.
-            cpu_vs_software(&case, Tolerance::loose(1e-3, 1e-4), |d| {
+            let case = format!("tanh_gaussian d_action={with_da} d_log_prob={with_dlp} acc={accumulate}");
+            // 1 − tanh² is computed as sech²(u) on both backends, so saturated actions compare well.
+            cpu_vs_software(&case, Tolerance::loose(1e-4, 1e-4), |d| {
                 let (rows, cols) = (37, 5);
-                let head = input(d, "head", &[rows, 2 * cols], -1.0, 0.5);
+                let head = input(d, "head", &[rows, 2 * cols], -3.0, 3.0);
                 let noise = input(d, "noise", &[rows, cols], -2.0, 2.0);
                 let action = d.tensor("action", &[rows, cols])?;
                 let log_prob = d.tensor("log_prob", &[rows])?;
@@ -388,40 +344,31 @@ fn tanh_gaussian_and_backward_should_match_cpu() {
 #[test]
 fn soft_clamp_and_backward_should_match_cpu() {
     for accumulate in [false, true] {
-        cpu_vs_software(
-            &format!("soft_clamp acc={accumulate}"),
-            Tolerance::DEFAULT,
-            |d| {
-                let (rows, cols) = (37, 17);
-                let x = input(d, "x", &[rows, cols], -15.0, 5.0);
-                let lo = input(d, "lo", &[cols], -10.0, -5.0);
-                let hi = input(d, "hi", &[cols], -1.0, 1.0);
-                let y = d.tensor("y", &[rows, cols])?;
-                let dy = input(d, "dy", &[rows, cols], -1.0, 1.0);
-                let dx = input(d, "dx", &[rows, cols], -1.0, 1.0);
-                let dlo = input(d, "dlo", &[cols], -1.0, 1.0);
-                let dhi = input(d, "dhi", &[cols], -1.0, 1.0);
-                let p = d.program("t", |r| {
-                    r.soft_clamp(x, lo, hi, y)?;
-                    r.soft_clamp_backward(x, lo, hi, dy, dx, dlo, dhi, accumulate)
-                })?;
-                d.run(&p)?;
-                Ok(vec![y, dx, dlo, dhi])
-            },
-        );
+        cpu_vs_software(&format!("soft_clamp acc={accumulate}"), Tolerance::DEFAULT, |d| {
+            let (rows, cols) = (37, 17);
+            let x = input(d, "x", &[rows, cols], -15.0, 5.0);
+            let lo = input(d, "lo", &[cols], -10.0, -5.0);
+            let hi = input(d, "hi", &[cols], -1.0, 1.0);
+            let y = d.tensor("y", &[rows, cols])?;
+            let dy = input(d, "dy", &[rows, cols], -1.0, 1.0);
+            let dx = input(d, "dx", &[rows, cols], -1.0, 1.0);
+            let dlo = input(d, "dlo", &[cols], -1.0, 1.0);
+            let dhi = input(d, "dhi", &[cols], -1.0, 1.0);
+            let p = d.program("t", |r| {
+                r.soft_clamp(x, lo, hi, y)?;
+                r.soft_clamp_backward(x, lo, hi, dy, dx, dlo, dhi, accumulate)
+            })?;
+            d.run(&p)?;
+            Ok(vec![y, dx, dlo, dhi])
+        });
     }
 }
 
 #[test]
 fn gaussian_nll_and_backward_should_match_cpu() {
-    for (target_shape, dloss_shape) in [
-        (&[7usize, 37, 5][..], &[7usize, 37, 5][..]),
-        (&[37, 5][..], &[1][..]),
-    ] {
+    for (target_shape, dloss_shape) in [(&[7usize, 37, 5][..], &[7usize, 37, 5][..]), (&[37, 5][..], &[1][..])] {
         for accumulate in [false, true] {
-            let case = format!(
-                "gaussian_nll target={target_shape:?} d_loss={dloss_shape:?} acc={accumulate}"
-            );
+            let case = format!("gaussian_nll target={target_shape:?} d_loss={dloss_shape:?} acc={accumulate}");
             cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                 let shape = [7usize, 37, 5];
                 let mean = input(d, "mean", &shape, -2.0, 2.0);
@@ -445,28 +392,24 @@ fn gaussian_nll_and_backward_should_match_cpu() {
 #[test]
 fn logsumexp_and_l2_normalize_should_match_cpu() {
     for accumulate in [false, true] {
-        cpu_vs_software(
-            &format!("logsumexp/l2 acc={accumulate}"),
-            Tolerance::DEFAULT,
-            |d| {
-                let (rows, cols) = (37, 17);
-                let x = input(d, "x", &[rows, cols], -20.0, 20.0);
-                let y = d.tensor("y", &[rows])?;
-                let dy = input(d, "dy", &[rows], -1.0, 1.0);
-                let dx = input(d, "dx", &[rows, cols], -1.0, 1.0);
-                let n = d.tensor("n", &[rows, cols])?;
-                let dn = input(d, "dn", &[rows, cols], -1.0, 1.0);
-                let dxn = input(d, "dxn", &[rows, cols], -1.0, 1.0);
-                let p = d.program("t", |r| {
-                    r.logsumexp(x, y, 0.7)?;
-                    r.logsumexp_backward(x, y, dy, dx, 0.7, accumulate)?;
-                    r.l2_normalize(x, n)?;
-                    r.l2_normalize_backward(x, n, dn, dxn, accumulate)
-                })?;
-                d.run(&p)?;
-                Ok(vec![y, dx, n, dxn])
-            },
-        );
+        cpu_vs_software(&format!("logsumexp/l2 acc={accumulate}"), Tolerance::DEFAULT, |d| {
+            let (rows, cols) = (37, 17);
+            let x = input(d, "x", &[rows, cols], -20.0, 20.0);
+            let y = d.tensor("y", &[rows])?;
+            let dy = input(d, "dy", &[rows], -1.0, 1.0);
+            let dx = input(d, "dx", &[rows, cols], -1.0, 1.0);
+            let n = d.tensor("n", &[rows, cols])?;
+            let dn = input(d, "dn", &[rows, cols], -1.0, 1.0);
+            let dxn = input(d, "dxn", &[rows, cols], -1.0, 1.0);
+            let p = d.program("t", |r| {
+                r.logsumexp(x, y, 0.7)?;
+                r.logsumexp_backward(x, y, dy, dx, 0.7, accumulate)?;
+                r.l2_normalize(x, n)?;
+                r.l2_normalize_backward(x, n, dn, dxn, accumulate)
+            })?;
+            d.run(&p)?;
+            Ok(vec![y, dx, n, dxn])
+        });
     }
     cpu_vs_software("l2_normalize of zero rows", Tolerance::DEFAULT, |d| {
         let x = d.tensor("x", &[3, 4])?;
@@ -485,17 +428,13 @@ fn logsumexp_and_l2_normalize_should_match_cpu() {
 #[test]
 fn copy_columns_and_gather_rows_should_match_cpu() {
     for accumulate in [false, true] {
-        cpu_vs_software(
-            &format!("copy_columns acc={accumulate}"),
-            Tolerance::DEFAULT,
-            |d| {
-                let x = input(d, "x", &[37, 17], -1.0, 1.0);
-                let y = input(d, "y", &[37, 23], -1.0, 1.0);
-                let p = d.program("t", |r| r.copy_columns(x, 3, y, 11, 9, accumulate))?;
-                d.run(&p)?;
-                Ok(vec![y])
-            },
-        );
+        cpu_vs_software(&format!("copy_columns acc={accumulate}"), Tolerance::DEFAULT, |d| {
+            let x = input(d, "x", &[37, 17], -1.0, 1.0);
+            let y = input(d, "y", &[37, 23], -1.0, 1.0);
+            let p = d.program("t", |r| r.copy_columns(x, 3, y, 11, 9, accumulate))?;
+            d.run(&p)?;
+            Ok(vec![y])
+        });
     }
     cpu_vs_software("gather_rows", Tolerance::DEFAULT, |d| {
         let x = input(d, "x", &[50, 17], -1.0, 1.0);
@@ -522,37 +461,10 @@ fn random_should_match_cpu() {
         let index2 = d.tensor_u32("index2", &[70])?;
         let p = d.program("t", |r| {
             r.increment(counter)?;
-            r.random(
-                normal,
-                counter,
-                0x1234_5678_9abc_def0,
-                "noise",
-                Distribution::Normal {
-                    mean: 0.5,
-                    std: 2.0,
-                },
-            )?;
-            r.random(
-                uniform,
-                counter,
-                3,
-                "act",
-                Distribution::Uniform { lo: -1.0, hi: 1.0 },
-            )?;
-            r.random(
-                index,
-                counter,
-                3,
-                "batch",
-                Distribution::Index { n: 1_000_003 },
-            )?;
-            r.random(
-                index2,
-                counter,
-                u64::MAX,
-                "batch",
-                Distribution::Index { n: u32::MAX },
-            )
+            r.random(normal, counter, 0x1234_5678_9abc_def0, "noise", Distribution::Normal { mean: 0.5, std: 2.0 })?;
+            r.random(uniform, counter, 3, "act", Distribution::Uniform { lo: -1.0, hi: 1.0 })?;
+            r.random(index, counter, 3, "batch", Distribution::Index { n: 1_000_003 })?;
+            r.random(index2, counter, u64::MAX, "batch", Distribution::Index { n: u32::MAX })
         })?;
         d.run(&p)?;
         d.run(&p)?;
@@ -573,14 +485,7 @@ fn adam_polyak_fill_should_match_cpu() {
             let target = input(d, "target", &[n], -1.0, 1.0);
             let p = d.program("t", |r| {
                 r.increment(step)?;
-                r.adam(
-                    param,
-                    grad,
-                    m,
-                    v,
-                    step,
-                    AdamConfig::new(3e-4).with_weight_decay(wd),
-                )?;
+                r.adam(param, grad, m, v, step, AdamConfig::new(3e-4).with_weight_decay(wd))?;
                 r.polyak(target, param, 0.005)
             })?;
             for _ in 0..5 {

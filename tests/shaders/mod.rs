@@ -31,8 +31,7 @@ pub fn data(name: &str, len: usize, lo: f32, hi: f32) -> Vec<f32> {
 /// Creates an f32 tensor filled from `data(label, ..)`.
 pub fn input(d: &mut Device, label: &str, shape: &[usize], lo: f32, hi: f32) -> Tensor {
     let len = shape.iter().product();
-    d.tensor_from(label, shape, &data(label, len, lo, hi))
-        .expect("test tensors should be creatable")
+    d.tensor_from(label, shape, &data(label, len, lo, hi)).expect("test tensors should be creatable")
 }
 
 /// |a − b| ≤ abs + rel·max(|a|, |b|) elementwise.
@@ -43,10 +42,7 @@ pub struct Tolerance {
 }
 
 impl Tolerance {
-    pub const DEFAULT: Tolerance = Tolerance {
-        abs: 1e-5,
-        rel: 1e-4,
-    };
+    pub const DEFAULT: Tolerance = Tolerance { abs: 1e-5, rel: 1e-4 };
 
     pub fn loose(abs: f32, rel: f32) -> Tolerance {
         Tolerance { abs, rel }
@@ -56,11 +52,7 @@ impl Tolerance {
 /// Runs `build` (create inputs, record, compile, run; return the tensors to compare) on the cpu
 /// backend and on the software adapter, and compares every returned tensor: u32 exactly, f32 within
 /// `tol`. Panics naming the case, the tensor and the worst element.
-pub fn cpu_vs_software(
-    case: &str,
-    tol: Tolerance,
-    build: impl Fn(&mut Device) -> Result<Vec<Tensor>>,
-) {
+pub fn cpu_vs_software(case: &str, tol: Tolerance, build: impl Fn(&mut Device) -> Result<Vec<Tensor>>) {
     let Some(mut gpu) = software() else { return };
     let mut cpu = Device::new(DeviceChoice::Cpu).expect("cpu backend always opens");
     let outs_cpu = build(&mut cpu).unwrap_or_else(|e| panic!("{case} on cpu: {e}"));
@@ -90,11 +82,7 @@ pub fn cpu_vs_software(
                     if !ok {
                         bad += 1;
                         let excess = (x - y).abs() / (tol.abs + tol.rel * x.abs().max(y.abs()));
-                        let excess = if excess.is_nan() {
-                            f32::INFINITY
-                        } else {
-                            excess
-                        };
+                        let excess = if excess.is_nan() { f32::INFINITY } else { excess };
                         if worst.is_none_or(|(_, w)| excess > w) {
                             worst = Some((i, excess));
                         }

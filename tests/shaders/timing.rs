@@ -24,11 +24,7 @@ fn time_runs(d: &mut Device, p: &relce_gpu::compute::Program, runs: usize) -> f6
 #[ignore]
 fn timing_linear_forward_256() {
     let Some(mut d) = software() else { return };
-    for (b, i, o, e) in [
-        (256, 256, 256, 1),
-        (1024, 1024, 1024, 1),
-        (256, 200, 200, 7),
-    ] {
+    for (b, i, o, e) in [(256, 256, 256, 1), (1024, 1024, 1024, 1), (256, 200, 200, 7)] {
         let x = input(&mut d, "x", &[e, b, i], -1.0, 1.0);
         let w = input(&mut d, "w", &[e, i, o], -1.0, 1.0);
         let bias = input(&mut d, "b", &[e, o], -1.0, 1.0);
@@ -59,9 +55,7 @@ fn timing_dispatch_overhead() {
     let Some(mut d) = software() else { return };
     let x = input(&mut d, "x", &[64], -1.0, 1.0);
     let y = d.tensor("y", &[64]).unwrap();
-    let one = d
-        .program("one", |r| r.unary(x, y, UnaryOp::Exp, 0.0, 0.0, false))
-        .unwrap();
+    let one = d.program("one", |r| r.unary(x, y, UnaryOp::Exp, 0.0, 0.0, false)).unwrap();
     let many = d
         .program("many", |r| {
             for _ in 0..200 {

@@ -11,14 +11,11 @@ fn shader_dir() -> PathBuf {
 }
 
 fn parse(name: &str, src: &str) -> (naga::Module, naga::valid::ModuleInfo) {
-    let module = naga::front::wgsl::parse_str(src)
+    let module =
+        naga::front::wgsl::parse_str(src).unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(src, name)));
+    let info = naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::all())
+        .validate(&module)
         .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(src, name)));
-    let info = naga::valid::Validator::new(
-        naga::valid::ValidationFlags::all(),
-        naga::valid::Capabilities::all(),
-    )
-    .validate(&module)
-    .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(src, name)));
     (module, info)
 }
 
@@ -42,9 +39,10 @@ fn every_shader_file_is_registered_and_embedded_as_on_disk() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "wgsl") {
             let name = path.file_name().unwrap().to_str().unwrap();
-            let file = FILES.iter().find(|f| f.name == name).unwrap_or_else(|| {
-                panic!("shaders/{name} is not in the registry (shaders.rs FILES)")
-            });
+            let file = FILES
+                .iter()
+                .find(|f| f.name == name)
+                .unwrap_or_else(|| panic!("shaders/{name} is not in the registry (shaders.rs FILES)"));
             assert_eq!(file.source, std::fs::read_to_string(&path).unwrap());
         }
     }
@@ -80,11 +78,7 @@ fn registry_matches_shader_interfaces() {
             if ep_info[handle].is_empty() {
                 continue;
             }
-            assert_eq!(
-                binding.group, 0,
-                "{}: {:?} not in group 0",
-                file.name, var.name
-            );
+            assert_eq!(binding.group, 0, "{}: {:?} not in group 0", file.name, var.name);
             used.push(binding.binding);
             if binding.binding == 0 {
                 let ty = &module.types[var.ty];
@@ -103,18 +97,15 @@ fn registry_matches_shader_interfaces() {
                 );
                 continue;
             }
-            let access = spec
-                .bindings
-                .get(binding.binding as usize - 1)
-                .unwrap_or_else(|| {
-                    panic!(
-                        "{}/{}: binding {} beyond the registry's {} storage bindings",
-                        file.name,
-                        spec.entry_point,
-                        binding.binding,
-                        spec.bindings.len()
-                    )
-                });
+            let access = spec.bindings.get(binding.binding as usize - 1).unwrap_or_else(|| {
+                panic!(
+                    "{}/{}: binding {} beyond the registry's {} storage bindings",
+                    file.name,
+                    spec.entry_point,
+                    binding.binding,
+                    spec.bindings.len()
+                )
+            });
             let shader_access = match var.space {
                 naga::AddressSpace::Storage { access } => {
                     if access.contains(naga::StorageAccess::STORE) {
@@ -157,16 +148,9 @@ fn software_device_opens_lavapipe() {
 #[test]
 fn gpu_choice_without_hardware_is_a_clear_error() {
     match Device::new(DeviceChoice::Gpu) {
-        Ok(d) => assert!(
-            !d.info().software,
-            "gpu choice gave a software adapter: {}",
-            d.info()
-        ),
+        Ok(d) => assert!(!d.info().software, "gpu choice gave a software adapter: {}", d.info()),
         Err(Error::Device(msg)) => {
-            assert!(
-                msg.contains("no hardware GPU adapter") || msg.contains("no GPU adapter"),
-                "{msg}"
-            );
+            assert!(msg.contains("no hardware GPU adapter") || msg.contains("no GPU adapter"), "{msg}");
             assert!(msg.contains("--device"), "{msg}");
             eprintln!("{msg}");
         }

@@ -5,3 +5,7 @@ mod compute;
 
 /// Runs (issue 4): configs, run directories, logs, TensorBoard files, checkpoints, resume, signals.
 mod runs;
+
+/// The WGSL shaders and the wgpu backend: naga validation of `shaders/`, params layouts, adapter
+/// selection, and a cpu-vs-software comparison of every kernel (a regression guard for the shaders).
+mod shaders;

@@ -394,6 +394,9 @@ impl<'d> ProgramBuilder<'d> {
         let name = "unary";
         self.check(name, &[x], &[y], DType::F32)?;
         let len = self.same_len(name, x, y)?;
+        if op == UnaryOp::Clamp && !(p0 <= p1) {
+            return Err(self.err(name, format!("clamp of {} needs lo ≤ hi, got [{p0}, {p1}]", self.describe(x))));
+        }
         self.kernels.push(Kernel::Unary { x: x.id(), y: y.id(), len, op, p0, p1, accumulate });
         Ok(())
     }

@@ -46,6 +46,15 @@ fn conv_and_reduce_shape_errors() {
 }
 
 #[test]
+fn clamp_with_inverted_bounds_is_rejected() {
+    let mut dev = cpu();
+    let x = dev.tensor("alpha", &[1]).unwrap();
+    let y = dev.tensor("alpha_clamped", &[1]).unwrap();
+    let err = dev.program("p", |p| p.unary(x, y, relce_gpu::compute::UnaryOp::Clamp, 1.0, 0.0, false)).unwrap_err();
+    assert!(err.to_string().contains("lo ≤ hi, got [1, 0]"), "{err}");
+}
+
+#[test]
 fn output_aliasing_an_input_is_rejected() {
     let mut dev = cpu();
     let x = dev.tensor("x", &[4, 4]).unwrap();

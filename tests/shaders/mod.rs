@@ -3,7 +3,6 @@
 //! kernel on awkward shapes. The full per-op suite against an f64 reference lives in `tests/compute/`.
 
 mod kernels;
-mod timing;
 mod validate;
 
 use relce_gpu::Result;

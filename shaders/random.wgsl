@@ -2,8 +2,9 @@
 // (kernel.rs `Random`, `Increment`).
 //   random:    element i < len of y gets Philox4x32-10 of counter [i, counter[0], stream, 0] under
 //              `key`, turned into dist 0 = normal(mean p0, std p1) (Box–Muller, cosine branch),
-//              1 = uniform [p0, p1), 2 = u32 index in [0, n) (multiply-high). y is written as raw
-//              32-bit words (f32 bits or u32); one invocation per element.
+//              1 = uniform [p0, p1), 2 = u32 index in [0, n) (multiply-high), 3 = u32 index in
+//              [0, bound[0]) (a count held on the device). y is written as raw 32-bit words (f32
+//              bits or u32); one invocation per element.
 //   increment: counter[0] += 1 (wrapping); one invocation.
 // WGSL has no u64: the 32×32→64 products of Philox are built from 16-bit halves.
 // Dispatch as in elementwise.wgsl: 2-D grid of WG-wide groups over the invocation count.
@@ -74,7 +75,8 @@ struct RandomParams {
 
 @group(0) @binding(0) var<uniform> rnd_p: RandomParams;
 @group(0) @binding(1) var<storage, read> rnd_counter: array<u32>;
-@group(0) @binding(2) var<storage, read_write> rnd_y: array<u32>;
+@group(0) @binding(2) var<storage, read> rnd_bound: array<u32>;
+@group(0) @binding(3) var<storage, read_write> rnd_y: array<u32>;
 
 @compute @workgroup_size(WG)
 fn random(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -89,7 +91,8 @@ fn random(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     switch rnd_p.dist {
         case 0u: { out = bitcast<u32>(rnd_p.p0 + rnd_p.p1 * normal_from_block(block)); }
         case 1u: { out = bitcast<u32>(rnd_p.p0 + (rnd_p.p1 - rnd_p.p0) * unit_f32(block.x)); }
-        default: { out = mulhilo(block.x, rnd_p.n).x; }
+        case 2u: { out = mulhilo(block.x, rnd_p.n).x; }
+        default: { out = mulhilo(block.x, rnd_bound[0]).x; }
     }
     rnd_y[i] = out;
 }

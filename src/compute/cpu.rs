@@ -403,8 +403,12 @@ impl CpuBackend {
                 }
                 self.put(y, out);
             }
-            Kernel::Random { y, counter, len, key, stream, dist } => {
+            Kernel::Random { y, counter, bound, len, key, stream, dist } => {
                 let draw = self.buffers[counter as usize][0];
+                let dist = match (dist, bound) {
+                    (Distribution::Index { .. }, Some(b)) => Distribution::Index { n: self.buffers[b as usize][0] },
+                    _ => dist,
+                };
                 let out = &mut self.buffers[y as usize];
                 for i in 0..len {
                     let block = rng::device_block(key, stream, draw, i);

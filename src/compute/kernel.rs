@@ -392,10 +392,13 @@ pub enum Kernel {
         x_rows: u32,
     },
     /// Element i of y gets Philox4x32-10 block with key `key` and counter
-    /// `[i, counter[0], stream, 0]` turned into the distribution (see `rng.rs`).
+    /// `[i, counter[0], stream, 0]` turned into the distribution (see `rng.rs`). With `bound` set
+    /// (only for `Index`), the range is [0, bound[0]) read from that u32 tensor instead of [0, n):
+    /// minibatches from the filled part of a growing replay buffer (bound[0] = 0 gives 0).
     Random {
         y: BufferId,
         counter: BufferId,
+        bound: Option<BufferId>,
         len: u32,
         key: [u32; 2],
         stream: u32,

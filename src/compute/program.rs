@@ -1074,10 +1074,35 @@ impl<'d> ProgramBuilder<'d> {
         self.kernels.push(Kernel::Random {
             y: y.id(),
             counter: counter.id(),
+            bound: None,
             len: self.len(y) as u32,
             key: rng::key_of_seed(seed),
             stream: rng::stream_id(stream),
             dist,
+        });
+        Ok(())
+    }
+
+    /// Uniform u32 indices in [0, count[0]) where `count` is a one-element u32 tensor on the device
+    /// (the filled size of a replay buffer), drawn as `random` draws.
+    pub fn random_index_below(
+        &mut self,
+        y: Tensor,
+        counter: Tensor,
+        count: Tensor,
+        seed: u64,
+        stream: &str,
+    ) -> Result<()> {
+        const OP: &str = "random_index_below";
+        self.check(OP, &[counter, count], &[y], DType::U32)?;
+        self.kernels.push(Kernel::Random {
+            y: y.id(),
+            counter: counter.id(),
+            bound: Some(count.id()),
+            len: self.len(y) as u32,
+            key: rng::key_of_seed(seed),
+            stream: rng::stream_id(stream),
+            dist: Distribution::Index { n: 0 },
         });
         Ok(())
     }

@@ -173,7 +173,7 @@ impl Entry {
             Entry::GaussianNllBackward => spec!(LOSSES, "gaussian_nll_backward", NllParams, [R, R, R, R, W, W]),
             Entry::CopyColumns => spec!(COPY, "copy_columns", CopyColumnsParams, [R, W]),
             Entry::GatherRows => spec!(COPY, "gather_rows", GatherRowsParams, [R, R, W]),
-            Entry::Random => spec!(RANDOM, "random", RandomParams, [R, W]),
+            Entry::Random => spec!(RANDOM, "random", RandomParams, [R, R, W]),
             Entry::Increment => spec!(RANDOM, "increment", IncrementParams, [W]),
             Entry::Adam => spec!(OPTIM, "adam", AdamParams, [R, R, W, W, W]),
             Entry::Polyak => spec!(OPTIM, "polyak", PolyakParams, [R, W]),
@@ -698,16 +698,17 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
             vec![t(x), t(index), t(y)],
             rows * cols,
         ),
-        Kernel::Random { y, counter, len, key, stream, dist } => {
+        Kernel::Random { y, counter, bound, len, key, stream, dist } => {
             let (dist, p0, p1, n) = match dist {
                 Distribution::Normal { mean, std } => (0, mean, std, 0),
                 Distribution::Uniform { lo, hi } => (1, lo, hi, 0),
-                Distribution::Index { n } => (2, 0.0, 0.0, n),
+                Distribution::Index { n } if bound.is_none() => (2, 0.0, 0.0, n),
+                Distribution::Index { .. } => (3, 0.0, 0.0, 0),
             };
             flat(
                 Entry::Random,
                 bytes(RandomParams { len, key0: key[0], key1: key[1], stream, dist, p0, p1, n }),
-                vec![t(counter), t(y)],
+                vec![t(counter), opt_in(bound), t(y)],
                 len,
             )
         }

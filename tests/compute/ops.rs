@@ -656,7 +656,25 @@ fn random_distributions(choice: DeviceChoice) {
     assert_eq!(dev.read_u32(counter).unwrap(), vec![2]);
 }
 
+fn random_index_below_device_count(choice: DeviceChoice) {
+    let mut dev = device(choice);
+    let counter = dev.tensor_u32("counter", &[1]).unwrap();
+    let count = dev.tensor_u32("replay.filled", &[1]).unwrap();
+    let idx = dev.tensor_u32("minibatch", &[4099]).unwrap();
+    let program = dev.program("sample", |p| p.random_index_below(idx, counter, count, 11, "minibatch")).unwrap();
+    for filled in [1u32, 37, 1_000_000] {
+        dev.write_u32(count, &[filled]).unwrap();
+        dev.run(&program).unwrap();
+        let drawn = dev.read_u32(idx).unwrap();
+        assert!(drawn.iter().all(|&i| i < filled), "an index ≥ the filled count {filled}");
+        let wanted_distinct = (filled as usize).min(3000);
+        let distinct = drawn.iter().collect::<std::collections::HashSet<_>>().len();
+        assert!(distinct * 4 >= wanted_distinct, "only {distinct} distinct indices below {filled}");
+    }
+}
+
 on_every_backend!(
+    random_index_below_device_count,
     linear_every_activation,
     linear_ensemble,
     linear_broadcast_input,

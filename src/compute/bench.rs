@@ -9,7 +9,7 @@ use serde::Serialize;
 use super::rng::HostStream;
 use super::{Activation, AdamConfig, Device, Program};
 use crate::Result;
-use crate::nn::{Conv1dStack, Init, Mlp};
+use crate::nn::{Conv1dStack, Init, Mlp, ParamGrads};
 
 /// One op at one shape.
 #[derive(Clone, Debug)]
@@ -121,7 +121,7 @@ pub fn prepare(device: &mut Device, case: &Case) -> Result<Prepared> {
             let program = device.program(&format!("bench/{}/{}", case.op, case.shape), |p| {
                 mlp.forward(p, &acts)?;
                 if backward {
-                    mlp.backward(p, &acts, false)?;
+                    mlp.backward(p, &acts, ParamGrads::Overwrite)?;
                 }
                 Ok(())
             })?;
@@ -143,7 +143,7 @@ pub fn prepare(device: &mut Device, case: &Case) -> Result<Prepared> {
             let acts = stack.activations(device, "bench.enc.acts", x, true)?;
             let program = device.program("bench/conv1d_encoder", |p| {
                 stack.forward(p, &acts)?;
-                stack.backward(p, &acts, false)
+                stack.backward(p, &acts, ParamGrads::Overwrite)
             })?;
             // Forward 2·B·C_out·L_out·C_in·K per layer; backward twice that.
             let per_layer = |l_out: usize, k: usize| 2.0 * (batch * 16 * l_out * 16 * k) as f64;

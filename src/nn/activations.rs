@@ -5,6 +5,28 @@
 use crate::Result;
 use crate::compute::{Activation, Device, ProgramBuilder, Tensor};
 
+/// What a backward pass does with parameter gradients.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ParamGrads {
+    /// Write them (the usual case: one loss per parameter set).
+    Overwrite,
+    /// Add them to what the gradients hold (several losses into one set).
+    Accumulate,
+    /// Leave them alone: only the input gradient is wanted (e.g. the actor's loss through the critic).
+    Skip,
+}
+
+impl ParamGrads {
+    /// Whether the backward pass records parameter gradients, and if so whether it accumulates.
+    pub(crate) fn mode(self) -> Option<bool> {
+        match self {
+            ParamGrads::Overwrite => Some(false),
+            ParamGrads::Accumulate => Some(true),
+            ParamGrads::Skip => None,
+        }
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct Activations {
     pub input: Tensor,

@@ -1,7 +1,7 @@
 //! Conv1d layers (channels first, stride 1, no padding) and stacks of them, as the ReLCE context
 //! encoder uses (16 channels, kernels 4, 2, 1, ReLU, no bias), with explicit backward.
 
-use super::activations::Activations;
+use super::activations::{Activations, ParamGrads};
 use super::param::{Init, Param, init_bias, init_weight};
 use crate::Result;
 use crate::compute::rng::HostStream;
@@ -100,11 +100,13 @@ impl Conv1dStack {
     }
 
     /// Backward from `acts.d_output()`, as `Mlp::backward`.
-    pub fn backward(&self, b: &mut ProgramBuilder<'_>, acts: &Activations, accumulate: bool) -> Result<()> {
+    pub fn backward(&self, b: &mut ProgramBuilder<'_>, acts: &Activations, grads: ParamGrads) -> Result<()> {
         for (k, layer) in self.layers.iter().enumerate().rev() {
             let d_pre = acts.record_d_pre(b, k, layer.act)?;
-            let d_bias = layer.bias.as_ref().map(|p| p.grad);
-            b.conv1d_backward_weight(d_pre, acts.layer_input(k), layer.weight.grad, d_bias, accumulate)?;
+            if let Some(accumulate) = grads.mode() {
+                let d_bias = layer.bias.as_ref().map(|p| p.grad);
+                b.conv1d_backward_weight(d_pre, acts.layer_input(k), layer.weight.grad, d_bias, accumulate)?;
+            }
             if let Some(d_x) = acts.d_layer_input(k) {
                 b.conv1d_backward_input(d_pre, layer.weight.value, d_x, false)?;
             }

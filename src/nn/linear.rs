@@ -2,7 +2,7 @@
 //! ensemble; E = 2: twin critics in one dispatch per layer). Forward and explicit backward are
 //! recorded into a program; the per-batch intermediates live in `Activations`.
 
-use super::activations::Activations;
+use super::activations::{Activations, ParamGrads};
 use super::param::{Init, Param, init_bias, init_weight};
 use crate::Result;
 use crate::compute::rng::HostStream;
@@ -138,14 +138,16 @@ impl Mlp {
         Ok(())
     }
 
-    /// Records the backward pass from `acts.d_output()`: parameter gradients (overwritten, or
-    /// added when `accumulate`) and, when allocated, the input gradient (overwritten).
-    pub fn backward(&self, b: &mut ProgramBuilder<'_>, acts: &Activations, accumulate: bool) -> Result<()> {
+    /// Records the backward pass from `acts.d_output()`: parameter gradients as `grads` says and,
+    /// when allocated, the input gradient (overwritten).
+    pub fn backward(&self, b: &mut ProgramBuilder<'_>, acts: &Activations, grads: ParamGrads) -> Result<()> {
         for (k, layer) in self.layers.iter().enumerate().rev() {
             let d_pre = acts.record_d_pre(b, k, layer.act)?;
-            b.linear_backward_weight(acts.layer_input(k), d_pre, layer.weight.grad, accumulate)?;
-            if let Some(bias) = &layer.bias {
-                b.bias_backward(d_pre, bias.grad, accumulate)?;
+            if let Some(accumulate) = grads.mode() {
+                b.linear_backward_weight(acts.layer_input(k), d_pre, layer.weight.grad, accumulate)?;
+                if let Some(bias) = &layer.bias {
+                    b.bias_backward(d_pre, bias.grad, accumulate)?;
+                }
             }
             if let Some(d_x) = acts.d_layer_input(k) {
                 b.linear_backward_input(d_pre, layer.weight.value, d_x, false)?;

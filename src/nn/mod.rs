@@ -14,7 +14,7 @@ pub mod linear;
 pub mod optim;
 pub mod param;
 
-pub use activations::Activations;
+pub use activations::{Activations, ParamGrads};
 pub use conv::{Conv1d, Conv1dStack};
 pub use linear::{Linear, Mlp};
 pub use optim::{Adam, record_polyak};

@@ -3,7 +3,7 @@
 
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Activation, AdamConfig, Device, DeviceChoice, Distribution, Tensor};
-use relce_gpu::nn::{Activations, Adam, Conv1dStack, Init, Mlp, Param};
+use relce_gpu::nn::{Activations, Adam, Conv1dStack, Init, Mlp, Param, ParamGrads};
 
 use super::reference as refr;
 use super::util::{Tolerance, assert_close, device, dot, finite_difference, random, read, stream, upload};
@@ -58,7 +58,7 @@ fn mlp_stack(choice: DeviceChoice, members: usize, x_members: usize, hidden: Act
     let program = dev
         .program("mlp", |p| {
             mlp.forward(p, &acts)?;
-            mlp.backward(p, &acts, false)
+            mlp.backward(p, &acts, ParamGrads::Overwrite)
         })
         .unwrap();
     dev.run(&program).unwrap();
@@ -111,7 +111,7 @@ fn conv1d_stack(choice: DeviceChoice) {
         let program = dev
             .program("conv_stack", |p| {
                 stack.forward(p, &acts)?;
-                stack.backward(p, &acts, false)
+                stack.backward(p, &acts, ParamGrads::Overwrite)
             })
             .unwrap();
         dev.run(&program).unwrap();
@@ -181,7 +181,7 @@ fn noisy_training(choice: DeviceChoice, seed: u64, steps: usize) -> (Vec<Vec<f32
                 2.0 / (bsz * 2) as f32,
                 false,
             )?;
-            mlp.backward(p, &acts, false)?;
+            mlp.backward(p, &acts, ParamGrads::Overwrite)?;
             adam.record_step(p)
         })
         .unwrap();

@@ -5,6 +5,7 @@
 //! Data flows one way: `cli` → pipeline → algorithms → `nn` layers → `compute` ops → backends.
 //! Nothing below `compute` knows about layers, and nothing in `compute` knows about RL.
 
+pub mod algo;
 pub mod cli;
 pub mod compute;
 pub mod error;

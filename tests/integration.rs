@@ -9,3 +9,6 @@ mod runs;
 /// The WGSL shaders and the wgpu backend: naga validation of `shaders/`, params layouts, adapter
 /// selection, and a cpu-vs-software comparison of every kernel (a regression guard for the shaders).
 mod shaders;
+
+/// Algorithms: SAC's replay buffer and update on both backends.
+mod algo;

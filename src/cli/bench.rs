@@ -5,12 +5,40 @@ use std::time::Duration;
 
 use clap::{Args, Subcommand};
 
+use crate::algo::sac::SacConfig;
 use crate::compute::{Device, DeviceChoice, bench};
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
     /// Compute kernels at RL shapes: GFLOP/s and µs per op and shape.
     Kernels(KernelsArgs),
+    /// Whole SAC updates (minibatch sampling, critic, actor, α, Polyak) per second.
+    SacUpdate(SacUpdateArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct SacUpdateArgs {
+    /// Where the update runs.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    device: DeviceChoice,
+    /// Minibatch rows.
+    #[arg(long, default_value_t = 256)]
+    batch: usize,
+    /// Observation dimension (hopper: 11).
+    #[arg(long, default_value_t = 11)]
+    obs: usize,
+    /// Action dimension (hopper: 3).
+    #[arg(long, default_value_t = 3)]
+    act: usize,
+    /// Hidden widths, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    hidden: Vec<usize>,
+    /// Print one JSON record instead of a line of text.
+    #[arg(long)]
+    json: bool,
+    /// Seconds of timed updates.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
 }
 
 #[derive(Debug, Args)]
@@ -32,16 +60,53 @@ pub struct KernelsArgs {
 pub fn run(command: BenchCommand) -> anyhow::Result<ExitCode> {
     match command {
         BenchCommand::Kernels(args) => kernels(args),
+        BenchCommand::SacUpdate(args) => sac_update(args),
     }
 }
 
-fn kernels(args: KernelsArgs) -> anyhow::Result<ExitCode> {
-    if !(args.seconds > 0.0 && args.seconds.is_finite()) {
-        return Err(crate::Error::Input(format!("--seconds must be a positive number, got {}", args.seconds)).into());
+fn positive_seconds(seconds: f64) -> crate::Result<Duration> {
+    if seconds > 0.0 && seconds.is_finite() {
+        Ok(Duration::from_secs_f64(seconds))
+    } else {
+        Err(crate::Error::Input(format!("--seconds must be a positive number, got {seconds}")))
+    }
+}
+
+fn sac_update(args: SacUpdateArgs) -> anyhow::Result<ExitCode> {
+    let budget = positive_seconds(args.seconds)?;
+    if args.batch == 0 || args.obs == 0 || args.act == 0 || args.hidden.is_empty() || args.hidden.contains(&0) {
+        return Err(
+            crate::Error::Input("--batch, --obs, --act and every --hidden width must be positive".into()).into()
+        );
     }
     let mut device = Device::new(args.device)?;
     eprintln!("device: {}", device.info());
-    let records = bench::run_all(&mut device, &args.filter, Duration::from_secs_f64(args.seconds))?;
+    let mut config = SacConfig::new(args.obs, args.act);
+    config.batch = args.batch;
+    config.hidden = args.hidden;
+    let record = crate::algo::bench::sac_update(&mut device, config, budget)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&record)?);
+    } else {
+        println!(
+            "sac-update batch {} obs {} act {} hidden {:?}: {:.1} updates/s ({:.0} µs/update, {} updates)",
+            record.batch,
+            record.obs,
+            record.act,
+            record.hidden,
+            record.updates_per_s,
+            record.us_per_update,
+            record.updates
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn kernels(args: KernelsArgs) -> anyhow::Result<ExitCode> {
+    let budget = positive_seconds(args.seconds)?;
+    let mut device = Device::new(args.device)?;
+    eprintln!("device: {}", device.info());
+    let records = bench::run_all(&mut device, &args.filter, budget)?;
     if args.json {
         for r in &records {
             println!("{}", serde_json::to_string(r)?);

@@ -62,6 +62,11 @@ impl<'d> ProgramBuilder<'d> {
         &self.label
     }
 
+    /// The shape of a tensor of this builder's device.
+    pub fn shape_of(&self, t: Tensor) -> &'d [usize] {
+        self.shape(t)
+    }
+
     fn info(&self, t: Tensor) -> Result<&'d TensorInfo> {
         self.tensors.get(t.id() as usize).ok_or_else(|| Error::Tensor {
             label: format!("#{}", t.id()),

@@ -1,0 +1,4 @@
+//! Algorithms built on `nn` and `compute`: each one readable top to bottom in its own file.
+
+pub mod bench;
+pub mod sac;

@@ -1,0 +1,641 @@
+//! Soft actor-critic (Haarnoja et al. 2018, "SAC: algorithms and applications": twin critics with
+//! Polyak targets, tanh-Gaussian actor, automatic entropy tuning), recorded as one device program
+//! per update: sample a minibatch from the device replay buffer, critic step, actor step, α step,
+//! Polyak — one submission, nothing read back. Acting reads back only the action.
+//!
+//! The pieces (`Actor`, `TwinCritic`, `ReplayBuffer`, `Temperature`) are public so COMBO and the
+//! residual agent can build their own update programs with other inputs and losses.
+//! Reference implementation for the order of operations: CleanRL `sac_continuous_action.py`
+//! (critic, then actor and α from the same minibatch, then targets).
+
+use crate::Result;
+use crate::compute::rng::HostStream;
+use crate::compute::{
+    Activation, AdamConfig, BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp,
+};
+use crate::nn::{Activations, Adam, Init, Mlp, Param, ParamGrads, record_polyak};
+
+/// Hyper-parameters of one SAC agent (SPEC: γ 0.99, τ 0.005, target entropy −|A|, log-std in [−5, 2]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SacConfig {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// Hidden widths of actor and critics.
+    pub hidden: Vec<usize>,
+    /// Minibatch rows per update.
+    pub batch: usize,
+    pub gamma: f32,
+    pub tau: f32,
+    pub actor_lr: f32,
+    pub critic_lr: f32,
+    pub alpha_lr: f32,
+    /// Entropy target; −act_dim by default.
+    pub target_entropy: f32,
+    pub init_log_alpha: f32,
+    /// Upper clamp on α (the residual agent uses 1), or none.
+    pub alpha_max: Option<f32>,
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+    /// Transitions the replay buffer holds (FIFO beyond).
+    pub buffer_capacity: usize,
+}
+
+impl SacConfig {
+    /// SPEC defaults for a task of these dimensions: hidden [256, 256], batch 256, lr 3e-4.
+    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+        SacConfig {
+            obs_dim,
+            act_dim,
+            hidden: vec![256, 256],
+            batch: 256,
+            gamma: 0.99,
+            tau: 0.005,
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            alpha_lr: 3e-4,
+            target_entropy: -(act_dim as f32),
+            init_log_alpha: 0.0,
+            alpha_max: None,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+            buffer_capacity: 1_000_000,
+        }
+    }
+}
+
+// -------------------------------------------------------------------------------------------------
+// Replay buffer on the device
+// -------------------------------------------------------------------------------------------------
+
+/// Transitions (s, a, r, s', terminated) in device tensors, a ring of `capacity` rows. New rows are
+/// uploaded in chunks; `filled` (u32 on the device) bounds minibatch indices.
+#[derive(Debug)]
+pub struct ReplayBuffer {
+    pub obs: Tensor,
+    pub action: Tensor,
+    pub reward: Tensor,
+    pub next_obs: Tensor,
+    /// 1 where the task ended (no bootstrap); time-limit truncations are 0.
+    pub terminated: Tensor,
+    pub filled: Tensor,
+    capacity: usize,
+    obs_dim: usize,
+    act_dim: usize,
+    position: usize,
+    len: usize,
+}
+
+/// A chunk of transitions in host memory, row-major.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Transitions {
+    pub obs: Vec<f32>,
+    pub action: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub terminated: Vec<f32>,
+}
+
+impl Transitions {
+    pub fn len(&self) -> usize {
+        self.reward.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.reward.is_empty()
+    }
+
+    pub fn clear(&mut self) {
+        self.obs.clear();
+        self.action.clear();
+        self.reward.clear();
+        self.next_obs.clear();
+        self.terminated.clear();
+    }
+}
+
+impl ReplayBuffer {
+    pub fn new(device: &mut Device, name: &str, capacity: usize, obs_dim: usize, act_dim: usize) -> Result<Self> {
+        Ok(ReplayBuffer {
+            obs: device.tensor(&format!("{name}.obs"), &[capacity, obs_dim])?,
+            action: device.tensor(&format!("{name}.action"), &[capacity, act_dim])?,
+            reward: device.tensor(&format!("{name}.reward"), &[capacity, 1])?,
+            next_obs: device.tensor(&format!("{name}.next_obs"), &[capacity, obs_dim])?,
+            terminated: device.tensor(&format!("{name}.terminated"), &[capacity, 1])?,
+            filled: device.tensor_u32(&format!("{name}.filled"), &[1])?,
+            capacity,
+            obs_dim,
+            act_dim,
+            position: 0,
+            len: 0,
+        })
+    }
+
+    /// How many transitions are stored.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Appends a chunk, overwriting the oldest rows once full.
+    pub fn push(&mut self, device: &mut Device, chunk: &Transitions) -> Result<()> {
+        let n = chunk.len();
+        let mut done = 0;
+        while done < n {
+            let rows = (n - done).min(self.capacity - self.position);
+            let (o, a) = (self.obs_dim, self.act_dim);
+            device.write_at(self.obs, self.position * o, &chunk.obs[done * o..(done + rows) * o])?;
+            device.write_at(self.action, self.position * a, &chunk.action[done * a..(done + rows) * a])?;
+            device.write_at(self.reward, self.position, &chunk.reward[done..done + rows])?;
+            device.write_at(self.next_obs, self.position * o, &chunk.next_obs[done * o..(done + rows) * o])?;
+            device.write_at(self.terminated, self.position, &chunk.terminated[done..done + rows])?;
+            self.position = (self.position + rows) % self.capacity;
+            done += rows;
+        }
+        self.len = (self.len + n).min(self.capacity);
+        device.write_u32(self.filled, &[self.len as u32])
+    }
+}
+
+/// The minibatch tensors gathered from a replay buffer by index.
+#[derive(Clone, Debug)]
+pub struct Minibatch {
+    pub index: Tensor,
+    pub obs: Tensor,
+    pub action: Tensor,
+    pub reward: Tensor,
+    pub next_obs: Tensor,
+    pub terminated: Tensor,
+}
+
+impl Minibatch {
+    pub fn new(device: &mut Device, name: &str, rows: usize, obs_dim: usize, act_dim: usize) -> Result<Self> {
+        Ok(Minibatch {
+            index: device.tensor_u32(&format!("{name}.index"), &[rows])?,
+            obs: device.tensor(&format!("{name}.obs"), &[rows, obs_dim])?,
+            action: device.tensor(&format!("{name}.action"), &[rows, act_dim])?,
+            reward: device.tensor(&format!("{name}.reward"), &[rows, 1])?,
+            next_obs: device.tensor(&format!("{name}.next_obs"), &[rows, obs_dim])?,
+            terminated: device.tensor(&format!("{name}.terminated"), &[rows, 1])?,
+        })
+    }
+
+    /// Records uniform sampling of the filled part of `buffer` and the row gathers.
+    pub fn record_sample(
+        &self,
+        b: &mut ProgramBuilder<'_>,
+        buffer: &ReplayBuffer,
+        counter: Tensor,
+        seed: u64,
+    ) -> Result<()> {
+        b.random_index_below(self.index, counter, buffer.filled, seed, "sac.minibatch")?;
+        b.gather_rows(buffer.obs, self.index, self.obs)?;
+        b.gather_rows(buffer.action, self.index, self.action)?;
+        b.gather_rows(buffer.reward, self.index, self.reward)?;
+        b.gather_rows(buffer.next_obs, self.index, self.next_obs)?;
+        b.gather_rows(buffer.terminated, self.index, self.terminated)
+    }
+}
+
+// -------------------------------------------------------------------------------------------------
+// Actor: tanh-Gaussian policy
+// -------------------------------------------------------------------------------------------------
+
+/// MLP obs → hidden → [mean | log-std] with ReLU; actions tanh(mean + σ·ε).
+#[derive(Clone, Debug)]
+pub struct Actor {
+    pub mlp: Mlp,
+    pub act_dim: usize,
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+}
+
+/// The tensors of one policy evaluation at a fixed batch size, with its gradients.
+#[derive(Clone, Debug)]
+pub struct PolicySample {
+    pub acts: Activations,
+    pub noise: Tensor,
+    pub action: Tensor,
+    pub log_prob: Tensor,
+    pub d_action: Tensor,
+    pub d_log_prob: Tensor,
+}
+
+impl Actor {
+    pub fn new(
+        device: &mut Device,
+        name: &str,
+        obs_dim: usize,
+        config: &SacConfig,
+        init: &mut HostStream,
+    ) -> Result<Self> {
+        let sizes: Vec<usize> =
+            std::iter::once(obs_dim).chain(config.hidden.iter().copied()).chain([2 * config.act_dim]).collect();
+        let mlp =
+            Mlp::new(device, name, 1, &sizes, Activation::Relu, Activation::Identity, true, Init::UniformFanIn, init)?;
+        Ok(Actor { mlp, act_dim: config.act_dim, log_std_min: config.log_std_min, log_std_max: config.log_std_max })
+    }
+
+    /// Tensors for sampling actions at the `rows` observations in `obs`.
+    pub fn sample_tensors(&self, device: &mut Device, label: &str, obs: Tensor, rows: usize) -> Result<PolicySample> {
+        let a = self.act_dim;
+        Ok(PolicySample {
+            acts: self.mlp.activations(device, label, obs, rows, false)?,
+            noise: device.tensor(&format!("{label}.noise"), &[rows, a])?,
+            action: device.tensor(&format!("{label}.action"), &[rows, a])?,
+            log_prob: device.tensor(&format!("{label}.log_prob"), &[rows, 1])?,
+            d_action: device.tensor(&format!("{label}.d_action"), &[rows, a])?,
+            d_log_prob: device.tensor(&format!("{label}.d_log_prob"), &[rows, 1])?,
+        })
+    }
+
+    /// Records forward, noise draw (stream `stream` at the device counter) and the tanh-Gaussian sample.
+    pub fn record_sample(
+        &self,
+        b: &mut ProgramBuilder<'_>,
+        s: &PolicySample,
+        counter: Tensor,
+        seed: u64,
+        stream: &str,
+    ) -> Result<()> {
+        self.mlp.forward(b, &s.acts)?;
+        b.random(s.noise, counter, seed, stream, Distribution::Normal { mean: 0.0, std: 1.0 })?;
+        b.tanh_gaussian(s.acts.output(), s.noise, s.action, s.log_prob, self.log_std_min, self.log_std_max)
+    }
+
+    /// Records the backward pass from `s.d_action` and `s.d_log_prob` into the actor's gradients.
+    pub fn record_backward(&self, b: &mut ProgramBuilder<'_>, s: &PolicySample) -> Result<()> {
+        let (head, d_head) = (s.acts.output(), s.acts.d_output());
+        let (min, max) = (self.log_std_min, self.log_std_max);
+        b.tanh_gaussian_backward(
+            head,
+            s.noise,
+            s.action,
+            s.log_prob,
+            Some(s.d_action),
+            Some(s.d_log_prob),
+            d_head,
+            min,
+            max,
+            false,
+        )?;
+        self.mlp.backward(b, &s.acts, ParamGrads::Overwrite)
+    }
+
+    /// Records the deterministic action tanh(mean) of `s` into `action`.
+    pub fn record_mean_action(
+        &self,
+        b: &mut ProgramBuilder<'_>,
+        s: &PolicySample,
+        mean: Tensor,
+        action: Tensor,
+    ) -> Result<()> {
+        self.mlp.forward(b, &s.acts)?;
+        b.copy_columns(s.acts.output(), 0, mean, 0, self.act_dim, false)?;
+        b.unary(mean, action, UnaryOp::Tanh, 0.0, 0.0, false)
+    }
+}
+
+// -------------------------------------------------------------------------------------------------
+// Twin critics: one ensemble MLP with E = 2, and its Polyak target
+// -------------------------------------------------------------------------------------------------
+
+#[derive(Clone, Debug)]
+pub struct TwinCritic {
+    pub online: Mlp,
+    pub target: Mlp,
+}
+
+/// One critic evaluation at a fixed batch: the [obs | action] input and the stack's tensors.
+#[derive(Clone, Debug)]
+pub struct CriticEval {
+    pub input: Tensor,
+    pub acts: Activations,
+    /// min over the two critics, (rows, 1).
+    pub q_min: Tensor,
+}
+
+impl TwinCritic {
+    pub fn new(
+        device: &mut Device,
+        name: &str,
+        in_dim: usize,
+        hidden: &[usize],
+        init: &mut HostStream,
+    ) -> Result<Self> {
+        let sizes: Vec<usize> = std::iter::once(in_dim).chain(hidden.iter().copied()).chain([1]).collect();
+        let online =
+            Mlp::new(device, name, 2, &sizes, Activation::Relu, Activation::Identity, true, Init::UniformFanIn, init)?;
+        // The target starts as an exact copy, so it is initialised from the online values.
+        let target = Mlp::new(
+            device,
+            &format!("{name}_target"),
+            2,
+            &sizes,
+            Activation::Relu,
+            Activation::Identity,
+            true,
+            Init::UniformFanIn,
+            init,
+        )?;
+        for (t, o) in target.params().zip(online.params()) {
+            let values = device.read(o.value)?;
+            device.write(t.value, &values)?;
+        }
+        Ok(TwinCritic { online, target })
+    }
+
+    /// Tensors to evaluate `net` (online or target) on `rows` rows; `input_grad` for the actor loss.
+    pub fn eval_tensors(
+        &self,
+        device: &mut Device,
+        label: &str,
+        net: &Mlp,
+        rows: usize,
+        input_grad: bool,
+    ) -> Result<CriticEval> {
+        let input = device.tensor(&format!("{label}.input"), &[1, rows, net.d_in()])?;
+        let acts = net.activations(device, label, input, rows, input_grad)?;
+        let q_min = device.tensor(&format!("{label}.q_min"), &[rows, 1])?;
+        Ok(CriticEval { input, acts, q_min })
+    }
+
+    /// Records [state | action] → both critics of `net` → min.
+    pub fn record_eval(
+        &self,
+        b: &mut ProgramBuilder<'_>,
+        net: &Mlp,
+        eval: &CriticEval,
+        state: Tensor,
+        action: Tensor,
+    ) -> Result<()> {
+        let (s_dim, a_dim) = (b_cols(b, state), b_cols(b, action));
+        b.copy_columns(state, 0, eval.input, 0, s_dim, false)?;
+        b.copy_columns(action, 0, eval.input, s_dim, a_dim, false)?;
+        net.forward(b, &eval.acts)?;
+        b.reduce(eval.acts.output(), 0, eval.q_min, ReduceOp::Min, false)
+    }
+}
+
+fn b_cols(b: &ProgramBuilder<'_>, t: Tensor) -> usize {
+    *b.shape_of(t).last().expect("tensors have rank ≥ 1")
+}
+
+/// log α as a trained parameter, and α = exp(log α), clamped to α_max when configured.
+#[derive(Clone, Debug)]
+pub struct Temperature {
+    pub log_alpha: Param,
+    pub alpha: Tensor,
+    exp_log_alpha: Tensor,
+    alpha_max: f32,
+}
+
+impl Temperature {
+    pub fn new(device: &mut Device, name: &str, init_log_alpha: f32, alpha_max: Option<f32>) -> Result<Self> {
+        Ok(Temperature {
+            log_alpha: Param::new(device, &format!("{name}.log_alpha"), &[1], &[init_log_alpha])?,
+            alpha: device.tensor(&format!("{name}.alpha"), &[1])?,
+            exp_log_alpha: device.tensor(&format!("{name}.exp_log_alpha"), &[1])?,
+            alpha_max: alpha_max.unwrap_or(f32::MAX),
+        })
+    }
+
+    /// Records α = min(exp(log α), α_max).
+    pub fn record_alpha(&self, b: &mut ProgramBuilder<'_>) -> Result<()> {
+        b.unary(self.log_alpha.value, self.exp_log_alpha, UnaryOp::Exp, 0.0, 0.0, false)?;
+        b.unary(self.exp_log_alpha, self.alpha, UnaryOp::Clamp, 0.0, self.alpha_max, false)
+    }
+
+    /// Records the gradient of −mean(log α · (log π + target)) w.r.t. log α, given mean log π
+    /// (which carries no gradient): −(mean log π + target).
+    pub fn record_grad(&self, b: &mut ProgramBuilder<'_>, mean_log_prob: Tensor, target_entropy: f32) -> Result<()> {
+        b.unary(mean_log_prob, self.log_alpha.grad, UnaryOp::Affine, -1.0, -target_entropy, false)
+    }
+}
+
+// -------------------------------------------------------------------------------------------------
+// The SAC agent: replay buffer, networks, one update program, acting programs
+// -------------------------------------------------------------------------------------------------
+
+/// Scalars of the last update, read back only when logged.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct UpdateMetrics {
+    /// Σ over both critics of mean (Q − y)².
+    pub critic_loss: f32,
+    /// mean(α log π − min Q).
+    pub actor_loss: f32,
+    pub alpha: f32,
+    /// mean log π of the policy sample.
+    pub log_prob: f32,
+    /// mean of min(Q1, Q2) at the replayed actions' states under the policy.
+    pub q: f32,
+}
+
+struct MetricTensors {
+    critic_loss: Tensor,
+    actor_loss: Tensor,
+    log_prob: Tensor,
+    q: Tensor,
+}
+
+pub struct Sac {
+    pub config: SacConfig,
+    pub actor: Actor,
+    pub critic: TwinCritic,
+    pub temperature: Temperature,
+    pub buffer: ReplayBuffer,
+    pub actor_adam: Adam,
+    pub critic_adam: Adam,
+    pub alpha_adam: Adam,
+    /// u32 draw counter of the update's random streams (minibatch, policy noise).
+    pub update_counter: Tensor,
+    /// u32 draw counter of acting noise.
+    pub act_counter: Tensor,
+    update: Program,
+    metrics: MetricTensors,
+    acting: Option<Acting>,
+    seed: u64,
+}
+
+/// Programs and tensors to act in `rows` environments at once.
+struct Acting {
+    rows: usize,
+    obs: Tensor,
+    sample: PolicySample,
+    mean_action: Tensor,
+    stochastic: Program,
+    deterministic: Program,
+}
+
+impl Sac {
+    /// Builds the networks (initialised from `seed`'s `sac.init` stream), the replay buffer and
+    /// the update program.
+    pub fn new(device: &mut Device, name: &str, config: SacConfig, seed: u64) -> Result<Sac> {
+        let mut init = HostStream::new(seed, &format!("{name}.init"));
+        let (o, a, rows) = (config.obs_dim, config.act_dim, config.batch);
+        let actor = Actor::new(device, &format!("{name}.actor"), o, &config, &mut init)?;
+        let critic = TwinCritic::new(device, &format!("{name}.critic"), o + a, &config.hidden, &mut init)?;
+        let temperature = Temperature::new(device, name, config.init_log_alpha, config.alpha_max)?;
+        let buffer = ReplayBuffer::new(device, &format!("{name}.replay"), config.buffer_capacity, o, a)?;
+        let mut actor_adam = Adam::new(device, &format!("{name}.actor.adam"))?;
+        actor_adam.add(actor.mlp.params(), AdamConfig::new(config.actor_lr));
+        let mut critic_adam = Adam::new(device, &format!("{name}.critic.adam"))?;
+        critic_adam.add(critic.online.params(), AdamConfig::new(config.critic_lr));
+        let mut alpha_adam = Adam::new(device, &format!("{name}.alpha.adam"))?;
+        alpha_adam.add([&temperature.log_alpha], AdamConfig::new(config.alpha_lr));
+        let update_counter = device.tensor_u32(&format!("{name}.update.counter"), &[1])?;
+        let act_counter = device.tensor_u32(&format!("{name}.act.counter"), &[1])?;
+
+        // Per-update tensors, allocated once.
+        let u = format!("{name}.update");
+        let batch = Minibatch::new(device, &format!("{u}.batch"), rows, o, a)?;
+        let next = actor.sample_tensors(device, &format!("{u}.next_pi"), batch.next_obs, rows)?;
+        let target_eval = critic.eval_tensors(device, &format!("{u}.q_target"), &critic.target, rows, false)?;
+        let q_eval = critic.eval_tensors(device, &format!("{u}.q"), &critic.online, rows, false)?;
+        let pi = actor.sample_tensors(device, &format!("{u}.pi"), batch.obs, rows)?;
+        let pi_eval = critic.eval_tensors(device, &format!("{u}.q_pi"), &critic.online, rows, true)?;
+        let t = |device: &mut Device, label: &str, shape: &[usize]| device.tensor(&format!("{u}.{label}"), shape);
+        let (alpha_log_prob, soft_value, not_done, discounted, y) = (
+            t(device, "alpha_log_prob", &[rows, 1])?,
+            t(device, "soft_value", &[rows, 1])?,
+            t(device, "not_done", &[rows, 1])?,
+            t(device, "discounted", &[rows, 1])?,
+            t(device, "y", &[rows, 1])?,
+        );
+        let (squared_error, actor_terms, ones, d_q_min) = (
+            t(device, "squared_error", &[2, rows, 1])?,
+            t(device, "actor_terms", &[rows, 1])?,
+            t(device, "ones", &[rows, 1])?,
+            t(device, "d_q_min", &[rows, 1])?,
+        );
+        let metrics = MetricTensors {
+            critic_loss: t(device, "critic_loss", &[1])?,
+            actor_loss: t(device, "actor_loss", &[1])?,
+            log_prob: t(device, "mean_log_prob", &[1])?,
+            q: t(device, "mean_q", &[1])?,
+        };
+        device.write(ones, &vec![1.0; rows])?;
+        let inv_rows = 1.0 / rows as f32;
+
+        let update = device.program(&u, |b| {
+            temperature.record_alpha(b)?;
+            batch.record_sample(b, &buffer, update_counter, seed)?;
+            // Critic target: y = r + γ(1 − terminated)·(min Q'(s', a') − α log π(a'|s')), a' ~ π(s').
+            actor.record_sample(b, &next, update_counter, seed, "sac.noise.next")?;
+            critic.record_eval(b, &critic.target, &target_eval, batch.next_obs, next.action)?;
+            b.binary(next.log_prob, temperature.alpha, alpha_log_prob, BinaryOp::Mul, 1.0, false)?;
+            b.binary(target_eval.q_min, alpha_log_prob, soft_value, BinaryOp::Sub, 1.0, false)?;
+            b.unary(batch.terminated, not_done, UnaryOp::Affine, -1.0, 1.0, false)?;
+            b.binary(not_done, soft_value, discounted, BinaryOp::Mul, config.gamma, false)?;
+            b.binary(batch.reward, discounted, y, BinaryOp::Add, 1.0, false)?;
+            // Critic step on Σ_i mean (Q_i(s, a) − y)².
+            critic.record_eval(b, &critic.online, &q_eval, batch.obs, batch.action)?;
+            let q = q_eval.acts.output();
+            b.binary(q, y, q_eval.acts.d_output(), BinaryOp::Sub, 2.0 * inv_rows, false)?;
+            b.binary(q, y, squared_error, BinaryOp::SquaredDiff, 2.0, false)?;
+            b.reduce_all(squared_error, metrics.critic_loss, ReduceOp::Mean, false)?;
+            critic.online.backward(b, &q_eval.acts, ParamGrads::Overwrite)?;
+            critic_adam.record_step(b)?;
+            // Actor step on mean(α log π(a|s) − min Q(s, a)), a ~ π(s), through the updated critics.
+            actor.record_sample(b, &pi, update_counter, seed, "sac.noise.pi")?;
+            critic.record_eval(b, &critic.online, &pi_eval, batch.obs, pi.action)?;
+            b.binary(pi.log_prob, temperature.alpha, actor_terms, BinaryOp::Mul, 1.0, false)?;
+            b.binary(actor_terms, pi_eval.q_min, alpha_log_prob, BinaryOp::Sub, 1.0, false)?;
+            b.reduce_all(alpha_log_prob, metrics.actor_loss, ReduceOp::Mean, false)?;
+            b.reduce_all(pi_eval.q_min, metrics.q, ReduceOp::Mean, false)?;
+            b.fill(d_q_min, -inv_rows)?;
+            b.reduce_backward(
+                pi_eval.acts.output(),
+                0,
+                pi_eval.q_min,
+                d_q_min,
+                pi_eval.acts.d_output(),
+                ReduceOp::Min,
+                false,
+            )?;
+            critic.online.backward(b, &pi_eval.acts, ParamGrads::Skip)?;
+            let d_input = pi_eval.acts.d_input.expect("allocated with input_grad");
+            b.copy_columns(d_input, o, pi.d_action, 0, a, false)?;
+            b.binary(ones, temperature.alpha, pi.d_log_prob, BinaryOp::Mul, inv_rows, false)?;
+            actor.record_backward(b, &pi)?;
+            actor_adam.record_step(b)?;
+            // Temperature step on −mean(log α · (log π + target entropy)).
+            b.reduce_all(pi.log_prob, metrics.log_prob, ReduceOp::Mean, false)?;
+            temperature.record_grad(b, metrics.log_prob, config.target_entropy)?;
+            alpha_adam.record_step(b)?;
+            record_polyak(b, critic.target.params(), critic.online.params(), config.tau)?;
+            b.increment(update_counter)
+        })?;
+
+        Ok(Sac {
+            config,
+            actor,
+            critic,
+            temperature,
+            buffer,
+            actor_adam,
+            critic_adam,
+            alpha_adam,
+            update_counter,
+            act_counter,
+            update,
+            metrics,
+            acting: None,
+            seed,
+        })
+    }
+
+    /// Queues one update (one submission on wgpu; nothing read back). The buffer must not be empty.
+    pub fn update(&self, device: &mut Device) -> Result<()> {
+        debug_assert!(!self.buffer.is_empty(), "sampling from an empty replay buffer");
+        device.run(&self.update)
+    }
+
+    /// Reads the last update's scalars (a readback: call it only when logging).
+    pub fn metrics(&self, device: &mut Device) -> Result<UpdateMetrics> {
+        let mut one = |t: Tensor| device.read(t).map(|v| v[0]);
+        Ok(UpdateMetrics {
+            critic_loss: one(self.metrics.critic_loss)?,
+            actor_loss: one(self.metrics.actor_loss)?,
+            alpha: one(self.temperature.alpha)?,
+            log_prob: one(self.metrics.log_prob)?,
+            q: one(self.metrics.q)?,
+        })
+    }
+
+    /// Actions for `obs` (rows × obs_dim): sampled from the policy, or tanh(mean) when
+    /// `deterministic`. One upload, one program, one readback.
+    pub fn act(&mut self, device: &mut Device, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
+        let rows = obs.len() / self.config.obs_dim;
+        if self.acting.as_ref().is_none_or(|a| a.rows != rows) {
+            self.acting = Some(self.build_acting(device, rows)?);
+        }
+        let acting = self.acting.as_ref().expect("built above");
+        device.write(acting.obs, obs)?;
+        if deterministic {
+            device.run(&acting.deterministic)?;
+            device.read(acting.mean_action)
+        } else {
+            device.run(&acting.stochastic)?;
+            device.read(acting.sample.action)
+        }
+    }
+
+    fn build_acting(&self, device: &mut Device, rows: usize) -> Result<Acting> {
+        let label = format!("act{rows}");
+        let obs = device.tensor(&format!("{label}.obs"), &[rows, self.config.obs_dim])?;
+        let sample = self.actor.sample_tensors(device, &label, obs, rows)?;
+        let mean = device.tensor(&format!("{label}.mean"), &[rows, self.config.act_dim])?;
+        let mean_action = device.tensor(&format!("{label}.mean_action"), &[rows, self.config.act_dim])?;
+        let stochastic = device.program(&format!("{label}.stochastic"), |b| {
+            self.actor.record_sample(b, &sample, self.act_counter, self.seed, "sac.noise.act")?;
+            b.increment(self.act_counter)
+        })?;
+        let deterministic = device.program(&format!("{label}.deterministic"), |b| {
+            self.actor.record_mean_action(b, &sample, mean, mean_action)
+        })?;
+        Ok(Acting { rows, obs, sample, mean_action, stochastic, deterministic })
+    }
+}

@@ -1,0 +1,3 @@
+//! Algorithms: SAC's replay buffer and update program on both backends.
+
+mod sac;

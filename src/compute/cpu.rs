@@ -142,7 +142,7 @@ impl CpuBackend {
                     }
                 }
                 let pre_slice = pre_out.as_mut().map(|p| bytemuck::cast_slice_mut::<u32, f32>(p));
-                epilogue(ys, bias.map(|b| self.f(b)), conv.l_out, pre_slice, act);
+                epilogue(ys, bias.map(|b| (self.f(b), BiasLayout::PerRun(conv.l_out))), pre_slice, act);
                 self.put(y, out);
                 if let (Some(id), Some(p)) = (pre, pre_out) {
                     self.put(id, p);
@@ -546,14 +546,6 @@ fn row_norm(row: &[f32]) -> f32 {
     row.iter().map(|v| v * v).sum::<f32>().sqrt()
 }
 
-fn activate(act: Activation, x: f32) -> f32 {
-    match act {
-        Activation::Identity => x,
-        Activation::Relu => x.max(0.0),
-        Activation::Swish => x * sigmoid(x),
-        Activation::Tanh => x.tanh(),
-    }
-}
 
 /// act'(·) from what `ActivationBackward` is given: the pre-activation for swish, else the output.
 fn activation_derivative(act: Activation, saved: f32) -> f32 {
@@ -667,24 +659,49 @@ fn matmul(m: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32],
         .run(a, b, c);
         let block = c_base..c_base + rows * cols;
         let member_bias = bias.map(|b| &b[e * cols..(e + 1) * cols]);
-        epilogue(&mut c[block.clone()], member_bias, 1, pre.as_mut().map(|p| &mut p[block]), m.act);
+        epilogue(
+            &mut c[block.clone()],
+            member_bias.map(|b| (b, BiasLayout::PerColumn)),
+            pre.as_mut().map(|p| &mut p[block]),
+            m.act,
+        );
     }
 }
 
-/// Adds the bias (`bias[(i / every) % len]`: per column for matmul, per channel for conv), stores
-/// the pre-activation and applies the activation, in place.
-fn epilogue(block: &mut [f32], bias: Option<&[f32]>, every: usize, mut pre: Option<&mut [f32]>, act: Activation) {
-    if bias.is_none() && pre.is_none() && act == Activation::Identity {
-        return;
+/// How a fused bias lines up with an output block.
+#[derive(Clone, Copy)]
+enum BiasLayout {
+    /// One value per column of rows of `bias.len()` (matmul: bias[n]).
+    PerColumn,
+    /// One value per run of `run` elements, cycling through the bias (conv: bias[channel] over L_out).
+    PerRun(usize),
+}
+
+/// Adds the bias, stores the pre-activation and applies the activation, in place. Each step is
+/// its own loop with the branch hoisted out, so the compiler vectorises them.
+fn epilogue(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&mut [f32]>, act: Activation) {
+    match bias {
+        Some((bias, BiasLayout::PerColumn)) => {
+            for row in block.chunks_exact_mut(bias.len()) {
+                row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
+            }
+        }
+        Some((bias, BiasLayout::PerRun(run))) => {
+            for (i, chunk) in block.chunks_exact_mut(run).enumerate() {
+                let b = bias[i % bias.len()];
+                chunk.iter_mut().for_each(|v| *v += b);
+            }
+        }
+        None => {}
     }
-    for (i, v) in block.iter_mut().enumerate() {
-        if let Some(bias) = bias {
-            *v += bias[(i / every) % bias.len()];
-        }
-        if let Some(p) = pre.as_mut() {
-            p[i] = *v;
-        }
-        *v = activate(act, *v);
+    if let Some(pre) = pre {
+        pre.copy_from_slice(block);
+    }
+    match act {
+        Activation::Identity => {}
+        Activation::Relu => block.iter_mut().for_each(|v| *v = v.max(0.0)),
+        Activation::Swish => block.iter_mut().for_each(|v| *v *= sigmoid(*v)),
+        Activation::Tanh => block.iter_mut().for_each(|v| *v = v.tanh()),
     }
 }
 

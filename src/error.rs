@@ -32,6 +32,28 @@ pub enum Error {
     /// A user-supplied value (flag, config entry) is invalid.
     #[error("{0}")]
     Input(String),
+
+    // === Environments (src/env) ===
+    /// An MJCF model file is missing, unreadable or does not compile (MuJoCo's message included).
+    #[error("model {}: {detail}", path.display())]
+    Model {
+        /// The MJCF file (or the name of an in-memory MJCF text).
+        path: std::path::PathBuf,
+        /// What went wrong, with MuJoCo's own error text where it gave one.
+        detail: String,
+    },
+    /// An environment was asked something it cannot do: unknown task, wrong action size, NaN action,
+    /// a perturbation the task does not define.
+    #[error("env `{task}`: {detail}")]
+    Env {
+        /// The task name as given (e.g. `hopper`).
+        task: String,
+        /// What was wrong, with the episode step where it applies.
+        detail: String,
+    },
+    /// The MuJoCo library itself is unusable (wrong version, allocation failure).
+    #[error("mujoco: {0}")]
+    Mujoco(String),
 }
 
 /// Result with the library's error type.

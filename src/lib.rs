@@ -6,6 +6,7 @@
 //! Nothing below `compute` knows about layers, and nothing in `compute` knows about RL.
 
 pub mod cli;
+pub mod env;
 pub mod error;
 
 pub use error::{Error, Result};

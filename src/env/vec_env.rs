@@ -1,0 +1,186 @@
+//! Vectorised stepping: N environments of one task stepped in parallel, with automatic reset.
+//!
+//! Environment `i` always has its own seeded streams (`Env::new(.., seed, i)`) and its own MuJoCo model
+//! and data, and the environments share nothing while stepping; the work split only decides which thread
+//! runs which environments, so every result is identical whatever the thread count. When an episode ends,
+//! its final observation is returned separately and the environment is reset in the same call, so `obs`
+//! always holds the observation the next action is for.
+
+use super::EnvConfig;
+use super::environment::{Env, EpisodeSummary, StepInfo, load_task_model};
+use super::task::Task;
+use super::threads::WorkerPool;
+use crate::error::Result;
+
+/// What [`VecEnv::step`] returns; slices are indexed by environment (observations: `env × obs_dim`).
+#[derive(Debug)]
+pub struct VecStep<'a> {
+    /// Observations for the next action (after auto-reset where an episode ended).
+    pub obs: &'a [f64],
+    /// Rewards of this step.
+    pub reward: &'a [f64],
+    /// Episode ended by the task.
+    pub terminated: &'a [bool],
+    /// Episode cut by the time limit.
+    pub truncated: &'a [bool],
+    /// `(env, final observation)` for every episode that ended on this step, by env index.
+    pub final_obs: &'a [(usize, Vec<f64>)],
+    /// `(env, summary)` for every episode that ended on this step, by env index.
+    pub episodes: &'a [(usize, EpisodeSummary)],
+}
+
+/// N environments stepped on a pool of threads.
+#[derive(Debug)]
+pub struct VecEnv {
+    task: Task,
+    envs: Vec<Env>,
+    pool: WorkerPool,
+    obs: Vec<f64>,
+    reward: Vec<f64>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    final_obs: Vec<(usize, Vec<f64>)>,
+    episodes: Vec<(usize, EpisodeSummary)>,
+}
+
+/// One environment's share of a step: the outcome and, if its episode ended, the final observation and
+/// summary.
+struct Outcome {
+    info: StepInfo,
+    ended: Option<(Vec<f64>, EpisodeSummary)>,
+}
+
+impl VecEnv {
+    /// `n_envs` environments of `task` for a run with `seed` (the MJCF is compiled once and copied), stepped
+    /// on `threads` threads (1: on the caller's thread). Every environment is reset.
+    pub fn new(
+        task: Task,
+        config: &EnvConfig,
+        seed: u64,
+        n_envs: usize,
+        threads: usize,
+    ) -> Result<VecEnv> {
+        config.perturbation.validate(task)?;
+        if n_envs == 0 || threads == 0 {
+            return Err(crate::Error::Env {
+                task: task.name().into(),
+                detail: format!(
+                    "need at least one environment and one thread (got {n_envs} and {threads})"
+                ),
+            });
+        }
+        let model = load_task_model(task, config, config.perturbation.foot)?;
+        let mut envs = Vec::with_capacity(n_envs);
+        for i in 0..n_envs {
+            let index = u32::try_from(i).expect("should have fewer than 2^31 environments");
+            envs.push(Env::from_model(
+                task,
+                model.try_clone()?,
+                config.perturbation.clone(),
+                seed,
+                index,
+            )?);
+        }
+        let obs_dim = task.obs_dim();
+        let mut obs = vec![0.0; n_envs * obs_dim];
+        for (env, o) in envs.iter_mut().zip(obs.chunks_mut(obs_dim)) {
+            o.copy_from_slice(env.reset());
+        }
+        Ok(VecEnv {
+            task,
+            envs,
+            pool: WorkerPool::new(threads.min(n_envs)),
+            obs,
+            reward: vec![0.0; n_envs],
+            terminated: vec![false; n_envs],
+            truncated: vec![false; n_envs],
+            final_obs: Vec::new(),
+            episodes: Vec::new(),
+        })
+    }
+
+    /// Steps every environment with its slice of `actions` (`env × act_dim`, agent scale [-1, 1]).
+    /// An error (wrong length, NaN) reports the lowest-index environment that failed; environments that
+    /// stepped successfully keep their new state.
+    pub fn step(&mut self, actions: &[f64]) -> Result<VecStep<'_>> {
+        let (n, act_dim, obs_dim) = (self.envs.len(), self.task.act_dim(), self.task.obs_dim());
+        if actions.len() != n * act_dim {
+            return Err(crate::Error::Env {
+                task: self.task.name().into(),
+                detail: format!(
+                    "got {} action values for {n} environments × {act_dim}",
+                    actions.len()
+                ),
+            });
+        }
+        let mut outcomes: Vec<Option<Result<Outcome>>> = (0..n).map(|_| None).collect();
+        let jobs = self
+            .envs
+            .iter_mut()
+            .zip(actions.chunks(act_dim))
+            .zip(self.obs.chunks_mut(obs_dim))
+            .zip(outcomes.iter_mut())
+            .map(|(((env, action), obs), out)| (env, action, obs, out));
+        self.pool.run(jobs.collect(), |(env, action, obs, out)| {
+            *out = Some(step_one(env, action, obs));
+        });
+        self.final_obs.clear();
+        self.episodes.clear();
+        for (i, outcome) in outcomes.into_iter().enumerate() {
+            let outcome = outcome.expect("should have stepped every environment")?;
+            self.reward[i] = outcome.info.reward;
+            self.terminated[i] = outcome.info.terminated;
+            self.truncated[i] = outcome.info.truncated;
+            if let Some((last, summary)) = outcome.ended {
+                self.final_obs.push((i, last));
+                self.episodes.push((i, summary));
+            }
+        }
+        Ok(VecStep {
+            obs: &self.obs,
+            reward: &self.reward,
+            terminated: &self.terminated,
+            truncated: &self.truncated,
+            final_obs: &self.final_obs,
+            episodes: &self.episodes,
+        })
+    }
+
+    /// The task.
+    pub fn task(&self) -> Task {
+        self.task
+    }
+    /// Number of environments.
+    pub fn len(&self) -> usize {
+        self.envs.len()
+    }
+    /// Whether there are no environments (never: construction requires one).
+    pub fn is_empty(&self) -> bool {
+        self.envs.is_empty()
+    }
+    /// Threads stepping the environments.
+    pub fn threads(&self) -> usize {
+        self.pool.threads()
+    }
+    /// Current observations (`env × obs_dim`).
+    pub fn obs(&self) -> &[f64] {
+        &self.obs
+    }
+    /// The environments (read-only: positions, perturbations, random-stream states).
+    pub fn envs(&self) -> &[Env] {
+        &self.envs
+    }
+}
+
+fn step_one(env: &mut Env, action: &[f64], obs: &mut [f64]) -> Result<Outcome> {
+    let info = env.step_into(action, obs)?;
+    let ended = if info.terminated || info.truncated {
+        let summary = env.episode_summary();
+        let last = obs.to_vec();
+        obs.copy_from_slice(env.reset());
+        Some((last, summary))
+    } else {
+        None
+    };
+    Ok(Outcome { info, ended })
+}

@@ -731,11 +731,24 @@ fn init_library() -> Result<()> {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 pub enum Integrator {
     /// Semi-implicit Euler (`mjINT_EULER`).
+    #[serde(rename = "Euler")]
     Euler,
     /// 4th-order Runge-Kutta (`mjINT_RK4`).
+    #[serde(rename = "RK4")]
     Rk4,
     /// Implicit in velocity (`mjINT_IMPLICIT`).
+    #[serde(rename = "implicit")]
     Implicit,
+}
+
+impl std::fmt::Display for Integrator {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Integrator::Euler => "Euler",
+            Integrator::Rk4 => "RK4",
+            Integrator::Implicit => "implicit",
+        })
+    }
 }
 
 /// A compiled MuJoCo model (`mjModel`). Parameters that relce-gpu perturbs are exposed as slices.

@@ -207,28 +207,19 @@ impl Env {
         self.current = self.spec.draw(&mut self.rng.perturb);
         self.nominal.apply(&mut self.sim, &self.current);
         self.sim.reset();
+        // numpy's draw order: every qpos component, then every qvel component
         let rng = &mut self.rng.reset;
-        match self.task.reset_noise() {
-            ResetNoise::Uniform { qpos, qvel } => {
-                self.sim
-                    .qpos_mut()
-                    .iter_mut()
-                    .for_each(|q| *q += rng.uniform_f64(-qpos, qpos));
-                self.sim
-                    .qvel_mut()
-                    .iter_mut()
-                    .for_each(|v| *v += rng.uniform_f64(-qvel, qvel));
-            }
-            ResetNoise::UniformNormal { qpos, qvel_std } => {
-                self.sim
-                    .qpos_mut()
-                    .iter_mut()
-                    .for_each(|q| *q += rng.uniform_f64(-qpos, qpos));
-                self.sim
-                    .qvel_mut()
-                    .iter_mut()
-                    .for_each(|v| *v += qvel_std * rng.normal());
-            }
+        let noise = self.task.reset_noise();
+        let (ResetNoise::Uniform { qpos: half, .. } | ResetNoise::UniformNormal { qpos: half, .. }) =
+            noise;
+        for q in self.sim.qpos_mut() {
+            *q += rng.uniform_f64(-half, half);
+        }
+        for v in self.sim.qvel_mut() {
+            *v += match noise {
+                ResetNoise::Uniform { qvel, .. } => rng.uniform_f64(-qvel, qvel),
+                ResetNoise::UniformNormal { qvel_std, .. } => qvel_std * rng.normal(),
+            };
         }
         self.sim.forward();
         self.t = 0;

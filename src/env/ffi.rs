@@ -682,25 +682,27 @@ pub fn mujoco_version() -> i32 {
 /// must not return).
 unsafe extern "C" fn on_warning(msg: *const c_char) {
     use std::io::Write;
-    // SAFETY: MuJoCo passes a NUL-terminated message.
-    let text = if msg.is_null() {
-        "".into()
-    } else {
-        unsafe { CStr::from_ptr(msg) }.to_string_lossy()
-    };
-    let _ = writeln!(std::io::stderr(), "mujoco warning: {text}");
+    let _ = writeln!(std::io::stderr(), "mujoco warning: {}", message_text(msg));
 }
 
 unsafe extern "C" fn on_error(msg: *const c_char) {
     use std::io::Write;
-    // SAFETY: MuJoCo passes a NUL-terminated message.
-    let text = if msg.is_null() {
-        "".into()
-    } else {
-        unsafe { CStr::from_ptr(msg) }.to_string_lossy()
-    };
-    let _ = writeln!(std::io::stderr(), "mujoco fatal error: {text}");
+    let _ = writeln!(
+        std::io::stderr(),
+        "mujoco fatal error: {}",
+        message_text(msg)
+    );
     std::process::abort();
+}
+
+fn message_text(msg: *const c_char) -> String {
+    if msg.is_null() {
+        return String::new();
+    }
+    // SAFETY: MuJoCo passes its handlers a NUL-terminated message.
+    unsafe { CStr::from_ptr(msg) }
+        .to_string_lossy()
+        .into_owned()
 }
 
 /// Installs the message handlers and checks the library version; done once per process.

@@ -162,7 +162,10 @@ impl Env {
             .chunks(2)
             .map(|r| [r[0], r[1]])
             .collect();
-        if let Some(r) = ctrlrange.iter().find(|r| !(r[0] < r[1])) {
+        if let Some(r) = ctrlrange
+            .iter()
+            .find(|r| r[0].partial_cmp(&r[1]) != Some(std::cmp::Ordering::Less))
+        {
             return Err(bad(format!(
                 "actuator ctrlrange [{}, {}] is empty",
                 r[0], r[1]

@@ -7,7 +7,7 @@
 //! always holds the observation the next action is for.
 
 use super::EnvConfig;
-use super::environment::{Env, EpisodeSummary, StepInfo, load_task_model};
+use super::environment::{Env, EnvRngState, EpisodeSummary, StepInfo, load_task_model};
 use super::task::Task;
 use super::threads::WorkerPool;
 use crate::error::Result;
@@ -169,6 +169,27 @@ impl VecEnv {
     /// The environments (read-only: positions, perturbations, random-stream states).
     pub fn envs(&self) -> &[Env] {
         &self.envs
+    }
+    /// Every environment's random-stream state, by index (for checkpoints).
+    pub fn rng_states(&self) -> Vec<EnvRngState> {
+        self.envs.iter().map(|e| e.rng_state().clone()).collect()
+    }
+    /// Restores the random streams saved by [`VecEnv::rng_states`]; the next resets continue those streams.
+    pub fn set_rng_states(&mut self, states: Vec<EnvRngState>) -> Result<()> {
+        if states.len() != self.envs.len() {
+            return Err(crate::Error::Env {
+                task: self.task.name().into(),
+                detail: format!(
+                    "{} random-stream states for {} environments",
+                    states.len(),
+                    self.envs.len()
+                ),
+            });
+        }
+        for (env, state) in self.envs.iter_mut().zip(states) {
+            env.set_rng_state(state);
+        }
+        Ok(())
     }
 }
 

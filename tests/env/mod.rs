@@ -35,7 +35,7 @@ pub fn assert_close(what: &str, got: &[f64], want: &[f64], tol: f64) {
         .iter()
         .zip(want)
         .enumerate()
-        .find(|(_, (g, w))| !((*g - *w).abs() <= tol))
+        .find(|(_, (g, w))| (*g - *w).abs().is_nan() || (*g - *w).abs() > tol)
     {
         panic!("{what}[{i}]: got {g}, want {w} (tol {tol}); got {got:?}, want {want:?}");
     }

@@ -322,7 +322,7 @@ fn d4rl_normalised_scores_use_the_reference_returns() {
         &[100.0, 0.0, 100.0, 0.0, 100.0, 25.0],
         1e-9,
     );
-    let mid = Task::Hopper.normalized_score(1607.013_847_5);
+    let mid = Task::Hopper.normalized_score(1_607.013_847_5);
     assert!((mid - 50.0).abs() < 1e-6, "{mid}");
 }
 

@@ -153,3 +153,40 @@ fn a_nan_action_in_one_environment_reports_that_environment() {
         "{err}"
     );
 }
+
+#[test]
+fn restored_random_streams_reproduce_the_next_episodes() {
+    // Reset observations (qpos0 + noise) and perturbations depend only on the streams, so after restoring
+    // a mid-run state into a run with another seed, every environment's next resets must agree.
+    let config = EnvConfig {
+        models_dir: None,
+        perturbation: PerturbationSpec::training(Task::Hopper),
+    };
+    let next_resets = |v: &mut VecEnv| {
+        let mut per_env: Vec<Vec<(Vec<f64>, f64, f64)>> = vec![vec![]; v.len()];
+        while per_env.iter().any(|r| r.len() < 3) {
+            let ended: Vec<usize> = v
+                .step(&[1.0, -1.0, 1.0, 1.0, -1.0, 1.0])
+                .unwrap()
+                .episodes
+                .iter()
+                .map(|e| e.0)
+                .collect();
+            for i in ended {
+                let p = v.envs()[i].perturbation();
+                per_env[i].push((v.obs()[i * 11..(i + 1) * 11].to_vec(), p.mass, p.damping));
+            }
+        }
+        per_env.iter_mut().for_each(|r| r.truncate(3));
+        per_env
+    };
+    let mut a = VecEnv::new(Task::Hopper, &config, 3, 2, 1).unwrap();
+    next_resets(&mut a);
+    let saved = serde_json::to_string(&a.rng_states()).unwrap();
+    let want = next_resets(&mut a);
+    let mut b = VecEnv::new(Task::Hopper, &config, 99, 2, 2).unwrap();
+    b.set_rng_states(serde_json::from_str(&saved).unwrap())
+        .unwrap();
+    assert_eq!(next_resets(&mut b), want);
+    assert!(b.set_rng_states(vec![]).is_err());
+}

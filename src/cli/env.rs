@@ -108,6 +108,31 @@ pub struct BenchEnvArgs {
     models_dir: Option<PathBuf>,
 }
 
+/// `mj_step` × `frame_skip` per action row, resetting (`mj_resetData` + `mj_forward`) after the rows
+/// in `resets_after`.
+fn bare_loop(
+    sim: &mut Simulation,
+    actions: &[f64],
+    act_dim: usize,
+    frame_skip: usize,
+    resets_after: &[usize],
+) {
+    sim.reset();
+    sim.forward();
+    let mut next_reset = resets_after.iter().copied().peekable();
+    for (t, a) in actions.chunks(act_dim).enumerate() {
+        sim.ctrl_mut().copy_from_slice(a);
+        for _ in 0..frame_skip {
+            sim.step();
+        }
+        if next_reset.peek() == Some(&t) {
+            next_reset.next();
+            sim.reset();
+            sim.forward();
+        }
+    }
+}
+
 fn parse_task(name: &str) -> anyhow::Result<Task> {
     Ok(name.parse::<Task>()?)
 }
@@ -405,12 +430,16 @@ struct BenchReport {
     available_cores: usize,
     /// Best of `repeat`, env steps per second (bare: mj_step calls / frame_skip).
     bare_env_steps_per_s: f64,
+    /// The bare loop on `threads` threads at once (no synchronisation): the machine's ceiling.
+    bare_parallel_env_steps_per_s: f64,
     single_env_steps_per_s: f64,
     vec_env_steps_per_s: f64,
     /// single / bare.
     single_vs_bare: f64,
     /// vectorised / single.
     vec_speedup: f64,
+    /// bare parallel / bare: what `threads` threads can give on this machine now.
+    bare_parallel_speedup: f64,
     /// Every measurement, env steps/s.
     runs: Runs,
 }
@@ -418,6 +447,7 @@ struct BenchReport {
 #[derive(Debug, Serialize)]
 struct Runs {
     bare: Vec<f64>,
+    bare_parallel: Vec<f64>,
     single: Vec<f64>,
     vectorised: Vec<f64>,
 }
@@ -445,6 +475,7 @@ pub fn run_bench(args: BenchEnvArgs) -> anyhow::Result<ExitCode> {
 
     let mut runs = Runs {
         bare: vec![],
+        bare_parallel: vec![],
         single: vec![],
         vectorised: vec![],
     };
@@ -473,23 +504,25 @@ pub fn run_bench(args: BenchEnvArgs) -> anyhow::Result<ExitCode> {
 
         // bare loop: same model, same controls, mj_resetData + mj_forward where the env reset
         let mut sim = Simulation::new(model.try_clone()?)?;
-        sim.reset();
-        sim.forward();
-        let mut next_reset = resets_after.iter().copied().peekable();
         let start = Instant::now();
-        for (t, a) in actions.chunks(act_dim).enumerate() {
-            sim.ctrl_mut().copy_from_slice(a);
-            for _ in 0..frame_skip {
-                sim.step();
-            }
-            if next_reset.peek() == Some(&t) {
-                next_reset.next();
-                sim.reset();
-                sim.forward();
-            }
-        }
+        bare_loop(&mut sim, &actions, act_dim, frame_skip, &resets_after);
         runs.bare
             .push(args.steps as f64 / start.elapsed().as_secs_f64());
+
+        // the same bare loop on every thread at once, each on its own data, no synchronisation:
+        // what this machine's cores give right now (the ceiling for the vectorised run)
+        let mut sims = (0..threads)
+            .map(|_| Simulation::new(model.try_clone()?))
+            .collect::<Result<Vec<_>, _>>()?;
+        let start = Instant::now();
+        std::thread::scope(|scope| {
+            for sim in &mut sims {
+                let (actions, resets_after) = (&actions, &resets_after);
+                scope.spawn(move || bare_loop(sim, actions, act_dim, frame_skip, resets_after));
+            }
+        });
+        runs.bare_parallel
+            .push((args.steps * threads) as f64 / start.elapsed().as_secs_f64());
 
         // vectorised: every environment gets the same action sequence, offset per env
         let mut venv = VecEnv::new(task, &config, 0, args.envs, threads)?;
@@ -507,6 +540,7 @@ pub fn run_bench(args: BenchEnvArgs) -> anyhow::Result<ExitCode> {
     }
     let best = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
     let (bare, single, vectorised) = (best(&runs.bare), best(&runs.single), best(&runs.vectorised));
+    let bare_parallel = best(&runs.bare_parallel);
     let report = BenchReport {
         task: task.name(),
         frame_skip,
@@ -518,10 +552,12 @@ pub fn run_bench(args: BenchEnvArgs) -> anyhow::Result<ExitCode> {
         threads,
         available_cores: cores,
         bare_env_steps_per_s: bare,
+        bare_parallel_env_steps_per_s: bare_parallel,
         single_env_steps_per_s: single,
         vec_env_steps_per_s: vectorised,
         single_vs_bare: single / bare,
         vec_speedup: vectorised / single,
+        bare_parallel_speedup: bare_parallel / bare,
         runs,
     };
     if args.json {
@@ -533,29 +569,36 @@ pub fn run_bench(args: BenchEnvArgs) -> anyhow::Result<ExitCode> {
         report.task, frame_skip, report.integrator, report.timestep, args.steps, args.repeat, cores
     );
     println!(
-        "{:<34} {:>12} {:>12} {:>10}",
+        "{:<40} {:>12} {:>12} {:>10}",
         "", "env steps/s", "mj_step/s", "ratio"
     );
     println!(
-        "{:<34} {:>12.0} {:>12.0} {:>10}",
+        "{:<40} {:>12.0} {:>12.0} {:>10}",
         "bare mj_step loop (1 thread)",
         bare,
         bare * frame_skip as f64,
         "1.00"
     );
     println!(
-        "{:<34} {:>12.0} {:>12.0} {:>9.2} of bare",
+        "{:<40} {:>12.0} {:>12.0} {:>9.2} of bare",
         "single env (1 thread)",
         single,
         single * frame_skip as f64,
         report.single_vs_bare
     );
     println!(
-        "{:<34} {:>12.0} {:>12.0} {:>9.2}x single",
+        "{:<40} {:>12.0} {:>12.0} {:>9.2}x single",
         format!("vectorised ({} envs, {} threads)", args.envs, threads),
         vectorised,
         vectorised * frame_skip as f64,
         report.vec_speedup
+    );
+    println!(
+        "{:<40} {:>12.0} {:>12.0} {:>9.2}x bare",
+        format!("bare mj_step loop ({threads} threads, no sync)"),
+        bare_parallel,
+        bare_parallel * frame_skip as f64,
+        report.bare_parallel_speedup
     );
     Ok(ExitCode::SUCCESS)
 }

@@ -34,7 +34,7 @@ pub struct VecStep<'a> {
 pub struct VecEnv {
     task: Task,
     envs: Vec<Env>,
-    pool: WorkerPool,
+    pool: WorkerPool<EnvJob>,
     obs: Vec<f64>,
     reward: Vec<f64>,
     terminated: Vec<bool>,
@@ -43,8 +43,21 @@ pub struct VecEnv {
     episodes: Vec<(usize, EpisodeSummary)>,
 }
 
-/// One environment's share of a step: the outcome and, if its episode ended, the final observation and
-/// summary.
+/// One environment's share of a step, moved to whichever thread runs it and back.
+struct EnvJob {
+    env: Env,
+    action: Vec<f64>,
+    obs: Vec<f64>,
+    outcome: Option<Result<Outcome>>,
+}
+
+impl EnvJob {
+    fn step(&mut self) {
+        self.outcome = Some(step_one(&mut self.env, &self.action, &mut self.obs));
+    }
+}
+
+/// The outcome of one environment's step and, if its episode ended, the final observation and summary.
 struct Outcome {
     info: StepInfo,
     ended: Option<(Vec<f64>, EpisodeSummary)>,
@@ -113,17 +126,23 @@ impl VecEnv {
                 ),
             });
         }
-        let mut outcomes: Vec<Option<Result<Outcome>>> = (0..n).map(|_| None).collect();
-        let jobs = self
-            .envs
-            .iter_mut()
+        let jobs: Vec<EnvJob> = std::mem::take(&mut self.envs)
+            .into_iter()
             .zip(actions.chunks(act_dim))
-            .zip(self.obs.chunks_mut(obs_dim))
-            .zip(outcomes.iter_mut())
-            .map(|(((env, action), obs), out)| (env, action, obs, out));
-        self.pool.run(jobs.collect(), |(env, action, obs, out)| {
-            *out = Some(step_one(env, action, obs));
-        });
+            .map(|(env, action)| EnvJob {
+                env,
+                action: action.to_vec(),
+                obs: vec![0.0; obs_dim],
+                outcome: None,
+            })
+            .collect();
+        let jobs = self.pool.run(jobs, EnvJob::step);
+        let mut outcomes = Vec::with_capacity(n);
+        for (i, job) in jobs.into_iter().enumerate() {
+            self.obs[i * obs_dim..(i + 1) * obs_dim].copy_from_slice(&job.obs);
+            self.envs.push(job.env);
+            outcomes.push(job.outcome);
+        }
         self.final_obs.clear();
         self.episodes.clear();
         for (i, outcome) in outcomes.into_iter().enumerate() {

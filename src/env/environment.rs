@@ -276,24 +276,7 @@ impl Env {
     /// A NaN component, a wrong action length, or a step after the episode ended is an error that leaves
     /// the environment unchanged.
     pub fn step_into(&mut self, action: &[f64], obs: &mut [f64]) -> Result<StepInfo> {
-        let step_no = self.t + 1;
-        if self.done {
-            return Err(self.error(if self.started {
-                format!(
-                    "step after the episode ended (at step {}): call reset first",
-                    self.t
-                )
-            } else {
-                "step before the first reset".into()
-            }));
-        }
-        if action.len() != self.task.act_dim() {
-            return Err(self.error(format!(
-                "action has {} components, expected {} (episode step {step_no})",
-                action.len(),
-                self.task.act_dim()
-            )));
-        }
+        self.check_action(action)?;
         if obs.len() != self.task.obs_dim() {
             return Err(self.error(format!(
                 "observation buffer has {} elements, expected {}",
@@ -301,12 +284,7 @@ impl Env {
                 self.task.obs_dim()
             )));
         }
-        if let Some(i) = action.iter().position(|a| a.is_nan()) {
-            return Err(self.error(format!(
-                "action component {i} is NaN at episode step {step_no} (episode {})",
-                self.episode
-            )));
-        }
+        let step_no = self.t + 1;
         let mut clipped = 0;
         for ((ctrl, &a), &[lb, ub]) in self
             .sim
@@ -343,6 +321,36 @@ impl Env {
             truncated,
             clipped,
         })
+    }
+
+    /// Checks that `action` can be applied now: the episode is running, the length is the task's action
+    /// size, and no component is NaN (the error names the component and the episode step).
+    pub fn check_action(&self, action: &[f64]) -> Result<()> {
+        let step_no = self.t + 1;
+        if self.done {
+            return Err(self.error(if self.started {
+                format!(
+                    "step after the episode ended (at step {}): call reset first",
+                    self.t
+                )
+            } else {
+                "step before the first reset".into()
+            }));
+        }
+        if action.len() != self.task.act_dim() {
+            return Err(self.error(format!(
+                "action has {} components, expected {} (episode step {step_no})",
+                action.len(),
+                self.task.act_dim()
+            )));
+        }
+        if let Some(i) = action.iter().position(|a| a.is_nan()) {
+            return Err(self.error(format!(
+                "action component {i} is NaN at episode step {step_no} (episode {})",
+                self.episode
+            )));
+        }
+        Ok(())
     }
 
     fn error(&self, detail: String) -> Error {

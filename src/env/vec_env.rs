@@ -113,8 +113,8 @@ impl VecEnv {
     }
 
     /// Steps every environment with its slice of `actions` (`env × act_dim`, agent scale [-1, 1]).
-    /// An error (wrong length, NaN) reports the lowest-index environment that failed; environments that
-    /// stepped successfully keep their new state.
+    /// A wrong length or a NaN action is an error naming the lowest-index environment concerned, and
+    /// then no environment is stepped.
     pub fn step(&mut self, actions: &[f64]) -> Result<VecStep<'_>> {
         let (n, act_dim, obs_dim) = (self.envs.len(), self.task.act_dim(), self.task.obs_dim());
         if actions.len() != n * act_dim {
@@ -125,6 +125,15 @@ impl VecEnv {
                     actions.len()
                 ),
             });
+        }
+        for (i, (env, action)) in self.envs.iter().zip(actions.chunks(act_dim)).enumerate() {
+            env.check_action(action).map_err(|e| match e {
+                crate::Error::Env { task, detail } => crate::Error::Env {
+                    task,
+                    detail: format!("environment {i}: {detail}"),
+                },
+                other => other,
+            })?;
         }
         let jobs: Vec<EnvJob> = std::mem::take(&mut self.envs)
             .into_iter()

@@ -2,11 +2,12 @@
 //! run a batch of independent jobs and hand them back when all are done. Owns no RL logic.
 //!
 //! Jobs are owned values (an environment with its action and output buffers) moved into the batch and
-//! back out, so workers never borrow the caller's data and no `unsafe` is needed. Every participant —
-//! the caller included — claims the next unclaimed job from a shared counter until none is left. A worker
-//! that wakes late, or is descheduled on a busy machine, therefore never holds the batch up: the caller
-//! runs whatever nobody has claimed. Which thread runs a job never affects its result (each job owns its
-//! environment), so results are identical whatever the thread count.
+//! back out, so workers never borrow the caller's data and no `unsafe` is needed. Job `k` of `n` belongs
+//! to thread `k * threads / n` (the caller is thread 0), so in steady state an environment stays on one
+//! core with its MuJoCo data in that core's cache. A thread that has run its own jobs then runs any job
+//! nobody has claimed yet: a worker that wakes late, or is descheduled on a busy machine, never holds the
+//! batch up. Which thread runs a job never affects its result (each job owns its environment), so results
+//! are identical whatever the thread count.
 //!
 //! Why not simpler (measured with `bench env --task hopper --envs 2` on the shared 2-core development
 //! machine while other builds ran): spawning scoped threads per step (`std::thread::scope`) ran at
@@ -20,15 +21,19 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-/// How long an idle thread polls for new work before it sleeps on a condition variable: about one
-/// hopper step, so back-to-back batches do not pay for a wake-up.
-const SPIN: Duration = Duration::from_micros(100);
+/// How long an idle thread polls for new work before it sleeps on a condition variable: a few hopper
+/// steps, so back-to-back batches do not pay for a wake-up, short enough not to steal much CPU from a
+/// learner that runs between batches.
+const SPIN: Duration = Duration::from_micros(200);
 
 /// A batch of jobs being run.
 struct Batch<J> {
     jobs: Vec<Mutex<Option<J>>>,
     work: fn(&mut J),
-    next: AtomicUsize,
+    /// One flag per job: set by the thread that runs it.
+    claimed: Vec<AtomicBool>,
+    /// Threads the jobs are split over (blocks of `k * threads / n`).
+    threads: usize,
     done: AtomicUsize,
     /// A job panicked (a broken invariant); the caller re-raises it once the batch is over.
     panicked: AtomicBool,
@@ -37,13 +42,13 @@ struct Batch<J> {
 }
 
 impl<J> Batch<J> {
-    /// Claims and runs jobs until none is left unclaimed.
-    fn help(&self) {
+    /// Runs the jobs of thread `me`'s own block, then any job nobody has claimed yet.
+    fn help(&self, me: usize) {
         let n = self.jobs.len();
-        loop {
-            let i = self.next.fetch_add(1, Ordering::AcqRel);
-            if i >= n {
-                return;
+        let own = (0..n).filter(|k| k * self.threads / n == me);
+        for i in own.chain(0..n) {
+            if self.claimed[i].swap(true, Ordering::AcqRel) {
+                continue;
             }
             {
                 let mut slot = self.jobs[i].lock().expect("should lock a job slot");
@@ -109,7 +114,7 @@ impl<J: Send + 'static> WorkerPool<J> {
                 let shared = Arc::clone(&shared);
                 std::thread::Builder::new()
                     .name(format!("relce-env-{i}"))
-                    .spawn(move || worker(&shared))
+                    .spawn(move || worker(&shared, i))
                     .expect("should start an environment worker thread")
             })
             .collect();
@@ -136,7 +141,8 @@ impl<J: Send + 'static> WorkerPool<J> {
         let batch = Arc::new(Batch {
             jobs: jobs.into_iter().map(|j| Mutex::new(Some(j))).collect(),
             work,
-            next: AtomicUsize::new(0),
+            claimed: (0..n).map(|_| AtomicBool::new(false)).collect(),
+            threads: self.threads,
             done: AtomicUsize::new(0),
             panicked: AtomicBool::new(false),
             finished: Mutex::new(false),
@@ -148,7 +154,7 @@ impl<J: Send + 'static> WorkerPool<J> {
             self.shared.generation.fetch_add(1, Ordering::AcqRel);
         }
         self.shared.wake.notify_all();
-        batch.help();
+        batch.help(0);
         let start = Instant::now();
         while batch.done.load(Ordering::Acquire) < n && start.elapsed() < SPIN {
             std::thread::yield_now();
@@ -195,7 +201,7 @@ impl<J: Send + 'static> Drop for WorkerPool<J> {
 }
 
 /// A worker: waits for a batch (polling briefly, then sleeping), helps run it, repeats until shutdown.
-fn worker<J>(shared: &Shared<J>) {
+fn worker<J>(shared: &Shared<J>, me: usize) {
     let mut seen = 0;
     loop {
         let start = Instant::now();
@@ -214,7 +220,7 @@ fn worker<J>(shared: &Shared<J>) {
             state.batch.clone()
         };
         if let Some(batch) = batch {
-            batch.help();
+            batch.help(me);
         }
     }
 }

@@ -108,8 +108,9 @@ pub struct BenchEnvArgs {
     models_dir: Option<PathBuf>,
 }
 
-/// `mj_step` × `frame_skip` per action row, resetting (`mj_resetData` + `mj_forward`) after the rows
-/// in `resets_after`.
+/// `mj_step` × `frame_skip` per action row, resetting after the rows in `resets_after` the way the
+/// environment does (state reset + `mj_forward`, no reset noise), so the comparison isolates the
+/// environment's own overhead.
 fn bare_loop(
     sim: &mut Simulation,
     actions: &[f64],
@@ -117,7 +118,7 @@ fn bare_loop(
     frame_skip: usize,
     resets_after: &[usize],
 ) {
-    sim.reset();
+    sim.reset_state();
     sim.forward();
     let mut next_reset = resets_after.iter().copied().peekable();
     for (t, a) in actions.chunks(act_dim).enumerate() {
@@ -127,7 +128,7 @@ fn bare_loop(
         }
         if next_reset.peek() == Some(&t) {
             next_reset.next();
-            sim.reset();
+            sim.reset_state();
             sim.forward();
         }
     }
@@ -502,7 +503,7 @@ pub fn run_bench(args: BenchEnvArgs) -> anyhow::Result<ExitCode> {
         runs.single
             .push(args.steps as f64 / start.elapsed().as_secs_f64());
 
-        // bare loop: same model, same controls, mj_resetData + mj_forward where the env reset
+        // bare loop: same model, same controls, a state reset + mj_forward where the env reset
         let mut sim = Simulation::new(model.try_clone()?)?;
         let start = Instant::now();
         bare_loop(&mut sim, &actions, act_dim, frame_skip, &resets_after);

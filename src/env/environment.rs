@@ -200,8 +200,8 @@ impl Env {
     }
 
     /// Starts a new episode: draws its perturbation, writes it into the model from the nominal values,
-    /// resets the state (`mj_resetData`), adds the task's reset noise, runs `mj_forward`, and returns the
-    /// first observation.
+    /// resets the state (what `mj_resetData` resets, see [`Simulation::reset_state`]), adds the task's
+    /// reset noise, runs `mj_forward`, and returns the first observation.
     pub fn reset(&mut self) -> &[f64] {
         if self.started {
             self.episode += 1;
@@ -209,7 +209,7 @@ impl Env {
         self.started = true;
         self.current = self.spec.draw(&mut self.rng.perturb);
         self.nominal.apply(&mut self.sim, &self.current);
-        self.sim.reset();
+        self.sim.reset_state();
         // numpy's draw order: every qpos component, then every qvel component
         let rng = &mut self.rng.reset;
         let noise = self.task.reset_noise();

@@ -1112,6 +1112,37 @@ impl Simulation {
         // SAFETY: data was made for this model.
         unsafe { mj_resetData(self.model.ptr.as_ptr(), self.data.as_ptr()) }
     }
+    /// Puts back every state variable `mj_resetData` resets — time 0, `qpos0`, zero `qvel`, `act`,
+    /// `ctrl`, `qacc_warmstart`, `qfrc_applied`, `xfrc_applied` and `userdata` — without clearing the rest
+    /// of the ~3 MB `mjData` arena (constraint scratch sized by `njmax`), which the next `mj_forward`
+    /// recomputes from these. About 100× cheaper than `mj_resetData` (~130 µs here, 8 hopper steps); the
+    /// test `env::tasks::state_reset_gives_the_same_trajectories_as_mj_reset_data` checks that the
+    /// trajectories are bit-identical. Models with mocap bodies fall back to `mj_resetData`.
+    pub fn reset_state(&mut self) {
+        if self.model.raw().nmocap > 0 {
+            self.reset();
+            return;
+        }
+        let m = self.model.raw();
+        let (nq, nv, na, nu) = (m.nq as usize, m.nv as usize, m.na as usize, m.nu as usize);
+        let (nbody, nuser) = (m.nbody as usize, m.nuserdata as usize);
+        let qpos0 = m.qpos0;
+        let d = self.raw();
+        view_mut(d.qpos, nq).copy_from_slice(view(qpos0, nq));
+        for (ptr, len) in [
+            (d.qvel, nv),
+            (d.act, na),
+            (d.qacc_warmstart, nv),
+            (d.ctrl, nu),
+            (d.qfrc_applied, nv),
+            (d.xfrc_applied, nbody * 6),
+            (d.userdata, nuser),
+        ] {
+            view_mut(ptr, len).fill(0.0);
+        }
+        // SAFETY: `time` is a plain field of the mjData this value owns (`&mut self`).
+        unsafe { (*self.data.as_ptr()).time = 0.0 };
+    }
     /// `mj_forward`: recomputes everything derived from the state, without advancing time.
     pub fn forward(&mut self) {
         // SAFETY: data was made for this model.
@@ -1150,6 +1181,10 @@ impl Simulation {
     /// Controls, writable.
     pub fn ctrl_mut(&mut self) -> &mut [f64] {
         view_mut(self.raw().ctrl, self.model.nu())
+    }
+    /// Size of the `mjData` arena in bytes (`nbuffer`; `mj_resetData` clears all of it).
+    pub fn data_bytes(&self) -> usize {
+        self.raw().nbuffer as usize
     }
     /// Number of contacts found by the last collision pass (`ncon`).
     pub fn ncon(&self) -> usize {

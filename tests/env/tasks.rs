@@ -355,3 +355,75 @@ fn random_actions_never_produce_nan() {
         );
     }
 }
+
+#[test]
+fn state_reset_gives_the_same_trajectories_as_mj_reset_data() {
+    use relce_gpu::env::task::ResetNoise;
+    use relce_gpu::env::{ENV_STREAM_BASE, Model, Simulation, model_path};
+    // Replays each task's episode protocol by hand on a Simulation reset with mj_resetData (gym's
+    // sim.reset()) and checks the environment, which resets only the state variables, bit for bit.
+    for task in Task::ALL {
+        let seed = 31;
+        let mut e = env(task, seed);
+        let mut sim =
+            Simulation::new(Model::from_xml_file(&model_path(task, None)).unwrap()).unwrap();
+        let mut noise = Philox::new(seed, ENV_STREAM_BASE);
+        let mut reset = |sim: &mut Simulation| {
+            sim.reset();
+            let (half, normal) = match task.reset_noise() {
+                ResetNoise::Uniform { qpos, qvel } => (qpos, (false, qvel)),
+                ResetNoise::UniformNormal { qpos, qvel_std } => (qpos, (true, qvel_std)),
+            };
+            for q in sim.qpos_mut() {
+                *q += noise.uniform_f64(-half, half);
+            }
+            for v in sim.qvel_mut() {
+                *v += if normal.0 {
+                    normal.1 * noise.normal()
+                } else {
+                    noise.uniform_f64(-normal.1, normal.1)
+                };
+            }
+            sim.forward();
+        };
+        reset(&mut sim);
+        assert_eq!(
+            (e.qpos(), e.qvel()),
+            (sim.qpos(), sim.qvel()),
+            "{task} first reset"
+        );
+        let mut rng = Philox::new(3, 0);
+        let ranges: Vec<f64> = sim.model().actuator_ctrlrange().to_vec();
+        let mut episodes = 0;
+        for t in 0..2000 {
+            let action = random_action(&mut rng, task.act_dim());
+            let step = e.step(&action).unwrap();
+            for (i, (c, a)) in sim.ctrl_mut().iter_mut().zip(&action).enumerate() {
+                let (lb, ub) = (ranges[2 * i], ranges[2 * i + 1]);
+                *c = (lb + (a + 1.0) * 0.5 * (ub - lb)).clamp(lb, ub);
+            }
+            for _ in 0..task.frame_skip() {
+                sim.step();
+            }
+            assert_eq!(
+                (e.qpos(), e.qvel()),
+                (sim.qpos(), sim.qvel()),
+                "{task} step {t}"
+            );
+            if step.terminated || step.truncated {
+                e.reset();
+                reset(&mut sim);
+                episodes += 1;
+                assert_eq!(
+                    (e.qpos(), e.qvel()),
+                    (sim.qpos(), sim.qvel()),
+                    "{task} reset after step {t}"
+                );
+            }
+        }
+        assert!(
+            episodes >= 1 || task == Task::HalfCheetah,
+            "{task}: should reset at least once"
+        );
+    }
+}

@@ -2,8 +2,8 @@
 //! prints; it computes nothing itself. Each command area has its own file under `cli/`.
 
 mod bench;
-
 mod config;
+mod env;
 
 use std::process::ExitCode;
 
@@ -29,7 +29,7 @@ pub struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Microbenchmarks (kernels on a device).
+    /// Benchmarks: kernels, SAC updates, environment steps.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
     /// Check or print run configs.
@@ -38,6 +38,10 @@ enum Command {
     /// A small deterministic job that exercises the run machinery (checkpoints, resume, logs); for tests.
     #[command(hide = true)]
     Toy(crate::run::RunArgs),
+    /// Inspect the MuJoCo environments (`env info --task T`).
+    Env(env::EnvArgs),
+    /// Run one episode and write its trajectory as JSON.
+    Rollout(env::RolloutArgs),
 }
 
 /// Parses the process arguments and runs the chosen command.
@@ -50,6 +54,8 @@ pub fn run() -> anyhow::Result<ExitCode> {
             crate::toy::run(&args)?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Env(args) => env::run_env(args),
+        Command::Rollout(args) => env::run_rollout(args),
     }
 }
 

@@ -101,6 +101,28 @@ pub enum Error {
         /// The newest complete checkpoint, if any.
         last_good: Option<PathBuf>,
     },
+
+    // === Environments (src/env) ===
+    /// An MJCF model file is missing, unreadable or does not compile (MuJoCo's message included).
+    #[error("model {}: {detail}", path.display())]
+    Model {
+        /// The MJCF file (or the name of an in-memory MJCF text).
+        path: std::path::PathBuf,
+        /// What went wrong, with MuJoCo's own error text where it gave one.
+        detail: String,
+    },
+    /// An environment was asked something it cannot do: unknown task, wrong action size, NaN action,
+    /// a perturbation the task does not define.
+    #[error("env `{task}`: {detail}")]
+    Env {
+        /// The task name as given (e.g. `hopper`).
+        task: String,
+        /// What was wrong, with the episode step where it applies.
+        detail: String,
+    },
+    /// The MuJoCo library itself is unusable (wrong version, allocation failure).
+    #[error("mujoco: {0}")]
+    Mujoco(String),
 }
 
 fn config_message(file: &std::path::Path, line: Option<usize>, key: &str, detail: &str) -> String {

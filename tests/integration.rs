@@ -12,3 +12,6 @@ mod shaders;
 
 /// Algorithms: SAC's replay buffer and update on both backends.
 mod algo;
+
+/// MuJoCo environments: FFI layout, models vs SPEC §2, tasks, perturbations, vectorised stepping, CLI.
+mod env;

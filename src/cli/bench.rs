@@ -14,6 +14,8 @@ pub enum BenchCommand {
     Kernels(KernelsArgs),
     /// Whole SAC updates (minibatch sampling, critic, actor, α, Polyak) per second.
     SacUpdate(SacUpdateArgs),
+    /// Environment steps/s, single and vectorised, next to a bare `mj_step` loop.
+    Env(super::env::BenchEnvArgs),
 }
 
 #[derive(Debug, Args)]
@@ -61,6 +63,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<ExitCode> {
     match command {
         BenchCommand::Kernels(args) => kernels(args),
         BenchCommand::SacUpdate(args) => sac_update(args),
+        BenchCommand::Env(args) => super::env::run_bench(args),
     }
 }
 

@@ -546,7 +546,6 @@ fn row_norm(row: &[f32]) -> f32 {
     row.iter().map(|v| v * v).sum::<f32>().sqrt()
 }
 
-
 /// act'(·) from what `ActivationBackward` is given: the pre-activation for swish, else the output.
 fn activation_derivative(act: Activation, saved: f32) -> f32 {
     match act {

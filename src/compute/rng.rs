@@ -80,7 +80,12 @@ pub struct HostStream {
 impl HostStream {
     /// The stream `name` of master seed `seed`.
     pub fn new(seed: u64, name: &str) -> Self {
-        HostStream { key: key_of_seed(seed), stream: stream_id(name), block: 0, used: 4, current: [0; 4] }
+        HostStream::with_id(seed, stream_id(name))
+    }
+
+    /// The stream with numeric id `stream` (for families of streams, e.g. one per environment).
+    pub fn with_id(seed: u64, stream: u32) -> Self {
+        HostStream { key: key_of_seed(seed), stream, block: 0, used: 4, current: [0; 4] }
     }
 
     pub fn next_u32(&mut self) -> u32 {
@@ -108,6 +113,38 @@ impl HostStream {
     /// Uniform integer in [0, n).
     pub fn index(&mut self, n: u32) -> u32 {
         index_from_word(self.next_u32(), n)
+    }
+
+    /// Uniform in [0, 1) with 53 random bits (two words).
+    pub fn next_f64(&mut self) -> f64 {
+        let hi = u64::from(self.next_u32() >> 5); // 27 bits
+        let lo = u64::from(self.next_u32() >> 6); // 26 bits
+        ((hi << 26) | lo) as f64 * (1.0 / (1u64 << 53) as f64)
+    }
+
+    /// Uniform in [lo, hi) in f64 (numpy's `uniform(lo, hi)`: `lo + (hi − lo)·u`).
+    pub fn uniform_f64(&mut self, lo: f64, hi: f64) -> f64 {
+        lo + (hi - lo) * self.next_f64()
+    }
+
+    /// A standard normal in f64 (Box–Muller on two f64 uniforms, cosine branch).
+    pub fn normal_f64(&mut self) -> f64 {
+        let u1 = 1.0 - self.next_f64(); // (0, 1]: ln is finite
+        let u2 = self.next_f64();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+
+    /// A uniformly chosen index in `0..n`, unbiased (Lemire's multiply with rejection); n > 0.
+    pub fn choose_index(&mut self, n: usize) -> usize {
+        assert!(n > 0 && n <= u32::MAX as usize, "choose_index should get 0 < n <= u32::MAX, got {n}");
+        let n = n as u32;
+        let threshold = n.wrapping_neg() % n; // 2^32 mod n
+        loop {
+            let m = u64::from(self.next_u32()) * u64::from(n);
+            if (m as u32) >= threshold {
+                return (m >> 32) as usize;
+            }
+        }
     }
 }
 

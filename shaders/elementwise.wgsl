@@ -13,36 +13,6 @@ fn flat_index(wid: vec3<u32>, nwg: vec3<u32>, lid: vec3<u32>) -> u32 {
     return (wid.y * nwg.x + wid.x) * WG + lid.x;
 }
 
-fn sigmoid(x: f32) -> f32 {
-    return 1.0 / (1.0 + exp(-x));
-}
-
-// ln(1 + y) without losing the small-y digits (WGSL has no log1p).
-fn log1p(y: f32) -> f32 {
-    let u = 1.0 + y;
-    if u == 1.0 {
-        return y;
-    }
-    return log(u) * (y / (u - 1.0));
-}
-
-fn softplus(x: f32) -> f32 {
-    return max(x, 0.0) + log1p(exp(-abs(x)));
-}
-
-// tanh with full relative accuracy near 0 (lavapipe's builtin loses ~3 digits there): Cephes tanhf,
-// a minimax polynomial below 0.625 and 1 − 2/(e^{2|x|} + 1) above; saturates to ±1 past |x| = 15.
-fn tanh_f(x: f32) -> f32 {
-    let z = abs(x);
-    if z >= 0.625 {
-        let s = exp(2.0 * min(z, 15.0));
-        return sign(x) * (1.0 - 2.0 / (s + 1.0));
-    }
-    let s = x * x;
-    return ((((-5.70498872745e-3 * s + 2.06390887954e-2) * s - 5.37397155531e-2) * s
-        + 1.33314422036e-1) * s - 3.33332819422e-1) * s * x + x;
-}
-
 // ---------------------------------------------------------------------------------------------
 // unary
 // ---------------------------------------------------------------------------------------------

@@ -43,28 +43,6 @@ const FLAG_ACCUMULATE: u32 = 4u;
 override WG_X: u32 = 8u;
 override WG_Y: u32 = 8u;
 
-// tanh with full relative accuracy near 0 (lavapipe's builtin loses ~3 digits there): Cephes tanhf,
-// a minimax polynomial below 0.625 and 1 − 2/(e^{2|x|} + 1) above; saturates to ±1 past |x| = 15.
-fn tanh_f(x: f32) -> f32 {
-    let z = abs(x);
-    if z >= 0.625 {
-        let s = exp(2.0 * min(z, 15.0));
-        return sign(x) * (1.0 - 2.0 / (s + 1.0));
-    }
-    let s = x * x;
-    return ((((-5.70498872745e-3 * s + 2.06390887954e-2) * s - 5.37397155531e-2) * s
-        + 1.33314422036e-1) * s - 3.33332819422e-1) * s * x + x;
-}
-
-fn activate(act: u32, x: f32) -> f32 {
-    switch act {
-        case 1u: { return max(x, 0.0); }
-        case 2u: { return x / (1.0 + exp(-x)); }
-        case 3u: { return tanh_f(x); }
-        default: { return x; }
-    }
-}
-
 // Writes the 4×4 tile at (m0, n0) of member e through the epilogue, skipping the out-of-range part.
 fn store_tile(e: u32, m0: u32, n0: u32, acc: array<vec4<f32>, 4>) {
     let c_base = p.c_off + e * p.c_se;

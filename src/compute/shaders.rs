@@ -12,22 +12,35 @@ use bytemuck::{Pod, Zeroable};
 
 use super::kernel::{Activation, BufferId, Distribution, Kernel, Matmul};
 
-/// A WGSL file of `shaders/`.
+/// A WGSL file of `shaders/`; `source` is `shaders/common.wgsl` followed by the file.
 pub struct ShaderFile {
     pub name: &'static str,
     pub source: &'static str,
 }
 
-/// Every shader file, by name. Entries refer to them by index.
+/// The shared math every kernel file is compiled with (WGSL has no include).
+pub const COMMON: &str = include_str!("../../shaders/common.wgsl");
+
+/// A registry entry: `shaders/<name>` behind the common functions.
+macro_rules! shader_file {
+    ($name:literal) => {
+        ShaderFile {
+            name: $name,
+            source: concat!(include_str!("../../shaders/common.wgsl"), include_str!(concat!("../../shaders/", $name))),
+        }
+    };
+}
+
+/// Every kernel file, by name. Entries refer to them by index.
 pub static FILES: [ShaderFile; 8] = [
-    ShaderFile { name: "matmul.wgsl", source: include_str!("../../shaders/matmul.wgsl") },
-    ShaderFile { name: "elementwise.wgsl", source: include_str!("../../shaders/elementwise.wgsl") },
-    ShaderFile { name: "reduce.wgsl", source: include_str!("../../shaders/reduce.wgsl") },
-    ShaderFile { name: "conv1d.wgsl", source: include_str!("../../shaders/conv1d.wgsl") },
-    ShaderFile { name: "losses.wgsl", source: include_str!("../../shaders/losses.wgsl") },
-    ShaderFile { name: "copy.wgsl", source: include_str!("../../shaders/copy.wgsl") },
-    ShaderFile { name: "random.wgsl", source: include_str!("../../shaders/random.wgsl") },
-    ShaderFile { name: "optim.wgsl", source: include_str!("../../shaders/optim.wgsl") },
+    shader_file!("matmul.wgsl"),
+    shader_file!("elementwise.wgsl"),
+    shader_file!("reduce.wgsl"),
+    shader_file!("conv1d.wgsl"),
+    shader_file!("losses.wgsl"),
+    shader_file!("copy.wgsl"),
+    shader_file!("random.wgsl"),
+    shader_file!("optim.wgsl"),
 ];
 
 const MATMUL: usize = 0;

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use relce_gpu::Error;
-use relce_gpu::compute::shaders::{Access, Entry, FILES};
+use relce_gpu::compute::shaders::{Access, COMMON, Entry, FILES};
 use relce_gpu::compute::{Device, DeviceChoice};
 
 fn shader_dir() -> PathBuf {
@@ -25,12 +25,15 @@ fn every_shader_parses_and_validates() {
     for entry in std::fs::read_dir(shader_dir()).expect("shaders/ should exist") {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "wgsl") {
-            let src = std::fs::read_to_string(&path).unwrap();
+            // Kernel files are compiled behind common.wgsl; common.wgsl must also stand alone.
+            let file = std::fs::read_to_string(&path).unwrap();
+            let is_common = path.file_name().is_some_and(|n| n == "common.wgsl");
+            let src = if is_common { file } else { format!("{COMMON}{file}") };
             parse(&path.display().to_string(), &src);
             seen += 1;
         }
     }
-    assert!(seen >= FILES.len(), "found {seen} .wgsl files");
+    assert!(seen > FILES.len(), "found {seen} .wgsl files (the kernel files and common.wgsl)");
 }
 
 #[test]
@@ -39,11 +42,14 @@ fn every_shader_file_is_registered_and_embedded_as_on_disk() {
         let path = entry.unwrap().path();
         if path.extension().is_some_and(|e| e == "wgsl") {
             let name = path.file_name().unwrap().to_str().unwrap();
+            if name == "common.wgsl" {
+                continue;
+            }
             let file = FILES
                 .iter()
                 .find(|f| f.name == name)
                 .unwrap_or_else(|| panic!("shaders/{name} is not in the registry (shaders.rs FILES)"));
-            assert_eq!(file.source, std::fs::read_to_string(&path).unwrap());
+            assert_eq!(file.source, format!("{COMMON}{}", std::fs::read_to_string(&path).unwrap()));
         }
     }
 }

@@ -4,6 +4,7 @@
 mod bench;
 mod config;
 mod env;
+mod sac;
 
 use std::process::ExitCode;
 
@@ -42,6 +43,8 @@ enum Command {
     Env(env::EnvArgs),
     /// Run one episode and write its trajectory as JSON.
     Rollout(env::RolloutArgs),
+    /// Train SAC online on a nominal task, printing each evaluation.
+    Sac(sac::SacArgs),
 }
 
 /// Parses the process arguments and runs the chosen command.
@@ -56,6 +59,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
         }
         Command::Env(args) => env::run_env(args),
         Command::Rollout(args) => env::run_rollout(args),
+        Command::Sac(args) => sac::run(args),
     }
 }
 

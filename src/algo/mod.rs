@@ -2,3 +2,4 @@
 
 pub mod bench;
 pub mod sac;
+pub mod sac_online;

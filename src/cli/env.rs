@@ -128,7 +128,7 @@ fn bare_loop(sim: &mut Simulation, actions: &[f64], act_dim: usize, frame_skip: 
     }
 }
 
-fn parse_task(name: &str) -> anyhow::Result<Task> {
+pub(super) fn parse_task(name: &str) -> anyhow::Result<Task> {
     Ok(name.parse::<Task>()?)
 }
 

@@ -107,3 +107,24 @@ fn acting_returns_bounded_actions_and_deterministic_is_repeatable() {
     let d2 = sac.act(&mut dev, &obs, true).unwrap();
     assert_eq!(d1, d2);
 }
+
+#[test]
+fn tiny_sac_run_on_inverted_pendulum_improves_its_return() {
+    use relce_gpu::algo::sac_online::{OnlineConfig, evaluate, train};
+    use relce_gpu::env::Task;
+    let mut config = OnlineConfig::new(Task::InvertedPendulum, 3, 3_000);
+    config.warmup_steps = 300;
+    config.eval_every = 0;
+    config.sac.hidden = vec![64, 64];
+    config.sac.batch = 64;
+    config.sac.buffer_capacity = 3_000;
+    let mut dev = Device::new(DeviceChoice::Cpu).unwrap();
+    let mut untrained = Sac::new(&mut dev, "sac", config.sac.clone(), config.seed).unwrap();
+    let before = evaluate(&mut dev, &mut untrained, &config, 0).unwrap().mean_return;
+    let mut result = train(&mut dev, &config, |_| {}).unwrap();
+    let after = evaluate(&mut dev, &mut result.sac, &config, config.total_steps).unwrap().mean_return;
+    assert!(
+        after >= 3.0 * before && after >= 40.0,
+        "deterministic return {before:.1} before training, {after:.1} after 3000 steps"
+    );
+}

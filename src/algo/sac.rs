@@ -455,7 +455,8 @@ pub struct Sac {
     pub act_counter: Tensor,
     update: Program,
     metrics: MetricTensors,
-    acting: Option<Acting>,
+    /// Acting programs by number of rows (training envs, evaluation envs), built on first use.
+    acting: Vec<Acting>,
     seed: u64,
 }
 
@@ -582,7 +583,7 @@ impl Sac {
             act_counter,
             update,
             metrics,
-            acting: None,
+            acting: Vec::new(),
             seed,
         })
     }
@@ -609,10 +610,11 @@ impl Sac {
     /// `deterministic`. One upload, one program, one readback.
     pub fn act(&mut self, device: &mut Device, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
         let rows = obs.len() / self.config.obs_dim;
-        if self.acting.as_ref().is_none_or(|a| a.rows != rows) {
-            self.acting = Some(self.build_acting(device, rows)?);
+        if !self.acting.iter().any(|a| a.rows == rows) {
+            let built = self.build_acting(device, rows)?;
+            self.acting.push(built);
         }
-        let acting = self.acting.as_ref().expect("built above");
+        let acting = self.acting.iter().find(|a| a.rows == rows).expect("built above");
         device.write(acting.obs, obs)?;
         if deterministic {
             device.run(&acting.deterministic)?;

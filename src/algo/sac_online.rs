@@ -5,7 +5,7 @@
 //! Evaluation: deterministic episodes (tanh of the mean) in a separate environment set.
 
 use crate::Result;
-use crate::algo::sac::{Sac, SacConfig, Transitions};
+use crate::algo::sac::{Sac, SacConfig, Transitions, UpdateMetrics};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
 use crate::env::{EnvConfig, Task, VecEnv};
@@ -51,6 +51,10 @@ pub struct Evaluation {
     pub step: usize,
     pub mean_return: f64,
     pub mean_normalized: f64,
+    /// Mean return of the training episodes finished since the previous evaluation.
+    pub train_return: Option<f64>,
+    /// The last update's losses and values (none before learning starts).
+    pub metrics: Option<UpdateMetrics>,
 }
 
 /// What a run produced: its agent (with its replay buffer) and the learning curve.
@@ -72,7 +76,7 @@ pub fn train(device: &mut Device, config: &OnlineConfig, mut on_eval: impl FnMut
     let mut chunk = Transitions::default();
     let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
     let (mut train_returns, mut evaluations) = (Vec::new(), Vec::new());
-    let mut step = 0;
+    let (mut step, mut reported) = (0, 0);
     while step < config.total_steps {
         // ---- act: uniform during warm-up, then the stochastic policy
         let actions: Vec<f32> = if step < config.warmup_steps {
@@ -110,7 +114,11 @@ pub fn train(device: &mut Device, config: &OnlineConfig, mut on_eval: impl FnMut
 
         // ---- evaluate
         if config.eval_every > 0 && step % config.eval_every < n {
-            let evaluation = evaluate(device, &mut sac, config, step)?;
+            let mut evaluation = evaluate(device, &mut sac, config, step)?;
+            let recent = &train_returns[reported.min(train_returns.len())..];
+            evaluation.train_return = (!recent.is_empty()).then(|| recent.iter().sum::<f64>() / recent.len() as f64);
+            reported = train_returns.len();
+            evaluation.metrics = if step >= config.warmup_steps { Some(sac.metrics(device)?) } else { None };
             on_eval(&evaluation);
             evaluations.push(evaluation);
         }
@@ -135,5 +143,11 @@ pub fn evaluate(device: &mut Device, sac: &mut Sac, config: &OnlineConfig, step:
         obs = result.obs.iter().map(|&v| v as f32).collect();
     }
     let mean_return = returns.iter().map(|r| r.expect("every episode ended")).sum::<f64>() / episodes as f64;
-    Ok(Evaluation { step, mean_return, mean_normalized: task.normalized_score(mean_return) })
+    Ok(Evaluation {
+        step,
+        mean_return,
+        mean_normalized: task.normalized_score(mean_return),
+        train_return: None,
+        metrics: None,
+    })
 }

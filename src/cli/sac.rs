@@ -43,8 +43,12 @@ pub fn run(args: SacArgs) -> anyhow::Result<ExitCode> {
     config.eval_every = args.eval_every;
     let start = Instant::now();
     let result = train(&mut device, &config, |e| {
+        let train = e.train_return.map_or("-".to_string(), |r| format!("{r:.1}"));
+        let losses = e.metrics.map_or(String::new(), |m| {
+            format!("  critic {:.3}  actor {:.3}  alpha {:.4}  q {:.2}", m.critic_loss, m.actor_loss, m.alpha, m.q)
+        });
         println!(
-            "step {:>8}  eval return {:>9.1}  normalised {:>6.1}  wall {:>7.1} s",
+            "step {:>8}  eval return {:>9.1}  normalised {:>6.1}  train return {train:>8}{losses}  wall {:>7.1} s",
             e.step,
             e.mean_return,
             e.mean_normalized,

@@ -3,6 +3,7 @@
 
 mod bench;
 mod config;
+mod data;
 mod env;
 
 use std::process::ExitCode;
@@ -38,6 +39,8 @@ enum Command {
     /// A small deterministic job that exercises the run machinery (checkpoints, resume, logs); for tests.
     #[command(hide = true)]
     Toy(crate::run::RunArgs),
+    /// Inspect offline datasets (`data inspect FILE`): D4RL's HDF5 files and ours.
+    Data(data::DataArgs),
     /// Inspect the MuJoCo environments (`env info --task T`).
     Env(env::EnvArgs),
     /// Run one episode and write its trajectory as JSON.
@@ -54,6 +57,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
             crate::toy::run(&args)?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Data(args) => data::run(args),
         Command::Env(args) => env::run_env(args),
         Command::Rollout(args) => env::run_rollout(args),
     }

@@ -123,6 +123,34 @@ pub enum Error {
     /// The MuJoCo library itself is unusable (wrong version, allocation failure).
     #[error("mujoco: {0}")]
     Mujoco(String),
+
+    // === Datasets (src/data) ===
+    /// A dataset file cannot be opened (not HDF5, truncated, corrupt) or a key is missing, has the
+    /// wrong dtype or unreadable or invalid values.
+    #[error("dataset `{}`: {}{detail}", path.display(), if key.is_empty() { String::new() } else { format!("key `{key}` ") })]
+    Dataset {
+        /// The HDF5 file.
+        path: PathBuf,
+        /// The key inside the file (e.g. `terminals`, `infos/qpos`); empty for the file as a whole.
+        key: String,
+        /// What is wrong, with the dtype or shape found and what was expected.
+        detail: String,
+    },
+    /// A key of a dataset file has a shape other than the schema's or the task's.
+    #[error(
+        "dataset `{}`: key `{key}` has shape {}, expected {expected} (is this a D4RL v2 file of that task?)",
+        path.display(), crate::data::d4rl::fmt_shape(got)
+    )]
+    DatasetShape {
+        /// The HDF5 file.
+        path: PathBuf,
+        /// The key inside the file.
+        key: String,
+        /// The shape found.
+        got: Vec<usize>,
+        /// The shape expected, e.g. `(1000, 11) (hopper: obs_dim 11)`.
+        expected: String,
+    },
 }
 
 fn config_message(file: &std::path::Path, line: Option<usize>, key: &str, detail: &str) -> String {

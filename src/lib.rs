@@ -8,6 +8,7 @@
 pub mod algo;
 pub mod cli;
 pub mod compute;
+pub mod data;
 pub mod env;
 pub mod error;
 pub mod nn;

@@ -15,3 +15,6 @@ mod algo;
 
 /// MuJoCo environments: FFI layout, models vs SPEC §2, tasks, perturbations, vectorised stepping, CLI.
 mod env;
+
+/// Offline datasets (issue 5): HDF5 round trip, h5py-written D4RL-style files, errors, statistics, `data inspect`.
+mod data;

@@ -155,20 +155,28 @@ impl TestRng {
     }
 }
 
-/// The Python interpreter with the `tensorboard` package: `$RELCE_TEST_PYTHON`, else the repository's
-/// `.venv` (which the README's install command creates), else `python3`. Fails the test (it does
-/// not skip) when the package is missing.
+/// The Python interpreter with the `tensorboard` package (see [`python_with`]).
 pub fn python_with_tensorboard() -> String {
+    python_with("tensorboard")
+}
+
+/// The Python interpreter that can import `module` (`tensorboard`, `h5py`, …): `$RELCE_TEST_PYTHON`, else
+/// the repository's `.venv` (which the README's install command creates), else `python3`. Fails the
+/// test (it does not skip) when the module is missing.
+pub fn python_with(module: &str) -> String {
     let venv = concat!(env!("CARGO_MANIFEST_DIR"), "/.venv/bin/python");
     let fallback = if std::path::Path::new(venv).exists() { venv } else { "python3" };
     let python = std::env::var("RELCE_TEST_PYTHON").unwrap_or_else(|_| fallback.to_string());
-    let ok =
-        Command::new(&python).args(["-c", "import tensorboard"]).output().map(|o| o.status.success()).unwrap_or(false);
+    let ok = Command::new(&python)
+        .args(["-c", &format!("import {module}")])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false);
     assert!(
         ok,
-        "the Python `tensorboard` package is needed to read event files back: run \
-         `python3 -m venv .venv && .venv/bin/pip install tensorboard` in the repository (or set RELCE_TEST_PYTHON); \
-         `{python}` lacks it"
+        "the Python `{module}` package is needed by this test (an independent reader/writer of our files): run \
+         `python3 -m venv .venv && .venv/bin/pip install tensorboard h5py` in the repository (or set \
+         RELCE_TEST_PYTHON); `{python}` lacks it"
     );
     python
 }

@@ -56,6 +56,9 @@ pub struct RawDataset {
     pub metadata: Metadata,
 }
 
+/// Most elements one array may claim (2^33, 32 GiB of f32); more means a corrupt header.
+const MAX_ELEMENTS: usize = 1 << 33;
+
 /// Largest fixed-length metadata string read in full (longer ones are cut).
 type FixedStr = FixedAscii<4096>;
 type FixedUtf8 = FixedUnicode<4096>;
@@ -117,11 +120,21 @@ impl Reader<'_> {
         )
     }
 
-    /// A float array of rank 1 or 2 as `(rows, cols, values)`; (N) reads as N rows of 1.
+    /// Refuses shapes no real dataset has, which only a corrupt header claims (before allocating for them).
+    fn plausible(&self, key: &str, shape: &[usize]) -> Result<()> {
+        let elements = shape.iter().try_fold(1usize, |acc, &d| acc.checked_mul(d));
+        match elements {
+            Some(n) if n <= MAX_ELEMENTS => Ok(()),
+            _ => Err(dataset_err(self.path, key, format!("claims shape {}: a corrupt header?", fmt_shape(shape)))),
+        }
+    }
+
+    /// The values of a float array, row-major, as f32.
     fn floats(&self, key: &str, ds: &hdf5::Dataset, shape: &[usize], dtype: &TypeDescriptor) -> Result<Vec<f32>> {
         if !matches!(dtype, TypeDescriptor::Float(_)) {
             return Err(dataset_err(self.path, key, format!("has dtype {dtype}, expected float32 (or float64)")));
         }
+        self.plausible(key, shape)?;
         ds.read_raw::<f32>().map_err(|e| self.read_failed(key, shape, dtype, e))
     }
 
@@ -146,6 +159,7 @@ impl Reader<'_> {
     fn flags(&self, key: &str, n: usize) -> Result<Vec<bool>> {
         let (ds, shape, dtype) = self.require(key)?;
         check_vector_shape(self.path, key, &shape, n)?;
+        self.plausible(key, &shape)?;
         let not_01 = |i: usize, v: String| {
             dataset_err(self.path, key, format!("row {i} holds {v}; a flag must be 0 or 1 (false or true)"))
         };

@@ -156,6 +156,7 @@ impl TestRng {
 }
 
 /// The Python interpreter with the `tensorboard` package (see [`python_with`]).
+#[track_caller]
 pub fn python_with_tensorboard() -> String {
     python_with("tensorboard")
 }
@@ -163,6 +164,7 @@ pub fn python_with_tensorboard() -> String {
 /// The Python interpreter that can import `module` (`tensorboard`, `h5py`, …): `$RELCE_TEST_PYTHON`, else
 /// the repository's `.venv` (which the README's install command creates), else `python3`. Fails the
 /// test (it does not skip) when the module is missing.
+#[track_caller]
 pub fn python_with(module: &str) -> String {
     let venv = concat!(env!("CARGO_MANIFEST_DIR"), "/.venv/bin/python");
     let fallback = if std::path::Path::new(venv).exists() { venv } else { "python3" };

@@ -158,6 +158,14 @@ fn render(r: &Report) -> String {
     } else {
         let _ = writeln!(s, "loads as      {} transitions (next_observations from the file)", r.loaded.transitions);
     }
+    if n.unflagged_breaks > 0 {
+        let _ = writeln!(
+            s,
+            "warning       {} rows have neither flag but a next observation other than the next row: episode ends \
+             the file does not flag (D4RL issue #162); the episode statistics above merge those episodes",
+            n.unflagged_breaks
+        );
+    }
     s
 }
 

@@ -303,11 +303,11 @@ impl RawDataset {
         let timeouts = r.flags("timeouts", n)?;
         let optional_table = |key: &str| r.find(key)?.map(|f| r.table(key, f, Some(n))).transpose();
         let next_observations = optional_table("next_observations")?;
-        if let Some(next) = &next_observations {
-            if next.cols != observations.cols {
-                let got = [n, next.cols];
-                return Err(shape_err(path, "next_observations", &got, fmt_shape(&[n, observations.cols])));
-            }
+        if let Some(next) = &next_observations
+            && next.cols != observations.cols
+        {
+            let got = [n, next.cols];
+            return Err(shape_err(path, "next_observations", &got, fmt_shape(&[n, observations.cols])));
         }
         let qpos = optional_table("infos/qpos")?;
         let qvel = optional_table("infos/qvel")?;
@@ -388,7 +388,15 @@ impl RawDataset {
             notes: LoadNotes::default(),
         };
         match self.next_observations {
-            Some(next) => ds.next_observations = next,
+            Some(next) => {
+                let ends = ds.terminals.iter().zip(&ds.timeouts).map(|(a, b)| *a || *b);
+                notes.unflagged_breaks = ends
+                    .take(n - 1)
+                    .enumerate()
+                    .filter(|&(i, e)| !e && next.row(i) != ds.observations.row(i + 1))
+                    .count();
+                ds.next_observations = next;
+            }
             None => {
                 let (keep, next, timeouts) = build_next_observations(&ds.observations, &ds.terminals, &ds.timeouts);
                 notes.dropped_rows = keep.iter().filter(|k| !**k).count();

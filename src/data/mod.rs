@@ -206,6 +206,9 @@ pub struct LoadNotes {
     pub dropped_rows: usize,
     /// How many of the dropped rows were terminal.
     pub dropped_terminals: usize,
+    /// Rows with neither flag whose `next_observations` differ from the next row's observation: episode
+    /// ends the file does not flag (D4RL issue #162, medium-replay). Statistics do not split there.
+    pub unflagged_breaks: usize,
     /// Where the task came from: `given`, `metadata` or `file name`; `None` when no task was found
     /// (dimensions were then taken from the file, and no score can be given).
     pub task_source: Option<&'static str>,
@@ -372,19 +375,11 @@ impl Dataset {
     pub fn validate(&self) -> Result<()> {
         let n = self.len();
         let bad = |key: &str, detail: String| Err(Error::Input(format!("dataset: `{key}`: {detail}")));
-        if let Some(task) = self.task {
-            if self.obs_dim() != task.obs_dim() || self.act_dim() != task.act_dim() {
-                return bad(
-                    "observations/actions",
-                    format!(
-                        "dimensions ({}, {}) do not match {task} ({}, {})",
-                        self.obs_dim(),
-                        self.act_dim(),
-                        task.obs_dim(),
-                        task.act_dim()
-                    ),
-                );
-            }
+        if let Some(task) = self.task
+            && (self.obs_dim() != task.obs_dim() || self.act_dim() != task.act_dim())
+        {
+            let (got, want) = ((self.obs_dim(), self.act_dim()), (task.obs_dim(), task.act_dim()));
+            return bad("observations/actions", format!("dimensions {got:?} do not match {task} {want:?}"));
         }
         let tables = [
             ("observations", Some(&self.observations)),
@@ -394,13 +389,10 @@ impl Dataset {
             ("infos/qvel", self.qvel.as_ref()),
         ];
         for (key, table) in tables {
-            if let Some(t) = table {
-                if t.cols == 0 || t.data.len() != n * t.cols {
-                    return bad(
-                        key,
-                        format!("{} values, expected {n} rows of {} (N from rewards)", t.data.len(), t.cols),
-                    );
-                }
+            if let Some(t) = table
+                && (t.cols == 0 || t.data.len() != n * t.cols)
+            {
+                return bad(key, format!("{} values, expected {n} rows of {} (N from rewards)", t.data.len(), t.cols));
             }
         }
         if self.next_observations.cols != self.obs_dim() {

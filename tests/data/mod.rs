@@ -161,15 +161,29 @@ fn h5py_d4rl_conventions_load() {
     assert_eq!(ds.metadata.get_str("algorithm"), Some("SAC"));
     assert_eq!(ds.metadata.get("iteration"), Some(&MetaValue::Int(7)));
     assert_eq!(ds.metadata.get("policy/fc0/weight"), None, "arrays are not metadata values");
+
+    // `data inspect` gives the statistics of the file's rows as stored, and says how they load.
+    let out = bin().args(["data", "inspect", "--json"]).arg(&path).output().unwrap();
+    assert_exit(&out, 0);
+    let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((j["transitions"].as_u64(), j["episodes"].as_u64()), (Some(10), Some(3)));
+    assert_eq!(j["return"]["max"], 7.0 + 8.0 + 9.0, "the unfinished episode keeps its last reward (row 9)");
+    assert_eq!(j["loaded"]["transitions"], 7);
+    assert_eq!(j["loaded"]["dropped_rows"], 3);
+    assert_eq!(j["keys"][3]["key"], "terminals");
+    assert_eq!(j["keys"][3]["dtype"], "bool");
 }
 
 /// uint8 terminals, float32 timeouts, (N,) rewards and next_observations present: used as they are.
+/// Row 3 has no flag, but its next observation is not row 4's (an unflagged episode end).
 const NUMERIC_FLAGS: &str = r#"
 import sys, h5py, numpy as np
 n = 6
 with h5py.File(sys.argv[1], 'w') as f:
     f['observations'] = np.arange(n * 17, dtype=np.float32).reshape(n, 17)
-    f['next_observations'] = np.arange(n * 17, dtype=np.float32).reshape(n, 17) + 1000
+    nxt = np.arange(n * 17, dtype=np.float32).reshape(n, 17) + 17
+    nxt[3] += 1000
+    f['next_observations'] = nxt
     f['actions'] = np.zeros((n, 6), dtype=np.float32)
     f['rewards'] = np.ones(n, dtype=np.float32)
     f['terminals'] = np.array([0, 0, 1, 0, 0, 0], dtype=np.uint8)
@@ -187,7 +201,9 @@ fn h5py_numeric_flags_and_next_observations_load() {
     assert_eq!(ds.len(), 6, "every row kept when next_observations exist");
     assert_eq!(ds.terminals, vec![false, false, true, false, false, false]);
     assert_eq!(ds.timeouts, vec![false, false, false, false, false, true]);
-    assert_eq!(ds.next_observations.row(4)[0], 1000.0 + 4.0 * 17.0);
+    assert_eq!(ds.next_observations.row(4)[0], 5.0 * 17.0);
+    assert_eq!(ds.next_observations.row(3)[0], 1000.0 + 4.0 * 17.0);
+    assert_eq!(ds.notes.unflagged_breaks, 1, "row 3 ends an episode without a flag");
     // The same file as halfcheetah (also 17/6) is accepted; as hopper it is not.
     assert!(Dataset::load(&path, Some(Task::HalfCheetah)).is_ok());
     match Dataset::load(&path, Some(Task::Hopper)) {

@@ -25,12 +25,14 @@ fn hopper_dataset(n: usize) -> Dataset {
     let task = Task::Hopper;
     let mut ds = Dataset::new(task);
     for i in 0..n {
-        let obs: Vec<f32> = (0..task.obs_dim()).map(|j| i as f32 + j as f32 / 100.0).collect();
-        let next: Vec<f32> = obs.iter().map(|v| v + 0.5).collect();
+        let ends = i % 4 == 3;
+        let obs_of = |i: usize| (0..task.obs_dim()).map(|j| i as f32 + j as f32 / 100.0).collect::<Vec<f32>>();
+        let obs = obs_of(i);
+        // Within an episode the next observation is the next row's; at an episode's end it is not.
+        let next: Vec<f32> = obs_of(i + 1).iter().map(|v| if ends { v + 0.5 } else { *v }).collect();
         let act: Vec<f32> = (0..task.act_dim()).map(|j| (i * 3 + j) as f32 / n as f32 - 0.5).collect();
         let qpos: Vec<f32> = (0..6).map(|j| -(i as f32) - j as f32).collect();
         let qvel: Vec<f32> = (0..6).map(|j| (i * j) as f32 * 0.25).collect();
-        let ends = i % 4 == 3;
         ds.push(&Transition {
             observation: &obs,
             action: &act,
@@ -77,6 +79,7 @@ fn hdf5_round_trip_keeps_every_key() {
     assert_eq!(back.action_log_probs, ds.action_log_probs);
     assert!(!back.notes.built_next_observations);
     assert_eq!(back.notes.dropped_rows, 0);
+    assert_eq!(back.notes.unflagged_breaks, 0, "every episode end is flagged");
     // Our metadata, plus what the writer adds.
     for (k, v) in ds.metadata.iter() {
         assert_eq!(back.metadata.get(k), Some(v), "metadata/{k}");
@@ -451,6 +454,7 @@ fn inspect_prints_keys_stats_and_score() {
     {
         assert!(text.contains(want), "`{want}` missing from:\n{text}");
     }
+    assert!(!text.contains("warning"), "no unflagged episode ends in our file:\n{text}");
 
     // A wrong task exits 2 with the key and shapes named.
     let out = bin().args(["data", "inspect", "--task", "walker2d"]).arg(&path).output().unwrap();

@@ -128,3 +128,48 @@ fn tiny_sac_run_on_inverted_pendulum_improves_its_return() {
         "deterministic return {before:.1} before training, {after:.1} after 3000 steps"
     );
 }
+
+#[test]
+fn critic_regresses_to_the_reward_of_terminal_transitions() {
+    // Every transition ends its episode with reward 2: the TD target is y = 2 exactly (no
+    // bootstrap), so Q at any state-action pair must approach 2.
+    let mut config = small_config();
+    config.critic_lr = 1e-3;
+    let mut dev = Device::new(DeviceChoice::Cpu).unwrap();
+    let mut sac = Sac::new(&mut dev, "sac", config, 8).unwrap();
+    let mut s = HostStream::new(5, "terminal transitions");
+    let mut chunk = transitions(&mut s, 200, 5, 2, 0.0);
+    chunk.reward = vec![2.0; 200];
+    chunk.terminated = vec![1.0; 200];
+    sac.buffer.push(&mut dev, &chunk).unwrap();
+    for _ in 0..400 {
+        sac.update(&mut dev).unwrap();
+    }
+    let m = sac.metrics(&mut dev).unwrap();
+    assert!((m.q - 2.0).abs() < 0.15, "mean min-Q {} after 400 updates toward a target of 2", m.q);
+    assert!(m.critic_loss < 0.05, "critic loss {} after 400 updates", m.critic_loss);
+}
+
+#[test]
+fn critic_bootstraps_through_non_terminal_transitions() {
+    // Reward 1 and never terminal, with γ = 0.5: the fixed point is Q = 1 / (1 − 0.5) = 2 (the
+    // entropy bonus is removed by fixing α ≈ 0 through log α = −20 and a zero α learning rate).
+    let mut config = small_config();
+    config.gamma = 0.5;
+    config.tau = 0.05;
+    config.critic_lr = 1e-3;
+    config.init_log_alpha = -20.0;
+    config.alpha_lr = 0.0;
+    let mut dev = Device::new(DeviceChoice::Cpu).unwrap();
+    let mut sac = Sac::new(&mut dev, "sac", config, 9).unwrap();
+    let mut s = HostStream::new(6, "bootstrapped transitions");
+    let mut chunk = transitions(&mut s, 200, 5, 2, 0.0);
+    chunk.reward = vec![1.0; 200];
+    chunk.terminated = vec![0.0; 200];
+    sac.buffer.push(&mut dev, &chunk).unwrap();
+    for _ in 0..600 {
+        sac.update(&mut dev).unwrap();
+    }
+    let m = sac.metrics(&mut dev).unwrap();
+    assert!((m.q - 2.0).abs() < 0.2, "mean min-Q {} after 600 updates toward the fixed point 2", m.q);
+}

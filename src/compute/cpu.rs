@@ -1,8 +1,18 @@
-//! The native CPU backend: every `Kernel` in plain f32 Rust, matrix products through
-//! `matrixmultiply`'s blocked, threaded sgemm (via ndarray's safe strided views). This is the
-//! executable definition of each kernel's semantics and the fast choice on machines without a GPU.
-//! Loops run in the order `kernel.rs` documents, so results are deterministic.
+//! The native CPU backend: every `Kernel` in plain f32 Rust. This is the executable definition of
+//! each kernel's semantics and the fast choice on machines without a GPU. Loops run in the order
+//! `kernel.rs` documents, so results are deterministic.
+//!
+//! Matrix products go through faer (`private-gemm-x86`: AVX-512 or AVX2 kernels chosen at run
+//! time, plus its matrix-vector and rank-1 paths for N = 1 and K = 1) on safe row- or
+//! column-major views; every product the program builder records has one unit stride. Conv taps
+//! with K > 1 have none and take matrixmultiply's any-stride sgemm (via ndarray's views).
+//! Products run on one thread: on the 2-core machines this targets, two threads cost faer 25–35 %
+//! more CPU per flop at 256³ and lost to one thread at every RL shape (and at 1024³) whenever the
+//! other core was busy, and a fixed single thread keeps each element's summation order
+//! independent of the machine (faer's threaded matrix-vector path splits the reduction).
 
+use faer::linalg::matmul::matmul as matmul_into;
+use faer::{Accum, MatMut, MatRef, Par};
 use ndarray::{ArrayView2, ArrayViewMut2, ShapeBuilder};
 
 use super::device::{Backend, BackendInfo, DType, TensorInfo};
@@ -460,10 +470,9 @@ impl CpuBackend {
 
 impl Backend for CpuBackend {
     fn info(&self) -> BackendInfo {
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
         BackendInfo {
             backend: "cpu".into(),
-            adapter: format!("native f32, {threads} threads available, matrixmultiply sgemm"),
+            adapter: "native f32, faer gemm on one thread".into(),
             api: String::new(),
             driver: String::new(),
             software: false,
@@ -623,9 +632,17 @@ struct Gemm {
 
 impl Gemm {
     fn run(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
-        let span = |(off, rs, cs): (usize, usize, usize), rows: usize, cols: usize| {
-            off..off + (rows - 1) * rs + (cols - 1) * cs + 1
-        };
+        let (av, bv) = (view(a, self.a, self.m, self.k), view(b, self.b, self.k, self.n));
+        let beta = if self.accumulate { Accum::Add } else { Accum::Replace };
+        match (av, bv, view_mut(c, self.c, self.m, self.n)) {
+            // One thread: see the module doc.
+            (Some(av), Some(bv), Some(cv)) => matmul_into(cv, beta, av, bv, 1.0, Par::Seq),
+            _ => self.run_strided(a, b, c),
+        }
+    }
+
+    /// Operands with no unit stride (conv taps with K > 1): matrixmultiply takes any strides.
+    fn run_strided(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
         let av =
             ArrayView2::from_shape((self.m, self.k).strides((self.a.1, self.a.2)), &a[span(self.a, self.m, self.k)])
                 .expect("the builder checked the operand extents");
@@ -639,6 +656,38 @@ impl Gemm {
         .expect("the builder checked the output extent");
         let beta = if self.accumulate { 1.0 } else { 0.0 };
         ndarray::linalg::general_mat_mul(1.0, &av, &bv, beta, &mut cv);
+    }
+}
+
+/// The elements an operand (offset, row stride, column stride) of `rows × cols` spans.
+fn span((off, rs, cs): (usize, usize, usize), rows: usize, cols: usize) -> std::ops::Range<usize> {
+    off..off + (rows - 1) * rs + (cols - 1) * cs + 1
+}
+
+/// A faer view of a row-major or column-major operand; `None` when neither stride is 1.
+fn view(s: &[f32], layout: (usize, usize, usize), rows: usize, cols: usize) -> Option<MatRef<'_, f32>> {
+    let s = &s[span(layout, rows, cols)];
+    let (_, rs, cs) = layout;
+    if cs == 1 && (rs >= cols || rows == 1) {
+        Some(MatRef::from_row_major_slice_with_stride(s, rows, cols, rs.max(cols)))
+    } else if rs == 1 && (cs >= rows || cols == 1) {
+        Some(MatRef::from_column_major_slice_with_stride(s, rows, cols, cs.max(rows)))
+    } else {
+        None
+    }
+}
+
+/// `view` for the output. Row-major goes through the column-major constructor and a transpose:
+/// faer 0.24.4's `from_row_major_slice_with_stride_mut` builds a column-major view (faer-rs PR #267).
+fn view_mut(s: &mut [f32], layout: (usize, usize, usize), rows: usize, cols: usize) -> Option<MatMut<'_, f32>> {
+    let s = &mut s[span(layout, rows, cols)];
+    let (_, rs, cs) = layout;
+    if cs == 1 && (rs >= cols || rows == 1) {
+        Some(MatMut::from_column_major_slice_with_stride_mut(s, cols, rows, rs.max(cols)).transpose_mut())
+    } else if rs == 1 && (cs >= rows || cols == 1) {
+        Some(MatMut::from_column_major_slice_with_stride_mut(s, rows, cols, cs.max(rows)))
+    } else {
+        None
     }
 }
 
@@ -676,31 +725,62 @@ enum BiasLayout {
     PerRun(usize),
 }
 
-/// Adds the bias, stores the pre-activation and applies the activation, in place. Each step is
-/// its own loop with the branch hoisted out, so the compiler vectorises them.
+/// Adds the bias, stores the pre-activation and applies the activation, in place, in one pass
+/// over the block (it is still in cache from the product). The activation is a type parameter of
+/// `epilogue_with`, so each loop is specialised and the cheap ones vectorise.
 fn epilogue(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&mut [f32]>, act: Activation) {
-    match bias {
-        Some((bias, BiasLayout::PerColumn)) => {
-            for row in block.chunks_exact_mut(bias.len()) {
-                row.iter_mut().zip(bias).for_each(|(v, b)| *v += b);
-            }
-        }
-        Some((bias, BiasLayout::PerRun(run))) => {
-            for (i, chunk) in block.chunks_exact_mut(run).enumerate() {
-                let b = bias[i % bias.len()];
-                chunk.iter_mut().for_each(|v| *v += b);
-            }
-        }
-        None => {}
-    }
-    if let Some(pre) = pre {
-        pre.copy_from_slice(block);
-    }
     match act {
-        Activation::Identity => {}
-        Activation::Relu => block.iter_mut().for_each(|v| *v = v.max(0.0)),
-        Activation::Swish => block.iter_mut().for_each(|v| *v *= sigmoid(*v)),
-        Activation::Tanh => block.iter_mut().for_each(|v| *v = v.tanh()),
+        Activation::Identity => epilogue_with(block, bias, pre, |v| v),
+        Activation::Relu => epilogue_with(block, bias, pre, |v| v.max(0.0)),
+        Activation::Swish => epilogue_with(block, bias, pre, |v| v * sigmoid(v)),
+        Activation::Tanh => epilogue_with(block, bias, pre, f32::tanh),
+    }
+}
+
+fn epilogue_with(
+    block: &mut [f32],
+    bias: Option<(&[f32], BiasLayout)>,
+    mut pre: Option<&mut [f32]>,
+    act: impl Fn(f32) -> f32,
+) {
+    // Rows of one bias pattern: a row of columns (matmul) or one channel's run (conv).
+    let run = match bias {
+        Some((b, BiasLayout::PerColumn)) => b.len(),
+        Some((_, BiasLayout::PerRun(run))) => run,
+        None => block.len(),
+    };
+    if run == 0 {
+        return;
+    }
+    for (i, row) in block.chunks_exact_mut(run).enumerate() {
+        let pre_row = pre.as_deref_mut().map(|p| &mut p[i * run..(i + 1) * run]);
+        match (bias, pre_row) {
+            (Some((b, BiasLayout::PerColumn)), Some(p)) => {
+                for ((v, p), b) in row.iter_mut().zip(p).zip(b) {
+                    *p = *v + b;
+                    *v = act(*p);
+                }
+            }
+            (Some((b, BiasLayout::PerColumn)), None) => row.iter_mut().zip(b).for_each(|(v, b)| *v = act(*v + b)),
+            (Some((b, BiasLayout::PerRun(_))), Some(p)) => {
+                let b = b[i % b.len()];
+                for (v, p) in row.iter_mut().zip(p) {
+                    *p = *v + b;
+                    *v = act(*p);
+                }
+            }
+            (Some((b, BiasLayout::PerRun(_))), None) => {
+                let b = b[i % b.len()];
+                row.iter_mut().for_each(|v| *v = act(*v + b));
+            }
+            (None, Some(p)) => {
+                for (v, p) in row.iter_mut().zip(p) {
+                    *p = *v;
+                    *v = act(*v);
+                }
+            }
+            (None, None) => row.iter_mut().for_each(|v| *v = act(*v)),
+        }
     }
 }
 

@@ -326,24 +326,13 @@ impl TwinCritic {
         init: &mut HostStream,
     ) -> Result<Self> {
         let sizes: Vec<usize> = std::iter::once(in_dim).chain(hidden.iter().copied()).chain([1]).collect();
-        let online =
-            Mlp::new(device, name, 2, &sizes, Activation::Relu, Activation::Identity, true, Init::UniformFanIn, init)?;
-        // The target starts as an exact copy, so it is initialised from the online values.
-        let target = Mlp::new(
-            device,
-            &format!("{name}_target"),
-            2,
-            &sizes,
-            Activation::Relu,
-            Activation::Identity,
-            true,
-            Init::UniformFanIn,
-            init,
-        )?;
-        for (t, o) in target.params().zip(online.params()) {
-            let values = device.read(o.value)?;
-            device.write(t.value, &values)?;
-        }
+        // The target starts as an exact copy: it draws the same values from a copy of the stream.
+        let mut target_init = init.clone();
+        let critic = |device: &mut Device, name: &str, init: &mut HostStream| {
+            Mlp::new(device, name, 2, &sizes, Activation::Relu, Activation::Identity, true, Init::UniformFanIn, init)
+        };
+        let online = critic(device, name, init)?;
+        let target = critic(device, &format!("{name}_target"), &mut target_init)?;
         Ok(TwinCritic { online, target })
     }
 

@@ -77,31 +77,33 @@ pub fn train(device: &mut Device, config: &OnlineConfig, mut on_eval: impl FnMut
     let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
     let (mut train_returns, mut evaluations) = (Vec::new(), Vec::new());
     let (mut step, mut reported) = (0, 0);
+    // Host buffers reused every step: the chunk of new transitions and the f64 actions the envs take.
+    let mut actions64 = Vec::with_capacity(n * act_dim);
     while step < config.total_steps {
         // ---- act: uniform during warm-up, then the stochastic policy
-        let actions: Vec<f32> = if step < config.warmup_steps {
-            (0..n * act_dim).map(|_| warmup.uniform(-1.0, 1.0)).collect()
+        chunk.clear();
+        chunk.obs.extend_from_slice(&obs);
+        if step < config.warmup_steps {
+            chunk.action.extend((0..n * act_dim).map(|_| warmup.uniform(-1.0, 1.0)));
         } else {
-            sac.act(device, &obs, false)?
-        };
-        let actions64: Vec<f64> = actions.iter().map(|&a| f64::from(a)).collect();
+            chunk.action.extend(sac.act(device, &obs, false)?);
+        }
+        actions64.clear();
+        actions64.extend(chunk.action.iter().map(|&a| f64::from(a)));
         let result = envs.step(&actions64)?;
 
         // ---- store (s, a, r, s', terminated); s' of an ended episode is its final observation
-        chunk.clear();
-        let mut next_obs: Vec<f32> = result.obs.iter().map(|&v| v as f32).collect();
+        chunk.next_obs.extend(result.obs.iter().map(|&v| v as f32));
         for (env, final_obs) in result.final_obs {
-            for (slot, &v) in next_obs[env * obs_dim..(env + 1) * obs_dim].iter_mut().zip(final_obs) {
+            for (slot, &v) in chunk.next_obs[env * obs_dim..(env + 1) * obs_dim].iter_mut().zip(final_obs) {
                 *slot = v as f32;
             }
         }
-        chunk.obs.extend_from_slice(&obs);
-        chunk.action.extend_from_slice(&actions);
         chunk.reward.extend(result.reward.iter().map(|&r| r as f32));
-        chunk.next_obs.extend_from_slice(&next_obs);
         chunk.terminated.extend(result.terminated.iter().map(|&t| if t { 1.0 } else { 0.0 }));
         train_returns.extend(result.episodes.iter().map(|(_, e)| e.episode_return));
-        obs = result.obs.iter().map(|&v| v as f32).collect();
+        obs.clear();
+        obs.extend(result.obs.iter().map(|&v| v as f32));
         sac.buffer.push(device, &chunk)?;
         step += n;
 
@@ -115,7 +117,7 @@ pub fn train(device: &mut Device, config: &OnlineConfig, mut on_eval: impl FnMut
         // ---- evaluate
         if config.eval_every > 0 && step % config.eval_every < n {
             let mut evaluation = evaluate(device, &mut sac, config, step)?;
-            let recent = &train_returns[reported.min(train_returns.len())..];
+            let recent = &train_returns[reported..];
             evaluation.train_return = (!recent.is_empty()).then(|| recent.iter().sum::<f64>() / recent.len() as f64);
             reported = train_returns.len();
             evaluation.metrics = if step >= config.warmup_steps { Some(sac.metrics(device)?) } else { None };

@@ -164,6 +164,32 @@ impl<'d> ProgramBuilder<'d> {
         }
     }
 
+    /// The checks every op with a fused bias and activation shares (linear, conv1d): dtypes, no
+    /// aliasing, and a pre-activation tensor of y's size whenever the activation's backward needs one.
+    #[allow(clippy::too_many_arguments)]
+    fn check_fused(
+        &self,
+        op: &str,
+        x: Tensor,
+        w: Tensor,
+        b: Option<Tensor>,
+        y: Tensor,
+        pre: Option<Tensor>,
+        act: Activation,
+    ) -> Result<()> {
+        let inputs: Vec<Tensor> = [Some(x), Some(w), b].into_iter().flatten().collect();
+        let outputs: Vec<Tensor> = [Some(y), pre].into_iter().flatten().collect();
+        self.check(op, &inputs, &outputs, DType::F32)?;
+        if let Some(p) = pre {
+            self.same_len(op, p, y)?;
+        }
+        if act.backward_needs_pre() && pre.is_none() {
+            return Err(self
+                .err(op, format!("{act:?} into {} needs a pre-activation tensor for its backward", self.describe(y))));
+        }
+        Ok(())
+    }
+
     // ---------------------------------------------------------------------------------------------
     // Linear layers over an ensemble dimension
     // ---------------------------------------------------------------------------------------------
@@ -179,9 +205,7 @@ impl<'d> ProgramBuilder<'d> {
         act: Activation,
     ) -> Result<()> {
         const OP: &str = "linear";
-        let inputs: Vec<Tensor> = [Some(x), Some(w), b].into_iter().flatten().collect();
-        let outputs: Vec<Tensor> = [Some(y), pre].into_iter().flatten().collect();
-        self.check(OP, &inputs, &outputs, DType::F32)?;
+        self.check_fused(OP, x, w, b, y, pre, act)?;
         let (xs, ws, ys) = (self.ebd(OP, x)?, self.ebd(OP, w)?, self.ebd(OP, y)?);
         let (e, i, o) = (ws.e, ws.b, ws.d);
         if (xs.e != e && xs.e != 1) || xs.d != i || ys.e != e || ys.b != xs.b || ys.d != o {
@@ -202,15 +226,6 @@ impl<'d> ProgramBuilder<'d> {
                 OP,
                 format!("bias {} must have E·O = {} elements for w {}", self.describe(b), e * o, self.describe(w)),
             ));
-        }
-        if let Some(p) = pre
-            && self.len(p) != self.len(y)
-        {
-            return Err(self.err(OP, format!("pre-activation {} must match y {}", self.describe(p), self.describe(y))));
-        }
-        if act.backward_needs_pre() && pre.is_none() {
-            return Err(self
-                .err(OP, format!("{act:?} into {} needs a pre-activation tensor for its backward", self.describe(y))));
         }
         let bsz = xs.b;
         self.kernels.push(Kernel::Matmul(Matmul {
@@ -589,20 +604,12 @@ impl<'d> ProgramBuilder<'d> {
         act: Activation,
     ) -> Result<()> {
         const OP: &str = "conv1d";
-        let inputs: Vec<Tensor> = [Some(x), Some(w), b].into_iter().flatten().collect();
-        let outputs: Vec<Tensor> = [Some(y), pre].into_iter().flatten().collect();
-        self.check(OP, &inputs, &outputs, DType::F32)?;
+        self.check_fused(OP, x, w, b, y, pre, act)?;
         let [batch, c_in, c_out, len_in, kernel] = self.conv_dims(OP, x, w, y)?;
         if let Some(b) = b
             && self.len(b) != c_out as usize
         {
             return Err(self.err(OP, format!("bias {} must have C_out = {c_out} elements", self.describe(b))));
-        }
-        if let Some(p) = pre {
-            self.same_len(OP, p, y)?;
-        }
-        if act.backward_needs_pre() && pre.is_none() {
-            return Err(self.err(OP, format!("{act:?} into {} needs a pre-activation tensor", self.describe(y))));
         }
         self.kernels.push(Kernel::Conv1d {
             x: x.id(),

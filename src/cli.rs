@@ -34,6 +34,8 @@ enum Command {
     /// Benchmarks: kernels, SAC updates, environment steps.
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Generate offline datasets in D4RL's schema: random, SAC replay, medium, medium-replay, expert.
+    Collect(crate::run::RunArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -55,6 +57,10 @@ pub fn run() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
     match cli.command {
         Command::Bench(command) => bench::run(command),
+        Command::Collect(args) => {
+            crate::algo::collect::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Config(cmd) => config::run(&cmd),
         Command::Toy(args) => {
             crate::toy::run(&args)?;

@@ -210,7 +210,7 @@ impl Toy {
 }
 
 impl Checkpointable for Toy {
-    fn snapshot(&self, with_buffers: bool) -> Result<Snapshot> {
+    fn snapshot(&mut self, with_buffers: bool) -> Result<Snapshot> {
         let mut s = Snapshot::new(&self.state)?;
         let dim = [self.weight.len()];
         s.tensor("toy.weight", &dim, &self.weight);
@@ -249,8 +249,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
         if config.toy.step_sleep_ms > 0 {
             std::thread::sleep(std::time::Duration::from_millis(config.toy.step_sleep_ms));
         }
-        run.end_step(step, &toy)?;
+        run.end_step(step, &mut toy)?;
     }
-    run.finish(total, &toy)?;
+    run.finish(total, &mut toy)?;
     Ok(())
 }

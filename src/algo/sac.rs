@@ -577,6 +577,18 @@ impl Sac {
         })
     }
 
+    /// Every parameter: actor, online critics, target critics, log α (for checkpoints).
+    pub fn params(&self) -> impl Iterator<Item = &Param> {
+        let critics = self.critic.online.params().chain(self.critic.target.params());
+        self.actor.mlp.params().chain(critics).chain([&self.temperature.log_alpha])
+    }
+
+    /// The u32 counters a resumed run needs: random-stream draws (update, acting) and Adam steps.
+    pub fn counters(&self) -> [Tensor; 5] {
+        let adam = [self.actor_adam.step, self.critic_adam.step, self.alpha_adam.step];
+        [self.update_counter, self.act_counter, adam[0], adam[1], adam[2]]
+    }
+
     /// Queues one update (one submission on wgpu; nothing read back). The buffer must not be empty.
     pub fn update(&self, device: &mut Device) -> Result<()> {
         debug_assert!(!self.buffer.is_empty(), "sampling from an empty replay buffer");

@@ -8,7 +8,7 @@ use crate::Result;
 use crate::algo::sac::{Sac, SacConfig, Transitions, UpdateMetrics};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
-use crate::env::{EnvConfig, Task, VecEnv};
+use crate::env::{EnvConfig, EpisodeSummary, Task, VecEnv};
 
 /// The schedule of one online SAC run.
 #[derive(Clone, Debug)]
@@ -46,9 +46,11 @@ impl OnlineConfig {
 }
 
 /// One evaluation: the mean return of deterministic episodes at an environment step.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq)]
 pub struct Evaluation {
     pub step: usize,
+    /// Each episode, in environment order.
+    pub episodes: Vec<EpisodeSummary>,
     pub mean_return: f64,
     pub mean_normalized: f64,
     /// Mean return of the training episodes finished since the previous evaluation.
@@ -65,34 +67,59 @@ pub struct OnlineResult {
     pub evaluations: Vec<Evaluation>,
 }
 
-/// Runs online SAC; `on_eval` sees each evaluation as it happens (for progress lines).
-pub fn train(device: &mut Device, config: &OnlineConfig, mut on_eval: impl FnMut(&Evaluation)) -> Result<OnlineResult> {
-    let (task, n) = (config.task, config.n_envs);
-    let (obs_dim, act_dim) = (task.obs_dim(), task.act_dim());
-    let env_config = EnvConfig::default();
-    let mut envs = VecEnv::new(task, &env_config, config.seed, n, n.min(2))?;
-    let mut sac = Sac::new(device, "sac", config.sac.clone(), config.seed)?;
-    let mut warmup = HostStream::new(config.seed, "sac.warmup_actions");
-    let mut chunk = Transitions::default();
-    let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
-    let (mut train_returns, mut evaluations) = (Vec::new(), Vec::new());
-    let (mut step, mut reported) = (0, 0);
-    // Host buffers reused every step: the chunk of new transitions and the f64 actions the envs take.
-    let mut actions64 = Vec::with_capacity(n * act_dim);
-    while step < config.total_steps {
-        // ---- act: uniform during warm-up, then the stochastic policy
-        chunk.clear();
-        chunk.obs.extend_from_slice(&obs);
-        if step < config.warmup_steps {
-            chunk.action.extend((0..n * act_dim).map(|_| warmup.uniform(-1.0, 1.0)));
-        } else {
-            chunk.action.extend(sac.act(device, &obs, false)?);
-        }
-        actions64.clear();
-        actions64.extend(chunk.action.iter().map(|&a| f64::from(a)));
-        let result = envs.step(&actions64)?;
+/// The online loop's state: the agent, its environments and the host buffers reused every step.
+/// [`OnlineSac::step`] is one vectorised step; [`train`] loops it, and dataset collection drives it
+/// itself to record every transition.
+pub struct OnlineSac {
+    pub sac: Sac,
+    pub envs: VecEnv,
+    /// Uniform actions of the warm-up.
+    pub warmup: HostStream,
+    /// Environment steps taken (summed over environments).
+    pub step: usize,
+    warmup_steps: usize,
+    updates_per_step: usize,
+    obs: Vec<f32>,
+    chunk: Transitions,
+    actions64: Vec<f64>,
+}
 
-        // ---- store (s, a, r, s', terminated); s' of an ended episode is its final observation
+impl OnlineSac {
+    /// The agent (initialised from `config.seed`) and `config.n_envs` freshly reset environments.
+    pub fn new(device: &mut Device, config: &OnlineConfig) -> Result<OnlineSac> {
+        let n = config.n_envs;
+        let envs = VecEnv::new(config.task, &EnvConfig::default(), config.seed, n, n.min(2))?;
+        let obs = envs.obs().iter().map(|&v| v as f32).collect();
+        Ok(OnlineSac {
+            sac: Sac::new(device, "sac", config.sac.clone(), config.seed)?,
+            envs,
+            warmup: HostStream::new(config.seed, "sac.warmup_actions"),
+            step: 0,
+            warmup_steps: config.warmup_steps,
+            updates_per_step: config.updates_per_step,
+            obs,
+            chunk: Transitions::default(),
+            actions64: Vec::with_capacity(n * config.task.act_dim()),
+        })
+    }
+
+    /// One step of every environment: act (uniform during warm-up, then the stochastic policy), store
+    /// (s, a, r, s', terminated) in the replay buffer (s' of an ended episode is its final
+    /// observation), then update. Returns the stored transitions, the truncation flags and the
+    /// episodes that ended.
+    pub fn step(&mut self, device: &mut Device) -> Result<StepRecord<'_>> {
+        let (n, act_dim, obs_dim) = (self.envs.len(), self.envs.task().act_dim(), self.envs.task().obs_dim());
+        let chunk = &mut self.chunk;
+        chunk.clear();
+        chunk.obs.extend_from_slice(&self.obs);
+        if self.step < self.warmup_steps {
+            chunk.action.extend((0..n * act_dim).map(|_| self.warmup.uniform(-1.0, 1.0)));
+        } else {
+            chunk.action.extend(self.sac.act(device, &self.obs, false)?);
+        }
+        self.actions64.clear();
+        self.actions64.extend(chunk.action.iter().map(|&a| f64::from(a)));
+        let result = self.envs.step(&self.actions64)?;
         chunk.next_obs.extend(result.obs.iter().map(|&v| v as f32));
         for (env, final_obs) in result.final_obs {
             for (slot, &v) in chunk.next_obs[env * obs_dim..(env + 1) * obs_dim].iter_mut().zip(final_obs) {
@@ -101,31 +128,54 @@ pub fn train(device: &mut Device, config: &OnlineConfig, mut on_eval: impl FnMut
         }
         chunk.reward.extend(result.reward.iter().map(|&r| r as f32));
         chunk.terminated.extend(result.terminated.iter().map(|&t| if t { 1.0 } else { 0.0 }));
-        train_returns.extend(result.episodes.iter().map(|(_, e)| e.episode_return));
-        obs.clear();
-        obs.extend(result.obs.iter().map(|&v| v as f32));
-        sac.buffer.push(device, &chunk)?;
-        step += n;
-
-        // ---- learn
-        if step >= config.warmup_steps {
-            for _ in 0..config.updates_per_step {
-                sac.update(device)?;
+        self.obs.clear();
+        self.obs.extend(result.obs.iter().map(|&v| v as f32));
+        self.sac.buffer.push(device, chunk)?;
+        self.step += n;
+        if self.step >= self.warmup_steps {
+            for _ in 0..self.updates_per_step {
+                self.sac.update(device)?;
             }
         }
+        Ok(StepRecord { transitions: &self.chunk, truncated: result.truncated, episodes: result.episodes })
+    }
 
-        // ---- evaluate
-        if config.eval_every > 0 && step % config.eval_every < n {
-            let mut evaluation = evaluate(device, &mut sac, config, step)?;
+    /// Re-reads the environments' observations (after their state was set from a checkpoint).
+    pub fn sync_obs(&mut self) {
+        self.obs.clear();
+        self.obs.extend(self.envs.obs().iter().map(|&v| v as f32));
+    }
+}
+
+/// What one [`OnlineSac::step`] stored.
+pub struct StepRecord<'a> {
+    pub transitions: &'a Transitions,
+    /// Per environment: the time limit cut its episode at this step.
+    pub truncated: &'a [bool],
+    /// (environment, summary) of each episode that ended at this step.
+    pub episodes: &'a [(usize, EpisodeSummary)],
+}
+
+/// Runs online SAC; `on_eval` sees each evaluation as it happens (for progress lines).
+pub fn train(device: &mut Device, config: &OnlineConfig, mut on_eval: impl FnMut(&Evaluation)) -> Result<OnlineResult> {
+    let mut online = OnlineSac::new(device, config)?;
+    let (mut train_returns, mut evaluations) = (Vec::new(), Vec::new());
+    let mut reported = 0;
+    while online.step < config.total_steps {
+        let record = online.step(device)?;
+        train_returns.extend(record.episodes.iter().map(|(_, e)| e.episode_return));
+        let step = online.step;
+        if config.eval_every > 0 && step % config.eval_every < config.n_envs {
+            let mut evaluation = evaluate(device, &mut online.sac, config, step)?;
             let recent = &train_returns[reported..];
             evaluation.train_return = (!recent.is_empty()).then(|| recent.iter().sum::<f64>() / recent.len() as f64);
             reported = train_returns.len();
-            evaluation.metrics = if step >= config.warmup_steps { Some(sac.metrics(device)?) } else { None };
+            evaluation.metrics = if step >= config.warmup_steps { Some(online.sac.metrics(device)?) } else { None };
             on_eval(&evaluation);
             evaluations.push(evaluation);
         }
     }
-    Ok(OnlineResult { sac, train_returns, evaluations })
+    Ok(OnlineResult { sac: online.sac, train_returns, evaluations })
 }
 
 /// Mean return of `config.eval_episodes` deterministic episodes in fresh environments seeded apart
@@ -134,19 +184,21 @@ pub fn evaluate(device: &mut Device, sac: &mut Sac, config: &OnlineConfig, step:
     let task = config.task;
     let episodes = config.eval_episodes.max(1);
     let mut envs = VecEnv::new(task, &EnvConfig::default(), config.seed.wrapping_add(1_000_003), episodes, 2)?;
-    let mut returns: Vec<Option<f64>> = vec![None; episodes];
+    let mut summaries: Vec<Option<EpisodeSummary>> = vec![None; episodes];
     let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
-    while returns.iter().any(Option::is_none) {
+    while summaries.iter().any(Option::is_none) {
         let actions: Vec<f64> = sac.act(device, &obs, true)?.iter().map(|&a| f64::from(a)).collect();
         let result = envs.step(&actions)?;
         for (env, summary) in result.episodes {
-            returns[*env].get_or_insert(summary.episode_return);
+            summaries[*env].get_or_insert_with(|| summary.clone());
         }
         obs = result.obs.iter().map(|&v| v as f32).collect();
     }
-    let mean_return = returns.iter().map(|r| r.expect("every episode ended")).sum::<f64>() / episodes as f64;
+    let summaries: Vec<EpisodeSummary> = summaries.into_iter().map(|s| s.expect("every episode ended")).collect();
+    let mean_return = summaries.iter().map(|s| s.episode_return).sum::<f64>() / episodes as f64;
     Ok(Evaluation {
         step,
+        episodes: summaries,
         mean_return,
         mean_normalized: task.normalized_score(mean_return),
         train_return: None,

@@ -11,7 +11,8 @@ use crate::run::OverrideArgs;
 use crate::run::config::{self, AlgoEntry, ConfigSource, Format};
 
 /// Every config type, by the `run.algo` value that selects it.
-pub const ALGO_CONFIGS: &[AlgoEntry] = &[AlgoEntry::of::<crate::toy::ToyConfig>("toy")];
+pub const ALGO_CONFIGS: &[AlgoEntry] =
+    &[AlgoEntry::of::<crate::toy::ToyConfig>("toy"), AlgoEntry::of::<crate::algo::collect::CollectConfig>("collect")];
 
 #[derive(Debug, Subcommand)]
 pub enum ConfigCommand {

@@ -371,6 +371,21 @@ impl Dataset {
         Ok(())
     }
 
+    /// Transition `i` (panics when `i ≥ len`).
+    pub fn transition(&self, i: usize) -> Transition<'_> {
+        Transition {
+            observation: self.observations.row(i),
+            action: self.actions.row(i),
+            reward: self.rewards[i],
+            next_observation: self.next_observations.row(i),
+            terminal: self.terminals[i],
+            timeout: self.timeouts[i],
+            qpos: self.qpos.as_ref().map(|t| t.row(i)),
+            qvel: self.qvel.as_ref().map(|t| t.row(i)),
+            action_log_prob: self.action_log_probs.as_ref().map(|v| v[i]),
+        }
+    }
+
     /// Checks that every table has N rows of the right width (and the task's dimensions, when known).
     pub fn validate(&self) -> Result<()> {
         let n = self.len();

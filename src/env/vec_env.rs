@@ -192,6 +192,13 @@ impl VecEnv {
         }
         Ok(())
     }
+    /// Sets environment `env`'s positions and velocities (see [`Env::set_state`]) and its observation.
+    pub fn set_state(&mut self, env: usize, qpos: &[f64], qvel: &[f64]) -> Result<()> {
+        let obs_dim = self.task.obs_dim();
+        let obs = self.envs[env].set_state(qpos, qvel)?;
+        self.obs[env * obs_dim..(env + 1) * obs_dim].copy_from_slice(obs);
+        Ok(())
+    }
 }
 
 fn step_one(env: &mut Env, action: &[f64], obs: &mut [f64]) -> Result<Outcome> {

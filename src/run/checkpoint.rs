@@ -73,7 +73,8 @@ impl Snapshot {
 /// which reads a [`Checkpoint`].
 pub trait Checkpointable {
     /// Everything needed to continue exactly; `with_buffers` says whether the large buffers are wanted.
-    fn snapshot(&self, with_buffers: bool) -> Result<Snapshot>;
+    /// `&mut self`: reading device tensors back needs the job's device.
+    fn snapshot(&mut self, with_buffers: bool) -> Result<Snapshot>;
 }
 
 #[derive(Debug, Serialize, Deserialize)]

@@ -164,6 +164,8 @@ pub struct Run<C: RunConfig> {
     last_eval: Option<(u64, f64)>,
     epoch: Option<u64>,
     last_good: Option<PathBuf>,
+    /// The step of the newest checkpoint (the start step before the first).
+    last_checkpoint: u64,
 }
 
 impl<C: RunConfig> Run<C> {
@@ -313,8 +315,17 @@ impl<C: RunConfig> Run<C> {
             last_eval: None,
             epoch: None,
             last_good,
+            last_checkpoint: start_step,
         };
         Ok((run, ckpt))
+    }
+
+    /// Records the system the run computes on in `meta.json` (for jobs that choose their device
+    /// from the resolved config, after [`Run::open`]).
+    pub fn set_system(&mut self, system: SystemInfo) -> Result<()> {
+        let mut meta = dir::read_meta(&self.dir)?;
+        meta.system = system;
+        dir::write_meta(&self.dir, &meta)
     }
 
     /// The resolved config (`run.run_dir` is the directory in use).
@@ -353,6 +364,13 @@ impl<C: RunConfig> Run<C> {
         match &self.progress {
             Some(p) => p.println(text),
             None => eprintln!("{text}"),
+        }
+    }
+
+    /// Moves the progress bar to `step` without checkpointing or looking at signals.
+    pub fn advance(&mut self, step: u64) {
+        if let Some(p) = &mut self.progress {
+            p.step(step);
         }
     }
 
@@ -413,9 +431,12 @@ impl<C: RunConfig> Run<C> {
         }
     }
 
-    /// Call after each step: checkpoints at `run.checkpoint_interval`, and on a stop signal writes a
-    /// checkpoint and returns [`Error::Interrupted`].
-    pub fn end_step(&mut self, step: u64, job: &impl Checkpointable) -> Result<()> {
+    /// Call after each step, or after each step at which the job can be checkpointed (a job whose state
+    /// is only restorable at episode ends calls it there): checkpoints when a multiple of
+    /// `run.checkpoint_interval` was reached since the last checkpoint, and on a stop signal writes a
+    /// checkpoint and returns [`Error::Interrupted`]. Steps in between only advance the progress bar
+    /// ([`Run::advance`]).
+    pub fn end_step(&mut self, step: u64, job: &mut impl Checkpointable) -> Result<()> {
         if let Some(p) = &mut self.progress {
             p.step(step);
         }
@@ -427,7 +448,7 @@ impl<C: RunConfig> Run<C> {
             return Err(Error::Interrupted { signal: signal.to_string(), step, checkpoint });
         }
         let interval = self.config.run().checkpoint_interval;
-        if interval > 0 && step.is_multiple_of(interval) {
+        if interval > 0 && step / interval > self.last_checkpoint / interval {
             self.checkpoint(step, job)?;
         }
         Ok(())
@@ -435,7 +456,7 @@ impl<C: RunConfig> Run<C> {
 
     /// Writes the checkpoint of `step` now (atomically), then drops old ones. Refuses, with
     /// [`Error::Diverged`], a snapshot whose tensors are not finite: the last good checkpoint stays.
-    pub fn checkpoint(&mut self, step: u64, job: &impl Checkpointable) -> Result<PathBuf> {
+    pub fn checkpoint(&mut self, step: u64, job: &mut impl Checkpointable) -> Result<PathBuf> {
         let with_buffers = self.config.run().checkpoint_buffers;
         let snapshot = job.snapshot(with_buffers)?;
         for t in &snapshot.tensors {
@@ -446,11 +467,12 @@ impl<C: RunConfig> Run<C> {
         let dir = checkpoint::write(&self.ckpt_root, step, score, &self.logs.offsets(), &snapshot, with_buffers)?;
         checkpoint::prune(&self.ckpt_root, self.config.run().keep_last)?;
         self.last_good = Some(dir.clone());
+        self.last_checkpoint = step;
         Ok(dir)
     }
 
     /// Ends the run at `step`: a final checkpoint, and the console's last line.
-    pub fn finish(mut self, step: u64, job: &impl Checkpointable) -> Result<PathBuf> {
+    pub fn finish(mut self, step: u64, job: &mut impl Checkpointable) -> Result<PathBuf> {
         let dir = self.checkpoint(step, job)?;
         if let Some(p) = &mut self.progress {
             p.finish();

@@ -74,7 +74,7 @@ fn prune_keeps_the_last_n_and_the_best() {
 struct Bad;
 
 impl Checkpointable for Bad {
-    fn snapshot(&self, _: bool) -> relce_gpu::Result<Snapshot> {
+    fn snapshot(&mut self, _: bool) -> relce_gpu::Result<Snapshot> {
         let mut s = Snapshot::new(&0u32)?;
         s.tensor("critic1.l2.bias", &[3], &[0.0, f32::NAN, 1.0]);
         Ok(s)
@@ -90,7 +90,7 @@ fn a_non_finite_parameter_is_never_checkpointed() {
     args.overrides.run_dir = Some(root.join("run"));
     let (mut run, ckpt) = Run::<relce_gpu::toy::ToyConfig>::open(&args, Default::default(), &[]).unwrap();
     assert!(ckpt.is_none());
-    match run.checkpoint(5, &Bad) {
+    match run.checkpoint(5, &mut Bad) {
         Err(Error::Diverged { metric, step, value, last_good }) => {
             assert_eq!((metric.as_str(), step, last_good), ("critic1.l2.bias", 5, None));
             assert!(value.is_nan());

@@ -1,0 +1,765 @@
+//! Dataset generation (`relce-gpu collect --config configs/collect/<task>.toml`): D4RL's recipe with our
+//! own SAC, in D4RL's schema plus `infos/qpos`, `infos/qvel` and `metadata/*`:
+//!
+//! 1. `<name>-random`: uniform actions in [-1, 1].
+//! 2. SAC trains on nominal dynamics for `collect.train_steps` environment steps (one environment,
+//!    update-to-data ratio from `[sac]`), evaluating every `collect.eval_interval` steps and keeping a
+//!    copy of the actor at each evaluation; every training transition is recorded.
+//! 3. `<name>-replay`: every training transition (the paper's InvertedPendulum dataset);
+//!    `<name>-medium-replay`: the training transitions up to the medium policy's evaluation step.
+//! 4. `<name>-medium`: rollouts of the evaluated actor whose score is closest to `medium_fraction` ×
+//!    the final actor's (D4RL: "about one third of the expert"); `<name>-expert`: rollouts of the final
+//!    actor. Rollouts sample the stochastic policy, as D4RL's did; episodes are stored contiguously.
+//!
+//! Each file is written atomically and never overwrites an existing one unless `collect.overwrite`.
+//! Resumable: training checkpoints only at episode ends (so the environment's state is the reset state,
+//! which the checkpoint restores exactly); a written file is checkpointed at once and skipped on resume.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::algo::sac::{SacConfig, Transitions};
+use crate::algo::sac_online::{OnlineConfig, OnlineSac, evaluate};
+use crate::algo::state::{load_params, read_counters, save_params, write_counters};
+use crate::compute::rng::HostStream;
+use crate::compute::{Device, Tensor};
+use crate::data::{Dataset, Table, Transition, meta};
+use crate::env::{EnvConfig, EnvRngState, Task, VecEnv};
+use crate::error::{Error, Result};
+use crate::run::names::{
+    ALPHA, EPISODE_LENGTH, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR, LOSS_CRITIC, NORMALIZED_RETURN, Q_MEAN,
+};
+use crate::run::{Checkpoint, Checkpointable, EvalEpisode, Run, RunArgs, RunConfig, RunSection, Snapshot, Validator};
+
+/// The collection job's config: `[run]`, `[collect]` and `[sac]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CollectConfig {
+    /// The common run section; `run.task` is the environment (`hopper`, `walker2d`, `halfcheetah`,
+    /// `invertedpendulum`).
+    pub run: RunSection,
+    /// What to collect.
+    #[serde(default)]
+    pub collect: CollectSection,
+    /// The behaviour agent.
+    #[serde(default)]
+    pub sac: SacSection,
+}
+
+/// The dataset kinds, in the order they are written.
+pub const KINDS: [&str; 5] = ["random", "replay", "medium-replay", "medium", "expert"];
+
+/// `[collect]`: which datasets, how large, and the training budget of the behaviour agent.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CollectSection {
+    /// Datasets to write, from `random`, `medium`, `medium-replay`, `expert`, `replay`.
+    #[serde(default = "default_datasets")]
+    pub datasets: Vec<String>,
+    /// Dataset base name (files `<data_dir>/<name>-<kind>.hdf5`); empty: `run.task`.
+    #[serde(default)]
+    pub name: String,
+    /// Environment steps SAC trains for (steps, ≥ 1; not used when only `random` is collected).
+    #[serde(default = "default_train_steps")]
+    pub train_steps: u64,
+    /// Steps of uniform random actions before SAC acts and learns (steps).
+    #[serde(default = "default_warmup_steps")]
+    pub warmup_steps: u64,
+    /// Transitions of each rollout dataset: random, medium, expert (count, ≥ 1).
+    #[serde(default = "default_transitions")]
+    pub transitions: u64,
+    /// Environment steps between evaluations, each keeping a copy of the actor (steps, ≥ 1).
+    #[serde(default = "default_eval_interval")]
+    pub eval_interval: u64,
+    /// Deterministic episodes per evaluation (count, 1..=100).
+    #[serde(default = "default_eval_episodes")]
+    pub eval_episodes: u64,
+    /// The medium policy's target score as a fraction of the final policy's normalised score (in (0, 1)).
+    #[serde(default = "default_medium_fraction")]
+    pub medium_fraction: f64,
+    /// Environments stepped together in rollouts (count, 1..=256).
+    #[serde(default = "default_rollout_envs")]
+    pub rollout_envs: usize,
+    /// Replace dataset files that already exist (bool).
+    #[serde(default)]
+    pub overwrite: bool,
+}
+
+fn default_datasets() -> Vec<String> {
+    ["random", "medium", "medium-replay", "expert"].map(String::from).to_vec()
+}
+fn default_train_steps() -> u64 {
+    1_000_000
+}
+fn default_warmup_steps() -> u64 {
+    5_000
+}
+fn default_transitions() -> u64 {
+    1_000_000
+}
+fn default_eval_interval() -> u64 {
+    10_000
+}
+fn default_eval_episodes() -> u64 {
+    10
+}
+fn default_medium_fraction() -> f64 {
+    1.0 / 3.0
+}
+fn default_rollout_envs() -> usize {
+    10
+}
+
+impl Default for CollectSection {
+    fn default() -> Self {
+        CollectSection {
+            datasets: default_datasets(),
+            name: String::new(),
+            train_steps: default_train_steps(),
+            warmup_steps: default_warmup_steps(),
+            transitions: default_transitions(),
+            eval_interval: default_eval_interval(),
+            eval_episodes: default_eval_episodes(),
+            medium_fraction: default_medium_fraction(),
+            rollout_envs: default_rollout_envs(),
+            overwrite: false,
+        }
+    }
+}
+
+/// `[sac]`: the SAC agent's hyper-parameters (SPEC defaults).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SacSection {
+    /// Hidden widths of actor and critics (units).
+    #[serde(default = "default_hidden")]
+    pub hidden: Vec<usize>,
+    /// Minibatch rows per update (rows, 1..=65536).
+    #[serde(default = "default_batch")]
+    pub batch: usize,
+    /// Discount (in (0, 1]).
+    #[serde(default = "default_gamma")]
+    pub gamma: f32,
+    /// Polyak rate of the target critics (in (0, 1]).
+    #[serde(default = "default_tau")]
+    pub tau: f32,
+    /// Adam learning rates (> 0).
+    #[serde(default = "default_lr")]
+    pub actor_lr: f32,
+    #[serde(default = "default_lr")]
+    pub critic_lr: f32,
+    #[serde(default = "default_lr")]
+    pub alpha_lr: f32,
+    /// Gradient updates per environment step (count, 1..=100).
+    #[serde(default = "default_updates_per_step")]
+    pub updates_per_step: usize,
+    /// Replay buffer capacity (transitions, ≥ batch).
+    #[serde(default = "default_buffer_capacity")]
+    pub buffer_capacity: usize,
+}
+
+fn default_hidden() -> Vec<usize> {
+    vec![256, 256]
+}
+fn default_batch() -> usize {
+    256
+}
+fn default_gamma() -> f32 {
+    0.99
+}
+fn default_tau() -> f32 {
+    0.005
+}
+fn default_lr() -> f32 {
+    3e-4
+}
+fn default_updates_per_step() -> usize {
+    1
+}
+fn default_buffer_capacity() -> usize {
+    1_000_000
+}
+
+impl Default for SacSection {
+    fn default() -> Self {
+        SacSection {
+            hidden: default_hidden(),
+            batch: default_batch(),
+            gamma: default_gamma(),
+            tau: default_tau(),
+            actor_lr: default_lr(),
+            critic_lr: default_lr(),
+            alpha_lr: default_lr(),
+            updates_per_step: default_updates_per_step(),
+            buffer_capacity: default_buffer_capacity(),
+        }
+    }
+}
+
+impl SacSection {
+    /// The agent's config for `task`.
+    pub fn config(&self, task: Task) -> SacConfig {
+        let mut c = SacConfig::new(task.obs_dim(), task.act_dim());
+        c.hidden = self.hidden.clone();
+        c.batch = self.batch;
+        c.gamma = self.gamma;
+        c.tau = self.tau;
+        c.actor_lr = self.actor_lr;
+        c.critic_lr = self.critic_lr;
+        c.alpha_lr = self.alpha_lr;
+        c.buffer_capacity = self.buffer_capacity;
+        c
+    }
+
+    /// The rules of `[sac]`, shared by every config that has this section.
+    pub fn validate(&self, v: &mut Validator<'_>) {
+        let widths_ok = !self.hidden.is_empty() && self.hidden.iter().all(|&w| (1..=8192).contains(&w));
+        v.rule("sac.hidden", widths_ok, "expected a non-empty list of widths in 1..=8192");
+        v.in_range("sac.batch", self.batch, 1, 65536);
+        v.in_range_open_low("sac.gamma", f64::from(self.gamma), 0.0, 1.0);
+        v.in_range_open_low("sac.tau", f64::from(self.tau), 0.0, 1.0);
+        for (key, lr) in
+            [("sac.actor_lr", self.actor_lr), ("sac.critic_lr", self.critic_lr), ("sac.alpha_lr", self.alpha_lr)]
+        {
+            v.in_range_open_low(key, f64::from(lr), 0.0, 1.0);
+        }
+        v.in_range("sac.updates_per_step", self.updates_per_step, 1, 100);
+        v.rule("sac.buffer_capacity", self.buffer_capacity >= self.batch, "expected ≥ sac.batch transitions");
+    }
+}
+
+impl RunConfig for CollectConfig {
+    fn run(&self) -> &RunSection {
+        &self.run
+    }
+    fn run_mut(&mut self) -> &mut RunSection {
+        &mut self.run
+    }
+    fn validate(&self, v: &mut Validator<'_>) {
+        let c = &self.collect;
+        let task = self.run.task.parse::<Task>();
+        v.rule("run.task", task.is_ok(), "expected an environment: hopper, walker2d, halfcheetah or invertedpendulum");
+        let known = c.datasets.iter().all(|d| KINDS.contains(&d.as_str()));
+        v.rule(
+            "collect.datasets",
+            known && !c.datasets.is_empty(),
+            "expected kinds from random, medium, medium-replay, expert, replay",
+        );
+        let name_ok = c.name.chars().all(|ch| ch.is_ascii_alphanumeric() || "._-".contains(ch));
+        v.rule("collect.name", name_ok, "expected letters, digits, `.`, `_`, `-`");
+        v.rule("collect.train_steps", c.train_steps >= 1, "expected ≥ 1 step");
+        v.rule("collect.transitions", c.transitions >= 1, "expected ≥ 1 transition");
+        v.rule("collect.eval_interval", c.eval_interval >= 1, "expected ≥ 1 step");
+        v.in_range("collect.eval_episodes", c.eval_episodes, 1, 100);
+        let fraction_ok = c.medium_fraction > 0.0 && c.medium_fraction < 1.0;
+        v.rule("collect.medium_fraction", fraction_ok, "expected a fraction in (0, 1)");
+        v.in_range("collect.rollout_envs", c.rollout_envs, 1, 256);
+        v.rule(
+            "run.checkpoint_buffers",
+            self.run.checkpoint_buffers,
+            "collection resumes from its recorded transitions: keep checkpoint_buffers = true",
+        );
+        self.sac.validate(v);
+    }
+}
+
+impl CollectConfig {
+    fn task(&self) -> Task {
+        self.run.task.parse().expect("validated")
+    }
+
+    fn wants(&self, kind: &str) -> bool {
+        self.collect.datasets.iter().any(|d| d == kind)
+    }
+
+    /// Whether any requested dataset needs a trained policy.
+    fn trains(&self) -> bool {
+        KINDS[1..].iter().any(|k| self.wants(k))
+    }
+
+    fn path(&self, kind: &str) -> PathBuf {
+        let name = if self.collect.name.is_empty() { &self.run.task } else { &self.collect.name };
+        self.run.data_dir.join(format!("{name}-{kind}.hdf5"))
+    }
+
+    fn online(&self) -> OnlineConfig {
+        let task = self.task();
+        let mut c = OnlineConfig::new(task, self.run.seed, self.collect.train_steps as usize);
+        c.warmup_steps = self.collect.warmup_steps as usize;
+        c.updates_per_step = self.sac.updates_per_step;
+        c.eval_every = self.collect.eval_interval as usize;
+        c.eval_episodes = self.collect.eval_episodes as usize;
+        c.sac = self.sac.config(task);
+        c
+    }
+}
+
+/// One evaluation of the training run, with the actor evaluated (kept for the medium dataset).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct EvalPoint {
+    step: u64,
+    mean_return: f64,
+    score: f64,
+}
+
+/// The JSON part of the checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct CollectState {
+    /// Dataset kinds already written.
+    written: Vec<String>,
+    evals: Vec<EvalPoint>,
+    /// u32 counters of the agent (see `Sac::counters`).
+    counters: Vec<u32>,
+    warmup: HostStream,
+    env_rng: Vec<EnvRngState>,
+    /// The training environment's state: the start of an episode (checkpoints happen at episode ends).
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+}
+
+/// The job: agent, its training record, the actors kept at evaluations, and what was written.
+struct Collect {
+    device: Device,
+    online: OnlineSac,
+    /// Every training transition, in order (one environment: episodes are contiguous).
+    record: Dataset,
+    /// The actor's parameter values at each evaluation (same order as `evals`).
+    actors: Vec<Vec<Vec<f32>>>,
+    evals: Vec<EvalPoint>,
+    written: Vec<String>,
+}
+
+const RECORD: &str = "record";
+
+impl Checkpointable for Collect {
+    fn snapshot(&mut self, with_buffers: bool) -> Result<Snapshot> {
+        let counters: Vec<Tensor> = self.online.sac.counters().to_vec();
+        let env = &self.online.envs.envs()[0];
+        let state = CollectState {
+            written: self.written.clone(),
+            evals: self.evals.clone(),
+            counters: read_counters(&mut self.device, &counters)?,
+            warmup: self.online.warmup.clone(),
+            env_rng: self.online.envs.rng_states(),
+            qpos: env.qpos().to_vec(),
+            qvel: env.qvel().to_vec(),
+        };
+        let mut s = Snapshot::new(&state)?;
+        let params: Vec<_> = self.online.sac.params().cloned().collect();
+        save_params(&mut self.device, &mut s, &params)?;
+        if with_buffers {
+            for (name, table) in record_tables(&self.record) {
+                s.buffer(format!("{RECORD}.{name}"), &[table.rows(), table.cols], &table.data);
+            }
+            let actor_params: Vec<_> = self.online.sac.actor.mlp.params().collect();
+            for (eval, values) in self.evals.iter().zip(&self.actors) {
+                for (p, v) in actor_params.iter().zip(values) {
+                    s.buffer(format!("actor_at_{}.{}", eval.step, p.name), &p.shape, v);
+                }
+            }
+        }
+        Ok(s)
+    }
+}
+
+/// The record's arrays as tables (flags and rewards as one-column tables of 0/1 and values).
+fn record_tables(ds: &Dataset) -> Vec<(&'static str, Table)> {
+    let column = |v: Vec<f32>| Table { cols: 1, data: v };
+    let flags = |v: &[bool]| column(v.iter().map(|&b| f32::from(u8::from(b))).collect());
+    let empty = |cols| Table { cols, data: Vec::new() };
+    vec![
+        ("observations", ds.observations.clone()),
+        ("actions", ds.actions.clone()),
+        ("rewards", column(ds.rewards.clone())),
+        ("next_observations", ds.next_observations.clone()),
+        ("terminals", flags(&ds.terminals)),
+        ("timeouts", flags(&ds.timeouts)),
+        ("qpos", ds.qpos.clone().unwrap_or_else(|| empty(0))),
+        ("qvel", ds.qvel.clone().unwrap_or_else(|| empty(0))),
+    ]
+}
+
+impl Collect {
+    fn new(config: &CollectConfig, device: Device) -> Result<Collect> {
+        let mut device = device;
+        let online = OnlineSac::new(&mut device, &config.online())?;
+        Ok(Collect {
+            device,
+            online,
+            record: Dataset::new(config.task()),
+            actors: Vec::new(),
+            evals: Vec::new(),
+            written: Vec::new(),
+        })
+    }
+
+    /// The job as it was at `ckpt`: networks, counters, replay buffer (rebuilt from the record),
+    /// environment streams and state.
+    fn restore(config: &CollectConfig, device: Device, ckpt: &Checkpoint) -> Result<Collect> {
+        let mut job = Collect::new(config, device)?;
+        let state: CollectState = ckpt.state()?;
+        let params: Vec<_> = job.online.sac.params().cloned().collect();
+        load_params(&mut job.device, ckpt, &params)?;
+        write_counters(&mut job.device, &job.online.sac.counters(), &state.counters)?;
+        let task = config.task();
+        let rows = ckpt.step as usize;
+        let table = |name: &str, cols: usize| -> Result<Table> {
+            Ok(Table { cols, data: ckpt.buffer(&format!("{RECORD}.{name}"), &[rows, cols])?.to_vec() })
+        };
+        let flags = |name: &str| -> Result<Vec<bool>> { Ok(table(name, 1)?.data.iter().map(|&v| v != 0.0).collect()) };
+        let nq = state.qpos.len();
+        let nv = state.qvel.len();
+        let r = &mut job.record;
+        r.observations = table("observations", task.obs_dim())?;
+        r.actions = table("actions", task.act_dim())?;
+        r.rewards = table("rewards", 1)?.data;
+        r.next_observations = table("next_observations", task.obs_dim())?;
+        r.terminals = flags("terminals")?;
+        r.timeouts = flags("timeouts")?;
+        if rows > 0 {
+            r.qpos = Some(table("qpos", nq)?);
+            r.qvel = Some(table("qvel", nv)?);
+        }
+        r.validate()?;
+        let chunk = Transitions {
+            obs: r.observations.data.clone(),
+            action: r.actions.data.clone(),
+            reward: r.rewards.clone(),
+            next_obs: r.next_observations.data.clone(),
+            terminated: r.terminals.iter().map(|&t| f32::from(u8::from(t))).collect(),
+        };
+        if !chunk.is_empty() {
+            job.online.sac.buffer.push(&mut job.device, &chunk)?;
+        }
+        let actor_params: Vec<_> = job.online.sac.actor.mlp.params().cloned().collect();
+        for eval in &state.evals {
+            let values = actor_params
+                .iter()
+                .map(|p| Ok(ckpt.buffer(&format!("actor_at_{}.{}", eval.step, p.name), &p.shape)?.to_vec()))
+                .collect::<Result<Vec<_>>>()?;
+            job.actors.push(values);
+        }
+        job.online.envs.set_rng_states(state.env_rng)?;
+        job.online.envs.set_state(0, &state.qpos, &state.qvel)?;
+        job.online.sync_obs();
+        job.online.warmup = state.warmup;
+        job.online.step = rows;
+        job.evals = state.evals;
+        job.written = state.written;
+        Ok(job)
+    }
+
+    fn is_written(&self, kind: &str) -> bool {
+        self.written.iter().any(|w| w == kind)
+    }
+
+    /// Writes `ds` as dataset `kind` (atomically), then checkpoints so a resume skips it.
+    fn publish(&mut self, run: &mut Run<CollectConfig>, kind: &str, mut ds: Dataset, algorithm: &str) -> Result<()> {
+        let config = run.config().clone();
+        let task = config.task();
+        let stats = ds.episode_stats();
+        let behaviour = stats.r#return.map_or(0.0, |s| s.mean);
+        let m = &mut ds.metadata;
+        m.insert(meta::ALGORITHM, algorithm);
+        m.insert(meta::KIND, kind);
+        m.insert(meta::NAME, format!("{}-{kind}", config.collect.name_or(&config.run.task)));
+        m.insert(meta::SEED, config.run.seed);
+        m.insert(meta::BEHAVIOUR_RETURN, behaviour);
+        m.insert(meta::BEHAVIOUR_SCORE, task.normalized_score(behaviour));
+        m.insert(meta::MUJOCO_VERSION, i64::from(crate::env::mujoco_version()));
+        m.insert(meta::GIT_COMMIT, crate::run::dir::GIT_COMMIT);
+        let path = config.path(kind);
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).map_err(|e| Error::io("creating directory", parent, e))?;
+        }
+        ds.write(&path)?;
+        run.println(&format!(
+            "wrote {}: {} transitions, {} episodes, behaviour return {behaviour:.1} (normalised {:.1})",
+            path.display(),
+            ds.len(),
+            stats.episodes,
+            task.normalized_score(behaviour)
+        ));
+        self.written.push(kind.to_string());
+        let step = self.online.step as u64;
+        run.checkpoint(step, self)?;
+        Ok(())
+    }
+
+    /// One training step of the agent, recorded.
+    fn train_step(&mut self) -> Result<Option<(f64, u32)>> {
+        let env = &self.online.envs.envs()[0];
+        let qpos: Vec<f32> = env.qpos().iter().map(|&v| v as f32).collect();
+        let qvel: Vec<f32> = env.qvel().iter().map(|&v| v as f32).collect();
+        let record = self.online.step(&mut self.device)?;
+        let t = record.transitions;
+        self.record.push(&Transition {
+            observation: &t.obs,
+            action: &t.action,
+            reward: t.reward[0],
+            next_observation: &t.next_obs,
+            terminal: t.terminated[0] != 0.0,
+            timeout: record.truncated[0] && t.terminated[0] == 0.0,
+            qpos: Some(&qpos),
+            qvel: Some(&qvel),
+            action_log_prob: None,
+        })?;
+        Ok(record.episodes.first().map(|(_, e)| (e.episode_return, e.length)))
+    }
+}
+
+impl CollectSection {
+    fn name_or<'a>(&'a self, task: &'a str) -> &'a str {
+        if self.name.is_empty() { task } else { &self.name }
+    }
+}
+
+/// Rollouts of `transitions` steps in `n_envs` nominal environments: uniform actions when `policy` is
+/// `None`, else the stochastic policy of `policy`'s actor. Episodes are stored whole and contiguously;
+/// the last one is cut where the budget ends.
+fn rollouts(
+    device: &mut Device,
+    mut policy: Option<&mut crate::algo::sac::Sac>,
+    task: Task,
+    seed: u64,
+    n_envs: usize,
+    transitions: usize,
+) -> Result<Dataset> {
+    let mut envs = VecEnv::new(task, &EnvConfig::default(), seed, n_envs, n_envs.min(2))?;
+    let mut uniform = HostStream::new(seed, "collect.random_actions");
+    let (obs_dim, act_dim) = (task.obs_dim(), task.act_dim());
+    let mut out = Dataset::new(task);
+    let mut episodes: Vec<Dataset> = (0..n_envs).map(|_| Dataset::new(task)).collect();
+    let append = |out: &mut Dataset, episode: &Dataset| -> Result<()> {
+        for i in 0..episode.len().min(transitions - out.len()) {
+            out.push(&episode.transition(i))?;
+        }
+        Ok(())
+    };
+    let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
+    let mut actions64 = vec![0.0; n_envs * act_dim];
+    let mut next = vec![0.0f32; obs_dim];
+    while out.len() < transitions {
+        let actions: Vec<f32> = match policy.as_deref_mut() {
+            Some(sac) => sac.act(device, &obs, false)?,
+            None => (0..n_envs * act_dim).map(|_| uniform.uniform(-1.0, 1.0)).collect(),
+        };
+        let states: Vec<(Vec<f32>, Vec<f32>)> = envs
+            .envs()
+            .iter()
+            .map(|e| (e.qpos().iter().map(|&v| v as f32).collect(), e.qvel().iter().map(|&v| v as f32).collect()))
+            .collect();
+        for (slot, &a) in actions64.iter_mut().zip(&actions) {
+            *slot = f64::from(a);
+        }
+        let result = envs.step(&actions64)?;
+        for env in 0..n_envs {
+            let final_obs = result.final_obs.iter().find(|(i, _)| *i == env).map(|(_, o)| o.as_slice());
+            let source = final_obs.unwrap_or(&result.obs[env * obs_dim..(env + 1) * obs_dim]);
+            for (n, &v) in next.iter_mut().zip(source) {
+                *n = v as f32;
+            }
+            let terminal = result.terminated[env];
+            episodes[env].push(&Transition {
+                observation: &obs[env * obs_dim..(env + 1) * obs_dim],
+                action: &actions[env * act_dim..(env + 1) * act_dim],
+                reward: result.reward[env] as f32,
+                next_observation: &next,
+                terminal,
+                timeout: result.truncated[env] && !terminal,
+                qpos: Some(&states[env].0),
+                qvel: Some(&states[env].1),
+                action_log_prob: None,
+            })?;
+            if (terminal || result.truncated[env]) && out.len() < transitions {
+                append(&mut out, &episodes[env])?;
+                episodes[env] = Dataset::new(task);
+            }
+        }
+        obs.clear();
+        obs.extend(result.obs.iter().map(|&v| v as f32));
+        // Every environment's running episode is longer than what is left: cut one there.
+        if let Some(longest) = episodes.iter().max_by_key(|e| e.len())
+            && longest.len() >= transitions - out.len()
+        {
+            append(&mut out, longest)?;
+        }
+    }
+    Ok(out)
+}
+
+/// The first `rows` transitions of `ds`.
+fn prefix(ds: &Dataset, rows: usize) -> Result<Dataset> {
+    let mut out = Dataset::new(ds.task.expect("the record has a task"));
+    for i in 0..rows {
+        out.push(&ds.transition(i))?;
+    }
+    Ok(out)
+}
+
+/// Runs the collection job to completion (or until a signal stops it at an episode end).
+pub fn run(args: &RunArgs) -> Result<()> {
+    let metrics =
+        [EPISODIC_RETURN, EPISODE_LENGTH, EVAL_RETURN, NORMALIZED_RETURN, LOSS_CRITIC, LOSS_ACTOR, ALPHA, Q_MEAN];
+    let (mut run, ckpt) = Run::<CollectConfig>::open(args, Default::default(), &metrics)?;
+    let config = run.config().clone();
+    let task = config.task();
+    let device = Device::new(config.run.device)?;
+    let info = device.info();
+    run.set_system(crate::run::SystemInfo {
+        backend: info.backend.clone(),
+        adapter: info.adapter.clone(),
+        driver: info.driver.clone(),
+        mujoco_version: Some(format!("{}", crate::env::mujoco_version())),
+        ..Default::default()
+    })?;
+    let mut job = match &ckpt {
+        Some(c) => Collect::restore(&config, device, c)?,
+        None => Collect::new(&config, device)?,
+    };
+    // Nothing already on disk is replaced unless asked (files this run wrote are skipped).
+    for kind in config.collect.datasets.iter().filter(|k| !job.is_written(k)) {
+        let path = config.path(kind);
+        if path.exists() && !config.collect.overwrite {
+            return Err(Error::Input(format!(
+                "dataset `{}` exists; move it away, or set `collect.overwrite = true` to replace it",
+                path.display()
+            )));
+        }
+    }
+    let transitions = config.collect.transitions as usize;
+    // Rollout environments are seeded apart from training (seed) and evaluation (seed + 1_000_003).
+    let rollout_seed = |kind: &str| {
+        let offset = match kind {
+            "random" => 2_000_003,
+            "medium" => 3_000_017,
+            _ => 4_000_037,
+        };
+        config.run.seed.wrapping_add(offset)
+    };
+
+    if config.wants("random") && !job.is_written("random") {
+        run.println(&format!("collecting {transitions} transitions of uniform random actions"));
+        let ds =
+            rollouts(&mut job.device, None, task, rollout_seed("random"), config.collect.rollout_envs, transitions)?;
+        job.publish(&mut run, "random", ds, "uniform-random")?;
+    }
+    if !config.trains() {
+        return finish(run, job);
+    }
+
+    // ---- train the behaviour agent, recording every transition
+    let total = config.collect.train_steps;
+    let online = config.online();
+    run.begin(total);
+    let mut last_episode = None;
+    while (job.online.step as u64) < total {
+        let ended = job.train_step()?;
+        let step = job.online.step as u64;
+        if ended.is_some() {
+            last_episode = ended;
+        }
+        let mut values = Vec::new();
+        if step.is_multiple_of(config.collect.eval_interval) || step == total {
+            let eval = evaluate(&mut job.device, &mut job.online.sac, &online, step as usize)?;
+            let episodes: Vec<EvalEpisode> = eval
+                .episodes
+                .iter()
+                .enumerate()
+                .map(|(i, e)| EvalEpisode {
+                    episode: i as u64,
+                    ret: e.episode_return,
+                    length: u64::from(e.length),
+                    normalized: Some(e.normalized_score),
+                    mass_ratio: None,
+                    damping_ratio: None,
+                    seed: None,
+                })
+                .collect();
+            let summary = run.log_eval(step, &episodes)?;
+            let actor: Vec<Tensor> = job.online.sac.actor.mlp.params().map(|p| p.value).collect();
+            job.actors.push(actor.iter().map(|&t| job.device.read(t)).collect::<Result<_>>()?);
+            job.evals.push(EvalPoint { step, mean_return: summary.mean_return, score: summary.score() });
+            values.extend([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())]);
+        }
+        if run.is_log_step(step) && step >= config.collect.warmup_steps {
+            let m = job.online.sac.metrics(&mut job.device)?;
+            values.extend([
+                (LOSS_CRITIC, f64::from(m.critic_loss)),
+                (LOSS_ACTOR, f64::from(m.actor_loss)),
+                (ALPHA, f64::from(m.alpha)),
+                (Q_MEAN, f64::from(m.q)),
+            ]);
+            if let Some((ret, len)) = last_episode {
+                values.extend([(EPISODIC_RETURN, ret), (EPISODE_LENGTH, f64::from(len))]);
+            }
+        }
+        if !values.is_empty() {
+            run.log(step, &values)?;
+        }
+        // The environment's state is restorable exactly only at an episode's start.
+        if ended.is_some() || step == total {
+            run.end_step(step, &mut job)?;
+        } else {
+            run.advance(step);
+        }
+    }
+
+    // ---- datasets from the training record and from the kept actors
+    let expert = job.evals.last().cloned().expect("an evaluation at the last step");
+    let target = config.collect.medium_fraction * expert.score;
+    let medium_index = (0..job.evals.len())
+        .min_by(|&a, &b| {
+            let d = |i: usize| (job.evals[i].score - target).abs();
+            d(a).total_cmp(&d(b))
+        })
+        .expect("at least one evaluation");
+    let medium = job.evals[medium_index].clone();
+    run.println(&format!(
+        "final policy: normalised {:.1} (return {:.1}); medium policy: step {} normalised {:.1} (target {target:.1})",
+        expert.score, expert.mean_return, medium.step, medium.score
+    ));
+    if config.wants("replay") && !job.is_written("replay") {
+        let ds = job.record.clone();
+        job.publish(&mut run, "replay", with_policy_steps(ds, total), "sac-replay")?;
+    }
+    if config.wants("medium-replay") && !job.is_written("medium-replay") {
+        let ds = prefix(&job.record, medium.step as usize)?;
+        job.publish(&mut run, "medium-replay", with_policy_steps(ds, medium.step), "sac-replay")?;
+    }
+    for (kind, index, eval) in [("medium", medium_index, &medium), ("expert", job.evals.len() - 1, &expert)] {
+        if !config.wants(kind) || job.is_written(kind) {
+            continue;
+        }
+        run.println(&format!("collecting {transitions} transitions of the {kind} policy (step {})", eval.step));
+        set_actor(&mut job, index)?;
+        let (seed, envs) = (rollout_seed(kind), config.collect.rollout_envs);
+        let ds = rollouts(&mut job.device, Some(&mut job.online.sac), task, seed, envs, transitions)?;
+        job.publish(&mut run, kind, with_policy_steps(ds, eval.step), "sac")?;
+    }
+    // The last checkpoint holds the final actor.
+    let last = job.evals.len() - 1;
+    set_actor(&mut job, last)?;
+    finish(run, job)
+}
+
+fn with_policy_steps(mut ds: Dataset, steps: u64) -> Dataset {
+    ds.metadata.insert(meta::POLICY_STEPS, steps);
+    ds
+}
+
+/// Loads the actor kept at evaluation `index` into the agent.
+fn set_actor(job: &mut Collect, index: usize) -> Result<()> {
+    let tensors: Vec<Tensor> = job.online.sac.actor.mlp.params().map(|p| p.value).collect();
+    for (t, v) in tensors.into_iter().zip(&job.actors[index]) {
+        job.device.write(t, v)?;
+    }
+    Ok(())
+}
+
+fn finish(run: Run<CollectConfig>, mut job: Collect) -> Result<()> {
+    let step = job.online.step as u64;
+    run.finish(step, &mut job)?;
+    Ok(())
+}

@@ -12,6 +12,8 @@ use relce_gpu::env::Task;
 
 use crate::runs::{assert_exit, bin, python_with, scratch, stderr};
 
+mod collect;
+
 /// Runs a Python script with h5py, `args` as `sys.argv[1:]`; returns its stdout, panicking with its stderr.
 fn h5py(script: &str, args: &[&Path]) -> String {
     let out = Command::new(python_with("h5py")).arg("-c").arg(script).args(args).output().expect("should run python");

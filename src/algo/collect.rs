@@ -19,6 +19,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+use crate::algo::evaluation::eval_rows;
 use crate::algo::sac::{SacConfig, Transitions};
 use crate::algo::sac_online::{OnlineConfig, OnlineSac, evaluate};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
@@ -30,7 +31,7 @@ use crate::error::{Error, Result};
 use crate::run::names::{
     ALPHA, EPISODE_LENGTH, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR, LOSS_CRITIC, NORMALIZED_RETURN, Q_MEAN,
 };
-use crate::run::{Checkpoint, Checkpointable, EvalEpisode, Run, RunArgs, RunConfig, RunSection, Snapshot, Validator};
+use crate::run::{Checkpoint, Checkpointable, Run, RunArgs, RunConfig, RunSection, Snapshot, Validator};
 
 /// The collection job's config: `[run]`, `[collect]` and `[sac]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -663,21 +664,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         let mut values = Vec::new();
         if step.is_multiple_of(config.collect.eval_interval) || step == total {
             let eval = evaluate(&mut job.device, &mut job.online.sac, &online, step as usize)?;
-            let episodes: Vec<EvalEpisode> = eval
-                .episodes
-                .iter()
-                .enumerate()
-                .map(|(i, e)| EvalEpisode {
-                    episode: i as u64,
-                    ret: e.episode_return,
-                    length: u64::from(e.length),
-                    normalized: Some(e.normalized_score),
-                    mass_ratio: None,
-                    damping_ratio: None,
-                    seed: None,
-                })
-                .collect();
-            let summary = run.log_eval(step, &episodes)?;
+            let summary = run.log_eval(step, &eval_rows(&eval.episodes))?;
             let actor: Vec<Tensor> = job.online.sac.actor.mlp.params().map(|p| p.value).collect();
             job.actors.push(actor.iter().map(|&t| job.device.read(t)).collect::<Result<_>>()?);
             job.evals.push(EvalPoint { step, mean_return: summary.mean_return, score: summary.score() });

@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod collect;
+pub mod evaluation;
 pub mod sac;
 pub mod sac_online;
 pub mod state;

@@ -5,6 +5,7 @@
 //! Evaluation: deterministic episodes (tanh of the mean) in a separate environment set.
 
 use crate::Result;
+use crate::algo::evaluation::run_episodes;
 use crate::algo::sac::{Sac, SacConfig, Transitions, UpdateMetrics};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
@@ -183,18 +184,9 @@ pub fn train(device: &mut Device, config: &OnlineConfig, mut on_eval: impl FnMut
 pub fn evaluate(device: &mut Device, sac: &mut Sac, config: &OnlineConfig, step: usize) -> Result<Evaluation> {
     let task = config.task;
     let episodes = config.eval_episodes.max(1);
-    let mut envs = VecEnv::new(task, &EnvConfig::default(), config.seed.wrapping_add(1_000_003), episodes, 2)?;
-    let mut summaries: Vec<Option<EpisodeSummary>> = vec![None; episodes];
-    let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
-    while summaries.iter().any(Option::is_none) {
-        let actions: Vec<f64> = sac.act(device, &obs, true)?.iter().map(|&a| f64::from(a)).collect();
-        let result = envs.step(&actions)?;
-        for (env, summary) in result.episodes {
-            summaries[*env].get_or_insert_with(|| summary.clone());
-        }
-        obs = result.obs.iter().map(|&v| v as f32).collect();
-    }
-    let summaries: Vec<EpisodeSummary> = summaries.into_iter().map(|s| s.expect("every episode ended")).collect();
+    let seed = config.seed.wrapping_add(1_000_003);
+    let summaries =
+        run_episodes(device, task, &EnvConfig::default(), seed, episodes, |device, obs| sac.act(device, obs, true))?;
     let mean_return = summaries.iter().map(|s| s.episode_return).sum::<f64>() / episodes as f64;
     Ok(Evaluation {
         step,

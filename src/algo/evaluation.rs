@@ -1,0 +1,50 @@
+//! Evaluation episodes shared by every algorithm: N environments (nominal or perturbed) run one
+//! episode each under a policy given as a closure, and the episodes become `eval.csv` rows.
+
+use crate::Result;
+use crate::compute::Device;
+use crate::env::{EnvConfig, EpisodeSummary, Task, VecEnv};
+use crate::run::EvalEpisode;
+
+/// Runs one episode in each of `episodes` environments of `task` (seeded with `seed`, dynamics as
+/// `env_config` draws them), acting with `act(device, observations) → actions` on all unfinished and
+/// finished environments at once (a finished one starts a new episode that is not counted).
+pub fn run_episodes(
+    device: &mut Device,
+    task: Task,
+    env_config: &EnvConfig,
+    seed: u64,
+    episodes: usize,
+    mut act: impl FnMut(&mut Device, &[f32]) -> Result<Vec<f32>>,
+) -> Result<Vec<EpisodeSummary>> {
+    let mut envs = VecEnv::new(task, env_config, seed, episodes, episodes.min(2))?;
+    let mut summaries: Vec<Option<EpisodeSummary>> = vec![None; episodes];
+    let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
+    while summaries.iter().any(Option::is_none) {
+        let actions: Vec<f64> = act(device, &obs)?.iter().map(|&a| f64::from(a)).collect();
+        let result = envs.step(&actions)?;
+        for (env, summary) in result.episodes {
+            summaries[*env].get_or_insert_with(|| summary.clone());
+        }
+        obs.clear();
+        obs.extend(result.obs.iter().map(|&v| v as f32));
+    }
+    Ok(summaries.into_iter().map(|s| s.expect("every episode ended")).collect())
+}
+
+/// The `eval.csv` rows of `episodes` (the perturbation each ran under included).
+pub fn eval_rows(episodes: &[EpisodeSummary]) -> Vec<EvalEpisode> {
+    episodes
+        .iter()
+        .enumerate()
+        .map(|(i, e)| EvalEpisode {
+            episode: i as u64,
+            ret: e.episode_return,
+            length: u64::from(e.length),
+            normalized: Some(e.normalized_score),
+            mass_ratio: Some(e.perturbation.mass),
+            damping_ratio: Some(e.perturbation.damping),
+            seed: None,
+        })
+        .collect()
+}

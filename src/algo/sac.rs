@@ -14,6 +14,7 @@ use crate::compute::{
     Activation, AdamConfig, BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp,
 };
 use crate::nn::{Activations, Adam, Init, Mlp, Param, ParamGrads, record_polyak};
+use crate::run::{Checkpoint, Snapshot};
 
 /// Hyper-parameters of one SAC agent (SPEC: γ 0.99, τ 0.005, target entropy −|A|, log-std in [−5, 2]).
 #[derive(Clone, Debug, PartialEq)]
@@ -137,6 +138,47 @@ impl ReplayBuffer {
 
     pub fn is_empty(&self) -> bool {
         self.len == 0
+    }
+
+    /// Where the ring stands: (next row written, rows filled), for checkpoints.
+    pub fn ring(&self) -> (usize, usize) {
+        (self.position, self.len)
+    }
+
+    /// Adds the filled rows as checkpoint buffers `<name>.obs`, `<name>.action`, … (a readback).
+    pub fn save(&self, device: &mut Device, snapshot: &mut Snapshot, name: &str) -> Result<()> {
+        for (field, t, cols) in self.columns() {
+            let data = device.read(t)?;
+            snapshot.buffer(format!("{name}.{field}"), &[self.len, cols], &data[..self.len * cols]);
+        }
+        Ok(())
+    }
+
+    /// Refills the buffer from what [`ReplayBuffer::save`] wrote, with the ring at `ring`.
+    pub fn restore(&mut self, device: &mut Device, ckpt: &Checkpoint, name: &str, ring: (usize, usize)) -> Result<()> {
+        let (position, len) = ring;
+        if len > self.capacity || position >= self.capacity.max(1) {
+            return Err(crate::Error::Checkpoint {
+                path: ckpt.dir.clone(),
+                detail: format!("replay `{name}`: ring at {position} with {len} rows does not fit {} rows", self.capacity),
+            });
+        }
+        for (field, t, cols) in self.columns() {
+            device.write_at(t, 0, ckpt.buffer(&format!("{name}.{field}"), &[len, cols])?)?;
+        }
+        (self.position, self.len) = (position, len);
+        device.write_u32(self.filled, &[len as u32])
+    }
+
+    fn columns(&self) -> [(&'static str, Tensor, usize); 5] {
+        let (o, a) = (self.obs_dim, self.act_dim);
+        [
+            ("obs", self.obs, o),
+            ("action", self.action, a),
+            ("reward", self.reward, 1),
+            ("next_obs", self.next_obs, o),
+            ("terminated", self.terminated, 1),
+        ]
     }
 
     /// Appends a chunk, overwriting the oldest rows once full.

@@ -160,7 +160,10 @@ impl ReplayBuffer {
         if len > self.capacity || position >= self.capacity.max(1) {
             return Err(crate::Error::Checkpoint {
                 path: ckpt.dir.clone(),
-                detail: format!("replay `{name}`: ring at {position} with {len} rows does not fit {} rows", self.capacity),
+                detail: format!(
+                    "replay `{name}`: ring at {position} with {len} rows does not fit {} rows",
+                    self.capacity
+                ),
             });
         }
         for (field, t, cols) in self.columns() {

@@ -66,27 +66,32 @@ impl CpuBackend {
             Kernel::Unary { x, y, len, op, p0, p1, accumulate } => {
                 let mut out = self.take(y);
                 let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
-                for i in 0..len as usize {
-                    store(&mut ys[i], unary(op, xs[i], p0, p1), accumulate);
-                }
+                unary_into(&mut ys[..len as usize], xs, op, p0, p1, accumulate);
                 self.put(y, out);
             }
             Kernel::Binary { a, b, y, len, op, a_bcast, b_bcast, scale, accumulate } => {
                 let mut out = self.take(y);
                 let (av, bv, ys): (&[f32], &[f32], &mut [f32]) =
                     (self.f(a), self.f(b), bytemuck::cast_slice_mut(&mut out));
-                for i in 0..len as usize {
-                    let v = scale * binary(op, av[at(a_bcast, i)], bv[at(b_bcast, i)]);
-                    store(&mut ys[i], v, accumulate);
-                }
+                binary_into(&mut ys[..len as usize], av, bv, (a_bcast, b_bcast), op, scale, accumulate);
                 self.put(y, out);
             }
             Kernel::ActivationBackward { dy, saved, dx, len, act, accumulate } => {
                 let mut out = self.take(dx);
                 let (g, s, d): (&[f32], &[f32], &mut [f32]) =
                     (self.f(dy), self.f(saved), bytemuck::cast_slice_mut(&mut out));
-                for i in 0..len as usize {
-                    store(&mut d[i], g[i] * activation_derivative(act, s[i]), accumulate);
+                let d = &mut d[..len as usize];
+                match act {
+                    Activation::Identity => map2(d, g, s, accumulate, |g, _| g),
+                    Activation::Relu => {
+                        map2(d, g, s, accumulate, |g, s| g * activation_derivative(Activation::Relu, s))
+                    }
+                    Activation::Tanh => {
+                        map2(d, g, s, accumulate, |g, s| g * activation_derivative(Activation::Tanh, s))
+                    }
+                    Activation::Swish => {
+                        map2(d, g, s, accumulate, |g, s| g * activation_derivative(Activation::Swish, s))
+                    }
                 }
                 self.put(dx, out);
             }
@@ -533,8 +538,98 @@ fn store(slot: &mut f32, value: f32, accumulate: bool) {
     }
 }
 
-fn at(b: Broadcast, i: usize) -> usize {
-    (i / b.div as usize) % b.len as usize
+/// `(i / div) % len` for i = 0, 1, 2, … (a `Broadcast`'s index) without a division per element.
+struct BroadcastIndex {
+    div: usize,
+    len: usize,
+    within: usize,
+    index: usize,
+}
+
+impl BroadcastIndex {
+    fn new(b: Broadcast) -> Self {
+        BroadcastIndex { div: b.div as usize, len: b.len as usize, within: 0, index: 0 }
+    }
+
+    fn next(&mut self) -> usize {
+        let current = self.index;
+        self.within += 1;
+        if self.within == self.div {
+            self.within = 0;
+            self.index += 1;
+            if self.index == self.len {
+                self.index = 0;
+            }
+        }
+        current
+    }
+}
+
+// The element-wise loops below take the op as a closure chosen outside the loop, so each loop is
+// a plain vectorisable pass (a `match` per element kept LLVM from vectorising them; same
+// arithmetic per element, so results are unchanged).
+
+/// `y[i] (+)= f(a[i], b[i])` over `y`'s length.
+fn map2(ys: &mut [f32], a: &[f32], b: &[f32], accumulate: bool, f: impl Fn(f32, f32) -> f32) {
+    let (a, b) = (&a[..ys.len()], &b[..ys.len()]);
+    if accumulate {
+        for ((y, &a), &b) in ys.iter_mut().zip(a).zip(b) {
+            *y += f(a, b);
+        }
+    } else {
+        for ((y, &a), &b) in ys.iter_mut().zip(a).zip(b) {
+            *y = f(a, b);
+        }
+    }
+}
+
+fn unary_into(ys: &mut [f32], xs: &[f32], op: UnaryOp, p0: f32, p1: f32, accumulate: bool) {
+    let f = |op: UnaryOp| move |x: f32, _: f32| unary(op, x, p0, p1);
+    match op {
+        UnaryOp::Affine => map2(ys, xs, xs, accumulate, f(UnaryOp::Affine)),
+        UnaryOp::Exp => map2(ys, xs, xs, accumulate, f(UnaryOp::Exp)),
+        UnaryOp::Log => map2(ys, xs, xs, accumulate, f(UnaryOp::Log)),
+        UnaryOp::Tanh => map2(ys, xs, xs, accumulate, f(UnaryOp::Tanh)),
+        UnaryOp::Relu => map2(ys, xs, xs, accumulate, f(UnaryOp::Relu)),
+        UnaryOp::Sigmoid => map2(ys, xs, xs, accumulate, f(UnaryOp::Sigmoid)),
+        UnaryOp::Softplus => map2(ys, xs, xs, accumulate, f(UnaryOp::Softplus)),
+        UnaryOp::Clamp => map2(ys, xs, xs, accumulate, f(UnaryOp::Clamp)),
+        UnaryOp::Abs => map2(ys, xs, xs, accumulate, f(UnaryOp::Abs)),
+        UnaryOp::Sqrt => map2(ys, xs, xs, accumulate, f(UnaryOp::Sqrt)),
+        UnaryOp::Square => map2(ys, xs, xs, accumulate, f(UnaryOp::Square)),
+    }
+}
+
+/// `y[i] (+)= scale · op(a[at(a_b, i)], b[at(b_b, i)])`.
+fn binary_into(
+    ys: &mut [f32],
+    a: &[f32],
+    b: &[f32],
+    (a_b, b_b): (Broadcast, Broadcast),
+    op: BinaryOp,
+    scale: f32,
+    accumulate: bool,
+) {
+    let n = ys.len();
+    let whole = |x: Broadcast| x.div == 1 && x.len as usize >= n;
+    if !(whole(a_b) && whole(b_b)) {
+        let (mut ia, mut ib) = (BroadcastIndex::new(a_b), BroadcastIndex::new(b_b));
+        for y in ys.iter_mut() {
+            store(y, scale * binary(op, a[ia.next()], b[ib.next()]), accumulate);
+        }
+        return;
+    }
+    let f = |op: BinaryOp| move |x: f32, y: f32| scale * binary(op, x, y);
+    match op {
+        BinaryOp::Add => map2(ys, a, b, accumulate, f(BinaryOp::Add)),
+        BinaryOp::Sub => map2(ys, a, b, accumulate, f(BinaryOp::Sub)),
+        BinaryOp::Mul => map2(ys, a, b, accumulate, f(BinaryOp::Mul)),
+        BinaryOp::Div => map2(ys, a, b, accumulate, f(BinaryOp::Div)),
+        BinaryOp::Min => map2(ys, a, b, accumulate, f(BinaryOp::Min)),
+        BinaryOp::Max => map2(ys, a, b, accumulate, f(BinaryOp::Max)),
+        BinaryOp::SquaredDiff => map2(ys, a, b, accumulate, f(BinaryOp::SquaredDiff)),
+        BinaryOp::Greater => map2(ys, a, b, accumulate, f(BinaryOp::Greater)),
+    }
 }
 
 fn sigmoid(x: f32) -> f32 {

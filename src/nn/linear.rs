@@ -121,6 +121,52 @@ impl Mlp {
         Ok(acts)
     }
 
+    /// Forward-only intermediates for `input` ((E or 1, batch, d_in)): no gradient tensors, and
+    /// layers of equal shape share two alternating outputs and one pre-activation, since a forward
+    /// pass reads only the previous layer's output. What a 50k-row rollout step needs to fit in memory.
+    pub fn inference_activations(
+        &self,
+        device: &mut Device,
+        label: &str,
+        input: Tensor,
+        batch: usize,
+    ) -> Result<Activations> {
+        let mut acts = Activations::new(device, label, input, false)?;
+        // Per output width: the tensors allocated so far, and the shared pre-activation.
+        let mut pool: Vec<(usize, Vec<Tensor>, Option<Tensor>)> = Vec::new();
+        for (k, layer) in self.layers.iter().enumerate() {
+            let shape = [self.members(), batch, layer.d_out];
+            let previous = acts.outputs.last().copied();
+            let slot = match pool.iter().position(|(width, ..)| *width == layer.d_out) {
+                Some(i) => i,
+                None => {
+                    pool.push((layer.d_out, Vec::new(), None));
+                    pool.len() - 1
+                }
+            };
+            let (_, outs, pre) = &mut pool[slot];
+            let out = match outs.iter().copied().find(|t| Some(*t) != previous) {
+                Some(t) => t,
+                None => {
+                    let t = device.tensor(&format!("{label}.l{k}.out"), &shape)?;
+                    outs.push(t);
+                    t
+                }
+            };
+            let layer_pre = if layer.act.backward_needs_pre() {
+                if pre.is_none() {
+                    *pre = Some(device.tensor(&format!("{label}.l{k}.pre"), &shape)?);
+                }
+                *pre
+            } else {
+                None
+            };
+            acts.outputs.push(out);
+            acts.pres.push(layer_pre);
+        }
+        Ok(acts)
+    }
+
     /// Records the forward pass.
     pub fn forward(&self, b: &mut ProgramBuilder<'_>, acts: &Activations) -> Result<()> {
         let mut x = acts.input;

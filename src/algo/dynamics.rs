@@ -1,0 +1,1038 @@
+//! The probabilistic dynamics ensemble of COMBO (SPEC §5.2, §5.3): E members that map a
+//! standardised [s, a] to a Gaussian over [s' − s, r], trained together (one batched dispatch per
+//! layer, one device program per gradient step) with a holdout split, per-member snapshots of the
+//! best weights, early stopping and elite selection; imagination steps and model rollouts that feed
+//! COMBO's model buffer; and a single-file artifact (safetensors with JSON metadata).
+//!
+//! It does not own the model buffer or the policy: `rollout` returns `Transitions` for the caller to
+//! push, and takes its actions from an `ActionSource` the caller provides.
+//! Reference implementation: OfflineRL-Kit `offlinerlkit/dynamics/ensemble_dynamics.py` (as copied
+//! into ReLCE's `offline_policy/dynamics.py`).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::sac::Transitions;
+use super::termination::is_terminal;
+use crate::compute::rng::HostStream;
+use crate::compute::{Activation, AdamConfig, BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp};
+use crate::compute::{Tensor, UnaryOp};
+use crate::data::Dataset;
+use crate::env::Task;
+use crate::nn::{Activations, Adam, Init, Mlp, Param, ParamGrads};
+use crate::{Error, Result};
+
+/// Hyper-parameters of the ensemble (SPEC §5.2 / §5.6 defaults via `DynamicsConfig::new`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DynamicsConfig {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    /// Ensemble members (7).
+    pub members: usize,
+    /// Members used for imagination, the lowest holdout losses (5).
+    pub elites: usize,
+    /// Hidden widths ([200; 4]); swish after each.
+    pub hidden: Vec<usize>,
+    /// Weight decay per layer, hidden layers then output ([2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4]).
+    pub weight_decays: Vec<f32>,
+    /// Adam learning rate (1e-3).
+    pub lr: f32,
+    /// Minibatch rows per member (256).
+    pub batch: usize,
+    /// Holdout share of the data (0.2), capped at `max_holdout` (1000) rows.
+    pub holdout_fraction: f64,
+    pub max_holdout: usize,
+    /// Initial learnable log-variance bounds (0.5 and −10).
+    pub max_logvar_init: f32,
+    pub min_logvar_init: f32,
+    /// Coefficient of 0.01·Σ max_logvar − 0.01·Σ min_logvar.
+    pub logvar_penalty: f32,
+    /// Stop after this many epochs in which no member improved (5).
+    pub patience: usize,
+    /// Relative holdout improvement (old − new)/old a member needs to count as improved (0.01).
+    pub min_improvement: f64,
+    /// Upper bound on epochs (none in SPEC; tests and budgets set one).
+    pub max_epochs: Option<usize>,
+    /// Rows per imagination program: a rollout step runs ⌈rows / chunk⌉ programs. Memory grows as
+    /// members · chunk · widest hidden (10 000 → about 170 MB at the SPEC widths).
+    pub rollout_chunk: usize,
+}
+
+impl DynamicsConfig {
+    /// SPEC defaults for a task of these dimensions.
+    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+        DynamicsConfig {
+            obs_dim,
+            act_dim,
+            members: 7,
+            elites: 5,
+            hidden: vec![200; 4],
+            weight_decays: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
+            lr: 1e-3,
+            batch: 256,
+            holdout_fraction: 0.2,
+            max_holdout: 1000,
+            max_logvar_init: 0.5,
+            min_logvar_init: -10.0,
+            logvar_penalty: 0.01,
+            patience: 5,
+            min_improvement: 0.01,
+            max_epochs: None,
+            rollout_chunk: 10_000,
+        }
+    }
+
+    /// Inputs [s, a].
+    pub fn in_dim(&self) -> usize {
+        self.obs_dim + self.act_dim
+    }
+
+    /// Targets [s' − s, r].
+    pub fn out_dim(&self) -> usize {
+        self.obs_dim + 1
+    }
+
+    fn validate(&self) -> Result<()> {
+        let bad = |detail: String| Err(Error::Input(format!("dynamics config: {detail}")));
+        if self.obs_dim == 0 || self.act_dim == 0 || self.batch == 0 || self.rollout_chunk == 0 {
+            return bad("obs_dim, act_dim, batch and rollout_chunk must be positive".into());
+        }
+        if self.elites == 0 || self.elites > self.members {
+            return bad(format!("elites ({}) must be in 1..={} (members)", self.elites, self.members));
+        }
+        if self.weight_decays.len() != self.hidden.len() + 1 {
+            return bad(format!(
+                "{} weight decays for {} layers (hidden {:?} plus the output layer)",
+                self.weight_decays.len(),
+                self.hidden.len() + 1,
+                self.hidden
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Per-column standardisation of the inputs, fitted on the training split (SPEC §5.2: population
+/// std, std < 1e-12 → 1).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Scaler {
+    pub mean: Vec<f32>,
+    pub std: Vec<f32>,
+}
+
+impl Scaler {
+    /// The identity scaler of `cols` columns.
+    pub fn identity(cols: usize) -> Self {
+        Scaler { mean: vec![0.0; cols], std: vec![1.0; cols] }
+    }
+
+    /// Mean and population std of every column of `rows` (row-major, `cols` wide), in f64.
+    pub fn fit(rows: &[f32], cols: usize) -> Self {
+        let n = (rows.len() / cols) as f64;
+        let mut mean = vec![0.0f64; cols];
+        for row in rows.chunks_exact(cols) {
+            for (m, &x) in mean.iter_mut().zip(row) {
+                *m += f64::from(x);
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n);
+        let mut var = vec![0.0f64; cols];
+        for row in rows.chunks_exact(cols) {
+            for ((v, &x), m) in var.iter_mut().zip(row).zip(&mean) {
+                *v += (f64::from(x) - m).powi(2);
+            }
+        }
+        let std = var.iter().map(|v| (v / n).sqrt()).map(|s| if s < 1e-12 { 1.0 } else { s as f32 }).collect();
+        Scaler { mean: mean.iter().map(|&m| m as f32).collect(), std }
+    }
+
+    /// Standardises `rows` in place.
+    pub fn transform(&self, rows: &mut [f32]) {
+        for row in rows.chunks_exact_mut(self.mean.len()) {
+            for ((x, m), s) in row.iter_mut().zip(&self.mean).zip(&self.std) {
+                *x = (*x - m) / s;
+            }
+        }
+    }
+}
+
+/// Model inputs [s, a] and targets [s' − s, r] of every transition of `dataset`, row-major.
+pub fn model_data(dataset: &Dataset) -> (Vec<f32>, Vec<f32>) {
+    let n = dataset.rewards.len();
+    let (mut inputs, mut targets) = (Vec::new(), Vec::new());
+    for i in 0..n {
+        let (s, s_next) = (dataset.observations.row(i), dataset.next_observations.row(i));
+        inputs.extend_from_slice(s);
+        inputs.extend_from_slice(dataset.actions.row(i));
+        targets.extend(s_next.iter().zip(s).map(|(b, a)| b - a));
+        targets.push(dataset.rewards[i]);
+    }
+    (inputs, targets)
+}
+
+/// What one training epoch measured.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct EpochLog {
+    /// 1-based.
+    pub epoch: usize,
+    /// Mean over the epoch's minibatches of the full loss (NLL, decay and bound penalty).
+    pub train_loss: f32,
+    /// Per member: MSE of the mean prediction on the holdout rows.
+    pub holdout: Vec<f32>,
+    /// Mean of the `elites` lowest holdout losses (what the reference code logs).
+    pub holdout_elites: f32,
+    /// Members whose weights were snapshotted this epoch.
+    pub improved: Vec<usize>,
+}
+
+/// The outcome of `train`.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TrainReport {
+    pub epochs: Vec<EpochLog>,
+    /// Best holdout loss of every member (its restored weights').
+    pub best_holdout: Vec<f32>,
+    /// Elite members, lowest best holdout first.
+    pub elites: Vec<usize>,
+    pub train_rows: usize,
+    pub holdout_rows: usize,
+}
+
+/// Where rollout actions come from: uniform noise (ReLCE's default) or a policy the caller wraps.
+pub trait ActionSource {
+    /// Actions for `obs` (rows × obs_dim), rows × act_dim values.
+    fn actions(&mut self, device: &mut Device, obs: &[f32], rows: usize) -> Result<Vec<f32>>;
+}
+
+/// U(−1, 1)^act_dim actions from a named host stream (`uniform_rollout = True`).
+#[derive(Clone, Debug)]
+pub struct UniformActions {
+    pub stream: HostStream,
+    pub act_dim: usize,
+}
+
+impl UniformActions {
+    pub fn new(seed: u64, stream: &str, act_dim: usize) -> Self {
+        UniformActions { stream: HostStream::new(seed, stream), act_dim }
+    }
+}
+
+impl ActionSource for UniformActions {
+    fn actions(&mut self, _device: &mut Device, _obs: &[f32], rows: usize) -> Result<Vec<f32>> {
+        Ok((0..rows * self.act_dim).map(|_| self.stream.uniform(-1.0, 1.0)).collect())
+    }
+}
+
+/// One imagined step of `rows` rows.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepOutput {
+    pub next_obs: Vec<f32>,
+    pub reward: Vec<f32>,
+    pub terminated: Vec<bool>,
+}
+
+/// Counts of one rollout.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct RolloutStats {
+    /// Rows alive at the start of each step that ran.
+    pub rows_per_step: Vec<usize>,
+    /// Rows that terminated, over all steps.
+    pub terminated: usize,
+    /// Mean imagined reward over all stored transitions.
+    pub mean_reward: f32,
+}
+
+// -------------------------------------------------------------------------------------------------
+// The loss of one minibatch per member, recorded into a program
+// -------------------------------------------------------------------------------------------------
+
+/// The tensors of the SPEC §5.2 loss and its gradient at a fixed number of rows per member.
+struct LossBatch {
+    /// (E, B, in) standardised inputs and (E, B, out) targets: each member's own rows.
+    inputs: Tensor,
+    targets: Tensor,
+    acts: Activations,
+    mean: Tensor,
+    raw_logvar: Tensor,
+    logvar: Tensor,
+    nll: Tensor,
+    /// 1/(B·out): dL/d nll of every element, since L = Σ_members mean_{batch,dim} nll.
+    d_nll: Tensor,
+    d_mean: Tensor,
+    d_logvar: Tensor,
+    d_raw_logvar: Tensor,
+    nll_mean: Tensor,
+    /// Squares of each layer's weights and their sum, for the decay term of the loss value.
+    squares: Vec<Tensor>,
+    square_sum: Tensor,
+    bound_sum: Tensor,
+    /// The full loss (1).
+    loss: Tensor,
+}
+
+/// The ensemble's trainable parts, borrowed by the recording helpers.
+struct Net<'a> {
+    config: &'a DynamicsConfig,
+    mlp: &'a Mlp,
+    max_logvar: &'a Param,
+    min_logvar: &'a Param,
+}
+
+impl LossBatch {
+    fn new(device: &mut Device, label: &str, net: &Net<'_>, rows: usize) -> Result<LossBatch> {
+        let (e, i, d) = (net.config.members, net.config.in_dim(), net.config.out_dim());
+        let inputs = device.tensor(&format!("{label}.inputs"), &[e, rows, i])?;
+        let acts = net.mlp.activations(device, label, inputs, rows, false)?;
+        let mut t = |name: &str, shape: &[usize]| device.tensor(&format!("{label}.{name}"), shape);
+        let batch = LossBatch {
+            inputs,
+            targets: t("targets", &[e, rows, d])?,
+            acts,
+            mean: t("mean", &[e, rows, d])?,
+            raw_logvar: t("raw_logvar", &[e, rows, d])?,
+            logvar: t("logvar", &[e, rows, d])?,
+            nll: t("nll", &[e, rows, d])?,
+            d_nll: t("d_nll", &[1])?,
+            d_mean: t("d_mean", &[e, rows, d])?,
+            d_logvar: t("d_logvar", &[e, rows, d])?,
+            d_raw_logvar: t("d_raw_logvar", &[e, rows, d])?,
+            nll_mean: t("nll_mean", &[1])?,
+            squares: Vec::new(),
+            square_sum: t("square_sum", &[1])?,
+            bound_sum: t("bound_sum", &[1])?,
+            loss: t("loss", &[1])?,
+        };
+        let squares = net
+            .mlp
+            .layers
+            .iter()
+            .enumerate()
+            .map(|(k, l)| device.tensor(&format!("{label}.l{k}.weight_sq"), &l.weight.shape))
+            .collect::<Result<Vec<_>>>()?;
+        device.write(batch.d_nll, &[1.0 / (rows * d) as f32])?;
+        Ok(LossBatch { squares, ..batch })
+    }
+
+    /// Records the loss value and every gradient (overwritten) from `inputs` and `targets`:
+    /// L = Σ_e mean[(μ − y)²·e^{−logvar}] + Σ_e mean[logvar] + Σ_k wd_k·½ΣW_k² + c·Σmax − c·Σmin.
+    fn record(&self, b: &mut ProgramBuilder<'_>, net: &Net<'_>) -> Result<()> {
+        let (config, mlp) = (net.config, net.mlp);
+        let (e, d) = (config.members as f32, config.out_dim());
+        let (max, min) = (net.max_logvar, net.min_logvar);
+        let c = config.logvar_penalty;
+        // Forward: head = [μ | raw logvar], logvar soft-clamped between the learned bounds.
+        mlp.forward(b, &self.acts)?;
+        let head = self.acts.output();
+        b.copy_columns(head, 0, self.mean, 0, d, false)?;
+        b.copy_columns(head, d, self.raw_logvar, 0, d, false)?;
+        b.soft_clamp(self.raw_logvar, min.value, max.value, self.logvar)?;
+        b.gaussian_nll(self.mean, self.logvar, self.targets, self.nll)?;
+        // Loss value: E · mean over (E, B, out) is the sum over members of per-member means.
+        b.reduce_all(self.nll, self.nll_mean, ReduceOp::Mean, false)?;
+        b.unary(self.nll_mean, self.loss, UnaryOp::Affine, e, 0.0, false)?;
+        for ((layer, &wd), sq) in mlp.layers.iter().zip(&config.weight_decays).zip(&self.squares) {
+            b.unary(layer.weight.value, *sq, UnaryOp::Square, 0.0, 0.0, false)?;
+            b.reduce_all(*sq, self.square_sum, ReduceOp::Sum, false)?;
+            b.unary(self.square_sum, self.loss, UnaryOp::Affine, 0.5 * wd, 0.0, true)?;
+        }
+        b.reduce_all(max.value, self.bound_sum, ReduceOp::Sum, false)?;
+        b.unary(self.bound_sum, self.loss, UnaryOp::Affine, c, 0.0, true)?;
+        b.reduce_all(min.value, self.bound_sum, ReduceOp::Sum, false)?;
+        b.unary(self.bound_sum, self.loss, UnaryOp::Affine, -c, 0.0, true)?;
+        // Backward: NLL → (μ, logvar) → soft clamp → head → network; the bounds get the clamp's
+        // gradient summed over rows plus the constant penalty gradient ±c.
+        b.gaussian_nll_backward(self.mean, self.logvar, self.targets, self.d_nll, self.d_mean, self.d_logvar, false)?;
+        b.soft_clamp_backward(
+            self.raw_logvar,
+            min.value,
+            max.value,
+            self.d_logvar,
+            self.d_raw_logvar,
+            min.grad,
+            max.grad,
+            false,
+        )?;
+        b.unary(max.value, max.grad, UnaryOp::Affine, 0.0, c, true)?;
+        b.unary(min.value, min.grad, UnaryOp::Affine, 0.0, -c, true)?;
+        let d_head = self.acts.d_output();
+        b.copy_columns(self.d_mean, 0, d_head, 0, d, false)?;
+        b.copy_columns(self.d_raw_logvar, 0, d_head, d, d, false)?;
+        mlp.backward(b, &self.acts, ParamGrads::Overwrite)?;
+        // Weight decay as an explicit loss term: the gradient of wd·½ΣW² is wd·W, added here rather
+        // than through Adam's weight_decay (which adds the same wd·W to the gradient), so the gradient
+        // tensors hold the gradient of the whole SPEC loss and can be checked against it. Biases and
+        // the log-variance bounds are not decayed (SPEC: weights only).
+        for (layer, &wd) in mlp.layers.iter().zip(&config.weight_decays) {
+            b.unary(layer.weight.value, layer.weight.grad, UnaryOp::Affine, wd, 0.0, true)?;
+        }
+        Ok(())
+    }
+}
+
+// -------------------------------------------------------------------------------------------------
+// Imagination: one program for `rollout_chunk` rows
+// -------------------------------------------------------------------------------------------------
+
+struct Imagination {
+    rows: usize,
+    obs: Tensor,
+    action: Tensor,
+    /// u32 (rows): member·rows + row, the row of the (E·rows, 2·out) head each row takes.
+    pick: Tensor,
+    /// (rows, out): [s' | r] sampled.
+    out: Tensor,
+    program: Program,
+}
+
+// -------------------------------------------------------------------------------------------------
+// The ensemble
+// -------------------------------------------------------------------------------------------------
+
+/// The trained (or training) ensemble: network, learned log-variance bounds, input scaler, elites.
+pub struct EnsembleDynamics {
+    pub config: DynamicsConfig,
+    /// E members: in → hidden (swish) → 2·out (identity) = [μ | raw logvar].
+    pub mlp: Mlp,
+    /// (out) learnable bounds, shared by the members.
+    pub max_logvar: Param,
+    pub min_logvar: Param,
+    pub scaler: Scaler,
+    /// Elite members, lowest holdout loss first (all members, in order, before training).
+    pub elites: Vec<usize>,
+    /// Best holdout loss of every member (empty before training).
+    pub holdout_losses: Vec<f32>,
+    /// Start states and elite picks of rollouts (host stream `<name>.rollout`).
+    pub rollout_stream: HostStream,
+    name: String,
+    seed: u64,
+    adam: Adam,
+    scaler_mean: Tensor,
+    scaler_std: Tensor,
+    /// u32 draw counter of the imagination noise.
+    noise_counter: Tensor,
+    imagination: Option<Imagination>,
+}
+
+impl EnsembleDynamics {
+    /// A fresh ensemble with weights from the `<name>.init` stream of `seed` (truncated normal with
+    /// std 1/(2√fan_in), zero biases) and an identity scaler.
+    pub fn new(device: &mut Device, name: &str, config: DynamicsConfig, seed: u64) -> Result<Self> {
+        config.validate()?;
+        let mut init = HostStream::new(seed, &format!("{name}.init"));
+        let (e, d) = (config.members, config.out_dim());
+        let sizes: Vec<usize> = std::iter::once(config.in_dim()).chain(config.hidden.clone()).chain([2 * d]).collect();
+        let (swish, identity) = (Activation::Swish, Activation::Identity);
+        let mlp = Mlp::new(device, name, e, &sizes, swish, identity, true, Init::TruncatedNormalFanIn, &mut init)?;
+        let max_logvar = Param::new(device, &format!("{name}.max_logvar"), &[d], &vec![config.max_logvar_init; d])?;
+        let min_logvar = Param::new(device, &format!("{name}.min_logvar"), &[d], &vec![config.min_logvar_init; d])?;
+        let mut adam = Adam::new(device, &format!("{name}.adam"))?;
+        adam.add(mlp.params(), AdamConfig::new(config.lr));
+        adam.add([&max_logvar, &min_logvar], AdamConfig::new(config.lr));
+        let scaler = Scaler::identity(config.in_dim());
+        let scaler_mean = device.tensor_from(&format!("{name}.scaler.mean"), &[config.in_dim()], &scaler.mean)?;
+        let scaler_std = device.tensor_from(&format!("{name}.scaler.std"), &[config.in_dim()], &scaler.std)?;
+        Ok(EnsembleDynamics {
+            elites: (0..config.elites).collect(),
+            holdout_losses: Vec::new(),
+            rollout_stream: HostStream::new(seed, &format!("{name}.rollout")),
+            noise_counter: device.tensor_u32(&format!("{name}.rollout.counter"), &[1])?,
+            config,
+            mlp,
+            max_logvar,
+            min_logvar,
+            scaler,
+            name: name.to_string(),
+            seed,
+            adam,
+            scaler_mean,
+            scaler_std,
+            imagination: None,
+        })
+    }
+
+    fn net(&self) -> Net<'_> {
+        Net { config: &self.config, mlp: &self.mlp, max_logvar: &self.max_logvar, min_logvar: &self.min_logvar }
+    }
+
+    fn set_scaler(&mut self, device: &mut Device, scaler: Scaler) -> Result<()> {
+        device.write(self.scaler_mean, &scaler.mean)?;
+        device.write(self.scaler_std, &scaler.std)?;
+        self.scaler = scaler;
+        Ok(())
+    }
+
+    /// The loss of one minibatch per member and its gradients, without an optimiser step: `inputs`
+    /// (E × rows × in, already standardised) and `targets` (E × rows × out). The gradients are left
+    /// in the parameters' `grad` tensors. Builds a program per call (for checks, not for training).
+    pub fn loss_and_gradients(&self, device: &mut Device, inputs: &[f32], targets: &[f32]) -> Result<f32> {
+        let per_row = self.config.members * self.config.in_dim();
+        if inputs.is_empty() || inputs.len() % per_row != 0 {
+            return Err(Error::Input(format!(
+                "{} input values are not E × rows × in ({per_row} per row)",
+                inputs.len()
+            )));
+        }
+        let rows = inputs.len() / per_row;
+        let batch = LossBatch::new(device, &format!("{}.check", self.name), &self.net(), rows)?;
+        device.write(batch.inputs, inputs)?;
+        device.write(batch.targets, targets)?;
+        let net = self.net();
+        let program = device.program(&format!("{}.check", self.name), |b| batch.record(b, &net))?;
+        device.run(&program)?;
+        Ok(device.read(batch.loss)?[0])
+    }
+
+    /// Trains on every transition of `dataset` (SPEC §5.2).
+    pub fn train(&mut self, device: &mut Device, dataset: &Dataset) -> Result<TrainReport> {
+        let (inputs, targets) = model_data(dataset);
+        self.train_on(device, &inputs, &targets)
+    }
+
+    /// Trains on `inputs` [s, a] and `targets` [s' − s, r] (row-major): holdout split, scaler fit on
+    /// the training split, bootstrap minibatches, per-epoch holdout MSE, snapshots, early stopping,
+    /// elites, and the best snapshot of every member restored at the end.
+    pub fn train_on(&mut self, device: &mut Device, inputs: &[f32], targets: &[f32]) -> Result<TrainReport> {
+        let (e, in_dim, d) = (self.config.members, self.config.in_dim(), self.config.out_dim());
+        let n = inputs.len() / in_dim;
+        if inputs.len() != n * in_dim || targets.len() != n * d {
+            return Err(Error::Input(format!(
+                "dynamics data: {} input and {} target values are not N × {in_dim} and N × {d}",
+                inputs.len(),
+                targets.len()
+            )));
+        }
+        let holdout_rows = ((self.config.holdout_fraction * n as f64) as usize).min(self.config.max_holdout);
+        if holdout_rows == 0 || holdout_rows == n {
+            return Err(Error::Input(format!("dynamics data: {n} transitions leave no holdout or no training rows")));
+        }
+        let name = self.name.clone();
+
+        // Split: a random permutation, holdout = its first rows (as the reference code).
+        let mut split = HostStream::new(self.seed, &format!("{name}.split"));
+        let mut order: Vec<usize> = (0..n).collect();
+        shuffle(&mut split, &mut order);
+        let rows_of = |idx: &[usize], data: &[f32], cols: usize| -> Vec<f32> {
+            idx.iter().flat_map(|&i| data[i * cols..(i + 1) * cols].iter().copied()).collect()
+        };
+        let (holdout_idx, train_idx) = order.split_at(holdout_rows);
+        let n_train = train_idx.len();
+        let mut train_x = rows_of(train_idx, inputs, in_dim);
+        let mut holdout_x = rows_of(holdout_idx, inputs, in_dim);
+        self.set_scaler(device, Scaler::fit(&train_x, in_dim))?;
+        self.scaler.transform(&mut train_x);
+        self.scaler.transform(&mut holdout_x);
+        let train_x = device.tensor_from(&format!("{name}.train.inputs"), &[n_train, in_dim], &train_x)?;
+        let train_y =
+            device.tensor_from(&format!("{name}.train.targets"), &[n_train, d], &rows_of(train_idx, targets, d))?;
+        let holdout_x = device.tensor_from(&format!("{name}.holdout.inputs"), &[holdout_rows, in_dim], &holdout_x)?;
+        let holdout_y = device.tensor_from(
+            &format!("{name}.holdout.targets"),
+            &[holdout_rows, d],
+            &rows_of(holdout_idx, targets, d),
+        )?;
+
+        // One step program per minibatch size: full batches, and the shorter last one of an epoch.
+        let epoch_loss = device.tensor(&format!("{name}.epoch_loss"), &[1])?;
+        let batch = self.config.batch.min(n_train);
+        let mut steps = vec![self.step_program(device, "step", batch, train_x, train_y, epoch_loss)?];
+        if n_train % batch != 0 {
+            steps.push(self.step_program(device, "step_last", n_train % batch, train_x, train_y, epoch_loss)?);
+        }
+        let (holdout_program, holdout_mse) = self.holdout_program(device, holdout_x, holdout_y, holdout_rows)?;
+        let snapshots = Snapshots::new(device, &name, &self.mlp)?;
+
+        // Bootstrap: each member's own index vector, drawn with replacement, permuted every epoch.
+        let mut bootstrap = HostStream::new(self.seed, &format!("{name}.bootstrap"));
+        let mut index: Vec<Vec<u32>> =
+            (0..e).map(|_| (0..n_train).map(|_| bootstrap.choose_index(n_train) as u32).collect()).collect();
+        let mut shuffler = HostStream::new(self.seed, &format!("{name}.shuffle"));
+        let mut best = vec![1e10f32; e];
+        let mut epochs = Vec::new();
+        let mut since_improvement = 0;
+        let mut step_index = Vec::with_capacity(e * batch);
+        loop {
+            device.write(epoch_loss, &[0.0])?;
+            let batches = n_train.div_ceil(batch);
+            for k in 0..batches {
+                let (lo, hi) = (k * batch, ((k + 1) * batch).min(n_train));
+                let step = &steps[usize::from(hi - lo != batch)];
+                step_index.clear();
+                for member in &index {
+                    step_index.extend_from_slice(&member[lo..hi]);
+                }
+                device.write_u32(step.index, &step_index)?;
+                device.run(&step.program)?;
+            }
+            device.run(&holdout_program)?;
+            let holdout = device.read(holdout_mse)?;
+            let train_loss = device.read(epoch_loss)?[0] / batches as f32;
+            for member in &mut index {
+                shuffle(&mut shuffler, member);
+            }
+            let improved: Vec<usize> = (0..e)
+                .filter(|&m| {
+                    (f64::from(best[m]) - f64::from(holdout[m])) / f64::from(best[m]) > self.config.min_improvement
+                })
+                .collect();
+            for &m in &improved {
+                best[m] = holdout[m];
+            }
+            if improved.is_empty() {
+                since_improvement += 1;
+            } else {
+                snapshots.save(device, &improved, e)?;
+                since_improvement = 0;
+            }
+            let mut sorted = holdout.clone();
+            sorted.sort_by(f32::total_cmp);
+            let holdout_elites = sorted[..self.config.elites].iter().sum::<f32>() / self.config.elites as f32;
+            epochs.push(EpochLog { epoch: epochs.len() + 1, train_loss, holdout, holdout_elites, improved });
+            if !train_loss.is_finite() {
+                return Err(Error::Diverged {
+                    metric: format!("{name}/train_loss"),
+                    step: epochs.len() as u64,
+                    value: f64::from(train_loss),
+                    last_good: None,
+                });
+            }
+            if since_improvement >= self.config.patience || self.config.max_epochs.is_some_and(|m| epochs.len() >= m) {
+                break;
+            }
+        }
+        snapshots.restore(device)?;
+        let mut ranked: Vec<usize> = (0..e).collect();
+        ranked.sort_by(|&a, &b| best[a].total_cmp(&best[b]).then(a.cmp(&b)));
+        self.elites = ranked[..self.config.elites].to_vec();
+        self.holdout_losses = best.clone();
+        Ok(TrainReport { epochs, best_holdout: best, elites: self.elites.clone(), train_rows: n_train, holdout_rows })
+    }
+
+    /// One gradient step on `rows` rows per member: gather each member's rows by the uploaded index,
+    /// loss and gradients, Adam, and the epoch's loss sum.
+    fn step_program(
+        &self,
+        device: &mut Device,
+        label: &str,
+        rows: usize,
+        train_x: Tensor,
+        train_y: Tensor,
+        epoch_loss: Tensor,
+    ) -> Result<StepProgram> {
+        let label = format!("{}.{label}", self.name);
+        let batch = LossBatch::new(device, &label, &self.net(), rows)?;
+        let index = device.tensor_u32(&format!("{label}.index"), &[self.config.members * rows])?;
+        let net = self.net();
+        let program = device.program(&label, |b| {
+            b.gather_rows(train_x, index, batch.inputs)?;
+            b.gather_rows(train_y, index, batch.targets)?;
+            batch.record(b, &net)?;
+            self.adam.record_step(b)?;
+            b.unary(batch.loss, epoch_loss, UnaryOp::Affine, 1.0, 0.0, true)
+        })?;
+        Ok(StepProgram { index, program })
+    }
+
+    /// Per-member MSE of the mean prediction over all holdout rows and outputs, into an (E) tensor.
+    fn holdout_program(
+        &self,
+        device: &mut Device,
+        holdout_x: Tensor,
+        holdout_y: Tensor,
+        rows: usize,
+    ) -> Result<(Program, Tensor)> {
+        let (e, d) = (self.config.members, self.config.out_dim());
+        let label = format!("{}.holdout", self.name);
+        let acts = self.mlp.inference_activations(device, &label, holdout_x, rows)?;
+        let mut t = |name: &str, shape: &[usize]| device.tensor(&format!("{label}.{name}"), shape);
+        let (mean, squared, per_dim, mse) =
+            (t("mean", &[e, rows, d])?, t("squared", &[e, rows, d])?, t("per_dim", &[e, d])?, t("mse", &[e])?);
+        let program = device.program(&label, |b| {
+            self.mlp.forward(b, &acts)?;
+            b.copy_columns(acts.output(), 0, mean, 0, d, false)?;
+            b.binary(mean, holdout_y, squared, BinaryOp::SquaredDiff, 1.0, false)?;
+            b.reduce(squared, 1, per_dim, ReduceOp::Mean, false)?;
+            b.reduce(per_dim, 1, mse, ReduceOp::Mean, false)
+        })?;
+        Ok((program, mse))
+    }
+
+    // ---------------------------------------------------------------------------------------------
+    // Imagination and rollouts
+    // ---------------------------------------------------------------------------------------------
+
+    fn build_imagination(&self, device: &mut Device) -> Result<Imagination> {
+        let (o, a, d) = (self.config.obs_dim, self.config.act_dim, self.config.out_dim());
+        let rows = self.config.rollout_chunk;
+        let label = format!("{}.imagine", self.name);
+        let mut t = |name: &str, shape: &[usize]| device.tensor(&format!("{label}.{name}"), shape);
+        let (obs, action, x, centred, xn) = (
+            t("obs", &[rows, o])?,
+            t("action", &[rows, a])?,
+            t("x", &[rows, o + a])?,
+            t("centred", &[rows, o + a])?,
+            t("xn", &[rows, o + a])?,
+        );
+        let (head, mean, raw, logvar, half, std) = (
+            t("head", &[rows, 2 * d])?,
+            t("mean", &[rows, d])?,
+            t("raw_logvar", &[rows, d])?,
+            t("logvar", &[rows, d])?,
+            t("half_logvar", &[rows, d])?,
+            t("std", &[rows, d])?,
+        );
+        let (noise, scaled, sample, s_pad, out) = (
+            t("noise", &[rows, d])?,
+            t("scaled", &[rows, d])?,
+            t("sample", &[rows, d])?,
+            t("s_pad", &[rows, d])?,
+            t("out", &[rows, d])?,
+        );
+        let pick = device.tensor_u32(&format!("{label}.pick"), &[rows])?;
+        let acts = self.mlp.inference_activations(device, &label, xn, rows)?;
+        let (seed, stream, counter) = (self.seed, format!("{}.rollout.noise", self.name), self.noise_counter);
+        let program = device.program(&label, |b| {
+            b.copy_columns(obs, 0, x, 0, o, false)?;
+            b.copy_columns(action, 0, x, o, a, false)?;
+            b.binary(x, self.scaler_mean, centred, BinaryOp::Sub, 1.0, false)?;
+            b.binary(centred, self.scaler_std, xn, BinaryOp::Div, 1.0, false)?;
+            self.mlp.forward(b, &acts)?;
+            // Every member predicts; each row keeps its chosen elite's head before sampling, which
+            // draws the same distribution as sampling all members and choosing after, with 1/E the noise.
+            b.gather_rows(acts.output(), pick, head)?;
+            b.copy_columns(head, 0, mean, 0, d, false)?;
+            b.copy_columns(head, d, raw, 0, d, false)?;
+            b.soft_clamp(raw, self.min_logvar.value, self.max_logvar.value, logvar)?;
+            b.unary(logvar, half, UnaryOp::Affine, 0.5, 0.0, false)?;
+            b.unary(half, std, UnaryOp::Exp, 0.0, 0.0, false)?;
+            b.random(noise, counter, seed, &stream, Distribution::Normal { mean: 0.0, std: 1.0 })?;
+            b.binary(noise, std, scaled, BinaryOp::Mul, 1.0, false)?;
+            b.binary(mean, scaled, sample, BinaryOp::Add, 1.0, false)?;
+            // s' = s + Δ: s_pad is [s | 0], its reward column never written.
+            b.copy_columns(obs, 0, s_pad, 0, o, false)?;
+            b.binary(sample, s_pad, out, BinaryOp::Add, 1.0, false)?;
+            b.increment(counter)
+        })?;
+        Ok(Imagination { rows, obs, action, pick, out, program })
+    }
+
+    /// One imagined step for `obs` (rows × obs_dim) and `action` (rows × act_dim): next observation,
+    /// reward (one elite chosen uniformly per row) and termination by `task`'s rule (SPEC §6).
+    /// Runs ⌈rows / rollout_chunk⌉ programs, each with one upload and one readback; termination runs
+    /// on the host, which has the next observations for dropping terminated rows anyway.
+    pub fn step(&mut self, device: &mut Device, task: Task, obs: &[f32], action: &[f32]) -> Result<StepOutput> {
+        let (o, a, d) = (self.config.obs_dim, self.config.act_dim, self.config.out_dim());
+        let rows = obs.len() / o;
+        if obs.len() != rows * o || action.len() != rows * a || task.obs_dim() != o {
+            return Err(Error::Input(format!(
+                "imagination step: {} obs and {} action values for obs_dim {o}, act_dim {a} (task {} has obs_dim {})",
+                obs.len(),
+                action.len(),
+                task.name(),
+                task.obs_dim()
+            )));
+        }
+        if self.imagination.is_none() {
+            self.imagination = Some(self.build_imagination(device)?);
+        }
+        let im = self.imagination.as_ref().expect("built above");
+        let mut result =
+            StepOutput { next_obs: Vec::with_capacity(rows * o), reward: Vec::new(), terminated: Vec::new() };
+        let mut pick = vec![0u32; im.rows];
+        for lo in (0..rows).step_by(im.rows) {
+            let n = (rows - lo).min(im.rows);
+            device.write_at(im.obs, 0, &obs[lo * o..(lo + n) * o])?;
+            device.write_at(im.action, 0, &action[lo * a..(lo + n) * a])?;
+            // Rows past n keep stale values from the previous chunk; their results are ignored.
+            for (r, p) in pick.iter_mut().enumerate().take(n) {
+                let member = self.elites[self.rollout_stream.choose_index(self.elites.len())];
+                *p = (member * im.rows + r) as u32;
+            }
+            device.write_u32(im.pick, &pick)?;
+            device.run(&im.program)?;
+            let out = device.read(im.out)?;
+            for row in out.chunks_exact(d).take(n) {
+                result.next_obs.extend_from_slice(&row[..o]);
+                result.reward.push(row[o]);
+                result.terminated.push(is_terminal(task, &row[..o]));
+            }
+        }
+        Ok(result)
+    }
+
+    /// A model rollout (SPEC §5.3): `rows` start states drawn uniformly from `start_obs` (row-major
+    /// observations, e.g. the dataset's), `horizon` steps with actions from `actions`; each step's
+    /// transitions are stored, and terminated rows are dropped before the next step.
+    pub fn rollout(
+        &mut self,
+        device: &mut Device,
+        task: Task,
+        start_obs: &[f32],
+        rows: usize,
+        horizon: usize,
+        actions: &mut dyn ActionSource,
+    ) -> Result<(Transitions, RolloutStats)> {
+        let o = self.config.obs_dim;
+        let available = start_obs.len() / o;
+        if available == 0 {
+            return Err(Error::Input("rollout: no start states".into()));
+        }
+        let mut obs: Vec<f32> = (0..rows)
+            .flat_map(|_| {
+                let i = self.rollout_stream.choose_index(available);
+                start_obs[i * o..(i + 1) * o].to_vec()
+            })
+            .collect();
+        let mut out = Transitions::default();
+        let mut stats = RolloutStats { rows_per_step: Vec::new(), terminated: 0, mean_reward: 0.0 };
+        for _ in 0..horizon {
+            let alive = obs.len() / o;
+            if alive == 0 {
+                break;
+            }
+            stats.rows_per_step.push(alive);
+            let action = actions.actions(device, &obs, alive)?;
+            let step = self.step(device, task, &obs, &action)?;
+            out.obs.extend_from_slice(&obs);
+            out.action.extend_from_slice(&action);
+            out.reward.extend_from_slice(&step.reward);
+            out.next_obs.extend_from_slice(&step.next_obs);
+            out.terminated.extend(step.terminated.iter().map(|&t| if t { 1.0 } else { 0.0 }));
+            obs.clear();
+            for (row, &done) in step.next_obs.chunks_exact(o).zip(&step.terminated) {
+                if done {
+                    stats.terminated += 1;
+                } else {
+                    obs.extend_from_slice(row);
+                }
+            }
+        }
+        stats.mean_reward = out.reward.iter().sum::<f32>() / out.len().max(1) as f32;
+        Ok((out, stats))
+    }
+
+    // ---------------------------------------------------------------------------------------------
+    // Artifact: one safetensors file, tensors plus JSON metadata
+    // ---------------------------------------------------------------------------------------------
+
+    fn artifact_tensors(&self) -> Vec<(String, &Param)> {
+        let mut out: Vec<(String, &Param)> = Vec::new();
+        for (k, layer) in self.mlp.layers.iter().enumerate() {
+            out.push((format!("l{k}.weight"), &layer.weight));
+            out.extend(layer.bias.as_ref().map(|b| (format!("l{k}.bias"), b)));
+        }
+        out.push(("max_logvar".into(), &self.max_logvar));
+        out.push(("min_logvar".into(), &self.min_logvar));
+        out
+    }
+
+    /// Writes the ensemble (weights, bounds, scaler, elites, holdout losses, config) to `path`,
+    /// atomically: a temporary file beside it, fsynced, then renamed over `path`.
+    pub fn save(&self, device: &mut Device, path: &Path) -> Result<()> {
+        let bad = |detail: String| Error::Checkpoint { path: path.to_path_buf(), detail };
+        let mut tensors: Vec<(String, Vec<usize>, Vec<f32>)> = Vec::new();
+        for (name, p) in self.artifact_tensors() {
+            tensors.push((name, p.shape.clone(), device.read(p.value)?));
+        }
+        let cols = self.config.in_dim();
+        tensors.push(("scaler.mean".into(), vec![cols], self.scaler.mean.clone()));
+        tensors.push(("scaler.std".into(), vec![cols], self.scaler.std.clone()));
+        if let Some((name, _, _)) = tensors.iter().find(|(_, _, v)| v.iter().any(|x| !x.is_finite())) {
+            return Err(bad(format!("tensor `{name}` is not finite; refusing to save a diverged model")));
+        }
+        let meta = ArtifactMeta {
+            format: ARTIFACT_FORMAT.into(),
+            config: self.config.clone(),
+            elites: self.elites.clone(),
+            holdout_losses: self.holdout_losses.clone(),
+        };
+        let json = serde_json::to_string(&meta).map_err(|e| bad(format!("metadata: {e}")))?;
+        let bytes: Vec<(String, Vec<u8>, Vec<usize>)> = tensors
+            .into_iter()
+            .map(|(name, shape, data)| (name, data.iter().flat_map(|v| v.to_le_bytes()).collect(), shape))
+            .collect();
+        let mut views = Vec::with_capacity(bytes.len());
+        for (name, raw, shape) in &bytes {
+            let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), raw)
+                .map_err(|e| bad(format!("tensor `{name}`: {e}")))?;
+            views.push((name.clone(), view));
+        }
+        let file = safetensors::serialize(views, Some(HashMap::from([(META_KEY.to_string(), json)])))
+            .map_err(|e| bad(format!("serialising: {e}")))?;
+        let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let tmp = path.with_file_name(format!(".tmp-{file_name}-{}", std::process::id()));
+        let write = || -> std::io::Result<()> {
+            use std::io::Write;
+            let mut f = std::fs::File::create(&tmp)?;
+            f.write_all(&file)?;
+            f.sync_all()
+        };
+        write().map_err(|e| Error::io("writing", &tmp, e))?;
+        std::fs::rename(&tmp, path).map_err(|e| Error::io("publishing", path, e))?;
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::File::open(dir).and_then(|f| f.sync_all()).map_err(|e| Error::io("syncing directory", dir, e))?;
+        }
+        Ok(())
+    }
+
+    /// Loads an ensemble saved by `save` for a task with these dimensions; weights, scaler, elites
+    /// and holdout losses come from the file, the rollout streams from `seed`. A file of other
+    /// dimensions, or a tensor of the wrong shape, is an error naming the file and the tensor.
+    pub fn load(
+        device: &mut Device,
+        name: &str,
+        path: &Path,
+        obs_dim: usize,
+        act_dim: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        let bad = |detail: String| Error::Checkpoint { path: path.to_path_buf(), detail };
+        let bytes = std::fs::read(path).map_err(|e| Error::io("reading", path, e))?;
+        let (_, header) =
+            safetensors::SafeTensors::read_metadata(&bytes).map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+        let json = header
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get(META_KEY))
+            .ok_or_else(|| bad(format!("no `{META_KEY}` metadata: not a relce-gpu dynamics artifact")))?;
+        let meta: ArtifactMeta =
+            serde_json::from_str(json).map_err(|e| bad(format!("`{META_KEY}` metadata does not parse: {e}")))?;
+        if meta.format != ARTIFACT_FORMAT {
+            return Err(bad(format!("format `{}`, this relce-gpu reads `{ARTIFACT_FORMAT}`", meta.format)));
+        }
+        if (meta.config.obs_dim, meta.config.act_dim) != (obs_dim, act_dim) {
+            return Err(bad(format!(
+                "model of obs_dim {}, act_dim {}; the task needs obs_dim {obs_dim}, act_dim {act_dim}",
+                meta.config.obs_dim, meta.config.act_dim
+            )));
+        }
+        let config = meta.config;
+        let (members, elites, hidden) = (config.members, config.elites, config.hidden.clone());
+        if meta.elites.len() != elites || meta.elites.iter().any(|&m| m >= members) {
+            return Err(bad(format!("elites {:?} do not fit {members} members and {elites} elites", meta.elites)));
+        }
+        let st =
+            safetensors::SafeTensors::deserialize(&bytes).map_err(|e| bad(format!("not a safetensors file: {e}")))?;
+        let tensor = |tname: &str, shape: &[usize]| -> Result<Vec<f32>> {
+            let view = st.tensor(tname).map_err(|_| bad(format!("no tensor `{tname}`")))?;
+            if view.shape() != shape || view.dtype() != safetensors::Dtype::F32 {
+                return Err(bad(format!(
+                    "tensor `{tname}` is {:?} {:?}, expected F32 {shape:?} (from the file's config: obs_dim {obs_dim}, act_dim {act_dim}, hidden {:?}, {members} members)",
+                    view.dtype(),
+                    view.shape(),
+                    hidden
+                )));
+            }
+            Ok(view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+        };
+        let mut model = EnsembleDynamics::new(device, name, config, seed)?;
+        for (tname, p) in model.artifact_tensors() {
+            device.write(p.value, &tensor(&tname, &p.shape)?)?;
+        }
+        let cols = model.config.in_dim();
+        let scaler = Scaler { mean: tensor("scaler.mean", &[cols])?, std: tensor("scaler.std", &[cols])? };
+        model.set_scaler(device, scaler)?;
+        model.elites = meta.elites;
+        model.holdout_losses = meta.holdout_losses;
+        Ok(model)
+    }
+}
+
+/// `format` value of the artifact metadata; bumped on incompatible changes.
+const ARTIFACT_FORMAT: &str = "relce-gpu/dynamics/1";
+/// The safetensors metadata key holding the JSON.
+const META_KEY: &str = "relce_gpu.dynamics";
+
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ArtifactMeta {
+    format: String,
+    config: DynamicsConfig,
+    elites: Vec<usize>,
+    holdout_losses: Vec<f32>,
+}
+
+struct StepProgram {
+    /// u32 (E·rows): member e's rows at e·rows.., uploaded before each run.
+    index: Tensor,
+    program: Program,
+}
+
+/// Device copies of every member's best weights. A member's snapshot is updated by a masked select,
+/// `snap = param·m + snap·(1 − m)` with m ∈ {0, 1} per member, which is exact (x·1 + y·0 = x).
+/// The shared log-variance bounds are not snapshotted: the reference code saves and restores only
+/// the members' layer weights, so the bounds keep their final values.
+struct Snapshots {
+    entries: Vec<SnapshotEntry>,
+    save: Program,
+    restore: Program,
+}
+
+struct SnapshotEntry {
+    snap: Tensor,
+    /// Shape of the parameter with its last axis 1, so one value covers a member's row.
+    mask: Tensor,
+    keep: Tensor,
+    /// Values per member in `mask`.
+    per_member: usize,
+}
+
+impl Snapshots {
+    fn new(device: &mut Device, name: &str, mlp: &Mlp) -> Result<Snapshots> {
+        let mut entries = Vec::new();
+        let mut scratch = Vec::new();
+        let params: Vec<Param> = mlp.params().cloned().collect();
+        for p in &params {
+            let mut mask_shape = p.shape.clone();
+            *mask_shape.last_mut().expect("rank ≥ 1") = 1;
+            let per_member = mask_shape.iter().product::<usize>() / p.shape[0];
+            entries.push(SnapshotEntry {
+                snap: device.tensor(&format!("{}.best", p.name), &p.shape)?,
+                mask: device.tensor(&format!("{}.best.mask", p.name), &mask_shape)?,
+                keep: device.tensor(&format!("{}.best.keep", p.name), &mask_shape)?,
+                per_member,
+            });
+            scratch.push(device.tensor(&format!("{}.best.select", p.name), &p.shape)?);
+        }
+        let save = device.program(&format!("{name}.snapshot"), |b| {
+            for ((p, entry), select) in params.iter().zip(&entries).zip(&scratch) {
+                b.binary(p.value, entry.mask, *select, BinaryOp::Mul, 1.0, false)?;
+                b.binary(entry.snap, entry.keep, *select, BinaryOp::Mul, 1.0, true)?;
+                b.copy(*select, entry.snap)?;
+            }
+            Ok(())
+        })?;
+        let restore = device.program(&format!("{name}.restore"), |b| {
+            for (p, entry) in params.iter().zip(&entries) {
+                b.copy(entry.snap, p.value)?;
+            }
+            Ok(())
+        })?;
+        Ok(Snapshots { entries, save, restore })
+    }
+
+    /// Snapshots the members in `improved` (of `members`).
+    fn save(&self, device: &mut Device, improved: &[usize], members: usize) -> Result<()> {
+        for entry in &self.entries {
+            let mask: Vec<f32> = (0..members)
+                .flat_map(|m| std::iter::repeat_n(if improved.contains(&m) { 1.0 } else { 0.0 }, entry.per_member))
+                .collect();
+            let keep: Vec<f32> = mask.iter().map(|v| 1.0 - v).collect();
+            device.write(entry.mask, &mask)?;
+            device.write(entry.keep, &keep)?;
+        }
+        device.run(&self.save)
+    }
+
+    fn restore(&self, device: &mut Device) -> Result<()> {
+        device.run(&self.restore)
+    }
+}
+
+/// Fisher–Yates shuffle from a host stream.
+fn shuffle<T>(stream: &mut HostStream, items: &mut [T]) {
+    for i in (1..items.len()).rev() {
+        items.swap(i, stream.choose_index(i + 1));
+    }
+}

@@ -197,7 +197,52 @@ pub struct TrainReport {
     /// Elite members, lowest best holdout first.
     pub elites: Vec<usize>,
     pub train_rows: usize,
-    pub holdout_rows: usize,
+    /// The rows of the data held out for validation.
+    pub holdout_index: Vec<usize>,
+}
+
+/// Early stopping and elite selection on per-member holdout losses (SPEC §5.2): best losses start
+/// at 1e10; a member improves when (best − new)/best exceeds `min_improvement`; training stops after
+/// `patience` epochs in a row with no member improving.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EarlyStopping {
+    pub best: Vec<f32>,
+    pub epochs_since_improvement: usize,
+    min_improvement: f64,
+    patience: usize,
+}
+
+impl EarlyStopping {
+    pub fn new(members: usize, min_improvement: f64, patience: usize) -> Self {
+        EarlyStopping { best: vec![1e10; members], epochs_since_improvement: 0, min_improvement, patience }
+    }
+
+    /// Records one epoch's holdout losses; returns the members that improved (their best updated).
+    pub fn update(&mut self, holdout: &[f32]) -> Vec<usize> {
+        let improved: Vec<usize> = (0..self.best.len())
+            .filter(|&m| {
+                let (old, new) = (f64::from(self.best[m]), f64::from(holdout[m]));
+                (old - new) / old > self.min_improvement
+            })
+            .collect();
+        for &m in &improved {
+            self.best[m] = holdout[m];
+        }
+        self.epochs_since_improvement = if improved.is_empty() { self.epochs_since_improvement + 1 } else { 0 };
+        improved
+    }
+
+    pub fn should_stop(&self) -> bool {
+        self.epochs_since_improvement >= self.patience
+    }
+
+    /// The `k` members with the lowest best loss, lowest first (ties: lower index).
+    pub fn elites(&self, k: usize) -> Vec<usize> {
+        let mut ranked: Vec<usize> = (0..self.best.len()).collect();
+        ranked.sort_by(|&a, &b| self.best[a].total_cmp(&self.best[b]).then(a.cmp(&b)));
+        ranked.truncate(k);
+        ranked
+    }
 }
 
 /// Where rollout actions come from: uniform noise (ReLCE's default) or a policy the caller wraps.
@@ -484,6 +529,28 @@ impl EnsembleDynamics {
         Ok(device.read(batch.loss)?[0])
     }
 
+    /// Per-member MSE of the mean prediction on `inputs` [s, a] (raw, standardised here) and
+    /// `targets` [s' − s, r]: the validation measure of training. Builds a program per call.
+    pub fn holdout_mse(&self, device: &mut Device, inputs: &[f32], targets: &[f32]) -> Result<Vec<f32>> {
+        let (in_dim, d) = (self.config.in_dim(), self.config.out_dim());
+        let rows = inputs.len() / in_dim;
+        if rows == 0 || inputs.len() != rows * in_dim || targets.len() != rows * d {
+            return Err(Error::Input(format!(
+                "holdout: {} input and {} target values are not N × {in_dim} and N × {d}",
+                inputs.len(),
+                targets.len()
+            )));
+        }
+        let mut x = inputs.to_vec();
+        self.scaler.transform(&mut x);
+        let label = format!("{}.eval", self.name);
+        let x = device.tensor_from(&format!("{label}.inputs"), &[rows, in_dim], &x)?;
+        let y = device.tensor_from(&format!("{label}.targets"), &[rows, d], targets)?;
+        let (program, mse) = self.holdout_program(device, x, y, rows)?;
+        device.run(&program)?;
+        device.read(mse)
+    }
+
     /// Trains on every transition of `dataset` (SPEC §5.2).
     pub fn train(&mut self, device: &mut Device, dataset: &Dataset) -> Result<TrainReport> {
         let (inputs, targets) = model_data(dataset);
@@ -548,9 +615,8 @@ impl EnsembleDynamics {
         let mut index: Vec<Vec<u32>> =
             (0..e).map(|_| (0..n_train).map(|_| bootstrap.choose_index(n_train) as u32).collect()).collect();
         let mut shuffler = HostStream::new(self.seed, &format!("{name}.shuffle"));
-        let mut best = vec![1e10f32; e];
+        let mut stopping = EarlyStopping::new(e, self.config.min_improvement, self.config.patience);
         let mut epochs = Vec::new();
-        let mut since_improvement = 0;
         let mut step_index = Vec::with_capacity(e * batch);
         loop {
             device.write(epoch_loss, &[0.0])?;
@@ -571,19 +637,9 @@ impl EnsembleDynamics {
             for member in &mut index {
                 shuffle(&mut shuffler, member);
             }
-            let improved: Vec<usize> = (0..e)
-                .filter(|&m| {
-                    (f64::from(best[m]) - f64::from(holdout[m])) / f64::from(best[m]) > self.config.min_improvement
-                })
-                .collect();
-            for &m in &improved {
-                best[m] = holdout[m];
-            }
-            if improved.is_empty() {
-                since_improvement += 1;
-            } else {
+            let improved = stopping.update(&holdout);
+            if !improved.is_empty() {
                 snapshots.save(device, &improved, e)?;
-                since_improvement = 0;
             }
             let mut sorted = holdout.clone();
             sorted.sort_by(f32::total_cmp);
@@ -597,16 +653,20 @@ impl EnsembleDynamics {
                     last_good: None,
                 });
             }
-            if since_improvement >= self.config.patience || self.config.max_epochs.is_some_and(|m| epochs.len() >= m) {
+            if stopping.should_stop() || self.config.max_epochs.is_some_and(|m| epochs.len() >= m) {
                 break;
             }
         }
         snapshots.restore(device)?;
-        let mut ranked: Vec<usize> = (0..e).collect();
-        ranked.sort_by(|&a, &b| best[a].total_cmp(&best[b]).then(a.cmp(&b)));
-        self.elites = ranked[..self.config.elites].to_vec();
-        self.holdout_losses = best.clone();
-        Ok(TrainReport { epochs, best_holdout: best, elites: self.elites.clone(), train_rows: n_train, holdout_rows })
+        self.elites = stopping.elites(self.config.elites);
+        self.holdout_losses = stopping.best.clone();
+        Ok(TrainReport {
+            epochs,
+            best_holdout: stopping.best,
+            elites: self.elites.clone(),
+            train_rows: n_train,
+            holdout_index: holdout_idx.to_vec(),
+        })
     }
 
     /// One gradient step on `rows` rows per member: gather each member's rows by the uploaded index,

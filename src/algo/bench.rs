@@ -1,14 +1,17 @@
 //! Algorithm benchmarks: whole update steps on a device at given shapes, timed with a sync before
-//! the clock stops (`relce-gpu bench sac-update`).
+//! the clock stops (`relce-gpu bench sac-update`), and the dynamics ensemble's training epoch and
+//! model rollout (for `bench combo-update`).
 
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
+use super::dynamics::{DynamicsConfig, EnsembleDynamics, UniformActions};
 use super::sac::{Sac, SacConfig, Transitions};
 use crate::Result;
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
+use crate::env::Task;
 
 /// One measured update benchmark.
 #[derive(Clone, Debug, Serialize)]
@@ -72,4 +75,94 @@ pub fn sac_update(device: &mut Device, mut config: SacConfig, budget: Duration) 
         us_per_update: seconds * 1e6 / updates as f64,
         updates,
     })
+}
+
+/// One timed piece of dynamics work.
+#[derive(Clone, Debug, Serialize)]
+pub struct DynamicsRecord {
+    pub bench: String,
+    pub backend: String,
+    pub adapter: String,
+    pub obs: usize,
+    pub act: usize,
+    pub members: usize,
+    pub hidden: Vec<usize>,
+    /// Transitions trained on, or rollout start rows.
+    pub rows: usize,
+    /// Gradient steps of the epoch, or rollout steps run.
+    pub steps: usize,
+    pub seconds: f64,
+}
+
+fn dynamics_record(
+    device: &Device,
+    bench: &str,
+    config: &DynamicsConfig,
+    rows: usize,
+    steps: usize,
+    seconds: f64,
+) -> DynamicsRecord {
+    let info = device.info();
+    DynamicsRecord {
+        bench: bench.into(),
+        backend: info.backend,
+        adapter: info.adapter,
+        obs: config.obs_dim,
+        act: config.act_dim,
+        members: config.members,
+        hidden: config.hidden.clone(),
+        rows,
+        steps,
+        seconds,
+    }
+}
+
+/// One training epoch of `config`'s ensemble on `rows` random transitions (the values do not change
+/// the work done). The time includes the one-time setup of `train_on`: split, scaler, uploads and
+/// program compilation, which is small next to an epoch of a real dataset.
+pub fn dynamics_epoch(device: &mut Device, mut config: DynamicsConfig, rows: usize) -> Result<DynamicsRecord> {
+    config.max_epochs = Some(1);
+    let (i, d) = (config.in_dim(), config.out_dim());
+    let mut stream = HostStream::new(0, "bench.dynamics.data");
+    let inputs: Vec<f32> = (0..rows * i).map(|_| stream.uniform(-1.0, 1.0)).collect();
+    let targets: Vec<f32> = (0..rows * d).map(|_| stream.uniform(-0.1, 0.1)).collect();
+    let mut model = EnsembleDynamics::new(device, "bench.dynamics", config.clone(), 0)?;
+    device.sync()?;
+    let start = Instant::now();
+    let report = model.train_on(device, &inputs, &targets)?;
+    device.sync()?;
+    let seconds = start.elapsed().as_secs_f64();
+    let steps = report.train_rows.div_ceil(config.batch);
+    Ok(dynamics_record(device, "dynamics-epoch", &config, rows, steps, seconds))
+}
+
+/// One uniform-action rollout of `rows` start states for `horizon` steps at hopper's rule. The model
+/// is untrained but "still" (output layer zeroed, max log-variance −6: Δ ≈ 0, std ≈ 0.05), so rows
+/// survive and every step does the full work; an untrained model would end most rows at step one.
+pub fn dynamics_rollout(
+    device: &mut Device,
+    mut config: DynamicsConfig,
+    rows: usize,
+    horizon: usize,
+) -> Result<DynamicsRecord> {
+    let task = Task::Hopper;
+    (config.obs_dim, config.act_dim) = (task.obs_dim(), task.act_dim());
+    let mut model = EnsembleDynamics::new(device, "bench.dynamics", config.clone(), 0)?;
+    let out = model.mlp.layers.last().expect("at least one layer");
+    device.write(out.weight.value, &vec![0.0; out.weight.len()])?;
+    if let Some(bias) = &out.bias {
+        device.write(bias.value, &vec![0.0; bias.len()])?;
+    }
+    device.write(model.max_logvar.value, &vec![-6.0; config.out_dim()])?;
+    let mut healthy = vec![0.0; task.obs_dim()];
+    healthy[0] = 1.25;
+    let mut actions = UniformActions::new(0, "bench.dynamics.actions", task.act_dim());
+    // Warm-up: builds the imagination program outside the timed region.
+    model.step(device, task, &healthy, &vec![0.0; task.act_dim()])?;
+    device.sync()?;
+    let start = Instant::now();
+    let (_, stats) = model.rollout(device, task, &healthy, rows, horizon, &mut actions)?;
+    device.sync()?;
+    let seconds = start.elapsed().as_secs_f64();
+    Ok(dynamics_record(device, "dynamics-rollout", &config, rows, stats.rows_per_step.len(), seconds))
 }

@@ -453,3 +453,14 @@ fn training_epochs_agree_on_cpu_and_software() {
     }
     assert_eq!(cpu_elites, sw_elites);
 }
+
+#[test]
+fn dynamics_benchmarks_run_at_small_shapes() {
+    use relce_gpu::algo::bench::{dynamics_epoch, dynamics_rollout};
+    let mut dev = device(DeviceChoice::Cpu);
+    let epoch = dynamics_epoch(&mut dev, tiny_config(11, 3), 200).unwrap();
+    assert_eq!((epoch.rows, epoch.steps), (200, 13), "160 training rows in batches of 13");
+    let rollout = dynamics_rollout(&mut dev, tiny_config(11, 3), 100, 3).unwrap();
+    assert_eq!((rollout.rows, rollout.steps), (100, 3), "a still model keeps every row for the horizon");
+    assert!(epoch.seconds > 0.0 && rollout.seconds > 0.0);
+}

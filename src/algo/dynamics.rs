@@ -513,7 +513,7 @@ impl EnsembleDynamics {
     /// in the parameters' `grad` tensors. Builds a program per call (for checks, not for training).
     pub fn loss_and_gradients(&self, device: &mut Device, inputs: &[f32], targets: &[f32]) -> Result<f32> {
         let per_row = self.config.members * self.config.in_dim();
-        if inputs.is_empty() || inputs.len() % per_row != 0 {
+        if inputs.is_empty() || !inputs.len().is_multiple_of(per_row) {
             return Err(Error::Input(format!(
                 "{} input values are not E × rows × in ({per_row} per row)",
                 inputs.len()
@@ -604,7 +604,7 @@ impl EnsembleDynamics {
         let epoch_loss = device.tensor(&format!("{name}.epoch_loss"), &[1])?;
         let batch = self.config.batch.min(n_train);
         let mut steps = vec![self.step_program(device, "step", batch, train_x, train_y, epoch_loss)?];
-        if n_train % batch != 0 {
+        if !n_train.is_multiple_of(batch) {
             steps.push(self.step_program(device, "step_last", n_train % batch, train_x, train_y, epoch_loss)?);
         }
         let (holdout_program, holdout_mse) = self.holdout_program(device, holdout_x, holdout_y, holdout_rows)?;
@@ -1013,6 +1013,10 @@ struct ArtifactMeta {
     holdout_losses: Vec<f32>,
 }
 
+/// A gradient step's program and the minibatch index it gathers by. The host uploads each step's
+/// E·B indices (7 KB at SPEC sizes) from the members' bootstrap vectors: `gather_rows` has no
+/// offset operand, so slicing a device-resident epoch vector would need a new kernel on both
+/// backends, and a write queued before a run costs less than the step's first matmul.
 struct StepProgram {
     /// u32 (E·rows): member e's rows at e·rows.., uploaded before each run.
     index: Tensor,

@@ -307,7 +307,7 @@ fn termination_rules_follow_the_real_environments() {
     assert!(is_terminal(Task::Walker2d, &with(&walker, 0, 2.0)));
     assert!(is_terminal(Task::Walker2d, &with(&walker, 1, -1.0)));
     assert!(is_terminal(Task::Walker2d, &with(&walker, 9, 100.0)));
-    assert!(!is_terminal(Task::HalfCheetah, &vec![99.0; 17]));
+    assert!(!is_terminal(Task::HalfCheetah, &[99.0; 17]));
     assert!(is_terminal(Task::HalfCheetah, &with(&[0.0; 17], 16, -100.0)));
     assert!(is_terminal(Task::HalfCheetah, &with(&[0.0; 17], 3, f32::NAN)));
     // InvertedPendulum ends at |angle| > 0.2 like the real environment (the released code never ends).

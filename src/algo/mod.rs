@@ -2,7 +2,9 @@
 
 pub mod bench;
 pub mod collect;
+pub mod dynamics;
 pub mod evaluation;
 pub mod sac;
 pub mod sac_online;
 pub mod state;
+pub mod termination;

@@ -182,15 +182,17 @@ impl Minibatch {
         })
     }
 
-    /// Records uniform sampling of the filled part of `buffer` and the row gathers.
+    /// Records uniform sampling of the filled part of `buffer` (indices from `stream`) and the row
+    /// gathers. Minibatches drawn in one program need distinct streams, else their indices coincide.
     pub fn record_sample(
         &self,
         b: &mut ProgramBuilder<'_>,
         buffer: &ReplayBuffer,
         counter: Tensor,
         seed: u64,
+        stream: &str,
     ) -> Result<()> {
-        b.random_index_below(self.index, counter, buffer.filled, seed, "sac.minibatch")?;
+        b.random_index_below(self.index, counter, buffer.filled, seed, stream)?;
         b.gather_rows(buffer.obs, self.index, self.obs)?;
         b.gather_rows(buffer.action, self.index, self.action)?;
         b.gather_rows(buffer.reward, self.index, self.reward)?;
@@ -405,6 +407,169 @@ impl Temperature {
 }
 
 // -------------------------------------------------------------------------------------------------
+// Policy step: actor and temperature updates from one policy sample (shared with COMBO)
+// -------------------------------------------------------------------------------------------------
+
+/// The tensors of one actor-and-α step at `rows` states: a ~ π(s), the actor loss
+/// mean(α log π(a|s) − min Q(s, a)) through the online critics (which get no gradient), then log α
+/// on −mean(log α · (log π + target entropy)) with log π detached.
+#[derive(Clone, Debug)]
+pub struct PolicyStep {
+    pub pi: PolicySample,
+    pub q_pi: CriticEval,
+    /// mean(α log π − min Q), (1).
+    pub actor_loss: Tensor,
+    /// mean log π of the sample, (1).
+    pub mean_log_prob: Tensor,
+    /// mean min Q of the sample, (1).
+    pub mean_q: Tensor,
+    alpha_log_prob: Tensor,
+    actor_terms: Tensor,
+    ones: Tensor,
+    d_q_min: Tensor,
+    target_entropy: f32,
+    seed: u64,
+    stream: &'static str,
+}
+
+impl PolicyStep {
+    /// Tensors for a step at the `rows` states in `obs`; the noise comes from `stream` of `seed`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        device: &mut Device,
+        label: &str,
+        actor: &Actor,
+        critic: &TwinCritic,
+        obs: Tensor,
+        rows: usize,
+        target_entropy: f32,
+        (seed, stream): (u64, &'static str),
+    ) -> Result<Self> {
+        let t = |device: &mut Device, name: &str, shape: &[usize]| device.tensor(&format!("{label}.{name}"), shape);
+        let step = PolicyStep {
+            pi: actor.sample_tensors(device, &format!("{label}.pi"), obs, rows)?,
+            q_pi: critic.eval_tensors(device, &format!("{label}.q_pi"), &critic.online, rows, true)?,
+            actor_loss: t(device, "actor_loss", &[1])?,
+            mean_log_prob: t(device, "mean_log_prob", &[1])?,
+            mean_q: t(device, "mean_q", &[1])?,
+            alpha_log_prob: t(device, "alpha_log_prob", &[rows, 1])?,
+            actor_terms: t(device, "actor_terms", &[rows, 1])?,
+            ones: t(device, "ones", &[rows, 1])?,
+            d_q_min: t(device, "d_q_min", &[rows, 1])?,
+            target_entropy,
+            seed,
+            stream,
+        };
+        device.write(step.ones, &vec![1.0; rows])?;
+        Ok(step)
+    }
+
+    /// Records the actor step (α as `temperature.alpha` holds it) and then the α step; α itself is
+    /// recomputed by the caller's next `record_alpha`.
+    pub fn record(
+        &self,
+        b: &mut ProgramBuilder<'_>,
+        actor: &Actor,
+        critic: &TwinCritic,
+        temperature: &Temperature,
+        (actor_adam, alpha_adam): (&Adam, &Adam),
+        counter: Tensor,
+    ) -> Result<()> {
+        let (pi, q_pi) = (&self.pi, &self.q_pi);
+        let inv_rows = 1.0 / b_rows(b, pi.log_prob) as f32;
+        actor.record_sample(b, pi, counter, self.seed, self.stream)?;
+        critic.record_eval(b, &critic.online, q_pi, pi.acts.input, pi.action)?;
+        b.binary(pi.log_prob, temperature.alpha, self.actor_terms, BinaryOp::Mul, 1.0, false)?;
+        b.binary(self.actor_terms, q_pi.q_min, self.alpha_log_prob, BinaryOp::Sub, 1.0, false)?;
+        b.reduce_all(self.alpha_log_prob, self.actor_loss, ReduceOp::Mean, false)?;
+        b.reduce_all(q_pi.q_min, self.mean_q, ReduceOp::Mean, false)?;
+        b.fill(self.d_q_min, -inv_rows)?;
+        b.reduce_backward(q_pi.acts.output(), 0, q_pi.q_min, self.d_q_min, q_pi.acts.d_output(), ReduceOp::Min, false)?;
+        critic.online.backward(b, &q_pi.acts, ParamGrads::Skip)?;
+        let d_input = q_pi.acts.d_input.expect("allocated with input_grad");
+        let (o, a) = (b_cols(b, pi.acts.input), actor.act_dim);
+        b.copy_columns(d_input, o, pi.d_action, 0, a, false)?;
+        b.binary(self.ones, temperature.alpha, pi.d_log_prob, BinaryOp::Mul, inv_rows, false)?;
+        actor.record_backward(b, pi)?;
+        actor_adam.record_step(b)?;
+        b.reduce_all(pi.log_prob, self.mean_log_prob, ReduceOp::Mean, false)?;
+        temperature.record_grad(b, self.mean_log_prob, self.target_entropy)?;
+        alpha_adam.record_step(b)
+    }
+}
+
+fn b_rows(b: &ProgramBuilder<'_>, t: Tensor) -> usize {
+    b.shape_of(t).iter().product::<usize>() / b_cols(b, t)
+}
+
+// -------------------------------------------------------------------------------------------------
+// Acting: programs by batch size (shared with COMBO)
+// -------------------------------------------------------------------------------------------------
+
+/// Acting programs for an actor, one set per number of rows (training envs, evaluation envs),
+/// built on first use: one upload, one program, one readback per call.
+#[derive(Debug)]
+pub struct Acting {
+    name: String,
+    /// u32 draw counter of acting noise.
+    pub counter: Tensor,
+    seed: u64,
+    stream: &'static str,
+    by_rows: Vec<ActingRows>,
+}
+
+#[derive(Debug)]
+struct ActingRows {
+    rows: usize,
+    obs: Tensor,
+    sample: PolicySample,
+    mean_action: Tensor,
+    stochastic: Program,
+    deterministic: Program,
+}
+
+impl Acting {
+    /// Acting noise from `stream` of `seed`.
+    pub fn new(device: &mut Device, name: &str, seed: u64, stream: &'static str) -> Result<Self> {
+        let counter = device.tensor_u32(&format!("{name}.counter"), &[1])?;
+        Ok(Acting { name: name.to_string(), counter, seed, stream, by_rows: Vec::new() })
+    }
+
+    /// Actions for `obs` (rows × obs_dim): sampled from `actor`, or tanh(mean) when `deterministic`.
+    pub fn act(&mut self, device: &mut Device, actor: &Actor, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
+        let rows = obs.len() / actor.mlp.d_in();
+        if !self.by_rows.iter().any(|a| a.rows == rows) {
+            let built = self.build(device, actor, rows)?;
+            self.by_rows.push(built);
+        }
+        let acting = self.by_rows.iter().find(|a| a.rows == rows).expect("built above");
+        device.write(acting.obs, obs)?;
+        if deterministic {
+            device.run(&acting.deterministic)?;
+            device.read(acting.mean_action)
+        } else {
+            device.run(&acting.stochastic)?;
+            device.read(acting.sample.action)
+        }
+    }
+
+    fn build(&self, device: &mut Device, actor: &Actor, rows: usize) -> Result<ActingRows> {
+        let label = format!("{}{rows}", self.name);
+        let obs = device.tensor(&format!("{label}.obs"), &[rows, actor.mlp.d_in()])?;
+        let sample = actor.sample_tensors(device, &label, obs, rows)?;
+        let mean = device.tensor(&format!("{label}.mean"), &[rows, actor.act_dim])?;
+        let mean_action = device.tensor(&format!("{label}.mean_action"), &[rows, actor.act_dim])?;
+        let stochastic = device.program(&format!("{label}.stochastic"), |b| {
+            actor.record_sample(b, &sample, self.counter, self.seed, self.stream)?;
+            b.increment(self.counter)
+        })?;
+        let deterministic = device
+            .program(&format!("{label}.deterministic"), |b| actor.record_mean_action(b, &sample, mean, mean_action))?;
+        Ok(ActingRows { rows, obs, sample, mean_action, stochastic, deterministic })
+    }
+}
+
+// -------------------------------------------------------------------------------------------------
 // The SAC agent: replay buffer, networks, one update program, acting programs
 // -------------------------------------------------------------------------------------------------
 
@@ -422,13 +587,6 @@ pub struct UpdateMetrics {
     pub q: f32,
 }
 
-struct MetricTensors {
-    critic_loss: Tensor,
-    actor_loss: Tensor,
-    log_prob: Tensor,
-    q: Tensor,
-}
-
 pub struct Sac {
     pub config: SacConfig,
     pub actor: Actor,
@@ -440,23 +598,11 @@ pub struct Sac {
     pub alpha_adam: Adam,
     /// u32 draw counter of the update's random streams (minibatch, policy noise).
     pub update_counter: Tensor,
-    /// u32 draw counter of acting noise.
-    pub act_counter: Tensor,
+    /// Acting programs and their noise counter.
+    pub acting: Acting,
     update: Program,
-    metrics: MetricTensors,
-    /// Acting programs by number of rows (training envs, evaluation envs), built on first use.
-    acting: Vec<Acting>,
-    seed: u64,
-}
-
-/// Programs and tensors to act in `rows` environments at once.
-struct Acting {
-    rows: usize,
-    obs: Tensor,
-    sample: PolicySample,
-    mean_action: Tensor,
-    stochastic: Program,
-    deterministic: Program,
+    critic_loss: Tensor,
+    policy_step: PolicyStep,
 }
 
 impl Sac {
@@ -476,7 +622,7 @@ impl Sac {
         let mut alpha_adam = Adam::new(device, &format!("{name}.alpha.adam"))?;
         alpha_adam.add([&temperature.log_alpha], AdamConfig::new(config.alpha_lr));
         let update_counter = device.tensor_u32(&format!("{name}.update.counter"), &[1])?;
-        let act_counter = device.tensor_u32(&format!("{name}.act.counter"), &[1])?;
+        let acting = Acting::new(device, &format!("{name}.act"), seed, "sac.noise.act")?;
 
         // Per-update tensors, allocated once.
         let u = format!("{name}.update");
@@ -484,34 +630,31 @@ impl Sac {
         let next = actor.sample_tensors(device, &format!("{u}.next_pi"), batch.next_obs, rows)?;
         let target_eval = critic.eval_tensors(device, &format!("{u}.q_target"), &critic.target, rows, false)?;
         let q_eval = critic.eval_tensors(device, &format!("{u}.q"), &critic.online, rows, false)?;
-        let pi = actor.sample_tensors(device, &format!("{u}.pi"), batch.obs, rows)?;
-        let pi_eval = critic.eval_tensors(device, &format!("{u}.q_pi"), &critic.online, rows, true)?;
+        let policy_step = PolicyStep::new(
+            device,
+            &u,
+            &actor,
+            &critic,
+            batch.obs,
+            rows,
+            config.target_entropy,
+            (seed, "sac.noise.pi"),
+        )?;
         let t = |device: &mut Device, label: &str, shape: &[usize]| device.tensor(&format!("{u}.{label}"), shape);
         let (alpha_log_prob, soft_value, not_done, discounted, y) = (
-            t(device, "alpha_log_prob", &[rows, 1])?,
+            t(device, "next_alpha_log_prob", &[rows, 1])?,
             t(device, "soft_value", &[rows, 1])?,
             t(device, "not_done", &[rows, 1])?,
             t(device, "discounted", &[rows, 1])?,
             t(device, "y", &[rows, 1])?,
         );
-        let (squared_error, actor_terms, ones, d_q_min) = (
-            t(device, "squared_error", &[2, rows, 1])?,
-            t(device, "actor_terms", &[rows, 1])?,
-            t(device, "ones", &[rows, 1])?,
-            t(device, "d_q_min", &[rows, 1])?,
-        );
-        let metrics = MetricTensors {
-            critic_loss: t(device, "critic_loss", &[1])?,
-            actor_loss: t(device, "actor_loss", &[1])?,
-            log_prob: t(device, "mean_log_prob", &[1])?,
-            q: t(device, "mean_q", &[1])?,
-        };
-        device.write(ones, &vec![1.0; rows])?;
+        let squared_error = t(device, "squared_error", &[2, rows, 1])?;
+        let critic_loss = t(device, "critic_loss", &[1])?;
         let inv_rows = 1.0 / rows as f32;
 
         let update = device.program(&u, |b| {
             temperature.record_alpha(b)?;
-            batch.record_sample(b, &buffer, update_counter, seed)?;
+            batch.record_sample(b, &buffer, update_counter, seed, "sac.minibatch")?;
             // Critic target: y = r + γ(1 − terminated)·(min Q'(s', a') − α log π(a'|s')), a' ~ π(s').
             actor.record_sample(b, &next, update_counter, seed, "sac.noise.next")?;
             critic.record_eval(b, &critic.target, &target_eval, batch.next_obs, next.action)?;
@@ -525,36 +668,11 @@ impl Sac {
             let q = q_eval.acts.output();
             b.binary(q, y, q_eval.acts.d_output(), BinaryOp::Sub, 2.0 * inv_rows, false)?;
             b.binary(q, y, squared_error, BinaryOp::SquaredDiff, 2.0, false)?;
-            b.reduce_all(squared_error, metrics.critic_loss, ReduceOp::Mean, false)?;
+            b.reduce_all(squared_error, critic_loss, ReduceOp::Mean, false)?;
             critic.online.backward(b, &q_eval.acts, ParamGrads::Overwrite)?;
             critic_adam.record_step(b)?;
-            // Actor step on mean(α log π(a|s) − min Q(s, a)), a ~ π(s), through the updated critics.
-            actor.record_sample(b, &pi, update_counter, seed, "sac.noise.pi")?;
-            critic.record_eval(b, &critic.online, &pi_eval, batch.obs, pi.action)?;
-            b.binary(pi.log_prob, temperature.alpha, actor_terms, BinaryOp::Mul, 1.0, false)?;
-            b.binary(actor_terms, pi_eval.q_min, alpha_log_prob, BinaryOp::Sub, 1.0, false)?;
-            b.reduce_all(alpha_log_prob, metrics.actor_loss, ReduceOp::Mean, false)?;
-            b.reduce_all(pi_eval.q_min, metrics.q, ReduceOp::Mean, false)?;
-            b.fill(d_q_min, -inv_rows)?;
-            b.reduce_backward(
-                pi_eval.acts.output(),
-                0,
-                pi_eval.q_min,
-                d_q_min,
-                pi_eval.acts.d_output(),
-                ReduceOp::Min,
-                false,
-            )?;
-            critic.online.backward(b, &pi_eval.acts, ParamGrads::Skip)?;
-            let d_input = pi_eval.acts.d_input.expect("allocated with input_grad");
-            b.copy_columns(d_input, o, pi.d_action, 0, a, false)?;
-            b.binary(ones, temperature.alpha, pi.d_log_prob, BinaryOp::Mul, inv_rows, false)?;
-            actor.record_backward(b, &pi)?;
-            actor_adam.record_step(b)?;
-            // Temperature step on −mean(log α · (log π + target entropy)).
-            b.reduce_all(pi.log_prob, metrics.log_prob, ReduceOp::Mean, false)?;
-            temperature.record_grad(b, metrics.log_prob, config.target_entropy)?;
-            alpha_adam.record_step(b)?;
+            // Actor and α steps through the updated critics, then the targets.
+            policy_step.record(b, &actor, &critic, &temperature, (&actor_adam, &alpha_adam), update_counter)?;
             record_polyak(b, critic.target.params(), critic.online.params(), config.tau)?;
             b.increment(update_counter)
         })?;
@@ -569,11 +687,10 @@ impl Sac {
             critic_adam,
             alpha_adam,
             update_counter,
-            act_counter,
+            acting,
             update,
-            metrics,
-            acting: Vec::new(),
-            seed,
+            critic_loss,
+            policy_step,
         })
     }
 
@@ -587,46 +704,17 @@ impl Sac {
     pub fn metrics(&self, device: &mut Device) -> Result<UpdateMetrics> {
         let mut one = |t: Tensor| device.read(t).map(|v| v[0]);
         Ok(UpdateMetrics {
-            critic_loss: one(self.metrics.critic_loss)?,
-            actor_loss: one(self.metrics.actor_loss)?,
+            critic_loss: one(self.critic_loss)?,
+            actor_loss: one(self.policy_step.actor_loss)?,
             alpha: one(self.temperature.alpha)?,
-            log_prob: one(self.metrics.log_prob)?,
-            q: one(self.metrics.q)?,
+            log_prob: one(self.policy_step.mean_log_prob)?,
+            q: one(self.policy_step.mean_q)?,
         })
     }
 
     /// Actions for `obs` (rows × obs_dim): sampled from the policy, or tanh(mean) when
     /// `deterministic`. One upload, one program, one readback.
     pub fn act(&mut self, device: &mut Device, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
-        let rows = obs.len() / self.config.obs_dim;
-        if !self.acting.iter().any(|a| a.rows == rows) {
-            let built = self.build_acting(device, rows)?;
-            self.acting.push(built);
-        }
-        let acting = self.acting.iter().find(|a| a.rows == rows).expect("built above");
-        device.write(acting.obs, obs)?;
-        if deterministic {
-            device.run(&acting.deterministic)?;
-            device.read(acting.mean_action)
-        } else {
-            device.run(&acting.stochastic)?;
-            device.read(acting.sample.action)
-        }
-    }
-
-    fn build_acting(&self, device: &mut Device, rows: usize) -> Result<Acting> {
-        let label = format!("act{rows}");
-        let obs = device.tensor(&format!("{label}.obs"), &[rows, self.config.obs_dim])?;
-        let sample = self.actor.sample_tensors(device, &label, obs, rows)?;
-        let mean = device.tensor(&format!("{label}.mean"), &[rows, self.config.act_dim])?;
-        let mean_action = device.tensor(&format!("{label}.mean_action"), &[rows, self.config.act_dim])?;
-        let stochastic = device.program(&format!("{label}.stochastic"), |b| {
-            self.actor.record_sample(b, &sample, self.act_counter, self.seed, "sac.noise.act")?;
-            b.increment(self.act_counter)
-        })?;
-        let deterministic = device.program(&format!("{label}.deterministic"), |b| {
-            self.actor.record_mean_action(b, &sample, mean, mean_action)
-        })?;
-        Ok(Acting { rows, obs, sample, mean_action, stochastic, deterministic })
+        self.acting.act(device, &self.actor, obs, deterministic)
     }
 }

@@ -1041,6 +1041,53 @@ impl<'d> ProgramBuilder<'d> {
         Ok(())
     }
 
+    /// `y[y_off + r·y_stride + j] (+)= x[x_off + r·x_stride + j]` for r < rows, j < width, on the
+    /// flat elements: for layouts that are not column blocks of the tensors' shapes, such as
+    /// stacking row blocks (rows = 1) or interleaving per-state groups of samples.
+    #[allow(clippy::too_many_arguments)]
+    pub fn copy_strided(
+        &mut self,
+        x: Tensor,
+        (x_off, x_stride): (usize, usize),
+        y: Tensor,
+        (y_off, y_stride): (usize, usize),
+        rows: usize,
+        width: usize,
+        accumulate: bool,
+    ) -> Result<()> {
+        const OP: &str = "copy_strided";
+        self.check(OP, &[x], &[y], DType::F32)?;
+        let end = |off: usize, stride: usize| off + (rows.max(1) - 1) * stride + width;
+        // Overlapping destination rows would race on the GPU.
+        if rows == 0
+            || width == 0
+            || end(x_off, x_stride) > self.len(x)
+            || end(y_off, y_stride) > self.len(y)
+            || (rows > 1 && width > y_stride)
+        {
+            return Err(self.err(
+                OP,
+                format!(
+                    "{rows} rows of {width} from {} (offset {x_off}, stride {x_stride}) into {} (offset {y_off}, stride {y_stride}): both ranges must fit and destination rows must not overlap",
+                    self.describe(x),
+                    self.describe(y)
+                ),
+            ));
+        }
+        self.kernels.push(Kernel::CopyColumns {
+            x: x.id(),
+            y: y.id(),
+            rows: rows as u32,
+            width: width as u32,
+            x_stride: x_stride as u32,
+            x_off: x_off as u32,
+            y_stride: y_stride as u32,
+            y_off: y_off as u32,
+            accumulate,
+        });
+        Ok(())
+    }
+
     /// `y[r] = x[index[r]]` on (rows, last axis) views; index is a u32 tensor with one entry per row of y.
     pub fn gather_rows(&mut self, x: Tensor, index: Tensor, y: Tensor) -> Result<()> {
         const OP: &str = "gather_rows";

@@ -5,6 +5,8 @@ use std::time::Duration;
 
 use clap::{Args, Subcommand};
 
+use crate::algo::bench::UpdateRecord;
+use crate::algo::combo::ComboConfig;
 use crate::algo::sac::SacConfig;
 use crate::compute::{Device, DeviceChoice, bench};
 
@@ -14,6 +16,8 @@ pub enum BenchCommand {
     Kernels(KernelsArgs),
     /// Whole SAC updates (minibatch sampling, critic, actor, α, Polyak) per second.
     SacUpdate(SacUpdateArgs),
+    /// Whole COMBO gradient steps (real + model minibatches, actor, α, TD + CQL critics, Polyak) per second.
+    ComboUpdate(ComboUpdateArgs),
     /// Environment steps/s, single and vectorised, next to a bare `mj_step` loop.
     Env(super::env::BenchEnvArgs),
 }
@@ -44,6 +48,34 @@ pub struct SacUpdateArgs {
 }
 
 #[derive(Debug, Args)]
+pub struct ComboUpdateArgs {
+    /// Where the step runs.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    device: DeviceChoice,
+    /// Rows per step, real and model together (half each).
+    #[arg(long, default_value_t = 256)]
+    batch: usize,
+    /// Observation dimension (hopper: 11).
+    #[arg(long, default_value_t = 11)]
+    obs: usize,
+    /// Action dimension (hopper: 3).
+    #[arg(long, default_value_t = 3)]
+    act: usize,
+    /// Hidden widths, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "256,256,256")]
+    hidden: Vec<usize>,
+    /// Actions per state and source in the conservative term (R).
+    #[arg(long, default_value_t = 10)]
+    repeat: usize,
+    /// Print one JSON record instead of a line of text.
+    #[arg(long)]
+    json: bool,
+    /// Seconds of timed steps.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+}
+
+#[derive(Debug, Args)]
 pub struct KernelsArgs {
     /// Where the kernels run.
     #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
@@ -63,6 +95,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<ExitCode> {
     match command {
         BenchCommand::Kernels(args) => kernels(args),
         BenchCommand::SacUpdate(args) => sac_update(args),
+        BenchCommand::ComboUpdate(args) => combo_update(args),
         BenchCommand::Env(args) => super::env::run_bench(args),
     }
 }
@@ -75,24 +108,20 @@ fn positive_seconds(seconds: f64) -> crate::Result<Duration> {
     }
 }
 
-fn sac_update(args: SacUpdateArgs) -> anyhow::Result<ExitCode> {
-    let budget = positive_seconds(args.seconds)?;
-    if args.batch == 0 || args.obs == 0 || args.act == 0 || args.hidden.is_empty() || args.hidden.contains(&0) {
-        return Err(
-            crate::Error::Input("--batch, --obs, --act and every --hidden width must be positive".into()).into()
-        );
+fn check_shapes(batch: usize, obs: usize, act: usize, hidden: &[usize]) -> crate::Result<()> {
+    if batch == 0 || obs == 0 || act == 0 || hidden.is_empty() || hidden.contains(&0) {
+        return Err(crate::Error::Input("--batch, --obs, --act and every --hidden width must be positive".into()));
     }
-    let mut device = Device::new(args.device)?;
-    eprintln!("device: {}", device.info());
-    let mut config = SacConfig::new(args.obs, args.act);
-    config.batch = args.batch;
-    config.hidden = args.hidden;
-    let record = crate::algo::bench::sac_update(&mut device, config, budget)?;
-    if args.json {
-        println!("{}", serde_json::to_string(&record)?);
+    Ok(())
+}
+
+fn print_record(record: &UpdateRecord, json: bool, unit: &str) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(record)?);
     } else {
         println!(
-            "sac-update batch {} obs {} act {} hidden {:?}: {:.1} updates/s ({:.0} µs/update, {} updates)",
+            "{} batch {} obs {} act {} hidden {:?}: {:.1} {unit}s/s ({:.0} µs/{unit}, {} {unit}s)",
+            record.bench,
             record.batch,
             record.obs,
             record.act,
@@ -102,6 +131,39 @@ fn sac_update(args: SacUpdateArgs) -> anyhow::Result<ExitCode> {
             record.updates
         );
     }
+    Ok(())
+}
+
+fn sac_update(args: SacUpdateArgs) -> anyhow::Result<ExitCode> {
+    let budget = positive_seconds(args.seconds)?;
+    check_shapes(args.batch, args.obs, args.act, &args.hidden)?;
+    let mut device = Device::new(args.device)?;
+    eprintln!("device: {}", device.info());
+    let mut config = SacConfig::new(args.obs, args.act);
+    config.batch = args.batch;
+    config.hidden = args.hidden;
+    let record = crate::algo::bench::sac_update(&mut device, config, budget)?;
+    print_record(&record, args.json, "update")?;
+    Ok(ExitCode::SUCCESS)
+}
+
+fn combo_update(args: ComboUpdateArgs) -> anyhow::Result<ExitCode> {
+    let budget = positive_seconds(args.seconds)?;
+    check_shapes(args.batch, args.obs, args.act, &args.hidden)?;
+    if args.batch < 2 || args.repeat == 0 {
+        return Err(crate::Error::Input(
+            "--batch must be at least 2 (real and model rows) and --repeat positive".into(),
+        )
+        .into());
+    }
+    let mut device = Device::new(args.device)?;
+    eprintln!("device: {}", device.info());
+    let mut config = ComboConfig::new(args.obs, args.act);
+    config.batch = args.batch;
+    config.hidden = args.hidden;
+    config.num_repeat_actions = args.repeat;
+    let record = crate::algo::bench::combo_update(&mut device, config, budget)?;
+    print_record(&record, args.json, "step")?;
     Ok(ExitCode::SUCCESS)
 }
 

@@ -85,8 +85,17 @@ impl CpuBackend {
                 let mut out = self.take(dx);
                 let (g, s, d): (&[f32], &[f32], &mut [f32]) =
                     (self.f(dy), self.f(saved), bytemuck::cast_slice_mut(&mut out));
-                for i in 0..len as usize {
-                    store(&mut d[i], g[i] * activation_derivative(act, s[i]), accumulate);
+                let len = len as usize;
+                // act'(·) from the pre-activation for swish, else the output; one loop per
+                // activation (the match hoisted out) so each vectorises.
+                match act {
+                    Activation::Identity => scale_by(&mut d[..len], g, s, accumulate, |_| 1.0),
+                    Activation::Relu => scale_by(&mut d[..len], g, s, accumulate, |v| if v > 0.0 { 1.0 } else { 0.0 }),
+                    Activation::Swish => scale_by(&mut d[..len], g, s, accumulate, |v| {
+                        let sg = sigmoid(v);
+                        sg + v * sg * (1.0 - sg)
+                    }),
+                    Activation::Tanh => scale_by(&mut d[..len], g, s, accumulate, |v| 1.0 - v * v),
                 }
                 self.put(dx, out);
             }
@@ -94,21 +103,18 @@ impl CpuBackend {
                 let mut out = self.take(y);
                 let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 let (n, inner) = (n as usize, inner as usize);
+                // Whole rows at a time (contiguous, vectorised) rather than one strided column per
+                // output: each output still combines k = 0, 1, … in order, so results are unchanged.
+                let mut acc = vec![0.0f32; inner];
                 for o in 0..outer as usize {
-                    for j in 0..inner {
-                        let mut acc = xs[o * n * inner + j];
-                        for k in 1..n {
-                            let v = xs[(o * n + k) * inner + j];
-                            acc = match op {
-                                ReduceOp::Sum | ReduceOp::Mean => acc + v,
-                                ReduceOp::Max => acc.max(v),
-                                ReduceOp::Min => acc.min(v),
-                            };
-                        }
-                        if op == ReduceOp::Mean {
-                            acc /= n as f32;
-                        }
-                        store(&mut ys[o * inner + j], acc, accumulate);
+                    let block = &xs[o * n * inner..(o + 1) * n * inner];
+                    acc.copy_from_slice(&block[..inner]);
+                    for row in block.chunks_exact(inner).skip(1) {
+                        combine_row(&mut acc, row, op);
+                    }
+                    for (j, &a) in acc.iter().enumerate() {
+                        let value = if op == ReduceOp::Mean { a / n as f32 } else { a };
+                        store(&mut ys[o * inner + j], value, accumulate);
                     }
                 }
                 self.put(y, out);
@@ -525,6 +531,15 @@ pub(crate) const TANH_EPS: f32 = 1e-6;
 /// Norm floor of `L2Normalize`.
 pub(crate) const L2_EPS: f32 = 1e-12;
 
+/// `acc[j] = op(acc[j], row[j])`, one loop per op so each vectorises.
+fn combine_row(acc: &mut [f32], row: &[f32], op: ReduceOp) {
+    match op {
+        ReduceOp::Sum | ReduceOp::Mean => acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v),
+        ReduceOp::Max => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.max(v)),
+        ReduceOp::Min => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.min(v)),
+    }
+}
+
 fn store(slot: &mut f32, value: f32, accumulate: bool) {
     if accumulate {
         *slot += value;
@@ -555,22 +570,13 @@ fn row_norm(row: &[f32]) -> f32 {
     row.iter().map(|v| v * v).sum::<f32>().sqrt()
 }
 
-/// act'(·) from what `ActivationBackward` is given: the pre-activation for swish, else the output.
-fn activation_derivative(act: Activation, saved: f32) -> f32 {
-    match act {
-        Activation::Identity => 1.0,
-        Activation::Relu => {
-            if saved > 0.0 {
-                1.0
-            } else {
-                0.0
-            }
-        }
-        Activation::Swish => {
-            let s = sigmoid(saved);
-            s + saved * s * (1.0 - s)
-        }
-        Activation::Tanh => 1.0 - saved * saved,
+/// `d[i] (+)= g[i] · derivative(s[i])`: an activation's backward given its derivative.
+fn scale_by(d: &mut [f32], g: &[f32], s: &[f32], accumulate: bool, derivative: impl Fn(f32) -> f32) {
+    let terms = d.iter_mut().zip(g).zip(s);
+    if accumulate {
+        terms.for_each(|((d, &g), &s)| *d += g * derivative(s));
+    } else {
+        terms.for_each(|((d, &g), &s)| *d = g * derivative(s));
     }
 }
 

@@ -208,10 +208,7 @@ fn conservative_term_and_its_critic_gradient_match_the_f64_reference() {
         }
     }
     assert!(rel_close(f64::from(metrics.td_loss), td, tol), "TD loss {} vs reference {td}", metrics.td_loss);
-    assert!(
-        md.iter().any(|&d| d == 0.0) && md.iter().any(|&d| d == 1.0),
-        "the batch should mix terminal and bootstrapped rows"
-    );
+    assert!(md.contains(&0.0) && md.contains(&1.0), "the batch should mix terminal and bootstrapped rows");
 
     // The released code's version: logsumexp over (pi, next-pi, random) of each of the M·R rows.
     let buggy: f64 = (0..2)

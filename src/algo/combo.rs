@@ -17,7 +17,7 @@ use super::sac::{
 use crate::Result;
 use crate::compute::rng::HostStream;
 use crate::compute::{AdamConfig, BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
-use crate::nn::{Adam, Param, ParamGrads, record_polyak};
+use crate::nn::{Activations, Adam, Param, ParamGrads, record_polyak};
 use crate::run::{Checkpoint, Snapshot};
 
 /// Hyper-parameters of the COMBO policy optimisation (SPEC §5.6 defaults from `new`).
@@ -133,8 +133,14 @@ pub struct ComboCounters {
 pub struct CqlTensors {
     /// [model s ; model s′], (2M, obs).
     pub states: Tensor,
-    /// The policy sample at `states` repeated R times, row s·2R + b·R + k (b = 0: s, 1: s′).
-    pub policy: PolicySample,
+    /// The actor at `states`: one head per state, shared by its R samples.
+    pub policy_acts: Activations,
+    /// The heads repeated R times, row s·2R + b·R + k (b = 0: s, 1: s′), (2M·R, 2·act).
+    pub heads: Tensor,
+    /// Noise, actions and log π of the samples, rows as `heads`.
+    pub noise: Tensor,
+    pub policy_action: Tensor,
+    pub log_prob: Tensor,
     /// Uniform actions, row s·R + k, (M·R, act).
     pub uniform: Tensor,
     /// s repeated G times, (M·G, obs).
@@ -430,10 +436,13 @@ impl CqlTensors {
         let g = 3 * r;
         let t = |device: &mut Device, name: &str, shape: &[usize]| device.tensor(&format!("{label}.{name}"), shape);
         let states = t(device, "states", &[2 * m, o])?;
-        let policy_obs = t(device, "policy_obs", &[2 * m * r, o])?;
         let cql = CqlTensors {
             states,
-            policy: actor.sample_tensors(device, &format!("{label}.pi"), policy_obs, 2 * m * r)?,
+            policy_acts: actor.mlp.activations(device, &format!("{label}.pi"), states, 2 * m, false)?,
+            heads: t(device, "heads", &[2 * m * r, 2 * a])?,
+            noise: t(device, "noise", &[2 * m * r, a])?,
+            policy_action: t(device, "policy_action", &[2 * m * r, a])?,
+            log_prob: t(device, "log_prob", &[2 * m * r, 1])?,
             uniform: t(device, "uniform", &[m * r, a])?,
             rep_obs: t(device, "rep_obs", &[m * g, o])?,
             actions: t(device, "actions", &[m * g, a])?,
@@ -448,7 +457,8 @@ impl CqlTensors {
             temperature: config.cql_temperature,
             weight: config.cql_weight,
         };
-        // Policy row s·2R + b·R + k takes state row b·M + s of [s ; s′]; critic row s·G + j takes s.
+        // Sample row s·2R + b·R + k takes the head of state row b·M + s of [s ; s′]; critic row
+        // s·G + j takes s.
         let policy_index: Vec<u32> = (0..m).flat_map(|s| (0..2 * r).map(move |j| ((j / r) * m + s) as u32)).collect();
         let rep_index: Vec<u32> = (0..m * g).map(|row| (row / g) as u32).collect();
         device.write_u32(cql.policy_index, &policy_index)?;
@@ -468,13 +478,16 @@ impl CqlTensors {
         seed: u64,
     ) -> Result<()> {
         let (a, m) = (actor.act_dim, b.shape_of(self.logsumexp)[1]);
-        let (two_r, g) = (b.shape_of(self.policy.log_prob)[0] / m, b.shape_of(self.offsets)[1]);
+        let (two_r, g) = (b.shape_of(self.log_prob)[0] / m, b.shape_of(self.offsets)[1]);
         stack_rows(b, model.obs, model.next_obs, self.states)?;
-        b.gather_rows(self.states, self.policy_index, self.policy.acts.input)?;
-        actor.record_sample(b, &self.policy, counter, seed, "combo.noise.cql")?;
+        // The head depends on the state only: evaluate it once per state, not once per sample.
+        actor.mlp.forward(b, &self.policy_acts)?;
+        b.gather_rows(self.policy_acts.output(), self.policy_index, self.heads)?;
+        let sample = (self.noise, self.policy_action, self.log_prob);
+        actor.record_tanh_gaussian(b, self.heads, sample, counter, (seed, "combo.noise.cql"))?;
         b.random(self.uniform, counter, seed, "combo.uniform", Distribution::Uniform { lo: -1.0, hi: 1.0 })?;
         // Each state's G actions side by side: 2R policy actions, then R uniform ones.
-        b.copy_strided(self.policy.action, (0, two_r * a), self.actions, (0, g * a), m, two_r * a, false)?;
+        b.copy_strided(self.policy_action, (0, two_r * a), self.actions, (0, g * a), m, two_r * a, false)?;
         b.copy_strided(
             self.uniform,
             (0, (g - two_r) * a),
@@ -488,7 +501,7 @@ impl CqlTensors {
         critic.record_eval(b, &critic.online, &self.eval, self.rep_obs, self.actions)?;
         // values = Q − log π for policy actions, Q − ln(0.5^A) for uniform ones.
         b.fill(self.offsets, a as f32 * std::f32::consts::LN_2)?;
-        b.unary(self.policy.log_prob, self.neg_log_prob, UnaryOp::Affine, -1.0, 0.0, false)?;
+        b.unary(self.log_prob, self.neg_log_prob, UnaryOp::Affine, -1.0, 0.0, false)?;
         b.copy_strided(self.neg_log_prob, (0, two_r), self.offsets, (0, g), m, two_r, false)?;
         b.binary(self.eval.acts.output(), self.offsets, self.values, BinaryOp::Add, 1.0, false)?;
         // conservative_i = β·mean_s T·logsumexp(values_i[s]/T) − …: its gradient per state is β/M.

@@ -263,8 +263,21 @@ impl Actor {
         stream: &str,
     ) -> Result<()> {
         self.mlp.forward(b, &s.acts)?;
-        b.random(s.noise, counter, seed, stream, Distribution::Normal { mean: 0.0, std: 1.0 })?;
-        b.tanh_gaussian(s.acts.output(), s.noise, s.action, s.log_prob, self.log_std_min, self.log_std_max)
+        self.record_tanh_gaussian(b, s.acts.output(), (s.noise, s.action, s.log_prob), counter, (seed, stream))
+    }
+
+    /// Records the noise draw and the tanh-Gaussian (action, log π) from an already computed head
+    /// [mean | log-std], e.g. one head per state gathered for several samples of it.
+    pub fn record_tanh_gaussian(
+        &self,
+        b: &mut ProgramBuilder<'_>,
+        head: Tensor,
+        (noise, action, log_prob): (Tensor, Tensor, Tensor),
+        counter: Tensor,
+        (seed, stream): (u64, &str),
+    ) -> Result<()> {
+        b.random(noise, counter, seed, stream, Distribution::Normal { mean: 0.0, std: 1.0 })?;
+        b.tanh_gaussian(head, noise, action, log_prob, self.log_std_min, self.log_std_max)
     }
 
     /// Records the backward pass from `s.d_action` and `s.d_log_prob` into the actor's gradients.

@@ -127,7 +127,7 @@ fn conservative_term_and_its_critic_gradient_match_the_f64_reference() {
     let actor = HostMlp::read(&mut dev, &combo.actor.mlp);
     let (s, s_next) = (read64(&mut dev, combo.model_batch.obs), read64(&mut dev, combo.model_batch.next_obs));
     let (real_obs, real_act) = (read64(&mut dev, combo.real_batch.obs), read64(&mut dev, combo.real_batch.action));
-    let noise = read64(&mut dev, combo.cql.policy.noise);
+    let noise = read64(&mut dev, combo.cql.noise);
     let uniform = read64(&mut dev, combo.cql.uniform);
     let d_q = read64(&mut dev, combo.cql.eval.acts.d_output());
     let mix: Vec<Vec<f64>> =

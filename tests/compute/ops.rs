@@ -549,12 +549,18 @@ fn copy_columns_and_gather(choice: DeviceChoice) {
     let it = dev.tensor_u32("index", &[rows]).unwrap();
     dev.write_u32(it, &index).unwrap();
     let gathered = dev.tensor("gathered", &[rows, 4]).unwrap();
+    // copy_strided: b's rows stacked under a's elements, then every other 3-block of b interleaved.
+    let stacked = dev.tensor("stacked", &[rows * (ca + cb)]).unwrap();
+    let strided = dev.tensor("strided", &[rows * cb * 2]).unwrap();
     let program = dev
         .program("copy", |p| {
             p.copy_columns(at, 0, cat, 0, ca, false)?;
             p.copy_columns(bt, 0, cat, ca, cb, false)?;
             p.copy_columns(cat, ca, back, 0, cb, false)?;
             p.copy_columns(cat, ca, back, 0, cb, true)?;
+            p.copy_strided(at, (0, rows * ca), stacked, (0, rows * ca), 1, rows * ca, false)?;
+            p.copy_strided(bt, (0, rows * cb), stacked, (rows * ca, rows * cb), 1, rows * cb, false)?;
+            p.copy_strided(bt, (0, cb), strided, (cb, 2 * cb), rows, cb, false)?;
             p.gather_rows(tt, it, gathered)
         })
         .unwrap();
@@ -565,6 +571,11 @@ fn copy_columns_and_gather(choice: DeviceChoice) {
     assert_close("concat", &read(&mut dev, cat), &want_cat, Tolerance { abs: 0.0, rel: 0.0 });
     let twice: Vec<f64> = b.iter().map(|v| 2.0 * v).collect();
     assert_close("split + accumulate", &read(&mut dev, back), &twice, Tolerance { abs: 0.0, rel: 0.0 });
+    let want_stacked: Vec<f64> = a.iter().chain(&b).copied().collect();
+    assert_close("copy_strided stack", &read(&mut dev, stacked), &want_stacked, Tolerance { abs: 0.0, rel: 0.0 });
+    let want_strided: Vec<f64> =
+        (0..rows).flat_map(|r| std::iter::repeat_n(0.0, cb).chain(b[r * cb..(r + 1) * cb].iter().copied())).collect();
+    assert_close("copy_strided interleave", &read(&mut dev, strided), &want_strided, Tolerance { abs: 0.0, rel: 0.0 });
     let want_g: Vec<f64> = index.iter().flat_map(|&i| table[i as usize * 4..i as usize * 4 + 4].to_vec()).collect();
     assert_close("gather_rows", &read(&mut dev, gathered), &want_g, Tolerance { abs: 0.0, rel: 0.0 });
 }

@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::sac::{
     Acting, Actor, CriticEval, Minibatch, PolicySample, PolicyStep, ReplayBuffer, SacConfig, Temperature, TwinCritic,
 };
+use super::state::{load_params, read_counters, save_params, write_counters};
 use crate::Result;
 use crate::compute::rng::HostStream;
 use crate::compute::{AdamConfig, BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
@@ -362,63 +363,33 @@ impl Combo {
 
     /// Every trained parameter: actor, online critics, target critics, log α.
     pub fn params(&self) -> impl Iterator<Item = &Param> {
-        self.actor
-            .mlp
-            .params()
-            .chain(self.critic.online.params())
-            .chain(self.critic.target.params())
-            .chain([&self.temperature.log_alpha])
+        let critics = self.critic.online.params().chain(self.critic.target.params());
+        self.actor.mlp.params().chain(critics).chain([&self.temperature.log_alpha])
     }
 
-    /// The parameters Adam updates (the targets have no moments).
-    fn adam_params(&self) -> impl Iterator<Item = &Param> {
-        self.actor_adam.params().chain(self.critic_adam.params()).chain(self.alpha_adam.params())
+    /// The u32 counter tensors, in `ComboCounters` order.
+    fn counter_tensors(&self) -> [Tensor; 5] {
+        let adam = [self.actor_adam.step, self.critic_adam.step, self.alpha_adam.step];
+        [self.update_counter, self.acting.counter, adam[0], adam[1], adam[2]]
     }
 
-    /// Adds every parameter (by its dotted name) and the Adam moments (`<name>.adam_m|v`) to `snapshot`.
+    /// Adds every parameter (by its dotted name) with its Adam moments (`<name>.adam_m|v`) to `snapshot`.
     pub fn snapshot_tensors(&self, device: &mut Device, snapshot: &mut Snapshot) -> Result<()> {
-        for p in self.params() {
-            snapshot.tensor(p.name.clone(), &p.shape, &device.read(p.value)?);
-        }
-        for p in self.adam_params() {
-            snapshot.tensor(format!("{}.adam_m", p.name), &p.shape, &device.read(p.m)?);
-            snapshot.tensor(format!("{}.adam_v", p.name), &p.shape, &device.read(p.v)?);
-        }
-        Ok(())
+        save_params(device, snapshot, self.params())
     }
 
     /// The device counters, for the job's checkpoint state.
     pub fn counters(&self, device: &mut Device) -> Result<ComboCounters> {
-        let mut one = |t: Tensor| device.read_u32(t).map(|v| v[0]);
-        Ok(ComboCounters {
-            update: one(self.update_counter)?,
-            act: one(self.acting.counter)?,
-            actor_adam: one(self.actor_adam.step)?,
-            critic_adam: one(self.critic_adam.step)?,
-            alpha_adam: one(self.alpha_adam.step)?,
-        })
+        let v = read_counters(device, &self.counter_tensors())?;
+        Ok(ComboCounters { update: v[0], act: v[1], actor_adam: v[2], critic_adam: v[3], alpha_adam: v[4] })
     }
 
     /// Restores what `snapshot_tensors` and `counters` saved into an agent built with the same name,
     /// config and seed (the seed keys the random streams of the recorded programs).
     pub fn restore(&self, device: &mut Device, checkpoint: &Checkpoint, counters: &ComboCounters) -> Result<()> {
-        for p in self.params() {
-            device.write(p.value, checkpoint.tensor(&p.name, &p.shape)?)?;
-        }
-        for p in self.adam_params() {
-            device.write(p.m, checkpoint.tensor(&format!("{}.adam_m", p.name), &p.shape)?)?;
-            device.write(p.v, checkpoint.tensor(&format!("{}.adam_v", p.name), &p.shape)?)?;
-        }
-        for (t, value) in [
-            (self.update_counter, counters.update),
-            (self.acting.counter, counters.act),
-            (self.actor_adam.step, counters.actor_adam),
-            (self.critic_adam.step, counters.critic_adam),
-            (self.alpha_adam.step, counters.alpha_adam),
-        ] {
-            device.write_u32(t, &[value])?;
-        }
-        Ok(())
+        load_params(device, checkpoint, self.params())?;
+        let c = counters;
+        write_counters(device, &self.counter_tensors(), &[c.update, c.act, c.actor_adam, c.critic_adam, c.alpha_adam])
     }
 }
 

@@ -1,6 +1,9 @@
 //! Algorithms built on `nn` and `compute`: each one readable top to bottom in its own file.
 
 pub mod bench;
+pub mod collect;
 pub mod combo;
+pub mod evaluation;
 pub mod sac;
 pub mod sac_online;
+pub mod state;

@@ -183,7 +183,8 @@ pub struct Combo {
     pub update_counter: Tensor,
     /// Acting programs (evaluation uses the deterministic tanh(mean) action).
     pub acting: Acting,
-    /// The real and model halves of the last batch, and the mixed batch (real rows first).
+    /// The real and model halves of the last batch, and the mixed batch (real rows first; stacked
+    /// from the halves, so its `index` stays unused).
     pub real_batch: Minibatch,
     pub model_batch: Minibatch,
     pub mix: Minibatch,
@@ -297,6 +298,7 @@ impl Combo {
             cql.record(b, &actor, &critic, &model_batch, update_counter, seed)?;
             critic.online.backward(b, &cql.eval.acts, ParamGrads::Accumulate)?;
             critic_adam.record_step(b)?;
+            // Σ_i β(mean_s lse_i − mean_real Q_i) = 2β(mean over both critics of each).
             b.reduce_all(cql.logsumexp, metrics.logsumexp, ReduceOp::Mean, false)?;
             b.binary(
                 metrics.logsumexp,

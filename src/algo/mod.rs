@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod collect;
+pub mod combo;
 pub mod dynamics;
 pub mod evaluation;
 pub mod sac;

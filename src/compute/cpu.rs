@@ -99,21 +99,18 @@ impl CpuBackend {
                 let mut out = self.take(y);
                 let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 let (n, inner) = (n as usize, inner as usize);
+                // Whole rows at a time (contiguous, vectorised) rather than one strided column per
+                // output: each output still combines k = 0, 1, … in order, so results are unchanged.
+                let mut acc = vec![0.0f32; inner];
                 for o in 0..outer as usize {
-                    for j in 0..inner {
-                        let mut acc = xs[o * n * inner + j];
-                        for k in 1..n {
-                            let v = xs[(o * n + k) * inner + j];
-                            acc = match op {
-                                ReduceOp::Sum | ReduceOp::Mean => acc + v,
-                                ReduceOp::Max => acc.max(v),
-                                ReduceOp::Min => acc.min(v),
-                            };
-                        }
-                        if op == ReduceOp::Mean {
-                            acc /= n as f32;
-                        }
-                        store(&mut ys[o * inner + j], acc, accumulate);
+                    let block = &xs[o * n * inner..(o + 1) * n * inner];
+                    acc.copy_from_slice(&block[..inner]);
+                    for row in block.chunks_exact(inner).skip(1) {
+                        combine_row(&mut acc, row, op);
+                    }
+                    for (j, &a) in acc.iter().enumerate() {
+                        let value = if op == ReduceOp::Mean { a / n as f32 } else { a };
+                        store(&mut ys[o * inner + j], value, accumulate);
                     }
                 }
                 self.put(y, out);
@@ -529,6 +526,15 @@ pub(crate) const HALF_LN_TAU: f32 = 0.918_938_5;
 pub(crate) const TANH_EPS: f32 = 1e-6;
 /// Norm floor of `L2Normalize`.
 pub(crate) const L2_EPS: f32 = 1e-12;
+
+/// `acc[j] = op(acc[j], row[j])`, one loop per op so each vectorises.
+fn combine_row(acc: &mut [f32], row: &[f32], op: ReduceOp) {
+    match op {
+        ReduceOp::Sum | ReduceOp::Mean => acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v),
+        ReduceOp::Max => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.max(v)),
+        ReduceOp::Min => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.min(v)),
+    }
+}
 
 fn store(slot: &mut f32, value: f32, accumulate: bool) {
     if accumulate {

@@ -1,4 +1,6 @@
-//! Algorithms: SAC's replay buffer and update program on both backends; the dynamics ensemble.
+//! Algorithms: SAC's replay buffer and update program on both backends; the dynamics ensemble;
+//! COMBO's gradient step.
 
+mod combo;
 mod dynamics;
 mod sac;

@@ -252,13 +252,12 @@ fn training_stops_early_restores_best_snapshots_and_learns_a_linear_system() {
     let report = model.train_on(&mut dev, &inputs, &targets).unwrap();
     assert_eq!((report.train_rows, report.holdout_index.len()), (1200, 300), "holdout min(int(0.2 N), 1000)");
     let last = report.epochs.last().unwrap();
-    let stopped_early = report.epochs.len() < 150;
-    // Early stop: the last `patience` epochs improved nobody, and the one before did.
-    if stopped_early {
-        let tail = &report.epochs[report.epochs.len() - 3..];
-        assert!(tail.iter().all(|e| e.improved.is_empty()), "stopped although an epoch of the last 3 improved");
-        assert!(!report.epochs[report.epochs.len() - 4].improved.is_empty(), "ran past the patience");
-    }
+    // Early stop (about 50 epochs here, well before the cap): the last `patience` epochs improved
+    // nobody, and the one before them did.
+    assert!(report.epochs.len() < 150, "ran to the epoch cap: no early stop");
+    let tail = &report.epochs[report.epochs.len() - 3..];
+    assert!(tail.iter().all(|e| e.improved.is_empty()), "stopped although an epoch of the last 3 improved");
+    assert!(!report.epochs[report.epochs.len() - 4].improved.is_empty(), "ran past the patience");
     // Elites are the lowest best losses, and the restored weights reproduce them.
     let mut ranked: Vec<usize> = (0..3).collect();
     ranked.sort_by(|&a, &b| report.best_holdout[a].total_cmp(&report.best_holdout[b]));
@@ -463,4 +462,28 @@ fn dynamics_benchmarks_run_at_small_shapes() {
     let rollout = dynamics_rollout(&mut dev, tiny_config(11, 3), 100, 3).unwrap();
     assert_eq!((rollout.rows, rollout.steps), (100, 3), "a still model keeps every row for the horizon");
     assert!(epoch.seconds > 0.0 && rollout.seconds > 0.0);
+}
+
+#[test]
+fn model_data_is_state_action_to_delta_and_reward() {
+    use relce_gpu::algo::dynamics::model_data;
+    use relce_gpu::data::{Dataset, Transition};
+    let mut data = Dataset::with_dims(None, 2, 1);
+    for (s, a, r, s2) in [([1.0, 2.0], 0.5, 3.0, [1.5, 1.0]), ([0.0, -1.0], -0.5, -2.0, [0.25, -1.0])] {
+        data.push(&Transition {
+            observation: &s,
+            action: &[a],
+            reward: r,
+            next_observation: &s2,
+            terminal: false,
+            timeout: false,
+            qpos: None,
+            qvel: None,
+            action_log_prob: None,
+        })
+        .unwrap();
+    }
+    let (inputs, targets) = model_data(&data);
+    assert_eq!(inputs, vec![1.0, 2.0, 0.5, 0.0, -1.0, -0.5]);
+    assert_eq!(targets, vec![0.5, -1.0, 3.0, 0.25, 0.0, -2.0]);
 }

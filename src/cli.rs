@@ -36,6 +36,8 @@ enum Command {
     Bench(bench::BenchCommand),
     /// Generate offline datasets in D4RL's schema: random, SAC replay, medium, medium-replay, expert.
     Collect(crate::run::RunArgs),
+    /// Train COMBO on an offline dataset (dynamics ensemble, then conservative policy optimisation).
+    Offline(OfflineArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -52,6 +54,17 @@ enum Command {
     Sac(sac::SacArgs),
 }
 
+/// `relce-gpu offline`: a run's arguments plus the dynamics model to reuse.
+#[derive(Debug, clap::Args)]
+struct OfflineArgs {
+    #[command(flatten)]
+    run: crate::run::RunArgs,
+    /// A trained dynamics ensemble (`dynamics.safetensors` of an earlier run) to use instead of
+    /// training one (sets `dynamics.path`).
+    #[arg(long, value_name = "PATH")]
+    dynamics: Option<std::path::PathBuf>,
+}
+
 /// Parses the process arguments and runs the chosen command.
 pub fn run() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
@@ -59,6 +72,14 @@ pub fn run() -> anyhow::Result<ExitCode> {
         Command::Bench(command) => bench::run(command),
         Command::Collect(args) => {
             crate::algo::collect::run(&args)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Offline(mut args) => {
+            if let Some(path) = &args.dynamics {
+                let quoted = toml::Value::String(path.to_string_lossy().into_owned()).to_string();
+                args.run.overrides.set.push(format!("dynamics.path={quoted}"));
+            }
+            crate::algo::offline::run(&args.run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Config(cmd) => config::run(&cmd),

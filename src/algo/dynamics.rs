@@ -456,7 +456,7 @@ pub struct EnsembleDynamics {
     scaler_mean: Tensor,
     scaler_std: Tensor,
     /// u32 draw counter of the imagination noise.
-    noise_counter: Tensor,
+    pub noise_counter: Tensor,
     imagination: Option<Imagination>,
 }
 

@@ -5,6 +5,7 @@ pub mod collect;
 pub mod combo;
 pub mod dynamics;
 pub mod evaluation;
+pub mod offline;
 pub mod sac;
 pub mod sac_online;
 pub mod state;

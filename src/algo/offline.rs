@@ -24,6 +24,7 @@ use crate::algo::combo::{Combo, ComboConfig, ComboCounters};
 use crate::algo::dynamics::{ActionSource, DynamicsConfig, EnsembleDynamics, TrainReport, UniformActions};
 use crate::algo::evaluation::{eval_rows, run_episodes};
 use crate::algo::sac::{ReplayBuffer, Transitions};
+use crate::algo::state::{read_counters, write_counters};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
 use crate::data::Dataset;
@@ -298,7 +299,9 @@ impl RunConfig for OfflineConfig {
         v.in_range("combo.batch", c.batch, 2, 65536);
         let real_ok = c.real_ratio > 0.0 && c.real_ratio < 1.0 && (c.batch as f32 * c.real_ratio) as usize >= 1;
         v.rule("combo.real_ratio", real_ok, "expected a share in (0, 1) leaving real and model rows");
-        for (key, lr) in [("combo.actor_lr", c.actor_lr), ("combo.critic_lr", c.critic_lr), ("combo.alpha_lr", c.alpha_lr)] {
+        for (key, lr) in
+            [("combo.actor_lr", c.actor_lr), ("combo.critic_lr", c.critic_lr), ("combo.alpha_lr", c.alpha_lr)]
+        {
             v.in_range_open_low(key, f64::from(lr), 0.0, 1.0);
         }
         v.in_range_open_low("combo.gamma", f64::from(c.gamma), 0.0, 1.0);
@@ -399,7 +402,7 @@ impl Checkpointable for Offline {
             counters: self.combo.counters(&mut self.device)?,
             rollout_stream: self.dynamics.rollout_stream.clone(),
             actions: self.actions.stream.clone(),
-            noise_counter: self.dynamics.noise_counter(&mut self.device)?,
+            noise_counter: read_counters(&mut self.device, &[self.dynamics.noise_counter])?[0],
             model_ring: self.model_buffer.ring(),
         };
         let mut s = Snapshot::new(&state)?;
@@ -535,7 +538,10 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 last.holdout_elites,
                 report.elites
             ));
-            run.log(0, &[(LOSS_DYNAMICS, f64::from(last.train_loss)), (LOSS_DYNAMICS_HOLDOUT, f64::from(last.holdout_elites))])?;
+            run.log(
+                0,
+                &[(LOSS_DYNAMICS, f64::from(last.train_loss)), (LOSS_DYNAMICS_HOLDOUT, f64::from(last.holdout_elites))],
+            )?;
             write_dynamics_csv(&run.dir().join("dynamics.csv"), &report)?;
             model.save(&mut device, &saved)?;
             model
@@ -554,10 +560,18 @@ pub fn run(args: &RunArgs) -> Result<()> {
         combo.restore(&mut device, c, &state.counters)?;
         model_buffer.restore(&mut device, c, MODEL_BUFFER, state.model_ring)?;
         dynamics.rollout_stream = state.rollout_stream;
-        dynamics.set_noise_counter(&mut device, state.noise_counter)?;
+        write_counters(&mut device, &[dynamics.noise_counter], &[state.noise_counter])?;
         actions.stream = state.actions;
     }
-    let mut job = Offline { device, task, dataset_obs: dataset.observations.data.clone(), model_buffer, dynamics, combo, actions };
+    let mut job = Offline {
+        device,
+        task,
+        dataset_obs: dataset.observations.data.clone(),
+        model_buffer,
+        dynamics,
+        combo,
+        actions,
+    };
     drop(dataset);
 
     // ---- conservative policy optimisation
@@ -583,9 +597,10 @@ pub fn run(args: &RunArgs) -> Result<()> {
             ]);
         }
         if step.is_multiple_of(t.steps_per_epoch) {
-            let episodes = run_episodes(&mut job.device, task, &EnvConfig::default(), eval_seed, t.eval_episodes, |d, o| {
-                job.combo.act(d, o, true)
-            })?;
+            let episodes =
+                run_episodes(&mut job.device, task, &EnvConfig::default(), eval_seed, t.eval_episodes, |d, o| {
+                    job.combo.act(d, o, true)
+                })?;
             let summary = run.log_eval(step, &eval_rows(&episodes))?;
             values.extend([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())]);
         }

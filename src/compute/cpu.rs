@@ -638,8 +638,11 @@ fn binary_into(
     }
 }
 
+/// σ(x) = (1 + tanh(x/2))/2. Not through `exp`: after faer's AVX-512 kernels have run, glibc's
+/// `expf` (its FMA variant) runs about 50× slower on this backend's machines, while `tanhf` does not
+/// (measured: swish over the dynamics ensemble's activations 0.057 s before any product, 2.9 s after).
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    0.5 + 0.5 * (0.5 * x).tanh()
 }
 
 fn softplus(x: f32) -> f32 {

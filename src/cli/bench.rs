@@ -7,6 +7,7 @@ use clap::{Args, Subcommand};
 
 use crate::algo::bench::UpdateRecord;
 use crate::algo::combo::ComboConfig;
+use crate::algo::dynamics::DynamicsConfig;
 use crate::algo::sac::SacConfig;
 use crate::compute::{Device, DeviceChoice, bench};
 
@@ -16,7 +17,8 @@ pub enum BenchCommand {
     Kernels(KernelsArgs),
     /// Whole SAC updates (minibatch sampling, critic, actor, α, Polyak) per second.
     SacUpdate(SacUpdateArgs),
-    /// Whole COMBO gradient steps (real + model minibatches, actor, α, TD + CQL critics, Polyak) per second.
+    /// Whole COMBO gradient steps (real + model minibatches, actor, α, TD + CQL critics, Polyak) per
+    /// second; optionally a dynamics training epoch and a model rollout.
     ComboUpdate(ComboUpdateArgs),
     /// Environment steps/s, single and vectorised, next to a bare `mj_step` loop.
     Env(super::env::BenchEnvArgs),
@@ -67,6 +69,15 @@ pub struct ComboUpdateArgs {
     /// Actions per state and source in the conservative term (R).
     #[arg(long, default_value_t = 10)]
     repeat: usize,
+    /// Also time one dynamics-ensemble training epoch on this many random transitions (0: skip).
+    #[arg(long, default_value_t = 0)]
+    dynamics_rows: usize,
+    /// Also time one uniform-action hopper model rollout from this many start states (0: skip; SPEC: 50000).
+    #[arg(long, default_value_t = 0)]
+    rollout_rows: usize,
+    /// Steps of that rollout (SPEC: 5).
+    #[arg(long, default_value_t = 5)]
+    rollout_length: usize,
     /// Print one JSON record instead of a line of text.
     #[arg(long)]
     json: bool,
@@ -164,6 +175,30 @@ fn combo_update(args: ComboUpdateArgs) -> anyhow::Result<ExitCode> {
     config.num_repeat_actions = args.repeat;
     let record = crate::algo::bench::combo_update(&mut device, config, budget)?;
     print_record(&record, args.json, "step")?;
+    // The rest of a COMBO epoch's work: fitting the ensemble and the rollout into the model buffer.
+    let dynamics = DynamicsConfig::new(args.obs, args.act);
+    let mut records = Vec::new();
+    if args.dynamics_rows > 0 {
+        records.push(crate::algo::bench::dynamics_epoch(&mut device, dynamics.clone(), args.dynamics_rows)?);
+    }
+    if args.rollout_rows > 0 {
+        records.push(crate::algo::bench::dynamics_rollout(
+            &mut device,
+            dynamics,
+            args.rollout_rows,
+            args.rollout_length,
+        )?);
+    }
+    for r in &records {
+        if args.json {
+            println!("{}", serde_json::to_string(r)?);
+        } else {
+            println!(
+                "{} obs {} act {} members {} hidden {:?}: {} rows, {} steps in {:.2} s",
+                r.bench, r.obs, r.act, r.members, r.hidden, r.rows, r.steps, r.seconds
+            );
+        }
+    }
     Ok(ExitCode::SUCCESS)
 }
 

@@ -1,6 +1,6 @@
 //! COMBO's gradient step: the conservative term (per-state logsumexp over all 3R values) and its
 //! gradient against an f64 host reference, cpu vs the software adapter, checkpoint round trip,
-//! and a bandit where the conservative term must push out-of-distribution Q down.
+//! a bandit where the conservative term must push out-of-distribution Q down, and `bench combo-update`.
 
 use relce_gpu::algo::combo::{Combo, ComboConfig};
 use relce_gpu::algo::sac::{ReplayBuffer, Transitions};
@@ -385,4 +385,20 @@ fn conservative_term_pushes_out_of_distribution_q_down() {
     assert!(data_plain.abs() < 0.1, "plain critic Q at dataset actions {data_plain}, rewards are in [−0.04, 0]");
     assert!(data_cql > ood_cql + 0.5, "β=5: Q at dataset actions {data_cql} not above out-of-distribution {ood_cql}");
     assert!(ood_cql < ood_plain - 0.5, "β=5 left out-of-distribution Q at {ood_cql} (β=0: {ood_plain})");
+}
+
+#[test]
+fn bench_combo_update_prints_a_json_record() {
+    let out = crate::runs::bin()
+        .args(["bench", "combo-update", "--device", "cpu", "--batch", "8", "--hidden", "8", "--repeat", "2"])
+        .args(["--seconds", "0.01", "--json"])
+        .output()
+        .expect("should run relce-gpu");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (r["bench"].as_str(), r["batch"].as_u64(), r["obs"].as_u64()),
+        (Some("combo-update"), Some(8), Some(11))
+    );
+    assert!(r["updates_per_s"].as_f64().is_some_and(|v| v > 0.0), "{r}");
 }

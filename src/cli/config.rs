@@ -11,8 +11,11 @@ use crate::run::OverrideArgs;
 use crate::run::config::{self, AlgoEntry, ConfigSource, Format};
 
 /// Every config type, by the `run.algo` value that selects it.
-pub const ALGO_CONFIGS: &[AlgoEntry] =
-    &[AlgoEntry::of::<crate::toy::ToyConfig>("toy"), AlgoEntry::of::<crate::algo::collect::CollectConfig>("collect")];
+pub const ALGO_CONFIGS: &[AlgoEntry] = &[
+    AlgoEntry::of::<crate::toy::ToyConfig>("toy"),
+    AlgoEntry::of::<crate::algo::collect::CollectConfig>("collect"),
+    AlgoEntry::of::<crate::algo::offline::OfflineConfig>("combo"),
+];
 
 #[derive(Debug, Subcommand)]
 pub enum ConfigCommand {

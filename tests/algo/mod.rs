@@ -3,4 +3,5 @@
 
 mod combo;
 mod dynamics;
+mod offline;
 mod sac;

@@ -426,26 +426,16 @@ impl ActionSource for PolicyActions<'_> {
 impl Offline {
     /// Fills the model buffer with one rollout from random dataset states.
     fn rollout(&mut self, config: &TrainSection) -> Result<()> {
-        let (transitions, _) = if config.uniform_rollout {
-            self.dynamics.rollout(
-                &mut self.device,
-                self.task,
-                &self.dataset_obs,
-                config.rollout_batch,
-                config.rollout_length,
-                &mut self.actions,
-            )?
-        } else {
-            let mut policy = PolicyActions(&mut self.combo);
-            self.dynamics.rollout(
-                &mut self.device,
-                self.task,
-                &self.dataset_obs,
-                config.rollout_batch,
-                config.rollout_length,
-                &mut policy,
-            )?
-        };
+        let mut policy = PolicyActions(&mut self.combo);
+        let actions: &mut dyn ActionSource = if config.uniform_rollout { &mut self.actions } else { &mut policy };
+        let (transitions, _) = self.dynamics.rollout(
+            &mut self.device,
+            self.task,
+            &self.dataset_obs,
+            config.rollout_batch,
+            config.rollout_length,
+            actions,
+        )?;
         self.model_buffer.push(&mut self.device, &transitions)
     }
 }

@@ -541,16 +541,19 @@ fn rollouts(
     let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
     let mut actions64 = vec![0.0; n_envs * act_dim];
     let mut next = vec![0.0f32; obs_dim];
+    // MuJoCo state of each environment before the step, reused every step.
+    let mut states: Vec<(Vec<f32>, Vec<f32>)> = vec![(Vec::new(), Vec::new()); n_envs];
     while out.len() < transitions {
         let actions: Vec<f32> = match policy.as_deref_mut() {
             Some(sac) => sac.act(device, &obs, false)?,
             None => (0..n_envs * act_dim).map(|_| uniform.uniform(-1.0, 1.0)).collect(),
         };
-        let states: Vec<(Vec<f32>, Vec<f32>)> = envs
-            .envs()
-            .iter()
-            .map(|e| (e.qpos().iter().map(|&v| v as f32).collect(), e.qvel().iter().map(|&v| v as f32).collect()))
-            .collect();
+        for ((qpos, qvel), e) in states.iter_mut().zip(envs.envs()) {
+            qpos.clear();
+            qpos.extend(e.qpos().iter().map(|&v| v as f32));
+            qvel.clear();
+            qvel.extend(e.qvel().iter().map(|&v| v as f32));
+        }
         for (slot, &a) in actions64.iter_mut().zip(&actions) {
             *slot = f64::from(a);
         }

@@ -10,3 +10,4 @@ pub mod sac;
 pub mod sac_online;
 pub mod state;
 pub mod termination;
+pub mod trajectory;

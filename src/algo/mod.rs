@@ -4,6 +4,7 @@ pub mod bench;
 pub mod collect;
 pub mod combo;
 pub mod dynamics;
+pub mod encoder;
 pub mod evaluation;
 pub mod offline;
 pub mod sac;

@@ -200,7 +200,7 @@ impl ContextEncoder {
     ) -> Result<ContextEncoder> {
         let o = config.obs_dim;
         let conv_len = config.conv_output_len().filter(|&l| l >= 1);
-        if delta_mean.len() != o || delta_std.len() != o || delta_std.iter().any(|&s| !(s > 0.0)) {
+        if delta_mean.len() != o || delta_std.len() != o || !delta_std.iter().all(|&s| s > 0.0) {
             return Err(Error::Input(format!(
                 "encoder Δs statistics: {} means and {} stds for obs_dim {o}; every std must be > 0",
                 delta_mean.len(),
@@ -304,6 +304,8 @@ impl ContextEncoder {
 
     /// Uploads `batch` (B items of N windows of H + K rows) and queues one update; nothing is read back.
     pub fn update(&mut self, device: &mut Device, batch: &TrajectoryBatch) -> Result<()> {
+        // Checked before the draw, so a rejected batch leaves the stream where it was.
+        self.check_batch(batch)?;
         let window = self.window_stream.choose_index(self.config.windows);
         self.upload(device, batch, window)?;
         device.run(&self.update)
@@ -328,7 +330,7 @@ impl ContextEncoder {
         let windows = states.len() / (h * o).max(1);
         if group == 0
             || windows == 0
-            || windows % group != 0
+            || !windows.is_multiple_of(group)
             || states.len() != windows * h * o
             || actions.len() != windows * h * a
         {
@@ -395,11 +397,10 @@ impl ContextEncoder {
         tokens
     }
 
-    /// Writes the update's inputs for `batch`, with window n* = `window` for the one-step loss.
-    fn upload(&self, device: &mut Device, batch: &TrajectoryBatch, window: usize) -> Result<()> {
+    /// Rejects a batch whose sizes differ from the configuration.
+    fn check_batch(&self, batch: &TrajectoryBatch) -> Result<()> {
         let c = &self.config;
-        let (h, o, a) = (c.context, c.obs_dim, c.act_dim);
-        let rows = c.window_rows();
+        let (o, a, rows) = (c.obs_dim, c.act_dim, c.window_rows());
         if batch.items != c.batch
             || batch.windows != c.windows
             || batch.rows != rows
@@ -411,6 +412,14 @@ impl ContextEncoder {
                 batch.items, batch.windows, batch.rows, batch.obs_dim, batch.act_dim, c.batch, c.windows
             )));
         }
+        Ok(())
+    }
+
+    /// Writes the update's inputs for `batch`, with window n* = `window` for the one-step loss.
+    fn upload(&self, device: &mut Device, batch: &TrajectoryBatch, window: usize) -> Result<()> {
+        let c = &self.config;
+        let (h, o, a) = (c.context, c.obs_dim, c.act_dim);
+        let rows = c.window_rows();
         let windows = c.batch * c.windows;
         let t = &self.t;
         device.write(t.tokens, &self.tokens(&batch.states, &batch.actions, windows, rows))?;

@@ -75,8 +75,11 @@ fn read_params(dev: &mut Device, enc: &ContextEncoder, grads: bool) -> Vec<f64> 
     tensors.into_iter().flat_map(|t| dev.read(t).unwrap()).map(f64::from).collect()
 }
 
-/// Splits the flat parameters: conv weights (C_out, C_in, K), then dense (weight (I, O), bias (O)).
-fn split<'a>(s: &Shapes, mut p: &'a [f64]) -> (Vec<&'a [f64]>, Vec<(&'a [f64], &'a [f64])>) {
+/// A dense layer's (weight (I, O), bias (O)).
+type Dense<'a> = (&'a [f64], &'a [f64]);
+
+/// Splits the flat parameters: conv weights (C_out, C_in, K), then the dense layers.
+fn split<'a>(s: &Shapes, mut p: &'a [f64]) -> (Vec<&'a [f64]>, Vec<Dense<'a>>) {
     let mut take = |n: usize| {
         let (head, rest) = p.split_at(n);
         p = rest;
@@ -118,7 +121,7 @@ fn latent(s: &Shapes, conv: &[&[f64]], c: &EncoderConfig, states: &[f64], action
     x.into_iter().map(|channel| channel[0]).collect()
 }
 
-fn decode(s: &Shapes, dense: &[(&[f64], &[f64])], input: &[f64]) -> Vec<f64> {
+fn decode(s: &Shapes, dense: &[Dense<'_>], input: &[f64]) -> Vec<f64> {
     let mut x = input.to_vec();
     for (&(i, o, relu), (w, b)) in s.dense.iter().zip(dense) {
         x = (0..o)
@@ -408,5 +411,32 @@ fn malformed_inputs_are_rejected() {
     );
     let mut enc = encoder(&mut dev, c.clone());
     let other = tiny_batch(&EncoderConfig { batch: 2, ..c }, 1);
+    let stream = enc.window_stream.clone();
     assert!(enc.update(&mut dev, &other).is_err(), "a batch of the wrong size should be rejected");
+    assert_eq!(enc.window_stream, stream, "a rejected batch should not draw n*");
+}
+
+#[test]
+fn default_sizes_update_on_hopper_dimensions() {
+    // SPEC sizes: H 10, K 5, N 4, B 64, width 16, kernels 4, 2, 1 (head spans 16 positions), latent 8.
+    let c = EncoderConfig::new(11, 3);
+    let mut stream = HostStream::new(9, "test.encoder.default");
+    let mut buf = TrajectoryBuffer::new(c.obs_dim, c.act_dim, TrajectoryBuffer::DEFAULT_CAPACITY);
+    for t in [12, 40, 100] {
+        buf.push(random_episode(&mut stream, t, &c, t == 12)).unwrap();
+    }
+    let batch = buf.sample(&mut stream, c.batch, c.windows, c.window_rows());
+    let mut dev = device(DeviceChoice::Cpu);
+    let mut enc = ContextEncoder::new(&mut dev, "enc", c.clone(), vec![0.0; 11], vec![1.0; 11], SEED).unwrap();
+    let head = enc.encoder.layers.last().unwrap();
+    assert_eq!((head.c_in, head.c_out, head.kernel), (16, 8, 16), "Linear(256 → 8) on the flatten");
+    let latents = enc.mean_latents(&mut dev, &batch).unwrap();
+    assert_eq!(latents.len(), c.batch * c.latent_dim);
+    enc.update(&mut dev, &batch).unwrap();
+    let m = enc.metrics(&mut dev).unwrap();
+    assert!([m.one_step, m.rollout, m.consistency, m.total].iter().all(|v| v.is_finite()), "{m:?}");
+    assert!(
+        m.consistency >= -(c.windows as f32) - 1e-4
+            && m.consistency <= c.windows as f32 / (c.windows as f32 - 1.0) + 1e-4
+    );
 }

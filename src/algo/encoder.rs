@@ -5,6 +5,9 @@
 //! consistency loss, their explicit backward passes and one Adam step. Small separate programs
 //! compute latents for acting and for the residual agent's states.
 //!
+//! Rollout step k's error averages over the windows whose target row H + k is real (a masked mean);
+//! with no padding this is the released code's MSE, and a step with no real rows counts 0.
+//!
 //! Layout choices (equivalent to the released model, SPEC §7.1):
 //! - The two bias-free token embeddings act on disjoint inputs, so they are one kernel-1 conv over a
 //!   channel-first token sequence in which state tokens carry [s, 0] and action tokens [0, a]; its
@@ -132,10 +135,12 @@ struct UpdateTensors {
     steps: Vec<RolloutStep>,
     /// (N, latent): row n* is ones, the others zero; picks the one-step loss's latent.
     select: Tensor,
+    /// z_{b,n*} (B, latent): `weighted` = z ⊙ select summed over the windows.
     selected: Tensor,
     d_selected: Tensor,
     weighted: Tensor,
     d_weighted: Tensor,
+    /// The one-step loss's [s, a] (uploaded), decoder input [s | a | z_{b,n*}], stack and target.
     one_sa: Tensor,
     one_input: Tensor,
     one_acts: Activations,
@@ -143,10 +148,12 @@ struct UpdateTensors {
     one_sq: Tensor,
     /// Scratch (B·N, obs) for squared errors and their gradients.
     scratch: [Tensor; 2],
+    /// Consistency: ẑ = z/‖z‖ (B, N, latent), Σ_n ẑ (B, latent) and its spread back over N.
     z_unit: Tensor,
     z_sum: Tensor,
     z_sum_spread: Tensor,
     d_z_unit: Tensor,
+    /// ẑ² and (Σ_n ẑ)², and their sums Σ‖ẑ_i‖², Σ_b‖Σ_i ẑ_i‖².
     squares: [Tensor; 2],
     similarity: [Tensor; 2],
     one_step_loss: Tensor,

@@ -29,15 +29,21 @@ pub struct UpdateRecord {
     pub updates: usize,
 }
 
-/// Random transitions to sample minibatches from (the values do not change the work done).
-fn random_transitions(stream: &mut HostStream, rows: usize, obs: usize, act: usize) -> Transitions {
+/// Random transitions to sample minibatches from (the values do not change the work done); every
+/// `terminal_every`-th row is terminal.
+pub fn random_transitions(
+    stream: &mut HostStream,
+    rows: usize,
+    (obs, act): (usize, usize),
+    terminal_every: usize,
+) -> Transitions {
     let mut values = |n: usize| (0..n).map(|_| stream.uniform(-1.0, 1.0)).collect::<Vec<f32>>();
     Transitions {
         obs: values(rows * obs),
         action: values(rows * act),
         reward: values(rows),
         next_obs: values(rows * obs),
-        terminated: (0..rows).map(|i| if i % 50 == 0 { 1.0 } else { 0.0 }).collect(),
+        terminated: (0..rows).map(|i| if i % terminal_every == 0 { 1.0 } else { 0.0 }).collect(),
     }
 }
 
@@ -67,7 +73,7 @@ pub fn sac_update(device: &mut Device, mut config: SacConfig, budget: Duration) 
     let (obs, act) = (config.obs_dim, config.act_dim);
     let mut sac = Sac::new(device, "bench.sac", config.clone(), 0)?;
     let mut stream = HostStream::new(0, "bench.transitions");
-    sac.buffer.push(device, &random_transitions(&mut stream, 10_000, obs, act))?;
+    sac.buffer.push(device, &random_transitions(&mut stream, 10_000, (obs, act), 50))?;
     let (updates, seconds) = time_steps(device, budget, |device| sac.update(device))?;
     Ok(record(device, "sac-update", config.batch, obs, act, config.hidden, updates, seconds))
 }
@@ -79,7 +85,7 @@ pub fn combo_update(device: &mut Device, config: ComboConfig, budget: Duration) 
     let mut stream = HostStream::new(0, "bench.transitions");
     let mut buffer = |device: &mut Device, name: &str| -> Result<ReplayBuffer> {
         let mut buffer = ReplayBuffer::new(device, name, 10_000, obs, act)?;
-        buffer.push(device, &random_transitions(&mut stream, 10_000, obs, act))?;
+        buffer.push(device, &random_transitions(&mut stream, 10_000, (obs, act), 50))?;
         Ok(buffer)
     };
     let (real, model) = (buffer(device, "bench.real")?, buffer(device, "bench.model")?);

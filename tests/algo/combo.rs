@@ -2,6 +2,7 @@
 //! gradient against an f64 host reference, cpu vs the software adapter, checkpoint round trip,
 //! a bandit where the conservative term must push out-of-distribution Q down, and `bench combo-update`.
 
+use relce_gpu::algo::bench::random_transitions;
 use relce_gpu::algo::combo::{Combo, ComboConfig};
 use relce_gpu::algo::sac::{ReplayBuffer, Transitions};
 use relce_gpu::compute::rng::HostStream;
@@ -10,23 +11,12 @@ use relce_gpu::run::Snapshot;
 use relce_gpu::run::checkpoint;
 use relce_gpu::run::log::LogOffsets;
 
-fn random_transitions(stream: &mut HostStream, rows: usize, obs: usize, act: usize) -> Transitions {
-    let mut values = |n: usize| (0..n).map(|_| stream.uniform(-1.0, 1.0)).collect::<Vec<f32>>();
-    Transitions {
-        obs: values(rows * obs),
-        action: values(rows * act),
-        reward: values(rows),
-        next_obs: values(rows * obs),
-        terminated: (0..rows).map(|i| if i % 3 == 0 { 1.0 } else { 0.0 }).collect(),
-    }
-}
-
 /// Real and model buffers of 40 random transitions each (different streams).
 fn buffers(dev: &mut Device, obs: usize, act: usize) -> (ReplayBuffer, ReplayBuffer) {
     let mut real = ReplayBuffer::new(dev, "real", 40, obs, act).unwrap();
     let mut model = ReplayBuffer::new(dev, "model", 40, obs, act).unwrap();
-    real.push(dev, &random_transitions(&mut HostStream::new(1, "real"), 40, obs, act)).unwrap();
-    model.push(dev, &random_transitions(&mut HostStream::new(1, "model"), 40, obs, act)).unwrap();
+    real.push(dev, &random_transitions(&mut HostStream::new(1, "real"), 40, (obs, act), 3)).unwrap();
+    model.push(dev, &random_transitions(&mut HostStream::new(1, "model"), 40, (obs, act), 3)).unwrap();
     (real, model)
 }
 

@@ -279,9 +279,14 @@ impl CollectConfig {
         KINDS[1..].iter().any(|k| self.wants(k))
     }
 
+    /// The dataset's name: `<collect.name or run.task>-<kind>`.
+    fn dataset_name(&self, kind: &str) -> String {
+        let base = if self.collect.name.is_empty() { &self.run.task } else { &self.collect.name };
+        format!("{base}-{kind}")
+    }
+
     fn path(&self, kind: &str) -> PathBuf {
-        let name = if self.collect.name.is_empty() { &self.run.task } else { &self.collect.name };
-        self.run.data_dir.join(format!("{name}-{kind}.hdf5"))
+        self.run.data_dir.join(format!("{}.hdf5", self.dataset_name(kind)))
     }
 
     fn online(&self) -> OnlineConfig {
@@ -464,7 +469,7 @@ impl Collect {
         let m = &mut ds.metadata;
         m.insert(meta::ALGORITHM, algorithm);
         m.insert(meta::KIND, kind);
-        m.insert(meta::NAME, format!("{}-{kind}", config.collect.name_or(&config.run.task)));
+        m.insert(meta::NAME, config.dataset_name(kind));
         m.insert(meta::SEED, config.run.seed);
         m.insert(meta::BEHAVIOUR_RETURN, behaviour);
         m.insert(meta::BEHAVIOUR_SCORE, task.normalized_score(behaviour));
@@ -507,12 +512,6 @@ impl Collect {
             action_log_prob: None,
         })?;
         Ok(record.episodes.first().map(|(_, e)| (e.episode_return, e.length)))
-    }
-}
-
-impl CollectSection {
-    fn name_or<'a>(&'a self, task: &'a str) -> &'a str {
-        if self.name.is_empty() { task } else { &self.name }
     }
 }
 

@@ -36,22 +36,12 @@ fn tiny_config() -> ComboConfig {
 
 /// An MLP's parameters read back: per layer (weight (E, I, O), bias (E, O), I, O).
 struct HostMlp {
-    layers: Vec<(Vec<f64>, Vec<f64>, usize, usize)>,
+    layers: Vec<super::HostLayer>,
 }
 
 impl HostMlp {
     fn read(dev: &mut Device, mlp: &relce_gpu::nn::Mlp) -> HostMlp {
-        let f64s = |v: Vec<f32>| v.into_iter().map(f64::from).collect::<Vec<_>>();
-        let layers = mlp
-            .layers
-            .iter()
-            .map(|l| {
-                let w = f64s(dev.read(l.weight.value).unwrap());
-                let b = f64s(dev.read(l.bias.as_ref().unwrap().value).unwrap());
-                (w, b, l.d_in, l.d_out)
-            })
-            .collect();
-        HostMlp { layers }
+        HostMlp { layers: super::read_layers(dev, mlp) }
     }
 
     /// Member `e` on one input row: ReLU after every layer but the last.

@@ -35,23 +35,14 @@ fn uniform(stream: &mut HostStream, n: usize, lo: f32, hi: f32) -> Vec<f32> {
 /// The ensemble's parameters in f64: per layer (weight (E, I, O), bias (E, O)), then max, min.
 #[derive(Clone)]
 struct Params {
-    layers: Vec<(Vec<f64>, Vec<f64>, usize, usize)>,
+    layers: Vec<super::HostLayer>,
     max: Vec<f64>,
     min: Vec<f64>,
 }
 
 fn read_params(dev: &mut Device, model: &EnsembleDynamics) -> Params {
     let f64s = |v: Vec<f32>| v.into_iter().map(f64::from).collect::<Vec<f64>>();
-    let layers = model
-        .mlp
-        .layers
-        .iter()
-        .map(|l| {
-            let w = f64s(dev.read(l.weight.value).unwrap());
-            let b = f64s(dev.read(l.bias.as_ref().unwrap().value).unwrap());
-            (w, b, l.d_in, l.d_out)
-        })
-        .collect();
+    let layers = super::read_layers(dev, &model.mlp);
     Params {
         layers,
         max: f64s(dev.read(model.max_logvar.value).unwrap()),

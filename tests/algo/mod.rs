@@ -7,3 +7,22 @@ mod encoder;
 mod offline;
 mod sac;
 mod trajectory;
+
+use relce_gpu::compute::Device;
+use relce_gpu::nn::Mlp;
+
+/// One layer read back in f64 for host references: (weight, bias, d_in, d_out).
+pub type HostLayer = (Vec<f64>, Vec<f64>, usize, usize);
+
+/// Every layer of `mlp` (all with biases) read back in f64.
+pub fn read_layers(dev: &mut Device, mlp: &Mlp) -> Vec<HostLayer> {
+    let f64s = |v: Vec<f32>| v.into_iter().map(f64::from).collect::<Vec<f64>>();
+    mlp.layers
+        .iter()
+        .map(|l| {
+            let w = f64s(dev.read(l.weight.value).unwrap());
+            let b = f64s(dev.read(l.bias.as_ref().expect("a layer with a bias").value).unwrap());
+            (w, b, l.d_in, l.d_out)
+        })
+        .collect()
+}

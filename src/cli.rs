@@ -38,6 +38,8 @@ enum Command {
     Collect(crate::run::RunArgs),
     /// Train COMBO on an offline dataset (dynamics ensemble, then conservative policy optimisation).
     Offline(OfflineArgs),
+    /// Fine-tune online with ReLCE (context encoder + residual SAC) from a trained COMBO run.
+    Relce(crate::run::RunArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -80,6 +82,10 @@ pub fn run() -> anyhow::Result<ExitCode> {
                 args.run.overrides.set.push(format!("dynamics.path={quoted}"));
             }
             crate::algo::offline::run(&args.run)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Relce(args) => {
+            crate::algo::relce::run(&args)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Config(cmd) => config::run(&cmd),

@@ -358,7 +358,7 @@ impl Checkpointable for Collect {
             for (name, table) in record_tables(&self.record) {
                 s.buffer(format!("{RECORD}.{name}"), &[table.rows(), table.cols], &table.data);
             }
-            let actor_params: Vec<_> = self.online.sac.actor.mlp.params().collect();
+            let actor_params: Vec<_> = self.online.sac.nets.actor.mlp.params().collect();
             for (eval, values) in self.evals.iter().zip(&self.actors) {
                 for (p, v) in actor_params.iter().zip(values) {
                     s.buffer(format!("actor_at_{}.{}", eval.step, p.name), &p.shape, v);
@@ -438,7 +438,7 @@ impl Collect {
         if !chunk.is_empty() {
             job.online.sac.buffer.push(&mut job.device, &chunk)?;
         }
-        let actor_params: Vec<_> = job.online.sac.actor.mlp.params().cloned().collect();
+        let actor_params: Vec<_> = job.online.sac.nets.actor.mlp.params().cloned().collect();
         for eval in &state.evals {
             let values = actor_params
                 .iter()
@@ -667,7 +667,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         if step.is_multiple_of(config.collect.eval_interval) || step == total {
             let eval = evaluate(&mut job.device, &mut job.online.sac, &online, step as usize)?;
             let summary = run.log_eval(step, &eval_rows(&eval.episodes))?;
-            let actor: Vec<Tensor> = job.online.sac.actor.mlp.params().map(|p| p.value).collect();
+            let actor: Vec<Tensor> = job.online.sac.nets.actor.mlp.params().map(|p| p.value).collect();
             job.actors.push(actor.iter().map(|&t| job.device.read(t)).collect::<Result<_>>()?);
             job.evals.push(EvalPoint { step, mean_return: summary.mean_return, score: summary.score() });
             values.extend([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())]);
@@ -740,7 +740,7 @@ fn with_policy_steps(mut ds: Dataset, steps: u64) -> Dataset {
 
 /// Loads the actor kept at evaluation `index` into the agent.
 fn set_actor(job: &mut Collect, index: usize) -> Result<()> {
-    let tensors: Vec<Tensor> = job.online.sac.actor.mlp.params().map(|p| p.value).collect();
+    let tensors: Vec<Tensor> = job.online.sac.nets.actor.mlp.params().map(|p| p.value).collect();
     for (t, v) in tensors.into_iter().zip(&job.actors[index]) {
         job.device.write(t, v)?;
     }

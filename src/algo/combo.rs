@@ -86,7 +86,7 @@ impl ComboConfig {
     }
 
     /// The actor's part of a SAC configuration (what `Actor::new` reads).
-    fn actor_config(&self) -> SacConfig {
+    pub fn actor_config(&self) -> SacConfig {
         SacConfig {
             hidden: self.hidden.clone(),
             log_std_min: self.log_std_min,

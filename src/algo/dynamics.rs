@@ -131,6 +131,15 @@ impl Scaler {
 
     /// Mean and population std of every column of `rows` (row-major, `cols` wide), in f64.
     pub fn fit(rows: &[f32], cols: usize) -> Self {
+        Self::fit_ddof(rows, cols, 0.0)
+    }
+
+    /// Mean and unbiased (n − 1) std of every column, in f64 (the encoder's Δs statistics, SPEC §7.2).
+    pub fn fit_unbiased(rows: &[f32], cols: usize) -> Self {
+        Self::fit_ddof(rows, cols, 1.0)
+    }
+
+    fn fit_ddof(rows: &[f32], cols: usize, ddof: f64) -> Self {
         let n = (rows.len() / cols) as f64;
         let mut mean = vec![0.0f64; cols];
         for row in rows.chunks_exact(cols) {
@@ -145,7 +154,11 @@ impl Scaler {
                 *v += (f64::from(x) - m).powi(2);
             }
         }
-        let std = var.iter().map(|v| (v / n).sqrt()).map(|s| if s < 1e-12 { 1.0 } else { s as f32 }).collect();
+        let std = var
+            .iter()
+            .map(|v| (v / (n - ddof).max(1.0)).sqrt())
+            .map(|s| if s < 1e-12 { 1.0 } else { s as f32 })
+            .collect();
         Scaler { mean: mean.iter().map(|&m| m as f32).collect(), std }
     }
 

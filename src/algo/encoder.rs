@@ -81,7 +81,7 @@ impl EncoderConfig {
     }
 
     /// Channels of a token: [s, a] with the other half zero.
-    fn token_channels(&self) -> usize {
+    pub fn token_channels(&self) -> usize {
         self.obs_dim + self.act_dim
     }
 
@@ -311,11 +311,28 @@ impl ContextEncoder {
 
     /// Uploads `batch` (B items of N windows of H + K rows) and queues one update; nothing is read back.
     pub fn update(&mut self, device: &mut Device, batch: &TrajectoryBatch) -> Result<()> {
+        self.prepare(device, batch)?;
+        device.run(&self.update)
+    }
+
+    /// Draws n* and uploads `batch` as the inputs of the next update, for a program that records
+    /// [`ContextEncoder::record_update`] itself (the ReLCE step runs it with the agent's update).
+    pub fn prepare(&mut self, device: &mut Device, batch: &TrajectoryBatch) -> Result<()> {
         // Checked before the draw, so a rejected batch leaves the stream where it was.
         self.check_batch(batch)?;
         let window = self.window_stream.choose_index(self.config.windows);
-        self.upload(device, batch, window)?;
-        device.run(&self.update)
+        self.upload(device, batch, window)
+    }
+
+    /// Records one update on the prepared inputs into another program.
+    pub fn record_update(&self, b: &mut ProgramBuilder<'_>) -> Result<()> {
+        self.t.record(b, &self.config, &self.encoder, &self.decoder, &self.adam)
+    }
+
+    /// (B, N, latent): the latents of the prepared batch's windows as the update computes them,
+    /// before its Adam step.
+    pub fn batch_latents(&self) -> Tensor {
+        self.t.z
     }
 
     /// Reads the last update's loss terms (a readback: call it only when logging).
@@ -386,7 +403,7 @@ impl ContextEncoder {
 
     /// Channel-first tokens (W, obs + act, 2H) from the first H rows of each window (rows `stride`
     /// apart): position 2t carries [s_t, 0], position 2t + 1 carries [0, a_t].
-    fn tokens(&self, states: &[f32], actions: &[f32], windows: usize, stride: usize) -> Vec<f32> {
+    pub fn tokens(&self, states: &[f32], actions: &[f32], windows: usize, stride: usize) -> Vec<f32> {
         let (h, o, a) = (self.config.context, self.config.obs_dim, self.config.act_dim);
         let (f, len) = (o + a, 2 * h);
         let mut tokens = vec![0.0; windows * f * len];

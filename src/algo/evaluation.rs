@@ -7,21 +7,24 @@ use crate::env::{EnvConfig, EpisodeSummary, Task, VecEnv};
 use crate::run::EvalEpisode;
 
 /// Runs one episode in each of `episodes` environments of `task` (seeded with `seed`, dynamics as
-/// `env_config` draws them), acting with `act(device, observations) → actions` on all unfinished and
-/// finished environments at once (a finished one starts a new episode that is not counted).
+/// `env_config` draws them), acting with `act(device, observations, episode steps) → actions` on all
+/// unfinished and finished environments at once (a finished one starts a new episode that is not
+/// counted). Episode steps are each environment's steps taken in its current episode (0 after a reset),
+/// for policies that keep a per-episode context.
 pub fn run_episodes(
     device: &mut Device,
     task: Task,
     env_config: &EnvConfig,
     seed: u64,
     episodes: usize,
-    mut act: impl FnMut(&mut Device, &[f32]) -> Result<Vec<f32>>,
+    mut act: impl FnMut(&mut Device, &[f32], &[u32]) -> Result<Vec<f32>>,
 ) -> Result<Vec<EpisodeSummary>> {
     let mut envs = VecEnv::new(task, env_config, seed, episodes, episodes.min(2))?;
     let mut summaries: Vec<Option<EpisodeSummary>> = vec![None; episodes];
     let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
     while summaries.iter().any(Option::is_none) {
-        let actions: Vec<f64> = act(device, &obs)?.iter().map(|&a| f64::from(a)).collect();
+        let steps: Vec<u32> = envs.envs().iter().map(|e| e.episode_step()).collect();
+        let actions: Vec<f64> = act(device, &obs, &steps)?.iter().map(|&a| f64::from(a)).collect();
         let result = envs.step(&actions)?;
         for (env, summary) in result.episodes {
             summaries[*env].get_or_insert_with(|| summary.clone());

@@ -7,6 +7,8 @@ pub mod dynamics;
 pub mod encoder;
 pub mod evaluation;
 pub mod offline;
+pub mod relce;
+pub mod residual;
 pub mod sac;
 pub mod sac_online;
 pub mod state;

@@ -321,12 +321,13 @@ impl RunConfig for OfflineConfig {
 }
 
 impl OfflineConfig {
-    fn task(&self) -> Task {
+    /// The environment of the dataset.
+    pub fn task(&self) -> Task {
         self.dataset.env.parse().expect("validated")
     }
 
     /// The dataset file: the first candidate that exists.
-    fn dataset_path(&self) -> Result<PathBuf> {
+    pub fn dataset_path(&self) -> Result<PathBuf> {
         let candidates: Vec<PathBuf> = self.dataset.files.iter().map(|f| self.run.data_dir.join(f)).collect();
         candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| {
             let list: Vec<String> = candidates.iter().map(|p| format!("`{}`", p.display())).collect();
@@ -352,7 +353,8 @@ impl OfflineConfig {
         c
     }
 
-    fn combo_config(&self) -> ComboConfig {
+    /// The COMBO agent this config trains.
+    pub fn combo_config(&self) -> ComboConfig {
         let task = self.task();
         let c = &self.combo;
         let mut out = ComboConfig::new(task.obs_dim(), task.act_dim());
@@ -588,7 +590,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         }
         if step.is_multiple_of(t.steps_per_epoch) {
             let episodes =
-                run_episodes(&mut job.device, task, &EnvConfig::default(), eval_seed, t.eval_episodes, |d, o| {
+                run_episodes(&mut job.device, task, &EnvConfig::default(), eval_seed, t.eval_episodes, |d, o, _| {
                     job.combo.act(d, o, true)
                 })?;
             let summary = run.log_eval(step, &eval_rows(&episodes))?;

@@ -628,8 +628,151 @@ impl Acting {
 }
 
 // -------------------------------------------------------------------------------------------------
-// The SAC agent: replay buffer, networks, one update program, acting programs
+// The SAC update on a minibatch (shared with the residual agent)
 // -------------------------------------------------------------------------------------------------
+
+/// Actor, twin critics, temperature and their optimisers: what a SAC update trains.
+pub struct SacNets {
+    pub actor: Actor,
+    pub critic: TwinCritic,
+    pub temperature: Temperature,
+    pub actor_adam: Adam,
+    pub critic_adam: Adam,
+    pub alpha_adam: Adam,
+    /// u32 draw counter of the update's random streams (minibatch, policy noise).
+    pub update_counter: Tensor,
+}
+
+impl SacNets {
+    /// Networks initialised from `seed`'s `<name>.init` stream, optimisers at the config's rates.
+    pub fn new(device: &mut Device, name: &str, config: &SacConfig, seed: u64) -> Result<SacNets> {
+        let mut init = HostStream::new(seed, &format!("{name}.init"));
+        let (o, a) = (config.obs_dim, config.act_dim);
+        let actor = Actor::new(device, &format!("{name}.actor"), o, config, &mut init)?;
+        let critic = TwinCritic::new(device, &format!("{name}.critic"), o + a, &config.hidden, &mut init)?;
+        let temperature = Temperature::new(device, name, config.init_log_alpha, config.alpha_max)?;
+        let mut actor_adam = Adam::new(device, &format!("{name}.actor.adam"))?;
+        actor_adam.add(actor.mlp.params(), AdamConfig::new(config.actor_lr));
+        let mut critic_adam = Adam::new(device, &format!("{name}.critic.adam"))?;
+        critic_adam.add(critic.online.params(), AdamConfig::new(config.critic_lr));
+        let mut alpha_adam = Adam::new(device, &format!("{name}.alpha.adam"))?;
+        alpha_adam.add([&temperature.log_alpha], AdamConfig::new(config.alpha_lr));
+        let update_counter = device.tensor_u32(&format!("{name}.update.counter"), &[1])?;
+        Ok(SacNets { actor, critic, temperature, actor_adam, critic_adam, alpha_adam, update_counter })
+    }
+
+    /// Every parameter: actor, online critics, target critics, log α (for checkpoints).
+    pub fn params(&self) -> impl Iterator<Item = &Param> {
+        let critics = self.critic.online.params().chain(self.critic.target.params());
+        self.actor.mlp.params().chain(critics).chain([&self.temperature.log_alpha])
+    }
+
+    /// The update's u32 counters: random-stream draws and the three Adam steps.
+    pub fn counters(&self) -> [Tensor; 4] {
+        [self.update_counter, self.actor_adam.step, self.critic_adam.step, self.alpha_adam.step]
+    }
+}
+
+/// One SAC update on the minibatch tensors it was built for, whoever fills them: α, the critic
+/// step on Σ_i mean (Q_i(s, a) − y)² with the per-sample target y = r + γ(1 − terminated)·(min
+/// Q'(s', a') − α log π(a'|s')), a' ~ π(s'), then the actor and α steps through the updated
+/// critics, then Polyak targets.
+pub struct SacStep {
+    next: PolicySample,
+    target_eval: CriticEval,
+    q_eval: CriticEval,
+    policy_step: PolicyStep,
+    /// (next α log π, soft value, 1 − terminated, discounted, y), each (rows, 1).
+    target_terms: [Tensor; 5],
+    squared_error: Tensor,
+    /// Σ over both critics of mean (Q − y)², (1).
+    critic_loss: Tensor,
+    gamma: f32,
+    tau: f32,
+    seed: u64,
+    next_stream: &'static str,
+}
+
+impl SacStep {
+    /// Tensors for updates on `batch` (`config.batch` rows); policy noise from streams
+    /// `<prefix>.noise.next` and `<prefix>.noise.pi` of `seed`.
+    pub fn new(
+        device: &mut Device,
+        label: &str,
+        nets: &SacNets,
+        config: &SacConfig,
+        batch: &Minibatch,
+        (seed, streams): (u64, [&'static str; 2]),
+    ) -> Result<SacStep> {
+        let rows = config.batch;
+        let (actor, critic) = (&nets.actor, &nets.critic);
+        let next = actor.sample_tensors(device, &format!("{label}.next_pi"), batch.next_obs, rows)?;
+        let target_eval = critic.eval_tensors(device, &format!("{label}.q_target"), &critic.target, rows, false)?;
+        let q_eval = critic.eval_tensors(device, &format!("{label}.q"), &critic.online, rows, false)?;
+        let policy_step =
+            PolicyStep::new(device, label, actor, critic, batch.obs, rows, config.target_entropy, (seed, streams[1]))?;
+        let mut t = |name: &str, shape: &[usize]| device.tensor(&format!("{label}.{name}"), shape);
+        let target_terms = [
+            t("next_alpha_log_prob", &[rows, 1])?,
+            t("soft_value", &[rows, 1])?,
+            t("not_done", &[rows, 1])?,
+            t("discounted", &[rows, 1])?,
+            t("y", &[rows, 1])?,
+        ];
+        Ok(SacStep {
+            next,
+            target_eval,
+            q_eval,
+            policy_step,
+            target_terms,
+            squared_error: t("squared_error", &[2, rows, 1])?,
+            critic_loss: t("critic_loss", &[1])?,
+            gamma: config.gamma,
+            tau: config.tau,
+            seed,
+            next_stream: streams[0],
+        })
+    }
+
+    /// Records the update on `batch` as it is when the program runs, and advances the draw counter.
+    pub fn record(&self, b: &mut ProgramBuilder<'_>, nets: &SacNets, batch: &Minibatch) -> Result<()> {
+        let (actor, critic, temperature) = (&nets.actor, &nets.critic, &nets.temperature);
+        let (next, target_eval, q_eval) = (&self.next, &self.target_eval, &self.q_eval);
+        let [alpha_log_prob, soft_value, not_done, discounted, y] = self.target_terms;
+        let inv_rows = 1.0 / b_rows(b, y) as f32;
+        temperature.record_alpha(b)?;
+        actor.record_sample(b, next, nets.update_counter, self.seed, self.next_stream)?;
+        critic.record_eval(b, &critic.target, target_eval, batch.next_obs, next.action)?;
+        b.binary(next.log_prob, temperature.alpha, alpha_log_prob, BinaryOp::Mul, 1.0, false)?;
+        b.binary(target_eval.q_min, alpha_log_prob, soft_value, BinaryOp::Sub, 1.0, false)?;
+        b.unary(batch.terminated, not_done, UnaryOp::Affine, -1.0, 1.0, false)?;
+        b.binary(not_done, soft_value, discounted, BinaryOp::Mul, self.gamma, false)?;
+        b.binary(batch.reward, discounted, y, BinaryOp::Add, 1.0, false)?;
+        critic.record_eval(b, &critic.online, q_eval, batch.obs, batch.action)?;
+        let q = q_eval.acts.output();
+        b.binary(q, y, q_eval.acts.d_output(), BinaryOp::Sub, 2.0 * inv_rows, false)?;
+        b.binary(q, y, self.squared_error, BinaryOp::SquaredDiff, 2.0, false)?;
+        b.reduce_all(self.squared_error, self.critic_loss, ReduceOp::Mean, false)?;
+        critic.online.backward(b, &q_eval.acts, ParamGrads::Overwrite)?;
+        nets.critic_adam.record_step(b)?;
+        let adams = (&nets.actor_adam, &nets.alpha_adam);
+        self.policy_step.record(b, actor, critic, temperature, adams, nets.update_counter)?;
+        record_polyak(b, critic.target.params(), critic.online.params(), self.tau)?;
+        b.increment(nets.update_counter)
+    }
+
+    /// Reads the last update's scalars (a readback: call it only when logging).
+    pub fn metrics(&self, device: &mut Device, nets: &SacNets) -> Result<UpdateMetrics> {
+        let mut one = |t: Tensor| device.read(t).map(|v| v[0]);
+        Ok(UpdateMetrics {
+            critic_loss: one(self.critic_loss)?,
+            actor_loss: one(self.policy_step.actor_loss)?,
+            alpha: one(nets.temperature.alpha)?,
+            log_prob: one(self.policy_step.mean_log_prob)?,
+            q: one(self.policy_step.mean_q)?,
+        })
+    }
+}
 
 /// Scalars of the last update, read back only when logged.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -645,123 +788,47 @@ pub struct UpdateMetrics {
     pub q: f32,
 }
 
+// -------------------------------------------------------------------------------------------------
+// The SAC agent: replay buffer, networks, one update program, acting programs
+// -------------------------------------------------------------------------------------------------
+
 pub struct Sac {
     pub config: SacConfig,
-    pub actor: Actor,
-    pub critic: TwinCritic,
-    pub temperature: Temperature,
+    pub nets: SacNets,
     pub buffer: ReplayBuffer,
-    pub actor_adam: Adam,
-    pub critic_adam: Adam,
-    pub alpha_adam: Adam,
-    /// u32 draw counter of the update's random streams (minibatch, policy noise).
-    pub update_counter: Tensor,
     /// Acting programs and their noise counter.
     pub acting: Acting,
     update: Program,
-    critic_loss: Tensor,
-    policy_step: PolicyStep,
+    step: SacStep,
 }
 
 impl Sac {
-    /// Builds the networks (initialised from `seed`'s `sac.init` stream), the replay buffer and
-    /// the update program.
+    /// Builds the networks (initialised from `seed`'s `<name>.init` stream), the replay buffer and
+    /// the update program: sample a minibatch from the buffer, then one [`SacStep`].
     pub fn new(device: &mut Device, name: &str, config: SacConfig, seed: u64) -> Result<Sac> {
-        let mut init = HostStream::new(seed, &format!("{name}.init"));
-        let (o, a, rows) = (config.obs_dim, config.act_dim, config.batch);
-        let actor = Actor::new(device, &format!("{name}.actor"), o, &config, &mut init)?;
-        let critic = TwinCritic::new(device, &format!("{name}.critic"), o + a, &config.hidden, &mut init)?;
-        let temperature = Temperature::new(device, name, config.init_log_alpha, config.alpha_max)?;
+        let (o, a) = (config.obs_dim, config.act_dim);
+        let nets = SacNets::new(device, name, &config, seed)?;
         let buffer = ReplayBuffer::new(device, &format!("{name}.replay"), config.buffer_capacity, o, a)?;
-        let mut actor_adam = Adam::new(device, &format!("{name}.actor.adam"))?;
-        actor_adam.add(actor.mlp.params(), AdamConfig::new(config.actor_lr));
-        let mut critic_adam = Adam::new(device, &format!("{name}.critic.adam"))?;
-        critic_adam.add(critic.online.params(), AdamConfig::new(config.critic_lr));
-        let mut alpha_adam = Adam::new(device, &format!("{name}.alpha.adam"))?;
-        alpha_adam.add([&temperature.log_alpha], AdamConfig::new(config.alpha_lr));
-        let update_counter = device.tensor_u32(&format!("{name}.update.counter"), &[1])?;
         let acting = Acting::new(device, &format!("{name}.act"), seed, "sac.noise.act")?;
-
-        // Per-update tensors, allocated once.
         let u = format!("{name}.update");
-        let batch = Minibatch::new(device, &format!("{u}.batch"), rows, o, a)?;
-        let next = actor.sample_tensors(device, &format!("{u}.next_pi"), batch.next_obs, rows)?;
-        let target_eval = critic.eval_tensors(device, &format!("{u}.q_target"), &critic.target, rows, false)?;
-        let q_eval = critic.eval_tensors(device, &format!("{u}.q"), &critic.online, rows, false)?;
-        let policy_step = PolicyStep::new(
-            device,
-            &u,
-            &actor,
-            &critic,
-            batch.obs,
-            rows,
-            config.target_entropy,
-            (seed, "sac.noise.pi"),
-        )?;
-        let t = |device: &mut Device, label: &str, shape: &[usize]| device.tensor(&format!("{u}.{label}"), shape);
-        let (alpha_log_prob, soft_value, not_done, discounted, y) = (
-            t(device, "next_alpha_log_prob", &[rows, 1])?,
-            t(device, "soft_value", &[rows, 1])?,
-            t(device, "not_done", &[rows, 1])?,
-            t(device, "discounted", &[rows, 1])?,
-            t(device, "y", &[rows, 1])?,
-        );
-        let squared_error = t(device, "squared_error", &[2, rows, 1])?;
-        let critic_loss = t(device, "critic_loss", &[1])?;
-        let inv_rows = 1.0 / rows as f32;
-
+        let batch = Minibatch::new(device, &format!("{u}.batch"), config.batch, o, a)?;
+        let step = SacStep::new(device, &u, &nets, &config, &batch, (seed, ["sac.noise.next", "sac.noise.pi"]))?;
         let update = device.program(&u, |b| {
-            temperature.record_alpha(b)?;
-            batch.record_sample(b, &buffer, update_counter, seed, "sac.minibatch")?;
-            // Critic target: y = r + γ(1 − terminated)·(min Q'(s', a') − α log π(a'|s')), a' ~ π(s').
-            actor.record_sample(b, &next, update_counter, seed, "sac.noise.next")?;
-            critic.record_eval(b, &critic.target, &target_eval, batch.next_obs, next.action)?;
-            b.binary(next.log_prob, temperature.alpha, alpha_log_prob, BinaryOp::Mul, 1.0, false)?;
-            b.binary(target_eval.q_min, alpha_log_prob, soft_value, BinaryOp::Sub, 1.0, false)?;
-            b.unary(batch.terminated, not_done, UnaryOp::Affine, -1.0, 1.0, false)?;
-            b.binary(not_done, soft_value, discounted, BinaryOp::Mul, config.gamma, false)?;
-            b.binary(batch.reward, discounted, y, BinaryOp::Add, 1.0, false)?;
-            // Critic step on Σ_i mean (Q_i(s, a) − y)².
-            critic.record_eval(b, &critic.online, &q_eval, batch.obs, batch.action)?;
-            let q = q_eval.acts.output();
-            b.binary(q, y, q_eval.acts.d_output(), BinaryOp::Sub, 2.0 * inv_rows, false)?;
-            b.binary(q, y, squared_error, BinaryOp::SquaredDiff, 2.0, false)?;
-            b.reduce_all(squared_error, critic_loss, ReduceOp::Mean, false)?;
-            critic.online.backward(b, &q_eval.acts, ParamGrads::Overwrite)?;
-            critic_adam.record_step(b)?;
-            // Actor and α steps through the updated critics, then the targets.
-            policy_step.record(b, &actor, &critic, &temperature, (&actor_adam, &alpha_adam), update_counter)?;
-            record_polyak(b, critic.target.params(), critic.online.params(), config.tau)?;
-            b.increment(update_counter)
+            batch.record_sample(b, &buffer, nets.update_counter, seed, "sac.minibatch")?;
+            step.record(b, &nets, &batch)
         })?;
-
-        Ok(Sac {
-            config,
-            actor,
-            critic,
-            temperature,
-            buffer,
-            actor_adam,
-            critic_adam,
-            alpha_adam,
-            update_counter,
-            acting,
-            update,
-            critic_loss,
-            policy_step,
-        })
+        Ok(Sac { config, nets, buffer, acting, update, step })
     }
 
     /// Every parameter: actor, online critics, target critics, log α (for checkpoints).
     pub fn params(&self) -> impl Iterator<Item = &Param> {
-        let critics = self.critic.online.params().chain(self.critic.target.params());
-        self.actor.mlp.params().chain(critics).chain([&self.temperature.log_alpha])
+        self.nets.params()
     }
 
     /// The u32 counters a resumed run needs: random-stream draws (update, acting) and Adam steps.
     pub fn counters(&self) -> [Tensor; 5] {
-        let adam = [self.actor_adam.step, self.critic_adam.step, self.alpha_adam.step];
-        [self.update_counter, self.acting.counter, adam[0], adam[1], adam[2]]
+        let [update, actor, critic, alpha] = self.nets.counters();
+        [update, self.acting.counter, actor, critic, alpha]
     }
 
     /// Queues one update (one submission on wgpu; nothing read back). The buffer must not be empty.
@@ -772,19 +839,12 @@ impl Sac {
 
     /// Reads the last update's scalars (a readback: call it only when logging).
     pub fn metrics(&self, device: &mut Device) -> Result<UpdateMetrics> {
-        let mut one = |t: Tensor| device.read(t).map(|v| v[0]);
-        Ok(UpdateMetrics {
-            critic_loss: one(self.critic_loss)?,
-            actor_loss: one(self.policy_step.actor_loss)?,
-            alpha: one(self.temperature.alpha)?,
-            log_prob: one(self.policy_step.mean_log_prob)?,
-            q: one(self.policy_step.mean_q)?,
-        })
+        self.step.metrics(device, &self.nets)
     }
 
     /// Actions for `obs` (rows × obs_dim): sampled from the policy, or tanh(mean) when
     /// `deterministic`. One upload, one program, one readback.
     pub fn act(&mut self, device: &mut Device, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
-        self.acting.act(device, &self.actor, obs, deterministic)
+        self.acting.act(device, &self.nets.actor, obs, deterministic)
     }
 }

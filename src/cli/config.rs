@@ -15,6 +15,7 @@ pub const ALGO_CONFIGS: &[AlgoEntry] = &[
     AlgoEntry::of::<crate::toy::ToyConfig>("toy"),
     AlgoEntry::of::<crate::algo::collect::CollectConfig>("collect"),
     AlgoEntry::of::<crate::algo::offline::OfflineConfig>("combo"),
+    AlgoEntry::of::<crate::algo::relce::RelceConfig>("relce"),
 ];
 
 #[derive(Debug, Subcommand)]

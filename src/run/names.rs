@@ -44,6 +44,13 @@ pub const LOSS_DYNAMICS: Metric = m("losses/dynamics", "dynamics ensemble traini
 pub const LOSS_DYNAMICS_HOLDOUT: Metric = m("losses/dynamics_holdout", "dynamics ensemble hold-out MSE");
 /// Context encoder/decoder loss (ReLCE).
 pub const LOSS_ENCODER: Metric = m("losses/encoder", "context encoder + decoder prediction loss");
+/// The encoder's one-step prediction loss (ReLCE).
+pub const LOSS_ENCODER_ONE_STEP: Metric = m("losses/encoder_one_step", "decoder one-step MSE on normalised Δs");
+/// The encoder's K-step open-loop rollout loss (ReLCE).
+pub const LOSS_ENCODER_ROLLOUT: Metric =
+    m("losses/encoder_rollout", "γ^k-weighted K-step rollout MSE on normalised Δs");
+/// The encoder's consistency loss (ReLCE): −mean cosine similarity of latents of one episode, times N.
+pub const LOSS_CONSISTENCY: Metric = m("losses/consistency", "latent consistency loss (−N at perfect alignment)");
 /// Entropy temperature α.
 pub const ALPHA: Metric = m("values/alpha", "entropy temperature");
 /// Mean Q value over the batch.

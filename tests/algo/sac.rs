@@ -50,10 +50,10 @@ fn three_updates(choice: DeviceChoice) -> (Vec<Vec<f32>>, Vec<f32>) {
         sac.update(&mut dev).unwrap();
     }
     let m = sac.metrics(&mut dev).unwrap();
-    let mut tensors: Vec<_> = sac.actor.mlp.params().map(|p| p.value).collect();
-    tensors.extend(sac.critic.online.params().map(|p| p.value));
-    tensors.extend(sac.critic.target.params().map(|p| p.value));
-    tensors.push(sac.temperature.log_alpha.value);
+    let mut tensors: Vec<_> = sac.nets.actor.mlp.params().map(|p| p.value).collect();
+    tensors.extend(sac.nets.critic.online.params().map(|p| p.value));
+    tensors.extend(sac.nets.critic.target.params().map(|p| p.value));
+    tensors.push(sac.nets.temperature.log_alpha.value);
     let params = tensors.into_iter().map(|t| dev.read(t).unwrap()).collect();
     (params, vec![m.critic_loss, m.actor_loss, m.alpha, m.log_prob, m.q])
 }
@@ -82,10 +82,10 @@ fn sac_update_is_deterministic_and_moves_every_network() {
     // Compare with the freshly initialised agent: actor, critic, target and log α all moved.
     let mut dev = Device::new(DeviceChoice::Cpu).unwrap();
     let sac = Sac::new(&mut dev, "sac", small_config(), 4).unwrap();
-    let mut initial: Vec<_> = sac.actor.mlp.params().map(|p| p.value).collect();
-    initial.extend(sac.critic.online.params().map(|p| p.value));
-    initial.extend(sac.critic.target.params().map(|p| p.value));
-    initial.push(sac.temperature.log_alpha.value);
+    let mut initial: Vec<_> = sac.nets.actor.mlp.params().map(|p| p.value).collect();
+    initial.extend(sac.nets.critic.online.params().map(|p| p.value));
+    initial.extend(sac.nets.critic.target.params().map(|p| p.value));
+    initial.push(sac.nets.temperature.log_alpha.value);
     for (k, (t, after)) in initial.into_iter().zip(&a).enumerate() {
         assert_ne!(&dev.read(t).unwrap(), after, "parameter tensor {k} did not change in three updates");
     }

@@ -1,0 +1,669 @@
+//! The ReLCE online job (SPEC §7.6 with the Decisions): a trained COMBO policy, frozen, corrected by
+//! a residual SAC agent that sees a context encoder's latent, in environments whose dynamics are
+//! drawn anew at every episode.
+//!
+//! 1. Step 0: the offline policy alone, 10 deterministic episodes in the perturbed evaluation
+//!    environments (`eval.csv` rows at step 0: the baseline ReLCE must beat).
+//! 2. Warm-up: `warmup_episodes` episodes of the stochastic offline policy, stored as trajectories,
+//!    counted in the step budget; no updates.
+//! 3. Then every episode: the offline action alone for its first H steps, afterwards
+//!    a = w·a_off + (1 − w)·a_res with a_res sampled at [s, a_off, z(last H states and actions)];
+//!    after every environment step one encoder update and one residual update on the same 64 items
+//!    (one device program). Finished episodes enter the trajectory buffer.
+//! 4. Every `eval_every` steps (and at the last): 10 deterministic episodes, perturbed.
+//!
+//! The job's state is restorable at episode ends, so checkpoints happen there: the networks, Adam
+//! moments and counters, the random streams, the environment's streams before its next reset, and the
+//! trajectory buffer. A resumed run continues exactly (the final checkpoint, taken wherever the budget
+//! ran out, only ends the run).
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::combo::ComboConfig;
+use super::encoder::{ContextEncoder, EncoderConfig};
+use super::evaluation::{eval_rows, run_episodes};
+use super::offline::OfflineConfig;
+use super::residual::{ResidualAgent, ResidualConfig};
+use super::sac::Acting;
+use super::state::{load_params, read_counters, save_params, write_counters};
+use super::trajectory::{Episode, TrajectoryBuffer};
+use crate::compute::Device;
+use crate::compute::rng::HostStream;
+use crate::data::Dataset;
+use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, PerturbationSpec, Task};
+use crate::error::{Error, Result};
+use crate::run::names::{
+    ALPHA, EPISODE_LENGTH, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR, LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER,
+    LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, NORMALIZED_RETURN, Q_MEAN,
+};
+use crate::run::{Checkpoint, Checkpointable, Run, RunArgs, RunConfig, RunSection, Snapshot, SystemInfo, Validator};
+
+/// The ReLCE job's config: `[run]`, `[offline]`, `[encoder]`, `[residual]`, `[online]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RelceConfig {
+    /// The common run section; `run.task` names the dataset the offline agent learnt from.
+    pub run: RunSection,
+    pub offline: OfflineSection,
+    #[serde(default)]
+    pub encoder: EncoderSection,
+    #[serde(default)]
+    pub residual: ResidualSection,
+    #[serde(default)]
+    pub online: OnlineSection,
+}
+
+/// `[offline]`: the trained COMBO run whose policy is corrected.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OfflineSection {
+    /// The offline run's directory (path): its `config.toml` names the task and dataset (whose Δs
+    /// statistics normalise the decoder), its newest checkpoint holds the actor.
+    pub run_dir: PathBuf,
+}
+
+/// `[encoder]`: the context encoder, decoder and their loss (SPEC §7.1–§7.3, §7.7).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EncoderSection {
+    /// H: transitions in a context window (steps, ≥ 1).
+    pub context: usize,
+    /// K: open-loop rollout steps of the multi-step loss (steps, ≥ 1).
+    pub horizon: usize,
+    /// N: windows per item, from one episode (count, ≥ 2).
+    pub windows: usize,
+    /// B: items per update, also the residual agent's batch (count, ≥ 1).
+    pub batch: usize,
+    /// Channels of the token embeddings and conv layers (count).
+    pub token_width: usize,
+    /// Kernel sizes of the conv layers (steps).
+    pub kernels: Vec<usize>,
+    /// Size of the latent z (count).
+    pub latent_dim: usize,
+    /// Decoder hidden widths (units).
+    pub decoder_hidden: Vec<usize>,
+    /// Adam learning rate over encoder and decoder.
+    pub lr: f32,
+    /// ω, the consistency loss weight (paper 0.1; the released code 0.2).
+    pub consistency_weight: f32,
+    /// γ of the γ^k weights of the K-step loss (paper 0.99; 1 is the released code's plain sum).
+    pub rollout_discount: f32,
+}
+
+impl Default for EncoderSection {
+    fn default() -> Self {
+        let c = EncoderConfig::new(1, 1);
+        EncoderSection {
+            context: c.context,
+            horizon: c.horizon,
+            windows: c.windows,
+            batch: c.batch,
+            token_width: c.token_width,
+            kernels: c.kernels,
+            latent_dim: c.latent_dim,
+            decoder_hidden: c.decoder_hidden,
+            lr: c.lr,
+            consistency_weight: c.consistency_weight,
+            rollout_discount: c.rollout_discount,
+        }
+    }
+}
+
+/// `[residual]`: the residual SAC agent (SPEC §7.5, §7.7).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ResidualSection {
+    /// Hidden widths of actor and critics (units).
+    pub hidden: Vec<usize>,
+    pub actor_lr: f32,
+    pub critic_lr: f32,
+    pub alpha_lr: f32,
+    pub gamma: f32,
+    pub tau: f32,
+    /// Upper clamp on α.
+    pub alpha_max: f32,
+    /// w: the executed action is w·a_off + (1 − w)·a_res (in [0, 1)).
+    pub offline_weight: f32,
+}
+
+impl Default for ResidualSection {
+    fn default() -> Self {
+        let c = ResidualConfig::new(1, 1, 1);
+        ResidualSection {
+            hidden: c.sac.hidden,
+            actor_lr: c.sac.actor_lr,
+            critic_lr: c.sac.critic_lr,
+            alpha_lr: c.sac.alpha_lr,
+            gamma: c.sac.gamma,
+            tau: c.sac.tau,
+            alpha_max: c.sac.alpha_max.expect("the residual agent clamps α"),
+            offline_weight: c.offline_weight,
+        }
+    }
+}
+
+/// `[online]`: the interaction schedule (SPEC §7.6, Decisions 2–4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnlineSection {
+    /// Environment steps in all, warm-up included (steps, ≥ 1).
+    pub total_steps: u64,
+    /// Episodes of the stochastic offline policy before learning (count).
+    pub warmup_episodes: u64,
+    /// Episodes the trajectory buffer keeps (count, ≥ 1).
+    pub buffer_episodes: usize,
+    /// Steps between evaluations (steps, ≥ 1).
+    pub eval_every: u64,
+    /// Deterministic episodes per evaluation (count, 1..=100).
+    pub eval_episodes: usize,
+    /// Dynamics of training and evaluation episodes: `random` (the task's training distribution),
+    /// `nominal`, or fixed ratios such as `mass=1.5,damping=0.8`.
+    pub perturbation: String,
+}
+
+impl Default for OnlineSection {
+    fn default() -> Self {
+        OnlineSection {
+            total_steps: 250_000,
+            warmup_episodes: 20,
+            buffer_episodes: TrajectoryBuffer::DEFAULT_CAPACITY,
+            eval_every: 10_000,
+            eval_episodes: 10,
+            perturbation: "random".into(),
+        }
+    }
+}
+
+impl RunConfig for RelceConfig {
+    fn run(&self) -> &RunSection {
+        &self.run
+    }
+    fn run_mut(&mut self) -> &mut RunSection {
+        &mut self.run
+    }
+    fn validate(&self, v: &mut Validator<'_>) {
+        let e = &self.encoder;
+        v.rule("offline.run_dir", !self.offline.run_dir.as_os_str().is_empty(), "expected the COMBO run's directory");
+        v.rule("encoder.context", e.context >= 1, "expected ≥ 1 step");
+        v.rule("encoder.horizon", e.horizon >= 1, "expected ≥ 1 step");
+        v.rule("encoder.windows", e.windows >= 2, "expected ≥ 2 windows (the consistency loss compares them)");
+        v.in_range("encoder.batch", e.batch, 1, 65536);
+        v.rule("encoder.token_width", e.token_width >= 1, "expected ≥ 1 channel");
+        let conv_fits = e.kernels.iter().try_fold(2 * e.context, |len, &k| (k >= 1 && len >= k).then(|| len + 1 - k));
+        v.rule(
+            "encoder.kernels",
+            conv_fits.is_some(),
+            format_args!("expected kernels ≥ 1 that fit the 2·context = {} tokens", 2 * e.context),
+        );
+        v.rule("encoder.latent_dim", e.latent_dim >= 1, "expected ≥ 1");
+        v.rule("encoder.decoder_hidden", !e.decoder_hidden.is_empty(), "expected at least one hidden layer");
+        v.in_range_open_low("encoder.lr", f64::from(e.lr), 0.0, 1.0);
+        v.rule("encoder.consistency_weight", e.consistency_weight >= 0.0, "expected ≥ 0");
+        v.in_range_open_low("encoder.rollout_discount", f64::from(e.rollout_discount), 0.0, 1.0);
+        let r = &self.residual;
+        v.rule("residual.hidden", !r.hidden.is_empty(), "expected at least one hidden layer");
+        for (key, lr) in
+            [("residual.actor_lr", r.actor_lr), ("residual.critic_lr", r.critic_lr), ("residual.alpha_lr", r.alpha_lr)]
+        {
+            v.in_range_open_low(key, f64::from(lr), 0.0, 1.0);
+        }
+        v.in_range_open_low("residual.gamma", f64::from(r.gamma), 0.0, 1.0);
+        v.in_range_open_low("residual.tau", f64::from(r.tau), 0.0, 1.0);
+        v.rule("residual.alpha_max", r.alpha_max > 0.0, "expected > 0");
+        v.rule("residual.offline_weight", (0.0..1.0).contains(&r.offline_weight), "expected a weight in [0, 1)");
+        let o = &self.online;
+        v.rule("online.total_steps", o.total_steps >= 1, "expected ≥ 1 step");
+        v.rule("online.buffer_episodes", o.buffer_episodes >= 1, "expected ≥ 1 episode");
+        v.rule("online.eval_every", o.eval_every >= 1, "expected ≥ 1 step");
+        v.in_range("online.eval_episodes", o.eval_episodes, 1, 100);
+    }
+}
+
+// -------------------------------------------------------------------------------------------------
+// The offline run this job starts from
+// -------------------------------------------------------------------------------------------------
+
+/// What the job takes from the offline run: its task, its actor's layout and checkpoint, and the
+/// dataset's Δs statistics.
+pub struct OfflineSource {
+    pub task: Task,
+    pub combo: ComboConfig,
+    pub checkpoint: PathBuf,
+    pub delta_mean: Vec<f32>,
+    pub delta_std: Vec<f32>,
+}
+
+impl OfflineSource {
+    /// Reads `<dir>/config.toml`, finds the newest checkpoint and computes the dataset's Δs statistics.
+    pub fn open(dir: &Path) -> Result<OfflineSource> {
+        let config_path = dir.join(crate::run::dir::CONFIG_FILE);
+        if !config_path.is_file() {
+            return Err(Error::Input(format!(
+                "offline.run_dir `{}`: no config.toml there; point it at a finished `relce-gpu offline` run",
+                dir.display()
+            )));
+        }
+        let src = crate::run::config::ConfigSource::read(&config_path)?;
+        let offline: OfflineConfig = crate::run::config::resolve(&src)?;
+        let checkpoint = crate::run::checkpoint::latest(&dir.join(crate::run::dir::CKPT_DIR))?.ok_or_else(|| {
+            Error::Input(format!(
+                "offline.run_dir `{}`: holds no checkpoint; finish the offline run first",
+                dir.display()
+            ))
+        })?;
+        let task = offline.task();
+        let dataset = Dataset::load(&offline.dataset_path()?, Some(task))?;
+        let deltas: Vec<f32> =
+            dataset.next_observations.data.iter().zip(&dataset.observations.data).map(|(n, s)| n - s).collect();
+        let stats = super::dynamics::Scaler::fit_unbiased(&deltas, task.obs_dim());
+        Ok(OfflineSource {
+            task,
+            combo: offline.combo_config(),
+            checkpoint,
+            delta_mean: stats.mean,
+            delta_std: stats.std,
+        })
+    }
+}
+
+impl RelceConfig {
+    fn encoder_config(&self, task: Task) -> EncoderConfig {
+        let e = &self.encoder;
+        EncoderConfig {
+            context: e.context,
+            horizon: e.horizon,
+            windows: e.windows,
+            batch: e.batch,
+            token_width: e.token_width,
+            kernels: e.kernels.clone(),
+            latent_dim: e.latent_dim,
+            decoder_hidden: e.decoder_hidden.clone(),
+            lr: e.lr,
+            consistency_weight: e.consistency_weight,
+            rollout_discount: e.rollout_discount,
+            ..EncoderConfig::new(task.obs_dim(), task.act_dim())
+        }
+    }
+
+    fn residual_config(&self, task: Task) -> ResidualConfig {
+        let r = &self.residual;
+        let mut c = ResidualConfig::new(task.obs_dim(), task.act_dim(), self.encoder.latent_dim);
+        c.sac.hidden = r.hidden.clone();
+        c.sac.batch = self.encoder.batch;
+        c.sac.actor_lr = r.actor_lr;
+        c.sac.critic_lr = r.critic_lr;
+        c.sac.alpha_lr = r.alpha_lr;
+        c.sac.gamma = r.gamma;
+        c.sac.tau = r.tau;
+        c.sac.alpha_max = Some(r.alpha_max);
+        c.offline_weight = r.offline_weight;
+        c
+    }
+
+    /// The environments' dynamics: training and evaluation episodes draw from the same spec.
+    pub fn env_config(&self, task: Task) -> Result<EnvConfig> {
+        let perturbation = PerturbationSpec::parse(&self.online.perturbation, task)
+            .map_err(|e| Error::Input(format!("online.perturbation: {e}")))?;
+        Ok(EnvConfig { perturbation, ..EnvConfig::default() })
+    }
+}
+
+// -------------------------------------------------------------------------------------------------
+// Contexts: the last H states and actions of an episode
+// -------------------------------------------------------------------------------------------------
+
+/// The last H (state, action) pairs of one episode, oldest first; zeros stand in before H steps
+/// (when the offline action is executed and the latent is not used).
+#[derive(Clone, Debug)]
+pub struct Context {
+    h: usize,
+    pairs: VecDeque<(Vec<f32>, Vec<f32>)>,
+}
+
+impl Context {
+    pub fn new(h: usize) -> Self {
+        Context { h, pairs: VecDeque::with_capacity(h + 1) }
+    }
+
+    pub fn clear(&mut self) {
+        self.pairs.clear();
+    }
+
+    /// Steps seen, capped at H.
+    pub fn len(&self) -> usize {
+        self.pairs.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.pairs.is_empty()
+    }
+
+    pub fn push(&mut self, state: &[f32], action: &[f32]) {
+        if self.pairs.len() == self.h {
+            self.pairs.pop_front();
+        }
+        self.pairs.push_back((state.to_vec(), action.to_vec()));
+    }
+
+    /// Appends the window to `states` (H × obs) and `actions` (H × act), zero-filled before H steps.
+    pub fn extend_into(&self, (obs_dim, act_dim): (usize, usize), states: &mut Vec<f32>, actions: &mut Vec<f32>) {
+        let missing = self.h - self.pairs.len();
+        states.extend(std::iter::repeat_n(0.0, missing * obs_dim));
+        actions.extend(std::iter::repeat_n(0.0, missing * act_dim));
+        for (s, a) in &self.pairs {
+            states.extend_from_slice(s);
+            actions.extend_from_slice(a);
+        }
+    }
+}
+
+/// The executed actions of `rows` environments from the agent's [a_off | a] rows: the offline
+/// action while an environment's episode has fewer than H steps, the mixed one afterwards.
+fn chosen_actions(out: &[f32], act_dim: usize, contexts: &[&Context], h: usize) -> Vec<f32> {
+    out.chunks(2 * act_dim)
+        .zip(contexts)
+        .flat_map(|(row, c)| if c.len() < h { &row[..act_dim] } else { &row[act_dim..] }.iter().copied())
+        .collect()
+}
+
+// -------------------------------------------------------------------------------------------------
+// The job
+// -------------------------------------------------------------------------------------------------
+
+/// The agent with its trajectory buffer, training environment and streams.
+pub struct Relce {
+    pub device: Device,
+    pub task: Task,
+    pub agent: ResidualAgent,
+    /// The offline actor's acting programs: stochastic for the warm-up, deterministic for step 0.
+    pub offline_acting: Acting,
+    pub trajectories: TrajectoryBuffer,
+    /// Draws the items of every update.
+    pub items: HostStream,
+    env: Env,
+    /// The environment's streams before the reset of the episode about to start (checkpointed).
+    env_rng: EnvRngState,
+    episodes: u64,
+    eval_seed: u64,
+    env_config: EnvConfig,
+}
+
+/// The JSON part of a checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct RelceState {
+    /// `ResidualAgent::counters`, then the offline acting counter.
+    counters: Vec<u32>,
+    window_stream: HostStream,
+    items: HostStream,
+    env_rng: EnvRngState,
+    episodes: u64,
+    /// Steps of each stored episode and whether the task ended it (oldest first).
+    lengths: Vec<usize>,
+    terminated: Vec<bool>,
+}
+
+const TRAJECTORIES: &str = "trajectories";
+
+impl Checkpointable for Relce {
+    fn snapshot(&mut self, with_buffers: bool) -> Result<Snapshot> {
+        let mut counters = read_counters(&mut self.device, &self.agent.counters())?;
+        counters.extend(read_counters(&mut self.device, &[self.offline_acting.counter])?);
+        let stored: Vec<&Episode> = if with_buffers { self.trajectories.episodes().collect() } else { Vec::new() };
+        let state = RelceState {
+            counters,
+            window_stream: self.agent.encoder.window_stream.clone(),
+            items: self.items.clone(),
+            env_rng: self.env_rng.clone(),
+            episodes: self.episodes,
+            lengths: stored.iter().map(|e| e.len()).collect(),
+            terminated: stored.iter().map(|e| e.terminated).collect(),
+        };
+        let mut s = Snapshot::new(&state)?;
+        let params: Vec<_> = self.agent.params().cloned().collect();
+        save_params(&mut self.device, &mut s, &params)?;
+        if with_buffers {
+            let (o, a) = (self.task.obs_dim(), self.task.act_dim());
+            let steps: usize = state.lengths.iter().sum();
+            let cat = |f: fn(&Episode) -> &[f32]| stored.iter().flat_map(|e| f(e).iter().copied()).collect::<Vec<_>>();
+            s.buffer(format!("{TRAJECTORIES}.states"), &[steps + stored.len(), o], &cat(|e| &e.states));
+            s.buffer(format!("{TRAJECTORIES}.actions"), &[steps, a], &cat(|e| &e.actions));
+            s.buffer(format!("{TRAJECTORIES}.rewards"), &[steps], &cat(|e| &e.rewards));
+        }
+        Ok(s)
+    }
+}
+
+impl Relce {
+    /// The agent around the offline run's actor, with a fresh encoder and residual networks
+    /// (from `seed`), or as `ckpt` left them.
+    pub fn new(config: &RelceConfig, mut device: Device, ckpt: Option<&Checkpoint>) -> Result<Relce> {
+        let seed = config.run.seed;
+        let source = OfflineSource::open(&config.offline.run_dir)?;
+        let task = source.task;
+        let offline = ResidualAgent::offline_actor(&mut device, &source.combo.actor_config())?;
+        let offline_ckpt = Checkpoint::load(&source.checkpoint)?;
+        load_params(&mut device, &offline_ckpt, offline.mlp.params())?;
+        let encoder = ContextEncoder::new(
+            &mut device,
+            "encoder",
+            config.encoder_config(task),
+            source.delta_mean,
+            source.delta_std,
+            seed,
+        )?;
+        let agent = ResidualAgent::new(&mut device, config.residual_config(task), offline, encoder, seed)?;
+        let offline_acting = Acting::new(&mut device, "offline.act", seed, "relce.noise.warmup")?;
+        let env_config = config.env_config(task)?;
+        let env = Env::new(task, &env_config, seed, 0)?;
+        let env_rng = env.rng_state().clone();
+        let mut job = Relce {
+            device,
+            task,
+            agent,
+            offline_acting,
+            trajectories: TrajectoryBuffer::new(task.obs_dim(), task.act_dim(), config.online.buffer_episodes),
+            items: HostStream::new(seed, "relce.items"),
+            env,
+            env_rng,
+            episodes: 0,
+            eval_seed: seed.wrapping_add(1_000_003),
+            env_config,
+        };
+        if let Some(c) = ckpt {
+            job.restore(c)?;
+        }
+        Ok(job)
+    }
+
+    fn restore(&mut self, ckpt: &Checkpoint) -> Result<()> {
+        let state: RelceState = ckpt.state()?;
+        let params: Vec<_> = self.agent.params().cloned().collect();
+        load_params(&mut self.device, ckpt, &params)?;
+        let mut tensors = self.agent.counters().to_vec();
+        tensors.push(self.offline_acting.counter);
+        write_counters(&mut self.device, &tensors, &state.counters)?;
+        self.agent.encoder.window_stream = state.window_stream;
+        self.items = state.items;
+        self.env_rng = state.env_rng;
+        self.env.set_rng_state(self.env_rng.clone());
+        self.episodes = state.episodes;
+        if ckpt.has_buffers() && !state.lengths.is_empty() {
+            let (o, a) = (self.task.obs_dim(), self.task.act_dim());
+            let steps: usize = state.lengths.iter().sum();
+            let n = state.lengths.len();
+            let states = ckpt.buffer(&format!("{TRAJECTORIES}.states"), &[steps + n, o])?;
+            let actions = ckpt.buffer(&format!("{TRAJECTORIES}.actions"), &[steps, a])?;
+            let rewards = ckpt.buffer(&format!("{TRAJECTORIES}.rewards"), &[steps])?;
+            let (mut s0, mut t0) = (0, 0);
+            for (&t, &terminated) in state.lengths.iter().zip(&state.terminated) {
+                self.trajectories.push(Episode {
+                    states: states[s0 * o..(s0 + t + 1) * o].to_vec(),
+                    actions: actions[t0 * a..(t0 + t) * a].to_vec(),
+                    rewards: rewards[t0..t0 + t].to_vec(),
+                    terminated,
+                })?;
+                s0 += t + 1;
+                t0 += t;
+            }
+        }
+        Ok(())
+    }
+
+    /// `episodes` deterministic episodes of the offline policy alone in the perturbed evaluation
+    /// environments (the same perturbations every evaluation sees).
+    pub fn evaluate_offline(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
+        let (acting, actor) = (&mut self.offline_acting, &self.agent.offline);
+        run_episodes(&mut self.device, self.task, &self.env_config, self.eval_seed, episodes, |d, obs, _| {
+            acting.act(d, actor, obs, true)
+        })
+    }
+
+    /// `episodes` deterministic ReLCE episodes in the perturbed evaluation environments.
+    pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
+        let (o, a, h) = (self.task.obs_dim(), self.task.act_dim(), self.agent.encoder.config.context);
+        let mut contexts = vec![Context::new(h); episodes];
+        let agent = &mut self.agent;
+        let (mut states, mut actions) = (Vec::new(), Vec::new());
+        run_episodes(&mut self.device, self.task, &self.env_config, self.eval_seed, episodes, |d, obs, steps| {
+            (states.clear(), actions.clear());
+            for (c, &t) in contexts.iter_mut().zip(steps) {
+                if t == 0 {
+                    c.clear();
+                }
+                c.extend_into((o, a), &mut states, &mut actions);
+            }
+            let out = agent.act(d, obs, (&states, &actions), true)?;
+            let refs: Vec<&Context> = contexts.iter().collect();
+            let chosen = chosen_actions(&out, a, &refs, h);
+            for ((c, s), act) in contexts.iter_mut().zip(obs.chunks(o)).zip(chosen.chunks(a)) {
+                c.push(s, act);
+            }
+            Ok(chosen)
+        })
+    }
+}
+
+/// Runs the ReLCE job to completion (or until a signal or divergence stops it).
+pub fn run(args: &RunArgs) -> Result<()> {
+    let metrics = [
+        LOSS_ENCODER,
+        LOSS_ENCODER_ONE_STEP,
+        LOSS_ENCODER_ROLLOUT,
+        LOSS_CONSISTENCY,
+        LOSS_CRITIC,
+        LOSS_ACTOR,
+        ALPHA,
+        Q_MEAN,
+        EPISODIC_RETURN,
+        EPISODE_LENGTH,
+        EVAL_RETURN,
+        NORMALIZED_RETURN,
+    ];
+    let (mut run, ckpt) = Run::<RelceConfig>::open(args, SystemInfo::default(), &metrics)?;
+    let config = run.config().clone();
+    let device = Device::new(config.run.device)?;
+    let info = device.info();
+    run.set_system(SystemInfo {
+        backend: info.backend.clone(),
+        adapter: info.adapter.clone(),
+        driver: info.driver.clone(),
+        mujoco_version: Some(crate::env::mujoco_version().to_string()),
+        ..SystemInfo::default()
+    })?;
+    let mut job = Relce::new(&config, device, ckpt.as_ref())?;
+    let task = job.task;
+    let o = &config.online;
+    let (obs_dim, act_dim) = (task.obs_dim(), task.act_dim());
+    let c = job.agent.encoder.config.clone();
+    let h = c.context;
+
+    run.begin(o.total_steps);
+    let mut step = run.start_step();
+    let evaluate = |run: &mut Run<RelceConfig>, step: u64, episodes: &[EpisodeSummary]| -> Result<()> {
+        let summary = run.log_eval(step, &eval_rows(episodes))?;
+        run.log(step, &[(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
+    };
+    if step == 0 {
+        let episodes = job.evaluate_offline(o.eval_episodes)?;
+        evaluate(&mut run, 0, &episodes)?;
+        let score =
+            task.normalized_score(episodes.iter().map(|e| e.episode_return).sum::<f64>() / episodes.len() as f64);
+        run.println(&format!("offline policy alone under `{}`: normalised score {score:.1}", o.perturbation));
+    }
+    let mut obs64 = vec![0.0f64; obs_dim];
+    let mut context = Context::new(h);
+    let (mut ctx_states, mut ctx_actions) = (Vec::with_capacity(h * obs_dim), Vec::with_capacity(h * act_dim));
+    while step < o.total_steps {
+        // ---- one episode
+        job.env.set_rng_state(job.env_rng.clone());
+        let first: Vec<f32> = job.env.reset().iter().map(|&v| v as f32).collect();
+        let warmup = job.episodes < o.warmup_episodes;
+        let mut episode = Episode { states: first, actions: Vec::new(), rewards: Vec::new(), terminated: false };
+        context.clear();
+        let ended = loop {
+            let obs = &episode.states[episode.states.len() - obs_dim..];
+            let action: Vec<f32> = if warmup {
+                job.offline_acting.act(&mut job.device, &job.agent.offline, obs, false)?
+            } else {
+                (ctx_states.clear(), ctx_actions.clear());
+                context.extend_into((obs_dim, act_dim), &mut ctx_states, &mut ctx_actions);
+                let out = job.agent.act(&mut job.device, obs, (&ctx_states, &ctx_actions), false)?;
+                chosen_actions(&out, act_dim, &[&context], h)
+            };
+            context.push(obs, &action);
+            let action64: Vec<f64> = action.iter().map(|&v| f64::from(v)).collect();
+            let info = job.env.step_into(&action64, &mut obs64)?;
+            episode.actions.extend_from_slice(&action);
+            episode.rewards.push(info.reward as f32);
+            episode.states.extend(obs64.iter().map(|&v| v as f32));
+            step += 1;
+            if !warmup {
+                let items = job.trajectories.sample(&mut job.items, c.batch, c.windows, c.window_rows());
+                job.agent.update(&mut job.device, &items)?;
+                if run.is_log_step(step) {
+                    let e = job.agent.encoder.metrics(&mut job.device)?;
+                    let m = job.agent.metrics(&mut job.device)?;
+                    run.log(
+                        step,
+                        &[
+                            (LOSS_ENCODER, f64::from(e.total)),
+                            (LOSS_ENCODER_ONE_STEP, f64::from(e.one_step)),
+                            (LOSS_ENCODER_ROLLOUT, f64::from(e.rollout)),
+                            (LOSS_CONSISTENCY, f64::from(e.consistency)),
+                            (LOSS_CRITIC, f64::from(m.critic_loss)),
+                            (LOSS_ACTOR, f64::from(m.actor_loss)),
+                            (ALPHA, f64::from(m.alpha)),
+                            (Q_MEAN, f64::from(m.q)),
+                        ],
+                    )?;
+                }
+            }
+            if step.is_multiple_of(o.eval_every) || step == o.total_steps {
+                let episodes = job.evaluate(o.eval_episodes)?;
+                evaluate(&mut run, step, &episodes)?;
+            }
+            run.advance(step);
+            if info.terminated || info.truncated {
+                episode.terminated = info.terminated;
+                break true;
+            }
+            if step >= o.total_steps {
+                break false;
+            }
+        };
+        if !ended {
+            break;
+        }
+        let summary = job.env.episode_summary();
+        job.trajectories.push(episode)?;
+        job.episodes += 1;
+        job.env_rng = job.env.rng_state().clone();
+        run.log(step, &[(EPISODIC_RETURN, summary.episode_return), (EPISODE_LENGTH, f64::from(summary.length))])?;
+        run.end_step(step, &mut job)?;
+    }
+    run.finish(step, &mut job)?;
+    Ok(())
+}

@@ -12,6 +12,7 @@ pub mod data;
 pub mod env;
 pub mod error;
 pub mod nn;
+pub mod plot;
 pub mod run;
 pub mod toy;
 

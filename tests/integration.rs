@@ -18,3 +18,6 @@ mod env;
 
 /// Offline datasets (issue 5): HDF5 round trip, h5py-written D4RL-style files, errors, statistics, `data inspect`.
 mod data;
+
+/// Figures: line charts, box plots and panel grids as SVG and PNG, box-plot statistics, errors.
+mod plot;

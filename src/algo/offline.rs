@@ -462,7 +462,7 @@ fn write_dynamics_csv(path: &std::path::Path, report: &TrainReport) -> Result<()
         writeln!(text, "{},{},{},{}", e.epoch, e.train_loss, e.holdout_elites, holdout.join(","))
             .expect("writing to memory");
     }
-    crate::run::dir::write_atomic(path, &String::from_utf8(text).expect("ASCII"))
+    crate::run::dir::write_atomic(path, text)
 }
 
 /// Runs the offline job to completion (or until a signal or divergence stops it).

@@ -177,13 +177,13 @@ pub fn newest_auto_dir(root: &Path, task: &str, algo: &str, seed: u64) -> Result
     Ok(found.pop())
 }
 
-/// Writes `text` to `path` through a temporary file, fsync and rename.
-pub fn write_atomic(path: &Path, text: &str) -> Result<()> {
+/// Writes `contents` (text or bytes) to `path` through a temporary file, fsync and rename.
+pub fn write_atomic(path: &Path, contents: impl AsRef<[u8]>) -> Result<()> {
     let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
     let write = || -> std::io::Result<()> {
         use std::io::Write;
         let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(text.as_bytes())?;
+        f.write_all(contents.as_ref())?;
         f.sync_all()?;
         std::fs::rename(&tmp, path)
     };

@@ -38,6 +38,9 @@ enum Command {
     Collect(crate::run::RunArgs),
     /// Train COMBO on an offline dataset (dynamics ensemble, then conservative policy optimisation).
     Offline(OfflineArgs),
+    /// The whole pipeline: dataset → COMBO → ReLCE, each stage reused while its config is unchanged
+    /// (no flags: the InvertedPendulum quickstart).
+    Train(crate::pipeline::TrainArgs),
     /// Fine-tune online with ReLCE (context encoder + residual SAC) from a trained COMBO run.
     Relce(crate::run::RunArgs),
     /// Check or print run configs.
@@ -82,6 +85,10 @@ pub fn run() -> anyhow::Result<ExitCode> {
                 args.run.overrides.set.push(format!("dynamics.path={quoted}"));
             }
             crate::algo::offline::run(&args.run)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Train(args) => {
+            crate::pipeline::run(&args)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Relce(args) => {

@@ -12,7 +12,9 @@ pub mod data;
 pub mod env;
 pub mod error;
 pub mod nn;
+pub mod pipeline;
 pub mod plot;
+pub mod report;
 pub mod run;
 pub mod toy;
 

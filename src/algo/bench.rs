@@ -1,6 +1,7 @@
 //! Algorithm benchmarks: whole update steps on a device at given shapes, timed with a sync before
-//! the clock stops (`relce-gpu bench sac-update`, `relce-gpu bench combo-update`), and the dynamics
-//! ensemble's training epoch and model rollout (part of `bench combo-update`).
+//! the clock stops (`relce-gpu bench sac-update`, `relce-gpu bench combo-update`), the dynamics
+//! ensemble's training epoch and model rollout (part of `bench combo-update`), and whole ReLCE online
+//! steps (`relce-gpu bench relce-step`).
 
 use std::time::{Duration, Instant};
 
@@ -8,11 +9,15 @@ use serde::Serialize;
 
 use super::combo::{Combo, ComboConfig};
 use super::dynamics::{DynamicsConfig, EnsembleDynamics, UniformActions};
-use super::sac::{ReplayBuffer, Sac, SacConfig, Transitions};
+use super::encoder::{ContextEncoder, EncoderConfig};
+use super::relce::Interaction;
+use super::residual::{ResidualAgent, ResidualConfig};
+use super::sac::{Acting, ReplayBuffer, Sac, SacConfig, Transitions};
+use super::trajectory::{Episode, TrajectoryBuffer};
 use crate::Result;
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
-use crate::env::Task;
+use crate::env::{Env, EnvConfig, PerturbationSpec, Task};
 
 /// One measured update benchmark.
 #[derive(Clone, Debug, Serialize)]
@@ -49,7 +54,11 @@ pub fn random_transitions(
 
 /// Runs `step` for at least 5 times and `budget` after 3 warm-up runs, syncing every 8 runs (so
 /// the queue stays short) and before the clock stops; returns the runs and the seconds they took.
-fn time_steps(device: &mut Device, budget: Duration, step: impl Fn(&mut Device) -> Result<()>) -> Result<(usize, f64)> {
+fn time_steps(
+    device: &mut Device,
+    budget: Duration,
+    mut step: impl FnMut(&mut Device) -> Result<()>,
+) -> Result<(usize, f64)> {
     for _ in 0..3 {
         step(device)?;
     }
@@ -92,6 +101,49 @@ pub fn combo_update(device: &mut Device, config: ComboConfig, budget: Duration) 
     let combo = Combo::new(device, "bench.combo", config.clone(), &real, &model, 0)?;
     let (steps, seconds) = time_steps(device, budget, |device| combo.update(device))?;
     Ok(record(device, "combo-update", config.batch, obs, act, config.hidden, steps, seconds))
+}
+
+/// ReLCE online steps per second in `task` (training perturbations): the ReLCE action (one acting
+/// program, one readback), one environment step, the sampling of B items on the host, and the
+/// encoder + residual update (one program). The offline actor (`offline_hidden`) is freshly
+/// initialised and the trajectory buffer holds 20 random episodes of 200 steps: the work per step
+/// does not depend on the values.
+pub fn relce_step(
+    device: &mut Device,
+    task: Task,
+    (encoder, residual, offline_hidden): (EncoderConfig, ResidualConfig, Vec<usize>),
+    budget: Duration,
+) -> Result<UpdateRecord> {
+    let (obs, act) = (task.obs_dim(), task.act_dim());
+    let offline_config = SacConfig { hidden: offline_hidden, ..SacConfig::new(obs, act) };
+    let offline = ResidualAgent::offline_actor(device, &offline_config)?;
+    let (batch, hidden) = (encoder.batch, residual.sac.hidden.clone());
+    let c = encoder.clone();
+    let encoder = ContextEncoder::new(device, "bench.encoder", encoder, vec![0.0; obs], vec![1.0; obs], 0)?;
+    let mut agent = ResidualAgent::new(device, residual, offline, encoder, 0)?;
+    let mut acting = Acting::new(device, "bench.offline.act", 0, "bench.noise")?;
+    let mut stream = HostStream::new(0, "bench.episodes");
+    let mut trajectories = TrajectoryBuffer::new(obs, act, TrajectoryBuffer::DEFAULT_CAPACITY);
+    for _ in 0..20 {
+        let t = 200;
+        let mut values = |n: usize| (0..n).map(|_| stream.uniform(-1.0, 1.0)).collect::<Vec<f32>>();
+        let (states, actions, rewards) = (values((t + 1) * obs), values(t * act), values(t));
+        trajectories.push(Episode { states, actions, rewards, terminated: false })?;
+    }
+    let env_config = EnvConfig { perturbation: PerturbationSpec::training(task), ..EnvConfig::default() };
+    let mut interaction = Interaction::new(Env::new(task, &env_config, 0, 0)?, c.context);
+    interaction.reset();
+    let mut items = HostStream::new(0, "bench.items");
+    let (steps, seconds) = time_steps(device, budget, |device| {
+        let info = interaction.step(device, &mut agent, &mut acting, false)?;
+        if info.terminated || info.truncated {
+            interaction.finish();
+            interaction.reset();
+        }
+        let batch = trajectories.sample(&mut items, c.batch, c.windows, c.window_rows());
+        agent.update(device, &batch)
+    })?;
+    Ok(record(device, "relce-step", batch, obs, act, hidden, steps, seconds))
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -369,6 +369,87 @@ fn chosen_actions(out: &[f32], act_dim: usize, contexts: &[&Context], h: usize) 
         .collect()
 }
 
+/// The training environment and the episode in progress: what one environment step of ReLCE does
+/// between two updates (shared with `bench relce-step`).
+pub struct Interaction {
+    pub env: Env,
+    /// The environment's streams before the next reset (checkpointed at episode ends).
+    pub env_rng: EnvRngState,
+    episode: Episode,
+    context: Context,
+    obs64: Vec<f64>,
+    action64: Vec<f64>,
+    ctx_states: Vec<f32>,
+    ctx_actions: Vec<f32>,
+}
+
+impl Interaction {
+    /// `env` before its first reset, with an H-step context.
+    pub fn new(env: Env, h: usize) -> Self {
+        let (o, a) = (env.task().obs_dim(), env.task().act_dim());
+        Interaction {
+            env_rng: env.rng_state().clone(),
+            env,
+            episode: Episode { states: Vec::new(), actions: Vec::new(), rewards: Vec::new(), terminated: false },
+            context: Context::new(h),
+            obs64: vec![0.0; o],
+            action64: Vec::with_capacity(a),
+            ctx_states: Vec::with_capacity(h * o),
+            ctx_actions: Vec::with_capacity(h * a),
+        }
+    }
+
+    /// Starts an episode from the saved streams (a new perturbation and initial state).
+    pub fn reset(&mut self) {
+        self.env.set_rng_state(self.env_rng.clone());
+        let first = self.env.reset();
+        let e = &mut self.episode;
+        (e.states.clear(), e.actions.clear(), e.rewards.clear());
+        e.states.extend(first.iter().map(|&v| v as f32));
+        e.terminated = false;
+        self.context.clear();
+    }
+
+    /// One environment step: during the warm-up the offline policy's sample, afterwards the offline
+    /// action for the first H steps and the mixed ReLCE action (residual sampled) from then on.
+    pub fn step(
+        &mut self,
+        device: &mut Device,
+        agent: &mut ResidualAgent,
+        offline_acting: &mut Acting,
+        warmup: bool,
+    ) -> Result<crate::env::StepInfo> {
+        let (o, a) = (self.obs64.len(), agent.offline.act_dim);
+        let h = agent.encoder.config.context;
+        let obs = &self.episode.states[self.episode.states.len() - o..];
+        let action = if warmup {
+            offline_acting.act(device, &agent.offline, obs, false)?
+        } else {
+            (self.ctx_states.clear(), self.ctx_actions.clear());
+            self.context.extend_into((o, a), &mut self.ctx_states, &mut self.ctx_actions);
+            let out = agent.act(device, obs, (&self.ctx_states, &self.ctx_actions), false)?;
+            chosen_actions(&out, a, &[&self.context], h)
+        };
+        self.context.push(obs, &action);
+        self.action64.clear();
+        self.action64.extend(action.iter().map(|&v| f64::from(v)));
+        let info = self.env.step_into(&self.action64, &mut self.obs64)?;
+        let e = &mut self.episode;
+        e.actions.extend_from_slice(&action);
+        e.rewards.push(info.reward as f32);
+        e.states.extend(self.obs64.iter().map(|&v| v as f32));
+        e.terminated = info.terminated;
+        Ok(info)
+    }
+
+    /// The episode that just ended (the environment's streams are kept for the next reset).
+    pub fn finish(&mut self) -> Episode {
+        self.env_rng = self.env.rng_state().clone();
+        let empty = Episode { states: Vec::new(), actions: Vec::new(), rewards: Vec::new(), terminated: false };
+        std::mem::replace(&mut self.episode, empty)
+    }
+}
+
 // -------------------------------------------------------------------------------------------------
 // The job
 // -------------------------------------------------------------------------------------------------
@@ -383,9 +464,7 @@ pub struct Relce {
     pub trajectories: TrajectoryBuffer,
     /// Draws the items of every update.
     pub items: HostStream,
-    env: Env,
-    /// The environment's streams before the reset of the episode about to start (checkpointed).
-    env_rng: EnvRngState,
+    pub interaction: Interaction,
     episodes: u64,
     eval_seed: u64,
     env_config: EnvConfig,
@@ -416,7 +495,7 @@ impl Checkpointable for Relce {
             counters,
             window_stream: self.agent.encoder.window_stream.clone(),
             items: self.items.clone(),
-            env_rng: self.env_rng.clone(),
+            env_rng: self.interaction.env_rng.clone(),
             episodes: self.episodes,
             lengths: stored.iter().map(|e| e.len()).collect(),
             terminated: stored.iter().map(|e| e.terminated).collect(),
@@ -457,8 +536,8 @@ impl Relce {
         let agent = ResidualAgent::new(&mut device, config.residual_config(task), offline, encoder, seed)?;
         let offline_acting = Acting::new(&mut device, "offline.act", seed, "relce.noise.warmup")?;
         let env_config = config.env_config(task)?;
-        let env = Env::new(task, &env_config, seed, 0)?;
-        let env_rng = env.rng_state().clone();
+        let h = config.encoder.context;
+        let interaction = Interaction::new(Env::new(task, &env_config, seed, 0)?, h);
         let mut job = Relce {
             device,
             task,
@@ -466,8 +545,7 @@ impl Relce {
             offline_acting,
             trajectories: TrajectoryBuffer::new(task.obs_dim(), task.act_dim(), config.online.buffer_episodes),
             items: HostStream::new(seed, "relce.items"),
-            env,
-            env_rng,
+            interaction,
             episodes: 0,
             eval_seed: seed.wrapping_add(1_000_003),
             env_config,
@@ -487,8 +565,7 @@ impl Relce {
         write_counters(&mut self.device, &tensors, &state.counters)?;
         self.agent.encoder.window_stream = state.window_stream;
         self.items = state.items;
-        self.env_rng = state.env_rng;
-        self.env.set_rng_state(self.env_rng.clone());
+        self.interaction.env_rng = state.env_rng;
         self.episodes = state.episodes;
         if ckpt.has_buffers() && !state.lengths.is_empty() {
             let (o, a) = (self.task.obs_dim(), self.task.act_dim());
@@ -576,9 +653,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let mut job = Relce::new(&config, device, ckpt.as_ref())?;
     let task = job.task;
     let o = &config.online;
-    let (obs_dim, act_dim) = (task.obs_dim(), task.act_dim());
     let c = job.agent.encoder.config.clone();
-    let h = c.context;
 
     run.begin(o.total_steps);
     let mut step = run.start_step();
@@ -593,32 +668,12 @@ pub fn run(args: &RunArgs) -> Result<()> {
             task.normalized_score(episodes.iter().map(|e| e.episode_return).sum::<f64>() / episodes.len() as f64);
         run.println(&format!("offline policy alone under `{}`: normalised score {score:.1}", o.perturbation));
     }
-    let mut obs64 = vec![0.0f64; obs_dim];
-    let mut context = Context::new(h);
-    let (mut ctx_states, mut ctx_actions) = (Vec::with_capacity(h * obs_dim), Vec::with_capacity(h * act_dim));
     while step < o.total_steps {
         // ---- one episode
-        job.env.set_rng_state(job.env_rng.clone());
-        let first: Vec<f32> = job.env.reset().iter().map(|&v| v as f32).collect();
+        job.interaction.reset();
         let warmup = job.episodes < o.warmup_episodes;
-        let mut episode = Episode { states: first, actions: Vec::new(), rewards: Vec::new(), terminated: false };
-        context.clear();
         let ended = loop {
-            let obs = &episode.states[episode.states.len() - obs_dim..];
-            let action: Vec<f32> = if warmup {
-                job.offline_acting.act(&mut job.device, &job.agent.offline, obs, false)?
-            } else {
-                (ctx_states.clear(), ctx_actions.clear());
-                context.extend_into((obs_dim, act_dim), &mut ctx_states, &mut ctx_actions);
-                let out = job.agent.act(&mut job.device, obs, (&ctx_states, &ctx_actions), false)?;
-                chosen_actions(&out, act_dim, &[&context], h)
-            };
-            context.push(obs, &action);
-            let action64: Vec<f64> = action.iter().map(|&v| f64::from(v)).collect();
-            let info = job.env.step_into(&action64, &mut obs64)?;
-            episode.actions.extend_from_slice(&action);
-            episode.rewards.push(info.reward as f32);
-            episode.states.extend(obs64.iter().map(|&v| v as f32));
+            let info = job.interaction.step(&mut job.device, &mut job.agent, &mut job.offline_acting, warmup)?;
             step += 1;
             if !warmup {
                 let items = job.trajectories.sample(&mut job.items, c.batch, c.windows, c.window_rows());
@@ -647,7 +702,6 @@ pub fn run(args: &RunArgs) -> Result<()> {
             }
             run.advance(step);
             if info.terminated || info.truncated {
-                episode.terminated = info.terminated;
                 break true;
             }
             if step >= o.total_steps {
@@ -657,10 +711,9 @@ pub fn run(args: &RunArgs) -> Result<()> {
         if !ended {
             break;
         }
-        let summary = job.env.episode_summary();
-        job.trajectories.push(episode)?;
+        let summary = job.interaction.env.episode_summary();
+        job.trajectories.push(job.interaction.finish())?;
         job.episodes += 1;
-        job.env_rng = job.env.rng_state().clone();
         run.log(step, &[(EPISODIC_RETURN, summary.episode_return), (EPISODE_LENGTH, f64::from(summary.length))])?;
         run.end_step(step, &mut job)?;
     }

@@ -20,6 +20,9 @@ pub enum BenchCommand {
     /// Whole COMBO gradient steps (real + model minibatches, actor, α, TD + CQL critics, Polyak) per
     /// second; optionally a dynamics training epoch and a model rollout.
     ComboUpdate(ComboUpdateArgs),
+    /// Whole ReLCE online steps per second: the acting program, one environment step, one encoder
+    /// update and one residual SAC update (one program), at the task's shapes and SPEC's sizes.
+    RelceStep(RelceStepArgs),
     /// Environment steps/s, single and vectorised, next to a bare `mj_step` loop.
     Env(super::env::BenchEnvArgs),
 }
@@ -46,6 +49,22 @@ pub struct SacUpdateArgs {
     json: bool,
     /// Seconds of timed updates.
     #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+}
+
+#[derive(Debug, Args)]
+pub struct RelceStepArgs {
+    /// Where the updates run.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    device: DeviceChoice,
+    /// The environment: hopper, walker2d, halfcheetah or invertedpendulum.
+    #[arg(long, default_value = "hopper")]
+    task: String,
+    /// Print one JSON record instead of a line of text.
+    #[arg(long)]
+    json: bool,
+    /// Seconds of timed steps.
+    #[arg(long, default_value_t = 5.0)]
     seconds: f64,
 }
 
@@ -107,6 +126,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::Kernels(args) => kernels(args),
         BenchCommand::SacUpdate(args) => sac_update(args),
         BenchCommand::ComboUpdate(args) => combo_update(args),
+        BenchCommand::RelceStep(args) => relce_step(args),
         BenchCommand::Env(args) => super::env::run_bench(args),
     }
 }
@@ -199,6 +219,20 @@ fn combo_update(args: ComboUpdateArgs) -> anyhow::Result<ExitCode> {
             );
         }
     }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn relce_step(args: RelceStepArgs) -> anyhow::Result<ExitCode> {
+    let budget = positive_seconds(args.seconds)?;
+    let task: crate::env::Task = args.task.parse()?;
+    let mut device = Device::new(args.device)?;
+    eprintln!("device: {}", device.info());
+    let (o, a) = (task.obs_dim(), task.act_dim());
+    let encoder = crate::algo::encoder::EncoderConfig::new(o, a);
+    let residual = crate::algo::residual::ResidualConfig::new(o, a, encoder.latent_dim);
+    let offline_hidden = crate::algo::combo::ComboConfig::new(o, a).hidden;
+    let record = crate::algo::bench::relce_step(&mut device, task, (encoder, residual, offline_hidden), budget)?;
+    print_record(&record, args.json, "step")?;
     Ok(ExitCode::SUCCESS)
 }
 

@@ -4,8 +4,8 @@
 //!
 //! Matrix products go through faer (`private-gemm-x86`: AVX-512 or AVX2 kernels chosen at run
 //! time, plus its matrix-vector and rank-1 paths for N = 1 and K = 1) on safe row- or
-//! column-major views; every product the program builder records has one unit stride. Conv taps
-//! with K > 1 have none and take matrixmultiply's any-stride sgemm (via ndarray's views).
+//! column-major views; every product the program builder records has one unit stride, and a conv is
+//! one product of its im2col rows (B·L_out, C_in·K) with Wᵀ.
 //! Products run on one thread: on the 2-core machines this targets, two threads cost faer 25–35 %
 //! more CPU per flop at 256³ and lost to one thread at every RL shape (and at 1024³) whenever the
 //! other core was busy, and a fixed single thread keeps each element's summation order
@@ -13,7 +13,6 @@
 
 use faer::linalg::matmul::matmul as matmul_into;
 use faer::{Accum, MatMut, MatRef, Par};
-use ndarray::{ArrayView2, ArrayViewMut2, ShapeBuilder};
 
 use super::device::{Backend, BackendInfo, DType, TensorInfo};
 use super::kernel::{Activation, BinaryOp, Broadcast, BufferId, Distribution, Kernel, Matmul, ReduceOp, UnaryOp};
@@ -24,11 +23,15 @@ use crate::Result;
 pub(crate) struct CpuBackend {
     buffers: Vec<Vec<u32>>,
     programs: Vec<Vec<Kernel>>,
+    /// The conv kernels' im2col rows and products, kept between runs so that a step allocates
+    /// nothing once the largest conv has run.
+    conv_cols: Vec<f32>,
+    conv_rows: Vec<f32>,
 }
 
 impl CpuBackend {
     pub(crate) fn new() -> Self {
-        CpuBackend { buffers: Vec::new(), programs: Vec::new() }
+        CpuBackend { buffers: Vec::new(), programs: Vec::new(), conv_cols: Vec::new(), conv_rows: Vec::new() }
     }
 
     fn f(&self, id: BufferId) -> &[f32] {
@@ -147,14 +150,16 @@ impl CpuBackend {
                 let mut pre_out = pre.map(|p| self.take(p));
                 let ys: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
                 let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
-                // y[b] (C_out, L_out) = Σ_k W[:, :, k] · x[b][:, k..k + L_out], one gemm per (b, k).
-                for b in 0..conv.batch {
-                    for k in 0..conv.kernel {
-                        conv.tap_forward(b, k, k > 0).run(self.f(w), self.f(x), ys);
-                    }
-                }
+                // One product over every output position: rows (b, t) of im2col(x) times Wᵀ, then
+                // (b, t, o) → (b, o, t).
+                let buffers = &self.buffers;
+                let f = |id: BufferId| -> &[f32] { bytemuck::cast_slice(&buffers[id as usize]) };
+                conv.im2col(f(x), &mut self.conv_cols);
+                resize(&mut self.conv_rows, conv.positions() * conv.c_out);
+                conv.forward().run(&self.conv_cols, f(w), &mut self.conv_rows);
+                conv.rows_to_channels(&self.conv_rows, ys);
                 let pre_slice = pre_out.as_mut().map(|p| bytemuck::cast_slice_mut::<u32, f32>(p));
-                epilogue(ys, bias.map(|b| (self.f(b), BiasLayout::PerRun(conv.l_out))), pre_slice, act);
+                epilogue(ys, bias.map(|b| (f(b), BiasLayout::PerRun(conv.l_out))), pre_slice, act);
                 self.put(y, out);
                 if let (Some(id), Some(p)) = (pre, pre_out) {
                     self.put(id, p);
@@ -164,15 +169,16 @@ impl CpuBackend {
                 let mut out = self.take(dx);
                 let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
                 let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
+                // d(im2col rows) = dy as rows (b, t) times W, scattered back onto dx.
+                let buffers = &self.buffers;
+                let f = |id: BufferId| -> &[f32] { bytemuck::cast_slice(&buffers[id as usize]) };
+                conv.channels_to_rows(f(dy), &mut self.conv_rows);
+                resize(&mut self.conv_cols, conv.positions() * conv.c_in * conv.kernel);
+                conv.backward_input().run(&self.conv_rows, f(w), &mut self.conv_cols);
                 if !accumulate {
                     d.fill(0.0);
                 }
-                // dx[b][:, k..k + L_out] += W[:, :, k]ᵀ · dy[b].
-                for b in 0..conv.batch {
-                    for k in 0..conv.kernel {
-                        conv.tap_backward_input(b, k).run(self.f(w), self.f(dy), d);
-                    }
-                }
+                conv.col2im_add(&self.conv_cols, d);
                 self.put(dx, out);
             }
             Kernel::Conv1dBackwardWeight { dy, x, dw, d_bias, batch, c_in, c_out, len_in, kernel, accumulate } => {
@@ -180,14 +186,14 @@ impl CpuBackend {
                 let mut db_out = d_bias.map(|b| self.take(b));
                 let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
                 let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
-                // dw[:, :, k] (+)= Σ_b dy[b] · x[b][:, k..k + L_out]ᵀ, b increasing.
-                for b in 0..conv.batch {
-                    for k in 0..conv.kernel {
-                        conv.tap_backward_weight(b, k, accumulate || b > 0).run(self.f(dy), self.f(x), d);
-                    }
-                }
+                // dW (+)= (dy as rows (b, t))ᵀ · im2col(x).
+                let buffers = &self.buffers;
+                let f = |id: BufferId| -> &[f32] { bytemuck::cast_slice(&buffers[id as usize]) };
+                conv.im2col(f(x), &mut self.conv_cols);
+                conv.channels_to_rows(f(dy), &mut self.conv_rows);
+                conv.backward_weight(accumulate).run(&self.conv_rows, &self.conv_cols, d);
                 if let Some(db) = db_out.as_mut() {
-                    let g = self.f(dy);
+                    let g = f(dy);
                     let db: &mut [f32] = bytemuck::cast_slice_mut(db);
                     for o in 0..conv.c_out {
                         let mut acc = 0.0f32;
@@ -736,30 +742,13 @@ struct Gemm {
 
 impl Gemm {
     fn run(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
-        let (av, bv) = (view(a, self.a, self.m, self.k), view(b, self.b, self.k, self.n));
+        let unit = "every product has a unit-stride layout (the builder and the conv lowering ensure it)";
+        let av = view(a, self.a, self.m, self.k).expect(unit);
+        let bv = view(b, self.b, self.k, self.n).expect(unit);
+        let cv = view_mut(c, self.c, self.m, self.n).expect(unit);
         let beta = if self.accumulate { Accum::Add } else { Accum::Replace };
-        match (av, bv, view_mut(c, self.c, self.m, self.n)) {
-            // One thread: see the module doc.
-            (Some(av), Some(bv), Some(cv)) => matmul_into(cv, beta, av, bv, 1.0, Par::Seq),
-            _ => self.run_strided(a, b, c),
-        }
-    }
-
-    /// Operands with no unit stride (conv taps with K > 1): matrixmultiply takes any strides.
-    fn run_strided(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
-        let av =
-            ArrayView2::from_shape((self.m, self.k).strides((self.a.1, self.a.2)), &a[span(self.a, self.m, self.k)])
-                .expect("the builder checked the operand extents");
-        let bv =
-            ArrayView2::from_shape((self.k, self.n).strides((self.b.1, self.b.2)), &b[span(self.b, self.k, self.n)])
-                .expect("the builder checked the operand extents");
-        let mut cv = ArrayViewMut2::from_shape(
-            (self.m, self.n).strides((self.c.1, self.c.2)),
-            &mut c[span(self.c, self.m, self.n)],
-        )
-        .expect("the builder checked the output extent");
-        let beta = if self.accumulate { 1.0 } else { 0.0 };
-        ndarray::linalg::general_mat_mul(1.0, &av, &bv, beta, &mut cv);
+        // One thread: see the module doc.
+        matmul_into(cv, beta, av, bv, 1.0, Par::Seq);
     }
 }
 
@@ -912,42 +901,109 @@ impl ConvDims {
         }
     }
 
-    /// y[b] (+)= W_k · x[b][:, k..]: a = w, b = x, c = y.
-    fn tap_forward(&self, b: usize, k: usize, accumulate: bool) -> Gemm {
-        Gemm {
-            m: self.c_out,
-            k: self.c_in,
-            n: self.l_out,
-            a: (k, self.c_in * self.kernel, self.kernel),
-            b: (b * self.c_in * self.len + k, self.len, 1),
-            c: (b * self.c_out * self.l_out, self.l_out, 1),
-            accumulate,
+    /// Output positions (b, t): the rows of the im2col matrix.
+    fn positions(&self) -> usize {
+        self.batch * self.l_out
+    }
+
+    /// `cols` (B·L_out, C_in·K): row (b, t) holds x[b, i, t + k] at column i·K + k, the layout of a
+    /// row of W (C_out, C_in, K).
+    fn im2col(&self, x: &[f32], cols: &mut Vec<f32>) {
+        let (ck, k) = (self.c_in * self.kernel, self.kernel);
+        resize(cols, self.positions() * ck);
+        for b in 0..self.batch {
+            for t in 0..self.l_out {
+                let row = &mut cols[(b * self.l_out + t) * ck..][..ck];
+                for i in 0..self.c_in {
+                    row[i * k..][..k].copy_from_slice(&x[(b * self.c_in + i) * self.len + t..][..k]);
+                }
+            }
         }
     }
 
-    /// dx[b][:, k..] += W_kᵀ · dy[b]: a = w, b = dy, c = dx.
-    fn tap_backward_input(&self, b: usize, k: usize) -> Gemm {
+    /// `dx[b, i, t + k] += dcols[(b, t), i·K + k]`, over b, t, i, k in that order.
+    fn col2im_add(&self, dcols: &[f32], dx: &mut [f32]) {
+        let (ck, k) = (self.c_in * self.kernel, self.kernel);
+        for b in 0..self.batch {
+            for t in 0..self.l_out {
+                let row = &dcols[(b * self.l_out + t) * ck..][..ck];
+                for i in 0..self.c_in {
+                    let out = &mut dx[(b * self.c_in + i) * self.len + t..][..k];
+                    out.iter_mut().zip(&row[i * k..][..k]).for_each(|(o, v)| *o += v);
+                }
+            }
+        }
+    }
+
+    /// (b, t, o) rows → y (b, o, t).
+    fn rows_to_channels(&self, rows: &[f32], y: &mut [f32]) {
+        for b in 0..self.batch {
+            for o in 0..self.c_out {
+                let out = &mut y[(b * self.c_out + o) * self.l_out..][..self.l_out];
+                for (t, v) in out.iter_mut().enumerate() {
+                    *v = rows[(b * self.l_out + t) * self.c_out + o];
+                }
+            }
+        }
+    }
+
+    /// dy (b, o, t) → rows (b, t, o).
+    fn channels_to_rows(&self, dy: &[f32], rows: &mut Vec<f32>) {
+        resize(rows, self.positions() * self.c_out);
+        for b in 0..self.batch {
+            for o in 0..self.c_out {
+                let src = &dy[(b * self.c_out + o) * self.l_out..][..self.l_out];
+                for (t, v) in src.iter().enumerate() {
+                    rows[(b * self.l_out + t) * self.c_out + o] = *v;
+                }
+            }
+        }
+    }
+
+    /// rows (B·L_out, C_out) = cols · Wᵀ: a = cols, b = w, c = rows.
+    fn forward(&self) -> Gemm {
+        let ck = self.c_in * self.kernel;
         Gemm {
-            m: self.c_in,
+            m: self.positions(),
+            k: ck,
+            n: self.c_out,
+            a: (0, ck, 1),
+            b: (0, 1, ck),
+            c: (0, self.c_out, 1),
+            accumulate: false,
+        }
+    }
+
+    /// dcols (B·L_out, C_in·K) = drows · W: a = drows, b = w, c = dcols.
+    fn backward_input(&self) -> Gemm {
+        let ck = self.c_in * self.kernel;
+        Gemm {
+            m: self.positions(),
             k: self.c_out,
-            n: self.l_out,
-            a: (k, self.kernel, self.c_in * self.kernel),
-            b: (b * self.c_out * self.l_out, self.l_out, 1),
-            c: (b * self.c_in * self.len + k, self.len, 1),
-            accumulate: true,
+            n: ck,
+            a: (0, self.c_out, 1),
+            b: (0, ck, 1),
+            c: (0, ck, 1),
+            accumulate: false,
         }
     }
 
-    /// dW_k (+)= dy[b] · x[b][:, k..]ᵀ: a = dy, b = x, c = dw.
-    fn tap_backward_weight(&self, b: usize, k: usize, accumulate: bool) -> Gemm {
+    /// dW (C_out, C_in·K) (+)= drowsᵀ · cols: a = drows, b = cols, c = dw.
+    fn backward_weight(&self, accumulate: bool) -> Gemm {
+        let ck = self.c_in * self.kernel;
         Gemm {
             m: self.c_out,
-            k: self.l_out,
-            n: self.c_in,
-            a: (b * self.c_out * self.l_out, self.l_out, 1),
-            b: (b * self.c_in * self.len + k, 1, self.len),
-            c: (k, self.c_in * self.kernel, self.kernel),
+            k: self.positions(),
+            n: ck,
+            a: (0, 1, self.c_out),
+            b: (0, ck, 1),
+            c: (0, ck, 1),
             accumulate,
         }
     }
+}
+
+/// Sets `v` to `len` elements, keeping its allocation (the contents are overwritten by the caller).
+fn resize(v: &mut Vec<f32>, len: usize) {
+    v.resize(len, 0.0);
 }

@@ -215,7 +215,8 @@ pub enum Kernel {
     },
     /// x: (batch, c_in, len_in), w: (c_out, c_in, kernel), bias: (c_out), y: (batch, c_out, len_out)
     /// with len_out = len_in − kernel + 1: `y[b,o,l] = act(Σ_{i,k} x[b,i,l+k] · w[o,i,k] + bias[o])`;
-    /// `pre` as in `Matmul`. Each backend fixes its own summation order (the CPU sums per kernel tap).
+    /// `pre` as in `Matmul`. Each backend fixes its own summation order (the CPU: one product of the
+    /// im2col rows with Wᵀ).
     Conv1d {
         x: BufferId,
         w: BufferId,

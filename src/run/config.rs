@@ -405,6 +405,14 @@ impl Validator<'_> {
     }
 }
 
+/// Reads `src` as a config with no common `[run]` section (the pipeline's own file): overrides
+/// applied and typed parsing, with the same error messages.
+pub fn resolve_plain<T: DeserializeOwned>(src: &ConfigSource) -> Result<T> {
+    let merged = src.merged()?;
+    let index = KeyIndex::build(src, &merged);
+    T::deserialize(toml::de::Deserializer::from(merged)).map_err(|e| serde_error(src, &index, &e))
+}
+
 /// Reads `src` as config type `C`: overrides applied, typed parsing, then `[run]` and `C`'s rules.
 pub fn resolve<C: RunConfig>(src: &ConfigSource) -> Result<C> {
     let merged = src.merged()?;

@@ -60,6 +60,41 @@ pub struct EvalEpisode {
     pub seed: Option<u64>,
 }
 
+/// Reads a run's `eval.csv` back: (step, episode) per row, in file order. Empty fields are `None`.
+pub fn read_eval_csv(path: &Path) -> Result<Vec<(u64, EvalEpisode)>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io("reading", path, e))?;
+    let mut lines = text.lines();
+    if lines.next() != Some(EVAL_HEADER) {
+        return Err(Error::Input(format!("{}: not an eval.csv (expected the header `{EVAL_HEADER}`)", path.display())));
+    }
+    let bad = |n: usize, what: &str| Error::Input(format!("{} line {}: {what}", path.display(), n + 2));
+    let mut rows = Vec::new();
+    for (n, line) in lines.enumerate() {
+        let f: Vec<&str> = line.split(',').collect();
+        if f.len() != 8 {
+            return Err(bad(n, &format!("expected 8 fields, found {}", f.len())));
+        }
+        let num =
+            |i: usize| -> Result<f64> { f[i].parse().map_err(|_| bad(n, &format!("field {} is not a number", i + 1))) };
+        let opt = |i: usize| -> Result<Option<f64>> { if f[i].is_empty() { Ok(None) } else { num(i).map(Some) } };
+        let int =
+            |i: usize| -> Result<u64> { f[i].parse().map_err(|_| bad(n, &format!("field {} is not a count", i + 1))) };
+        rows.push((
+            int(0)?,
+            EvalEpisode {
+                episode: int(1)?,
+                ret: num(2)?,
+                length: int(3)?,
+                normalized: opt(4)?,
+                mass_ratio: opt(5)?,
+                damping_ratio: opt(6)?,
+                seed: if f[7].is_empty() { None } else { Some(int(7)?) },
+            },
+        ));
+    }
+    Ok(rows)
+}
+
 /// The progress.csv header for these metrics.
 pub fn progress_header(columns: &[Metric]) -> String {
     let mut h: Vec<&str> = PROGRESS_LEADING.to_vec();

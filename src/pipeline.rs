@@ -1,0 +1,333 @@
+//! `relce-gpu train`: the whole method as one command. Three stages run in order, each a run of
+//! its own job in a directory of the pipeline's run directory:
+//!
+//! 1. `dataset`: a dataset file already in `run.data_dir` (D4RL's, or one generated before) is used
+//!    as it is; otherwise `relce-gpu collect` generates it;
+//! 2. `offline`: COMBO on that dataset (`relce-gpu offline`);
+//! 3. `relce`: online adaptation from the COMBO policy (`relce-gpu relce`).
+//!
+//! A stage's config is its base file plus the pipeline's `set` overrides and the pipeline's seed and
+//! device, resolved and written as TOML; its directory is named by a hash of that text
+//! (`<stage>-<hash>`). A stage whose directory holds `stage.json` finished and is reused; one that
+//! was interrupted is resumed; a changed config gets a new directory (old ones are never touched).
+//! Later stages name earlier stages' directories in their configs, so a change upstream changes
+//! every hash below it. `stages.json` in the pipeline directory lists the stages, their
+//! directories and artifacts; the last stage ends with the score table and the plots.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::algo::collect::CollectConfig;
+use crate::algo::offline::OfflineConfig;
+use crate::algo::relce::RelceConfig;
+use crate::error::{Error, Result};
+use crate::run::config::{self, ConfigSource, Override};
+use crate::run::dir::{CONFIG_FILE, write_atomic};
+use crate::run::{DeviceChoice, OverrideArgs, RunArgs, RunConfig};
+
+/// The stages, in order.
+pub const STAGES: [&str; 3] = ["dataset", "offline", "relce"];
+
+/// The pipeline config (`run.algo = "train"`): where it runs, and each stage's base config and
+/// overrides.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub run: PipelineRun,
+    pub dataset: DatasetStage,
+    pub offline: Stage,
+    #[serde(default)]
+    pub relce: Stage,
+}
+
+/// `[run]` of a pipeline: what every stage shares.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PipelineRun {
+    /// The task, e.g. `hopper-medium-replay` (the dataset the offline agent learns from).
+    pub task: String,
+    /// Must be `train`.
+    pub algo: String,
+    /// Master seed of every stage (unitless).
+    #[serde(default)]
+    pub seed: u64,
+    /// Device of every stage: `auto`, `gpu`, `software` or `cpu`.
+    #[serde(default)]
+    pub device: DeviceChoice,
+    /// Where existing datasets are looked for (path).
+    #[serde(default = "default_data_dir")]
+    pub data_dir: PathBuf,
+    /// Parent of the default pipeline directory (path).
+    #[serde(default = "default_runs_root")]
+    pub runs_root: PathBuf,
+    /// The pipeline directory (path); empty: `<runs_root>/<task>__train__s<seed>`, the same for every
+    /// invocation so that finished stages are found again.
+    #[serde(default)]
+    pub run_dir: PathBuf,
+}
+
+fn default_data_dir() -> PathBuf {
+    PathBuf::from("data")
+}
+fn default_runs_root() -> PathBuf {
+    PathBuf::from("runs")
+}
+
+/// A stage: a base config file (relative to the pipeline config) and overrides on it.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stage {
+    /// The stage's base config (path; empty: the job's defaults).
+    #[serde(default)]
+    pub config: PathBuf,
+    /// Overrides, `section.key=value` as with `--set`.
+    #[serde(default)]
+    pub set: Vec<String>,
+}
+
+/// `[dataset]`: the file to use if it exists, else how to generate it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DatasetStage {
+    /// Environment: hopper, walker2d, halfcheetah or invertedpendulum.
+    pub env: String,
+    /// The kind `collect` generates when no file is found (`replay`, `medium-replay`, …).
+    pub kind: String,
+    /// Candidate files in `run.data_dir`; the first that exists is used.
+    #[serde(default)]
+    pub files: Vec<PathBuf>,
+    /// The collect config and overrides that generate the dataset.
+    #[serde(flatten)]
+    pub generate: Stage,
+}
+
+/// The `run_dir` argument of `relce-gpu train`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainArgs {
+    /// The pipeline config; default: the quickstart (`configs/quickstart.toml`).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Run only this stage (`dataset`, `offline` or `relce`); the stages before it must have finished.
+    #[arg(long, value_name = "STAGE", value_parser = clap::builder::PossibleValuesParser::new(STAGES))]
+    pub stage: Option<String>,
+    #[command(flatten)]
+    pub overrides: OverrideArgs,
+}
+
+/// What `stages.json` says about one stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageRecord {
+    pub stage: String,
+    /// The stage's run directory (or, for a dataset found in place, the file's directory).
+    pub dir: PathBuf,
+    /// Hash of the resolved stage config (empty for a dataset found in place).
+    pub hash: String,
+    /// `found`, `reused`, `ran` or `pending`.
+    pub status: String,
+    /// The files later stages and users read.
+    pub artifacts: Vec<PathBuf>,
+}
+
+/// The quickstart config shipped with the crate.
+pub fn quickstart_config() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join("quickstart.toml")
+}
+
+/// FNV-1a, 64 bits, as 16 hex digits: a stable name for a config text.
+fn config_hash(text: &str) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in text.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("{h:016x}")
+}
+
+/// One stage's resolved config: the job's type, its TOML text without the run directory (hashed)
+/// and the directory it runs in.
+struct Resolved<C> {
+    config: C,
+    hash: String,
+    dir: PathBuf,
+}
+
+/// Resolves `base` (file text, or `default_text` when the stage names no file) with the stage's
+/// overrides, then the pipeline's seed and device and `extra` (values the pipeline decides, as TOML).
+fn resolve_stage<C: RunConfig>(
+    pipeline: &Path,
+    root: &Path,
+    name: &str,
+    stage: &Stage,
+    default_text: &str,
+    extra: &[(&str, String)],
+    run: &PipelineRun,
+) -> Result<Resolved<C>> {
+    let mut src = if stage.config.as_os_str().is_empty() {
+        ConfigSource::from_text(pipeline, default_text)
+    } else {
+        let file = pipeline.parent().unwrap_or(Path::new(".")).join(&stage.config);
+        ConfigSource::read(&file).map_err(|e| Error::Input(format!("{}: {name}.config: {e}", pipeline.display())))?
+    };
+    for set in &stage.set {
+        let mut o = Override::parse_set(set)?;
+        o.origin = format!("{}: {name}.set `{set}`", pipeline.display());
+        src.overrides.push(o);
+    }
+    let origin = |key: &str| format!("{}: the pipeline's {key}", pipeline.display());
+    src.overrides.push(Override { key: "run.seed".into(), value: run.seed.to_string(), origin: origin("run.seed") });
+    let device = toml::Value::try_from(run.device).expect("a device name").to_string();
+    src.overrides.push(Override { key: "run.device".into(), value: device, origin: origin("run.device") });
+    for (key, value) in extra {
+        src.overrides.push(Override { key: key.to_string(), value: value.clone(), origin: origin(key) });
+    }
+    let mut config: C = config::resolve(&src)?;
+    config.run_mut().run_dir = PathBuf::new();
+    let hash = config_hash(&config::to_toml(&config)?);
+    let dir = root.join(format!("{name}-{hash}"));
+    config.run_mut().run_dir = dir.clone();
+    Ok(Resolved { config, hash, dir })
+}
+
+/// Reads and checks the pipeline file, with command-line overrides.
+fn read_pipeline(file: &Path, overrides: &OverrideArgs) -> Result<TrainConfig> {
+    let mut src = ConfigSource::read(file)?;
+    src.overrides = overrides.overrides()?;
+    let merged: TrainConfig = config::resolve_plain(&src)?;
+    if merged.run.algo != "train" {
+        return Err(Error::Config {
+            file: file.to_path_buf(),
+            line: None,
+            key: "run.algo".into(),
+            detail: format!("`{}`: a pipeline config has algo = \"train\"", merged.run.algo),
+        });
+    }
+    Ok(merged)
+}
+
+/// Runs the pipeline (or one stage of it) and prints the final table.
+pub fn run(args: &TrainArgs) -> Result<()> {
+    let file = args.config.clone().unwrap_or_else(quickstart_config);
+    let pipeline = read_pipeline(&file, &args.overrides)?;
+    let run = &pipeline.run;
+    let root = if run.run_dir.as_os_str().is_empty() {
+        run.runs_root.join(format!("{}__train__s{}", run.task, run.seed))
+    } else {
+        run.run_dir.clone()
+    };
+    std::fs::create_dir_all(&root).map_err(|e| Error::io("creating directory", &root, e))?;
+    let only = args.stage.as_deref();
+    let wanted = |stage: &str| only.is_none_or(|s| s == stage);
+    let mut records: Vec<StageRecord> = Vec::new();
+    eprintln!("pipeline {} → {}", file.display(), root.display());
+
+    // ---- dataset
+    let data = &pipeline.dataset;
+    let found = data.files.iter().map(|f| run.data_dir.join(f)).find(|p| p.is_file());
+    let dataset_path = match found {
+        Some(path) => {
+            eprintln!("stage dataset: using {}", path.display());
+            let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
+            records.push(record("dataset", dir, "", "found", vec![path.clone()]));
+            path
+        }
+        None => {
+            let extra = [
+                ("collect.datasets", format!("[\"{}\"]", data.kind)),
+                ("collect.name", quoted(&data.env)),
+                ("run.task", quoted(&data.env)),
+            ];
+            let default = format!("[run]\ntask = \"{}\"\nalgo = \"collect\"\n", data.env);
+            let mut stage: Resolved<CollectConfig> =
+                resolve_stage(&file, &root, "dataset", &data.generate, &default, &extra, run)?;
+            stage.config.run.data_dir = stage.dir.clone();
+            let path = stage.dir.join(format!("{}-{}.hdf5", data.env, data.kind));
+            let status = run_stage(&root, "dataset", &stage, wanted("dataset"), crate::algo::collect::run)?;
+            records.push(record("dataset", stage.dir.clone(), &stage.hash, status, vec![path.clone()]));
+            path
+        }
+    };
+
+    // ---- offline
+    let absolute = std::path::absolute(&dataset_path).map_err(|e| Error::io("resolving", &dataset_path, e))?;
+    let files = toml::Value::Array(vec![toml::Value::String(absolute.to_string_lossy().into_owned())]).to_string();
+    let extra = [("dataset.files", files), ("dataset.env", quoted(&data.env)), ("run.task", quoted(&run.task))];
+    let default =
+        format!("[run]\ntask = \"{}\"\nalgo = \"combo\"\n[dataset]\nenv = \"{}\"\nfiles = []\n", run.task, data.env);
+    let offline: Resolved<OfflineConfig> =
+        resolve_stage(&file, &root, "offline", &pipeline.offline, &default, &extra, run)?;
+    let needs = |stage: &str, records: &[StageRecord]| -> Result<()> {
+        match records.iter().find(|r| r.stage == stage) {
+            Some(r) if r.status != "pending" => Ok(()),
+            _ => Err(Error::Input(format!(
+                "stage `{stage}` has not finished in {}: run `relce-gpu train --config {}` without --stage, or with --stage {stage} first",
+                root.display(),
+                file.display()
+            ))),
+        }
+    };
+    if wanted("offline") {
+        needs("dataset", &records)?;
+    }
+    let status = run_stage(&root, "offline", &offline, wanted("offline"), crate::algo::offline::run)?;
+    let offline_artifacts = vec![offline.dir.join("ckpt"), offline.dir.join(crate::algo::offline::DYNAMICS_FILE)];
+    records.push(record("offline", offline.dir.clone(), &offline.hash, status, offline_artifacts));
+
+    // ---- relce
+    let absolute = std::path::absolute(&offline.dir).map_err(|e| Error::io("resolving", &offline.dir, e))?;
+    let extra = [("offline.run_dir", quoted(&absolute.to_string_lossy())), ("run.task", quoted(&run.task))];
+    let default = format!("[run]\ntask = \"{}\"\nalgo = \"relce\"\n[offline]\nrun_dir = \"\"\n", run.task);
+    let relce: Resolved<RelceConfig> = resolve_stage(&file, &root, "relce", &pipeline.relce, &default, &extra, run)?;
+    if wanted("relce") {
+        needs("offline", &records)?;
+    }
+    let status = run_stage(&root, "relce", &relce, wanted("relce"), crate::algo::relce::run)?;
+    let mut artifacts = vec![relce.dir.join("eval.csv"), relce.dir.join("ckpt")];
+    if status != "pending" {
+        artifacts.extend(crate::report::learning_curve(&relce.dir)?);
+    }
+    records.push(record("relce", relce.dir.clone(), &relce.hash, status, artifacts));
+    let listing = serde_json::to_string_pretty(&records).expect("records serialise");
+    write_atomic(&root.join("stages.json"), &listing)?;
+    if status != "pending" {
+        eprint!("{}", crate::report::score_table(&relce.dir, &relce.config.online.perturbation)?);
+        eprintln!("stages and artifacts: {}", root.join("stages.json").display());
+    }
+    Ok(())
+}
+
+fn quoted(text: &str) -> String {
+    toml::Value::String(text.to_string()).to_string()
+}
+
+fn record(stage: &str, dir: PathBuf, hash: &str, status: &str, artifacts: Vec<PathBuf>) -> StageRecord {
+    StageRecord { stage: stage.into(), dir, hash: hash.into(), status: status.into(), artifacts }
+}
+
+/// Runs one stage unless it finished before: writes its resolved config next to its directory, runs
+/// (or resumes) the job there, then marks it finished with `stage.json`. Returns the status.
+fn run_stage<C: RunConfig>(
+    root: &Path,
+    name: &str,
+    stage: &Resolved<C>,
+    wanted: bool,
+    job: fn(&RunArgs) -> Result<()>,
+) -> Result<&'static str> {
+    let done = stage.dir.join("stage.json");
+    if done.is_file() {
+        eprintln!("stage {name}: config unchanged, reusing {}", stage.dir.display());
+        return Ok("reused");
+    }
+    if !wanted {
+        return Ok("pending");
+    }
+    let file = root.join(format!("{name}-{}.toml", stage.hash));
+    write_atomic(&file, &config::to_toml(&stage.config)?)?;
+    let resuming = stage.dir.join(CONFIG_FILE).is_file();
+    eprintln!("stage {name}: {} in {}", if resuming { "resuming" } else { "running" }, stage.dir.display());
+    let args = RunArgs { config: Some(file), overrides: OverrideArgs::default(), resume: Some("auto".into()) };
+    job(&args)?;
+    let marker = serde_json::json!({ "stage": name, "hash": stage.hash, "finished": crate::run::dir::utc_iso(crate::run::dir::unix_now()) });
+    write_atomic(&done, &serde_json::to_string_pretty(&marker).expect("json"))?;
+    Ok("ran")
+}

@@ -1,0 +1,90 @@
+//! What a ReLCE run reports, read back from its `eval.csv`: the score table (the offline policy
+//! alone at step 0 against ReLCE at its last evaluation, both under the run's perturbations) and
+//! the learning curve with the offline score as a reference line.
+
+use std::path::{Path, PathBuf};
+
+use crate::Result;
+use crate::plot::{HLine, LineChart, Series, line_chart};
+use crate::run::log::{EVAL_CSV, read_eval_csv};
+
+/// The normalised scores of one evaluation: mean, sample std and count of its episodes.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Score {
+    pub step: u64,
+    pub mean: f64,
+    pub std: f64,
+    pub episodes: usize,
+}
+
+/// Every evaluation of the run at `dir`, in step order (the score is the D4RL-normalised one).
+pub fn evaluations(dir: &Path) -> Result<Vec<Score>> {
+    let rows = read_eval_csv(&dir.join(EVAL_CSV))?;
+    let mut scores: Vec<Score> = Vec::new();
+    let mut values: Vec<f64> = Vec::new();
+    let flush = |step: u64, values: &mut Vec<f64>, scores: &mut Vec<Score>| {
+        if values.is_empty() {
+            return;
+        }
+        let n = values.len() as f64;
+        let mean = values.iter().sum::<f64>() / n;
+        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+        scores.push(Score { step, mean, std: var.sqrt(), episodes: values.len() });
+        values.clear();
+    };
+    let mut current = None;
+    for (step, e) in rows {
+        if current.is_some_and(|s| s != step) {
+            flush(current.expect("set"), &mut values, &mut scores);
+        }
+        current = Some(step);
+        values.push(e.normalized.unwrap_or(e.ret));
+    }
+    if let Some(step) = current {
+        flush(step, &mut values, &mut scores);
+    }
+    Ok(scores)
+}
+
+/// The table printed at the end of `relce-gpu train`.
+pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
+    let scores = evaluations(dir)?;
+    let line = |label: &str, s: Option<&Score>| match s {
+        Some(s) => {
+            format!("  {label:<24} {:>6.1} ± {:<5.1} (step {}, {} episodes)\n", s.mean, s.std, s.step, s.episodes)
+        }
+        None => format!("  {label:<24} not evaluated\n"),
+    };
+    let offline = scores.iter().find(|s| s.step == 0);
+    let last = scores.last().filter(|s| s.step > 0);
+    let mut text = format!("\nnormalised score under perturbation `{perturbation}`:\n");
+    text.push_str(&line("offline policy (COMBO)", offline));
+    text.push_str(&line("ReLCE", last));
+    let stem = dir.join(LEARNING_CURVE);
+    text.push_str(&format!("plots: {}.png (and .svg)\n", stem.display()));
+    Ok(text)
+}
+
+/// Stem of the learning-curve plot in the run directory.
+pub const LEARNING_CURVE: &str = "learning_curve";
+
+/// Writes `learning_curve.svg` and `.png`: ReLCE's evaluations after step 0, and the offline
+/// policy's step-0 score as a dashed line.
+pub fn learning_curve(dir: &Path) -> Result<Vec<PathBuf>> {
+    let scores = evaluations(dir)?;
+    let points: Vec<(f64, f64)> = scores.iter().filter(|s| s.step > 0).map(|s| (s.step as f64, s.mean)).collect();
+    let hlines = scores
+        .iter()
+        .find(|s| s.step == 0)
+        .map(|s| HLine { label: "offline policy alone (step 0)".into(), y: s.mean })
+        .into_iter()
+        .collect();
+    let chart = LineChart {
+        title: "ReLCE under perturbed dynamics: evaluation score".into(),
+        x_label: "environment steps".into(),
+        y_label: "normalised score (mean of evaluation episodes)".into(),
+        series: vec![Series { label: "ReLCE".into(), points }],
+        hlines,
+    };
+    Ok(line_chart(&dir.join(LEARNING_CURVE), &chart)?.to_vec())
+}

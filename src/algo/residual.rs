@@ -188,6 +188,11 @@ impl ResidualAgent {
         device.run(&self.update)
     }
 
+    /// The SAC minibatch tensors the last update assembled: [s, a_off, z̄], a_res, r, [s′, a_off′, z̄], terminated.
+    pub fn minibatch(&self) -> &Minibatch {
+        &self.batch
+    }
+
     /// The residual SAC's last losses (a readback: only when logging).
     pub fn metrics(&self, device: &mut Device) -> Result<UpdateMetrics> {
         self.step.metrics(device, &self.nets)

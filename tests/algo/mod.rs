@@ -1,10 +1,11 @@
 //! Algorithms: SAC's replay buffer and update program on both backends; the dynamics ensemble;
-//! COMBO's gradient step; the ReLCE trajectory buffer and context encoder.
+//! COMBO's gradient step; the ReLCE trajectory buffer, context encoder, residual agent and online job.
 
 mod combo;
 mod dynamics;
 mod encoder;
 mod offline;
+mod relce;
 mod sac;
 mod trajectory;
 

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use crate::runs::{assert_exit, bin, scratch, stderr};
 
 /// Writes a 3000-transition uniform-random InvertedPendulum dataset into `dir/data`.
-fn dataset(dir: &Path) {
+pub(super) fn dataset(dir: &Path) {
     let cfg = dir.join("collect.toml");
     let text = format!(
         "[run]\ntask = \"invertedpendulum\"\nalgo = \"collect\"\ndevice = \"cpu\"\ndata_dir = \"{}\"\n\n\
@@ -20,7 +20,8 @@ fn dataset(dir: &Path) {
     assert_exit(&out.unwrap(), 0);
 }
 
-fn config(dir: &Path) -> PathBuf {
+/// A 3-epoch COMBO config on that dataset (hidden [16, 16], 100 steps an epoch).
+pub(super) fn config(dir: &Path) -> PathBuf {
     let text = format!(
         "[run]\ntask = \"invertedpendulum-random\"\nalgo = \"combo\"\nseed = 4\ndevice = \"cpu\"\n\
          data_dir = \"{}\"\nlog_interval = 25\ncheckpoint_interval = 100\nkeep_last = 5\n\n\
@@ -35,7 +36,7 @@ fn config(dir: &Path) -> PathBuf {
     path
 }
 
-fn offline(config: &Path, run_dir: &Path, extra: &[&str]) -> std::process::Output {
+pub(super) fn offline(config: &Path, run_dir: &Path, extra: &[&str]) -> std::process::Output {
     bin().arg("offline").arg("--config").arg(config).arg("--run-dir").arg(run_dir).args(extra).output().unwrap()
 }
 

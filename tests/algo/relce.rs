@@ -1,0 +1,492 @@
+//! ReLCE's online phase: the residual agent's training minibatch against an f64 reference (the
+//! reconstructed residual action, the [s, a_off, z̄] states with the encoder's pre-step latents),
+//! what its update trains and what it must leave alone, acting, the context window, cpu vs the
+//! software adapter, and `relce-gpu relce` end to end (step-0 baseline, evaluations, logs, an exact
+//! resume from a mid-run checkpoint, a missing offline run).
+
+use std::path::{Path, PathBuf};
+
+use relce_gpu::algo::encoder::{ContextEncoder, EncoderConfig};
+use relce_gpu::algo::relce::Context;
+use relce_gpu::algo::residual::{ResidualAgent, ResidualConfig};
+use relce_gpu::algo::sac::SacConfig;
+use relce_gpu::algo::trajectory::{Episode, TrajectoryBatch, TrajectoryBuffer};
+use relce_gpu::compute::rng::HostStream;
+use relce_gpu::compute::{Device, DeviceChoice, Tensor};
+use relce_gpu::nn::Param;
+
+use super::HostLayer;
+use crate::runs::{assert_exit, assert_same_bytes, bin, scratch, stderr};
+
+const SEED: u64 = 21;
+const OBS: usize = 3;
+const ACT: usize = 2;
+/// w away from the default 0.75, so a hard-coded weight anywhere shows.
+const W: f32 = 0.6;
+const DELTA_MEAN: [f32; OBS] = [0.1, -0.2, 0.05];
+const DELTA_STD: [f32; OBS] = [0.5, 1.5, 0.8];
+
+fn device(choice: DeviceChoice) -> Device {
+    Device::new(choice).unwrap_or_else(|e| panic!("cannot open {choice:?} device: {e}"))
+}
+
+/// obs 3, act 2, H 3, K 2, N 2, B 5, latent 4, token width 4, decoder [6, 5].
+fn encoder_config() -> EncoderConfig {
+    EncoderConfig {
+        context: 3,
+        horizon: 2,
+        windows: 2,
+        batch: 5,
+        token_width: 4,
+        latent_dim: 4,
+        decoder_hidden: vec![6, 5],
+        ..EncoderConfig::new(OBS, ACT)
+    }
+}
+
+/// A random offline actor (hidden [7, 6]), a fresh encoder and residual SAC (hidden [8, 8]), w = 0.6.
+fn agent(dev: &mut Device, c: &EncoderConfig) -> ResidualAgent {
+    let mut offline_config = SacConfig::new(OBS, ACT);
+    offline_config.hidden = vec![7, 6];
+    let offline = ResidualAgent::offline_actor(dev, &offline_config).unwrap();
+    let encoder =
+        ContextEncoder::new(dev, "encoder", c.clone(), DELTA_MEAN.to_vec(), DELTA_STD.to_vec(), SEED).unwrap();
+    let mut config = ResidualConfig::new(OBS, ACT, c.latent_dim);
+    config.sac.hidden = vec![8, 8];
+    config.sac.batch = c.batch;
+    config.offline_weight = W;
+    ResidualAgent::new(dev, config, offline, encoder, SEED).unwrap()
+}
+
+fn random_episode(stream: &mut HostStream, t: usize, terminated: bool) -> Episode {
+    let mut values = |n: usize| (0..n).map(|_| stream.uniform(-1.0, 1.0)).collect::<Vec<f32>>();
+    Episode { states: values((t + 1) * OBS), actions: values(t * ACT), rewards: values(t), terminated }
+}
+
+/// A batch from a buffer of four random episodes, two of them one or two steps long and terminated
+/// (so terminal transitions are likely), two longer ones.
+fn trajectory_batch(c: &EncoderConfig, seed: u64) -> TrajectoryBatch {
+    let mut stream = HostStream::new(seed, "test.relce.data");
+    let mut buf = TrajectoryBuffer::new(OBS, ACT, 10);
+    for (t, terminated) in [(1, true), (7, false), (2, true), (5, false)] {
+        buf.push(random_episode(&mut stream, t, terminated)).unwrap();
+    }
+    buf.sample(&mut stream, c.batch, c.windows, c.window_rows())
+}
+
+fn read64(dev: &mut Device, t: Tensor) -> Vec<f64> {
+    dev.read(t).unwrap().into_iter().map(f64::from).collect()
+}
+
+fn f64s(v: &[f32]) -> Vec<f64> {
+    v.iter().map(|&x| f64::from(x)).collect()
+}
+
+/// Every value of `params`, tensor by tensor, bit for bit.
+fn read_params<'a>(dev: &mut Device, params: impl Iterator<Item = &'a Param>) -> Vec<(String, Vec<f32>)> {
+    let tensors: Vec<(String, Tensor)> = params.map(|p| (p.name.clone(), p.value)).collect();
+    tensors.into_iter().map(|(name, t)| (name, dev.read(t).unwrap())).collect()
+}
+
+/// One row through an MLP's host layers: ReLU after every layer but the last.
+fn forward(layers: &[HostLayer], x: &[f64]) -> Vec<f64> {
+    let mut h = x.to_vec();
+    for (k, (w, b, i, o)) in layers.iter().enumerate() {
+        let last = k + 1 == layers.len();
+        h = (0..*o)
+            .map(|n| {
+                let z = b[n] + (0..*i).map(|m| h[m] * w[m * o + n]).sum::<f64>();
+                if last { z } else { z.max(0.0) }
+            })
+            .collect();
+    }
+    h
+}
+
+/// A tanh-Gaussian actor's deterministic action tanh(mean) (the head is [mean | log-std]).
+fn mean_action(layers: &[HostLayer], x: &[f64]) -> Vec<f64> {
+    forward(layers, x)[..ACT].iter().map(|m| m.tanh()).collect()
+}
+
+/// |got − want| ≤ abs + rel·|want| everywhere, reporting the worst element.
+fn assert_close(name: &str, got: &[f64], want: &[f64], abs: f64, rel: f64) {
+    assert_eq!(got.len(), want.len(), "{name}: lengths");
+    let worst = got
+        .iter()
+        .zip(want)
+        .enumerate()
+        .map(|(i, (g, w))| (i, (g - w).abs() / (abs + rel * w.abs())))
+        .max_by(|x, y| x.1.total_cmp(&y.1))
+        .expect("non-empty");
+    assert!(
+        worst.1 <= 1.0,
+        "{name}: worst at [{}]: got {} want {} ({:.1}× allowed)",
+        worst.0,
+        got[worst.0],
+        want[worst.0],
+        worst.1
+    );
+}
+
+fn max_abs_diff(x: &[f64], y: &[f64]) -> f64 {
+    x.iter().zip(y).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max)
+}
+
+// -------------------------------------------------------------------------------------------------
+// The residual agent
+// -------------------------------------------------------------------------------------------------
+
+#[test]
+fn update_minibatch_reconstructs_the_residual_action_and_uses_pre_step_mean_latents() {
+    // A large encoder step, so latents before and after it are far apart.
+    let c = EncoderConfig { lr: 1e-2, ..encoder_config() };
+    let batch = trajectory_batch(&c, 1);
+    let tr = &batch.transitions;
+    assert!(
+        tr.terminated.contains(&1.0) && tr.terminated.contains(&0.0),
+        "the batch should mix terminal and non-terminal transitions: {:?}",
+        tr.terminated
+    );
+    let mut dev = device(DeviceChoice::Cpu);
+    let mut agent = agent(&mut dev, &c);
+    let z_before = f64s(&agent.encoder.mean_latents(&mut dev, &batch).unwrap());
+    let offline = super::read_layers(&mut dev, &agent.offline.mlp);
+    agent.update(&mut dev, &batch).unwrap();
+    let z_after = f64s(&agent.encoder.mean_latents(&mut dev, &batch).unwrap());
+    assert!(max_abs_diff(&z_before, &z_after) > 1e-3, "the encoder step should move the latents");
+
+    let mb = agent.minibatch().clone();
+    let (obs, next_obs, action) =
+        (read64(&mut dev, mb.obs), read64(&mut dev, mb.next_obs), read64(&mut dev, mb.action));
+    let (l, w) = (c.latent_dim, f64::from(W));
+    let d = OBS + ACT + l;
+    assert_eq!((obs.len(), next_obs.len(), action.len()), (c.batch * d, c.batch * d, c.batch * ACT));
+    for i in 0..c.batch {
+        let s = f64s(&tr.obs[i * OBS..][..OBS]);
+        let a = f64s(&tr.action[i * ACT..][..ACT]);
+        let s_next = f64s(&tr.next_obs[i * OBS..][..OBS]);
+        let z = &z_before[i * l..][..l];
+        let (a_off, a_off_next) = (mean_action(&offline, &s), mean_action(&offline, &s_next));
+        for (name, row, state, off) in [("state", &obs, &s, &a_off), ("next state", &next_obs, &s_next, &a_off_next)] {
+            let row = &row[i * d..][..d];
+            assert_eq!(&row[..OBS], &state[..], "item {i}: {name}'s s columns");
+            assert_close(&format!("item {i}: {name}'s a_off columns"), &row[OBS..OBS + ACT], off, 1e-6, 1e-5);
+            assert_close(&format!("item {i}: {name}'s z̄ columns (pre-step)"), &row[OBS + ACT..], z, 1e-6, 1e-5);
+        }
+        let a_res = &action[i * ACT..][..ACT];
+        let want: Vec<f64> = (0..ACT).map(|j| (a[j] - w * a_off[j]) / (1.0 - w)).collect();
+        assert_close(&format!("item {i}: a_res = (a − w·a_off)/(1 − w)"), a_res, &want, 1e-5, 1e-5);
+        let mixed: Vec<f64> = (0..ACT).map(|j| w * a_off[j] + (1.0 - w) * a_res[j]).collect();
+        assert_close(&format!("item {i}: w·a_off + (1 − w)·a_res = a"), &mixed, &a, 1e-5, 0.0);
+    }
+    assert_eq!(dev.read(mb.reward).unwrap(), tr.reward, "rewards pass through");
+    assert_eq!(dev.read(mb.terminated).unwrap(), tr.terminated, "terminated flags pass through");
+    let m = agent.metrics(&mut dev).unwrap();
+    assert!([m.critic_loss, m.actor_loss, m.alpha, m.q].iter().all(|v| v.is_finite()), "{m:?}");
+}
+
+#[test]
+fn updates_never_touch_the_offline_actor_and_train_the_encoder_only_through_its_own_loss() {
+    let c = encoder_config();
+    let batches = [trajectory_batch(&c, 2), trajectory_batch(&c, 3), trajectory_batch(&c, 4)];
+
+    // Default rates: the offline actor stays bit-identical; encoder and residual nets move.
+    let mut dev = device(DeviceChoice::Cpu);
+    let mut a = agent(&mut dev, &c);
+    let offline_before = read_params(&mut dev, a.offline.mlp.params());
+    let encoder_before = read_params(&mut dev, a.encoder.params());
+    let residual_before = read_params(&mut dev, a.nets.params());
+    for b in &batches {
+        a.update(&mut dev, b).unwrap();
+    }
+    assert!(read_params(&mut dev, a.offline.mlp.params()) == offline_before, "the offline actor changed");
+    let moved = |before: &[(String, Vec<f32>)], after: &[(String, Vec<f32>)]| {
+        before.iter().zip(after).filter(|(b, a)| b.1 != a.1).map(|(b, _)| b.0.clone()).collect::<Vec<_>>()
+    };
+    let encoder_after = read_params(&mut dev, a.encoder.params());
+    assert_eq!(moved(&encoder_before, &encoder_after).len(), encoder_before.len(), "every encoder tensor should move");
+    let residual_after = read_params(&mut dev, a.nets.params());
+    assert_eq!(
+        moved(&residual_before, &residual_after).len(),
+        residual_before.len(),
+        "every residual tensor should move"
+    );
+
+    // The encoder inside the joint program ends exactly where the encoder alone does on the same
+    // batches: the residual SAC losses contribute nothing to its parameters.
+    let mut alone =
+        ContextEncoder::new(&mut dev, "encoder", c.clone(), DELTA_MEAN.to_vec(), DELTA_STD.to_vec(), SEED).unwrap();
+    for b in &batches {
+        alone.update(&mut dev, b).unwrap();
+    }
+    assert!(read_params(&mut dev, alone.params()) == encoder_after, "the joint update moved the encoder differently");
+
+    // Encoder lr 0: encoder and decoder stay bit-identical while every residual tensor moves.
+    let c0 = EncoderConfig { lr: 0.0, ..c };
+    let mut dev = device(DeviceChoice::Cpu);
+    let mut a = agent(&mut dev, &c0);
+    let encoder_before = read_params(&mut dev, a.encoder.params());
+    let residual_before = read_params(&mut dev, a.nets.params());
+    for b in &batches {
+        a.update(&mut dev, b).unwrap();
+    }
+    assert!(read_params(&mut dev, a.encoder.params()) == encoder_before, "an encoder lr of 0 still changed it");
+    let residual_after = read_params(&mut dev, a.nets.params());
+    assert_eq!(
+        moved(&residual_before, &residual_after),
+        residual_before.iter().map(|p| p.0.clone()).collect::<Vec<_>>()
+    );
+}
+
+/// Three rows of observations and their contexts (3 × H states and actions), all different.
+fn acting_inputs(c: &EncoderConfig) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let mut s = HostStream::new(8, "test.relce.act");
+    let mut values = |n: usize| (0..n).map(|_| s.uniform(-1.0, 1.0)).collect::<Vec<f32>>();
+    let rows = 3;
+    (values(rows * OBS), values(rows * c.context * OBS), values(rows * c.context * ACT))
+}
+
+#[test]
+fn acting_returns_the_offline_action_and_the_mix_with_the_residual_one() {
+    let c = encoder_config();
+    let mut dev = device(DeviceChoice::Cpu);
+    let mut agent = agent(&mut dev, &c);
+    // Move the residual actor off its initial values first.
+    agent.update(&mut dev, &trajectory_batch(&c, 5)).unwrap();
+    let (obs, states, actions) = acting_inputs(&c);
+    let rows = obs.len() / OBS;
+    let out = f64s(&agent.act(&mut dev, &obs, (&states, &actions), true).unwrap());
+    assert_eq!(out.len(), rows * 2 * ACT);
+
+    let z = f64s(&agent.encoder.latents(&mut dev, &states, &actions, 1).unwrap());
+    let l = c.latent_dim;
+    assert!(max_abs_diff(&z[..l], &z[l..2 * l]) > 1e-3, "different contexts should give different latents");
+    let offline = super::read_layers(&mut dev, &agent.offline.mlp);
+    let residual = super::read_layers(&mut dev, &agent.nets.actor.mlp);
+    let w = f64::from(W);
+    for r in 0..rows {
+        let s = f64s(&obs[r * OBS..][..OBS]);
+        let a_off = mean_action(&offline, &s);
+        let state: Vec<f64> = s.iter().chain(&a_off).chain(&z[r * l..][..l]).copied().collect();
+        let a_res = mean_action(&residual, &state);
+        let mixed: Vec<f64> = (0..ACT).map(|j| w * a_off[j] + (1.0 - w) * a_res[j]).collect();
+        let row = &out[r * 2 * ACT..][..2 * ACT];
+        assert_close(&format!("row {r}: a_off"), &row[..ACT], &a_off, 1e-6, 1e-5);
+        assert_close(&format!("row {r}: w·a_off + (1 − w)·tanh(mean)"), &row[ACT..], &mixed, 1e-6, 1e-5);
+    }
+
+    // Stochastic acting: a draw per call from the counter, repeatable when the counter is reset.
+    let det = agent.act(&mut dev, &obs, (&states, &actions), true).unwrap();
+    let counter = dev.read_u32(agent.act_counter).unwrap();
+    let first = agent.act(&mut dev, &obs, (&states, &actions), false).unwrap();
+    assert_eq!(dev.read_u32(agent.act_counter).unwrap(), vec![counter[0] + 1], "one draw per call");
+    let second = agent.act(&mut dev, &obs, (&states, &actions), false).unwrap();
+    dev.write_u32(agent.act_counter, &counter).unwrap();
+    let again = agent.act(&mut dev, &obs, (&states, &actions), false).unwrap();
+    assert_eq!(first, again, "the same counter should give the same draw");
+    assert_ne!(first, second, "consecutive draws should differ");
+    for (r, (stoch, det)) in first.chunks(2 * ACT).zip(det.chunks(2 * ACT)).enumerate() {
+        assert_eq!(stoch[..ACT], det[..ACT], "row {r}: the offline action does not depend on the noise");
+        assert!(stoch[ACT..] != det[ACT..], "row {r}: the stochastic mix equals the deterministic one");
+        for j in 0..ACT {
+            // a_res ∈ [−1, 1] ⇒ |a − w·a_off| ≤ 1 − w.
+            let residual_part = f64::from(stoch[ACT + j]) - w * f64::from(stoch[j]);
+            assert!(residual_part.abs() <= 1.0 - w + 1e-6, "row {r}: residual part {residual_part} out of range");
+        }
+    }
+    assert!(agent.act(&mut dev, &obs, (&states[1..], &actions), true).is_err(), "a short context should be rejected");
+}
+
+#[test]
+fn context_keeps_the_last_h_pairs_oldest_first_zero_filled_before_h_steps() {
+    let dims = (2, 1);
+    let mut c = Context::new(3);
+    let window = |c: &Context| {
+        let (mut s, mut a) = (Vec::new(), Vec::new());
+        c.extend_into(dims, &mut s, &mut a);
+        (s, a)
+    };
+    assert!(c.is_empty());
+    assert_eq!(window(&c), (vec![0.0; 6], vec![0.0; 3]));
+    c.push(&[1.0, 2.0], &[10.0]);
+    assert_eq!(window(&c), (vec![0.0, 0.0, 0.0, 0.0, 1.0, 2.0], vec![0.0, 0.0, 10.0]));
+    c.push(&[3.0, 4.0], &[20.0]);
+    c.push(&[5.0, 6.0], &[30.0]);
+    assert_eq!((c.len(), window(&c)), (3, (vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0], vec![10.0, 20.0, 30.0])));
+    c.push(&[7.0, 8.0], &[40.0]);
+    assert_eq!((c.len(), window(&c)), (3, (vec![3.0, 4.0, 5.0, 6.0, 7.0, 8.0], vec![20.0, 30.0, 40.0])));
+    // It appends to what the buffers hold (one window per environment, row after row).
+    let (mut s, mut a) = (vec![9.0], vec![9.0]);
+    c.extend_into(dims, &mut s, &mut a);
+    assert_eq!((s.len(), a.len(), s[0], s[1]), (7, 4, 9.0, 3.0));
+    c.clear();
+    assert!(c.is_empty());
+    assert_eq!(window(&c), (vec![0.0; 6], vec![0.0; 3]));
+}
+
+#[test]
+fn residual_agent_agrees_on_cpu_and_software() {
+    let c = encoder_config();
+    let batches = [trajectory_batch(&c, 6), trajectory_batch(&c, 7)];
+    let (obs, states, actions) = acting_inputs(&c);
+    let run = |choice| {
+        let mut dev = device(choice);
+        let mut a = agent(&mut dev, &c);
+        for b in &batches {
+            a.update(&mut dev, b).unwrap();
+        }
+        let e = a.encoder.metrics(&mut dev).unwrap();
+        let m = a.metrics(&mut dev).unwrap();
+        let metrics = f64s(&[e.one_step, e.rollout, e.consistency, e.total, m.critic_loss, m.actor_loss, m.alpha, m.q]);
+        let mb = a.minibatch().clone();
+        let batch: Vec<f64> = [mb.obs, mb.action, mb.next_obs].into_iter().flat_map(|t| read64(&mut dev, t)).collect();
+        let params: Vec<f64> = read_params(&mut dev, a.params()).into_iter().flat_map(|(_, v)| f64s(&v)).collect();
+        let mut acts = a.act(&mut dev, &obs, (&states, &actions), true).unwrap();
+        acts.extend(a.act(&mut dev, &obs, (&states, &actions), false).unwrap());
+        (metrics, batch, params, f64s(&acts))
+    };
+    let (cpu_m, cpu_b, cpu_p, cpu_a) = run(DeviceChoice::Cpu);
+    let (sw_m, sw_b, sw_p, sw_a) = run(DeviceChoice::Software);
+    // The encoder test's tolerances (the observed differences are about 100 times smaller).
+    assert_close("metrics", &sw_m, &cpu_m, 1e-5, 1e-4);
+    assert_close("minibatch", &sw_b, &cpu_b, 1e-6, 1e-5);
+    assert_close("params", &sw_p, &cpu_p, 1e-6, 1e-5);
+    assert_close("actions", &sw_a, &cpu_a, 1e-6, 1e-5);
+}
+
+// -------------------------------------------------------------------------------------------------
+// The job end to end
+// -------------------------------------------------------------------------------------------------
+
+/// The pendulum's training mass ratios (SPEC Decisions 4).
+const PENDULUM_MASS_RATIOS: [f64; 8] = [0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0];
+const TOTAL_STEPS: u64 = 2500;
+
+/// Seed 5, H 3 (the pendulum under this offline policy falls within about 6 steps: a longer context
+/// would leave the residual idle), B 16, hidden widths 16, 2500 steps, one warm-up episode,
+/// evaluations of two episodes every 1000 steps, a checkpoint at the first episode end after every
+/// 300 steps, all kept.
+fn relce_config(dir: &Path, offline_run: &Path) -> PathBuf {
+    let text = format!(
+        "[run]\ntask = \"invertedpendulum-random\"\nalgo = \"relce\"\nseed = 5\ndevice = \"cpu\"\n\
+         log_interval = 100\ncheckpoint_interval = 300\nkeep_last = 100\n\n\
+         [offline]\nrun_dir = \"{}\"\n\n\
+         [encoder]\ncontext = 3\nhorizon = 2\nkernels = [2, 1]\nbatch = 16\ntoken_width = 4\nlatent_dim = 4\n\
+         decoder_hidden = [16]\n\n\
+         [residual]\nhidden = [16, 16]\n\n\
+         [online]\ntotal_steps = {TOTAL_STEPS}\nwarmup_episodes = 1\neval_every = 1000\neval_episodes = 2\n\
+         perturbation = \"random\"\n",
+        offline_run.display()
+    );
+    let path = dir.join("relce.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+fn relce(config: &Path, run_dir: &Path, extra: &[&str]) -> std::process::Output {
+    bin().arg("relce").arg("--config").arg(config).arg("--run-dir").arg(run_dir).args(extra).output().unwrap()
+}
+
+/// The steps of a run's checkpoints, ascending.
+fn checkpoint_steps(run_dir: &Path) -> Vec<u64> {
+    let mut steps: Vec<u64> = std::fs::read_dir(run_dir.join("ckpt"))
+        .unwrap()
+        .flatten()
+        .filter_map(|e| e.file_name().to_string_lossy().strip_prefix("step_").and_then(|s| s.parse().ok()))
+        .collect();
+    steps.sort();
+    steps
+}
+
+fn ckpt_dir(run_dir: &Path, step: u64) -> PathBuf {
+    run_dir.join(format!("ckpt/step_{step:010}"))
+}
+
+/// A CSV file's header and rows, split at commas.
+fn csv(path: &Path) -> (Vec<String>, Vec<Vec<String>>) {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines().map(|l| l.split(',').map(str::to_string).collect::<Vec<_>>());
+    (lines.next().expect("a header"), lines.collect())
+}
+
+fn column(header: &[String], name: &str) -> usize {
+    header.iter().position(|h| h == name).unwrap_or_else(|| panic!("no `{name}` column in {header:?}"))
+}
+
+#[test]
+fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
+    let dir = scratch("relce");
+    super::offline::dataset(&dir);
+    let offline_run = dir.join("combo");
+    assert_exit(&super::offline::offline(&super::offline::config(&dir), &offline_run, &[]), 0);
+
+    let cfg = relce_config(&dir, &offline_run);
+    let run = dir.join("relce");
+    let out = relce(&cfg, &run, &[]);
+    assert_exit(&out, 0);
+    assert!(stderr(&out).contains("offline policy alone"), "{}", stderr(&out));
+
+    // eval.csv: two episodes at step 0 (the offline policy alone), at every 1000 steps and at the end,
+    // each under a mass ratio of the pendulum's training set.
+    let (header, rows) = csv(&run.join("eval.csv"));
+    let (step, mass, ret) = (column(&header, "step"), column(&header, "mass_ratio"), column(&header, "return"));
+    let steps: Vec<u64> = rows.iter().map(|r| r[step].parse().unwrap()).collect();
+    assert_eq!(steps, [0, 0, 1000, 1000, 2000, 2000, 2500, 2500], "eval.csv steps");
+    for r in &rows {
+        let m: f64 = r[mass].parse().unwrap();
+        assert!(PENDULUM_MASS_RATIOS.contains(&m), "mass ratio {m} is not a training ratio");
+        assert!(r[ret].parse::<f64>().unwrap().is_finite());
+    }
+
+    // progress.csv: the encoder and residual losses, logged with finite values.
+    let (header, rows) = csv(&run.join("progress.csv"));
+    for name in [
+        "losses/encoder",
+        "losses/encoder_one_step",
+        "losses/encoder_rollout",
+        "losses/consistency",
+        "losses/critic",
+        "losses/actor",
+    ] {
+        let k = column(&header, name);
+        let values: Vec<f64> = rows.iter().filter(|r| !r[k].is_empty()).map(|r| r[k].parse().unwrap()).collect();
+        assert!(values.len() >= 20, "{name}: {} logged values", values.len());
+        assert!(values.iter().all(|v| v.is_finite()) && values.iter().any(|&v| v != 0.0), "{name}: {values:?}");
+    }
+
+    // Resume from a checkpoint written mid-run (after the first evaluation if there is one): the
+    // same final networks and the same log rows (fixed clock).
+    let ckpts = checkpoint_steps(&run);
+    assert_eq!(ckpts.last(), Some(&TOTAL_STEPS), "a final checkpoint: {ckpts:?}");
+    let mid = ckpts.iter().copied().filter(|&s| s < TOTAL_STEPS).collect::<Vec<_>>();
+    let resume_at =
+        *mid.iter().find(|&&s| s > 1000).or(mid.last()).unwrap_or_else(|| panic!("no mid-run checkpoint: {ckpts:?}"));
+    // The first run's final checkpoint and logs, kept aside: the resumed run rewrites them in place.
+    let reference = dir.join("reference");
+    std::fs::create_dir_all(&reference).unwrap();
+    let files = ["model.safetensors", "buffers.safetensors", "state.json"];
+    for f in files {
+        std::fs::copy(ckpt_dir(&run, TOTAL_STEPS).join(f), reference.join(f)).unwrap();
+    }
+    let logs = ["metrics.jsonl", "eval.csv", "progress.csv"];
+    for f in logs {
+        std::fs::copy(run.join(f), reference.join(f)).unwrap();
+    }
+    let out = relce(&cfg, &run, &["--resume", ckpt_dir(&run, resume_at).to_str().unwrap()]);
+    assert_exit(&out, 0);
+    for f in files {
+        assert_same_bytes(&reference.join(f), &ckpt_dir(&run, TOTAL_STEPS).join(f));
+    }
+    for f in logs {
+        assert_same_bytes(&reference.join(f), &run.join(f));
+    }
+}
+
+#[test]
+fn a_missing_offline_run_names_offline_run_dir() {
+    let dir = scratch("relce-missing");
+    let out = relce(&relce_config(&dir, &dir.join("no-such-run")), &dir.join("run"), &[]);
+    assert_exit(&out, 2);
+    let err = stderr(&out);
+    assert!(err.contains("offline.run_dir") && err.contains("no-such-run"), "{err}");
+}

@@ -224,13 +224,20 @@ impl ResidualAgent {
     ) -> Result<Vec<f32>> {
         let rows = obs.len() / self.obs_dim;
         let h = self.encoder.config.context;
-        if rows == 0 || obs.len() != rows * self.obs_dim || states.len() != rows * h * self.obs_dim {
+        if rows == 0
+            || obs.len() != rows * self.obs_dim
+            || states.len() != rows * h * self.obs_dim
+            || actions.len() != rows * h * self.act_dim
+        {
             return Err(Error::Input(format!(
-                "residual act: {} observation and {} context state values are not rows × {} and rows × {h} × {}",
+                "residual act: {} observation, {} context state and {} context action values are not rows × {}, \
+                 rows × {h} × {} and rows × {h} × {}",
                 obs.len(),
                 states.len(),
+                actions.len(),
                 self.obs_dim,
-                self.obs_dim
+                self.obs_dim,
+                self.act_dim
             )));
         }
         if !self.acting.iter().any(|p| p.rows == rows) {

@@ -185,12 +185,19 @@ fn update_minibatch_reconstructs_the_residual_action_and_uses_pre_step_mean_late
     assert!([m.critic_loss, m.actor_loss, m.alpha, m.q].iter().all(|v| v.is_finite()), "{m:?}");
 }
 
+/// Names of the tensors whose values differ between two reads of the same parameters.
+fn moved(before: &[(String, Vec<f32>)], after: &[(String, Vec<f32>)]) -> Vec<String> {
+    before.iter().zip(after).filter(|(b, a)| b.1 != a.1).map(|(b, _)| b.0.clone()).collect()
+}
+
+fn names(params: &[(String, Vec<f32>)]) -> Vec<String> {
+    params.iter().map(|p| p.0.clone()).collect()
+}
+
 #[test]
 fn updates_never_touch_the_offline_actor_and_train_the_encoder_only_through_its_own_loss() {
     let c = encoder_config();
     let batches = [trajectory_batch(&c, 2), trajectory_batch(&c, 3), trajectory_batch(&c, 4)];
-
-    // Default rates: the offline actor stays bit-identical; encoder and residual nets move.
     let mut dev = device(DeviceChoice::Cpu);
     let mut a = agent(&mut dev, &c);
     let offline_before = read_params(&mut dev, a.offline.mlp.params());
@@ -200,17 +207,10 @@ fn updates_never_touch_the_offline_actor_and_train_the_encoder_only_through_its_
         a.update(&mut dev, b).unwrap();
     }
     assert!(read_params(&mut dev, a.offline.mlp.params()) == offline_before, "the offline actor changed");
-    let moved = |before: &[(String, Vec<f32>)], after: &[(String, Vec<f32>)]| {
-        before.iter().zip(after).filter(|(b, a)| b.1 != a.1).map(|(b, _)| b.0.clone()).collect::<Vec<_>>()
-    };
     let encoder_after = read_params(&mut dev, a.encoder.params());
-    assert_eq!(moved(&encoder_before, &encoder_after).len(), encoder_before.len(), "every encoder tensor should move");
+    assert_eq!(moved(&encoder_before, &encoder_after), names(&encoder_before), "every encoder tensor should move");
     let residual_after = read_params(&mut dev, a.nets.params());
-    assert_eq!(
-        moved(&residual_before, &residual_after).len(),
-        residual_before.len(),
-        "every residual tensor should move"
-    );
+    assert_eq!(moved(&residual_before, &residual_after), names(&residual_before), "every residual tensor should move");
 
     // The encoder inside the joint program ends exactly where the encoder alone does on the same
     // batches: the residual SAC losses contribute nothing to its parameters.
@@ -220,22 +220,21 @@ fn updates_never_touch_the_offline_actor_and_train_the_encoder_only_through_its_
         alone.update(&mut dev, b).unwrap();
     }
     assert!(read_params(&mut dev, alone.params()) == encoder_after, "the joint update moved the encoder differently");
+}
 
-    // Encoder lr 0: encoder and decoder stay bit-identical while every residual tensor moves.
-    let c0 = EncoderConfig { lr: 0.0, ..c };
+#[test]
+fn with_an_encoder_lr_of_0_the_encoder_stays_put_while_the_residual_nets_move() {
+    let c = EncoderConfig { lr: 0.0, ..encoder_config() };
     let mut dev = device(DeviceChoice::Cpu);
-    let mut a = agent(&mut dev, &c0);
+    let mut a = agent(&mut dev, &c);
     let encoder_before = read_params(&mut dev, a.encoder.params());
     let residual_before = read_params(&mut dev, a.nets.params());
-    for b in &batches {
-        a.update(&mut dev, b).unwrap();
+    for seed in [2, 3, 4] {
+        a.update(&mut dev, &trajectory_batch(&c, seed)).unwrap();
     }
     assert!(read_params(&mut dev, a.encoder.params()) == encoder_before, "an encoder lr of 0 still changed it");
     let residual_after = read_params(&mut dev, a.nets.params());
-    assert_eq!(
-        moved(&residual_before, &residual_after),
-        residual_before.iter().map(|p| p.0.clone()).collect::<Vec<_>>()
-    );
+    assert_eq!(moved(&residual_before, &residual_after), names(&residual_before), "every residual tensor should move");
 }
 
 /// Three rows of observations and their contexts (3 × H states and actions), all different.
@@ -294,7 +293,14 @@ fn acting_returns_the_offline_action_and_the_mix_with_the_residual_one() {
             assert!(residual_part.abs() <= 1.0 - w + 1e-6, "row {r}: residual part {residual_part} out of range");
         }
     }
-    assert!(agent.act(&mut dev, &obs, (&states[1..], &actions), true).is_err(), "a short context should be rejected");
+    assert!(
+        agent.act(&mut dev, &obs, (&states[1..], &actions), true).is_err(),
+        "short context states should be rejected"
+    );
+    assert!(
+        agent.act(&mut dev, &obs, (&states, &actions[1..]), true).is_err(),
+        "short context actions should be rejected"
+    );
 }
 
 #[test]

@@ -188,6 +188,11 @@ impl ResidualAgent {
         device.run(&self.update)
     }
 
+    /// The SAC minibatch tensors the last update assembled: [s, a_off, z̄], a_res, r, [s′, a_off′, z̄], terminated.
+    pub fn minibatch(&self) -> &Minibatch {
+        &self.batch
+    }
+
     /// The residual SAC's last losses (a readback: only when logging).
     pub fn metrics(&self, device: &mut Device) -> Result<UpdateMetrics> {
         self.step.metrics(device, &self.nets)
@@ -219,13 +224,20 @@ impl ResidualAgent {
     ) -> Result<Vec<f32>> {
         let rows = obs.len() / self.obs_dim;
         let h = self.encoder.config.context;
-        if rows == 0 || obs.len() != rows * self.obs_dim || states.len() != rows * h * self.obs_dim {
+        if rows == 0
+            || obs.len() != rows * self.obs_dim
+            || states.len() != rows * h * self.obs_dim
+            || actions.len() != rows * h * self.act_dim
+        {
             return Err(Error::Input(format!(
-                "residual act: {} observation and {} context state values are not rows × {} and rows × {h} × {}",
+                "residual act: {} observation, {} context state and {} context action values are not rows × {}, \
+                 rows × {h} × {} and rows × {h} × {}",
                 obs.len(),
                 states.len(),
+                actions.len(),
                 self.obs_dim,
-                self.obs_dim
+                self.obs_dim,
+                self.act_dim
             )));
         }
         if !self.acting.iter().any(|p| p.rows == rows) {

@@ -404,7 +404,9 @@ impl Interaction {
         self.env.set_rng_state(self.env_rng.clone());
         let first = self.env.reset();
         let e = &mut self.episode;
-        (e.states.clear(), e.actions.clear(), e.rewards.clear());
+        e.states.clear();
+        e.actions.clear();
+        e.rewards.clear();
         e.states.extend(first.iter().map(|&v| v as f32));
         e.terminated = false;
         self.context.clear();
@@ -425,7 +427,8 @@ impl Interaction {
         let action = if warmup {
             offline_acting.act(device, &agent.offline, obs, false)?
         } else {
-            (self.ctx_states.clear(), self.ctx_actions.clear());
+            self.ctx_states.clear();
+            self.ctx_actions.clear();
             self.context.extend_into((o, a), &mut self.ctx_states, &mut self.ctx_actions);
             let out = agent.act(device, obs, (&self.ctx_states, &self.ctx_actions), false)?;
             chosen_actions(&out, a, &[&self.context], h)
@@ -605,7 +608,8 @@ impl Relce {
         let agent = &mut self.agent;
         let (mut states, mut actions) = (Vec::new(), Vec::new());
         run_episodes(&mut self.device, self.task, &self.env_config, self.eval_seed, episodes, |d, obs, steps| {
-            (states.clear(), actions.clear());
+            states.clear();
+            actions.clear();
             for (c, &t) in contexts.iter_mut().zip(steps) {
                 if t == 0 {
                     c.clear();

@@ -125,7 +125,7 @@ impl ResidualAgent {
                 offline.act_dim
             )));
         }
-        if !(w >= 0.0 && w < 1.0) {
+        if !(0.0..1.0).contains(&w) {
             return Err(Error::Input(format!("residual agent: offline weight {w} is not in [0, 1)")));
         }
         let nets = SacNets::new(device, "residual", &config.sac, seed)?;

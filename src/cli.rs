@@ -5,6 +5,7 @@ mod bench;
 mod config;
 mod data;
 mod env;
+mod eval;
 mod sac;
 
 use std::process::ExitCode;
@@ -41,6 +42,9 @@ enum Command {
     /// The whole pipeline: dataset → COMBO → ReLCE, each stage reused while its config is unchanged
     /// (no flags: the InvertedPendulum quickstart).
     Train(crate::pipeline::TrainArgs),
+    /// A trained ReLCE run: its score table, out-of-distribution sweeps (`--sweep`), decoder
+    /// predictions (`--predict`).
+    Eval(eval::EvalArgs),
     /// Fine-tune online with ReLCE (context encoder + residual SAC) from a trained COMBO run.
     Relce(crate::run::RunArgs),
     /// Check or print run configs.
@@ -91,6 +95,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
             crate::pipeline::run(&args)?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Eval(args) => eval::run(args),
         Command::Relce(args) => {
             crate::algo::relce::run(&args)?;
             Ok(ExitCode::SUCCESS)

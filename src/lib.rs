@@ -11,6 +11,7 @@ pub mod compute;
 pub mod data;
 pub mod env;
 pub mod error;
+pub mod eval;
 pub mod nn;
 pub mod pipeline;
 pub mod plot;

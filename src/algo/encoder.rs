@@ -191,6 +191,15 @@ pub struct ContextEncoder {
     update: Program,
     t: UpdateTensors,
     latent_programs: Vec<LatentRows>,
+    decode_programs: Vec<DecodeRows>,
+}
+
+/// A decoder forward program for `rows` rows of [s | a | z].
+#[derive(Debug)]
+struct DecodeRows {
+    rows: usize,
+    acts: Activations,
+    program: Program,
 }
 
 impl ContextEncoder {
@@ -253,6 +262,7 @@ impl ContextEncoder {
             update,
             t,
             latent_programs: Vec::new(),
+            decode_programs: Vec::new(),
         })
     }
 
@@ -384,6 +394,50 @@ impl ContextEncoder {
         };
         let (states, actions) = (contexts(&batch.states, o), contexts(&batch.actions, a));
         self.latents(device, &states, &actions, batch.windows)
+    }
+
+    /// The decoder's next-state predictions s + σ_Δ·d(s, a, z) + μ_Δ for rows of `states` (rows × obs),
+    /// `actions` (rows × act) and `latents` (rows × latent): one open-loop model step.
+    pub fn predict_next(
+        &mut self,
+        device: &mut Device,
+        states: &[f32],
+        actions: &[f32],
+        latents: &[f32],
+    ) -> Result<Vec<f32>> {
+        let (o, a, l) = (self.config.obs_dim, self.config.act_dim, self.config.latent_dim);
+        let rows = states.len() / o;
+        if rows == 0 || states.len() != rows * o || actions.len() != rows * a || latents.len() != rows * l {
+            return Err(Error::Input(format!(
+                "decoder prediction: {} state, {} action and {} latent values are not rows × {o}, {a}, {l}",
+                states.len(),
+                actions.len(),
+                latents.len()
+            )));
+        }
+        if !self.decode_programs.iter().any(|p| p.rows == rows) {
+            let label = format!("{}.decode{rows}", self.name);
+            let input = device.tensor(&format!("{label}.input"), &[rows, self.config.decoder_in()])?;
+            let acts = self.decoder.activations(device, &label, input, rows, false)?;
+            let program = device.program(&label, |b| self.decoder.forward(b, &acts))?;
+            self.decode_programs.push(DecodeRows { rows, acts, program });
+        }
+        let p = self.decode_programs.iter().find(|p| p.rows == rows).expect("built above");
+        let input: Vec<f32> = (0..rows)
+            .flat_map(|r| {
+                let (s, act, z) = (&states[r * o..][..o], &actions[r * a..][..a], &latents[r * l..][..l]);
+                s.iter().chain(act).chain(z).copied()
+            })
+            .collect();
+        device.write(p.acts.input, &input)?;
+        device.run(&p.program)?;
+        let pred = device.read(p.acts.output())?;
+        let (mean, std) = (&self.delta_mean, &self.delta_std);
+        Ok(pred
+            .chunks(o)
+            .zip(states.chunks(o))
+            .flat_map(|(d, s)| (0..o).map(move |j| s[j] + std[j] * d[j] + mean[j]))
+            .collect())
     }
 
     fn build_latents(&self, device: &mut Device, items: usize, group: usize) -> Result<LatentRows> {

@@ -362,7 +362,7 @@ impl Context {
 
 /// The executed actions of `rows` environments from the agent's [a_off | a] rows: the offline
 /// action while an environment's episode has fewer than H steps, the mixed one afterwards.
-fn chosen_actions(out: &[f32], act_dim: usize, contexts: &[&Context], h: usize) -> Vec<f32> {
+pub fn chosen_actions(out: &[f32], act_dim: usize, contexts: &[&Context], h: usize) -> Vec<f32> {
     out.chunks(2 * act_dim)
         .zip(contexts)
         .flat_map(|(row, c)| if c.len() < h { &row[..act_dim] } else { &row[act_dim..] }.iter().copied())
@@ -595,19 +595,36 @@ impl Relce {
     /// `episodes` deterministic episodes of the offline policy alone in the perturbed evaluation
     /// environments (the same perturbations every evaluation sees).
     pub fn evaluate_offline(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        let (acting, actor) = (&mut self.offline_acting, &self.agent.offline);
-        run_episodes(&mut self.device, self.task, &self.env_config, self.eval_seed, episodes, |d, obs, _| {
-            acting.act(d, actor, obs, true)
-        })
+        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
+        self.evaluate_in(Policy::Offline, &env_config, seed, episodes)
     }
 
     /// `episodes` deterministic ReLCE episodes in the perturbed evaluation environments.
     pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
+        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
+        self.evaluate_in(Policy::Relce, &env_config, seed, episodes)
+    }
+
+    /// `episodes` deterministic episodes of `policy`, one per environment of `env_config` seeded
+    /// with `seed`.
+    pub fn evaluate_in(
+        &mut self,
+        policy: Policy,
+        env_config: &EnvConfig,
+        seed: u64,
+        episodes: usize,
+    ) -> Result<Vec<EpisodeSummary>> {
+        if policy == Policy::Offline {
+            let (acting, actor) = (&mut self.offline_acting, &self.agent.offline);
+            return run_episodes(&mut self.device, self.task, env_config, seed, episodes, |d, obs, _| {
+                acting.act(d, actor, obs, true)
+            });
+        }
         let (o, a, h) = (self.task.obs_dim(), self.task.act_dim(), self.agent.encoder.config.context);
         let mut contexts = vec![Context::new(h); episodes];
         let agent = &mut self.agent;
         let (mut states, mut actions) = (Vec::new(), Vec::new());
-        run_episodes(&mut self.device, self.task, &self.env_config, self.eval_seed, episodes, |d, obs, steps| {
+        run_episodes(&mut self.device, self.task, env_config, seed, episodes, |d, obs, steps| {
             states.clear();
             actions.clear();
             for (c, &t) in contexts.iter_mut().zip(steps) {
@@ -624,6 +641,42 @@ impl Relce {
             }
             Ok(chosen)
         })
+    }
+
+    /// The run in `dir` as its newest checkpoint left it (its config, the agent, its buffers), on
+    /// `device` (`None`: the run's own).
+    pub fn open_run(dir: &Path, device: Option<crate::compute::DeviceChoice>) -> Result<(RelceConfig, Relce)> {
+        let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
+        let config: RelceConfig = crate::run::config::resolve(&src)?;
+        let ckpt_dir = crate::run::checkpoint::latest(&dir.join(crate::run::dir::CKPT_DIR))?.ok_or_else(|| {
+            Error::Input(format!("--run `{}`: holds no checkpoint of a ReLCE run yet", dir.display()))
+        })?;
+        let device = Device::new(device.unwrap_or(config.run.device))?;
+        let job = Relce::new(&config, device, Some(&Checkpoint::load(&ckpt_dir)?))?;
+        Ok((config, job))
+    }
+
+    /// The environment seed of evaluations, apart from training's.
+    pub fn eval_seed(&self) -> u64 {
+        self.eval_seed
+    }
+}
+
+/// Which policy acts in an evaluation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Policy {
+    /// The frozen offline (COMBO) policy alone.
+    Offline,
+    /// ReLCE: the offline action for H steps, then the mix with the residual's deterministic action.
+    Relce,
+}
+
+impl Policy {
+    pub fn name(self) -> &'static str {
+        match self {
+            Policy::Offline => "offline",
+            Policy::Relce => "relce",
+        }
     }
 }
 

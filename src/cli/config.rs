@@ -46,8 +46,21 @@ fn source(args: &ConfigArgs) -> crate::Result<ConfigSource> {
     Ok(src)
 }
 
+/// A `relce-gpu train` pipeline file (`run.algo = "train"`): its stages are checked and printed
+/// through `pipeline::plan`.
+fn is_pipeline(args: &ConfigArgs) -> crate::Result<bool> {
+    Ok(source(args)?.algo()? == "train")
+}
+
 pub fn run(cmd: &ConfigCommand) -> anyhow::Result<ExitCode> {
     match cmd {
+        ConfigCommand::Check(args) if is_pipeline(args)? => {
+            crate::pipeline::plan(&args.file, &args.overrides)?;
+            println!("{}: ok (algo `train`: every stage resolves)", args.file.display());
+        }
+        ConfigCommand::Print { args, .. } if is_pipeline(args)? => {
+            print!("{}", crate::pipeline::plan(&args.file, &args.overrides)?.describe()?);
+        }
         ConfigCommand::Check(args) => {
             let src = source(args)?;
             let entry = config::select(&src, ALGO_CONFIGS)?;

@@ -1,0 +1,77 @@
+//! `relce-gpu eval --run DIR [--sweep FACTOR] [--episodes N] [--predict]`: a trained ReLCE run's score
+//! table (or, with `--episodes` alone, both policies re-evaluated under its perturbations),
+//! out-of-distribution sweeps and decoder predictions (computed in `crate::eval`).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use clap::Args;
+
+use crate::compute::DeviceChoice;
+use crate::error::{Error, Result};
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// A ReLCE run directory, or a `relce-gpu train` pipeline directory (its relce stage is used).
+    #[arg(long, value_name = "DIR")]
+    run: PathBuf,
+    /// Sweep one factor out of the training distribution: mass, damping, friction or foot.
+    #[arg(long, value_name = "FACTOR", value_parser = clap::builder::PossibleValuesParser::new(crate::eval::FACTORS))]
+    sweep: Option<String>,
+    /// Evaluation episodes per sweep value and policy; with neither --sweep nor --predict, evaluate
+    /// both policies this many episodes under the run's own perturbations (`perturbed.csv`, by ratio).
+    #[arg(long)]
+    episodes: Option<usize>,
+    /// Plot the decoder's 10-step open-loop predictions along one perturbed episode.
+    #[arg(long)]
+    predict: bool,
+    /// Where the networks run (default: the run's device).
+    #[arg(long, value_enum)]
+    device: Option<DeviceChoice>,
+}
+
+/// The ReLCE run behind `dir`: itself, or the relce stage listed in a pipeline's `stages.json`.
+fn relce_dir(dir: &Path) -> Result<PathBuf> {
+    let listing = dir.join("stages.json");
+    if !listing.is_file() {
+        return Ok(dir.to_path_buf());
+    }
+    let text = std::fs::read_to_string(&listing).map_err(|e| Error::io("reading", &listing, e))?;
+    let records: Vec<crate::pipeline::StageRecord> = serde_json::from_str(&text)
+        .map_err(|e| Error::Input(format!("{}: not a stage listing ({e})", listing.display())))?;
+    records.into_iter().find(|r| r.stage == "relce" && r.status != "pending").map(|r| r.dir).ok_or_else(|| {
+        Error::Input(format!("{}: the relce stage has not finished; run `relce-gpu train` first", listing.display()))
+    })
+}
+
+pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
+    let dir = relce_dir(&args.run)?;
+    if args.episodes == Some(0) {
+        return Err(Error::Input("--episodes must be at least 1".into()).into());
+    }
+    let mut written = Vec::new();
+    if let Some(factor) = &args.sweep {
+        written.extend(crate::eval::sweep(&dir, args.device, factor, args.episodes.unwrap_or(100))?);
+    }
+    if args.predict {
+        written.extend(crate::eval::predict(&dir, args.device)?);
+    }
+    if args.sweep.is_none() && !args.predict {
+        match args.episodes {
+            Some(n) => {
+                let (path, table) = crate::eval::perturbed(&dir, args.device, n)?;
+                eprint!("{table}");
+                written.push(path);
+            }
+            None => {
+                let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
+                let config: crate::algo::relce::RelceConfig = crate::run::config::resolve(&src)?;
+                eprint!("{}", crate::report::score_table(&dir, &config.online.perturbation)?);
+            }
+        }
+    }
+    for path in written {
+        println!("{}", path.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}

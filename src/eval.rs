@@ -1,0 +1,264 @@
+//! `relce-gpu eval`: what a trained ReLCE run does beyond its training distribution.
+//!
+//! - Sweeps (SPEC decision 5): one factor (mass, damping, sliding friction, foot length) set to each
+//!   value of a grid while the others stay nominal; N deterministic episodes per value for ReLCE and
+//!   for the offline policy alone; `ood_<factor>.csv` and one box plot per policy with the training
+//!   range shaded.
+//! - Under the run's own perturbations: N deterministic episodes of each policy, by mass and damping
+//!   ratio (`perturbed.csv` and a table).
+//! - Predictions: one perturbed episode of ReLCE; from every 10th step on (after the first H), the
+//!   decoder rolls 10 steps open loop from the true state with the executed actions and the latent
+//!   of the preceding window; `predictions.csv` and one panel per state dimension (true vs predicted).
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use crate::algo::relce::{Context, Policy, Relce, chosen_actions};
+use crate::compute::DeviceChoice;
+use crate::env::{Env, EnvConfig, Perturbation, PerturbationSpec, Task};
+use crate::error::{Error, Result};
+use crate::plot::{BoxGroup, BoxPlot, LineChart, Panels, Series, box_plot, panels};
+use crate::run::dir::write_atomic;
+
+/// The sweepable factors.
+pub const FACTORS: [&str; 4] = ["mass", "damping", "friction", "foot"];
+
+/// Steps each open-loop prediction runs.
+pub const PREDICTION_STEPS: usize = 10;
+
+/// The factor's grid: 0.5 … 1.5 by 0.1, foot length 0.75 … 1.25 by 0.05.
+pub fn grid(factor: &str) -> Vec<f64> {
+    let (lo, step) = if factor == "foot" { (0.75, 0.05) } else { (0.5, 0.1) };
+    (0..11).map(|i| ((lo + step * f64::from(i)) * 100.0).round() / 100.0).collect()
+}
+
+/// The range of the factor the run trained under (ratios drawn per episode; a fixed factor's range is
+/// its one value).
+fn training_range(factor: &str, spec: &PerturbationSpec) -> (f64, f64) {
+    use crate::env::Ratio;
+    let ratio = match factor {
+        "mass" => &spec.mass,
+        "damping" => &spec.damping,
+        "friction" => &spec.friction,
+        _ => return (spec.foot, spec.foot),
+    };
+    match ratio {
+        Ratio::Fixed(r) => (*r, *r),
+        Ratio::Choice(set) => set.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v))),
+    }
+}
+
+fn perturbation(factor: &str, value: f64) -> Perturbation {
+    let mut p = Perturbation::NOMINAL;
+    match factor {
+        "mass" => p.mass = value,
+        "damping" => p.damping = value,
+        "friction" => p.friction = value,
+        _ => p.foot = value,
+    }
+    p
+}
+
+/// Runs the sweep of `factor` with `episodes` per value and policy; returns the files written.
+pub fn sweep(dir: &Path, device: Option<DeviceChoice>, factor: &str, episodes: usize) -> Result<Vec<PathBuf>> {
+    if !FACTORS.contains(&factor) {
+        return Err(Error::Input(format!("--sweep `{factor}`: expected one of {}", FACTORS.join(", "))));
+    }
+    let (config, mut job) = Relce::open_run(dir, device)?;
+    let task = job.task;
+    if factor == "foot" && task.foot_geoms().is_empty() {
+        return Err(Error::Input(format!("--sweep foot: {} has no foot to lengthen", task.name())));
+    }
+    let (lo, hi) = training_range(factor, &config.env_config(task)?.perturbation);
+    let values = grid(factor);
+    let seed = config.run.seed.wrapping_add(2_000_003);
+    let mut csv = String::from("factor,value,policy,episode,return,normalized,length\n");
+    let mut scores = [Vec::new(), Vec::new()];
+    for &value in &values {
+        let env =
+            EnvConfig { perturbation: PerturbationSpec::fixed(perturbation(factor, value)), ..EnvConfig::default() };
+        for (i, policy) in [Policy::Relce, Policy::Offline].into_iter().enumerate() {
+            let summaries = job.evaluate_in(policy, &env, seed, episodes)?;
+            for (e, s) in summaries.iter().enumerate() {
+                let name = policy.name();
+                let (ret, score, len) = (s.episode_return, s.normalized_score, s.length);
+                writeln!(csv, "{factor},{value},{name},{e},{ret},{score},{len}").expect("writing to a string");
+            }
+            scores[i].push(summaries.iter().map(|s| s.normalized_score).collect::<Vec<f64>>());
+        }
+        let mean = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        eprintln!(
+            "{factor} {value:.2}: ReLCE {:.1}, offline {:.1} (mean normalised score, {episodes} episodes)",
+            mean(scores[0].last().expect("pushed")),
+            mean(scores[1].last().expect("pushed"))
+        );
+    }
+    let csv_path = dir.join(format!("ood_{factor}.csv"));
+    write_atomic(&csv_path, &csv)?;
+    let marked_first = values.iter().position(|&v| v >= lo - 1e-9);
+    let marked_end = values.iter().rposition(|&v| v <= hi + 1e-9).map(|i| i + 1);
+    let marked = match (marked_first, marked_end) {
+        (Some(a), Some(b)) if a < b => Some(a..b),
+        _ => None,
+    };
+    let mut written = vec![csv_path];
+    for (i, (policy, label)) in [("relce", "ReLCE"), ("offline", "offline policy alone")].into_iter().enumerate() {
+        let plot = BoxPlot {
+            title: format!("{}: {label}, {factor} scaled (others nominal), {episodes} episodes each", task.name()),
+            x_label: format!("{factor} scale"),
+            y_label: "normalised score".into(),
+            groups: values
+                .iter()
+                .zip(&scores[i])
+                .map(|(v, s)| BoxGroup { label: format!("{v:.2}"), values: s.clone() })
+                .collect(),
+            series_label: label.into(),
+            marked: marked.clone(),
+        };
+        written.extend(box_plot(&dir.join(format!("ood_{factor}_{policy}")), &plot)?);
+    }
+    Ok(written)
+}
+
+/// Evaluates ReLCE and the offline policy alone with `episodes` deterministic episodes each under the
+/// run's training perturbations (the evaluation seed of the run); writes `perturbed.csv` and returns a
+/// table of mean normalised scores, overall and by (mass, damping) ratio.
+pub fn perturbed(dir: &Path, device: Option<DeviceChoice>, episodes: usize) -> Result<(PathBuf, String)> {
+    let (config, mut job) = Relce::open_run(dir, device)?;
+    let env = config.env_config(job.task)?;
+    let seed = job.eval_seed();
+    let mut csv = String::from("policy,episode,mass_ratio,damping_ratio,return,normalized,length\n");
+    let mut rows: Vec<(Policy, f64, f64, f64)> = Vec::new();
+    for policy in [Policy::Offline, Policy::Relce] {
+        for (e, s) in job.evaluate_in(policy, &env, seed, episodes)?.iter().enumerate() {
+            let (m, d) = (s.perturbation.mass, s.perturbation.damping);
+            let (name, ret, score, len) = (policy.name(), s.episode_return, s.normalized_score, s.length);
+            writeln!(csv, "{name},{e},{m},{d},{ret},{score},{len}").expect("writing to a string");
+            rows.push((policy, m, d, score));
+        }
+    }
+    let path = dir.join("perturbed.csv");
+    write_atomic(&path, &csv)?;
+    let mut keys: Vec<(f64, f64)> = rows.iter().map(|r| (r.1, r.2)).collect();
+    keys.sort_by(|a, b| a.partial_cmp(b).expect("finite ratios"));
+    keys.dedup();
+    let mean = |policy: Policy, key: Option<(f64, f64)>| -> (f64, usize) {
+        let v: Vec<f64> =
+            rows.iter().filter(|r| r.0 == policy && key.is_none_or(|k| (r.1, r.2) == k)).map(|r| r.3).collect();
+        (v.iter().sum::<f64>() / v.len().max(1) as f64, v.len())
+    };
+    let mut table = format!(
+        "normalised score under `{}` ({episodes} episodes per policy):\n  {:<22} {:>8} {:>8} {:>9}\n",
+        config.online.perturbation, "mass × damping", "offline", "ReLCE", "episodes"
+    );
+    for key in keys.iter().copied().map(Some).chain([None]) {
+        let label = key.map_or("all".to_string(), |(m, d)| format!("{m} × {d}"));
+        let ((off, n), (relce, _)) = (mean(Policy::Offline, key), mean(Policy::Relce, key));
+        writeln!(table, "  {label:<22} {off:>8.1} {relce:>8.1} {n:>9}").expect("writing to a string");
+    }
+    Ok((path, table))
+}
+
+/// Runs the prediction check on one perturbed evaluation episode; returns the files written.
+pub fn predict(dir: &Path, device: Option<DeviceChoice>) -> Result<Vec<PathBuf>> {
+    let (config, mut job) = Relce::open_run(dir, device)?;
+    let task = job.task;
+    let (o, a, h) = (task.obs_dim(), task.act_dim(), job.agent.encoder.config.context);
+    let env_config = config.env_config(task)?;
+    let (states, actions, perturbation) = record_episode(&mut job, task, &env_config)?;
+    let t_len = actions.len() / a;
+    if t_len < h + PREDICTION_STEPS {
+        return Err(Error::Input(format!(
+            "--predict: the episode ended after {t_len} steps, fewer than H + {PREDICTION_STEPS} = {}; the policy falls too early to predict along it",
+            h + PREDICTION_STEPS
+        )));
+    }
+    let starts: Vec<usize> = (h..=t_len - PREDICTION_STEPS).step_by(PREDICTION_STEPS).collect();
+    let window = |values: &[f32], d: usize, t: usize| values[(t - h) * d..t * d].to_vec();
+    let ctx_states: Vec<f32> = starts.iter().flat_map(|&t| window(&states, o, t)).collect();
+    let ctx_actions: Vec<f32> = starts.iter().flat_map(|&t| window(&actions, a, t)).collect();
+    let latents = job.agent.encoder.latents(&mut job.device, &ctx_states, &ctx_actions, 1)?;
+    let mut current: Vec<f32> = starts.iter().flat_map(|&t| states[t * o..(t + 1) * o].iter().copied()).collect();
+    // predicted[k] holds every segment's state after k + 1 steps.
+    let mut predicted = Vec::with_capacity(PREDICTION_STEPS);
+    for k in 0..PREDICTION_STEPS {
+        let step_actions: Vec<f32> =
+            starts.iter().flat_map(|&t| actions[(t + k) * a..(t + k + 1) * a].iter().copied()).collect();
+        current = job.agent.encoder.predict_next(&mut job.device, &current, &step_actions, &latents)?;
+        predicted.push(current.clone());
+    }
+    let mut csv = String::from("start,step,dim,true,predicted\n");
+    for (i, &t) in starts.iter().enumerate() {
+        for (k, rows) in predicted.iter().enumerate() {
+            for d in 0..o {
+                let truth = states[(t + k + 1) * o + d];
+                writeln!(csv, "{t},{},{d},{truth},{}", t + k + 1, rows[i * o + d]).expect("writing to a string");
+            }
+        }
+    }
+    let csv_path = dir.join("predictions.csv");
+    write_atomic(&csv_path, &csv)?;
+    let charts = (0..o)
+        .map(|d| {
+            let truth = (0..=t_len).map(|t| (t as f64, f64::from(states[t * o + d]))).collect();
+            // One series with a NaN between segments, so each 10-step prediction is its own line.
+            let mut points = Vec::new();
+            for (i, &t) in starts.iter().enumerate() {
+                points.push((t as f64, f64::from(states[t * o + d])));
+                points.extend(predicted.iter().enumerate().map(|(k, r)| ((t + k + 1) as f64, f64::from(r[i * o + d]))));
+                points.push((t as f64, f64::NAN));
+            }
+            LineChart {
+                title: format!("state[{d}]"),
+                x_label: "episode step".into(),
+                y_label: "value".into(),
+                series: vec![
+                    Series { label: "true".into(), points: truth },
+                    Series { label: format!("decoder, {PREDICTION_STEPS}-step open loop"), points },
+                ],
+                hlines: Vec::new(),
+            }
+        })
+        .collect();
+    let p = &perturbation;
+    let figure = Panels {
+        title: format!(
+            "{}: decoder predictions along one episode (mass ×{}, damping ×{})",
+            task.name(),
+            p.mass,
+            p.damping
+        ),
+        columns: 3,
+        panels: charts,
+    };
+    let mut written = vec![csv_path];
+    written.extend(panels(&dir.join("predictions"), &figure)?);
+    Ok(written)
+}
+
+/// One deterministic ReLCE episode in an evaluation environment: its states (T + 1 rows), actions and
+/// perturbation.
+fn record_episode(job: &mut Relce, task: Task, env_config: &EnvConfig) -> Result<(Vec<f32>, Vec<f32>, Perturbation)> {
+    let (o, a, h) = (task.obs_dim(), task.act_dim(), job.agent.encoder.config.context);
+    let mut env = Env::new(task, env_config, job.eval_seed(), 0)?;
+    let mut states: Vec<f32> = env.reset().iter().map(|&v| v as f32).collect();
+    let perturbation = env.perturbation();
+    let (mut actions, mut context, mut obs64) = (Vec::new(), Context::new(h), vec![0.0f64; o]);
+    let (mut ctx_states, mut ctx_actions) = (Vec::new(), Vec::new());
+    loop {
+        let obs = states[states.len() - o..].to_vec();
+        ctx_states.clear();
+        ctx_actions.clear();
+        context.extend_into((o, a), &mut ctx_states, &mut ctx_actions);
+        let out = job.agent.act(&mut job.device, &obs, (&ctx_states, &ctx_actions), true)?;
+        let action = chosen_actions(&out, a, &[&context], h);
+        context.push(&obs, &action);
+        let action64: Vec<f64> = action.iter().map(|&v| f64::from(v)).collect();
+        let info = env.step_into(&action64, &mut obs64)?;
+        actions.extend_from_slice(&action);
+        states.extend(obs64.iter().map(|&v| v as f32));
+        if info.terminated || info.truncated {
+            return Ok((states, actions, perturbation));
+        }
+    }
+}

@@ -6,9 +6,9 @@
 //!   range shaded.
 //! - Under the run's own perturbations: N deterministic episodes of each policy, by mass and damping
 //!   ratio (`perturbed.csv` and a table).
-//! - Predictions: one perturbed episode of ReLCE; from every 10th step on (after the first H), the
-//!   decoder rolls 10 steps open loop from the true state with the executed actions and the latent
-//!   of the preceding window; `predictions.csv` and one panel per state dimension (true vs predicted).
+//! - Predictions: one perturbed episode of ReLCE; from step H on, every 10 steps, the decoder rolls
+//!   10 steps open loop (fewer where the episode ends) from the true state with the executed actions
+//!   and the latent of the preceding window; `predictions.csv` and one panel per state dimension.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -167,32 +167,47 @@ pub fn predict(dir: &Path, device: Option<DeviceChoice>) -> Result<Vec<PathBuf>>
     let env_config = config.env_config(task)?;
     let (states, actions, perturbation) = record_episode(&mut job, task, &env_config)?;
     let t_len = actions.len() / a;
-    if t_len < h + PREDICTION_STEPS {
+    if t_len <= h {
         return Err(Error::Input(format!(
-            "--predict: the episode ended after {t_len} steps, fewer than H + {PREDICTION_STEPS} = {}; the policy falls too early to predict along it",
-            h + PREDICTION_STEPS
+            "--predict: the episode ended after {t_len} steps, before a context of H = {h} steps existed to predict from"
         )));
     }
-    let starts: Vec<usize> = (h..=t_len - PREDICTION_STEPS).step_by(PREDICTION_STEPS).collect();
+    // Segments start every 10 steps after the first H; one that reaches the episode's end is shorter.
+    let starts: Vec<usize> = (h..t_len).step_by(PREDICTION_STEPS).collect();
+    let lengths: Vec<usize> = starts.iter().map(|&t| PREDICTION_STEPS.min(t_len - t)).collect();
     let window = |values: &[f32], d: usize, t: usize| values[(t - h) * d..t * d].to_vec();
     let ctx_states: Vec<f32> = starts.iter().flat_map(|&t| window(&states, o, t)).collect();
     let ctx_actions: Vec<f32> = starts.iter().flat_map(|&t| window(&actions, a, t)).collect();
     let latents = job.agent.encoder.latents(&mut job.device, &ctx_states, &ctx_actions, 1)?;
-    let mut current: Vec<f32> = starts.iter().flat_map(|&t| states[t * o..(t + 1) * o].iter().copied()).collect();
-    // predicted[k] holds every segment's state after k + 1 steps.
-    let mut predicted = Vec::with_capacity(PREDICTION_STEPS);
+    let l = job.agent.encoder.config.latent_dim;
+    // predicted[i] holds segment i's states after 1, 2, … steps (lengths[i] × obs).
+    let mut predicted: Vec<Vec<f32>> = vec![Vec::new(); starts.len()];
     for k in 0..PREDICTION_STEPS {
+        let active: Vec<usize> = (0..starts.len()).filter(|&i| lengths[i] > k).collect();
+        if active.is_empty() {
+            break;
+        }
+        let current: Vec<f32> = active
+            .iter()
+            .flat_map(|&i| {
+                let t = starts[i];
+                if k == 0 { states[t * o..(t + 1) * o].to_vec() } else { predicted[i][(k - 1) * o..k * o].to_vec() }
+            })
+            .collect();
         let step_actions: Vec<f32> =
-            starts.iter().flat_map(|&t| actions[(t + k) * a..(t + k + 1) * a].iter().copied()).collect();
-        current = job.agent.encoder.predict_next(&mut job.device, &current, &step_actions, &latents)?;
-        predicted.push(current.clone());
+            active.iter().flat_map(|&i| actions[(starts[i] + k) * a..(starts[i] + k + 1) * a].iter().copied()).collect();
+        let z: Vec<f32> = active.iter().flat_map(|&i| latents[i * l..(i + 1) * l].iter().copied()).collect();
+        let next = job.agent.encoder.predict_next(&mut job.device, &current, &step_actions, &z)?;
+        for (row, &i) in next.chunks(o).zip(&active) {
+            predicted[i].extend_from_slice(row);
+        }
     }
     let mut csv = String::from("start,step,dim,true,predicted\n");
-    for (i, &t) in starts.iter().enumerate() {
-        for (k, rows) in predicted.iter().enumerate() {
-            for d in 0..o {
+    for (&t, rows) in starts.iter().zip(&predicted) {
+        for (k, row) in rows.chunks(o).enumerate() {
+            for (d, p) in row.iter().enumerate() {
                 let truth = states[(t + k + 1) * o + d];
-                writeln!(csv, "{t},{},{d},{truth},{}", t + k + 1, rows[i * o + d]).expect("writing to a string");
+                writeln!(csv, "{t},{},{d},{truth},{p}", t + k + 1).expect("writing to a string");
             }
         }
     }
@@ -203,9 +218,9 @@ pub fn predict(dir: &Path, device: Option<DeviceChoice>) -> Result<Vec<PathBuf>>
             let truth = (0..=t_len).map(|t| (t as f64, f64::from(states[t * o + d]))).collect();
             // One series with a NaN between segments, so each 10-step prediction is its own line.
             let mut points = Vec::new();
-            for (i, &t) in starts.iter().enumerate() {
+            for (&t, rows) in starts.iter().zip(&predicted) {
                 points.push((t as f64, f64::from(states[t * o + d])));
-                points.extend(predicted.iter().enumerate().map(|(k, r)| ((t + k + 1) as f64, f64::from(r[i * o + d]))));
+                points.extend(rows.chunks(o).enumerate().map(|(k, r)| ((t + k + 1) as f64, f64::from(r[d]))));
                 points.push((t as f64, f64::NAN));
             }
             LineChart {

@@ -486,6 +486,53 @@ fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
     for f in logs {
         assert_same_bytes(&reference.join(f), &run.join(f));
     }
+    check_eval(&run);
+}
+
+fn eval(run: &Path, extra: &[&str]) -> std::process::Output {
+    bin().arg("eval").arg("--run").arg(run).args(extra).output().unwrap()
+}
+
+/// `relce-gpu eval` on the finished run: the sweep's CSV (every value × both policies × episodes) and
+/// its two box plots, the decoder predictions along one episode, both policies under the run's own
+/// perturbations, and the errors for a factor the task lacks.
+fn check_eval(run: &Path) {
+    let out = eval(run, &["--sweep", "mass", "--episodes", "2"]);
+    assert_exit(&out, 0);
+    let (header, rows) = csv(&run.join("ood_mass.csv"));
+    assert_eq!(header, ["factor", "value", "policy", "episode", "return", "normalized", "length"]);
+    assert_eq!(rows.len(), 11 * 2 * 2, "11 mass values × 2 policies × 2 episodes");
+    let values: Vec<f64> = rows.iter().map(|r| r[1].parse().unwrap()).collect();
+    assert_eq!((values[0], values[values.len() - 1]), (0.5, 1.5));
+    assert!(rows.iter().any(|r| r[2] == "relce") && rows.iter().any(|r| r[2] == "offline"));
+    for stem in ["ood_mass_relce", "ood_mass_offline"] {
+        for ext in ["svg", "png"] {
+            assert!(run.join(format!("{stem}.{ext}")).is_file(), "{stem}.{ext} missing");
+        }
+    }
+    let svg = std::fs::read_to_string(run.join("ood_mass_relce.svg")).unwrap();
+    assert!(svg.contains("in-distribution range") && svg.contains("mass scale"), "the training range is marked");
+
+    let out = eval(run, &["--predict"]);
+    assert_exit(&out, 0);
+    let (header, rows) = csv(&run.join("predictions.csv"));
+    assert_eq!(header, ["start", "step", "dim", "true", "predicted"]);
+    assert!(!rows.is_empty() && rows.iter().all(|r| r[4].parse::<f64>().unwrap().is_finite()));
+    for r in &rows {
+        let (start, step): (usize, usize) = (r[0].parse().unwrap(), r[1].parse().unwrap());
+        assert!(step > start && step <= start + 10 && start >= 3, "a prediction {step} of a segment at {start}");
+    }
+    assert!(run.join("predictions.svg").is_file() && run.join("predictions.png").is_file());
+
+    let out = eval(run, &["--episodes", "3"]);
+    assert_exit(&out, 0);
+    let (_, rows) = csv(&run.join("perturbed.csv"));
+    assert_eq!(rows.len(), 2 * 3, "both policies, 3 episodes each");
+    assert!(stderr(&out).contains("offline") && stderr(&out).contains("ReLCE"), "{}", stderr(&out));
+
+    let out = eval(run, &["--sweep", "foot", "--episodes", "1"]);
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("no foot"), "{}", stderr(&out));
 }
 
 #[test]

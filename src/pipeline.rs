@@ -170,7 +170,8 @@ fn resolve_stage<C: RunConfig>(
         ConfigSource::read(&file).map_err(|e| Error::Input(format!("{}: {name}.config: {e}", pipeline.display())))?
     };
     for set in &stage.set {
-        let mut o = Override::parse_set(set)?;
+        let mut o =
+            Override::parse_set(set).map_err(|e| Error::Input(format!("{}: {name}.set: {e}", pipeline.display())))?;
         o.origin = format!("{}: {name}.set `{set}`", pipeline.display());
         src.overrides.push(o);
     }
@@ -215,22 +216,18 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     } else {
         run.run_dir.clone()
     };
-    std::fs::create_dir_all(&root).map_err(|e| Error::io("creating directory", &root, e))?;
     let only = args.stage.as_deref();
     let wanted = |stage: &str| only.is_none_or(|s| s == stage);
     let mut records: Vec<StageRecord> = Vec::new();
     eprintln!("pipeline {} → {}", file.display(), root.display());
 
+    // Every stage's config is resolved before any stage runs, so a bad entry anywhere in the
+    // pipeline file stops it before it spends time on the stages above.
     // ---- dataset
     let data = &pipeline.dataset;
     let found = data.files.iter().map(|f| run.data_dir.join(f)).find(|p| p.is_file());
-    let dataset_path = match found {
-        Some(path) => {
-            eprintln!("stage dataset: using {}", path.display());
-            let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
-            records.push(record("dataset", dir, "", "found", vec![path.clone()]));
-            path
-        }
+    let (dataset_path, collect) = match found {
+        Some(path) => (path, None),
         None => {
             let extra = [
                 ("collect.datasets", format!("[\"{}\"]", data.kind)),
@@ -241,10 +238,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
             let mut stage: Resolved<CollectConfig> =
                 resolve_stage(&file, &root, "dataset", &data.generate, &default, &extra, run)?;
             stage.config.run.data_dir = stage.dir.clone();
-            let path = stage.dir.join(format!("{}-{}.hdf5", data.env, data.kind));
-            let status = run_stage(&root, "dataset", &stage, wanted("dataset"), crate::algo::collect::run)?;
-            records.push(record("dataset", stage.dir.clone(), &stage.hash, status, vec![path.clone()]));
-            path
+            (stage.dir.join(format!("{}-{}.hdf5", data.env, data.kind)), Some(stage))
         }
     };
 
@@ -256,6 +250,26 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         format!("[run]\ntask = \"{}\"\nalgo = \"combo\"\n[dataset]\nenv = \"{}\"\nfiles = []\n", run.task, data.env);
     let offline: Resolved<OfflineConfig> =
         resolve_stage(&file, &root, "offline", &pipeline.offline, &default, &extra, run)?;
+
+    // ---- relce
+    let absolute = std::path::absolute(&offline.dir).map_err(|e| Error::io("resolving", &offline.dir, e))?;
+    let extra = [("offline.run_dir", quoted(&absolute.to_string_lossy())), ("run.task", quoted(&run.task))];
+    let default = format!("[run]\ntask = \"{}\"\nalgo = \"relce\"\n[offline]\nrun_dir = \"\"\n", run.task);
+    let relce: Resolved<RelceConfig> = resolve_stage(&file, &root, "relce", &pipeline.relce, &default, &extra, run)?;
+
+    // ---- run them, in order
+    std::fs::create_dir_all(&root).map_err(|e| Error::io("creating directory", &root, e))?;
+    match &collect {
+        None => {
+            eprintln!("stage dataset: using {}", dataset_path.display());
+            let dir = dataset_path.parent().unwrap_or(Path::new(".")).to_path_buf();
+            records.push(record("dataset", dir, "", "found", vec![dataset_path.clone()]));
+        }
+        Some(stage) => {
+            let status = run_stage(&root, "dataset", stage, wanted("dataset"), crate::algo::collect::run)?;
+            records.push(record("dataset", stage.dir.clone(), &stage.hash, status, vec![dataset_path.clone()]));
+        }
+    }
     let needs = |stage: &str, records: &[StageRecord]| -> Result<()> {
         match records.iter().find(|r| r.stage == stage) {
             Some(r) if r.status != "pending" => Ok(()),
@@ -273,18 +287,20 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let offline_artifacts = vec![offline.dir.join("ckpt"), offline.dir.join(crate::algo::offline::DYNAMICS_FILE)];
     records.push(record("offline", offline.dir.clone(), &offline.hash, status, offline_artifacts));
 
-    // ---- relce
-    let absolute = std::path::absolute(&offline.dir).map_err(|e| Error::io("resolving", &offline.dir, e))?;
-    let extra = [("offline.run_dir", quoted(&absolute.to_string_lossy())), ("run.task", quoted(&run.task))];
-    let default = format!("[run]\ntask = \"{}\"\nalgo = \"relce\"\n[offline]\nrun_dir = \"\"\n", run.task);
-    let relce: Resolved<RelceConfig> = resolve_stage(&file, &root, "relce", &pipeline.relce, &default, &extra, run)?;
     if wanted("relce") {
         needs("offline", &records)?;
     }
     let status = run_stage(&root, "relce", &relce, wanted("relce"), crate::algo::relce::run)?;
     let mut artifacts = vec![relce.dir.join("eval.csv"), relce.dir.join("ckpt")];
     if status != "pending" {
-        artifacts.extend(crate::report::learning_curve(&relce.dir)?);
+        // A reused stage's plots are left as they are (its directory is never written to again),
+        // unless they are missing.
+        let plots = ["svg", "png"].map(|ext| relce.dir.join(crate::report::LEARNING_CURVE).with_extension(ext));
+        if status == "ran" || !plots.iter().all(|p| p.is_file()) {
+            artifacts.extend(crate::report::learning_curve(&relce.dir)?);
+        } else {
+            artifacts.extend(plots);
+        }
     }
     records.push(record("relce", relce.dir.clone(), &relce.hash, status, artifacts));
     let listing = serde_json::to_string_pretty(&records).expect("records serialise");
@@ -328,6 +344,6 @@ fn run_stage<C: RunConfig>(
     let args = RunArgs { config: Some(file), overrides: OverrideArgs::default(), resume: Some("auto".into()) };
     job(&args)?;
     let marker = serde_json::json!({ "stage": name, "hash": stage.hash, "finished": crate::run::dir::utc_iso(crate::run::dir::unix_now()) });
-    write_atomic(&done, &serde_json::to_string_pretty(&marker).expect("json"))?;
+    write_atomic(&done, serde_json::to_string_pretty(&marker).expect("json"))?;
     Ok("ran")
 }

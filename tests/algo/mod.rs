@@ -1,10 +1,12 @@
 //! Algorithms: SAC's replay buffer and update program on both backends; the dynamics ensemble;
-//! COMBO's gradient step; the ReLCE trajectory buffer, context encoder, residual agent and online job.
+//! COMBO's gradient step; the ReLCE trajectory buffer, context encoder, residual agent and online job;
+//! the `train` pipeline of all three jobs.
 
 mod combo;
 mod dynamics;
 mod encoder;
 mod offline;
+mod pipeline;
 mod relce;
 mod sac;
 mod trajectory;

@@ -1,0 +1,375 @@
+//! `relce-gpu train` end to end on tiny budgets, from the shipped InvertedPendulum collect and
+//! COMBO configs: every stage runs and writes its artifacts (on the software adapter); an unchanged
+//! pipeline reuses every stage without touching it, and a changed override re-runs that stage and
+//! the ones below it in new directories; `--stage` runs one stage and refuses one whose inputs are
+//! missing; a dataset file already present is used as it is; bad pipeline files exit 2 before any
+//! stage runs.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Output;
+use std::time::SystemTime;
+
+use crate::runs::{assert_exit, bin, scratch, stderr};
+
+/// The shipped base configs the tiny pipelines start from.
+fn shipped(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("configs").join(path)
+}
+
+/// A tiny pipeline: what varies between the tests' pipeline files.
+struct Tiny {
+    device: &'static str,
+    /// `[dataset].files` (looked for in `<dir>/data`).
+    files: Vec<String>,
+    /// Gradient steps per COMBO epoch (one epoch).
+    offline_steps: u64,
+    /// ReLCE's online steps.
+    relce_steps: u64,
+    /// Lines added to the file's end (e.g. a bad key).
+    extra: String,
+}
+
+impl Default for Tiny {
+    fn default() -> Self {
+        Self { device: "cpu", files: Vec::new(), offline_steps: 50, relce_steps: 300, extra: String::new() }
+    }
+}
+
+/// Writes `<dir>/pipeline.toml`: run directory `<dir>/pipe`, data directory `<dir>/data`; a
+/// 600-step SAC replay dataset (hidden [16, 16]), one COMBO epoch (dynamics [16, 16], 2 epochs;
+/// COMBO [16, 16]), ReLCE with a small encoder and residual (hidden 16), two-episode evaluations
+/// every 150 steps.
+fn write_pipeline(dir: &Path, t: &Tiny) -> PathBuf {
+    let list = |items: &[String]| items.iter().map(|s| format!("{s:?}")).collect::<Vec<_>>().join(", ");
+    let text = format!(
+        "[run]\ntask = \"invertedpendulum-replay\"\nalgo = \"train\"\nseed = 1\ndevice = \"{device}\"\n\
+         data_dir = {data:?}\nrun_dir = {pipe:?}\n\n\
+         [dataset]\nenv = \"invertedpendulum\"\nkind = \"replay\"\nfiles = [{files}]\nconfig = {collect:?}\nset = [\n\
+         \"collect.train_steps=600\", \"collect.warmup_steps=300\", \"collect.eval_interval=300\",\n\
+         \"collect.eval_episodes=1\", \"collect.rollout_envs=2\", \"sac.hidden=[16, 16]\", \"sac.batch=32\",\n\
+         \"run.checkpoint_interval=300\", \"run.log_interval=100\",\n]\n\n\
+         [offline]\nconfig = {offline:?}\nset = [\n\
+         \"dynamics.hidden=[16, 16]\", \"dynamics.weight_decays=[2.5e-5, 5e-5, 1e-4]\", \"dynamics.max_epochs=2\",\n\
+         \"combo.hidden=[16, 16]\", \"combo.num_repeat_actions=2\", \"train.epochs=1\",\n\
+         \"train.steps_per_epoch={offline_steps}\", \"train.rollout_freq=50\", \"train.rollout_batch=200\",\n\
+         \"train.eval_episodes=1\", \"run.checkpoint_interval=50\", \"run.log_interval=25\",\n]\n\n\
+         [relce]\nset = [\n\
+         \"encoder.context=3\", \"encoder.horizon=2\", \"encoder.kernels=[2, 1]\", \"encoder.batch=16\",\n\
+         \"encoder.token_width=4\", \"encoder.latent_dim=4\", \"encoder.decoder_hidden=[16]\", \"residual.hidden=[16, 16]\",\n\
+         \"online.total_steps={relce_steps}\", \"online.warmup_episodes=1\", \"online.eval_every=150\",\n\
+         \"online.eval_episodes=2\", \"run.checkpoint_interval=150\", \"run.log_interval=50\",\n]\n{extra}\n",
+        device = t.device,
+        data = dir.join("data"),
+        pipe = dir.join("pipe"),
+        files = list(&t.files),
+        collect = shipped("collect/invertedpendulum.toml"),
+        offline = shipped("offline/invertedpendulum-replay.toml"),
+        offline_steps = t.offline_steps,
+        relce_steps = t.relce_steps,
+        extra = t.extra,
+    );
+    let path = dir.join("pipeline.toml");
+    std::fs::write(&path, text).expect("should write the pipeline file");
+    path
+}
+
+fn train(pipeline: &Path, extra: &[&str]) -> Output {
+    bin().arg("train").arg("--config").arg(pipeline).args(extra).output().expect("should start relce-gpu")
+}
+
+/// One entry of `stages.json`, read as plain JSON (not through the crate's own type).
+#[derive(Debug, Clone, PartialEq)]
+struct Record {
+    stage: String,
+    dir: PathBuf,
+    hash: String,
+    status: String,
+    artifacts: Vec<PathBuf>,
+}
+
+fn stages(root: &Path) -> Vec<Record> {
+    let path = root.join("stages.json");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let json: serde_json::Value = serde_json::from_str(&text).expect("stages.json should be JSON");
+    let str_of = |v: &serde_json::Value, key: &str| {
+        v[key].as_str().unwrap_or_else(|| panic!("stages.json: `{key}` is not a string in {v}")).to_string()
+    };
+    json.as_array()
+        .expect("stages.json should be a list")
+        .iter()
+        .map(|v| Record {
+            stage: str_of(v, "stage"),
+            dir: PathBuf::from(str_of(v, "dir")),
+            hash: str_of(v, "hash"),
+            status: str_of(v, "status"),
+            artifacts: v["artifacts"]
+                .as_array()
+                .expect("artifacts should be a list")
+                .iter()
+                .map(|a| PathBuf::from(a.as_str().expect("an artifact path")))
+                .collect(),
+        })
+        .collect()
+}
+
+/// The stages' names and statuses, in order.
+fn statuses(records: &[Record]) -> Vec<(&str, &str)> {
+    records.iter().map(|r| (r.stage.as_str(), r.status.as_str())).collect()
+}
+
+fn stage<'a>(records: &'a [Record], name: &str) -> &'a Record {
+    records.iter().find(|r| r.stage == name).unwrap_or_else(|| panic!("no stage `{name}` in {records:?}"))
+}
+
+/// Every file under `dir` (recursively) with its modification time and bytes; every directory
+/// with `None`.
+type Snapshot = BTreeMap<PathBuf, Option<(SystemTime, Vec<u8>)>>;
+
+fn snapshot(dir: &Path) -> Snapshot {
+    let mut out = BTreeMap::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for e in std::fs::read_dir(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display())).flatten() {
+            let path = e.path();
+            if path.is_dir() {
+                out.insert(path.clone(), None);
+                todo.push(path);
+            } else {
+                let modified = e.metadata().and_then(|m| m.modified()).expect("an mtime");
+                out.insert(path.clone(), Some((modified, std::fs::read(&path).expect("should read"))));
+            }
+        }
+    }
+    out
+}
+
+/// Asserts `dir` holds exactly the files and directories of `before`, every file unmodified.
+fn assert_untouched(dir: &Path, before: &Snapshot, what: &str) {
+    let after = snapshot(dir);
+    let names = |m: &Snapshot| m.keys().cloned().collect::<Vec<_>>();
+    assert_eq!(names(&after), names(before), "{what}: {} holds other entries", dir.display());
+    for (path, file) in before {
+        assert!(&after[path] == file, "{what}: {} was rewritten", path.display());
+    }
+}
+
+/// The names of the entries of `dir`, sorted.
+fn entries(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
+
+/// A stage directory is `<pipeline dir>/<stage>-<16 hex digits of its hash>`.
+fn assert_stage_dir(root: &Path, r: &Record) {
+    assert_eq!(r.hash.len(), 16, "{r:?}");
+    assert!(r.hash.chars().all(|c| c.is_ascii_hexdigit()), "{r:?}");
+    assert_eq!(r.dir, root.join(format!("{}-{}", r.stage, r.hash)), "{r:?}");
+}
+
+#[test]
+fn the_tiny_quickstart_runs_every_stage_on_the_software_adapter_and_writes_every_artifact() {
+    let dir = scratch("pipeline-software");
+    let file = write_pipeline(&dir, &Tiny { device: "software", ..Tiny::default() });
+    let out = train(&file, &[]);
+    assert_exit(&out, 0);
+    let err = stderr(&out);
+    let root = dir.join("pipe");
+    let records = stages(&root);
+    assert_eq!(statuses(&records), [("dataset", "ran"), ("offline", "ran"), ("relce", "ran")], "{err}");
+    for r in &records {
+        assert_stage_dir(&root, r);
+        for f in ["config.toml", "stage.json", "eval.csv"] {
+            assert!(r.dir.join(f).is_file(), "stage {}: {f} missing; it holds {:?}", r.stage, entries(&r.dir));
+        }
+        for a in &r.artifacts {
+            assert!(a.exists(), "stage {}: artifact {} missing", r.stage, a.display());
+        }
+        let config = std::fs::read_to_string(r.dir.join("config.toml")).unwrap();
+        assert!(config.contains("device = \"software\""), "stage {}: the pipeline's device:\n{config}", r.stage);
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(r.dir.join("meta.json")).unwrap()).unwrap();
+        assert_eq!(meta["system"]["backend"], "wgpu", "stage {}: ran on {}", r.stage, meta["system"]);
+    }
+    let (dataset, offline, relce) = (stage(&records, "dataset"), stage(&records, "offline"), stage(&records, "relce"));
+    let hdf5 = dataset.dir.join("invertedpendulum-replay.hdf5");
+    assert!(hdf5.is_file(), "the dataset stage's file: it holds {:?}", entries(&dataset.dir));
+    assert_eq!(dataset.artifacts, std::slice::from_ref(&hdf5));
+    // Each stage reads the one above it.
+    let offline_config = std::fs::read_to_string(offline.dir.join("config.toml")).unwrap();
+    assert!(offline_config.contains(&format!("{:?}", hdf5.display().to_string())), "{offline_config}");
+    let relce_config = std::fs::read_to_string(relce.dir.join("config.toml")).unwrap();
+    assert!(relce_config.contains(&format!("{:?}", offline.dir.display().to_string())), "{relce_config}");
+    for f in ["learning_curve.svg", "learning_curve.png"] {
+        assert!(relce.dir.join(f).is_file(), "{f} missing from the relce stage");
+        assert!(relce.artifacts.contains(&relce.dir.join(f)), "{f} not listed in {:?}", relce.artifacts);
+    }
+    for label in ["offline policy (COMBO)", "ReLCE"] {
+        let line = err.lines().find(|l| l.trim_start().starts_with(label));
+        let line = line.unwrap_or_else(|| panic!("no `{label}` line in the score table:\n{err}"));
+        assert!(line.contains('±') && line.contains("episodes"), "{line}");
+    }
+    assert!(err.contains("ReLCE") && !err.contains("not evaluated"), "{err}");
+}
+
+#[test]
+fn an_unchanged_pipeline_reuses_every_stage_and_a_changed_override_reruns_its_stage_and_those_below() {
+    let dir = scratch("pipeline-reuse");
+    let root = dir.join("pipe");
+    let file = write_pipeline(&dir, &Tiny::default());
+    assert_exit(&train(&file, &[]), 0);
+    let first = stages(&root);
+    assert_eq!(statuses(&first), [("dataset", "ran"), ("offline", "ran"), ("relce", "ran")]);
+    let relce = stage(&first, "relce").dir.clone();
+    let ckpts = entries(&relce.join("ckpt"));
+    assert!(!ckpts.is_empty(), "the relce stage has checkpoints");
+    let before: Vec<_> = first.iter().map(|r| snapshot(&r.dir)).collect();
+
+    // Unchanged: every stage reused, no file of theirs rewritten, the same directories listed.
+    let out = train(&file, &[]);
+    assert_exit(&out, 0);
+    let err = stderr(&out);
+    for r in &first {
+        let line = format!("stage {}: config unchanged, reusing {}", r.stage, r.dir.display());
+        assert!(err.contains(&line), "no `{line}` in:\n{err}");
+    }
+    assert!(!err.contains(": running in") && !err.contains(": resuming in"), "{err}");
+    assert!(err.contains("offline policy (COMBO)"), "the score table, also on reuse:\n{err}");
+    let second = stages(&root);
+    assert_eq!(statuses(&second), [("dataset", "reused"), ("offline", "reused"), ("relce", "reused")]);
+    for (a, b) in first.iter().zip(&second) {
+        assert_eq!((&a.dir, &a.hash, &a.artifacts), (&b.dir, &b.hash, &b.artifacts), "stage {}", a.stage);
+    }
+    for (r, snap) in first.iter().zip(&before) {
+        assert_untouched(&r.dir, snap, &format!("reused stage {}", r.stage));
+    }
+    assert_eq!(entries(&relce.join("ckpt")), ckpts);
+
+    // A ReLCE override changed: only ReLCE runs, in a new directory; the old one is left as it was.
+    let file = write_pipeline(&dir, &Tiny { relce_steps: 200, ..Tiny::default() });
+    assert_exit(&train(&file, &[]), 0);
+    let third = stages(&root);
+    assert_eq!(statuses(&third), [("dataset", "reused"), ("offline", "reused"), ("relce", "ran")]);
+    assert_eq!(stage(&third, "offline").dir, stage(&first, "offline").dir);
+    let new_relce = stage(&third, "relce");
+    assert_stage_dir(&root, new_relce);
+    assert_ne!(new_relce.hash, stage(&first, "relce").hash);
+    assert!(new_relce.dir.join("stage.json").is_file());
+    let config = std::fs::read_to_string(new_relce.dir.join("config.toml")).unwrap();
+    assert!(config.contains("total_steps = 200"), "{config}");
+    for (r, snap) in first.iter().zip(&before) {
+        assert_untouched(&r.dir, snap, &format!("stage {} after a relce change", r.stage));
+    }
+
+    // An offline override changed: COMBO and ReLCE run in new directories, the dataset is reused.
+    let file = write_pipeline(&dir, &Tiny { relce_steps: 200, offline_steps: 40, ..Tiny::default() });
+    assert_exit(&train(&file, &[]), 0);
+    let fourth = stages(&root);
+    assert_eq!(statuses(&fourth), [("dataset", "reused"), ("offline", "ran"), ("relce", "ran")]);
+    assert_eq!(stage(&fourth, "dataset").dir, stage(&first, "dataset").dir);
+    let (offline, relce) = (stage(&fourth, "offline"), stage(&fourth, "relce"));
+    assert_ne!(offline.hash, stage(&first, "offline").hash);
+    // Same ReLCE overrides as the third run, but a new offline run under it: a new hash.
+    assert!(![&first, &third].iter().any(|rs| stage(rs, "relce").hash == relce.hash), "{relce:?}");
+    let config = std::fs::read_to_string(relce.dir.join("config.toml")).unwrap();
+    assert!(config.contains(&format!("{:?}", offline.dir.display().to_string())), "{config}");
+    for (r, snap) in first.iter().zip(&before) {
+        assert_untouched(&r.dir, snap, &format!("stage {} after an offline change", r.stage));
+    }
+    let dirs = entries(&root).into_iter().filter(|n| !n.ends_with(".toml") && !n.ends_with(".json")).count();
+    assert_eq!(dirs, 1 + 2 + 3, "one dataset, two offline, three relce stage directories: {:?}", entries(&root));
+}
+
+#[test]
+fn stage_runs_one_stage_and_refuses_one_whose_input_stage_has_not_finished() {
+    let dir = scratch("pipeline-stage");
+    let root = dir.join("pipe");
+    let file = write_pipeline(&dir, &Tiny::default());
+    let out = train(&file, &["--stage", "dataset"]);
+    assert_exit(&out, 0);
+    let records = stages(&root);
+    assert_eq!(statuses(&records), [("dataset", "ran"), ("offline", "pending"), ("relce", "pending")]);
+    assert!(stage(&records, "dataset").dir.join("stage.json").is_file());
+    for name in ["offline", "relce"] {
+        assert!(!stage(&records, name).dir.exists(), "stage {name} should not have started");
+    }
+    assert!(!stderr(&out).contains("offline policy (COMBO)"), "no score table without ReLCE:\n{}", stderr(&out));
+
+    let listing = snapshot(&root);
+    let out = train(&file, &["--stage", "relce"]);
+    assert_exit(&out, 2);
+    let err = stderr(&out);
+    assert!(err.contains("stage `offline` has not finished") && err.contains("--stage offline"), "{err}");
+    assert_untouched(&root, &listing, "a refused --stage relce");
+}
+
+#[test]
+fn a_dataset_file_in_the_data_dir_is_used_and_nothing_is_collected() {
+    let dir = scratch("pipeline-found");
+    super::offline::dataset(&dir);
+    let found = dir.join("data/invertedpendulum-random.hdf5");
+    assert!(found.is_file());
+    let files = vec!["missing-v2.hdf5".to_string(), "invertedpendulum-random.hdf5".to_string()];
+    let file = write_pipeline(&dir, &Tiny { files, ..Tiny::default() });
+    let out = train(&file, &["--stage", "offline"]);
+    assert_exit(&out, 0);
+    let err = stderr(&out);
+    assert!(err.contains(&format!("stage dataset: using {}", found.display())), "{err}");
+    let root = dir.join("pipe");
+    let records = stages(&root);
+    assert_eq!(statuses(&records), [("dataset", "found"), ("offline", "ran"), ("relce", "pending")]);
+    assert_eq!(stage(&records, "dataset").artifacts, std::slice::from_ref(&found));
+    assert!(!entries(&root).iter().any(|n| n.starts_with("dataset-")), "collect ran: {:?}", entries(&root));
+    let config = std::fs::read_to_string(stage(&records, "offline").dir.join("config.toml")).unwrap();
+    assert!(config.contains(&format!("{:?}", found.display().to_string())), "COMBO reads the found file:\n{config}");
+}
+
+#[test]
+fn bad_pipeline_files_exit_2_naming_the_file_and_key_before_any_stage_runs() {
+    let dir = scratch("pipeline-bad");
+    let root = dir.join("pipe");
+    let good = write_pipeline(&dir, &Tiny::default());
+    assert_exit(&train(&good, &["--stage", "dataset"]), 0);
+    let text = std::fs::read_to_string(&good).unwrap();
+    let listing = snapshot(&root);
+    // A relative stage config is looked for beside the pipeline file.
+    let missing = dir.join("no-such-offline.toml").display().to_string();
+
+    let cases: [(&str, String, &[&str]); 5] = [
+        ("algo", text.replace("algo = \"train\"", "algo = \"combo\""), &["run.algo", "combo"]),
+        (
+            "missing-config",
+            text.replace(&format!("{:?}", shipped("offline/invertedpendulum-replay.toml")), "\"no-such-offline.toml\""),
+            &["offline.config", &missing],
+        ),
+        (
+            "malformed-set",
+            text.replace("\"online.eval_every=150\"", "\"online.eval_every\""),
+            &["relce.set", "online.eval_every"],
+        ),
+        (
+            "unknown-key",
+            text.replace("\"online.eval_every=150\"", "\"online.eval_evry=150\""),
+            &["relce.set", "online.eval_evry"],
+        ),
+        ("unknown-pipeline-key", text.replace("[relce]\n", "[relce]\nsteps = 3\n"), &["relce.steps"]),
+    ];
+    for (name, bad, words) in cases {
+        assert_ne!(bad, text, "case {name} should change the file");
+        let file = dir.join(format!("{name}.toml"));
+        std::fs::write(&file, bad).unwrap();
+        let out = train(&file, &[]);
+        assert_exit(&out, 2);
+        let err = stderr(&out);
+        assert!(err.contains(&file.display().to_string()), "case {name}: the file is named:\n{err}");
+        for w in words {
+            assert!(err.contains(w), "case {name}: `{w}` is named:\n{err}");
+        }
+        assert_untouched(&root, &listing, &format!("case {name}"));
+    }
+}

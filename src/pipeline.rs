@@ -170,7 +170,8 @@ fn resolve_stage<C: RunConfig>(
         ConfigSource::read(&file).map_err(|e| Error::Input(format!("{}: {name}.config: {e}", pipeline.display())))?
     };
     for set in &stage.set {
-        let mut o = Override::parse_set(set)?;
+        let mut o =
+            Override::parse_set(set).map_err(|e| Error::Input(format!("{}: {name}.set: {e}", pipeline.display())))?;
         o.origin = format!("{}: {name}.set `{set}`", pipeline.display());
         src.overrides.push(o);
     }
@@ -339,7 +340,14 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     let status = run_stage(root, "relce", relce, wanted("relce"), crate::algo::relce::run)?;
     let mut artifacts = vec![relce.dir.join("eval.csv"), relce.dir.join("ckpt")];
     if status != "pending" {
-        artifacts.extend(crate::report::learning_curve(&relce.dir)?);
+        // A reused stage's plots are left as they are (its directory is never written to again),
+        // unless they are missing.
+        let plots = ["svg", "png"].map(|ext| relce.dir.join(crate::report::LEARNING_CURVE).with_extension(ext));
+        if status == "ran" || !plots.iter().all(|p| p.is_file()) {
+            artifacts.extend(crate::report::learning_curve(&relce.dir)?);
+        } else {
+            artifacts.extend(plots);
+        }
     }
     records.push(record("relce", relce.dir.clone(), &relce.hash, status, artifacts));
     let listing = serde_json::to_string_pretty(&records).expect("records serialise");
@@ -383,6 +391,6 @@ fn run_stage<C: RunConfig>(
     let args = RunArgs { config: Some(file), overrides: OverrideArgs::default(), resume: Some("auto".into()) };
     job(&args)?;
     let marker = serde_json::json!({ "stage": name, "hash": stage.hash, "finished": crate::run::dir::utc_iso(crate::run::dir::unix_now()) });
-    write_atomic(&done, &serde_json::to_string_pretty(&marker).expect("json"))?;
+    write_atomic(&done, serde_json::to_string_pretty(&marker).expect("json"))?;
     Ok("ran")
 }

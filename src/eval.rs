@@ -194,8 +194,10 @@ pub fn predict(dir: &Path, device: Option<DeviceChoice>) -> Result<Vec<PathBuf>>
                 if k == 0 { states[t * o..(t + 1) * o].to_vec() } else { predicted[i][(k - 1) * o..k * o].to_vec() }
             })
             .collect();
-        let step_actions: Vec<f32> =
-            active.iter().flat_map(|&i| actions[(starts[i] + k) * a..(starts[i] + k + 1) * a].iter().copied()).collect();
+        let step_actions: Vec<f32> = active
+            .iter()
+            .flat_map(|&i| actions[(starts[i] + k) * a..(starts[i] + k + 1) * a].iter().copied())
+            .collect();
         let z: Vec<f32> = active.iter().flat_map(|&i| latents[i * l..(i + 1) * l].iter().copied()).collect();
         let next = job.agent.encoder.predict_next(&mut job.device, &current, &step_actions, &z)?;
         for (row, &i) in next.chunks(o).zip(&active) {

@@ -170,6 +170,13 @@ fn resolve_stage<C: RunConfig>(
         ConfigSource::read(&file).map_err(|e| Error::Input(format!("{}: {name}.config: {e}", pipeline.display())))?
     };
     for set in &stage.set {
+        let key = set.split('=').next().unwrap_or_default().trim();
+        if ["run.seed", "run.device", "run.run_dir"].contains(&key) {
+            return Err(Error::Input(format!(
+                "{}: {name}.set `{set}`: the pipeline decides `{key}` for every stage; set it in the pipeline's [run]",
+                pipeline.display()
+            )));
+        }
         let mut o =
             Override::parse_set(set).map_err(|e| Error::Input(format!("{}: {name}.set: {e}", pipeline.display())))?;
         o.origin = format!("{}: {name}.set `{set}`", pipeline.display());

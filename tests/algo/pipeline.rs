@@ -215,6 +215,18 @@ fn the_tiny_quickstart_runs_every_stage_on_the_software_adapter_and_writes_every
         assert!(line.contains('±') && line.contains("episodes"), "{line}");
     }
     assert!(err.contains("ReLCE") && !err.contains("not evaluated"), "{err}");
+
+    // The evaluation artifacts, on the same adapter, through the pipeline directory.
+    for extra in [&["--sweep", "mass", "--episodes", "1"][..], &["--predict"][..]] {
+        let out = bin().arg("eval").arg("--run").arg(&root).args(extra).output().unwrap();
+        assert_exit(&out, 0);
+    }
+    for f in ["ood_mass.csv", "ood_mass_relce.svg", "ood_mass_relce.png", "ood_mass_offline.png", "predictions.csv"]
+        .into_iter()
+        .chain(["predictions.svg", "predictions.png"])
+    {
+        assert!(relce.dir.join(f).is_file(), "{f} missing from the relce stage: {:?}", entries(&relce.dir));
+    }
 }
 
 #[test]
@@ -340,7 +352,7 @@ fn bad_pipeline_files_exit_2_naming_the_file_and_key_before_any_stage_runs() {
     // A relative stage config is looked for beside the pipeline file.
     let missing = dir.join("no-such-offline.toml").display().to_string();
 
-    let cases: [(&str, String, &[&str]); 5] = [
+    let cases: [(&str, String, &[&str]); 6] = [
         ("algo", text.replace("algo = \"train\"", "algo = \"combo\""), &["run.algo", "combo"]),
         (
             "missing-config",
@@ -358,6 +370,11 @@ fn bad_pipeline_files_exit_2_naming_the_file_and_key_before_any_stage_runs() {
             &["relce.set", "online.eval_evry"],
         ),
         ("unknown-pipeline-key", text.replace("[relce]\n", "[relce]\nsteps = 3\n"), &["relce.steps"]),
+        (
+            "stage-seed",
+            text.replace("\"online.eval_every=150\"", "\"run.seed=7\""),
+            &["relce.set", "run.seed", "pipeline's [run]"],
+        ),
     ];
     for (name, bad, words) in cases {
         assert_ne!(bad, text, "case {name} should change the file");

@@ -12,13 +12,12 @@
 use serde::{Deserialize, Serialize};
 
 use super::sac::{
-    Acting, Actor, CriticEval, Minibatch, PolicySample, PolicyStep, ReplayBuffer, SacConfig, Temperature, TwinCritic,
+    Acting, Actor, CriticEval, Minibatch, PolicySample, PolicyStep, ReplayBuffer, SacConfig, SacNets, TwinCritic,
 };
 use super::state::{load_params, read_counters, save_params, write_counters};
 use crate::Result;
-use crate::compute::rng::HostStream;
-use crate::compute::{AdamConfig, BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
-use crate::nn::{Activations, Adam, Param, ParamGrads, record_polyak};
+use crate::compute::{BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
+use crate::nn::{Activations, Param, ParamGrads, record_polyak};
 use crate::run::{Checkpoint, Snapshot};
 
 /// Hyper-parameters of the COMBO policy optimisation (SPEC §5.6 defaults from `new`).
@@ -85,12 +84,18 @@ impl ComboConfig {
         self.batch - self.real_rows()
     }
 
-    /// The actor's part of a SAC configuration (what `Actor::new` reads).
-    pub fn actor_config(&self) -> SacConfig {
+    /// The networks and optimisers as a SAC configuration (what `SacNets::new` and `Actor::new` read;
+    /// α is not clamped).
+    pub fn sac_config(&self) -> SacConfig {
         SacConfig {
             hidden: self.hidden.clone(),
             log_std_min: self.log_std_min,
             log_std_max: self.log_std_max,
+            actor_lr: self.actor_lr,
+            critic_lr: self.critic_lr,
+            alpha_lr: self.alpha_lr,
+            init_log_alpha: self.init_log_alpha,
+            alpha_max: None,
             ..SacConfig::new(self.obs_dim, self.act_dim)
         }
     }
@@ -173,14 +178,9 @@ struct MetricTensors {
 
 pub struct Combo {
     pub config: ComboConfig,
-    pub actor: Actor,
-    pub critic: TwinCritic,
-    pub temperature: Temperature,
-    pub actor_adam: Adam,
-    pub critic_adam: Adam,
-    pub alpha_adam: Adam,
-    /// u32 draw counter of the update's random streams (minibatches, policy noise, uniform actions).
-    pub update_counter: Tensor,
+    /// Actor, twin critics, temperature, their optimisers and the update's draw counter
+    /// (minibatches, policy noise, uniform actions).
+    pub nets: SacNets,
     /// Acting programs (evaluation uses the deterministic tanh(mean) action).
     pub acting: Acting,
     /// The real and model halves of the last batch, and the mixed batch (real rows first; stacked
@@ -209,21 +209,13 @@ impl Combo {
         model: &ReplayBuffer,
         seed: u64,
     ) -> Result<Combo> {
-        let mut init = HostStream::new(seed, &format!("{name}.init"));
         let (o, a, n) = (config.obs_dim, config.act_dim, config.batch);
         let (n_real, m, r) = (config.real_rows(), config.model_rows(), config.num_repeat_actions);
         assert!(n_real > 0 && m > 0 && r > 0, "COMBO needs real rows, model rows and repeated actions");
-        let actor = Actor::new(device, &format!("{name}.actor"), o, &config.actor_config(), &mut init)?;
-        let critic = TwinCritic::new(device, &format!("{name}.critic"), o + a, &config.hidden, &mut init)?;
-        let temperature = Temperature::new(device, name, config.init_log_alpha, None)?;
-        let mut actor_adam = Adam::new(device, &format!("{name}.actor.adam"))?;
-        actor_adam.add(actor.mlp.params(), AdamConfig::new(config.actor_lr));
-        // One Adam over both critics: Adam is elementwise, so this is the reference's two optimisers.
-        let mut critic_adam = Adam::new(device, &format!("{name}.critic.adam"))?;
-        critic_adam.add(critic.online.params(), AdamConfig::new(config.critic_lr));
-        let mut alpha_adam = Adam::new(device, &format!("{name}.alpha.adam"))?;
-        alpha_adam.add([&temperature.log_alpha], AdamConfig::new(config.alpha_lr));
-        let update_counter = device.tensor_u32(&format!("{name}.update.counter"), &[1])?;
+        // One Adam over both critics (SacNets): Adam is elementwise, so this is the reference's two optimisers.
+        let nets = SacNets::new(device, name, &config.sac_config(), seed)?;
+        let SacNets { actor, critic, temperature, actor_adam, critic_adam, alpha_adam, update_counter } = &nets;
+        let update_counter = *update_counter;
         let acting = Acting::new(device, &format!("{name}.act"), seed, "combo.noise.act")?;
 
         // Per-step tensors, allocated once.
@@ -315,13 +307,7 @@ impl Combo {
 
         Ok(Combo {
             config,
-            actor,
-            critic,
-            temperature,
-            actor_adam,
-            critic_adam,
-            alpha_adam,
-            update_counter,
+            nets,
             acting,
             real_batch,
             model_batch,
@@ -347,7 +333,7 @@ impl Combo {
             td_loss: one(self.metrics.td_loss)?,
             conservative: one(self.metrics.conservative)?,
             actor_loss: one(self.policy_step.actor_loss)?,
-            alpha: one(self.temperature.alpha)?,
+            alpha: one(self.nets.temperature.alpha)?,
             log_prob: one(self.policy_step.mean_log_prob)?,
             q_real: one(self.metrics.q_real)?,
             logsumexp: one(self.metrics.logsumexp)?,
@@ -356,7 +342,7 @@ impl Combo {
 
     /// Actions for `obs` (rows × obs_dim): sampled, or tanh(mean) when `deterministic` (evaluation).
     pub fn act(&mut self, device: &mut Device, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
-        self.acting.act(device, &self.actor, obs, deterministic)
+        self.acting.act(device, &self.nets.actor, obs, deterministic)
     }
 
     // ---------------------------------------------------------------------------------------------
@@ -365,14 +351,13 @@ impl Combo {
 
     /// Every trained parameter: actor, online critics, target critics, log α.
     pub fn params(&self) -> impl Iterator<Item = &Param> {
-        let critics = self.critic.online.params().chain(self.critic.target.params());
-        self.actor.mlp.params().chain(critics).chain([&self.temperature.log_alpha])
+        self.nets.params()
     }
 
     /// The u32 counter tensors, in `ComboCounters` order.
     fn counter_tensors(&self) -> [Tensor; 5] {
-        let adam = [self.actor_adam.step, self.critic_adam.step, self.alpha_adam.step];
-        [self.update_counter, self.acting.counter, adam[0], adam[1], adam[2]]
+        let [update, actor, critic, alpha] = self.nets.counters();
+        [update, self.acting.counter, actor, critic, alpha]
     }
 
     /// Adds every parameter (by its dotted name) with its Adam moments (`<name>.adam_m|v`) to `snapshot`.

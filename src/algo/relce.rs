@@ -525,7 +525,7 @@ impl Relce {
         let seed = config.run.seed;
         let source = OfflineSource::open(&config.offline.run_dir)?;
         let task = source.task;
-        let offline = ResidualAgent::offline_actor(&mut device, &source.combo.actor_config())?;
+        let offline = ResidualAgent::offline_actor(&mut device, &source.combo.sac_config())?;
         let offline_ckpt = Checkpoint::load(&source.checkpoint)?;
         load_params(&mut device, &offline_ckpt, offline.mlp.params())?;
         let encoder = ContextEncoder::new(

@@ -100,11 +100,11 @@ fn conservative_term_and_its_critic_gradient_match_the_f64_reference() {
     let (real, model) = buffers(&mut dev, o, a);
     let combo = Combo::new(&mut dev, "combo", config.clone(), &real, &model, 3).unwrap();
     // The conservative term uses the critics before their step and the actor after its step.
-    let critic = HostMlp::read(&mut dev, &combo.critic.online);
-    let target = HostMlp::read(&mut dev, &combo.critic.target);
+    let critic = HostMlp::read(&mut dev, &combo.nets.critic.online);
+    let target = HostMlp::read(&mut dev, &combo.nets.critic.target);
     combo.update(&mut dev).unwrap();
     let metrics = combo.metrics(&mut dev).unwrap();
-    let actor = HostMlp::read(&mut dev, &combo.actor.mlp);
+    let actor = HostMlp::read(&mut dev, &combo.nets.actor.mlp);
     let (s, s_next) = (read64(&mut dev, combo.model_batch.obs), read64(&mut dev, combo.model_batch.next_obs));
     let (real_obs, real_act) = (read64(&mut dev, combo.real_batch.obs), read64(&mut dev, combo.real_batch.action));
     let noise = read64(&mut dev, combo.cql.noise);
@@ -310,10 +310,11 @@ fn restored_agent_continues_exactly() {
 /// Mean over both critics of Q(s, a) at each (state, action) pair.
 fn q_at(dev: &mut Device, combo: &Combo, obs: &[f32], actions: &[f32]) -> Vec<f32> {
     let rows = actions.len();
-    let eval = combo.critic.eval_tensors(dev, "probe", &combo.critic.online, rows, false).unwrap();
+    let eval = combo.nets.critic.eval_tensors(dev, "probe", &combo.nets.critic.online, rows, false).unwrap();
     let s = dev.tensor_from("probe.s", &[rows, 1], obs).unwrap();
     let a = dev.tensor_from("probe.a", &[rows, 1], actions).unwrap();
-    let program = dev.program("probe", |b| combo.critic.record_eval(b, &combo.critic.online, &eval, s, a)).unwrap();
+    let program =
+        dev.program("probe", |b| combo.nets.critic.record_eval(b, &combo.nets.critic.online, &eval, s, a)).unwrap();
     dev.run(&program).unwrap();
     let q = dev.read(eval.acts.output()).unwrap();
     (0..rows).map(|i| 0.5 * (q[i] + q[rows + i])).collect()

@@ -3,6 +3,7 @@
 //! out, the consistency term of identical windows, the Adam step, latents, and cpu vs the
 //! software adapter for one update.
 
+use super::assert_close;
 use relce_gpu::algo::encoder::{ContextEncoder, EncoderConfig};
 use relce_gpu::algo::trajectory::{Episode, TrajectoryBatch, TrajectoryBuffer};
 use relce_gpu::compute::rng::HostStream;
@@ -217,26 +218,6 @@ fn finite_difference(f: impl Fn(&[f64]) -> f64, x: &[f64]) -> Vec<f64> {
             (up - down) / (2.0 * step)
         })
         .collect()
-}
-
-/// |got − want| ≤ abs + rel·|want| everywhere, reporting the worst element.
-fn assert_close(name: &str, got: &[f64], want: &[f64], abs: f64, rel: f64) {
-    assert_eq!(got.len(), want.len(), "{name}: lengths");
-    let worst = got
-        .iter()
-        .zip(want)
-        .enumerate()
-        .map(|(i, (g, w))| (i, (g - w).abs() / (abs + rel * w.abs())))
-        .max_by(|x, y| x.1.total_cmp(&y.1))
-        .expect("non-empty");
-    assert!(
-        worst.1 <= 1.0,
-        "{name}: worst at [{}]: got {} want {} ({:.1}× allowed)",
-        worst.0,
-        got[worst.0],
-        want[worst.0],
-        worst.1
-    );
 }
 
 fn metrics_vec(dev: &mut Device, enc: &ContextEncoder) -> Vec<f64> {

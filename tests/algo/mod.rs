@@ -29,3 +29,23 @@ pub fn read_layers(dev: &mut Device, mlp: &Mlp) -> Vec<HostLayer> {
         })
         .collect()
 }
+
+/// |got − want| ≤ abs + rel·|want| everywhere, reporting the worst element.
+pub fn assert_close(name: &str, got: &[f64], want: &[f64], abs: f64, rel: f64) {
+    assert_eq!(got.len(), want.len(), "{name}: lengths");
+    let worst = got
+        .iter()
+        .zip(want)
+        .enumerate()
+        .map(|(i, (g, w))| (i, (g - w).abs() / (abs + rel * w.abs())))
+        .max_by(|x, y| x.1.total_cmp(&y.1))
+        .expect("non-empty");
+    assert!(
+        worst.1 <= 1.0,
+        "{name}: worst at [{}]: got {} want {} ({:.1}× allowed)",
+        worst.0,
+        got[worst.0],
+        want[worst.0],
+        worst.1
+    );
+}

@@ -15,7 +15,7 @@ use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Device, DeviceChoice, Tensor};
 use relce_gpu::nn::Param;
 
-use super::HostLayer;
+use super::{HostLayer, assert_close};
 use crate::runs::{assert_exit, assert_same_bytes, bin, scratch, stderr};
 
 const SEED: u64 = 21;
@@ -106,26 +106,6 @@ fn forward(layers: &[HostLayer], x: &[f64]) -> Vec<f64> {
 /// A tanh-Gaussian actor's deterministic action tanh(mean) (the head is [mean | log-std]).
 fn mean_action(layers: &[HostLayer], x: &[f64]) -> Vec<f64> {
     forward(layers, x)[..ACT].iter().map(|m| m.tanh()).collect()
-}
-
-/// |got − want| ≤ abs + rel·|want| everywhere, reporting the worst element.
-fn assert_close(name: &str, got: &[f64], want: &[f64], abs: f64, rel: f64) {
-    assert_eq!(got.len(), want.len(), "{name}: lengths");
-    let worst = got
-        .iter()
-        .zip(want)
-        .enumerate()
-        .map(|(i, (g, w))| (i, (g - w).abs() / (abs + rel * w.abs())))
-        .max_by(|x, y| x.1.total_cmp(&y.1))
-        .expect("non-empty");
-    assert!(
-        worst.1 <= 1.0,
-        "{name}: worst at [{}]: got {} want {} ({:.1}× allowed)",
-        worst.0,
-        got[worst.0],
-        want[worst.0],
-        worst.1
-    );
 }
 
 fn max_abs_diff(x: &[f64], y: &[f64]) -> f64 {
@@ -542,4 +522,22 @@ fn a_missing_offline_run_names_offline_run_dir() {
     assert_exit(&out, 2);
     let err = stderr(&out);
     assert!(err.contains("offline.run_dir") && err.contains("no-such-run"), "{err}");
+}
+
+#[test]
+fn bench_relce_step_prints_a_json_record_at_the_task_shapes() {
+    let out = bin()
+        .args(["bench", "relce-step", "--device", "cpu", "--task", "invertedpendulum"])
+        .args(["--seconds", "0.05", "--json"])
+        .output()
+        .unwrap();
+    assert_exit(&out, 0);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (r["bench"].as_str(), r["batch"].as_u64(), r["obs"].as_u64(), r["act"].as_u64()),
+        (Some("relce-step"), Some(64), Some(4), Some(1))
+    );
+    assert!(r["updates_per_s"].as_f64().is_some_and(|v| v > 0.0) && r["updates"].as_u64() >= Some(5), "{r}");
+    let out = bin().args(["bench", "relce-step", "--device", "cpu", "--task", "pendulum"]).output().unwrap();
+    assert_exit(&out, 2);
 }

@@ -48,14 +48,15 @@ pub enum Error {
         detail: String,
     },
     /// Reading or writing a file or directory of a run failed.
-    #[error("{action} `{}`: {source}", path.display())]
+    #[error("{action} `{}`: {cause}", path.display())]
     Io {
         /// What was being done, e.g. "writing", "creating directory".
         action: &'static str,
         /// The file or directory.
         path: PathBuf,
-        /// The operating system's error.
-        source: std::io::Error,
+        /// The operating system's error, already in the message (not a `source`, so error chains
+        /// do not print it twice).
+        cause: std::io::Error,
     },
     /// A run directory cannot be used as asked (exists without `--resume`, holds another run, ...).
     #[error("run directory `{}`: {detail}", path.display())]
@@ -165,7 +166,7 @@ fn config_message(file: &std::path::Path, line: Option<usize>, key: &str, detail
 impl Error {
     /// An `Io` error for `path`.
     pub fn io(action: &'static str, path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { action, path: path.into(), source }
+        Error::Io { action, path: path.into(), cause: source }
     }
 }
 

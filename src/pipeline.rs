@@ -102,7 +102,7 @@ pub struct DatasetStage {
     pub generate: Stage,
 }
 
-/// The `run_dir` argument of `relce-gpu train`.
+/// The arguments of `relce-gpu train` (`--set`, `--seed`, `--device`, `--run-dir` apply to the pipeline file).
 #[derive(Debug, Clone, clap::Args)]
 pub struct TrainArgs {
     /// The pipeline config; default: the quickstart (`configs/quickstart.toml`).

@@ -13,7 +13,7 @@
 use super::encoder::ContextEncoder;
 use super::sac::{Actor, Minibatch, PolicySample, SacConfig, SacNets, SacStep, Transitions, UpdateMetrics};
 use crate::compute::rng::HostStream;
-use crate::compute::{Device, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
+use crate::compute::{BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
 use crate::nn::{Activations, Param};
 use crate::{Error, Result};
 
@@ -147,7 +147,7 @@ impl ResidualAgent {
             record_state(b, (raw[2], off_next.action, z_mean), batch.next_obs)?;
             // a_res = (a − w·a_off)/(1 − w)
             b.unary(off_now.action, scaled_off, UnaryOp::Affine, w, 0.0, false)?;
-            b.binary(raw[1], scaled_off, batch.action, crate::compute::BinaryOp::Sub, 1.0 / (1.0 - w), false)?;
+            b.binary(raw[1], scaled_off, batch.action, BinaryOp::Sub, 1.0 / (1.0 - w), false)?;
             step.record(b, &nets, &batch)
         })?;
         let act_counter = device.tensor_u32("residual.act.counter", &[1])?;

@@ -56,22 +56,15 @@ pub struct PipelineRun {
     #[serde(default)]
     pub device: DeviceChoice,
     /// Where existing datasets are looked for (path).
-    #[serde(default = "default_data_dir")]
+    #[serde(default = "config::default_data_dir")]
     pub data_dir: PathBuf,
     /// Parent of the default pipeline directory (path).
-    #[serde(default = "default_runs_root")]
+    #[serde(default = "config::default_runs_root")]
     pub runs_root: PathBuf,
     /// The pipeline directory (path); empty: `<runs_root>/<task>__train__s<seed>`, the same for every
     /// invocation so that finished stages are found again.
     #[serde(default)]
     pub run_dir: PathBuf,
-}
-
-fn default_data_dir() -> PathBuf {
-    PathBuf::from("data")
-}
-fn default_runs_root() -> PathBuf {
-    PathBuf::from("runs")
 }
 
 /// A stage: a base config file (relative to the pipeline config) and overrides on it.

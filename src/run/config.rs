@@ -77,10 +77,10 @@ pub struct RunSection {
     pub console_interval_s: f64,
 }
 
-fn default_data_dir() -> PathBuf {
+pub(crate) fn default_data_dir() -> PathBuf {
     PathBuf::from("data")
 }
-fn default_runs_root() -> PathBuf {
+pub(crate) fn default_runs_root() -> PathBuf {
     PathBuf::from("runs")
 }
 fn default_log_interval() -> u64 {

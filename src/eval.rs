@@ -35,17 +35,13 @@ pub fn grid(factor: &str) -> Vec<f64> {
 /// The range of the factor the run trained under (ratios drawn per episode; a fixed factor's range is
 /// its one value).
 fn training_range(factor: &str, spec: &PerturbationSpec) -> (f64, f64) {
-    use crate::env::Ratio;
-    let ratio = match factor {
-        "mass" => &spec.mass,
-        "damping" => &spec.damping,
-        "friction" => &spec.friction,
-        _ => return (spec.foot, spec.foot),
+    let values = match factor {
+        "mass" => spec.mass.values(),
+        "damping" => spec.damping.values(),
+        "friction" => spec.friction.values(),
+        _ => std::slice::from_ref(&spec.foot),
     };
-    match ratio {
-        Ratio::Fixed(r) => (*r, *r),
-        Ratio::Choice(set) => set.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v))),
-    }
+    values.iter().fold((f64::MAX, f64::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)))
 }
 
 fn perturbation(factor: &str, value: f64) -> Perturbation {

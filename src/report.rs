@@ -20,29 +20,16 @@ pub struct Score {
 /// Every evaluation of the run at `dir`, in step order (the score is the D4RL-normalised one).
 pub fn evaluations(dir: &Path) -> Result<Vec<Score>> {
     let rows = read_eval_csv(&dir.join(EVAL_CSV))?;
-    let mut scores: Vec<Score> = Vec::new();
-    let mut values: Vec<f64> = Vec::new();
-    let flush = |step: u64, values: &mut Vec<f64>, scores: &mut Vec<Score>| {
-        if values.is_empty() {
-            return;
-        }
-        let n = values.len() as f64;
-        let mean = values.iter().sum::<f64>() / n;
-        let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
-        scores.push(Score { step, mean, std: var.sqrt(), episodes: values.len() });
-        values.clear();
-    };
-    let mut current = None;
-    for (step, e) in rows {
-        if current.is_some_and(|s| s != step) {
-            flush(current.expect("set"), &mut values, &mut scores);
-        }
-        current = Some(step);
-        values.push(e.normalized.unwrap_or(e.ret));
-    }
-    if let Some(step) = current {
-        flush(step, &mut values, &mut scores);
-    }
+    let scores = rows
+        .chunk_by(|a, b| a.0 == b.0)
+        .map(|evaluation| {
+            let values: Vec<f64> = evaluation.iter().map(|(_, e)| e.normalized.unwrap_or(e.ret)).collect();
+            let n = values.len() as f64;
+            let mean = values.iter().sum::<f64>() / n;
+            let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+            Score { step: evaluation[0].0, mean, std: var.sqrt(), episodes: values.len() }
+        })
+        .collect();
     Ok(scores)
 }
 

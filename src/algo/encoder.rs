@@ -19,6 +19,8 @@
 //! into the program's inputs (tokens, rollout actions, normalised targets, per-step weights); it
 //! never touches parameters.
 
+use serde::{Deserialize, Serialize};
+
 use super::trajectory::TrajectoryBatch;
 use crate::compute::rng::HostStream;
 use crate::compute::{Activation, AdamConfig, BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
@@ -26,10 +28,14 @@ use crate::nn::param::init_weight;
 use crate::nn::{Activations, Adam, Conv1d, Conv1dStack, Init, Mlp, Param, ParamGrads};
 use crate::{Error, Result};
 
-/// Hyper-parameters of the encoder and its training (SPEC §7.7 and Decisions 2 via `new`).
-#[derive(Clone, Debug, PartialEq)]
+/// Hyper-parameters of the encoder and its training (SPEC §7.7 and Decisions 2 via `new`); also the
+/// ReLCE config's `[encoder]` section, where the task's dimensions are filled in from the task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct EncoderConfig {
+    #[serde(skip)]
     pub obs_dim: usize,
+    #[serde(skip)]
     pub act_dim: usize,
     /// Context length H: states and actions per window fed to the encoder (10).
     pub context: usize,
@@ -53,6 +59,13 @@ pub struct EncoderConfig {
     pub consistency_weight: f32,
     /// Rollout step k's loss is weighted γ^k (0.99, the paper's); 1 is the released code's plain sum.
     pub rollout_discount: f32,
+}
+
+impl Default for EncoderConfig {
+    /// SPEC defaults with no task dimensions yet (a config section before its task is known).
+    fn default() -> Self {
+        EncoderConfig::new(0, 0)
+    }
 }
 
 impl EncoderConfig {

@@ -48,8 +48,10 @@ pub struct RelceConfig {
     /// The common run section; `run.task` names the dataset the offline agent learnt from.
     pub run: RunSection,
     pub offline: OfflineSection,
+    /// `[encoder]`: the context encoder, decoder and their loss (SPEC §7.1–§7.3, §7.7); H = `context`,
+    /// K = `horizon`, N = `windows`, B = `batch` (also the residual agent's batch).
     #[serde(default)]
-    pub encoder: EncoderSection,
+    pub encoder: EncoderConfig,
     #[serde(default)]
     pub residual: ResidualSection,
     #[serde(default)]
@@ -63,53 +65,6 @@ pub struct OfflineSection {
     /// The offline run's directory (path): its `config.toml` names the task and dataset (whose Δs
     /// statistics normalise the decoder), its newest checkpoint holds the actor.
     pub run_dir: PathBuf,
-}
-
-/// `[encoder]`: the context encoder, decoder and their loss (SPEC §7.1–§7.3, §7.7).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct EncoderSection {
-    /// H: transitions in a context window (steps, ≥ 1).
-    pub context: usize,
-    /// K: open-loop rollout steps of the multi-step loss (steps, ≥ 1).
-    pub horizon: usize,
-    /// N: windows per item, from one episode (count, ≥ 2).
-    pub windows: usize,
-    /// B: items per update, also the residual agent's batch (count, ≥ 1).
-    pub batch: usize,
-    /// Channels of the token embeddings and conv layers (count).
-    pub token_width: usize,
-    /// Kernel sizes of the conv layers (steps).
-    pub kernels: Vec<usize>,
-    /// Size of the latent z (count).
-    pub latent_dim: usize,
-    /// Decoder hidden widths (units).
-    pub decoder_hidden: Vec<usize>,
-    /// Adam learning rate over encoder and decoder.
-    pub lr: f32,
-    /// ω, the consistency loss weight (paper 0.1; the released code 0.2).
-    pub consistency_weight: f32,
-    /// γ of the γ^k weights of the K-step loss (paper 0.99; 1 is the released code's plain sum).
-    pub rollout_discount: f32,
-}
-
-impl Default for EncoderSection {
-    fn default() -> Self {
-        let c = EncoderConfig::new(1, 1);
-        EncoderSection {
-            context: c.context,
-            horizon: c.horizon,
-            windows: c.windows,
-            batch: c.batch,
-            token_width: c.token_width,
-            kernels: c.kernels,
-            latent_dim: c.latent_dim,
-            decoder_hidden: c.decoder_hidden,
-            lr: c.lr,
-            consistency_weight: c.consistency_weight,
-            rollout_discount: c.rollout_discount,
-        }
-    }
 }
 
 /// `[residual]`: the residual SAC agent (SPEC §7.5, §7.7).
@@ -271,21 +226,7 @@ impl OfflineSource {
 
 impl RelceConfig {
     fn encoder_config(&self, task: Task) -> EncoderConfig {
-        let e = &self.encoder;
-        EncoderConfig {
-            context: e.context,
-            horizon: e.horizon,
-            windows: e.windows,
-            batch: e.batch,
-            token_width: e.token_width,
-            kernels: e.kernels.clone(),
-            latent_dim: e.latent_dim,
-            decoder_hidden: e.decoder_hidden.clone(),
-            lr: e.lr,
-            consistency_weight: e.consistency_weight,
-            rollout_discount: e.rollout_discount,
-            ..EncoderConfig::new(task.obs_dim(), task.act_dim())
-        }
+        EncoderConfig { obs_dim: task.obs_dim(), act_dim: task.act_dim(), ..self.encoder.clone() }
     }
 
     fn residual_config(&self, task: Task) -> ResidualConfig {
@@ -320,43 +261,49 @@ impl RelceConfig {
 #[derive(Clone, Debug)]
 pub struct Context {
     h: usize,
-    pairs: VecDeque<(Vec<f32>, Vec<f32>)>,
+    /// Pairs held (≤ H), and their states and actions back to back, oldest first: ring buffers
+    /// that stop growing once H pairs were pushed.
+    len: usize,
+    states: VecDeque<f32>,
+    actions: VecDeque<f32>,
 }
 
 impl Context {
     pub fn new(h: usize) -> Self {
-        Context { h, pairs: VecDeque::with_capacity(h + 1) }
+        Context { h, len: 0, states: VecDeque::new(), actions: VecDeque::new() }
     }
 
     pub fn clear(&mut self) {
-        self.pairs.clear();
+        self.len = 0;
+        self.states.clear();
+        self.actions.clear();
     }
 
     /// Steps seen, capped at H.
     pub fn len(&self) -> usize {
-        self.pairs.len()
+        self.len
     }
 
     pub fn is_empty(&self) -> bool {
-        self.pairs.is_empty()
+        self.len == 0
     }
 
     pub fn push(&mut self, state: &[f32], action: &[f32]) {
-        if self.pairs.len() == self.h {
-            self.pairs.pop_front();
+        if self.len == self.h {
+            self.states.drain(..state.len());
+            self.actions.drain(..action.len());
+        } else {
+            self.len += 1;
         }
-        self.pairs.push_back((state.to_vec(), action.to_vec()));
+        self.states.extend(state);
+        self.actions.extend(action);
     }
 
     /// Appends the window to `states` (H × obs) and `actions` (H × act), zero-filled before H steps.
     pub fn extend_into(&self, (obs_dim, act_dim): (usize, usize), states: &mut Vec<f32>, actions: &mut Vec<f32>) {
-        let missing = self.h - self.pairs.len();
-        states.extend(std::iter::repeat_n(0.0, missing * obs_dim));
-        actions.extend(std::iter::repeat_n(0.0, missing * act_dim));
-        for (s, a) in &self.pairs {
-            states.extend_from_slice(s);
-            actions.extend_from_slice(a);
-        }
+        let missing = self.h - self.len;
+        states.extend(std::iter::repeat_n(0.0, missing * obs_dim).chain(self.states.iter().copied()));
+        actions.extend(std::iter::repeat_n(0.0, missing * act_dim).chain(self.actions.iter().copied()));
     }
 }
 

@@ -32,7 +32,8 @@ impl Ratio {
         }
     }
 
-    fn values(&self) -> &[f64] {
+    /// The ratios it can take.
+    pub fn values(&self) -> &[f64] {
         match self {
             Ratio::Fixed(r) => std::slice::from_ref(r),
             Ratio::Choice(set) => set,

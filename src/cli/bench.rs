@@ -44,6 +44,9 @@ pub struct SacUpdateArgs {
     /// Hidden widths, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "256,256")]
     hidden: Vec<usize>,
+    /// Also time every kernel (cpu backend) and print where the time goes, largest first.
+    #[arg(long)]
+    profile: bool,
     /// Print one JSON record instead of a line of text.
     #[arg(long)]
     json: bool,
@@ -60,6 +63,9 @@ pub struct RelceStepArgs {
     /// The environment: hopper, walker2d, halfcheetah or invertedpendulum.
     #[arg(long, default_value = "hopper")]
     task: String,
+    /// Also time every kernel (cpu backend) and print where the time goes, largest first.
+    #[arg(long)]
+    profile: bool,
     /// Print one JSON record instead of a line of text.
     #[arg(long)]
     json: bool,
@@ -97,6 +103,9 @@ pub struct ComboUpdateArgs {
     /// Steps of that rollout (SPEC: 5).
     #[arg(long, default_value_t = 5)]
     rollout_length: usize,
+    /// Also time every kernel (cpu backend) and print where the time goes, largest first.
+    #[arg(long)]
+    profile: bool,
     /// Print one JSON record instead of a line of text.
     #[arg(long)]
     json: bool,
@@ -165,16 +174,47 @@ fn print_record(record: &UpdateRecord, json: bool, unit: &str) -> anyhow::Result
     Ok(())
 }
 
+/// Opens the device, starting its kernel profile when asked.
+fn open_device(choice: DeviceChoice, profile: bool) -> anyhow::Result<Device> {
+    let mut device = Device::new(choice)?;
+    eprintln!("device: {}", device.info());
+    if profile {
+        device.start_profile()?;
+    }
+    Ok(device)
+}
+
+/// The profile's 25 largest kernel groups (all of them as JSON lines).
+fn print_profile(device: &Device, json: bool) -> anyhow::Result<()> {
+    let rows = bench::profile_rows(&device.profile());
+    if json {
+        for r in &rows {
+            println!("{}", serde_json::to_string(r)?);
+        }
+        return Ok(());
+    }
+    let total: f64 = rows.iter().map(|r| r.seconds).sum();
+    println!("kernel time {total:.3} s in {} kinds; largest:", rows.len());
+    println!("{:>6} {:>9} {:>10} {:>8}  kernel", "share", "s", "calls", "µs/call");
+    for r in rows.iter().take(25) {
+        let per_call = r.seconds * 1e6 / r.calls.max(1) as f64;
+        println!("{:>5.1}% {:>9.3} {:>10} {:>8.1}  {}", 100.0 * r.share, r.seconds, r.calls, per_call, r.kernel);
+    }
+    Ok(())
+}
+
 fn sac_update(args: SacUpdateArgs) -> anyhow::Result<ExitCode> {
     let budget = positive_seconds(args.seconds)?;
     check_shapes(args.batch, args.obs, args.act, &args.hidden)?;
-    let mut device = Device::new(args.device)?;
-    eprintln!("device: {}", device.info());
+    let mut device = open_device(args.device, args.profile)?;
     let mut config = SacConfig::new(args.obs, args.act);
     config.batch = args.batch;
     config.hidden = args.hidden;
     let record = crate::algo::bench::sac_update(&mut device, config, budget)?;
     print_record(&record, args.json, "update")?;
+    if args.profile {
+        print_profile(&device, args.json)?;
+    }
     Ok(ExitCode::SUCCESS)
 }
 
@@ -187,14 +227,16 @@ fn combo_update(args: ComboUpdateArgs) -> anyhow::Result<ExitCode> {
         )
         .into());
     }
-    let mut device = Device::new(args.device)?;
-    eprintln!("device: {}", device.info());
+    let mut device = open_device(args.device, args.profile)?;
     let mut config = ComboConfig::new(args.obs, args.act);
     config.batch = args.batch;
     config.hidden = args.hidden;
     config.num_repeat_actions = args.repeat;
     let record = crate::algo::bench::combo_update(&mut device, config, budget)?;
     print_record(&record, args.json, "step")?;
+    if args.profile {
+        print_profile(&device, args.json)?;
+    }
     // The rest of a COMBO epoch's work: fitting the ensemble and the rollout into the model buffer.
     let dynamics = DynamicsConfig::new(args.obs, args.act);
     let mut records = Vec::new();
@@ -225,14 +267,16 @@ fn combo_update(args: ComboUpdateArgs) -> anyhow::Result<ExitCode> {
 fn relce_step(args: RelceStepArgs) -> anyhow::Result<ExitCode> {
     let budget = positive_seconds(args.seconds)?;
     let task: crate::env::Task = args.task.parse()?;
-    let mut device = Device::new(args.device)?;
-    eprintln!("device: {}", device.info());
+    let mut device = open_device(args.device, args.profile)?;
     let (o, a) = (task.obs_dim(), task.act_dim());
     let encoder = crate::algo::encoder::EncoderConfig::new(o, a);
     let residual = crate::algo::residual::ResidualConfig::new(o, a, encoder.latent_dim);
     let offline_hidden = crate::algo::combo::ComboConfig::new(o, a).hidden;
     let record = crate::algo::bench::relce_step(&mut device, task, (encoder, residual, offline_hidden), budget)?;
     print_record(&record, args.json, "step")?;
+    if args.profile {
+        print_profile(&device, args.json)?;
+    }
     Ok(ExitCode::SUCCESS)
 }
 

@@ -211,3 +211,34 @@ pub fn run_all(device: &mut Device, filter: &str, budget: Duration) -> Result<Ve
     }
     Ok(records)
 }
+
+/// A profile's kernels grouped by kind and sizes, largest total first: one row per group.
+#[derive(Clone, Debug, Serialize)]
+pub struct ProfileRow {
+    pub kernel: String,
+    /// Kernels of this kind and size in all programs, counted once per run.
+    pub calls: u64,
+    pub seconds: f64,
+    /// Share of all profiled kernel time.
+    pub share: f64,
+}
+
+/// Groups `times` (from `Device::profile`) by kernel summary.
+pub fn profile_rows(times: &[super::device::KernelTime]) -> Vec<ProfileRow> {
+    let total: f64 = times.iter().map(|t| t.seconds).sum();
+    let mut rows: Vec<ProfileRow> = Vec::new();
+    for t in times {
+        match rows.iter_mut().find(|r| r.kernel == t.kernel) {
+            Some(row) => {
+                row.calls += t.runs;
+                row.seconds += t.seconds;
+            }
+            None => rows.push(ProfileRow { kernel: t.kernel.clone(), calls: t.runs, seconds: t.seconds, share: 0.0 }),
+        }
+    }
+    for row in &mut rows {
+        row.share = if total > 0.0 { row.seconds / total } else { 0.0 };
+    }
+    rows.sort_by(|a, b| b.seconds.total_cmp(&a.seconds));
+    rows
+}

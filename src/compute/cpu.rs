@@ -5,33 +5,52 @@
 //! Matrix products go through faer (`private-gemm-x86`: AVX-512 or AVX2 kernels chosen at run
 //! time, plus its matrix-vector and rank-1 paths for N = 1 and K = 1) on safe row- or
 //! column-major views; every product the program builder records has one unit stride, and a conv is
-//! one product of its im2col rows (B·L_out, C_in·K) with Wᵀ.
-//! Products run on one thread: on the 2-core machines this targets, two threads cost faer 25–35 %
-//! more CPU per flop at 256³ and lost to one thread at every RL shape (and at 1024³) whenever the
-//! other core was busy, and a fixed single thread keeps each element's summation order
-//! independent of the machine (faer's threaded matrix-vector path splits the reduction).
+//! one product of W with its im2col matrix (C_in·K, B·L_out).
+//! Two threads at most: a program with a product of at least 2²⁰ multiply-adds runs on a rayon
+//! worker, and each such product is split into two halves of its output (rows or columns), each one
+//! single-threaded faer product; another worker, polling while the program runs, takes the second
+//! half. faer computes an element the same way whatever the block it sits in (a test checks it),
+//! so the split, and the thread count, never change a value.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 use faer::linalg::matmul::matmul as matmul_into;
 use faer::{Accum, MatMut, MatRef, Par};
 
-use super::device::{Backend, BackendInfo, DType, TensorInfo};
+use super::device::{Backend, BackendInfo, DType, KernelTime, TensorInfo};
 use super::kernel::{Activation, BinaryOp, Broadcast, BufferId, Distribution, Kernel, Matmul, ReduceOp, UnaryOp};
 use super::rng;
 use crate::Result;
 
+/// A compiled program: its kernels, and whether any product in it is large enough to split.
+struct CpuProgram {
+    label: String,
+    kernels: Vec<Kernel>,
+    splits: bool,
+}
+
 /// Buffers are 32-bit words; f32 tensors are viewed through bytemuck.
 pub(crate) struct CpuBackend {
     buffers: Vec<Vec<u32>>,
-    programs: Vec<Vec<Kernel>>,
-    /// The conv kernels' im2col rows and products, kept between runs so that a step allocates
+    programs: Vec<CpuProgram>,
+    /// The conv kernels' im2col matrices and products, kept between runs so that a step allocates
     /// nothing once the largest conv has run.
     conv_cols: Vec<f32>,
     conv_rows: Vec<f32>,
+    /// While profiling: the runs of each program and the time of each of its kernels.
+    profile: Option<Vec<(u64, Vec<Duration>)>>,
 }
 
 impl CpuBackend {
     pub(crate) fn new() -> Self {
-        CpuBackend { buffers: Vec::new(), programs: Vec::new(), conv_cols: Vec::new(), conv_rows: Vec::new() }
+        CpuBackend {
+            buffers: Vec::new(),
+            programs: Vec::new(),
+            conv_cols: Vec::new(),
+            conv_rows: Vec::new(),
+            profile: None,
+        }
     }
 
     fn f(&self, id: BufferId) -> &[f32] {
@@ -150,14 +169,18 @@ impl CpuBackend {
                 let mut pre_out = pre.map(|p| self.take(p));
                 let ys: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
                 let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
-                // One product over every output position: rows (b, t) of im2col(x) times Wᵀ, then
-                // (b, t, o) → (b, o, t).
+                // One product over every output position: W times the im2col matrix (columns
+                // (b, t)), then (o, b, t) → (b, o, t).
                 let buffers = &self.buffers;
                 let f = |id: BufferId| -> &[f32] { bytemuck::cast_slice(&buffers[id as usize]) };
-                conv.im2col(f(x), &mut self.conv_cols);
-                resize(&mut self.conv_rows, conv.positions() * conv.c_out);
-                conv.forward().run(&self.conv_cols, f(w), &mut self.conv_rows);
-                conv.rows_to_channels(&self.conv_rows, ys);
+                if conv.direct() {
+                    conv.forward().run(f(w), f(x), ys);
+                } else {
+                    conv.im2col(f(x), &mut self.conv_cols);
+                    resize(&mut self.conv_rows, conv.positions() * conv.c_out);
+                    conv.forward().run(f(w), &self.conv_cols, &mut self.conv_rows);
+                    conv.rows_to_channels(&self.conv_rows, ys);
+                }
                 let pre_slice = pre_out.as_mut().map(|p| bytemuck::cast_slice_mut::<u32, f32>(p));
                 epilogue(ys, bias.map(|b| (f(b), BiasLayout::PerRun(conv.l_out))), pre_slice, act);
                 self.put(y, out);
@@ -169,16 +192,20 @@ impl CpuBackend {
                 let mut out = self.take(dx);
                 let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
                 let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
-                // d(im2col rows) = dy as rows (b, t) times W, scattered back onto dx.
+                // d(im2col) = Wᵀ times dy as (o, (b, t)), scattered back onto dx.
                 let buffers = &self.buffers;
                 let f = |id: BufferId| -> &[f32] { bytemuck::cast_slice(&buffers[id as usize]) };
-                conv.channels_to_rows(f(dy), &mut self.conv_rows);
-                resize(&mut self.conv_cols, conv.positions() * conv.c_in * conv.kernel);
-                conv.backward_input().run(&self.conv_rows, f(w), &mut self.conv_cols);
-                if !accumulate {
-                    d.fill(0.0);
+                if conv.direct() {
+                    conv.backward_input(accumulate).run(f(w), f(dy), d);
+                } else {
+                    conv.channels_to_rows(f(dy), &mut self.conv_rows);
+                    resize(&mut self.conv_cols, conv.positions() * conv.c_in * conv.kernel);
+                    conv.backward_input(false).run(f(w), &self.conv_rows, &mut self.conv_cols);
+                    if !accumulate {
+                        d.fill(0.0);
+                    }
+                    conv.col2im_add(&self.conv_cols, d);
                 }
-                conv.col2im_add(&self.conv_cols, d);
                 self.put(dx, out);
             }
             Kernel::Conv1dBackwardWeight { dy, x, dw, d_bias, batch, c_in, c_out, len_in, kernel, accumulate } => {
@@ -186,12 +213,17 @@ impl CpuBackend {
                 let mut db_out = d_bias.map(|b| self.take(b));
                 let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
                 let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
-                // dW (+)= (dy as rows (b, t))ᵀ · im2col(x).
+                // dW (+)= dy as (o, (b, t)) times im2col(x)ᵀ.
                 let buffers = &self.buffers;
                 let f = |id: BufferId| -> &[f32] { bytemuck::cast_slice(&buffers[id as usize]) };
-                conv.im2col(f(x), &mut self.conv_cols);
-                conv.channels_to_rows(f(dy), &mut self.conv_rows);
-                conv.backward_weight(accumulate).run(&self.conv_rows, &self.conv_cols, d);
+                let (rows, cols) = if conv.direct() {
+                    (f(dy), f(x))
+                } else {
+                    conv.im2col(f(x), &mut self.conv_cols);
+                    conv.channels_to_rows(f(dy), &mut self.conv_rows);
+                    (&self.conv_rows[..], &self.conv_cols[..])
+                };
+                conv.backward_weight(accumulate).run(rows, cols, d);
                 if let Some(db) = db_out.as_mut() {
                     let g = f(dy);
                     let db: &mut [f32] = bytemuck::cast_slice_mut(db);
@@ -476,11 +508,36 @@ impl CpuBackend {
     }
 }
 
+impl CpuBackend {
+    fn run_kernels(&mut self, program: usize) {
+        let kernels = std::mem::take(&mut self.programs[program].kernels);
+        let mut profile = self.profile.take();
+        match profile.as_mut() {
+            None => kernels.iter().for_each(|kernel| self.execute(kernel)),
+            Some(profile) => {
+                if profile.len() <= program {
+                    profile.resize_with(program + 1, || (0, Vec::new()));
+                }
+                let (runs, times) = &mut profile[program];
+                times.resize(kernels.len(), Duration::ZERO);
+                *runs += 1;
+                for (kernel, time) in kernels.iter().zip(times) {
+                    let start = Instant::now();
+                    self.execute(kernel);
+                    *time += start.elapsed();
+                }
+            }
+        }
+        self.profile = profile;
+        self.programs[program].kernels = kernels;
+    }
+}
+
 impl Backend for CpuBackend {
     fn info(&self) -> BackendInfo {
         BackendInfo {
             backend: "cpu".into(),
-            adapter: "native f32, faer gemm on one thread".into(),
+            adapter: format!("native f32, faer gemm on {} thread(s)", rayon::current_num_threads().min(2)),
             api: String::new(),
             driver: String::new(),
             software: false,
@@ -503,22 +560,59 @@ impl Backend for CpuBackend {
         Ok(self.buffers[id as usize].clone())
     }
 
-    fn compile(&mut self, _label: &str, kernels: &[Kernel], _tensors: &[TensorInfo]) -> Result<usize> {
-        self.programs.push(kernels.to_vec());
+    fn compile(&mut self, label: &str, kernels: &[Kernel], _tensors: &[TensorInfo]) -> Result<usize> {
+        let splits = kernels.iter().any(|k| largest_product(k) >= SPLIT_MACS);
+        self.programs.push(CpuProgram { label: label.to_string(), kernels: kernels.to_vec(), splits });
         Ok(self.programs.len() - 1)
     }
 
     fn run(&mut self, program: usize) -> Result<()> {
-        let kernels = std::mem::take(&mut self.programs[program]);
-        for kernel in &kernels {
-            self.execute(kernel);
+        if !self.programs[program].splits {
+            self.run_kernels(program);
+            return Ok(());
         }
-        self.programs[program] = kernels;
+        // The program runs on a rayon worker, so the products' `join`s push their second halves
+        // where another worker takes them at once; that worker is kept polling for them for the
+        // length of the program (asleep between products, it wakes too late to help). Without a
+        // second thread the poll never starts: `scope` runs it after the program, `done` set.
+        let done = AtomicBool::new(false);
+        rayon::scope(|scope| {
+            scope.spawn(|_| {
+                while !done.load(Ordering::Acquire) {
+                    if rayon::yield_now() != Some(rayon::Yield::Executed) {
+                        std::thread::yield_now();
+                    }
+                }
+            });
+            self.run_kernels(program);
+            done.store(true, Ordering::Release);
+        });
         Ok(())
     }
 
     fn sync(&mut self) -> Result<()> {
         Ok(())
+    }
+
+    fn start_profile(&mut self) -> Result<()> {
+        self.profile = Some(Vec::new());
+        Ok(())
+    }
+
+    fn profile(&self) -> Vec<KernelTime> {
+        let Some(profile) = &self.profile else { return Vec::new() };
+        let mut rows = Vec::new();
+        for (program, (runs, times)) in profile.iter().enumerate() {
+            for (kernel, time) in self.programs[program].kernels.iter().zip(times) {
+                rows.push(KernelTime {
+                    program: self.programs[program].label.clone(),
+                    kernel: kernel.summary(),
+                    runs: *runs,
+                    seconds: time.as_secs_f64(),
+                });
+            }
+        }
+        rows
     }
 }
 
@@ -644,11 +738,9 @@ fn binary_into(
     }
 }
 
-/// σ(x) = (1 + tanh(x/2))/2. Not through `exp`: after faer's AVX-512 kernels have run, glibc's
-/// `expf` (its FMA variant) runs about 50× slower on this backend's machines, while `tanhf` does not
-/// (measured: swish over the dynamics ensemble's activations 0.057 s before any product, 2.9 s after).
+/// σ(x) = 1/(1 + e^{−x}), as the shaders compute it.
 fn sigmoid(x: f32) -> f32 {
-    0.5 + 0.5 * (0.5 * x).tanh()
+    1.0 / (1.0 + (-x).exp())
 }
 
 fn softplus(x: f32) -> f32 {
@@ -747,8 +839,60 @@ impl Gemm {
         let bv = view(b, self.b, self.k, self.n).expect(unit);
         let cv = view_mut(c, self.c, self.m, self.n).expect(unit);
         let beta = if self.accumulate { Accum::Add } else { Accum::Replace };
-        // One thread: see the module doc.
-        matmul_into(cv, beta, av, bv, 1.0, Par::Seq);
+        product(cv, beta, av, bv);
+    }
+}
+
+/// Products of at least this many multiply-adds run as two halves on rayon's pool.
+const SPLIT_MACS: usize = 1 << 20;
+
+/// Multiply-adds of the largest single product a kernel runs (0 for kernels without one).
+fn largest_product(kernel: &Kernel) -> usize {
+    let conv = |batch: u32, c_in: u32, c_out: u32, len_in: u32, kernel: u32| {
+        let d = ConvDims::new(batch, c_in, c_out, len_in, kernel);
+        d.positions() * d.c_in * d.kernel * d.c_out
+    };
+    match *kernel {
+        Kernel::Matmul(ref m) => m.rows as usize * m.cols as usize * m.depth as usize,
+        Kernel::Conv1d { batch, c_in, c_out, len_in, kernel, .. }
+        | Kernel::Conv1dBackwardInput { batch, c_in, c_out, len_in, kernel, .. }
+        | Kernel::Conv1dBackwardWeight { batch, c_in, c_out, len_in, kernel, .. } => {
+            conv(batch, c_in, c_out, len_in, kernel)
+        }
+        _ => 0,
+    }
+}
+
+/// c (+)= a·b. A large product is split in two fixed halves (rows when c is at least as tall as
+/// wide, else columns, at a multiple of 8), each one faer product on one thread, run through
+/// `rayon::join`: the split depends only on the shape, so every element is computed the same way
+/// whatever the thread count (with one thread the halves run one after the other).
+fn product(c: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    let (m, n, k) = (c.nrows(), c.ncols(), a.ncols());
+    if m * n * k < SPLIT_MACS || m.max(n) < 16 {
+        return faer_product(c, beta, a, b);
+    }
+    let half = |len: usize| (len / 2).next_multiple_of(8).min(len - 1);
+    if m >= n {
+        let (c0, c1) = c.split_at_row_mut(half(m));
+        let (a0, a1) = a.split_at_row(half(m));
+        rayon::join(|| faer_product(c0, beta, a0, b), || faer_product(c1, beta, a1, b));
+    } else {
+        let (c0, c1) = c.split_at_col_mut(half(n));
+        let (b0, b1) = b.split_at_col(half(n));
+        rayon::join(|| faer_product(c0, beta, a, b0), || faer_product(c1, beta, a, b1));
+    }
+}
+
+/// One faer product on this thread. faer's AVX kernels return with the upper halves of the vector
+/// registers in use, and until they are cleared glibc's `expf` and `logf` run about 27× slower
+/// (measured on the AMD EPYC CI machine: 5 → 135 ns per call; the Xeon showed the same), so every
+/// product ends with `vzeroupper`.
+fn faer_product(c: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    matmul_into(c, beta, a, b, 1.0, Par::Seq);
+    #[cfg(target_arch = "x86_64")]
+    if let Some(avx) = pulp::core_arch::x86::Avx::try_new() {
+        avx._mm256_zeroupper();
     }
 }
 
@@ -901,102 +1045,97 @@ impl ConvDims {
         }
     }
 
-    /// Output positions (b, t): the rows of the im2col matrix.
+    /// Output positions (b, t): the columns of the im2col matrix.
     fn positions(&self) -> usize {
         self.batch * self.l_out
     }
 
-    /// `cols` (B·L_out, C_in·K): row (b, t) holds x[b, i, t + k] at column i·K + k, the layout of a
-    /// row of W (C_out, C_in, K).
+    /// `cols` (C_in·K, B·L_out): row i·K + k holds x[b, i, t + k] at column b·L_out + t, so rows
+    /// match W (C_out, C_in·K) and every copy is a contiguous run of L_out values.
     fn im2col(&self, x: &[f32], cols: &mut Vec<f32>) {
-        let (ck, k) = (self.c_in * self.kernel, self.kernel);
-        resize(cols, self.positions() * ck);
-        for b in 0..self.batch {
-            for t in 0..self.l_out {
-                let row = &mut cols[(b * self.l_out + t) * ck..][..ck];
-                for i in 0..self.c_in {
-                    row[i * k..][..k].copy_from_slice(&x[(b * self.c_in + i) * self.len + t..][..k]);
-                }
+        let (p, l) = (self.positions(), self.l_out);
+        resize(cols, self.c_in * self.kernel * p);
+        for (row, ik) in cols.chunks_exact_mut(p).zip(0..) {
+            let (i, k) = (ik / self.kernel, ik % self.kernel);
+            for (run, b) in row.chunks_exact_mut(l).zip(0..) {
+                run.copy_from_slice(&x[(b * self.c_in + i) * self.len + k..][..l]);
             }
         }
     }
 
-    /// `dx[b, i, t + k] += dcols[(b, t), i·K + k]`, over b, t, i, k in that order.
+    /// `dx[b, i, t + k] += dcols[i·K + k, b·L_out + t]`, over i, k, b, t in that order.
     fn col2im_add(&self, dcols: &[f32], dx: &mut [f32]) {
-        let (ck, k) = (self.c_in * self.kernel, self.kernel);
-        for b in 0..self.batch {
-            for t in 0..self.l_out {
-                let row = &dcols[(b * self.l_out + t) * ck..][..ck];
-                for i in 0..self.c_in {
-                    let out = &mut dx[(b * self.c_in + i) * self.len + t..][..k];
-                    out.iter_mut().zip(&row[i * k..][..k]).for_each(|(o, v)| *o += v);
-                }
+        let (p, l) = (self.positions(), self.l_out);
+        for (row, ik) in dcols.chunks_exact(p).zip(0..) {
+            let (i, k) = (ik / self.kernel, ik % self.kernel);
+            for (run, b) in row.chunks_exact(l).zip(0..) {
+                let out = &mut dx[(b * self.c_in + i) * self.len + k..][..l];
+                out.iter_mut().zip(run).for_each(|(o, v)| *o += v);
             }
         }
     }
 
-    /// (b, t, o) rows → y (b, o, t).
+    /// rows (C_out, B·L_out) → y (B, C_out, L_out).
     fn rows_to_channels(&self, rows: &[f32], y: &mut [f32]) {
-        for b in 0..self.batch {
-            for o in 0..self.c_out {
-                let out = &mut y[(b * self.c_out + o) * self.l_out..][..self.l_out];
-                for (t, v) in out.iter_mut().enumerate() {
-                    *v = rows[(b * self.l_out + t) * self.c_out + o];
-                }
+        let (p, l) = (self.positions(), self.l_out);
+        for (b, block) in y[..self.batch * self.c_out * l].chunks_exact_mut(self.c_out * l).enumerate() {
+            for (o, out) in block.chunks_exact_mut(l).enumerate() {
+                out.copy_from_slice(&rows[o * p + b * l..][..l]);
             }
         }
     }
 
-    /// dy (b, o, t) → rows (b, t, o).
+    /// dy (B, C_out, L_out) → rows (C_out, B·L_out).
     fn channels_to_rows(&self, dy: &[f32], rows: &mut Vec<f32>) {
-        resize(rows, self.positions() * self.c_out);
-        for b in 0..self.batch {
-            for o in 0..self.c_out {
-                let src = &dy[(b * self.c_out + o) * self.l_out..][..self.l_out];
-                for (t, v) in src.iter().enumerate() {
-                    rows[(b * self.l_out + t) * self.c_out + o] = *v;
-                }
+        let (p, l) = (self.positions(), self.l_out);
+        resize(rows, self.c_out * p);
+        for (b, block) in dy[..self.batch * self.c_out * l].chunks_exact(self.c_out * l).enumerate() {
+            for (o, run) in block.chunks_exact(l).enumerate() {
+                rows[o * p + b * l..][..l].copy_from_slice(run);
             }
         }
     }
 
-    /// rows (B·L_out, C_out) = cols · Wᵀ: a = cols, b = w, c = rows.
+    /// Whether the kernel spans the whole input (L_out = 1): then the im2col matrix is xᵀ and the
+    /// product yᵀ, so the products read x and write y in place (the encoder's flattening layer).
+    fn direct(&self) -> bool {
+        self.l_out == 1
+    }
+
+    /// The im2col matrix (C_in·K, B·L_out): its own buffer, or x viewed transposed.
+    fn cols_layout(&self) -> (usize, usize, usize) {
+        if self.direct() { (0, 1, self.c_in * self.kernel) } else { (0, self.positions(), 1) }
+    }
+
+    /// The product rows (C_out, B·L_out): their own buffer, or y viewed transposed.
+    fn rows_layout(&self) -> (usize, usize, usize) {
+        if self.direct() { (0, 1, self.c_out) } else { (0, self.positions(), 1) }
+    }
+
+    /// rows = W · cols: a = w, b = cols, c = rows.
     fn forward(&self) -> Gemm {
         let ck = self.c_in * self.kernel;
-        Gemm {
-            m: self.positions(),
-            k: ck,
-            n: self.c_out,
-            a: (0, ck, 1),
-            b: (0, 1, ck),
-            c: (0, self.c_out, 1),
-            accumulate: false,
-        }
+        let (b, c) = (self.cols_layout(), self.rows_layout());
+        Gemm { m: self.c_out, k: ck, n: self.positions(), a: (0, ck, 1), b, c, accumulate: false }
     }
 
-    /// dcols (B·L_out, C_in·K) = drows · W: a = drows, b = w, c = dcols.
-    fn backward_input(&self) -> Gemm {
+    /// dcols (+)= Wᵀ · drows: a = w, b = drows, c = dcols.
+    fn backward_input(&self, accumulate: bool) -> Gemm {
         let ck = self.c_in * self.kernel;
-        Gemm {
-            m: self.positions(),
-            k: self.c_out,
-            n: ck,
-            a: (0, self.c_out, 1),
-            b: (0, ck, 1),
-            c: (0, ck, 1),
-            accumulate: false,
-        }
+        let (b, c) = (self.rows_layout(), self.cols_layout());
+        Gemm { m: ck, k: self.c_out, n: self.positions(), a: (0, 1, ck), b, c, accumulate }
     }
 
-    /// dW (C_out, C_in·K) (+)= drowsᵀ · cols: a = drows, b = cols, c = dw.
+    /// dW (C_out, C_in·K) (+)= drows · colsᵀ: a = drows, b = cols, c = dw.
     fn backward_weight(&self, accumulate: bool) -> Gemm {
         let ck = self.c_in * self.kernel;
+        let (off, rs, cs) = self.cols_layout();
         Gemm {
             m: self.c_out,
             k: self.positions(),
             n: ck,
-            a: (0, 1, self.c_out),
-            b: (0, ck, 1),
+            a: self.rows_layout(),
+            b: (off, cs, rs),
             c: (0, ck, 1),
             accumulate,
         }

@@ -126,6 +126,21 @@ pub(crate) trait Backend {
     fn run(&mut self, program: usize) -> Result<()>;
     /// Waits until all queued work has finished (benchmarks only).
     fn sync(&mut self) -> Result<()>;
+    /// Starts timing every kernel of every run from now on (`bench … --profile`). Only the cpu
+    /// backend times kernels; wgpu answers with an error.
+    fn start_profile(&mut self) -> Result<()>;
+    /// Time per kernel since `start_profile`, in program and kernel order.
+    fn profile(&self) -> Vec<KernelTime>;
+}
+
+/// The time one kernel of one program took over the profiled runs.
+#[derive(Clone, Debug, Serialize)]
+pub struct KernelTime {
+    pub program: String,
+    /// The kernel's kind and sizes (`Kernel::summary`).
+    pub kernel: String,
+    pub runs: u64,
+    pub seconds: f64,
 }
 
 /// A compiled program: a recorded list of kernels that runs as one unit.
@@ -305,6 +320,16 @@ impl Device {
     /// Waits for all queued work (for benchmarks; reads already wait).
     pub fn sync(&mut self) -> Result<()> {
         self.backend.sync()
+    }
+
+    /// Starts timing every kernel (cpu backend only; see `Backend::start_profile`).
+    pub fn start_profile(&mut self) -> Result<()> {
+        self.backend.start_profile()
+    }
+
+    /// Time per kernel since `start_profile`.
+    pub fn profile(&self) -> Vec<KernelTime> {
+        self.backend.profile()
     }
 }
 

@@ -215,8 +215,8 @@ pub enum Kernel {
     },
     /// x: (batch, c_in, len_in), w: (c_out, c_in, kernel), bias: (c_out), y: (batch, c_out, len_out)
     /// with len_out = len_in − kernel + 1: `y[b,o,l] = act(Σ_{i,k} x[b,i,l+k] · w[o,i,k] + bias[o])`;
-    /// `pre` as in `Matmul`. Each backend fixes its own summation order (the CPU: one product of the
-    /// im2col rows with Wᵀ).
+    /// `pre` as in `Matmul`. Each backend fixes its own summation order (the CPU: one product of
+    /// W with the im2col matrix).
     Conv1d {
         x: BufferId,
         w: BufferId,
@@ -438,4 +438,53 @@ pub enum Kernel {
         len: u32,
         bits: u32,
     },
+}
+
+impl Kernel {
+    /// The kind and sizes, without buffer ids: `Matmul 64×(256·256→256) Relu` or
+    /// `Binary Mul len=16384` (profiles group kernels by it).
+    pub fn summary(&self) -> String {
+        if let Kernel::Matmul(m) = self {
+            let ensemble = if m.batch > 1 { format!("{}×", m.batch) } else { String::new() };
+            let accumulate = if m.accumulate { " +=" } else { "" };
+            return format!("Matmul {ensemble}({}·{}→{}) {:?}{accumulate}", m.rows, m.depth, m.cols, m.act);
+        }
+        // Every other kernel: its variant name, then its size fields and op codes in field order.
+        const SHOWN: [&str; 16] = [
+            "op",
+            "act",
+            "dist",
+            "len",
+            "rows",
+            "cols",
+            "width",
+            "batch",
+            "c_in",
+            "c_out",
+            "len_in",
+            "kernel",
+            "outer",
+            "n",
+            "inner",
+            "accumulate",
+        ];
+        let value = serde_json::to_value(self).unwrap_or_default();
+        let Some((name, fields)) = value.as_object().and_then(|o| o.iter().next()) else {
+            return format!("{value}");
+        };
+        let mut text = name.clone();
+        for (key, field) in fields.as_object().into_iter().flatten() {
+            if SHOWN.contains(&key.as_str()) && field != &serde_json::Value::Bool(false) {
+                let shown = match field {
+                    serde_json::Value::String(s) => s.clone(),
+                    serde_json::Value::Bool(true) => "+=".into(),
+                    serde_json::Value::Object(variant) => variant.keys().next().cloned().unwrap_or_default(),
+                    other => format!("{key}={other}"),
+                };
+                text.push(' ');
+                text.push_str(&shown);
+            }
+        }
+        text
+    }
 }

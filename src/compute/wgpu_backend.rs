@@ -443,4 +443,16 @@ impl Backend for WgpuBackend {
         self.wait("sync")?;
         self.check_uncaptured("sync")
     }
+
+    fn start_profile(&mut self) -> Result<()> {
+        Err(Error::Input(
+            "kernel profiling times kernels on the cpu backend only: run with --device cpu \
+             (a GPU profile needs timestamp queries, which this backend does not record)"
+                .into(),
+        ))
+    }
+
+    fn profile(&self) -> Vec<super::device::KernelTime> {
+        Vec::new()
+    }
 }

@@ -5,4 +5,5 @@ mod errors;
 mod layers;
 mod ops;
 mod reference;
+mod threads;
 mod util;

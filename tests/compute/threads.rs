@@ -1,0 +1,126 @@
+//! The cpu backend's two-thread products: a product of at least 2²⁰ multiply-adds is split into
+//! two halves of its output (rows or columns) that may run on different threads. Split products
+//! must give the f64 reference's values, forward and both gradients, and the same bits on one
+//! thread as on two.
+
+use relce_gpu::compute::{Activation, DeviceChoice};
+
+use super::reference as refr;
+use super::util::{Tolerance, assert_close, device, random, read, stream, upload};
+
+/// y = x·W + b, dx = g·Wᵀ and dW = xᵀ·g for x (rows, i), on the cpu backend, as f32.
+/// Also returns the inputs x, W, b and g.
+fn linear_with_gradients(rows: usize, i: usize, o: usize) -> ([Vec<f32>; 3], [Vec<f64>; 4]) {
+    let mut s = stream(&format!("split {rows}x{i}->{o}"));
+    let (x, w, b, g) = (
+        random(&mut s, rows * i, -1.0, 1.0),
+        random(&mut s, i * o, -0.5, 0.5),
+        random(&mut s, o, -0.5, 0.5),
+        random(&mut s, rows * o, -1.0, 1.0),
+    );
+    let mut dev = device(DeviceChoice::Cpu);
+    let (xt, wt, bt, gt) = (
+        upload(&mut dev, "x", &[rows, i], &x),
+        upload(&mut dev, "w", &[i, o], &w),
+        upload(&mut dev, "b", &[o], &b),
+        upload(&mut dev, "g", &[rows, o], &g),
+    );
+    let y = dev.tensor("y", &[rows, o]).unwrap();
+    let dx = dev.tensor("dx", &[rows, i]).unwrap();
+    let dw = dev.tensor("dw", &[i, o]).unwrap();
+    let program = dev
+        .program("split", |p| {
+            p.linear(xt, wt, Some(bt), y, None, Activation::Identity)?;
+            p.linear_backward_input(gt, wt, dx, false)?;
+            p.linear_backward_weight(xt, gt, dw, false)
+        })
+        .unwrap();
+    dev.run(&program).unwrap();
+    ([read(&mut dev, y), read(&mut dev, dx), read(&mut dev, dw)], [x, w, b, g])
+}
+
+/// Each shape's forward and two gradient products are ≥ 2²⁰ multiply-adds; the first splits its
+/// output rows, the second its columns, none at a multiple of 8.
+const SHAPES: [(usize, usize, usize); 2] = [(301, 129, 37), (37, 129, 301)];
+
+#[test]
+fn split_products_match_the_reference() {
+    for (rows, i, o) in SHAPES {
+        assert!(rows * i * o >= 1 << 20, "the shape must be large enough to split");
+        let ([y, dx, dw], [x, w, b, g]) = linear_with_gradients(rows, i, o);
+        let name = format!("split {rows}x{i}->{o}");
+        let (y_ref, _) = refr::linear(&x, 1, &w, Some(&b), 1, rows, i, o, Activation::Identity);
+        let mut dx_ref = vec![0.0; rows * i];
+        let mut dw_ref = vec![0.0; i * o];
+        for r in 0..rows {
+            for k in 0..i {
+                for c in 0..o {
+                    dx_ref[r * i + k] += g[r * o + c] * w[k * o + c];
+                    dw_ref[k * o + c] += x[r * i + k] * g[r * o + c];
+                }
+            }
+        }
+        assert_close(&format!("{name}: y"), &y, &y_ref, Tolerance::FORWARD);
+        assert_close(&format!("{name}: dx"), &dx, &dx_ref, Tolerance::FORWARD);
+        // dW sums 301 or 37 products of unit-scale values.
+        assert_close(&format!("{name}: dw"), &dw, &dw_ref, Tolerance { abs: 1e-4, rel: 2e-4 });
+    }
+}
+
+#[test]
+fn split_products_are_bit_identical_on_one_thread_and_two() {
+    let one_thread = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let two_threads = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
+    for (rows, i, o) in SHAPES {
+        let (one, _) = one_thread.install(|| linear_with_gradients(rows, i, o));
+        let (two, _) = two_threads.install(|| linear_with_gradients(rows, i, o));
+        for (what, (a, b)) in ["y", "dx", "dw"].iter().zip(one.iter().zip(&two)) {
+            let same = a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same, "{rows}x{i}->{o} {what}: one thread and two threads differ");
+        }
+    }
+}
+
+#[test]
+fn split_conv_matches_the_reference_on_one_thread_and_two() {
+    // The encoder's first conv at its training batch (256 windows): 4.5M multiply-adds.
+    let (batch, c_in, c_out, len, k) = (256, 16, 16, 20, 4);
+    let mut s = stream("split conv");
+    let x = random(&mut s, batch * c_in * len, -1.0, 1.0);
+    let w = random(&mut s, c_out * c_in * k, -0.5, 0.5);
+    let run = || {
+        let mut dev = device(DeviceChoice::Cpu);
+        let (xt, wt) = (upload(&mut dev, "x", &[batch, c_in, len], &x), upload(&mut dev, "w", &[c_out, c_in, k], &w));
+        let y = dev.tensor("y", &[batch, c_out, len - k + 1]).unwrap();
+        let program = dev.program("conv", |p| p.conv1d(xt, wt, None, y, None, Activation::Relu)).unwrap();
+        dev.run(&program).unwrap();
+        read(&mut dev, y)
+    };
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(run);
+    let want = refr::conv1d(&x, &w, None, batch, c_in, c_out, len, k, Activation::Relu);
+    assert_close("split conv", &two, &want, Tolerance::FORWARD);
+    assert!(one.iter().zip(&two).all(|(p, q)| p.to_bits() == q.to_bits()), "one thread and two threads differ");
+}
+
+#[test]
+fn splitting_changes_no_value() {
+    // The rows of a split product equal the same rows computed as a product too small to split:
+    // where the split falls (and so the thread count) never changes a value.
+    let (rows, head, i, o) = (301, 37, 129, 37);
+    let mut s = stream("split rows");
+    let (x, w) = (random(&mut s, rows * i, -1.0, 1.0), random(&mut s, i * o, -0.5, 0.5));
+    let mut dev = device(DeviceChoice::Cpu);
+    let (xt, wt) = (upload(&mut dev, "x", &[rows, i], &x), upload(&mut dev, "w", &[i, o], &w));
+    let x_head = upload(&mut dev, "x_head", &[head, i], &x[..head * i]);
+    let (y, y_head) = (dev.tensor("y", &[rows, o]).unwrap(), dev.tensor("y_head", &[head, o]).unwrap());
+    let program = dev
+        .program("split rows", |p| {
+            p.linear(xt, wt, None, y, None, Activation::Identity)?;
+            p.linear(x_head, wt, None, y_head, None, Activation::Identity)
+        })
+        .unwrap();
+    dev.run(&program).unwrap();
+    let (all, first) = (read(&mut dev, y), read(&mut dev, y_head));
+    assert!(all[..head * o].iter().zip(&first).all(|(p, q)| p.to_bits() == q.to_bits()), "split rows differ");
+}

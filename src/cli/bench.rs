@@ -194,7 +194,18 @@ fn print_profile(device: &Device, json: bool) -> anyhow::Result<()> {
         return Ok(());
     }
     let total: f64 = rows.iter().map(|r| r.seconds).sum();
-    println!("kernel time {total:.3} s in {} kinds; largest:", rows.len());
+    let mut programs: Vec<(String, f64)> = Vec::new();
+    for t in device.profile() {
+        match programs.iter_mut().find(|(label, _)| *label == t.program) {
+            Some((_, seconds)) => *seconds += t.seconds,
+            None => programs.push((t.program, t.seconds)),
+        }
+    }
+    programs.sort_by(|a, b| b.1.total_cmp(&a.1));
+    let by_program: Vec<String> =
+        programs.iter().map(|(label, s)| format!("{label} {:.1}%", 100.0 * s / total)).collect();
+    println!("kernel time {total:.3} s: {}", by_program.join(", "));
+    println!("{} kinds of kernel; largest:", rows.len());
     println!("{:>6} {:>9} {:>10} {:>8}  kernel", "share", "s", "calls", "µs/call");
     for r in rows.iter().take(25) {
         let per_call = r.seconds * 1e6 / r.calls.max(1) as f64;

@@ -224,11 +224,11 @@ impl Combo {
         let model_batch = Minibatch::new(device, &format!("{u}.model"), m, o, a)?;
         let mix = Minibatch::new(device, &format!("{u}.mix"), n, o, a)?;
         let policy_step =
-            PolicyStep::new(device, &u, &actor, &critic, mix.obs, n, config.target_entropy, (seed, "combo.noise.pi"))?;
+            PolicyStep::new(device, &u, actor, critic, mix.obs, n, config.target_entropy, (seed, "combo.noise.pi"))?;
         let next = actor.sample_tensors(device, &format!("{u}.next_pi"), mix.next_obs, n)?;
         let target_eval = critic.eval_tensors(device, &format!("{u}.q_target"), &critic.target, n, false)?;
         let q_eval = critic.eval_tensors(device, &format!("{u}.q"), &critic.online, n, false)?;
-        let cql = CqlTensors::new(device, &format!("{u}.cql"), &actor, &critic, &config)?;
+        let cql = CqlTensors::new(device, &format!("{u}.cql"), actor, critic, &config)?;
         let t = |device: &mut Device, label: &str, shape: &[usize]| device.tensor(&format!("{u}.{label}"), shape);
         let (not_done, discounted, y, real_shift, y_shifted, squared_error, q_real) = (
             t(device, "not_done", &[n, 1])?,
@@ -267,7 +267,7 @@ impl Combo {
                 stack_rows(b, top, bottom, out)?;
             }
             // (1), (2): actor step on mean(α log π(a|s) − min Q(s, a)) over the mixed rows, then α.
-            policy_step.record(b, &actor, &critic, &temperature, (&actor_adam, &alpha_adam), update_counter)?;
+            policy_step.record(b, actor, critic, temperature, (actor_adam, alpha_adam), update_counter)?;
             // (3) TD target from the updated actor, deterministic backup:
             // y = r + γ(1 − terminated)·min Q'(s', a'), a' ~ π(s').
             actor.record_sample(b, &next, update_counter, seed, "combo.noise.next")?;
@@ -287,7 +287,7 @@ impl Combo {
             critic.online.backward(b, &q_eval.acts, ParamGrads::Overwrite)?;
             // (4) the logsumexp part of the conservative term at the model states, gradients into
             // the critics only (the sampled actions and log π are constants here).
-            cql.record(b, &actor, &critic, &model_batch, update_counter, seed)?;
+            cql.record(b, actor, critic, &model_batch, update_counter, seed)?;
             critic.online.backward(b, &cql.eval.acts, ParamGrads::Accumulate)?;
             critic_adam.record_step(b)?;
             // Σ_i β(mean_s lse_i − mean_real Q_i) = 2β(mean over both critics of each).

@@ -227,13 +227,13 @@ impl CpuBackend {
                 if let Some(db) = db_out.as_mut() {
                     let g = f(dy);
                     let db: &mut [f32] = bytemuck::cast_slice_mut(db);
-                    for o in 0..conv.c_out {
+                    for (o, slot) in db[..conv.c_out].iter_mut().enumerate() {
                         let mut acc = 0.0f32;
                         for b in 0..conv.batch {
                             let row = (b * conv.c_out + o) * conv.l_out;
                             acc += g[row..row + conv.l_out].iter().sum::<f32>();
                         }
-                        store(&mut db[o], acc, accumulate);
+                        store(slot, acc, accumulate);
                     }
                 }
                 self.put(dw, out);
@@ -506,9 +506,8 @@ impl CpuBackend {
             }
         }
     }
-}
 
-impl CpuBackend {
+    /// Runs a program's kernels in order on this thread, timing each while profiling.
     fn run_kernels(&mut self, program: usize) {
         let kernels = std::mem::take(&mut self.programs[program].kernels);
         let mut profile = self.profile.take();

@@ -276,7 +276,7 @@ impl RawDataset {
     /// Reads every array of a D4RL-schema file. Checks ranks, row counts and dtypes, not the task.
     pub fn read(path: &Path) -> Result<RawDataset> {
         let size = std::fs::metadata(path).map_err(|e| Error::io("reading dataset", path, e))?.len();
-        let file = hdf5::File::open(path).map_err(|e| {
+        let file = without_file_locks().open(path).map_err(|e| {
             let msg = e.to_string();
             let what = if msg.contains("truncated") {
                 format!("the file is truncated ({size} bytes; cut off while downloading or writing?): {msg}")
@@ -459,12 +459,23 @@ pub(crate) fn write(ds: &Dataset, path: &Path) -> Result<()> {
     result
 }
 
+/// Opens and creates HDF5 files without HDF5's file locks. Our files are written whole under a
+/// temporary name and renamed, so no reader sees one being written; and the locks fail where
+/// `flock` is missing (network filesystems on clusters) or held by another process through an
+/// inherited descriptor (HDF5 opens without close-on-exec, so a child process started meanwhile
+/// keeps the lock: seen as "unable to lock file, errno = 11" in the parallel test suite).
+fn without_file_locks() -> hdf5::FileBuilder {
+    let mut builder = hdf5::File::with_options();
+    builder.with_fapl(|fapl| fapl.file_locking(false));
+    builder
+}
+
 fn write_file(ds: &Dataset, metadata: &Metadata, tmp: &Path, path: &Path) -> Result<()> {
     let fail = |key: &str| {
         let key = key.to_string();
         move |e: hdf5::Error| dataset_err(path, &key, format!("writing (through `{}`) failed: {e}", tmp.display()))
     };
-    let file = hdf5::File::create(tmp).map_err(fail(""))?;
+    let file = without_file_locks().create(tmp).map_err(fail(""))?;
     let infos = if ds.qpos.is_some() || ds.qvel.is_some() || ds.action_log_probs.is_some() {
         Some(file.create_group("infos").map_err(fail("infos"))?)
     } else {

@@ -464,3 +464,29 @@ fn inspect_prints_keys_stats_and_score() {
     let err = stderr(&out);
     assert!(err.contains("observations") && err.contains("(22, 11)") && err.contains("(22, 17)"), "{err}");
 }
+
+#[test]
+fn a_file_another_process_holds_open_for_writing_still_reads() {
+    // HDF5's exclusive lock, held by h5py in append mode (as by a child that inherited a writer's
+    // descriptor), must not stop our reader: our files are renamed into place whole.
+    use std::io::{BufRead, BufReader, Write};
+    let dir = scratch("data-held");
+    let path = dir.join("hopper-medium.hdf5");
+    hopper_dataset(8).write(&path).unwrap();
+    let script = "import h5py, sys; f = h5py.File(sys.argv[1], 'a'); print('held', flush=True); sys.stdin.read()";
+    let mut holder = Command::new(python_with("h5py"))
+        .args(["-c", script])
+        .arg(&path)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("should run python");
+    let mut line = String::new();
+    BufReader::new(holder.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    assert_eq!(line.trim(), "held");
+    let out = bin().args(["data", "inspect"]).arg(&path).output().unwrap();
+    holder.stdin.take().unwrap().write_all(b"").unwrap();
+    assert!(holder.wait().unwrap().success());
+    assert_exit(&out, 0);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("transitions"), "{}", stderr(&out));
+}

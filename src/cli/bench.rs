@@ -184,32 +184,25 @@ fn open_device(choice: DeviceChoice, profile: bool) -> anyhow::Result<Device> {
     Ok(device)
 }
 
-/// The profile's 25 largest kernel groups (all of them as JSON lines).
+/// Kernel time by program, then the profile's 25 largest kernel groups (every group as JSON lines).
 fn print_profile(device: &Device, json: bool) -> anyhow::Result<()> {
-    let rows = bench::profile_rows(&device.profile());
+    let times = device.profile();
+    let kernels = bench::profile_rows(&times, |t| &t.kernel);
     if json {
-        for r in &rows {
+        for r in &kernels {
             println!("{}", serde_json::to_string(r)?);
         }
         return Ok(());
     }
-    let total: f64 = rows.iter().map(|r| r.seconds).sum();
-    let mut programs: Vec<(String, f64)> = Vec::new();
-    for t in device.profile() {
-        match programs.iter_mut().find(|(label, _)| *label == t.program) {
-            Some((_, seconds)) => *seconds += t.seconds,
-            None => programs.push((t.program, t.seconds)),
-        }
-    }
-    programs.sort_by(|a, b| b.1.total_cmp(&a.1));
-    let by_program: Vec<String> =
-        programs.iter().map(|(label, s)| format!("{label} {:.1}%", 100.0 * s / total)).collect();
+    let total: f64 = kernels.iter().map(|r| r.seconds).sum();
+    let programs = bench::profile_rows(&times, |t| &t.program);
+    let by_program: Vec<String> = programs.iter().map(|r| format!("{} {:.1}%", r.name, 100.0 * r.share)).collect();
     println!("kernel time {total:.3} s: {}", by_program.join(", "));
-    println!("{} kinds of kernel; largest:", rows.len());
+    println!("{} kinds of kernel; largest:", kernels.len());
     println!("{:>6} {:>9} {:>10} {:>8}  kernel", "share", "s", "calls", "µs/call");
-    for r in rows.iter().take(25) {
+    for r in kernels.iter().take(25) {
         let per_call = r.seconds * 1e6 / r.calls.max(1) as f64;
-        println!("{:>5.1}% {:>9.3} {:>10} {:>8.1}  {}", 100.0 * r.share, r.seconds, r.calls, per_call, r.kernel);
+        println!("{:>5.1}% {:>9.3} {:>10} {:>8.1}  {}", 100.0 * r.share, r.seconds, r.calls, per_call, r.name);
     }
     Ok(())
 }

@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
+use super::device::KernelTime;
 use super::rng::HostStream;
 use super::{Activation, AdamConfig, Device, Program};
 use crate::Result;
@@ -212,28 +213,29 @@ pub fn run_all(device: &mut Device, filter: &str, budget: Duration) -> Result<Ve
     Ok(records)
 }
 
-/// A profile's kernels grouped by kind and sizes, largest total first: one row per group.
+/// A profile's kernels grouped by one key (kind and sizes, or program), largest total first.
 #[derive(Clone, Debug, Serialize)]
 pub struct ProfileRow {
-    pub kernel: String,
-    /// Kernels of this kind and size in all programs, counted once per run.
+    /// The kernel summary or program label the row groups.
+    pub name: String,
+    /// Kernels in the group, counted once per run.
     pub calls: u64,
     pub seconds: f64,
     /// Share of all profiled kernel time.
     pub share: f64,
 }
 
-/// Groups `times` (from `Device::profile`) by kernel summary.
-pub fn profile_rows(times: &[super::device::KernelTime]) -> Vec<ProfileRow> {
+/// Groups `times` (from `Device::profile`) by `key`: `|t| &t.kernel` or `|t| &t.program`.
+pub fn profile_rows(times: &[KernelTime], key: fn(&KernelTime) -> &str) -> Vec<ProfileRow> {
     let total: f64 = times.iter().map(|t| t.seconds).sum();
     let mut rows: Vec<ProfileRow> = Vec::new();
     for t in times {
-        match rows.iter_mut().find(|r| r.kernel == t.kernel) {
+        match rows.iter_mut().find(|r| r.name == key(t)) {
             Some(row) => {
                 row.calls += t.runs;
                 row.seconds += t.seconds;
             }
-            None => rows.push(ProfileRow { kernel: t.kernel.clone(), calls: t.runs, seconds: t.seconds, share: 0.0 }),
+            None => rows.push(ProfileRow { name: key(t).to_string(), calls: t.runs, seconds: t.seconds, share: 0.0 }),
         }
     }
     for row in &mut rows {

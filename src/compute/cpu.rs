@@ -885,7 +885,8 @@ fn product(c: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f3
 
 /// One faer product on this thread. faer's AVX kernels return with the upper halves of the vector
 /// registers in use, and until they are cleared glibc's `expf` and `logf` run about 27× slower
-/// (measured on the AMD EPYC CI machine: 5 → 135 ns per call; the Xeon showed the same), so every
+/// (measured on an AMD EPYC CI machine: 5 → 135 ns per call; on the AVX-512 Xeon an earlier
+/// measurement saw swish over the ensemble's activations go from 0.057 s to 2.9 s), so every
 /// product ends with `vzeroupper`.
 fn faer_product(c: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
     matmul_into(c, beta, a, b, 1.0, Par::Seq);

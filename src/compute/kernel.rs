@@ -441,8 +441,8 @@ pub enum Kernel {
 }
 
 impl Kernel {
-    /// The kind and sizes, without buffer ids: `Matmul 64×(256·256→256) Relu` or
-    /// `Binary Mul len=16384` (profiles group kernels by it).
+    /// The kind and sizes, without buffer ids: `Matmul 2×(64·256→256) Relu` (an ensemble of 2,
+    /// 64 rows, depth 256, 256 columns) or `Binary Mul len=16384` (profiles group kernels by it).
     pub fn summary(&self) -> String {
         if let Kernel::Matmul(m) = self {
             let ensemble = if m.batch > 1 { format!("{}×", m.batch) } else { String::new() };

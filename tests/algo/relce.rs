@@ -541,3 +541,25 @@ fn bench_relce_step_prints_a_json_record_at_the_task_shapes() {
     let out = bin().args(["bench", "relce-step", "--device", "cpu", "--task", "pendulum"]).output().unwrap();
     assert_exit(&out, 2);
 }
+
+#[test]
+fn bench_profile_times_every_kernel_on_cpu_and_refuses_wgpu() {
+    let out = bin()
+        .args(["bench", "relce-step", "--device", "cpu", "--task", "invertedpendulum"])
+        .args(["--seconds", "0.05", "--json", "--profile"])
+        .output()
+        .unwrap();
+    assert_exit(&out, 0);
+    let text = String::from_utf8_lossy(&out.stdout);
+    let rows: Vec<serde_json::Value> = text.lines().skip(1).map(|l| serde_json::from_str(l).unwrap()).collect();
+    let shares: f64 = rows.iter().map(|r| r["share"].as_f64().unwrap()).sum();
+    assert!((shares - 1.0).abs() < 1e-9, "shares sum to {shares}");
+    let seconds: Vec<f64> = rows.iter().map(|r| r["seconds"].as_f64().unwrap()).collect();
+    assert!(seconds.windows(2).all(|w| w[0] >= w[1]), "largest first: {seconds:?}");
+    // The decoder's middle layer over B·N = 256 rows is one of the update's products.
+    assert!(rows.iter().any(|r| r["name"] == "Matmul (256·256→256) Relu"), "{text}");
+    let out =
+        bin().args(["bench", "relce-step", "--device", "software", "--seconds", "0.05", "--profile"]).output().unwrap();
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("--device cpu"), "{}", stderr(&out));
+}

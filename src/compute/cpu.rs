@@ -10,7 +10,10 @@
 //! worker, and each such product is split into two halves of its output (rows or columns), each one
 //! single-threaded faer product; another worker, polling while the program runs, takes the second
 //! half. faer computes an element the same way whatever the block it sits in (a test checks it),
-//! so the split, and the thread count, never change a value.
+//! so the split, and the thread count, never change a value. A program whose tail falls into two
+//! groups of kernels that share no buffer either writes (`schedule.rs`) runs the groups side by
+//! side, the second on the other worker with its buffers moved into that worker's table; each
+//! kernel still sees exactly the inputs it sees in program order.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -21,38 +24,46 @@ use faer::{Accum, MatMut, MatRef, Par};
 use super::device::{Backend, BackendInfo, DType, KernelTime, TensorInfo};
 use super::kernel::{Activation, BinaryOp, Broadcast, BufferId, Distribution, Kernel, Matmul, ReduceOp, UnaryOp};
 use super::rng;
+use super::schedule::{Fork, plan_fork};
 use crate::Result;
 
-/// A compiled program: its kernels, and whether any product in it is large enough to split.
+/// A compiled program: its kernels, whether it runs on rayon's pool (a product large enough to
+/// split, or a fork), and its fork.
 struct CpuProgram {
     label: String,
     kernels: Vec<Kernel>,
-    splits: bool,
+    pooled: bool,
+    fork: Option<Fork>,
 }
 
-/// Buffers are 32-bit words; f32 tensors are viewed through bytemuck.
 pub(crate) struct CpuBackend {
-    buffers: Vec<Vec<u32>>,
+    /// Every buffer lives here between runs; the side worker holds a fork's side buffers while
+    /// the fork runs.
+    main: Worker,
+    side: Worker,
     programs: Vec<CpuProgram>,
-    /// The conv kernels' im2col matrices and products, kept between runs so that a step allocates
-    /// nothing once the largest conv has run.
-    conv_cols: Vec<f32>,
-    conv_rows: Vec<f32>,
     /// While profiling: the runs of each program and the time of each of its kernels.
     profile: Option<Vec<(u64, Vec<Duration>)>>,
 }
 
+/// A table of buffers (32-bit words; f32 tensors are viewed through bytemuck) and the conv
+/// kernels' scratch: what one thread needs to execute kernels.
+#[derive(Default)]
+struct Worker {
+    buffers: Vec<Vec<u32>>,
+    /// The conv kernels' im2col matrices and products, kept between runs so that a step allocates
+    /// nothing once the largest conv has run.
+    conv_cols: Vec<f32>,
+    conv_rows: Vec<f32>,
+}
+
 impl CpuBackend {
     pub(crate) fn new() -> Self {
-        CpuBackend {
-            buffers: Vec::new(),
-            programs: Vec::new(),
-            conv_cols: Vec::new(),
-            conv_rows: Vec::new(),
-            profile: None,
-        }
+        CpuBackend { main: Worker::default(), side: Worker::default(), programs: Vec::new(), profile: None }
     }
+}
 
+impl Worker {
     fn f(&self, id: BufferId) -> &[f32] {
         bytemuck::cast_slice(&self.buffers[id as usize])
     }
@@ -506,29 +517,56 @@ impl CpuBackend {
             }
         }
     }
+}
 
-    /// Runs a program's kernels in order on this thread, timing each while profiling.
+impl CpuBackend {
+    /// Runs a program's kernels: in order on this thread while profiling (each kernel timed) or
+    /// without a fork; with one, the head here, then the two groups side by side, the side group's
+    /// buffers in the side worker's table meanwhile.
     fn run_kernels(&mut self, program: usize) {
-        let kernels = std::mem::take(&mut self.programs[program].kernels);
-        let mut profile = self.profile.take();
-        match profile.as_mut() {
-            None => kernels.iter().for_each(|kernel| self.execute(kernel)),
-            Some(profile) => {
-                if profile.len() <= program {
-                    profile.resize_with(program + 1, || (0, Vec::new()));
-                }
-                let (runs, times) = &mut profile[program];
-                times.resize(kernels.len(), Duration::ZERO);
-                *runs += 1;
-                for (kernel, time) in kernels.iter().zip(times) {
-                    let start = Instant::now();
-                    self.execute(kernel);
-                    *time += start.elapsed();
-                }
+        let CpuBackend { main, side, programs, profile } = self;
+        let CpuProgram { kernels, fork, .. } = &programs[program];
+        if let Some(profile) = profile.as_mut() {
+            if profile.len() <= program {
+                profile.resize_with(program + 1, || (0, Vec::new()));
             }
+            let (runs, times) = &mut profile[program];
+            times.resize(kernels.len(), Duration::ZERO);
+            *runs += 1;
+            for (kernel, time) in kernels.iter().zip(times) {
+                let start = Instant::now();
+                main.execute(kernel);
+                *time += start.elapsed();
+            }
+            return;
         }
-        self.profile = profile;
-        self.programs[program].kernels = kernels;
+        let Some(fork) = fork else {
+            return kernels.iter().for_each(|kernel| main.execute(kernel));
+        };
+        kernels[..fork.start].iter().for_each(|kernel| main.execute(kernel));
+        for &id in &fork.moved {
+            side.buffers[id as usize] = std::mem::take(&mut main.buffers[id as usize]);
+        }
+        for &id in &fork.copied {
+            side.buffers[id as usize].clone_from(&main.buffers[id as usize]);
+        }
+        rayon::join(
+            || fork.main.iter().for_each(|&k| main.execute(&kernels[k])),
+            || fork.side.iter().for_each(|&k| side.execute(&kernels[k])),
+        );
+        for &id in &fork.moved {
+            main.buffers[id as usize] = std::mem::take(&mut side.buffers[id as usize]);
+        }
+    }
+}
+
+/// Ends the poll when the program returns or panics (a panic then reaches the caller instead of
+/// leaving the scope waiting on the poll for ever).
+struct StopPoll<'a>(&'a AtomicBool);
+
+impl Drop for StopPoll<'_> {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Release);
     }
 }
 
@@ -544,29 +582,33 @@ impl Backend for CpuBackend {
     }
 
     fn create(&mut self, id: BufferId, info: &TensorInfo) -> Result<()> {
-        debug_assert_eq!(id as usize, self.buffers.len(), "ids are assigned densely");
+        debug_assert_eq!(id as usize, self.main.buffers.len(), "ids are assigned densely");
         debug_assert!(matches!(info.dtype, DType::F32 | DType::U32));
-        self.buffers.push(vec![0; info.len()]);
+        self.main.buffers.push(vec![0; info.len()]);
+        self.side.buffers.push(Vec::new());
         Ok(())
     }
 
     fn write(&mut self, id: BufferId, offset: usize, words: &[u32]) -> Result<()> {
-        self.buffers[id as usize][offset..offset + words.len()].copy_from_slice(words);
+        self.main.buffers[id as usize][offset..offset + words.len()].copy_from_slice(words);
         Ok(())
     }
 
     fn read(&mut self, id: BufferId) -> Result<Vec<u32>> {
-        Ok(self.buffers[id as usize].clone())
+        Ok(self.main.buffers[id as usize].clone())
     }
 
-    fn compile(&mut self, label: &str, kernels: &[Kernel], _tensors: &[TensorInfo]) -> Result<usize> {
-        let splits = kernels.iter().any(|k| largest_product(k) >= SPLIT_MACS);
-        self.programs.push(CpuProgram { label: label.to_string(), kernels: kernels.to_vec(), splits });
+    fn compile(&mut self, label: &str, kernels: &[Kernel], tensors: &[TensorInfo]) -> Result<usize> {
+        // A fork costs a wake-up of the other thread, worth it only for as much work as a split product.
+        let fork = plan_fork(kernels, |id| tensors[id as usize].len(), largest_product)
+            .filter(|fork| fork.saved_work >= SPLIT_MACS as f64);
+        let pooled = fork.is_some() || kernels.iter().any(|k| largest_product(k) >= SPLIT_MACS);
+        self.programs.push(CpuProgram { label: label.to_string(), kernels: kernels.to_vec(), pooled, fork });
         Ok(self.programs.len() - 1)
     }
 
     fn run(&mut self, program: usize) -> Result<()> {
-        if !self.programs[program].splits {
+        if !self.programs[program].pooled {
             self.run_kernels(program);
             return Ok(());
         }
@@ -583,8 +625,8 @@ impl Backend for CpuBackend {
                     }
                 }
             });
+            let _stop = StopPoll(&done);
             self.run_kernels(program);
-            done.store(true, Ordering::Release);
         });
         Ok(())
     }

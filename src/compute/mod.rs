@@ -11,6 +11,7 @@ pub mod device;
 pub mod kernel;
 pub mod program;
 pub mod rng;
+pub mod schedule;
 pub mod shaders;
 pub mod wgpu_backend;
 

@@ -1,9 +1,11 @@
-//! The cpu backend's two-thread products: a product of at least 2²⁰ multiply-adds is split into
-//! two halves of its output (rows or columns) that may run on different threads. Split products
-//! must give the f64 reference's values, forward and both gradients, and the same bits on one
-//! thread as on two.
+//! The cpu backend's two threads. A product of at least 2²⁰ multiply-adds is split into two halves
+//! of its output (rows or columns) that may run on different threads: split products must give the
+//! f64 reference's values, forward and both gradients, and the same bits on one thread as on two.
+//! A program whose tail falls into two groups sharing no written buffer runs them side by side
+//! (`compute::schedule`): it must give the bits of the program's order.
 
-use relce_gpu::compute::{Activation, DeviceChoice};
+use relce_gpu::compute::schedule::plan_fork;
+use relce_gpu::compute::{Activation, Device, DeviceChoice, Kernel, Tensor, UnaryOp};
 
 use super::reference as refr;
 use super::util::{Tolerance, assert_close, device, random, read, stream, upload};
@@ -123,4 +125,59 @@ fn splitting_changes_no_value() {
     dev.run(&program).unwrap();
     let (all, first) = (read(&mut dev, y), read(&mut dev, y_head));
     assert!(all[..head * o].iter().zip(&first).all(|(p, q)| p.to_bits() == q.to_bits()), "split rows differ");
+}
+
+/// A shared head h = relu(x·W0), then two chains, each y = relu(h·W), dW = hᵀ·y, W −= 0.01·dW;
+/// with `crossed` the second chain's product uses the first chain's W (which that chain updates).
+/// Returns the kernels and the tensors a run changes: h, then per chain y and W.
+fn two_chains(dev: &mut Device, crossed: bool) -> (Vec<Kernel>, Vec<Tensor>) {
+    let n = 256;
+    let mut s = stream("two chains");
+    let mut input = |dev: &mut Device, name: &str| upload(dev, name, &[n, n], &random(&mut s, n * n, -0.1, 0.1));
+    let (x, w0, w_a, w_b) = (input(dev, "x"), input(dev, "w0"), input(dev, "w_a"), input(dev, "w_b"));
+    let mut t = |name: &str| dev.tensor(name, &[n, n]).unwrap();
+    let (h, y_a, y_b, dw_a, dw_b) = (t("h"), t("y_a"), t("y_b"), t("dw_a"), t("dw_b"));
+    let mut b = dev.builder("two chains");
+    b.linear(x, w0, None, h, None, Activation::Relu).unwrap();
+    for (y, w, dw, w_in) in [(y_a, w_a, dw_a, w_a), (y_b, w_b, dw_b, if crossed { w_a } else { w_b })] {
+        b.linear(h, w_in, None, y, None, Activation::Relu).unwrap();
+        b.linear_backward_weight(h, y, dw, false).unwrap();
+        b.unary(dw, w, UnaryOp::Affine, -0.01, 0.0, true).unwrap();
+    }
+    (b.finish(), vec![h, y_a, w_a, y_b, w_b])
+}
+
+#[test]
+fn independent_chains_run_side_by_side_with_the_bits_of_program_order() {
+    let mut dev = device(DeviceChoice::Cpu);
+    let (kernels, _) = two_chains(&mut dev, false);
+    let fork = plan_fork(&kernels, |_| 1, |_| 0).expect("two independent chains after a head fork");
+    assert_eq!((fork.start, fork.main.as_slice(), fork.side.as_slice()), (1, &[1, 2, 3][..], &[4, 5, 6][..]));
+    let (crossed, _) = two_chains(&mut device(DeviceChoice::Cpu), true);
+    assert_eq!(plan_fork(&crossed, |_| 1, |_| 0), None, "chains joined by a written buffer must not fork");
+
+    // Three runs (the weights change every run, so a buffer the fork moves must come back),
+    // forked on two threads or one, and in program order (a profiled run executes in order).
+    let run = |serial: bool| {
+        let mut dev = device(DeviceChoice::Cpu);
+        let (kernels, outputs) = two_chains(&mut dev, false);
+        let program = dev.compile("two chains", kernels).unwrap();
+        if serial {
+            dev.start_profile().unwrap();
+        }
+        for _ in 0..3 {
+            dev.run(&program).unwrap();
+        }
+        outputs.into_iter().map(|t| read(&mut dev, t)).collect::<Vec<_>>()
+    };
+    let in_order = run(true);
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(|| run(false));
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| run(false));
+    for (name, got) in [("two threads", &two), ("one thread", &one)] {
+        for (what, (a, b)) in ["h", "y_a", "w_a", "y_b", "w_b"].iter().zip(got.iter().zip(&in_order)) {
+            let same = a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same, "{what}: the forked run on {name} differs from program order");
+        }
+    }
+    assert!(in_order[4].iter().any(|&v| v != 0.0), "the chains must change their weights");
 }

@@ -613,9 +613,10 @@ impl Backend for CpuBackend {
             return Ok(());
         }
         // The program runs on a rayon worker, so the products' `join`s push their second halves
-        // where another worker takes them at once; that worker is kept polling for them for the
-        // length of the program (asleep between products, it wakes too late to help). Without a
-        // second thread the poll never starts: `scope` runs it after the program, `done` set.
+        // (and a fork its side group) where another worker takes them at once; that worker is kept
+        // polling for them for the length of the program (asleep between products, it wakes too
+        // late to help). Without a second thread the poll never starts: `scope` runs it after the
+        // program, `done` set, and a fork's groups run one after the other.
         let done = AtomicBool::new(false);
         rayon::scope(|scope| {
             scope.spawn(|_| {

@@ -59,7 +59,8 @@ fn work(access: &[(BufferId, bool)], len: &impl Fn(BufferId) -> usize, macs: usi
 
 /// The fork with the smallest estimated makespan (serial head + the larger group), if it saves at
 /// least `MIN_SAVING` of the program's work. `len(buffer)` is a buffer's length in values and
-/// `macs(kernel)` the backend's multiply-add count of a kernel's largest product.
+/// `macs(kernel)` the backend's multiply-add count of a kernel's largest product. Quadratic in the
+/// program's length (every start is tried), which is fine for the few hundred kernels of an update.
 pub fn plan_fork(kernels: &[Kernel], len: impl Fn(BufferId) -> usize, macs: impl Fn(&Kernel) -> usize) -> Option<Fork> {
     let access: Vec<_> = kernels.iter().map(buffer_access).collect();
     let costs: Vec<f64> = kernels.iter().zip(&access).map(|(k, a)| work(a, &len, macs(k))).collect();

@@ -27,12 +27,12 @@ use super::rng;
 use super::schedule::{Fork, plan_fork};
 use crate::Result;
 
-/// A compiled program: its kernels, whether it runs on rayon's pool (a product large enough to
-/// split, or a fork), and its fork.
+/// A compiled program: its kernels, whether any product in it is large enough to split, and its
+/// fork. Either makes it run on rayon's pool.
 struct CpuProgram {
     label: String,
     kernels: Vec<Kernel>,
-    pooled: bool,
+    splits: bool,
     fork: Option<Fork>,
 }
 
@@ -599,16 +599,16 @@ impl Backend for CpuBackend {
     }
 
     fn compile(&mut self, label: &str, kernels: &[Kernel], tensors: &[TensorInfo]) -> Result<usize> {
-        // A fork costs a wake-up of the other thread, worth it only for as much work as a split product.
-        let fork = plan_fork(kernels, |id| tensors[id as usize].len(), largest_product)
-            .filter(|fork| fork.saved_work >= SPLIT_MACS as f64);
-        let pooled = fork.is_some() || kernels.iter().any(|k| largest_product(k) >= SPLIT_MACS);
-        self.programs.push(CpuProgram { label: label.to_string(), kernels: kernels.to_vec(), pooled, fork });
+        // A fork wakes the other thread, worth it only for as much work as a split product.
+        let fork = plan_fork(kernels, |id| tensors[id as usize].len(), largest_product, SPLIT_MACS as f64);
+        let splits = kernels.iter().any(|k| largest_product(k) >= SPLIT_MACS);
+        self.programs.push(CpuProgram { label: label.to_string(), kernels: kernels.to_vec(), splits, fork });
         Ok(self.programs.len() - 1)
     }
 
     fn run(&mut self, program: usize) -> Result<()> {
-        if !self.programs[program].pooled {
+        let CpuProgram { splits, fork, .. } = &self.programs[program];
+        if !splits && fork.is_none() {
             self.run_kernels(program);
             return Ok(());
         }

@@ -11,7 +11,6 @@ use super::shaders::{self, Access, Slot, Tuning};
 /// The tail of a program from `start` on, split into two groups (kernel indices in program order):
 /// `main` stays on the calling thread, `side` runs on the other. Of the buffers the side group
 /// touches, `moved` are those no main kernel touches and `copied` those both groups only read.
-/// `saved_work` is the estimated work (in multiply-adds) the second thread takes off the first.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Fork {
     pub start: usize,
@@ -19,7 +18,6 @@ pub struct Fork {
     pub side: Vec<usize>,
     pub moved: Vec<BufferId>,
     pub copied: Vec<BufferId>,
-    pub saved_work: f64,
 }
 
 /// A fork only pays when it saves at least this share of the program's estimated work (moving the
@@ -58,10 +56,16 @@ fn work(access: &[(BufferId, bool)], len: &impl Fn(BufferId) -> usize, macs: usi
 }
 
 /// The fork with the smallest estimated makespan (serial head + the larger group), if it saves at
-/// least `MIN_SAVING` of the program's work. `len(buffer)` is a buffer's length in values and
+/// least `MIN_SAVING` of the program's work and at least `min_saved` multiply-adds' worth (what
+/// waking the other thread costs the backend). `len(buffer)` is a buffer's length in values and
 /// `macs(kernel)` the backend's multiply-add count of a kernel's largest product. Quadratic in the
 /// program's length (every start is tried), which is fine for the few hundred kernels of an update.
-pub fn plan_fork(kernels: &[Kernel], len: impl Fn(BufferId) -> usize, macs: impl Fn(&Kernel) -> usize) -> Option<Fork> {
+pub fn plan_fork(
+    kernels: &[Kernel],
+    len: impl Fn(BufferId) -> usize,
+    macs: impl Fn(&Kernel) -> usize,
+    min_saved: f64,
+) -> Option<Fork> {
     let access: Vec<_> = kernels.iter().map(buffer_access).collect();
     let costs: Vec<f64> = kernels.iter().zip(&access).map(|(k, a)| work(a, &len, macs(k))).collect();
     let total: f64 = costs.iter().sum();
@@ -71,12 +75,14 @@ pub fn plan_fork(kernels: &[Kernel], len: impl Fn(BufferId) -> usize, macs: impl
         let groups = components(&access[start..]);
         let (span, side) = balance(&groups, &costs[start..]);
         let makespan = head + span;
-        if makespan <= total * (1.0 - MIN_SAVING) && best.as_ref().is_none_or(|(m, _, _)| makespan < *m) {
+        if makespan <= (total * (1.0 - MIN_SAVING)).min(total - min_saved)
+            && best.as_ref().is_none_or(|(m, _, _)| makespan < *m)
+        {
             best = Some((makespan, start, side.into_iter().map(|i| i + start).collect()));
         }
         head += costs[start];
     }
-    let (makespan, start, side) = best?;
+    let (_, start, side) = best?;
     let main: Vec<usize> = (start..kernels.len()).filter(|i| !side.contains(i)).collect();
     let touched = |group: &[usize]| {
         let mut ids = Vec::new();
@@ -88,7 +94,7 @@ pub fn plan_fork(kernels: &[Kernel], len: impl Fn(BufferId) -> usize, macs: impl
     for (id, _) in touched(&side) {
         if main_ids.iter().any(|(b, _)| *b == id) { copied.push(id) } else { moved.push(id) }
     }
-    Some(Fork { start, main, side, moved, copied, saved_work: total - makespan })
+    Some(Fork { start, main, side, moved, copied })
 }
 
 /// Groups of kernels (indices into `access`) that must keep their relative order: two kernels are

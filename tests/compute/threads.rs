@@ -151,10 +151,10 @@ fn two_chains(dev: &mut Device, crossed: bool) -> (Vec<Kernel>, Vec<Tensor>) {
 fn independent_chains_run_side_by_side_with_the_bits_of_program_order() {
     let mut dev = device(DeviceChoice::Cpu);
     let (kernels, _) = two_chains(&mut dev, false);
-    let fork = plan_fork(&kernels, |_| 1, |_| 0).expect("two independent chains after a head fork");
+    let fork = plan_fork(&kernels, |_| 1, |_| 0, 0.0).expect("two independent chains after a head fork");
     assert_eq!((fork.start, fork.main.as_slice(), fork.side.as_slice()), (1, &[1, 2, 3][..], &[4, 5, 6][..]));
     let (crossed, _) = two_chains(&mut device(DeviceChoice::Cpu), true);
-    assert_eq!(plan_fork(&crossed, |_| 1, |_| 0), None, "chains joined by a written buffer must not fork");
+    assert_eq!(plan_fork(&crossed, |_| 1, |_| 0, 0.0), None, "chains joined by a written buffer must not fork");
 
     // Three runs (the weights change every run, so a buffer the fork moves must come back),
     // forked on two threads or one, and in program order (a profiled run executes in order).

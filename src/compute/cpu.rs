@@ -6,14 +6,16 @@
 //! time, plus its matrix-vector and rank-1 paths for N = 1 and K = 1) on safe row- or
 //! column-major views; every product the program builder records has one unit stride, and a conv is
 //! one product of W with its im2col matrix (C_in·K, B·L_out).
-//! Two threads at most: a program with a product of at least 2²⁰ multiply-adds runs on a rayon
-//! worker, and each such product is split into two halves of its output (rows or columns), each one
-//! single-threaded faer product; another worker, polling while the program runs, takes the second
-//! half. faer computes an element the same way whatever the block it sits in (a test checks it),
-//! so the split, and the thread count, never change a value. A program whose tail falls into two
-//! groups of kernels that share no buffer either writes (`schedule.rs`) runs the groups side by
-//! side, the second on the other worker with its buffers moved into that worker's table; each
-//! kernel still sees exactly the inputs it sees in program order.
+//! Two threads at most: a program with a product of at least 2¹⁸ multiply-adds or an element-wise
+//! pass over at least 2¹⁵ values runs on a rayon worker. Each such product is split into two halves
+//! of its output (rows or columns), each one single-threaded faer product, and each such pass
+//! (activation gradients, Adam, Polyak, the convs' im2col copies) into two halves of its values;
+//! another worker, polling while the program runs, takes the second half. faer computes an element
+//! the same way whatever the block it sits in (a test checks it), and a pass computes each value on
+//! its own, so the split, and the thread count, never change a value. A program whose tail falls
+//! into two groups of kernels that share no buffer either writes (`schedule.rs`) runs the groups
+//! side by side, the second on the other worker with its buffers moved into that worker's table;
+//! each kernel still sees exactly the inputs it sees in program order.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -494,11 +496,23 @@ impl Worker {
                     bytemuck::cast_slice_mut(&mut m_out),
                     bytemuck::cast_slice_mut(&mut v_out),
                 );
-                for i in 0..len as usize {
-                    let gi = g[i] + weight_decay * ps[i];
-                    ms[i] = beta1 * ms[i] + (1.0 - beta1) * gi;
-                    vs[i] = beta2 * vs[i] + (1.0 - beta2) * gi * gi;
-                    ps[i] -= lr * (ms[i] / bc1) / ((vs[i] / bc2).sqrt() + eps);
+                let len = len as usize;
+                let update = |ps: &mut [f32], ms: &mut [f32], vs: &mut [f32], g: &[f32]| {
+                    for (((p, m), v), &g) in ps.iter_mut().zip(ms).zip(vs).zip(g) {
+                        let gi = g + weight_decay * *p;
+                        *m = beta1 * *m + (1.0 - beta1) * gi;
+                        *v = beta2 * *v + (1.0 - beta2) * gi * gi;
+                        *p -= lr * (*m / bc1) / ((*v / bc2).sqrt() + eps);
+                    }
+                };
+                let (ps, ms, vs, g) = (&mut ps[..len], &mut ms[..len], &mut vs[..len], &g[..len]);
+                match halfway(len, 1) {
+                    None => update(ps, ms, vs, g),
+                    Some(at) => {
+                        let ((p0, p1), (m0, m1), (v0, v1)) =
+                            (ps.split_at_mut(at), ms.split_at_mut(at), vs.split_at_mut(at));
+                        rayon::join(|| update(p0, m0, v0, &g[..at]), || update(p1, m1, v1, &g[at..]));
+                    }
                 }
                 self.put(param, p_out);
                 self.put(m, m_out);
@@ -507,9 +521,9 @@ impl Worker {
             Kernel::Polyak { target, source, len, tau } => {
                 let mut out = self.take(target);
                 let (s, t): (&[f32], &mut [f32]) = (self.f(source), bytemuck::cast_slice_mut(&mut out));
-                for i in 0..len as usize {
-                    t[i] = (1.0 - tau) * t[i] + tau * s[i];
-                }
+                in_halves(&mut t[..len as usize], 1, |t, start| {
+                    t.iter_mut().zip(&s[start..]).for_each(|(t, &s)| *t = (1.0 - tau) * *t + tau * s);
+                });
                 self.put(target, out);
             }
             Kernel::Fill { y, len, bits } => {
@@ -601,7 +615,7 @@ impl Backend for CpuBackend {
     fn compile(&mut self, label: &str, kernels: &[Kernel], tensors: &[TensorInfo]) -> Result<usize> {
         // A fork wakes the other thread, worth it only for as much work as a split product.
         let fork = plan_fork(kernels, |id| tensors[id as usize].len(), largest_product, SPLIT_MACS as f64);
-        let splits = kernels.iter().any(|k| largest_product(k) >= SPLIT_MACS);
+        let splits = kernels.iter().any(splits);
         self.programs.push(CpuProgram { label: label.to_string(), kernels: kernels.to_vec(), splits, fork });
         Ok(self.programs.len() - 1)
     }
@@ -717,16 +731,40 @@ impl BroadcastIndex {
 // a plain vectorisable pass (a `match` per element kept LLVM from vectorising them; same
 // arithmetic per element, so results are unchanged).
 
-/// `y[i] (+)= f(a[i], b[i])` over `y`'s length.
-fn map2(ys: &mut [f32], a: &[f32], b: &[f32], accumulate: bool, f: impl Fn(f32, f32) -> f32) {
-    let (a, b) = (&a[..ys.len()], &b[..ys.len()]);
-    if accumulate {
-        for ((y, &a), &b) in ys.iter_mut().zip(a).zip(b) {
-            *y += f(a, b);
+/// `y[i] (+)= f(a[i], b[i])` over `y`'s length, in two halves on two threads when long.
+fn map2(ys: &mut [f32], a: &[f32], b: &[f32], accumulate: bool, f: impl Fn(f32, f32) -> f32 + Sync) {
+    in_halves(ys, 1, |ys, start| {
+        let (a, b) = (&a[start..start + ys.len()], &b[start..start + ys.len()]);
+        if accumulate {
+            for ((y, &a), &b) in ys.iter_mut().zip(a).zip(b) {
+                *y += f(a, b);
+            }
+        } else {
+            for ((y, &a), &b) in ys.iter_mut().zip(a).zip(b) {
+                *y = f(a, b);
+            }
         }
-    } else {
-        for ((y, &a), &b) in ys.iter_mut().zip(a).zip(b) {
-            *y = f(a, b);
+    });
+}
+
+/// Element-wise work over at least this many values runs as two halves on rayon's pool.
+const SPLIT_VALUES: usize = 1 << 15;
+
+/// Where `in_halves` cuts `len` values made of `unit`-long rows: a whole number of rows near the
+/// middle, or `None` when the work is too small to share.
+fn halfway(len: usize, unit: usize) -> Option<usize> {
+    let rows = len / unit;
+    (len >= SPLIT_VALUES && rows >= 2).then_some(rows / 2 * unit)
+}
+
+/// `f(part, start)` over `out`: once whole, or as two halves (cut between `unit`-long rows) on two
+/// threads; `start` is the part's offset in `out`. Each value is computed the same way either way.
+fn in_halves<T: Send>(out: &mut [T], unit: usize, f: impl Fn(&mut [T], usize) + Sync) {
+    match halfway(out.len(), unit) {
+        None => f(out, 0),
+        Some(at) => {
+            let (lo, hi) = out.split_at_mut(at);
+            rayon::join(|| f(lo, 0), || f(hi, at));
         }
     }
 }
@@ -886,7 +924,21 @@ impl Gemm {
 }
 
 /// Products of at least this many multiply-adds run as two halves on rayon's pool.
-const SPLIT_MACS: usize = 1 << 20;
+const SPLIT_MACS: usize = 1 << 18;
+
+/// Whether a kernel shares its work with the other thread: a product of at least `SPLIT_MACS`
+/// multiply-adds or an element-wise pass over at least `SPLIT_VALUES` values.
+fn splits(kernel: &Kernel) -> bool {
+    let values = match *kernel {
+        Kernel::Unary { len, .. }
+        | Kernel::Binary { len, .. }
+        | Kernel::ActivationBackward { len, .. }
+        | Kernel::Adam { len, .. }
+        | Kernel::Polyak { len, .. } => len as usize,
+        _ => 0,
+    };
+    largest_product(kernel) >= SPLIT_MACS || values >= SPLIT_VALUES
+}
 
 /// Multiply-adds of the largest single product a kernel runs (0 for kernels without one).
 fn largest_product(kernel: &Kernel) -> usize {
@@ -1098,45 +1150,56 @@ impl ConvDims {
     fn im2col(&self, x: &[f32], cols: &mut Vec<f32>) {
         let (p, l) = (self.positions(), self.l_out);
         resize(cols, self.c_in * self.kernel * p);
-        for (row, ik) in cols.chunks_exact_mut(p).zip(0..) {
-            let (i, k) = (ik / self.kernel, ik % self.kernel);
-            for (run, b) in row.chunks_exact_mut(l).zip(0..) {
-                run.copy_from_slice(&x[(b * self.c_in + i) * self.len + k..][..l]);
+        in_halves(cols, p, |part, start| {
+            for (row, ik) in part.chunks_exact_mut(p).zip(start / p..) {
+                let (i, k) = (ik / self.kernel, ik % self.kernel);
+                for (run, b) in row.chunks_exact_mut(l).zip(0..) {
+                    run.copy_from_slice(&x[(b * self.c_in + i) * self.len + k..][..l]);
+                }
             }
-        }
+        });
     }
 
-    /// `dx[b, i, t + k] += dcols[i·K + k, b·L_out + t]`, over i, k, b, t in that order.
+    /// `dx[b, i, t + k] += dcols[i·K + k, b·L_out + t]`, over i, k, b, t in that order (the halves
+    /// are batch ranges, so each element still adds its terms in that order).
     fn col2im_add(&self, dcols: &[f32], dx: &mut [f32]) {
-        let (p, l) = (self.positions(), self.l_out);
-        for (row, ik) in dcols.chunks_exact(p).zip(0..) {
-            let (i, k) = (ik / self.kernel, ik % self.kernel);
-            for (run, b) in row.chunks_exact(l).zip(0..) {
-                let out = &mut dx[(b * self.c_in + i) * self.len + k..][..l];
-                out.iter_mut().zip(run).for_each(|(o, v)| *o += v);
+        let (p, l, sample) = (self.positions(), self.l_out, self.c_in * self.len);
+        in_halves(&mut dx[..self.batch * sample], sample, |part, start| {
+            let first = start / sample;
+            for (row, ik) in dcols.chunks_exact(p).zip(0..) {
+                let (i, k) = (ik / self.kernel, ik % self.kernel);
+                let runs = row[first * l..].chunks_exact(l);
+                for (run, b) in runs.zip(0..part.len() / sample) {
+                    let out = &mut part[(b * self.c_in + i) * self.len + k..][..l];
+                    out.iter_mut().zip(run).for_each(|(o, v)| *o += v);
+                }
             }
-        }
+        });
     }
 
     /// rows (C_out, B·L_out) → y (B, C_out, L_out).
     fn rows_to_channels(&self, rows: &[f32], y: &mut [f32]) {
-        let (p, l) = (self.positions(), self.l_out);
-        for (b, block) in y[..self.batch * self.c_out * l].chunks_exact_mut(self.c_out * l).enumerate() {
-            for (o, out) in block.chunks_exact_mut(l).enumerate() {
-                out.copy_from_slice(&rows[o * p + b * l..][..l]);
+        let (p, l, sample) = (self.positions(), self.l_out, self.c_out * self.l_out);
+        in_halves(&mut y[..self.batch * sample], sample, |part, start| {
+            for (block, b) in part.chunks_exact_mut(sample).zip(start / sample..) {
+                for (o, out) in block.chunks_exact_mut(l).enumerate() {
+                    out.copy_from_slice(&rows[o * p + b * l..][..l]);
+                }
             }
-        }
+        });
     }
 
     /// dy (B, C_out, L_out) → rows (C_out, B·L_out).
     fn channels_to_rows(&self, dy: &[f32], rows: &mut Vec<f32>) {
-        let (p, l) = (self.positions(), self.l_out);
+        let (p, l, sample) = (self.positions(), self.l_out, self.c_out * self.l_out);
         resize(rows, self.c_out * p);
-        for (b, block) in dy[..self.batch * self.c_out * l].chunks_exact(self.c_out * l).enumerate() {
-            for (o, run) in block.chunks_exact(l).enumerate() {
-                rows[o * p + b * l..][..l].copy_from_slice(run);
+        in_halves(rows, p, |part, start| {
+            for (row, o) in part.chunks_exact_mut(p).zip(start / p..) {
+                for (run, b) in row.chunks_exact_mut(l).zip(0..) {
+                    run.copy_from_slice(&dy[b * sample + o * l..][..l]);
+                }
             }
-        }
+        });
     }
 
     /// Whether the kernel spans the whole input (L_out = 1): then the im2col matrix is xᵀ and the

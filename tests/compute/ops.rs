@@ -581,7 +581,8 @@ fn copy_columns_and_gather(choice: DeviceChoice) {
 }
 
 fn adam_polyak_fill(choice: DeviceChoice) {
-    let n = 1003;
+    // Long enough that the cpu backend updates it in two halves on two threads.
+    let n = 70_001;
     let mut s = stream("adam");
     let p0 = random(&mut s, n, -1.0, 1.0);
     let grads: Vec<Vec<f64>> = (0..3).map(|_| random(&mut s, n, -1.0, 1.0)).collect();

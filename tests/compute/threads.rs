@@ -1,6 +1,7 @@
-//! The cpu backend's two threads. A product of at least 2²⁰ multiply-adds is split into two halves
-//! of its output (rows or columns) that may run on different threads: split products must give the
-//! f64 reference's values, forward and both gradients, and the same bits on one thread as on two.
+//! The cpu backend's two threads. A product of at least 2¹⁸ multiply-adds is split into two halves
+//! of its output (rows or columns) that may run on different threads, and so is a long element-wise
+//! pass (the convs' copies among them): split work must give the f64 reference's values, forward
+//! and gradients, and the same bits on one thread as on two.
 //! A program whose tail falls into two groups sharing no written buffer runs them side by side
 //! (`compute::schedule`): it must give the bits of the program's order.
 
@@ -41,14 +42,14 @@ fn linear_with_gradients(rows: usize, i: usize, o: usize) -> ([Vec<f32>; 3], [Ve
     ([read(&mut dev, y), read(&mut dev, dx), read(&mut dev, dw)], [x, w, b, g])
 }
 
-/// Each shape's forward and two gradient products are ≥ 2²⁰ multiply-adds; the first splits its
+/// Each shape's forward and two gradient products are ≥ 2¹⁸ multiply-adds; the first splits its
 /// output rows, the second its columns, none at a multiple of 8.
 const SHAPES: [(usize, usize, usize); 2] = [(301, 129, 37), (37, 129, 301)];
 
 #[test]
 fn split_products_match_the_reference() {
     for (rows, i, o) in SHAPES {
-        assert!(rows * i * o >= 1 << 20, "the shape must be large enough to split");
+        assert!(rows * i * o >= 1 << 18, "the shape must be large enough to split");
         let ([y, dx, dw], [x, w, b, g]) = linear_with_gradients(rows, i, o);
         let name = format!("split {rows}x{i}->{o}");
         let (y_ref, _) = refr::linear(&x, 1, &w, Some(&b), 1, rows, i, o, Activation::Identity);
@@ -85,24 +86,58 @@ fn split_products_are_bit_identical_on_one_thread_and_two() {
 
 #[test]
 fn split_conv_matches_the_reference_on_one_thread_and_two() {
-    // The encoder's first conv at its training batch (256 windows): 4.5M multiply-adds.
+    // The encoder's first conv at its training batch (256 windows): 4.5M multiply-adds per
+    // product, and im2col copies, activation backward and col2im passes long enough to split.
     let (batch, c_in, c_out, len, k) = (256, 16, 16, 20, 4);
+    let l_out = len - k + 1;
     let mut s = stream("split conv");
     let x = random(&mut s, batch * c_in * len, -1.0, 1.0);
     let w = random(&mut s, c_out * c_in * k, -0.5, 0.5);
+    let g = random(&mut s, batch * c_out * l_out, -1.0, 1.0);
     let run = || {
         let mut dev = device(DeviceChoice::Cpu);
         let (xt, wt) = (upload(&mut dev, "x", &[batch, c_in, len], &x), upload(&mut dev, "w", &[c_out, c_in, k], &w));
-        let y = dev.tensor("y", &[batch, c_out, len - k + 1]).unwrap();
-        let program = dev.program("conv", |p| p.conv1d(xt, wt, None, y, None, Activation::Relu)).unwrap();
+        let gt = upload(&mut dev, "g", &[batch, c_out, l_out], &g);
+        let y = dev.tensor("y", &[batch, c_out, l_out]).unwrap();
+        let dpre = dev.tensor("dpre", &[batch, c_out, l_out]).unwrap();
+        let dx = dev.tensor("dx", &[batch, c_in, len]).unwrap();
+        let dw = dev.tensor("dw", &[c_out, c_in, k]).unwrap();
+        let program = dev
+            .program("conv", |p| {
+                p.conv1d(xt, wt, None, y, None, Activation::Relu)?;
+                p.activation_backward(gt, y, dpre, Activation::Relu, false)?;
+                p.conv1d_backward_input(dpre, wt, dx, false)?;
+                p.conv1d_backward_weight(dpre, xt, dw, None, false)
+            })
+            .unwrap();
         dev.run(&program).unwrap();
-        read(&mut dev, y)
+        [y, dpre, dx, dw].map(|t| read(&mut dev, t))
     };
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);
     let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(run);
-    let want = refr::conv1d(&x, &w, None, batch, c_in, c_out, len, k, Activation::Relu);
-    assert_close("split conv", &two, &want, Tolerance::FORWARD);
-    assert!(one.iter().zip(&two).all(|(p, q)| p.to_bits() == q.to_bits()), "one thread and two threads differ");
+    for (what, (a, b)) in ["y", "dpre", "dx", "dw"].iter().zip(one.iter().zip(&two)) {
+        assert!(a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits()), "{what}: one thread and two threads differ");
+    }
+    let y_ref = refr::conv1d(&x, &w, None, batch, c_in, c_out, len, k, Activation::Relu);
+    let dpre: Vec<f64> = g.iter().zip(&y_ref).map(|(&g, &y)| if y > 0.0 { g } else { 0.0 }).collect();
+    let (mut dx_ref, mut dw_ref) = (vec![0.0; x.len()], vec![0.0; w.len()]);
+    for b in 0..batch {
+        for o in 0..c_out {
+            for t in 0..l_out {
+                let d = dpre[(b * c_out + o) * l_out + t];
+                for i in 0..c_in {
+                    for j in 0..k {
+                        dx_ref[(b * c_in + i) * len + t + j] += d * w[(o * c_in + i) * k + j];
+                        dw_ref[(o * c_in + i) * k + j] += d * x[(b * c_in + i) * len + t + j];
+                    }
+                }
+            }
+        }
+    }
+    assert_close("split conv y", &two[0], &y_ref, Tolerance::FORWARD);
+    assert_close("split conv dx", &two[2], &dx_ref, Tolerance::FORWARD);
+    // dW sums 256·17 products of unit-scale values.
+    assert_close("split conv dw", &two[3], &dw_ref, Tolerance { abs: 1e-3, rel: 2e-4 });
 }
 
 #[test]

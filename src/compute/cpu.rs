@@ -9,7 +9,8 @@
 //! Two threads at most: a program with a product of at least 2¹⁸ multiply-adds or an element-wise
 //! pass over at least 2¹⁵ values runs on a rayon worker. Each such product is split into two halves
 //! of its output (rows or columns), each one single-threaded faer product, and each such pass
-//! (activation gradients, Adam, Polyak, the convs' im2col copies) into two halves of its values;
+//! (bias and activation after a product, activation gradients, reductions, Adam, Polyak, the
+//! convs' im2col copies) into two halves of its outputs;
 //! another worker, polling while the program runs, takes the second half. faer computes an element
 //! the same way whatever the block it sits in (a test checks it), and a pass computes each value on
 //! its own, so the split, and the thread count, never change a value. A program whose tail falls
@@ -134,20 +135,8 @@ impl Worker {
                 let mut out = self.take(y);
                 let (xs, ys): (&[f32], &mut [f32]) = (self.f(x), bytemuck::cast_slice_mut(&mut out));
                 let (n, inner) = (n as usize, inner as usize);
-                // Whole rows at a time (contiguous, vectorised) rather than one strided column per
-                // output: each output still combines k = 0, 1, … in order, so results are unchanged.
-                let mut acc = vec![0.0f32; inner];
-                for o in 0..outer as usize {
-                    let block = &xs[o * n * inner..(o + 1) * n * inner];
-                    acc.copy_from_slice(&block[..inner]);
-                    for row in block.chunks_exact(inner).skip(1) {
-                        combine_row(&mut acc, row, op);
-                    }
-                    for (j, &a) in acc.iter().enumerate() {
-                        let value = if op == ReduceOp::Mean { a / n as f32 } else { a };
-                        store(&mut ys[o * inner + j], value, accumulate);
-                    }
-                }
+                let ys = &mut ys[..outer as usize * inner];
+                in_halves(ys, 1, n * ys.len(), |part, start| reduce_outputs(xs, part, start, n, inner, op, accumulate));
                 self.put(y, out);
             }
             Kernel::ReduceBackward { x, y, dy, dx, outer, n, inner, op, accumulate } => {
@@ -506,7 +495,7 @@ impl Worker {
                     }
                 };
                 let (ps, ms, vs, g) = (&mut ps[..len], &mut ms[..len], &mut vs[..len], &g[..len]);
-                match halfway(len, 1) {
+                match halfway(len, 1, len) {
                     None => update(ps, ms, vs, g),
                     Some(at) => {
                         let ((p0, p1), (m0, m1), (v0, v1)) =
@@ -521,7 +510,7 @@ impl Worker {
             Kernel::Polyak { target, source, len, tau } => {
                 let mut out = self.take(target);
                 let (s, t): (&[f32], &mut [f32]) = (self.f(source), bytemuck::cast_slice_mut(&mut out));
-                in_halves(&mut t[..len as usize], 1, |t, start| {
+                in_halves(&mut t[..len as usize], 1, len as usize, |t, start| {
                     t.iter_mut().zip(&s[start..]).for_each(|(t, &s)| *t = (1.0 - tau) * *t + tau * s);
                 });
                 self.put(target, out);
@@ -683,6 +672,28 @@ pub(crate) const TANH_EPS: f32 = 1e-6;
 /// Norm floor of `L2Normalize`.
 pub(crate) const L2_EPS: f32 = 1e-12;
 
+/// The outputs `start..start + ys.len()` of a reduction over the middle axis of x (outer, n, inner).
+/// Whole row segments at a time (contiguous, vectorised) rather than one strided column per output:
+/// each output still combines k = 0, 1, … in order, so results are unchanged.
+fn reduce_outputs(xs: &[f32], ys: &mut [f32], start: usize, n: usize, inner: usize, op: ReduceOp, accumulate: bool) {
+    let mut acc = Vec::with_capacity(inner.min(ys.len()));
+    let mut done = 0;
+    while done < ys.len() {
+        let (o, j) = ((start + done) / inner, (start + done) % inner);
+        let width = (inner - j).min(ys.len() - done);
+        let block = &xs[o * n * inner..(o + 1) * n * inner];
+        acc.clear();
+        acc.extend_from_slice(&block[j..j + width]);
+        for row in block.chunks_exact(inner).skip(1) {
+            combine_row(&mut acc, &row[j..j + width], op);
+        }
+        for (y, &a) in ys[done..done + width].iter_mut().zip(&acc) {
+            store(y, if op == ReduceOp::Mean { a / n as f32 } else { a }, accumulate);
+        }
+        done += width;
+    }
+}
+
 /// `acc[j] = op(acc[j], row[j])`, one loop per op so each vectorises.
 fn combine_row(acc: &mut [f32], row: &[f32], op: ReduceOp) {
     match op {
@@ -733,7 +744,7 @@ impl BroadcastIndex {
 
 /// `y[i] (+)= f(a[i], b[i])` over `y`'s length, in two halves on two threads when long.
 fn map2(ys: &mut [f32], a: &[f32], b: &[f32], accumulate: bool, f: impl Fn(f32, f32) -> f32 + Sync) {
-    in_halves(ys, 1, |ys, start| {
+    in_halves(ys, 1, ys.len(), |ys, start| {
         let (a, b) = (&a[start..start + ys.len()], &b[start..start + ys.len()]);
         if accumulate {
             for ((y, &a), &b) in ys.iter_mut().zip(a).zip(b) {
@@ -751,16 +762,17 @@ fn map2(ys: &mut [f32], a: &[f32], b: &[f32], accumulate: bool, f: impl Fn(f32, 
 const SPLIT_VALUES: usize = 1 << 15;
 
 /// Where `in_halves` cuts `len` values made of `unit`-long rows: a whole number of rows near the
-/// middle, or `None` when the work is too small to share.
-fn halfway(len: usize, unit: usize) -> Option<usize> {
+/// middle, or `None` when the work (values read and written) is too small to share.
+fn halfway(len: usize, unit: usize, work: usize) -> Option<usize> {
     let rows = len / unit;
-    (len >= SPLIT_VALUES && rows >= 2).then_some(rows / 2 * unit)
+    (work >= SPLIT_VALUES && rows >= 2).then_some(rows / 2 * unit)
 }
 
 /// `f(part, start)` over `out`: once whole, or as two halves (cut between `unit`-long rows) on two
-/// threads; `start` is the part's offset in `out`. Each value is computed the same way either way.
-fn in_halves<T: Send>(out: &mut [T], unit: usize, f: impl Fn(&mut [T], usize) + Sync) {
-    match halfway(out.len(), unit) {
+/// threads when `work` is large enough; `start` is the part's offset in `out`. Each value is
+/// computed the same way either way.
+fn in_halves<T: Send>(out: &mut [T], unit: usize, work: usize, f: impl Fn(&mut [T], usize) + Sync) {
+    match halfway(out.len(), unit, work) {
         None => f(out, 0),
         Some(at) => {
             let (lo, hi) = out.split_at_mut(at);
@@ -935,6 +947,14 @@ fn splits(kernel: &Kernel) -> bool {
         | Kernel::ActivationBackward { len, .. }
         | Kernel::Adam { len, .. }
         | Kernel::Polyak { len, .. } => len as usize,
+        Kernel::Reduce { outer, n, inner, .. } => (outer * n * inner) as usize,
+        Kernel::Matmul(ref m) => (m.batch * m.rows * m.cols) as usize,
+        Kernel::Conv1d { batch, c_in, c_out, len_in, kernel, .. }
+        | Kernel::Conv1dBackwardInput { batch, c_in, c_out, len_in, kernel, .. }
+        | Kernel::Conv1dBackwardWeight { batch, c_in, c_out, len_in, kernel, .. } => {
+            let d = ConvDims::new(batch, c_in, c_out, len_in, kernel);
+            d.positions() * (d.c_in * d.kernel).max(d.c_out)
+        }
         _ => 0,
     };
     largest_product(kernel) >= SPLIT_MACS || values >= SPLIT_VALUES
@@ -1060,7 +1080,30 @@ enum BiasLayout {
 /// Adds the bias, stores the pre-activation and applies the activation, in place, in one pass
 /// over the block (it is still in cache from the product). The activation is a type parameter of
 /// `epilogue_with`, so each loop is specialised and the cheap ones vectorise.
+/// A long block is done in two halves on two threads, cut where the bias pattern repeats.
 fn epilogue(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&mut [f32]>, act: Activation) {
+    if bias.is_none() && pre.is_none() && act == Activation::Identity {
+        return;
+    }
+    let unit = match bias {
+        Some((b, BiasLayout::PerColumn)) => b.len(),
+        Some((b, BiasLayout::PerRun(run))) => run * b.len(),
+        None => 1,
+    };
+    match (halfway(block.len(), unit, block.len()), pre) {
+        (None, pre) => epilogue_block(block, bias, pre, act),
+        (Some(at), None) => {
+            let (b0, b1) = block.split_at_mut(at);
+            rayon::join(|| epilogue_block(b0, bias, None, act), || epilogue_block(b1, bias, None, act));
+        }
+        (Some(at), Some(pre)) => {
+            let ((b0, b1), (p0, p1)) = (block.split_at_mut(at), pre.split_at_mut(at));
+            rayon::join(|| epilogue_block(b0, bias, Some(p0), act), || epilogue_block(b1, bias, Some(p1), act));
+        }
+    }
+}
+
+fn epilogue_block(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&mut [f32]>, act: Activation) {
     match act {
         Activation::Identity => epilogue_with(block, bias, pre, |v| v),
         Activation::Relu => epilogue_with(block, bias, pre, |v| v.max(0.0)),
@@ -1150,7 +1193,8 @@ impl ConvDims {
     fn im2col(&self, x: &[f32], cols: &mut Vec<f32>) {
         let (p, l) = (self.positions(), self.l_out);
         resize(cols, self.c_in * self.kernel * p);
-        in_halves(cols, p, |part, start| {
+        let work = cols.len();
+        in_halves(cols, p, work, |part, start| {
             for (row, ik) in part.chunks_exact_mut(p).zip(start / p..) {
                 let (i, k) = (ik / self.kernel, ik % self.kernel);
                 for (run, b) in row.chunks_exact_mut(l).zip(0..) {
@@ -1164,7 +1208,7 @@ impl ConvDims {
     /// are batch ranges, so each element still adds its terms in that order).
     fn col2im_add(&self, dcols: &[f32], dx: &mut [f32]) {
         let (p, l, sample) = (self.positions(), self.l_out, self.c_in * self.len);
-        in_halves(&mut dx[..self.batch * sample], sample, |part, start| {
+        in_halves(&mut dx[..self.batch * sample], sample, dcols.len(), |part, start| {
             let first = start / sample;
             for (row, ik) in dcols.chunks_exact(p).zip(0..) {
                 let (i, k) = (ik / self.kernel, ik % self.kernel);
@@ -1180,7 +1224,7 @@ impl ConvDims {
     /// rows (C_out, B·L_out) → y (B, C_out, L_out).
     fn rows_to_channels(&self, rows: &[f32], y: &mut [f32]) {
         let (p, l, sample) = (self.positions(), self.l_out, self.c_out * self.l_out);
-        in_halves(&mut y[..self.batch * sample], sample, |part, start| {
+        in_halves(&mut y[..self.batch * sample], sample, self.batch * sample, |part, start| {
             for (block, b) in part.chunks_exact_mut(sample).zip(start / sample..) {
                 for (o, out) in block.chunks_exact_mut(l).enumerate() {
                     out.copy_from_slice(&rows[o * p + b * l..][..l]);
@@ -1193,7 +1237,8 @@ impl ConvDims {
     fn channels_to_rows(&self, dy: &[f32], rows: &mut Vec<f32>) {
         let (p, l, sample) = (self.positions(), self.l_out, self.c_out * self.l_out);
         resize(rows, self.c_out * p);
-        in_halves(rows, p, |part, start| {
+        let work = rows.len();
+        in_halves(rows, p, work, |part, start| {
             for (row, o) in part.chunks_exact_mut(p).zip(start / p..) {
                 for (run, b) in row.chunks_exact_mut(l).zip(0..) {
                     run.copy_from_slice(&dy[b * sample + o * l..][..l]);

@@ -6,7 +6,7 @@
 //! (`compute::schedule`): it must give the bits of the program's order.
 
 use relce_gpu::compute::schedule::plan_fork;
-use relce_gpu::compute::{Activation, Device, DeviceChoice, Kernel, Tensor, UnaryOp};
+use relce_gpu::compute::{Activation, Device, DeviceChoice, Kernel, ReduceOp, Tensor, UnaryOp};
 
 use super::reference as refr;
 use super::util::{Tolerance, assert_close, device, random, read, stream, upload};
@@ -93,32 +93,36 @@ fn split_conv_matches_the_reference_on_one_thread_and_two() {
     let mut s = stream("split conv");
     let x = random(&mut s, batch * c_in * len, -1.0, 1.0);
     let w = random(&mut s, c_out * c_in * k, -0.5, 0.5);
+    let bias = random(&mut s, c_out, -0.5, 0.5);
     let g = random(&mut s, batch * c_out * l_out, -1.0, 1.0);
     let run = || {
         let mut dev = device(DeviceChoice::Cpu);
         let (xt, wt) = (upload(&mut dev, "x", &[batch, c_in, len], &x), upload(&mut dev, "w", &[c_out, c_in, k], &w));
-        let gt = upload(&mut dev, "g", &[batch, c_out, l_out], &g);
+        let (bt, gt) = (upload(&mut dev, "b", &[c_out], &bias), upload(&mut dev, "g", &[batch, c_out, l_out], &g));
         let y = dev.tensor("y", &[batch, c_out, l_out]).unwrap();
+        let pre = dev.tensor("pre", &[batch, c_out, l_out]).unwrap();
         let dpre = dev.tensor("dpre", &[batch, c_out, l_out]).unwrap();
         let dx = dev.tensor("dx", &[batch, c_in, len]).unwrap();
         let dw = dev.tensor("dw", &[c_out, c_in, k]).unwrap();
+        let db = dev.tensor("db", &[c_out]).unwrap();
         let program = dev
             .program("conv", |p| {
-                p.conv1d(xt, wt, None, y, None, Activation::Relu)?;
+                p.conv1d(xt, wt, Some(bt), y, Some(pre), Activation::Relu)?;
                 p.activation_backward(gt, y, dpre, Activation::Relu, false)?;
                 p.conv1d_backward_input(dpre, wt, dx, false)?;
-                p.conv1d_backward_weight(dpre, xt, dw, None, false)
+                p.conv1d_backward_weight(dpre, xt, dw, Some(db), false)
             })
             .unwrap();
         dev.run(&program).unwrap();
-        [y, dpre, dx, dw].map(|t| read(&mut dev, t))
+        [y, pre, dpre, dx, dw, db].map(|t| read(&mut dev, t))
     };
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);
     let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(run);
-    for (what, (a, b)) in ["y", "dpre", "dx", "dw"].iter().zip(one.iter().zip(&two)) {
+    for (what, (a, b)) in ["y", "pre", "dpre", "dx", "dw", "db"].iter().zip(one.iter().zip(&two)) {
         assert!(a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits()), "{what}: one thread and two threads differ");
     }
-    let y_ref = refr::conv1d(&x, &w, None, batch, c_in, c_out, len, k, Activation::Relu);
+    let y_ref = refr::conv1d(&x, &w, Some(&bias), batch, c_in, c_out, len, k, Activation::Relu);
+    let pre_ref = refr::conv1d(&x, &w, Some(&bias), batch, c_in, c_out, len, k, Activation::Identity);
     let dpre: Vec<f64> = g.iter().zip(&y_ref).map(|(&g, &y)| if y > 0.0 { g } else { 0.0 }).collect();
     let (mut dx_ref, mut dw_ref) = (vec![0.0; x.len()], vec![0.0; w.len()]);
     for b in 0..batch {
@@ -134,10 +138,81 @@ fn split_conv_matches_the_reference_on_one_thread_and_two() {
             }
         }
     }
+    let db_ref: Vec<f64> = (0..c_out)
+        .map(|o| (0..batch).flat_map(|b| (0..l_out).map(move |t| (b * c_out + o) * l_out + t)).map(|i| dpre[i]).sum())
+        .collect();
     assert_close("split conv y", &two[0], &y_ref, Tolerance::FORWARD);
-    assert_close("split conv dx", &two[2], &dx_ref, Tolerance::FORWARD);
-    // dW sums 256·17 products of unit-scale values.
-    assert_close("split conv dw", &two[3], &dw_ref, Tolerance { abs: 1e-3, rel: 2e-4 });
+    assert_close("split conv pre", &two[1], &pre_ref, Tolerance::FORWARD);
+    assert_close("split conv dx", &two[3], &dx_ref, Tolerance::FORWARD);
+    // dW and db sum 256·17 products of unit-scale values.
+    assert_close("split conv dw", &two[4], &dw_ref, Tolerance { abs: 1e-3, rel: 2e-4 });
+    assert_close("split conv db", &two[5], &db_ref, Tolerance { abs: 1e-3, rel: 2e-4 });
+}
+
+#[test]
+fn split_bias_and_activation_pass_matches_the_reference_on_one_thread_and_two() {
+    // 1001·37 outputs: the product (0.85M multiply-adds) and the bias + tanh + saved
+    // pre-activation pass after it both split, the pass between rows.
+    let (rows, i, o) = (1001, 23, 37);
+    let mut s = stream("split epilogue");
+    let (x, w, b) =
+        (random(&mut s, rows * i, -1.0, 1.0), random(&mut s, i * o, -0.5, 0.5), random(&mut s, o, -0.5, 0.5));
+    let run = || {
+        let mut dev = device(DeviceChoice::Cpu);
+        let (xt, wt, bt) = (
+            upload(&mut dev, "x", &[rows, i], &x),
+            upload(&mut dev, "w", &[i, o], &w),
+            upload(&mut dev, "b", &[o], &b),
+        );
+        let (y, pre) = (dev.tensor("y", &[rows, o]).unwrap(), dev.tensor("pre", &[rows, o]).unwrap());
+        let program = dev.program("epilogue", |p| p.linear(xt, wt, Some(bt), y, Some(pre), Activation::Tanh)).unwrap();
+        dev.run(&program).unwrap();
+        [read(&mut dev, y), read(&mut dev, pre)]
+    };
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(run);
+    for (what, (p, q)) in ["y", "pre"].iter().zip(one.iter().zip(&two)) {
+        assert!(p.iter().zip(q).all(|(p, q)| p.to_bits() == q.to_bits()), "{what}: one thread and two threads differ");
+    }
+    let (y_ref, _) = refr::linear(&x, 1, &w, Some(&b), 1, rows, i, o, Activation::Tanh);
+    let (pre_ref, _) = refr::linear(&x, 1, &w, Some(&b), 1, rows, i, o, Activation::Identity);
+    assert_close("split epilogue y", &two[0], &y_ref, Tolerance::FORWARD);
+    assert_close("split epilogue pre", &two[1], &pre_ref, Tolerance::FORWARD);
+}
+
+#[test]
+fn split_reductions_match_the_reference_on_one_thread_and_two() {
+    // 3·37 outputs over n = 1000: enough work to split, and the cut (output 55) falls inside the
+    // second outer block, so a half starts and ends mid-row. Accumulated onto a start value too.
+    let (outer, n, inner) = (3, 1000, 37);
+    let mut s = stream("split reduce");
+    let x = random(&mut s, outer * n * inner, -2.0, 2.0);
+    let start = random(&mut s, outer * inner, -1.0, 1.0);
+    for op in [ReduceOp::Sum, ReduceOp::Mean, ReduceOp::Max, ReduceOp::Min] {
+        let run = || {
+            let mut dev = device(DeviceChoice::Cpu);
+            let xt = upload(&mut dev, "x", &[outer, n, inner], &x);
+            let y = dev.tensor("y", &[outer * inner]).unwrap();
+            let acc = upload(&mut dev, "acc", &[outer * inner], &start);
+            let program = dev
+                .program("reduce", |p| {
+                    p.reduce(xt, 1, y, op, false)?;
+                    p.reduce(xt, 1, acc, op, true)
+                })
+                .unwrap();
+            dev.run(&program).unwrap();
+            [read(&mut dev, y), read(&mut dev, acc)]
+        };
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);
+        let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(run);
+        let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits());
+        assert!(same(&one[0], &two[0]) && same(&one[1], &two[1]), "{op:?}: one thread and two threads differ");
+        let want = refr::reduce(&x, outer, n, inner, op);
+        let tolerance = Tolerance { abs: 1e-3, rel: 1e-5 };
+        assert_close(&format!("split reduce {op:?}"), &two[0], &want, tolerance);
+        let accumulated: Vec<f64> = want.iter().zip(&start).map(|(w, s)| w + s).collect();
+        assert_close(&format!("split reduce {op:?} +="), &two[1], &accumulated, tolerance);
+    }
 }
 
 #[test]

@@ -5,7 +5,10 @@
 use relce_gpu::compute::{Activation, BinaryOp, DeviceChoice, Distribution, ReduceOp, UnaryOp};
 
 use super::reference as refr;
-use super::util::{Tolerance, assert_close, device, dot, finite_difference, random, read, stream, upload};
+use super::util::{
+    ConvCase, Tolerance, assert_close, conv1d_with_gradients, device, dot, finite_difference, random, read, stream,
+    upload,
+};
 use crate::on_every_backend;
 
 const ACTIVATIONS: [Activation; 4] = [Activation::Identity, Activation::Relu, Activation::Swish, Activation::Tanh];
@@ -129,51 +132,23 @@ fn conv1d_case(
     let b = random(&mut s, c_out, -0.5, 0.5);
     let l_out = len - k + 1;
     let g = random(&mut s, batch * c_out * l_out, -1.0, 1.0);
-    let mut dev = device(choice);
-    let xt = upload(&mut dev, "x", &[batch, c_in, len], &x);
-    let wt = upload(&mut dev, "w", &[c_out, c_in, k], &w);
-    let bt = upload(&mut dev, "b", &[c_out], &b);
-    let gt = upload(&mut dev, "g", &[batch, c_out, l_out], &g);
-    let y = dev.tensor("y", &[batch, c_out, l_out]).unwrap();
-    let pre = dev.tensor("pre", &[batch, c_out, l_out]).unwrap();
-    let dpre = dev.tensor("dpre", &[batch, c_out, l_out]).unwrap();
-    let dx = dev.tensor("dx", &[batch, c_in, len]).unwrap();
-    let dw = dev.tensor("dw", &[c_out, c_in, k]).unwrap();
-    let db = dev.tensor("db", &[c_out]).unwrap();
-    let program = dev
-        .program("conv", |p| {
-            p.conv1d(xt, wt, bias.then_some(bt), y, Some(pre), act)?;
-            p.activation_backward(gt, if act.backward_needs_pre() { pre } else { y }, dpre, act, false)?;
-            p.conv1d_backward_input(dpre, wt, dx, false)?;
-            p.conv1d_backward_weight(dpre, xt, dw, bias.then_some(db), false)
-        })
-        .unwrap();
-    dev.run(&program).unwrap();
     let bref = bias.then_some(b.as_slice());
+    let case = ConvCase { batch, c_in, c_out, len, k };
+    let [y, _, _, dx, dw, db] = conv1d_with_gradients(choice, case, &x, &w, bref, &g, act);
     assert_close(
         &format!("{name}: y"),
-        &read(&mut dev, y),
+        &y,
         &refr::conv1d(&x, &w, bref, batch, c_in, c_out, len, k, act),
         Tolerance::FORWARD,
     );
     let loss =
         |x: &[f64], w: &[f64], b: Option<&[f64]>| dot(&g, &refr::conv1d(x, w, b, batch, c_in, c_out, len, k, act));
-    assert_close(
-        &format!("{name}: dx"),
-        &read(&mut dev, dx),
-        &finite_difference(|v| loss(v, &w, bref), &x),
-        Tolerance::GRADIENT,
-    );
-    assert_close(
-        &format!("{name}: dw"),
-        &read(&mut dev, dw),
-        &finite_difference(|v| loss(&x, v, bref), &w),
-        Tolerance::GRADIENT,
-    );
+    assert_close(&format!("{name}: dx"), &dx, &finite_difference(|v| loss(v, &w, bref), &x), Tolerance::GRADIENT);
+    assert_close(&format!("{name}: dw"), &dw, &finite_difference(|v| loss(&x, v, bref), &w), Tolerance::GRADIENT);
     if bias {
         assert_close(
             &format!("{name}: db"),
-            &read(&mut dev, db),
+            &db,
             &finite_difference(|v| loss(&x, &w, Some(v)), &b),
             Tolerance::GRADIENT,
         );

@@ -9,7 +9,7 @@ use relce_gpu::compute::schedule::plan_fork;
 use relce_gpu::compute::{Activation, Device, DeviceChoice, Kernel, ReduceOp, Tensor, UnaryOp};
 
 use super::reference as refr;
-use super::util::{Tolerance, assert_close, device, random, read, stream, upload};
+use super::util::{ConvCase, Tolerance, assert_close, conv1d_with_gradients, device, random, read, stream, upload};
 
 /// y = x·W + b, dx = g·Wᵀ and dW = xᵀ·g for x (rows, i), on the cpu backend, as f32.
 /// Also returns the inputs x, W, b and g.
@@ -95,27 +95,8 @@ fn split_conv_matches_the_reference_on_one_thread_and_two() {
     let w = random(&mut s, c_out * c_in * k, -0.5, 0.5);
     let bias = random(&mut s, c_out, -0.5, 0.5);
     let g = random(&mut s, batch * c_out * l_out, -1.0, 1.0);
-    let run = || {
-        let mut dev = device(DeviceChoice::Cpu);
-        let (xt, wt) = (upload(&mut dev, "x", &[batch, c_in, len], &x), upload(&mut dev, "w", &[c_out, c_in, k], &w));
-        let (bt, gt) = (upload(&mut dev, "b", &[c_out], &bias), upload(&mut dev, "g", &[batch, c_out, l_out], &g));
-        let y = dev.tensor("y", &[batch, c_out, l_out]).unwrap();
-        let pre = dev.tensor("pre", &[batch, c_out, l_out]).unwrap();
-        let dpre = dev.tensor("dpre", &[batch, c_out, l_out]).unwrap();
-        let dx = dev.tensor("dx", &[batch, c_in, len]).unwrap();
-        let dw = dev.tensor("dw", &[c_out, c_in, k]).unwrap();
-        let db = dev.tensor("db", &[c_out]).unwrap();
-        let program = dev
-            .program("conv", |p| {
-                p.conv1d(xt, wt, Some(bt), y, Some(pre), Activation::Relu)?;
-                p.activation_backward(gt, y, dpre, Activation::Relu, false)?;
-                p.conv1d_backward_input(dpre, wt, dx, false)?;
-                p.conv1d_backward_weight(dpre, xt, dw, Some(db), false)
-            })
-            .unwrap();
-        dev.run(&program).unwrap();
-        [y, pre, dpre, dx, dw, db].map(|t| read(&mut dev, t))
-    };
+    let case = ConvCase { batch, c_in, c_out, len, k };
+    let run = || conv1d_with_gradients(DeviceChoice::Cpu, case, &x, &w, Some(&bias), &g, Activation::Relu);
     let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(run);
     let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(run);
     for (what, (a, b)) in ["y", "pre", "dpre", "dx", "dw", "db"].iter().zip(one.iter().zip(&two)) {

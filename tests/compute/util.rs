@@ -2,7 +2,7 @@
 //! differences in f64.
 
 use relce_gpu::compute::rng::HostStream;
-use relce_gpu::compute::{Device, DeviceChoice, Tensor};
+use relce_gpu::compute::{Activation, Device, DeviceChoice, Tensor};
 
 /// Opens a device, failing loudly (never skipping) when it is unavailable: CI has lavapipe.
 pub fn device(choice: DeviceChoice) -> Device {
@@ -108,4 +108,48 @@ macro_rules! on_every_backend {
             }
         )*
     };
+}
+
+/// Conv1d sizes of a test case: x (batch, c_in, len), w (c_out, c_in, k).
+#[derive(Clone, Copy)]
+pub struct ConvCase {
+    pub batch: usize,
+    pub c_in: usize,
+    pub c_out: usize,
+    pub len: usize,
+    pub k: usize,
+}
+
+/// One program: y = act(conv1d(x, w) + b) keeping the pre-activation, then from the upstream
+/// gradient g the pre-activation gradient, dx, dw and db. Returns [y, pre, dpre, dx, dw, db]
+/// (db is zeros without a bias).
+pub fn conv1d_with_gradients(
+    choice: DeviceChoice,
+    c: ConvCase,
+    x: &[f64],
+    w: &[f64],
+    b: Option<&[f64]>,
+    g: &[f64],
+    act: Activation,
+) -> [Vec<f32>; 6] {
+    let out = [c.batch, c.c_out, c.len - c.k + 1];
+    let mut dev = device(choice);
+    let xt = upload(&mut dev, "x", &[c.batch, c.c_in, c.len], x);
+    let wt = upload(&mut dev, "w", &[c.c_out, c.c_in, c.k], w);
+    let bt = b.map(|b| upload(&mut dev, "b", &[c.c_out], b));
+    let gt = upload(&mut dev, "g", &out, g);
+    let [y, pre, dpre] = ["y", "pre", "dpre"].map(|name| dev.tensor(name, &out).unwrap());
+    let dx = dev.tensor("dx", &[c.batch, c.c_in, c.len]).unwrap();
+    let dw = dev.tensor("dw", &[c.c_out, c.c_in, c.k]).unwrap();
+    let db = dev.tensor("db", &[c.c_out]).unwrap();
+    let program = dev
+        .program("conv", |p| {
+            p.conv1d(xt, wt, bt, y, Some(pre), act)?;
+            p.activation_backward(gt, if act.backward_needs_pre() { pre } else { y }, dpre, act, false)?;
+            p.conv1d_backward_input(dpre, wt, dx, false)?;
+            p.conv1d_backward_weight(dpre, xt, dw, bt.map(|_| db), false)
+        })
+        .unwrap();
+    dev.run(&program).unwrap();
+    [y, pre, dpre, dx, dw, db].map(|t| read(&mut dev, t))
 }

@@ -939,7 +939,8 @@ impl Gemm {
 const SPLIT_MACS: usize = 1 << 18;
 
 /// Whether a kernel shares its work with the other thread: a product of at least `SPLIT_MACS`
-/// multiply-adds or an element-wise pass over at least `SPLIT_VALUES` values.
+/// multiply-adds or a pass over at least `SPLIT_VALUES` values (an element-wise kernel's, the bias
+/// and activation after a product, a conv's copies).
 fn splits(kernel: &Kernel) -> bool {
     let values = match *kernel {
         Kernel::Unary { len, .. }
@@ -1078,9 +1079,8 @@ enum BiasLayout {
 }
 
 /// Adds the bias, stores the pre-activation and applies the activation, in place, in one pass
-/// over the block (it is still in cache from the product). The activation is a type parameter of
-/// `epilogue_with`, so each loop is specialised and the cheap ones vectorise.
-/// A long block is done in two halves on two threads, cut where the bias pattern repeats.
+/// over the block (it is still in cache from the product); a long block as two halves on two
+/// threads, cut where the bias pattern repeats.
 fn epilogue(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&mut [f32]>, act: Activation) {
     if bias.is_none() && pre.is_none() && act == Activation::Identity {
         return;
@@ -1103,6 +1103,8 @@ fn epilogue(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&
     }
 }
 
+/// One thread's part of `epilogue`. The activation is a type parameter of `epilogue_with`, so each
+/// loop is specialised and the cheap ones vectorise.
 fn epilogue_block(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&mut [f32]>, act: Activation) {
     match act {
         Activation::Identity => epilogue_with(block, bias, pre, |v| v),

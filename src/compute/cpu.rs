@@ -8,7 +8,8 @@
 //! one product of W with its im2col matrix (C_in·K, B·L_out).
 //! Two threads at most: a program with a product of at least 2¹⁸ multiply-adds or an element-wise
 //! pass over at least 2¹⁵ values runs on a rayon worker. Each such product is split into two halves
-//! of its output (rows or columns), each one single-threaded faer product, and each such pass
+//! of its output (rows or columns), each one single-threaded faer product (an even ensemble, such
+//! as twin critics, puts half its members on each thread instead), and each such pass
 //! (bias and activation after a product, activation gradients, reductions, Adam, Polyak, the
 //! convs' im2col copies) into two halves of its outputs;
 //! another worker, polling while the program runs, takes the second half. faer computes an element
@@ -926,12 +927,27 @@ struct Gemm {
 
 impl Gemm {
     fn run(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
+        self.run_on(a, b, c, product);
+    }
+
+    /// `run` with the product on this thread only.
+    fn run_whole(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
+        self.run_on(a, b, c, faer_product);
+    }
+
+    fn run_on(
+        &self,
+        a: &[f32],
+        b: &[f32],
+        c: &mut [f32],
+        how: fn(MatMut<'_, f32>, Accum, MatRef<'_, f32>, MatRef<'_, f32>),
+    ) {
         let unit = "every product has a unit-stride layout (the builder and the conv lowering ensure it)";
         let av = view(a, self.a, self.m, self.k).expect(unit);
         let bv = view(b, self.b, self.k, self.n).expect(unit);
         let cv = view_mut(c, self.c, self.m, self.n).expect(unit);
         let beta = if self.accumulate { Accum::Add } else { Accum::Replace };
-        product(cv, beta, av, bv);
+        how(cv, beta, av, bv);
     }
 }
 
@@ -1044,11 +1060,49 @@ fn view_mut(s: &mut [f32], layout: (usize, usize, usize), rows: usize, cols: usi
     }
 }
 
-fn matmul(m: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32], mut pre: Option<&mut [f32]>) {
+fn matmul(m: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32], pre: Option<&mut [f32]>) {
+    let members = m.batch as usize;
+    let large = m.rows as usize * m.cols as usize * m.depth as usize >= SPLIT_MACS;
+    if members % 2 == 1 || !large {
+        return members_matmul(m, 0..members, 0, a, b, bias, c, pre);
+    }
+    // An even ensemble (twin critics): half the members on each thread, each product whole (one
+    // hand-over instead of one per member, and larger products per thread; faer computes each
+    // element the same way in either case).
+    let half = members / 2;
+    let at = m.c_off as usize + half * m.c_se as usize;
+    let (c0, c1) = c.split_at_mut(at);
+    let (p0, p1) = match pre {
+        Some(p) => {
+            let (p0, p1) = p.split_at_mut(at);
+            (Some(p0), Some(p1))
+        }
+        None => (None, None),
+    };
+    rayon::join(
+        || members_matmul(m, 0..half, 0, a, b, bias, c0, p0),
+        || members_matmul(m, half..members, at, a, b, bias, c1, p1),
+    );
+}
+
+/// The products of `members` of a batched matmul into `c` and `pre`, which start at element
+/// `c_start` of the output; each product split in halves unless its members run beside others.
+#[allow(clippy::too_many_arguments)]
+fn members_matmul(
+    m: &Matmul,
+    members: std::ops::Range<usize>,
+    c_start: usize,
+    a: &[f32],
+    b: &[f32],
+    bias: Option<&[f32]>,
+    c: &mut [f32],
+    mut pre: Option<&mut [f32]>,
+) {
     let (rows, cols) = (m.rows as usize, m.cols as usize);
-    for e in 0..m.batch as usize {
-        let c_base = m.c_off as usize + e * m.c_se as usize;
-        Gemm {
+    let whole = members.len() < m.batch as usize;
+    for e in members {
+        let c_base = m.c_off as usize + e * m.c_se as usize - c_start;
+        let gemm = Gemm {
             m: rows,
             k: m.depth as usize,
             n: cols,
@@ -1056,8 +1110,12 @@ fn matmul(m: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32],
             b: (m.b_off as usize + e * m.b_se as usize, m.b_sk as usize, m.b_sn as usize),
             c: (c_base, cols, 1),
             accumulate: m.accumulate,
+        };
+        if whole {
+            gemm.run_whole(a, b, c)
+        } else {
+            gemm.run(a, b, c)
         }
-        .run(a, b, c);
         let block = c_base..c_base + rows * cols;
         let member_bias = bias.map(|b| &b[e * cols..(e + 1) * cols]);
         epilogue(

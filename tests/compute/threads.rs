@@ -11,26 +11,26 @@ use relce_gpu::compute::{Activation, Device, DeviceChoice, Kernel, ReduceOp, Ten
 use super::reference as refr;
 use super::util::{ConvCase, Tolerance, assert_close, conv1d_with_gradients, device, random, read, stream, upload};
 
-/// y = x·W + b, dx = g·Wᵀ and dW = xᵀ·g for x (rows, i), on the cpu backend, as f32.
-/// Also returns the inputs x, W, b and g.
-fn linear_with_gradients(rows: usize, i: usize, o: usize) -> ([Vec<f32>; 3], [Vec<f64>; 4]) {
-    let mut s = stream(&format!("split {rows}x{i}->{o}"));
+/// y = x·W + b, dx = g·Wᵀ and dW = xᵀ·g for each of `e` members, x (e, rows, i), on the cpu
+/// backend, as f32. Also returns the inputs x, W, b and g.
+fn linear_with_gradients((e, rows, i, o): Shape) -> ([Vec<f32>; 3], [Vec<f64>; 4]) {
+    let mut s = stream(&format!("split {e}x({rows}x{i}->{o})"));
     let (x, w, b, g) = (
-        random(&mut s, rows * i, -1.0, 1.0),
-        random(&mut s, i * o, -0.5, 0.5),
-        random(&mut s, o, -0.5, 0.5),
-        random(&mut s, rows * o, -1.0, 1.0),
+        random(&mut s, e * rows * i, -1.0, 1.0),
+        random(&mut s, e * i * o, -0.5, 0.5),
+        random(&mut s, e * o, -0.5, 0.5),
+        random(&mut s, e * rows * o, -1.0, 1.0),
     );
     let mut dev = device(DeviceChoice::Cpu);
     let (xt, wt, bt, gt) = (
-        upload(&mut dev, "x", &[rows, i], &x),
-        upload(&mut dev, "w", &[i, o], &w),
-        upload(&mut dev, "b", &[o], &b),
-        upload(&mut dev, "g", &[rows, o], &g),
+        upload(&mut dev, "x", &[e, rows, i], &x),
+        upload(&mut dev, "w", &[e, i, o], &w),
+        upload(&mut dev, "b", &[e, o], &b),
+        upload(&mut dev, "g", &[e, rows, o], &g),
     );
-    let y = dev.tensor("y", &[rows, o]).unwrap();
-    let dx = dev.tensor("dx", &[rows, i]).unwrap();
-    let dw = dev.tensor("dw", &[i, o]).unwrap();
+    let y = dev.tensor("y", &[e, rows, o]).unwrap();
+    let dx = dev.tensor("dx", &[e, rows, i]).unwrap();
+    let dw = dev.tensor("dw", &[e, i, o]).unwrap();
     let program = dev
         .program("split", |p| {
             p.linear(xt, wt, Some(bt), y, None, Activation::Identity)?;
@@ -42,24 +42,31 @@ fn linear_with_gradients(rows: usize, i: usize, o: usize) -> ([Vec<f32>; 3], [Ve
     ([read(&mut dev, y), read(&mut dev, dx), read(&mut dev, dw)], [x, w, b, g])
 }
 
-/// Each shape's forward and two gradient products are ≥ 2¹⁸ multiply-adds; the first splits its
-/// output rows, the second its columns, none at a multiple of 8.
-const SHAPES: [(usize, usize, usize); 2] = [(301, 129, 37), (37, 129, 301)];
+/// Members, rows, inputs, outputs of a linear layer.
+type Shape = (usize, usize, usize, usize);
+
+/// Each shape's forward and two gradient products are ≥ 2¹⁸ multiply-adds per member; the first
+/// splits its output rows, the second its columns, none at a multiple of 8; the twin ensemble
+/// runs one member on each thread.
+const SHAPES: [Shape; 3] = [(1, 301, 129, 37), (1, 37, 129, 301), (2, 301, 129, 37)];
 
 #[test]
 fn split_products_match_the_reference() {
-    for (rows, i, o) in SHAPES {
+    for (e, rows, i, o) in SHAPES {
         assert!(rows * i * o >= 1 << 18, "the shape must be large enough to split");
-        let ([y, dx, dw], [x, w, b, g]) = linear_with_gradients(rows, i, o);
-        let name = format!("split {rows}x{i}->{o}");
-        let (y_ref, _) = refr::linear(&x, 1, &w, Some(&b), 1, rows, i, o, Activation::Identity);
-        let mut dx_ref = vec![0.0; rows * i];
-        let mut dw_ref = vec![0.0; i * o];
-        for r in 0..rows {
-            for k in 0..i {
-                for c in 0..o {
-                    dx_ref[r * i + k] += g[r * o + c] * w[k * o + c];
-                    dw_ref[k * o + c] += x[r * i + k] * g[r * o + c];
+        let ([y, dx, dw], [x, w, b, g]) = linear_with_gradients((e, rows, i, o));
+        let name = format!("split {e}x({rows}x{i}->{o})");
+        let (y_ref, _) = refr::linear(&x, e, &w, Some(&b), e, rows, i, o, Activation::Identity);
+        let mut dx_ref = vec![0.0; e * rows * i];
+        let mut dw_ref = vec![0.0; e * i * o];
+        for m in 0..e {
+            for r in 0..rows {
+                for k in 0..i {
+                    for c in 0..o {
+                        let (xi, wi, gi) = ((m * rows + r) * i + k, (m * i + k) * o + c, (m * rows + r) * o + c);
+                        dx_ref[xi] += g[gi] * w[wi];
+                        dw_ref[wi] += x[xi] * g[gi];
+                    }
                 }
             }
         }
@@ -74,12 +81,12 @@ fn split_products_match_the_reference() {
 fn split_products_are_bit_identical_on_one_thread_and_two() {
     let one_thread = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
     let two_threads = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap();
-    for (rows, i, o) in SHAPES {
-        let (one, _) = one_thread.install(|| linear_with_gradients(rows, i, o));
-        let (two, _) = two_threads.install(|| linear_with_gradients(rows, i, o));
+    for shape in SHAPES {
+        let (one, _) = one_thread.install(|| linear_with_gradients(shape));
+        let (two, _) = two_threads.install(|| linear_with_gradients(shape));
         for (what, (a, b)) in ["y", "dx", "dw"].iter().zip(one.iter().zip(&two)) {
             let same = a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits());
-            assert!(same, "{rows}x{i}->{o} {what}: one thread and two threads differ");
+            assert!(same, "{shape:?} {what}: one thread and two threads differ");
         }
     }
 }

@@ -138,6 +138,47 @@ fn split_conv_matches_the_reference_on_one_thread_and_two() {
 }
 
 #[test]
+fn twin_members_give_the_bits_of_the_same_products_split_in_halves() {
+    // A twin ensemble runs each member's product whole on its own thread; the same member as a
+    // one-member layer is split in halves (rows for the first shape, columns for the second):
+    // forward and weight gradient must agree bit for bit.
+    for (rows, i, o) in [(301, 129, 37), (37, 129, 301)] {
+        let mut s = stream(&format!("twins {rows}x{i}->{o}"));
+        let (x, w, g) = (
+            random(&mut s, 2 * rows * i, -1.0, 1.0),
+            random(&mut s, 2 * i * o, -0.5, 0.5),
+            random(&mut s, 2 * rows * o, -1.0, 1.0),
+        );
+        let mut dev = device(DeviceChoice::Cpu);
+        let mut layer = |e: usize, x: &[f64], w: &[f64], g: &[f64]| {
+            let (xt, wt, gt) = (
+                upload(&mut dev, "x", &[e, rows, i], x),
+                upload(&mut dev, "w", &[e, i, o], w),
+                upload(&mut dev, "g", &[e, rows, o], g),
+            );
+            let (y, dw) = (dev.tensor("y", &[e, rows, o]).unwrap(), dev.tensor("dw", &[e, i, o]).unwrap());
+            let program = dev
+                .program("layer", |p| {
+                    p.linear(xt, wt, None, y, None, Activation::Identity)?;
+                    p.linear_backward_weight(xt, gt, dw, false)
+                })
+                .unwrap();
+            dev.run(&program).unwrap();
+            [read(&mut dev, y), read(&mut dev, dw)]
+        };
+        let twins = layer(2, &x, &w, &g);
+        let (xs, ws, gs) = (x.split_at(rows * i), w.split_at(i * o), g.split_at(rows * o));
+        let first = layer(1, xs.0, ws.0, gs.0);
+        let second = layer(1, xs.1, ws.1, gs.1);
+        for (what, k) in [("y", 0), ("dw", 1)] {
+            let alone: Vec<f32> = first[k].iter().chain(&second[k]).copied().collect();
+            let same = twins[k].iter().zip(&alone).all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same, "{rows}x{i}->{o} {what}: twin members differ from the same products split in halves");
+        }
+    }
+}
+
+#[test]
 fn split_bias_and_activation_pass_matches_the_reference_on_one_thread_and_two() {
     // 1001·37 outputs: the product (0.85M multiply-adds) and the bias + tanh + saved
     // pre-activation pass after it both split, the pass between rows.

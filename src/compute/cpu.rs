@@ -951,7 +951,8 @@ impl Gemm {
     }
 }
 
-/// Products of at least this many multiply-adds run as two halves on rayon's pool.
+/// Products of at least this many multiply-adds run as two halves on rayon's pool (an even
+/// ensemble's members instead go half to each thread, see `matmul`).
 const SPLIT_MACS: usize = 1 << 18;
 
 /// Whether a kernel shares its work with the other thread: a product of at least `SPLIT_MACS`

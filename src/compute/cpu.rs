@@ -31,8 +31,8 @@ use super::rng;
 use super::schedule::{Fork, plan_fork};
 use crate::Result;
 
-/// A compiled program: its kernels, whether any product in it is large enough to split, and its
-/// fork. Either makes it run on rayon's pool.
+/// A compiled program: its kernels, whether any of them shares its work with the other thread
+/// (`splits`), and its fork. Either makes it run on rayon's pool.
 struct CpuProgram {
     label: String,
     kernels: Vec<Kernel>,
@@ -927,15 +927,11 @@ struct Gemm {
 
 impl Gemm {
     fn run(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
-        self.run_on(a, b, c, product);
+        self.run_with(a, b, c, product);
     }
 
-    /// `run` with the product on this thread only.
-    fn run_whole(&self, a: &[f32], b: &[f32], c: &mut [f32]) {
-        self.run_on(a, b, c, faer_product);
-    }
-
-    fn run_on(
+    /// `run` through `how`: `product` (split when large) or `faer_product` (this thread only).
+    fn run_with(
         &self,
         a: &[f32],
         b: &[f32],
@@ -965,8 +961,8 @@ fn splits(kernel: &Kernel) -> bool {
         | Kernel::ActivationBackward { len, .. }
         | Kernel::Adam { len, .. }
         | Kernel::Polyak { len, .. } => len as usize,
-        Kernel::Reduce { outer, n, inner, .. } => (outer * n * inner) as usize,
-        Kernel::Matmul(ref m) => (m.batch * m.rows * m.cols) as usize,
+        Kernel::Reduce { outer, n, inner, .. } => outer as usize * n as usize * inner as usize,
+        Kernel::Matmul(ref m) => m.batch as usize * m.rows as usize * m.cols as usize,
         Kernel::Conv1d { batch, c_in, c_out, len_in, kernel, .. }
         | Kernel::Conv1dBackwardInput { batch, c_in, c_out, len_in, kernel, .. }
         | Kernel::Conv1dBackwardWeight { batch, c_in, c_out, len_in, kernel, .. } => {
@@ -978,6 +974,11 @@ fn splits(kernel: &Kernel) -> bool {
     largest_product(kernel) >= SPLIT_MACS || values >= SPLIT_VALUES
 }
 
+/// Multiply-adds of one member's product of a batched matmul.
+fn member_macs(m: &Matmul) -> usize {
+    m.rows as usize * m.cols as usize * m.depth as usize
+}
+
 /// Multiply-adds of the largest single product a kernel runs (0 for kernels without one).
 fn largest_product(kernel: &Kernel) -> usize {
     let conv = |batch: u32, c_in: u32, c_out: u32, len_in: u32, kernel: u32| {
@@ -985,7 +986,7 @@ fn largest_product(kernel: &Kernel) -> usize {
         d.positions() * d.c_in * d.kernel * d.c_out
     };
     match *kernel {
-        Kernel::Matmul(ref m) => m.rows as usize * m.cols as usize * m.depth as usize,
+        Kernel::Matmul(ref m) => member_macs(m),
         Kernel::Conv1d { batch, c_in, c_out, len_in, kernel, .. }
         | Kernel::Conv1dBackwardInput { batch, c_in, c_out, len_in, kernel, .. }
         | Kernel::Conv1dBackwardWeight { batch, c_in, c_out, len_in, kernel, .. } => {
@@ -1063,8 +1064,7 @@ fn view_mut(s: &mut [f32], layout: (usize, usize, usize), rows: usize, cols: usi
 
 fn matmul(m: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32], pre: Option<&mut [f32]>) {
     let members = m.batch as usize;
-    let large = m.rows as usize * m.cols as usize * m.depth as usize >= SPLIT_MACS;
-    if members % 2 == 1 || !large {
+    if members % 2 == 1 || member_macs(m) < SPLIT_MACS {
         return members_matmul(m, 0..members, 0, a, b, bias, c, pre);
     }
     // An even ensemble (twin critics): half the members on each thread, each product whole (one
@@ -1072,14 +1072,7 @@ fn matmul(m: &Matmul, a: &[f32], b: &[f32], bias: Option<&[f32]>, c: &mut [f32],
     // element the same way in either case).
     let half = members / 2;
     let at = m.c_off as usize + half * m.c_se as usize;
-    let (c0, c1) = c.split_at_mut(at);
-    let (p0, p1) = match pre {
-        Some(p) => {
-            let (p0, p1) = p.split_at_mut(at);
-            (Some(p0), Some(p1))
-        }
-        None => (None, None),
-    };
+    let ((c0, c1), (p0, p1)) = (c.split_at_mut(at), split_optional(pre, at));
     rayon::join(
         || members_matmul(m, 0..half, 0, a, b, bias, c0, p0),
         || members_matmul(m, half..members, at, a, b, bias, c1, p1),
@@ -1112,11 +1105,7 @@ fn members_matmul(
             c: (c_base, cols, 1),
             accumulate: m.accumulate,
         };
-        if whole {
-            gemm.run_whole(a, b, c)
-        } else {
-            gemm.run(a, b, c)
-        }
+        gemm.run_with(a, b, c, if whole { faer_product } else { product });
         let block = c_base..c_base + rows * cols;
         let member_bias = bias.map(|b| &b[e * cols..(e + 1) * cols]);
         epilogue(
@@ -1149,16 +1138,20 @@ fn epilogue(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&
         Some((b, BiasLayout::PerRun(run))) => run * b.len(),
         None => 1,
     };
-    match (halfway(block.len(), unit, block.len()), pre) {
-        (None, pre) => epilogue_block(block, bias, pre, act),
-        (Some(at), None) => {
-            let (b0, b1) = block.split_at_mut(at);
-            rayon::join(|| epilogue_block(b0, bias, None, act), || epilogue_block(b1, bias, None, act));
+    match halfway(block.len(), unit, block.len()) {
+        None => epilogue_block(block, bias, pre, act),
+        Some(at) => {
+            let ((b0, b1), (p0, p1)) = (block.split_at_mut(at), split_optional(pre, at));
+            rayon::join(|| epilogue_block(b0, bias, p0, act), || epilogue_block(b1, bias, p1, act));
         }
-        (Some(at), Some(pre)) => {
-            let ((b0, b1), (p0, p1)) = (block.split_at_mut(at), pre.split_at_mut(at));
-            rayon::join(|| epilogue_block(b0, bias, Some(p0), act), || epilogue_block(b1, bias, Some(p1), act));
-        }
+    }
+}
+
+/// `split_at_mut` of an optional output (the saved pre-activation).
+fn split_optional(s: Option<&mut [f32]>, at: usize) -> (Option<&mut [f32]>, Option<&mut [f32]>) {
+    match s.map(|s| s.split_at_mut(at)) {
+        Some((lo, hi)) => (Some(lo), Some(hi)),
+        None => (None, None),
     }
 }
 

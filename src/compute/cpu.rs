@@ -497,11 +497,11 @@ impl Worker {
                 };
                 let (ps, ms, vs, g) = (&mut ps[..len], &mut ms[..len], &mut vs[..len], &g[..len]);
                 match halfway(len, 1, len) {
-                    None => update(ps, ms, vs, g),
+                    None => wide(|| update(ps, ms, vs, g)),
                     Some(at) => {
                         let ((p0, p1), (m0, m1), (v0, v1)) =
                             (ps.split_at_mut(at), ms.split_at_mut(at), vs.split_at_mut(at));
-                        rayon::join(|| update(p0, m0, v0, &g[..at]), || update(p1, m1, v1, &g[at..]));
+                        rayon::join(|| wide(|| update(p0, m0, v0, &g[..at])), || wide(|| update(p1, m1, v1, &g[at..])));
                     }
                 }
                 self.put(param, p_out);
@@ -774,12 +774,24 @@ fn halfway(len: usize, unit: usize, work: usize) -> Option<usize> {
 /// computed the same way either way.
 fn in_halves<T: Send>(out: &mut [T], unit: usize, work: usize, f: impl Fn(&mut [T], usize) + Sync) {
     match halfway(out.len(), unit, work) {
-        None => f(out, 0),
+        None => wide(|| f(out, 0)),
         Some(at) => {
             let (lo, hi) = out.split_at_mut(at);
-            rayon::join(|| f(lo, 0), || f(hi, at));
+            rayon::join(|| wide(|| f(lo, 0)), || wide(|| f(hi, at)));
         }
     }
+}
+
+/// Runs `f` compiled for AVX2 and FMA when the CPU has them (pulp's runtime dispatch), so that its
+/// loops vectorise eight values wide. The arithmetic is the same: Rust fuses or reorders nothing
+/// on its own.
+#[inline(always)]
+fn wide<R>(f: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(simd) = pulp::x86::V3::try_new() {
+        return simd.vectorize(f);
+    }
+    f()
 }
 
 fn unary_into(ys: &mut [f32], xs: &[f32], op: UnaryOp, p0: f32, p1: f32, accumulate: bool) {

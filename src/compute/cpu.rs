@@ -678,6 +678,7 @@ pub(crate) const L2_EPS: f32 = 1e-12;
 /// The outputs `start..start + ys.len()` of a reduction over the middle axis of x (outer, n, inner).
 /// Whole row segments at a time (contiguous, vectorised) rather than one strided column per output:
 /// each output still combines k = 0, 1, … in order, so results are unchanged.
+#[inline(always)]
 fn reduce_outputs(xs: &[f32], ys: &mut [f32], start: usize, n: usize, inner: usize, op: ReduceOp, accumulate: bool) {
     let mut acc = Vec::with_capacity(inner.min(ys.len()));
     let mut done = 0;
@@ -698,6 +699,7 @@ fn reduce_outputs(xs: &[f32], ys: &mut [f32], start: usize, n: usize, inner: usi
 }
 
 /// `acc[j] = op(acc[j], row[j])`, one loop per op so each vectorises.
+#[inline(always)]
 fn combine_row(acc: &mut [f32], row: &[f32], op: ReduceOp) {
     match op {
         ReduceOp::Sum | ReduceOp::Mean => acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v),
@@ -749,6 +751,26 @@ impl BroadcastIndex {
 fn map2(ys: &mut [f32], a: &[f32], b: &[f32], accumulate: bool, f: impl Fn(f32, f32) -> f32 + Sync) {
     in_halves(ys, 1, ys.len(), |ys, start| {
         let (a, b) = (&a[start..start + ys.len()], &b[start..start + ys.len()]);
+        pulp::Arch::new().dispatch(Map2 { ys, a, b, accumulate, f: &f })
+    });
+}
+
+/// One part of `map2` as a pulp operation, so that its loops are compiled into the AVX2+FMA code
+/// whatever `f` inlines to (see `EpilogueBlock`).
+struct Map2<'a, F> {
+    ys: &'a mut [f32],
+    a: &'a [f32],
+    b: &'a [f32],
+    accumulate: bool,
+    f: &'a F,
+}
+
+impl<F: Fn(f32, f32) -> f32> pulp::WithSimd for Map2<'_, F> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let Map2 { ys, a, b, accumulate, f } = self;
         if accumulate {
             for ((y, &a), &b) in ys.iter_mut().zip(a).zip(b) {
                 *y += f(a, b);
@@ -758,7 +780,7 @@ fn map2(ys: &mut [f32], a: &[f32], b: &[f32], accumulate: bool, f: impl Fn(f32, 
                 *y = f(a, b);
             }
         }
-    });
+    }
 }
 
 /// Element-wise work over at least this many values runs as two halves on rayon's pool.
@@ -785,8 +807,9 @@ fn in_halves<T: Send>(out: &mut [T], unit: usize, work: usize, f: impl Fn(&mut [
 }
 
 /// Runs `f` compiled for AVX2 and FMA when the CPU has them (pulp's runtime dispatch), so that its
-/// loops vectorise eight values wide. The arithmetic is the same: Rust fuses or reorders nothing
-/// on its own.
+/// loops vectorise eight values wide; what `f` calls gets that code only where it is inlined into
+/// `f` (hence `#[inline(always)]` on the passes' helpers). The arithmetic is the same: Rust fuses
+/// or reorders nothing on its own.
 #[inline(always)]
 fn wide<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
@@ -846,8 +869,38 @@ fn binary_into(
 }
 
 /// σ(x) = 1/(1 + e^{−x}), as the shaders compute it.
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    1.0 / (1.0 + exp(-x))
+}
+
+/// e^x without a libm call, so that the loops over swish and σ vectorise (a call per value was a
+/// third of a dynamics rollout's time). Cephes' `expf`: x = n·ln 2 + r with |r| ≤ ln 2 / 2, a
+/// degree-6 polynomial for e^r, and 2ⁿ built from exponent bits. Within 1 ulp of e^x (the unit test
+/// checks it against f64), 0 below the smallest normal result, +inf above f32::MAX, NaN for NaN.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    // Adding 1.5·2²³ rounds x·log₂e to the nearest integer n and leaves n in the low mantissa
+    // bits, so that n is read with integer arithmetic (no float-to-int conversion, which would
+    // not vectorise).
+    const ROUND: f32 = 12_582_912.0;
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let k = (shifted.to_bits() as i32 - ROUND.to_bits() as i32).clamp(-127, 128);
+    // ln 2 = C1 + C2 with C1 short enough that n·C1 is exact.
+    let r = (x - n * 0.693_359_4) - n * -2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65) * r
+        + 0.5;
+    // 2ⁿ as 2^⌊n/2⌋ · 2^⌈n/2⌉: both factors stay normal over the whole range.
+    let power = |k: i32| f32::from_bits(((k + 127) as u32) << 23);
+    let e = (p * (r * r) + r + 1.0) * power(k >> 1) * power(k - (k >> 1));
+    if x > 88.722_83 {
+        f32::INFINITY
+    } else if x < -87.336_55 {
+        0.0
+    } else {
+        e
+    }
 }
 
 fn softplus(x: f32) -> f32 {
@@ -865,6 +918,7 @@ fn row_norm(row: &[f32]) -> f32 {
 }
 
 /// act'(·) from what `ActivationBackward` is given: the pre-activation for swish, else the output.
+#[inline(always)]
 fn activation_derivative(act: Activation, saved: f32) -> f32 {
     match act {
         Activation::Identity => 1.0,
@@ -1153,10 +1207,13 @@ fn epilogue(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&
         None => 1,
     };
     match halfway(block.len(), unit, block.len()) {
-        None => epilogue_block(block, bias, pre, act),
+        None => EpilogueBlock { block, bias, pre, act }.run(),
         Some(at) => {
             let ((b0, b1), (p0, p1)) = (block.split_at_mut(at), split_optional(pre, at));
-            rayon::join(|| epilogue_block(b0, bias, p0, act), || epilogue_block(b1, bias, p1, act));
+            rayon::join(
+                || EpilogueBlock { block: b0, bias, pre: p0, act }.run(),
+                || EpilogueBlock { block: b1, bias, pre: p1, act }.run(),
+            );
         }
     }
 }
@@ -1169,8 +1226,34 @@ fn split_optional(s: Option<&mut [f32]>, at: usize) -> (Option<&mut [f32]>, Opti
     }
 }
 
+/// One thread's part of `epilogue`, as a pulp operation: its `with_simd` and everything below it
+/// are `#[inline(always)]`, so all of it is compiled into the AVX2+FMA code (a closure given to
+/// `wide` is inlined only when the compiler finds it small, and this one is not).
+struct EpilogueBlock<'a> {
+    block: &'a mut [f32],
+    bias: Option<(&'a [f32], BiasLayout)>,
+    pre: Option<&'a mut [f32]>,
+    act: Activation,
+}
+
+impl EpilogueBlock<'_> {
+    fn run(self) {
+        pulp::Arch::new().dispatch(self)
+    }
+}
+
+impl pulp::WithSimd for EpilogueBlock<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        epilogue_block(self.block, self.bias, self.pre, self.act)
+    }
+}
+
 /// One thread's part of `epilogue`. The activation is a type parameter of `epilogue_with`, so each
-/// loop is specialised and the cheap ones vectorise.
+/// loop is specialised and vectorises (inlined into `wide`'s AVX2 code).
+#[inline(always)]
 fn epilogue_block(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&mut [f32]>, act: Activation) {
     match act {
         Activation::Identity => epilogue_with(block, bias, pre, |v| v),
@@ -1180,6 +1263,7 @@ fn epilogue_block(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Op
     }
 }
 
+#[inline(always)]
 fn epilogue_with(
     block: &mut [f32],
     bias: Option<(&[f32], BiasLayout)>,
@@ -1364,4 +1448,28 @@ impl ConvDims {
 /// Sets `v` to `len` elements, keeping its allocation (the contents are overwritten by the caller).
 fn resize(v: &mut Vec<f32>, len: usize) {
     v.resize(len, 0.0);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_within_one_ulp_of_f64() {
+        let mut worst = 0.0f64;
+        let mut x = -87.3f32;
+        while x < 88.7 {
+            let (got, want) = (exp(x) as f64, (x as f64).exp());
+            let ulp = (want as f32).next_up() as f64 - want as f32 as f64;
+            worst = worst.max((got - want).abs() / ulp);
+            x += 1.37e-4;
+        }
+        assert!(worst <= 1.0, "exp is {worst} ulp off");
+        assert_eq!(exp(0.0), 1.0);
+        assert_eq!(exp(89.0), f32::INFINITY);
+        assert_eq!(exp(f32::INFINITY), f32::INFINITY);
+        assert_eq!(exp(-88.0), 0.0);
+        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+        assert!(exp(f32::NAN).is_nan());
+    }
 }

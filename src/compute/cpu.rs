@@ -18,8 +18,9 @@
 //! into two groups of kernels that share no buffer either writes (`schedule.rs`) runs the groups
 //! side by side, the second on the other worker with its buffers moved into that worker's table;
 //! each kernel still sees exactly the inputs it sees in program order.
-//! Those passes and Adam are compiled a second time for AVX2+FMA and chosen at run time (`wide`):
-//! the same arithmetic, eight values per instruction.
+//! Those passes and Adam are compiled a second time for AVX2+FMA and chosen at run time (`wide`,
+//! `EpilogueBlock`, `Map2`): the same arithmetic, eight values per instruction. σ and swish use
+//! an inline e^x (`exp`) so that their loops vectorise too.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};

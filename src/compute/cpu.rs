@@ -1223,7 +1223,7 @@ impl pulp::WithSimd for EpilogueBlock<'_> {
 }
 
 /// One thread's part of `epilogue`. The activation is a type parameter of `epilogue_with`, so each
-/// loop is specialised and vectorises (inlined into `wide`'s AVX2 code).
+/// loop is specialised and vectorises (inlined into `EpilogueBlock`'s AVX2 code).
 #[inline(always)]
 fn epilogue_block(block: &mut [f32], bias: Option<(&[f32], BiasLayout)>, pre: Option<&mut [f32]>, act: Activation) {
     match act {

@@ -678,7 +678,6 @@ pub(crate) const L2_EPS: f32 = 1e-12;
 /// The outputs `start..start + ys.len()` of a reduction over the middle axis of x (outer, n, inner).
 /// Whole row segments at a time (contiguous, vectorised) rather than one strided column per output:
 /// each output still combines k = 0, 1, … in order, so results are unchanged.
-#[inline(always)]
 fn reduce_outputs(xs: &[f32], ys: &mut [f32], start: usize, n: usize, inner: usize, op: ReduceOp, accumulate: bool) {
     let mut acc = Vec::with_capacity(inner.min(ys.len()));
     let mut done = 0;
@@ -699,7 +698,6 @@ fn reduce_outputs(xs: &[f32], ys: &mut [f32], start: usize, n: usize, inner: usi
 }
 
 /// `acc[j] = op(acc[j], row[j])`, one loop per op so each vectorises.
-#[inline(always)]
 fn combine_row(acc: &mut [f32], row: &[f32], op: ReduceOp) {
     match op {
         ReduceOp::Sum | ReduceOp::Mean => acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v),
@@ -807,9 +805,10 @@ fn in_halves<T: Send>(out: &mut [T], unit: usize, work: usize, f: impl Fn(&mut [
 }
 
 /// Runs `f` compiled for AVX2 and FMA when the CPU has them (pulp's runtime dispatch), so that its
-/// loops vectorise eight values wide; what `f` calls gets that code only where it is inlined into
-/// `f` (hence `#[inline(always)]` on the passes' helpers). The arithmetic is the same: Rust fuses
-/// or reorders nothing on its own.
+/// loops vectorise eight values wide. That holds only where the compiler inlines `f` into the AVX2
+/// code: it does for Adam's update, not for the reductions' or the conv copies' closures (seen in
+/// `perf annotate`), which stay SSE2; the epilogue and `map2` are pulp operations instead, which
+/// always are. The arithmetic is the same: Rust fuses or reorders nothing on its own.
 #[inline(always)]
 fn wide<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
@@ -869,7 +868,6 @@ fn binary_into(
 }
 
 /// σ(x) = 1/(1 + e^{−x}), as the shaders compute it.
-#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
@@ -889,7 +887,6 @@ fn row_norm(row: &[f32]) -> f32 {
 }
 
 /// act'(·) from what `ActivationBackward` is given: the pre-activation for swish, else the output.
-#[inline(always)]
 fn activation_derivative(act: Activation, saved: f32) -> f32 {
     match act {
         Activation::Identity => 1.0,

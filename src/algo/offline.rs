@@ -416,19 +416,26 @@ impl Checkpointable for Offline {
     }
 }
 
-/// Rollout actions from the policy being trained (`train.uniform_rollout = false`).
-struct PolicyActions<'a>(&'a mut Combo);
+/// Rollout actions from the policy being trained (`train.uniform_rollout = false`), acted in
+/// pieces of the model's rollout chunk (at most the rollout batch) so that shrinking row counts
+/// reuse one acting program.
+struct PolicyActions<'a> {
+    combo: &'a mut Combo,
+    piece: usize,
+}
 
 impl ActionSource for PolicyActions<'_> {
     fn actions(&mut self, device: &mut Device, obs: &[f32], _rows: usize) -> Result<Vec<f32>> {
-        self.0.act(device, obs, false)
+        let combo = &mut *self.combo;
+        combo.acting.act_in_pieces(device, &combo.nets.actor, obs, false, self.piece)
     }
 }
 
 impl Offline {
     /// Fills the model buffer with one rollout from random dataset states.
     fn rollout(&mut self, config: &TrainSection) -> Result<()> {
-        let mut policy = PolicyActions(&mut self.combo);
+        let piece = self.dynamics.config.rollout_chunk.min(config.rollout_batch);
+        let mut policy = PolicyActions { combo: &mut self.combo, piece };
         let actions: &mut dyn ActionSource = if config.uniform_rollout { &mut self.actions } else { &mut policy };
         let (transitions, _) = self.dynamics.rollout(
             &mut self.device,

@@ -611,6 +611,34 @@ impl Acting {
         }
     }
 
+    /// Actions for any number of rows, acted `piece` rows per program run (the last piece padded
+    /// with zero rows whose actions are dropped): one program set however the row count varies, as
+    /// model rollouts need (their rows shrink as rollouts terminate).
+    pub fn act_in_pieces(
+        &mut self,
+        device: &mut Device,
+        actor: &Actor,
+        obs: &[f32],
+        deterministic: bool,
+        piece: usize,
+    ) -> Result<Vec<f32>> {
+        let o = actor.mlp.d_in();
+        let mut padded = vec![0.0; piece * o];
+        let mut actions = Vec::with_capacity(obs.len() / o * actor.act_dim);
+        for part in obs.chunks(piece * o) {
+            padded[..part.len()].copy_from_slice(part);
+            padded[part.len()..].fill(0.0);
+            let acted = self.act(device, actor, &padded, deterministic)?;
+            actions.extend_from_slice(&acted[..part.len() / o * actor.act_dim]);
+        }
+        Ok(actions)
+    }
+
+    /// The row counts acting programs have been built for, in build order.
+    pub fn built_row_counts(&self) -> Vec<usize> {
+        self.by_rows.iter().map(|a| a.rows).collect()
+    }
+
     fn build(&self, device: &mut Device, actor: &Actor, rows: usize) -> Result<ActingRows> {
         let label = format!("{}{rows}", self.name);
         let obs = device.tensor(&format!("{label}.obs"), &[rows, actor.mlp.d_in()])?;

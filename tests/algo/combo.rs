@@ -303,6 +303,31 @@ fn restored_agent_continues_exactly() {
     assert!(d1.iter().all(|v| v.abs() < 1.0));
 }
 
+#[test]
+fn acting_in_pieces_reuses_one_program_and_gives_the_whole_batch_actions() {
+    let config = tiny_config();
+    let (o, a) = (config.obs_dim, config.act_dim);
+    let mut dev = Device::new(DeviceChoice::Cpu).unwrap();
+    let (real, model) = buffers(&mut dev, o, a);
+    let mut combo = Combo::new(&mut dev, "combo", config, &real, &model, 5).unwrap();
+    let mut stream = HostStream::new(2, "obs");
+    let obs: Vec<f32> = (0..7 * o).map(|_| stream.uniform(-1.0, 1.0)).collect();
+    let whole = combo.act(&mut dev, &obs, true).unwrap();
+    let (acting, actor) = (&mut combo.acting, &combo.nets.actor);
+    let pieced = acting.act_in_pieces(&mut dev, actor, &obs, true, 3).unwrap();
+    assert_eq!(pieced.len(), 7 * a, "one action per row, padding dropped");
+    for (k, (p, w)) in pieced.iter().zip(&whole).enumerate() {
+        assert!((p - w).abs() <= 1e-6, "value {k}: {p} in pieces, {w} whole");
+    }
+    // Fewer rows, as a rollout whose rows terminated: the 3-row program serves them.
+    for rows in [5, 2, 3] {
+        let sampled = acting.act_in_pieces(&mut dev, actor, &obs[..rows * o], false, 3).unwrap();
+        assert_eq!(sampled.len(), rows * a);
+        assert!(sampled.iter().all(|v| v.abs() < 1.0), "{sampled:?}");
+    }
+    assert_eq!(acting.built_row_counts(), vec![7, 3], "only the whole batch and one piece size built");
+}
+
 // -------------------------------------------------------------------------------------------------
 // Learning: a one-step bandit with dataset actions near the optimum
 // -------------------------------------------------------------------------------------------------

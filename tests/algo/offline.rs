@@ -82,6 +82,20 @@ fn offline_writes_its_artifacts_resumes_exactly_and_reuses_a_model() {
 }
 
 #[test]
+fn policy_action_rollouts_run_to_the_end() {
+    let dir = scratch("offline-policy-rollouts");
+    dataset(&dir);
+    let cfg = config(&dir);
+    let run = dir.join("run");
+    let sets = ["train.uniform_rollout=false", "train.epochs=2", "dynamics.max_epochs=1"];
+    let extra: Vec<&str> = sets.iter().flat_map(|s| ["--set", *s]).collect();
+    let out = offline(&cfg, &run, &extra);
+    assert_exit(&out, 0);
+    let eval = std::fs::read_to_string(run.join("eval.csv")).unwrap();
+    assert_eq!(eval.lines().count(), 1 + 2 * 2, "two evaluations of two episodes:\n{eval}");
+}
+
+#[test]
 fn a_missing_dataset_names_the_files_and_the_fix() {
     let dir = scratch("offline-missing");
     let out = offline(&config(&dir), &dir.join("run"), &[]);

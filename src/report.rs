@@ -1,6 +1,7 @@
 //! What a ReLCE run reports, read back from its `eval.csv`: the score table (the offline policy
-//! alone at step 0 against ReLCE at its last evaluation, both under the run's perturbations) and
-//! the learning curve with the offline score as a reference line.
+//! alone at step 0 against ReLCE at its last evaluation, both under the run's perturbations, and
+//! ReLCE's score at every evaluation, so that a dip before the end shows) and the learning curve
+//! with the offline score as a reference line.
 
 use std::path::{Path, PathBuf};
 
@@ -47,9 +48,22 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
     let mut text = format!("\nnormalised score under perturbation `{perturbation}`:\n");
     text.push_str(&line("offline policy (COMBO)", offline));
     text.push_str(&line("ReLCE", last));
+    let curve: Vec<String> =
+        scores.iter().filter(|s| s.step > 0).map(|s| format!("{} {:.1}", steps(s.step), s.mean)).collect();
+    if !curve.is_empty() {
+        text.push_str("  ReLCE at each evaluation (step score):\n");
+        for row in curve.chunks(10) {
+            text.push_str(&format!("    {}\n", row.join(", ")));
+        }
+    }
     let stem = dir.join(LEARNING_CURVE);
     text.push_str(&format!("plots: {}.png (and .svg)\n", stem.display()));
     Ok(text)
+}
+
+/// A step count as the table prints it: `25k` for whole thousands.
+fn steps(step: u64) -> String {
+    if step.is_multiple_of(1000) { format!("{}k", step / 1000) } else { step.to_string() }
 }
 
 /// Stem of the learning-curve plot in the run directory.

@@ -215,6 +215,24 @@ fn the_tiny_quickstart_runs_every_stage_on_the_software_adapter_and_writes_every
         assert!(line.contains('±') && line.contains("episodes"), "{line}");
     }
     assert!(err.contains("ReLCE") && !err.contains("not evaluated"), "{err}");
+    let evaluations: Vec<u64> = std::fs::read_to_string(relce.dir.join("eval.csv"))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').next().unwrap().parse().unwrap())
+        .filter(|&s| s > 0)
+        .collect();
+    // The list under its heading (one line here: fewer than ten evaluations).
+    let curve = err.lines().skip_while(|l| !l.contains("ReLCE at each evaluation")).nth(1);
+    let curve = curve.unwrap_or_else(|| panic!("no evaluation list:\n{err}"));
+    let step = |p: &str| -> u64 {
+        let p = p.trim().split(' ').next().unwrap();
+        p.strip_suffix('k').map_or_else(|| p.parse().unwrap(), |k| k.parse::<u64>().unwrap() * 1000)
+    };
+    let listed: Vec<u64> = curve.split(", ").map(step).collect();
+    let mut expected = evaluations;
+    expected.dedup();
+    assert_eq!(listed, expected, "every evaluation after step 0 in step order: {curve}");
 
     // The evaluation artifacts, on the same adapter, through the pipeline directory.
     for extra in [&["--sweep", "mass", "--episodes", "1"][..], &["--predict"][..]] {

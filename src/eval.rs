@@ -1,9 +1,9 @@
 //! `relce-gpu eval`: what a trained ReLCE run does beyond its training distribution.
 //!
 //! - Sweeps (SPEC decision 5): one factor (mass, damping, sliding friction, foot length) set to each
-//!   value of a grid while the others stay nominal; N deterministic episodes per value for ReLCE and
-//!   for the offline policy alone; `ood_<factor>.csv` and one box plot per policy with the training
-//!   range shaded.
+//!   value of a grid (or of the user's list) while the others stay nominal; N deterministic episodes
+//!   per value for ReLCE and for the offline policy alone; `ood_<factor>.csv` and one box plot per
+//!   policy with the training range shaded.
 //! - Under the run's own perturbations: N deterministic episodes of each policy, by mass and damping
 //!   ratio (`perturbed.csv` and a table).
 //! - Predictions: one perturbed episode of ReLCE; from step H on, every 10 steps, the decoder rolls
@@ -55,10 +55,26 @@ fn perturbation(factor: &str, value: f64) -> Perturbation {
     p
 }
 
-/// Runs the sweep of `factor` with `episodes` per value and policy; returns the files written.
-pub fn sweep(dir: &Path, device: Option<DeviceChoice>, factor: &str, episodes: usize) -> Result<Vec<PathBuf>> {
+/// A sweep value as its axis label: two decimals, or as many as it needs (0.125).
+fn value_label(value: f64) -> String {
+    let short = format!("{value:.2}");
+    if short.parse::<f64>() == Ok(value) { short } else { value.to_string() }
+}
+
+/// Runs the sweep of `factor` over `values` (the factor's [`grid`] when `None`) with `episodes` per
+/// value and policy; returns the files written.
+pub fn sweep(
+    dir: &Path,
+    device: Option<DeviceChoice>,
+    factor: &str,
+    values: Option<&[f64]>,
+    episodes: usize,
+) -> Result<Vec<PathBuf>> {
     if !FACTORS.contains(&factor) {
         return Err(Error::Input(format!("--sweep `{factor}`: expected one of {}", FACTORS.join(", "))));
+    }
+    if let Some(v) = values.and_then(|v| v.iter().find(|v| !(v.is_finite() && **v > 0.0))) {
+        return Err(Error::Input(format!("--values: {v} is not a finite positive scale")));
     }
     let (config, mut job) = Relce::open_run(dir, device)?;
     let task = job.task;
@@ -66,7 +82,18 @@ pub fn sweep(dir: &Path, device: Option<DeviceChoice>, factor: &str, episodes: u
         return Err(Error::Input(format!("--sweep foot: {} has no foot to lengthen", task.name())));
     }
     let (lo, hi) = training_range(factor, &config.env_config(task)?.perturbation);
-    let values = grid(factor);
+    // Ascending and distinct, so that the shaded training range is one run of boxes.
+    let mut values = values.map_or_else(|| grid(factor), <[f64]>::to_vec);
+    values.sort_by(f64::total_cmp);
+    values.dedup();
+    if values.iter().all(|&v| v >= lo - 1e-9 && v <= hi + 1e-9) {
+        eprintln!(
+            "note: every {factor} value swept lies inside the range the run trained under ({lo}–{hi}); \
+             pass --values (e.g. --values {},{}) to sweep outside it",
+            lo / 2.0,
+            hi * 2.0
+        );
+    }
     let seed = config.run.seed.wrapping_add(2_000_003);
     let mut csv = String::from("factor,value,policy,episode,return,normalized,length\n");
     let mut scores = [Vec::new(), Vec::new()];
@@ -84,7 +111,8 @@ pub fn sweep(dir: &Path, device: Option<DeviceChoice>, factor: &str, episodes: u
         }
         let mean = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
         eprintln!(
-            "{factor} {value:.2}: ReLCE {:.1}, offline {:.1} (mean normalised score, {episodes} episodes)",
+            "{factor} {}: ReLCE {:.1}, offline {:.1} (mean normalised score, {episodes} episodes)",
+            value_label(value),
             mean(scores[0].last().expect("pushed")),
             mean(scores[1].last().expect("pushed"))
         );
@@ -106,7 +134,7 @@ pub fn sweep(dir: &Path, device: Option<DeviceChoice>, factor: &str, episodes: u
             groups: values
                 .iter()
                 .zip(&scores[i])
-                .map(|(v, s)| BoxGroup { label: format!("{v:.2}"), values: s.clone() })
+                .map(|(&v, s)| BoxGroup { label: value_label(v), values: s.clone() })
                 .collect(),
             series_label: label.into(),
             marked: marked.clone(),

@@ -1,4 +1,4 @@
-//! `relce-gpu eval --run DIR [--sweep FACTOR] [--episodes N] [--predict]`: a trained ReLCE run's score
+//! `relce-gpu eval --run DIR [--sweep FACTOR [--values LIST]] [--episodes N] [--predict]`: a trained ReLCE run's score
 //! table (or, with `--episodes` alone, both policies re-evaluated under its perturbations),
 //! out-of-distribution sweeps and decoder predictions (computed in `crate::eval`).
 
@@ -18,6 +18,10 @@ pub struct EvalArgs {
     /// Sweep one factor out of the training distribution: mass, damping, friction or foot.
     #[arg(long, value_name = "FACTOR", value_parser = clap::builder::PossibleValuesParser::new(crate::eval::FACTORS))]
     sweep: Option<String>,
+    /// The scales to sweep, comma-separated (e.g. 0.1,0.2,5,10), instead of the default grid: 0.5 …
+    /// 1.5 by 0.1 (foot length 0.75 … 1.25 by 0.05).
+    #[arg(long, value_name = "LIST", value_delimiter = ',', requires = "sweep")]
+    values: Option<Vec<f64>>,
     /// Evaluation episodes per sweep value and policy; with neither --sweep nor --predict, evaluate
     /// both policies this many episodes under the run's own perturbations (`perturbed.csv`, by ratio).
     #[arg(long)]
@@ -51,7 +55,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
     }
     let mut written = Vec::new();
     if let Some(factor) = &args.sweep {
-        written.extend(crate::eval::sweep(&dir, args.device, factor, args.episodes.unwrap_or(100))?);
+        let episodes = args.episodes.unwrap_or(100);
+        written.extend(crate::eval::sweep(&dir, args.device, factor, args.values.as_deref(), episodes)?);
     }
     if args.predict {
         written.extend(crate::eval::predict(&dir, args.device)?);

@@ -492,6 +492,22 @@ fn check_eval(run: &Path) {
     }
     let svg = std::fs::read_to_string(run.join("ood_mass_relce.svg")).unwrap();
     assert!(svg.contains("in-distribution range") && svg.contains("mass scale"), "the training range is marked");
+    assert!(stderr(&out).contains("inside the range the run trained under (0.25–5)"), "{}", stderr(&out));
+
+    // The user's values, sorted and without repeats: one below the training range, one above.
+    let out = eval(run, &["--sweep", "mass", "--values", "10,0.1,10", "--episodes", "1"]);
+    assert_exit(&out, 0);
+    let (_, rows) = csv(&run.join("ood_mass.csv"));
+    let values: Vec<&str> = rows.iter().map(|r| r[1].as_str()).collect();
+    assert_eq!(values, ["0.1", "0.1", "10", "10"], "2 values × 2 policies × 1 episode");
+    assert!(!stderr(&out).contains("inside the range"), "{}", stderr(&out));
+    let svg = std::fs::read_to_string(run.join("ood_mass_relce.svg")).unwrap();
+    assert!(svg.contains("0.10") && svg.contains("10.00"), "both values label a box");
+    for bad in [&["--sweep", "mass", "--values", "0.5,-1"][..], &["--values", "0.5"][..]] {
+        let out = eval(run, bad);
+        assert_exit(&out, 2);
+        assert!(stderr(&out).contains("--values") || stderr(&out).contains("--sweep"), "{}", stderr(&out));
+    }
 
     let out = eval(run, &["--predict"]);
     assert_exit(&out, 0);

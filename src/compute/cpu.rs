@@ -19,7 +19,8 @@
 //! side by side, the second on the other worker with its buffers moved into that worker's table;
 //! each kernel still sees exactly the inputs it sees in program order.
 //! Those passes and Adam are compiled a second time for AVX2+FMA and chosen at run time (`wide`,
-//! `EpilogueBlock`, `Map2`): the same arithmetic, eight values per instruction.
+//! `EpilogueBlock`, `Map2`): the same arithmetic, eight values per instruction. σ and swish use
+//! an inline e^x (`exp`) so that their loops vectorise too.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -868,8 +869,38 @@ fn binary_into(
 }
 
 /// σ(x) = 1/(1 + e^{−x}), as the shaders compute it.
+#[inline(always)]
 fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+    1.0 / (1.0 + exp(-x))
+}
+
+/// e^x without a libm call, so that the loops over swish and σ vectorise (a call per value was a
+/// third of a dynamics rollout's time). Cephes' `expf`: x = n·ln 2 + r with |r| ≤ ln 2 / 2, a
+/// degree-6 polynomial for e^r, and 2ⁿ built from exponent bits. Within 1 ulp of e^x (the unit test
+/// checks it against f64), 0 below the smallest normal result, +inf above f32::MAX, NaN for NaN.
+#[inline(always)]
+fn exp(x: f32) -> f32 {
+    // Adding 1.5·2²³ rounds x·log₂e to the nearest integer n and leaves n in the low mantissa
+    // bits, so that n is read with integer arithmetic (no float-to-int conversion, which would
+    // not vectorise).
+    const ROUND: f32 = 12_582_912.0;
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
+    let k = (shifted.to_bits() as i32 - ROUND.to_bits() as i32).clamp(-127, 128);
+    // ln 2 = C1 + C2 with C1 short enough that n·C1 is exact.
+    let r = (x - n * 0.693_359_4) - n * -2.121_944_4e-4;
+    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 0.166_666_65) * r
+        + 0.5;
+    // 2ⁿ as 2^⌊n/2⌋ · 2^⌈n/2⌉: both factors stay normal over the whole range.
+    let power = |k: i32| f32::from_bits(((k + 127) as u32) << 23);
+    let e = (p * (r * r) + r + 1.0) * power(k >> 1) * power(k - (k >> 1));
+    if x > 88.722_83 {
+        f32::INFINITY
+    } else if x < -87.336_55 {
+        0.0
+    } else {
+        e
+    }
 }
 
 fn softplus(x: f32) -> f32 {
@@ -1053,13 +1084,30 @@ fn product(c: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f3
     }
 }
 
-/// One faer product on this thread. faer's AVX kernels return with the upper halves of the vector
-/// registers in use, and until they are cleared glibc's `expf` and `logf` run about 27× slower
-/// (measured on an AMD EPYC CI machine: 5 → 135 ns per call; on the AVX-512 Xeon an earlier
-/// measurement saw swish over the ensemble's activations go from 0.057 s to 2.9 s), so every
-/// product ends with `vzeroupper`.
-fn faer_product(c: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
-    matmul_into(c, beta, a, b, 1.0, Par::Seq);
+/// Depth pieces of a deep product with a wide output: a weight gradient over many rows.
+const DEPTH_PIECE: usize = 128;
+
+/// One faer product on this thread. A product deeper than 4·`DEPTH_PIECE` whose output is at least
+/// 64 × 64 accumulates `DEPTH_PIECE`-deep pieces: faer runs such a product about 20 % slower whole
+/// (COMBO's critic weight gradients over 3840 rows, 256 × 3840 × 256: 61 → 75 GFLOP/s on one
+/// thread, 120 → 148 on both of this 2-core AMD EPYC; thinner outputs, such as the encoder's conv
+/// weight gradients, lose by it). The pieces depend only on the shape.
+///
+/// faer's AVX kernels return with the upper halves of the vector registers in use, and until they
+/// are cleared glibc's `expf` and `logf` run about 27× slower (measured on an AMD EPYC CI machine:
+/// 5 → 135 ns per call; on the AVX-512 Xeon an earlier measurement saw swish over the ensemble's
+/// activations go from 0.057 s to 2.9 s), so every product ends with `vzeroupper`.
+fn faer_product(mut c: MatMut<'_, f32>, beta: Accum, a: MatRef<'_, f32>, b: MatRef<'_, f32>) {
+    let depth = a.ncols();
+    if depth > 4 * DEPTH_PIECE && c.nrows() >= 64 && c.ncols() >= 64 {
+        for start in (0..depth).step_by(DEPTH_PIECE) {
+            let len = DEPTH_PIECE.min(depth - start);
+            let beta = if start == 0 { beta } else { Accum::Add };
+            matmul_into(c.as_mut(), beta, a.subcols(start, len), b.subrows(start, len), 1.0, Par::Seq);
+        }
+    } else {
+        matmul_into(c, beta, a, b, 1.0, Par::Seq);
+    }
     #[cfg(target_arch = "x86_64")]
     if let Some(avx) = pulp::core_arch::x86::Avx::try_new() {
         avx._mm256_zeroupper();
@@ -1416,4 +1464,28 @@ impl ConvDims {
 /// Sets `v` to `len` elements, keeping its allocation (the contents are overwritten by the caller).
 fn resize(v: &mut Vec<f32>, len: usize) {
     v.resize(len, 0.0);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn exp_is_within_one_ulp_of_f64() {
+        let mut worst = 0.0f64;
+        let mut x = -87.3f32;
+        while x < 88.7 {
+            let (got, want) = (exp(x) as f64, (x as f64).exp());
+            let ulp = (want as f32).next_up() as f64 - want as f32 as f64;
+            worst = worst.max((got - want).abs() / ulp);
+            x += 1.37e-4;
+        }
+        assert!(worst <= 1.0, "exp is {worst} ulp off");
+        assert_eq!(exp(0.0), 1.0);
+        assert_eq!(exp(89.0), f32::INFINITY);
+        assert_eq!(exp(f32::INFINITY), f32::INFINITY);
+        assert_eq!(exp(-88.0), 0.0);
+        assert_eq!(exp(f32::NEG_INFINITY), 0.0);
+        assert!(exp(f32::NAN).is_nan());
+    }
 }

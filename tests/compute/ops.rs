@@ -99,6 +99,39 @@ fn linear_without_bias(choice: DeviceChoice) {
     linear_case(choice, 3, 3, 21, 13, 8, false, Activation::Tanh);
 }
 
+/// A weight gradient over more rows than the CPU backend multiplies at once (it accumulates
+/// 128-row pieces when the output is at least 64 × 64 after its two-thread split), accumulated onto
+/// a filled dW, against Σ_r x·g in f64: E = 1 (split in two row halves) and E = 2 (one member per
+/// thread), 1100 rows (not a multiple of 128).
+fn linear_weight_gradient_over_many_rows(choice: DeviceChoice) {
+    let (bsz, i, o) = (1100, 140, 66);
+    for e in [1, 2] {
+        let name = format!("dw E={e} {bsz}x{i}->{o}");
+        let mut s = stream(&name);
+        let x = random(&mut s, e * bsz * i, -1.0, 1.0);
+        let g = random(&mut s, e * bsz * o, -1.0, 1.0);
+        let before = random(&mut s, e * i * o, -1.0, 1.0);
+        let mut dev = device(choice);
+        let xt = upload(&mut dev, "x", &[e, bsz, i], &x);
+        let gt = upload(&mut dev, "g", &[e, bsz, o], &g);
+        let dw = upload(&mut dev, "dw", &[e, i, o], &before);
+        let program = dev.program("dw", |p| p.linear_backward_weight(xt, gt, dw, true)).unwrap();
+        dev.run(&program).unwrap();
+        let mut want = before.clone();
+        for m in 0..e {
+            for r in 0..bsz {
+                let (xr, gr) = (&x[(m * bsz + r) * i..][..i], &g[(m * bsz + r) * o..][..o]);
+                for (a, xa) in xr.iter().enumerate() {
+                    let out = &mut want[(m * i + a) * o..][..o];
+                    out.iter_mut().zip(gr).for_each(|(w, gb)| *w += xa * gb);
+                }
+            }
+        }
+        // A sum of 1100 products of magnitude ≤ 1: f32 accumulation error grows with the depth.
+        assert_close(&name, &read(&mut dev, dw), &want, Tolerance { abs: 1e-3, rel: 1e-4 });
+    }
+}
+
 fn linear_large_values(choice: DeviceChoice) {
     // ±1e4 inputs: the forward must keep relative accuracy far from unit scale.
     let mut s = stream("large");
@@ -664,6 +697,7 @@ on_every_backend!(
     random_index_below_device_count,
     linear_every_activation,
     linear_ensemble,
+    linear_weight_gradient_over_many_rows,
     linear_broadcast_input,
     linear_without_bias,
     linear_large_values,

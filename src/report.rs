@@ -1,13 +1,13 @@
 //! What a ReLCE run reports, read back from its `eval.csv`: the score table (the offline policy
-//! alone at step 0 against ReLCE at its last evaluation, both under the run's perturbations, and
-//! ReLCE's score at every evaluation, so that a dip before the end shows) and the learning curve
-//! with the offline score as a reference line.
+//! alone at step 0 against ReLCE at its last evaluation, both under the run's perturbations, by
+//! mass and damping ratio where those vary, and ReLCE's score at every evaluation, so that a dip
+//! before the end shows) and the learning curve with the offline score as a reference line.
 
 use std::path::{Path, PathBuf};
 
 use crate::Result;
 use crate::plot::{HLine, LineChart, Series, line_chart};
-use crate::run::log::{EVAL_CSV, read_eval_csv};
+use crate::run::log::{EVAL_CSV, EvalEpisode, read_eval_csv};
 
 /// The normalised scores of one evaluation: mean, sample std and count of its episodes.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -48,6 +48,16 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
     let mut text = format!("\nnormalised score under perturbation `{perturbation}`:\n");
     text.push_str(&line("offline policy (COMBO)", offline));
     text.push_str(&line("ReLCE", last));
+    if let Some(last) = last {
+        let rows = read_eval_csv(&dir.join(EVAL_CSV))?;
+        let at = |step: u64| -> Vec<&EvalEpisode> { rows.iter().filter(|r| r.0 == step).map(|r| &r.1).collect() };
+        let (first, final_rows) = (at(0), at(last.step));
+        let mass = |e: &EvalEpisode| e.mass_ratio;
+        let damping = |e: &EvalEpisode| e.damping_ratio;
+        for (factor, ratio) in [("mass", &mass as &dyn Fn(&EvalEpisode) -> Option<f64>), ("damping", &damping)] {
+            text.push_str(&by_ratio(factor, ratio, &first, &final_rows));
+        }
+    }
     let curve: Vec<String> =
         scores.iter().filter(|s| s.step > 0).map(|s| format!("{} {:.1}", steps(s.step), s.mean)).collect();
     if !curve.is_empty() {
@@ -59,6 +69,36 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
     let stem = dir.join(LEARNING_CURVE);
     text.push_str(&format!("plots: {}.png (and .svg)\n", stem.display()));
     Ok(text)
+}
+
+/// The mean score of the offline policy (step 0) and of ReLCE (its last evaluation) at each value
+/// of one perturbation ratio, with ReLCE's episode count; empty when the ratio takes one value or
+/// none at the last evaluation.
+fn by_ratio(
+    factor: &str,
+    ratio: &dyn Fn(&EvalEpisode) -> Option<f64>,
+    offline: &[&EvalEpisode],
+    relce: &[&EvalEpisode],
+) -> String {
+    let mut values: Vec<f64> = relce.iter().filter_map(|e| ratio(e)).collect();
+    values.sort_by(f64::total_cmp);
+    values.dedup();
+    if values.len() < 2 {
+        return String::new();
+    }
+    let mean = |episodes: &[&EvalEpisode], value: f64| -> Option<(f64, usize)> {
+        let scores: Vec<f64> =
+            episodes.iter().filter(|e| ratio(e) == Some(value)).map(|e| e.normalized.unwrap_or(e.ret)).collect();
+        (!scores.is_empty()).then(|| (scores.iter().sum::<f64>() / scores.len() as f64, scores.len()))
+    };
+    let mut text =
+        format!("  {:<23} {:>8} {:>8} {:>9}\n", format!("by {factor} ratio"), "offline", "ReLCE", "episodes");
+    for value in values {
+        let offline = mean(offline, value).map_or("–".to_string(), |(m, _)| format!("{m:.1}"));
+        let (relce, n) = mean(relce, value).expect("a value of these episodes");
+        text.push_str(&format!("    ×{value:<20} {offline:>8} {relce:>8.1} {n:>9}\n"));
+    }
+    text
 }
 
 /// A step count as the table prints it: `25k` for whole thousands.

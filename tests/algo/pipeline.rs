@@ -408,3 +408,34 @@ fn bad_pipeline_files_exit_2_naming_the_file_and_key_before_any_stage_runs() {
         assert_untouched(&root, &listing, &format!("case {name}"));
     }
 }
+
+/// The score table of a hand-written `eval.csv`: the offline policy at step 0 and ReLCE at its last
+/// evaluation, by mass ratio (two values); no damping block (one value); every evaluation listed.
+#[test]
+fn score_table_breaks_the_scores_down_by_mass_ratio() {
+    let dir = scratch("score-table");
+    let rows = [
+        "0,0,100,100,10,0.25,1,",
+        "0,1,50,50,5,1,1,",
+        "0,2,70,70,7,1,1,",
+        "5000,0,1000,1000,100,0.25,1,",
+        "5000,1,1000,1000,100,1,1,",
+        "5000,2,1000,1000,100,1,1,",
+        "10000,0,200,200,20,0.25,1,",
+        "10000,1,1000,1000,100,1,1,",
+        "10000,2,800,800,80,1,1,",
+    ];
+    let header = "step,episode,return,length,normalized,mass_ratio,damping_ratio,seed";
+    std::fs::write(dir.join("eval.csv"), format!("{header}\n{}\n", rows.join("\n"))).unwrap();
+    let table = relce_gpu::report::score_table(&dir, "random").unwrap();
+    let lines: Vec<&str> = table.lines().map(str::trim).collect();
+    let after = |label: &str| lines.iter().position(|l| l.starts_with(label)).unwrap_or_else(|| panic!("{table}"));
+    let words = |i: usize| lines[i].split_whitespace().collect::<Vec<_>>();
+    assert_eq!(words(after("offline policy"))[3..6], ["7.3", "±", "2.5"], "{table}");
+    assert_eq!(words(after("ReLCE "))[1..4], ["66.7", "±", "41.6"], "{table}");
+    let block = after("by mass ratio");
+    assert_eq!(words(block + 1), ["×0.25", "10.0", "20.0", "1"], "{table}");
+    assert_eq!(words(block + 2), ["×1", "6.0", "90.0", "2"], "{table}");
+    assert!(!table.contains("by damping ratio"), "{table}");
+    assert_eq!(lines[after("ReLCE at each evaluation") + 1], "5k 100.0, 10k 66.7", "{table}");
+}

@@ -52,9 +52,9 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
         let rows = read_eval_csv(&dir.join(EVAL_CSV))?;
         let at = |step: u64| -> Vec<&EvalEpisode> { rows.iter().filter(|r| r.0 == step).map(|r| &r.1).collect() };
         let (first, final_rows) = (at(0), at(last.step));
-        let mass = |e: &EvalEpisode| e.mass_ratio;
-        let damping = |e: &EvalEpisode| e.damping_ratio;
-        for (factor, ratio) in [("mass", &mass as &dyn Fn(&EvalEpisode) -> Option<f64>), ("damping", &damping)] {
+        let ratios: [(&str, fn(&EvalEpisode) -> Option<f64>); 2] =
+            [("mass", |e| e.mass_ratio), ("damping", |e| e.damping_ratio)];
+        for (factor, ratio) in ratios {
             text.push_str(&by_ratio(factor, ratio, &first, &final_rows));
         }
     }
@@ -76,7 +76,7 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
 /// none at the last evaluation.
 fn by_ratio(
     factor: &str,
-    ratio: &dyn Fn(&EvalEpisode) -> Option<f64>,
+    ratio: fn(&EvalEpisode) -> Option<f64>,
     offline: &[&EvalEpisode],
     relce: &[&EvalEpisode],
 ) -> String {

@@ -1,6 +1,6 @@
-//! `relce-gpu eval --run DIR [--sweep FACTOR [--values LIST]] [--episodes N] [--predict]`: a trained ReLCE run's score
-//! table (or, with `--episodes` alone, both policies re-evaluated under its perturbations),
-//! out-of-distribution sweeps and decoder predictions (computed in `crate::eval`).
+//! `relce-gpu eval --run DIR [--sweep FACTOR [--values LIST]] [--episodes N] [--predict]`: a trained
+//! ReLCE run's score table (or, with `--episodes` alone, both policies re-evaluated under its
+//! perturbations), out-of-distribution sweeps and decoder predictions (computed in `crate::eval`).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;

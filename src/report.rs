@@ -52,8 +52,7 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
         let rows = read_eval_csv(&dir.join(EVAL_CSV))?;
         let at = |step: u64| -> Vec<&EvalEpisode> { rows.iter().filter(|r| r.0 == step).map(|r| &r.1).collect() };
         let (first, final_rows) = (at(0), at(last.step));
-        let ratios: [(&str, fn(&EvalEpisode) -> Option<f64>); 2] =
-            [("mass", |e| e.mass_ratio), ("damping", |e| e.damping_ratio)];
+        let ratios: [(&str, Ratio); 2] = [("mass", |e| e.mass_ratio), ("damping", |e| e.damping_ratio)];
         for (factor, ratio) in ratios {
             text.push_str(&by_ratio(factor, ratio, &first, &final_rows));
         }
@@ -71,15 +70,13 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
     Ok(text)
 }
 
+/// One perturbation ratio of an evaluation episode.
+type Ratio = fn(&EvalEpisode) -> Option<f64>;
+
 /// The mean score of the offline policy (step 0) and of ReLCE (its last evaluation) at each value
 /// of one perturbation ratio, with ReLCE's episode count; empty when the ratio takes one value or
 /// none at the last evaluation.
-fn by_ratio(
-    factor: &str,
-    ratio: fn(&EvalEpisode) -> Option<f64>,
-    offline: &[&EvalEpisode],
-    relce: &[&EvalEpisode],
-) -> String {
+fn by_ratio(factor: &str, ratio: Ratio, offline: &[&EvalEpisode], relce: &[&EvalEpisode]) -> String {
     let mut values: Vec<f64> = relce.iter().filter_map(|e| ratio(e)).collect();
     values.sort_by(f64::total_cmp);
     values.dedup();

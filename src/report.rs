@@ -18,25 +18,33 @@ pub struct Score {
     pub episodes: usize,
 }
 
-/// Every evaluation of the run at `dir`, in step order (the score is the D4RL-normalised one).
+/// An episode's score: the D4RL-normalised one, else its return.
+fn score(e: &EvalEpisode) -> f64 {
+    e.normalized.unwrap_or(e.ret)
+}
+
+/// Every evaluation of the run at `dir`, in step order.
 pub fn evaluations(dir: &Path) -> Result<Vec<Score>> {
-    let rows = read_eval_csv(&dir.join(EVAL_CSV))?;
-    let scores = rows
-        .chunk_by(|a, b| a.0 == b.0)
+    Ok(scores(&read_eval_csv(&dir.join(EVAL_CSV))?))
+}
+
+/// The evaluations among `eval.csv`'s rows, in step order.
+fn scores(rows: &[(u64, EvalEpisode)]) -> Vec<Score> {
+    rows.chunk_by(|a, b| a.0 == b.0)
         .map(|evaluation| {
-            let values: Vec<f64> = evaluation.iter().map(|(_, e)| e.normalized.unwrap_or(e.ret)).collect();
+            let values: Vec<f64> = evaluation.iter().map(|(_, e)| score(e)).collect();
             let n = values.len() as f64;
             let mean = values.iter().sum::<f64>() / n;
             let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
             Score { step: evaluation[0].0, mean, std: var.sqrt(), episodes: values.len() }
         })
-        .collect();
-    Ok(scores)
+        .collect()
 }
 
 /// The table printed at the end of `relce-gpu train`.
 pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
-    let scores = evaluations(dir)?;
+    let rows = read_eval_csv(&dir.join(EVAL_CSV))?;
+    let scores = scores(&rows);
     let line = |label: &str, s: Option<&Score>| match s {
         Some(s) => {
             format!("  {label:<24} {:>6.1} ± {:<5.1} (step {}, {} episodes)\n", s.mean, s.std, s.step, s.episodes)
@@ -49,7 +57,6 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
     text.push_str(&line("offline policy (COMBO)", offline));
     text.push_str(&line("ReLCE", last));
     if let Some(last) = last {
-        let rows = read_eval_csv(&dir.join(EVAL_CSV))?;
         let at = |step: u64| -> Vec<&EvalEpisode> { rows.iter().filter(|r| r.0 == step).map(|r| &r.1).collect() };
         let (first, final_rows) = (at(0), at(last.step));
         let ratios: [(&str, Ratio); 2] = [("mass", |e| e.mass_ratio), ("damping", |e| e.damping_ratio)];
@@ -84,8 +91,7 @@ fn by_ratio(factor: &str, ratio: Ratio, offline: &[&EvalEpisode], relce: &[&Eval
         return String::new();
     }
     let mean = |episodes: &[&EvalEpisode], value: f64| -> Option<(f64, usize)> {
-        let scores: Vec<f64> =
-            episodes.iter().filter(|e| ratio(e) == Some(value)).map(|e| e.normalized.unwrap_or(e.ret)).collect();
+        let scores: Vec<f64> = episodes.iter().filter(|e| ratio(e) == Some(value)).map(|e| score(e)).collect();
         (!scores.is_empty()).then(|| (scores.iter().sum::<f64>() / scores.len() as f64, scores.len()))
     };
     let mut text =

@@ -666,7 +666,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         let mut values = Vec::new();
         if step.is_multiple_of(config.collect.eval_interval) || step == total {
             let eval = evaluate(&mut job.device, &mut job.online.sac, &online, step as usize)?;
-            let summary = run.log_eval(step, &eval_rows(&eval.episodes))?;
+            let summary = run.log_eval(step, &eval_rows(&eval.episodes, eval.seed))?;
             let actor: Vec<Tensor> = job.online.sac.nets.actor.mlp.params().map(|p| p.value).collect();
             job.actors.push(actor.iter().map(|&t| job.device.read(t)).collect::<Result<_>>()?);
             job.evals.push(EvalPoint { step, mean_return: summary.mean_return, score: summary.score() });

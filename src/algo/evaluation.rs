@@ -35,8 +35,9 @@ pub fn run_episodes(
     Ok(summaries.into_iter().map(|s| s.expect("every episode ended")).collect())
 }
 
-/// The `eval.csv` rows of `episodes` (the perturbation each ran under included).
-pub fn eval_rows(episodes: &[EpisodeSummary]) -> Vec<EvalEpisode> {
+/// The `eval.csv` rows of `episodes`, run by `run_episodes` with `seed` (the perturbation each ran
+/// under included).
+pub fn eval_rows(episodes: &[EpisodeSummary], seed: u64) -> Vec<EvalEpisode> {
     episodes
         .iter()
         .enumerate()
@@ -47,7 +48,7 @@ pub fn eval_rows(episodes: &[EpisodeSummary]) -> Vec<EvalEpisode> {
             normalized: Some(e.normalized_score),
             mass_ratio: Some(e.perturbation.mass),
             damping_ratio: Some(e.perturbation.damping),
-            seed: None,
+            seed: Some(seed),
         })
         .collect()
 }

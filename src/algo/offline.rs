@@ -600,7 +600,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
                 run_episodes(&mut job.device, task, &EnvConfig::default(), eval_seed, t.eval_episodes, |d, o, _| {
                     job.combo.act(d, o, true)
                 })?;
-            let summary = run.log_eval(step, &eval_rows(&episodes))?;
+            let summary = run.log_eval(step, &eval_rows(&episodes, eval_seed))?;
             values.extend([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())]);
         }
         if !values.is_empty() {

@@ -36,8 +36,9 @@ use crate::data::Dataset;
 use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, PerturbationSpec, Task};
 use crate::error::{Error, Result};
 use crate::run::names::{
-    ALPHA, EPISODE_LENGTH, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR, LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER,
-    LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, NORMALIZED_RETURN, Q_MEAN,
+    ALPHA, EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR,
+    LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER, LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, NORMALIZED_RETURN,
+    Q_MEAN,
 };
 use crate::run::{Checkpoint, Checkpointable, Run, RunArgs, RunConfig, RunSection, Snapshot, SystemInfo, Validator};
 
@@ -640,6 +641,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
         Q_MEAN,
         EPISODIC_RETURN,
         EPISODE_LENGTH,
+        EPISODE_MASS_RATIO,
+        EPISODE_DAMPING_RATIO,
         EVAL_RETURN,
         NORMALIZED_RETURN,
     ];
@@ -661,8 +664,9 @@ pub fn run(args: &RunArgs) -> Result<()> {
 
     run.begin(o.total_steps);
     let mut step = run.start_step();
+    let eval_seed = job.eval_seed();
     let evaluate = |run: &mut Run<RelceConfig>, step: u64, episodes: &[EpisodeSummary]| -> Result<()> {
-        let summary = run.log_eval(step, &eval_rows(episodes))?;
+        let summary = run.log_eval(step, &eval_rows(episodes, eval_seed))?;
         run.log(step, &[(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
     };
     if step == 0 {
@@ -718,7 +722,15 @@ pub fn run(args: &RunArgs) -> Result<()> {
         let summary = job.interaction.env.episode_summary();
         job.trajectories.push(job.interaction.finish())?;
         job.episodes += 1;
-        run.log(step, &[(EPISODIC_RETURN, summary.episode_return), (EPISODE_LENGTH, f64::from(summary.length))])?;
+        run.log(
+            step,
+            &[
+                (EPISODIC_RETURN, summary.episode_return),
+                (EPISODE_LENGTH, f64::from(summary.length)),
+                (EPISODE_MASS_RATIO, summary.perturbation.mass),
+                (EPISODE_DAMPING_RATIO, summary.perturbation.damping),
+            ],
+        )?;
         run.end_step(step, &mut job)?;
     }
     run.finish(step, &mut job)?;

@@ -50,6 +50,8 @@ impl OnlineConfig {
 #[derive(Clone, Debug, PartialEq)]
 pub struct Evaluation {
     pub step: usize,
+    /// The seed of the evaluation's environments (`run_episodes`).
+    pub seed: u64,
     /// Each episode, in environment order.
     pub episodes: Vec<EpisodeSummary>,
     pub mean_return: f64,
@@ -190,6 +192,7 @@ pub fn evaluate(device: &mut Device, sac: &mut Sac, config: &OnlineConfig, step:
     let mean_return = summaries.iter().map(|s| s.episode_return).sum::<f64>() / episodes as f64;
     Ok(Evaluation {
         step,
+        seed,
         episodes: summaries,
         mean_return,
         mean_normalized: task.normalized_score(mean_return),

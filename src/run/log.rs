@@ -56,7 +56,8 @@ pub struct EvalEpisode {
     pub mass_ratio: Option<f64>,
     /// Joint-damping scale the episode ran under, if perturbed.
     pub damping_ratio: Option<f64>,
-    /// The episode's environment seed.
+    /// The seed its environment was built from: with `episode`, that environment's index among
+    /// the evaluation's, it names the episode's start state and dynamics.
     pub seed: Option<u64>,
 }
 

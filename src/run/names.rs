@@ -25,6 +25,12 @@ pub const ENV_STEPS_PER_SEC: Metric = m("perf/env_steps_per_sec", "environment s
 pub const EPISODIC_RETURN: Metric = m("charts/episodic_return", "return of the latest training episode");
 /// Length of the latest finished training episode (steps).
 pub const EPISODE_LENGTH: Metric = m("charts/episode_length", "length of the latest training episode, steps");
+/// Body-mass scale the latest finished training episode ran under (1 = nominal).
+pub const EPISODE_MASS_RATIO: Metric =
+    m("charts/episode_mass_ratio", "body-mass scale of the latest training episode (1 = nominal)");
+/// Joint-damping scale the latest finished training episode ran under (1 = nominal).
+pub const EPISODE_DAMPING_RATIO: Metric =
+    m("charts/episode_damping_ratio", "joint-damping scale of the latest training episode (1 = nominal)");
 /// Mean undiscounted return over the latest evaluation's episodes.
 pub const EVAL_RETURN: Metric = m("charts/eval_return", "mean return of the latest evaluation");
 /// Mean D4RL-normalised score (×100) over the latest evaluation's episodes; the best-checkpoint key.

@@ -59,6 +59,8 @@ fn offline_writes_its_artifacts_resumes_exactly_and_reuses_a_model() {
     assert_eq!(dynamics_csv.lines().count(), 1 + 3, "three dynamics epochs:\n{dynamics_csv}");
     let eval = std::fs::read_to_string(first.join("eval.csv")).unwrap();
     assert_eq!(eval.lines().count(), 1 + 3 * 2, "an evaluation of two episodes per epoch:\n{eval}");
+    let seeds: Vec<&str> = eval.lines().skip(1).map(|l| l.rsplit(',').next().unwrap()).collect();
+    assert!(seeds[0].parse::<u64>().is_ok() && seeds.iter().all(|&s| s == seeds[0]), "eval.csv seeds {seeds:?}");
     let progress = std::fs::read_to_string(first.join("progress.csv")).unwrap();
     let header = progress.lines().next().unwrap();
     assert!(header.contains("losses/cql") && header.contains("losses/dynamics_holdout"), "{header}");

@@ -423,6 +423,10 @@ fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
         assert!(PENDULUM_MASS_RATIOS.contains(&m), "mass ratio {m} is not a training ratio");
         assert!(r[ret].parse::<f64>().unwrap().is_finite());
     }
+    // Every evaluation runs the same environments: one seed, named in every row.
+    let seed = column(&header, "seed");
+    let seeds: Vec<u64> = rows.iter().map(|r| r[seed].parse().expect("a seed in every eval.csv row")).collect();
+    assert!(seeds.iter().all(|&s| s == seeds[0]), "eval.csv seeds {seeds:?}");
 
     // progress.csv: the encoder and residual losses, logged with finite values.
     let (header, rows) = csv(&run.join("progress.csv"));
@@ -439,6 +443,18 @@ fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
         assert!(values.len() >= 20, "{name}: {} logged values", values.len());
         assert!(values.iter().all(|v| v.is_finite()) && values.iter().any(|&v| v != 0.0), "{name}: {values:?}");
     }
+    // Each training episode's row names the dynamics it ran under: a mass ratio of the pendulum's
+    // set (not always the same one) and nominal damping.
+    let logged = |name: &str| -> Vec<f64> {
+        let k = column(&header, name);
+        rows.iter().filter(|r| !r[k].is_empty()).map(|r| r[k].parse().unwrap()).collect()
+    };
+    let (returns, masses) = (logged("charts/episodic_return"), logged("charts/episode_mass_ratio"));
+    assert!(returns.len() >= 3, "{} training episodes", returns.len());
+    assert_eq!(masses.len(), returns.len(), "one mass ratio per training episode");
+    assert!(masses.iter().all(|m| PENDULUM_MASS_RATIOS.contains(m)), "training mass ratios {masses:?}");
+    assert!(masses.iter().any(|&m| m != masses[0]), "every training episode had mass ratio {}", masses[0]);
+    assert_eq!(logged("charts/episode_damping_ratio"), vec![1.0; returns.len()], "damping ratios");
 
     // Resume from a checkpoint written mid-run (after the first evaluation if there is one): the
     // same final networks and the same log rows (fixed clock).

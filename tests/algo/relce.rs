@@ -430,6 +430,10 @@ fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
 
     // progress.csv: the encoder and residual losses, logged with finite values.
     let (header, rows) = csv(&run.join("progress.csv"));
+    let logged = |name: &str| -> Vec<f64> {
+        let k = column(&header, name);
+        rows.iter().filter(|r| !r[k].is_empty()).map(|r| r[k].parse().unwrap()).collect()
+    };
     for name in [
         "losses/encoder",
         "losses/encoder_one_step",
@@ -438,17 +442,12 @@ fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
         "losses/critic",
         "losses/actor",
     ] {
-        let k = column(&header, name);
-        let values: Vec<f64> = rows.iter().filter(|r| !r[k].is_empty()).map(|r| r[k].parse().unwrap()).collect();
+        let values = logged(name);
         assert!(values.len() >= 20, "{name}: {} logged values", values.len());
         assert!(values.iter().all(|v| v.is_finite()) && values.iter().any(|&v| v != 0.0), "{name}: {values:?}");
     }
     // Each training episode's row names the dynamics it ran under: a mass ratio of the pendulum's
     // set (not always the same one) and nominal damping.
-    let logged = |name: &str| -> Vec<f64> {
-        let k = column(&header, name);
-        rows.iter().filter(|r| !r[k].is_empty()).map(|r| r[k].parse().unwrap()).collect()
-    };
     let (returns, masses) = (logged("charts/episodic_return"), logged("charts/episode_mass_ratio"));
     assert!(returns.len() >= 3, "{} training episodes", returns.len());
     assert_eq!(masses.len(), returns.len(), "one mass ratio per training episode");

@@ -9,11 +9,14 @@
 //! - Predictions: one perturbed episode of ReLCE; from step H on, every 10 steps, the decoder rolls
 //!   10 steps open loop (fewer where the episode ends) from the true state with the executed actions
 //!   and the latent of the preceding window; `predictions.csv` and one panel per state dimension.
+//!
+//! Each loads the run's newest checkpoint, or the one the user names; files written from a named
+//! checkpoint carry its step (`ood_mass_step40000.csv`), so the newest checkpoint's files stay.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::algo::relce::{Context, Policy, Relce, chosen_actions};
+use crate::algo::relce::{Context, Policy, Relce, RelceConfig, chosen_actions};
 use crate::compute::DeviceChoice;
 use crate::env::{Env, EnvConfig, Perturbation, PerturbationSpec, Task};
 use crate::error::{Error, Result};
@@ -25,6 +28,28 @@ pub const FACTORS: [&str; 4] = ["mass", "damping", "friction", "foot"];
 
 /// Steps each open-loop prediction runs.
 pub const PREDICTION_STEPS: usize = 10;
+
+/// The run an evaluation loads.
+#[derive(Clone, Copy, Debug)]
+pub struct Target<'a> {
+    /// The ReLCE run directory.
+    pub dir: &'a Path,
+    /// Where the networks run (`None`: the run's own device).
+    pub device: Option<DeviceChoice>,
+    /// The step of the checkpoint to load (`None`: the newest).
+    pub checkpoint: Option<u64>,
+}
+
+impl Target<'_> {
+    /// The run as the checkpoint left it, the checkpoint's step, and the suffix of the files written
+    /// from it: none for the newest checkpoint, `_step<N>` for a named one.
+    fn open(&self) -> Result<(RelceConfig, Relce, u64, String)> {
+        let (config, job, step) = Relce::open_run(self.dir, self.device, self.checkpoint)?;
+        eprintln!("{}: the checkpoint at step {step}", self.dir.display());
+        let suffix = self.checkpoint.map_or_else(String::new, |s| format!("_step{s}"));
+        Ok((config, job, step, suffix))
+    }
+}
 
 /// The factor's grid: 0.5 … 1.5 by 0.1, foot length 0.75 … 1.25 by 0.05.
 pub fn grid(factor: &str) -> Vec<f64> {
@@ -63,21 +88,15 @@ fn value_label(value: f64) -> String {
 
 /// Runs the sweep of `factor` over `values` (the factor's [`grid`] when `None`) with `episodes` per
 /// value and policy; returns the files written.
-pub fn sweep(
-    dir: &Path,
-    device: Option<DeviceChoice>,
-    factor: &str,
-    values: Option<&[f64]>,
-    episodes: usize,
-) -> Result<Vec<PathBuf>> {
+pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usize) -> Result<Vec<PathBuf>> {
     if !FACTORS.contains(&factor) {
         return Err(Error::Input(format!("--sweep `{factor}`: expected one of {}", FACTORS.join(", "))));
     }
     if let Some(v) = values.and_then(|v| v.iter().find(|v| !(v.is_finite() && **v > 0.0))) {
         return Err(Error::Input(format!("--values: {v} is not a finite positive scale")));
     }
-    let (config, mut job) = Relce::open_run(dir, device)?;
-    let task = job.task;
+    let (config, mut job, step, suffix) = target.open()?;
+    let (dir, task) = (target.dir, job.task);
     if factor == "foot" && task.foot_geoms().is_empty() {
         return Err(Error::Input(format!("--sweep foot: {} has no foot to lengthen", task.name())));
     }
@@ -117,7 +136,7 @@ pub fn sweep(
             mean(scores[1].last().expect("pushed"))
         );
     }
-    let csv_path = dir.join(format!("ood_{factor}.csv"));
+    let csv_path = dir.join(format!("ood_{factor}{suffix}.csv"));
     write_atomic(&csv_path, &csv)?;
     let marked_first = values.iter().position(|&v| v >= lo - 1e-9);
     let marked_end = values.iter().rposition(|&v| v <= hi + 1e-9).map(|i| i + 1);
@@ -128,7 +147,10 @@ pub fn sweep(
     let mut written = vec![csv_path];
     for (i, (policy, label)) in [("relce", "ReLCE"), ("offline", "offline policy alone")].into_iter().enumerate() {
         let plot = BoxPlot {
-            title: format!("{}: {label}, {factor} scaled (others nominal), {episodes} episodes each", task.name()),
+            title: format!(
+                "{}: {label} at step {step}, {factor} scaled (others nominal), {episodes} episodes each",
+                task.name()
+            ),
             x_label: format!("{factor} scale"),
             y_label: "normalised score".into(),
             groups: values
@@ -139,7 +161,7 @@ pub fn sweep(
             series_label: label.into(),
             marked: marked.clone(),
         };
-        written.extend(box_plot(&dir.join(format!("ood_{factor}_{policy}")), &plot)?);
+        written.extend(box_plot(&dir.join(format!("ood_{factor}_{policy}{suffix}")), &plot)?);
     }
     Ok(written)
 }
@@ -147,8 +169,8 @@ pub fn sweep(
 /// Evaluates ReLCE and the offline policy alone with `episodes` deterministic episodes each under the
 /// run's training perturbations (the evaluation seed of the run); writes `perturbed.csv` and returns a
 /// table of mean normalised scores, overall and by (mass, damping) ratio.
-pub fn perturbed(dir: &Path, device: Option<DeviceChoice>, episodes: usize) -> Result<(PathBuf, String)> {
-    let (config, mut job) = Relce::open_run(dir, device)?;
+pub fn perturbed(target: Target, episodes: usize) -> Result<(PathBuf, String)> {
+    let (config, mut job, step, suffix) = target.open()?;
     let env = config.env_config(job.task)?;
     let seed = job.eval_seed();
     let mut csv = String::from("policy,episode,mass_ratio,damping_ratio,return,normalized,length\n");
@@ -161,7 +183,7 @@ pub fn perturbed(dir: &Path, device: Option<DeviceChoice>, episodes: usize) -> R
             rows.push((policy, m, d, score));
         }
     }
-    let path = dir.join("perturbed.csv");
+    let path = target.dir.join(format!("perturbed{suffix}.csv"));
     write_atomic(&path, &csv)?;
     let mut keys: Vec<(f64, f64)> = rows.iter().map(|r| (r.1, r.2)).collect();
     keys.sort_by(|a, b| a.partial_cmp(b).expect("finite ratios"));
@@ -172,9 +194,11 @@ pub fn perturbed(dir: &Path, device: Option<DeviceChoice>, episodes: usize) -> R
         (v.iter().sum::<f64>() / v.len().max(1) as f64, v.len())
     };
     let mut table = format!(
-        "normalised score under `{}` ({episodes} episodes per policy):\n  {:<22} {:>8} {:>8} {:>9}\n",
-        config.online.perturbation, "mass × damping", "offline", "ReLCE", "episodes"
+        "normalised score under `{}` ({episodes} episodes per policy, ReLCE at step {step}):\n",
+        config.online.perturbation
     );
+    writeln!(table, "  {:<22} {:>8} {:>8} {:>9}", "mass × damping", "offline", "ReLCE", "episodes")
+        .expect("writing to a string");
     for key in keys.iter().copied().map(Some).chain([None]) {
         let label = key.map_or("all".to_string(), |(m, d)| format!("{m} × {d}"));
         let ((off, n), (relce, _)) = (mean(Policy::Offline, key), mean(Policy::Relce, key));
@@ -184,8 +208,8 @@ pub fn perturbed(dir: &Path, device: Option<DeviceChoice>, episodes: usize) -> R
 }
 
 /// Runs the prediction check on one perturbed evaluation episode; returns the files written.
-pub fn predict(dir: &Path, device: Option<DeviceChoice>) -> Result<Vec<PathBuf>> {
-    let (config, mut job) = Relce::open_run(dir, device)?;
+pub fn predict(target: Target) -> Result<Vec<PathBuf>> {
+    let (config, mut job, step, suffix) = target.open()?;
     let task = job.task;
     let (o, a, h) = (task.obs_dim(), task.act_dim(), job.agent.encoder.config.context);
     let env_config = config.env_config(task)?;
@@ -237,7 +261,7 @@ pub fn predict(dir: &Path, device: Option<DeviceChoice>) -> Result<Vec<PathBuf>>
             }
         }
     }
-    let csv_path = dir.join("predictions.csv");
+    let csv_path = target.dir.join(format!("predictions{suffix}.csv"));
     write_atomic(&csv_path, &csv)?;
     let charts = (0..o)
         .map(|d| {
@@ -264,7 +288,7 @@ pub fn predict(dir: &Path, device: Option<DeviceChoice>) -> Result<Vec<PathBuf>>
     let p = &perturbation;
     let figure = Panels {
         title: format!(
-            "{}: decoder predictions along one episode (mass ×{}, damping ×{})",
+            "{}: decoder predictions at step {step} along one episode (mass ×{}, damping ×{})",
             task.name(),
             p.mass,
             p.damping
@@ -273,7 +297,7 @@ pub fn predict(dir: &Path, device: Option<DeviceChoice>) -> Result<Vec<PathBuf>>
         panels: charts,
     };
     let mut written = vec![csv_path];
-    written.extend(panels(&dir.join("predictions"), &figure)?);
+    written.extend(panels(&target.dir.join(format!("predictions{suffix}")), &figure)?);
     Ok(written)
 }
 

@@ -591,17 +591,34 @@ impl Relce {
         })
     }
 
-    /// The run in `dir` as its newest checkpoint left it (its config, the agent, its buffers), on
-    /// `device` (`None`: the run's own).
-    pub fn open_run(dir: &Path, device: Option<crate::compute::DeviceChoice>) -> Result<(RelceConfig, Relce)> {
+    /// The run in `dir` as its checkpoint at `step` left it (its newest when `None`): its config, the
+    /// agent and its buffers on `device` (`None`: the run's own), and the checkpoint's step.
+    pub fn open_run(
+        dir: &Path,
+        device: Option<crate::compute::DeviceChoice>,
+        step: Option<u64>,
+    ) -> Result<(RelceConfig, Relce, u64)> {
         let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
         let config: RelceConfig = crate::run::config::resolve(&src)?;
-        let ckpt_dir = crate::run::checkpoint::latest(&dir.join(crate::run::dir::CKPT_DIR))?.ok_or_else(|| {
-            Error::Input(format!("--run `{}`: holds no checkpoint of a ReLCE run yet", dir.display()))
-        })?;
+        let root = dir.join(crate::run::dir::CKPT_DIR);
+        let checkpoints = crate::run::checkpoint::list(&root)?;
+        let Some(newest) = checkpoints.last() else {
+            return Err(Error::Input(format!("--run `{}`: holds no checkpoint of a ReLCE run yet", dir.display())));
+        };
+        let (ckpt_step, ckpt_dir) = match step {
+            None => newest,
+            Some(step) => checkpoints.iter().find(|(s, _)| *s == step).ok_or_else(|| {
+                let steps: Vec<String> = checkpoints.iter().map(|(s, _)| s.to_string()).collect();
+                Error::Input(format!(
+                    "--checkpoint {step}: `{}` holds checkpoints at steps {}; pass one of them",
+                    root.display(),
+                    steps.join(", ")
+                ))
+            })?,
+        };
         let device = Device::new(device.unwrap_or(config.run.device))?;
-        let job = Relce::new(&config, device, Some(&Checkpoint::load(&ckpt_dir)?))?;
-        Ok((config, job))
+        let job = Relce::new(&config, device, Some(&Checkpoint::load(ckpt_dir)?))?;
+        Ok((config, job, *ckpt_step))
     }
 
     /// The environment seed of evaluations, apart from training's.

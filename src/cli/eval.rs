@@ -1,6 +1,7 @@
-//! `relce-gpu eval --run DIR [--sweep FACTOR [--values LIST]] [--episodes N] [--predict]`: a trained
-//! ReLCE run's score table (or, with `--episodes` alone, both policies re-evaluated under its
-//! perturbations), out-of-distribution sweeps and decoder predictions (computed in `crate::eval`).
+//! `relce-gpu eval --run DIR [--sweep FACTOR [--values LIST]] [--episodes N] [--predict]
+//! [--checkpoint STEP]`: a trained ReLCE run's score table (or, with `--episodes` alone, both policies
+//! re-evaluated under its perturbations), out-of-distribution sweeps and decoder predictions (computed
+//! in `crate::eval`), from the newest checkpoint or the named one.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -29,6 +30,10 @@ pub struct EvalArgs {
     /// Plot the decoder's 10-step open-loop predictions along one perturbed episode.
     #[arg(long)]
     predict: bool,
+    /// Evaluate the checkpoint written at this step instead of the newest (the steps are the names of
+    /// the run's `ckpt/step_*` directories); the files written carry the step (`ood_mass_step<N>.csv`).
+    #[arg(long, value_name = "STEP")]
+    checkpoint: Option<u64>,
     /// Where the networks run (default: the run's device).
     #[arg(long, value_enum)]
     device: Option<DeviceChoice>,
@@ -53,18 +58,28 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
     if args.episodes == Some(0) {
         return Err(Error::Input("--episodes must be at least 1".into()).into());
     }
+    let evaluates = args.sweep.is_some() || args.predict || args.episodes.is_some();
+    if args.checkpoint.is_some() && !evaluates {
+        return Err(Error::Input(
+            "--checkpoint needs --sweep, --predict or --episodes to evaluate it; the score table alone comes from \
+             the run's eval.csv"
+                .into(),
+        )
+        .into());
+    }
+    let target = crate::eval::Target { dir: &dir, device: args.device, checkpoint: args.checkpoint };
     let mut written = Vec::new();
     if let Some(factor) = &args.sweep {
         let episodes = args.episodes.unwrap_or(100);
-        written.extend(crate::eval::sweep(&dir, args.device, factor, args.values.as_deref(), episodes)?);
+        written.extend(crate::eval::sweep(target, factor, args.values.as_deref(), episodes)?);
     }
     if args.predict {
-        written.extend(crate::eval::predict(&dir, args.device)?);
+        written.extend(crate::eval::predict(target)?);
     }
     if args.sweep.is_none() && !args.predict {
         match args.episodes {
             Some(n) => {
-                let (path, table) = crate::eval::perturbed(&dir, args.device, n)?;
+                let (path, table) = crate::eval::perturbed(target, n)?;
                 eprint!("{table}");
                 written.push(path);
             }

@@ -544,6 +544,49 @@ fn check_eval(run: &Path) {
     let out = eval(run, &["--sweep", "foot", "--episodes", "1"]);
     assert_exit(&out, 2);
     assert!(stderr(&out).contains("no foot"), "{}", stderr(&out));
+    check_eval_of_an_older_checkpoint(run);
+}
+
+/// `eval --checkpoint STEP` evaluates that checkpoint (as a run whose newest checkpoint it is would)
+/// into files named by its step, leaving the newest checkpoint's files as they were.
+fn check_eval_of_an_older_checkpoint(run: &Path) {
+    let older = checkpoint_steps(run)[0];
+    let newest_files = ["perturbed.csv", "ood_mass.csv", "ood_mass_relce.svg"].map(|f| run.join(f));
+    let before = newest_files.clone().map(|p| std::fs::read(p).unwrap());
+    let step = older.to_string();
+    let out = eval(run, &["--episodes", "3", "--checkpoint", &step]);
+    assert_exit(&out, 0);
+    assert!(stderr(&out).contains(&format!("checkpoint at step {older}")), "{}", stderr(&out));
+    let out = eval(run, &["--sweep", "mass", "--values", "0.5", "--episodes", "1", "--checkpoint", &step]);
+    assert_exit(&out, 0);
+    let (_, rows) = csv(&run.join(format!("ood_mass_step{older}.csv")));
+    assert_eq!(rows.len(), 2, "1 value × 2 policies × 1 episode");
+    for stem in ["ood_mass_relce", "ood_mass_offline"] {
+        for ext in ["svg", "png"] {
+            assert!(run.join(format!("{stem}_step{older}.{ext}")).is_file(), "{stem}_step{older}.{ext} missing");
+        }
+    }
+    for (path, bytes) in newest_files.iter().zip(before) {
+        assert_eq!(std::fs::read(path).unwrap(), bytes, "{} was rewritten", path.display());
+    }
+
+    // A run whose newest checkpoint is `older`, evaluated without --checkpoint, writes the same rows.
+    let alone = run.with_file_name("older-alone");
+    let ckpt = alone.join(format!("ckpt/step_{older:010}"));
+    std::fs::create_dir_all(&ckpt).unwrap();
+    std::fs::copy(run.join("config.toml"), alone.join("config.toml")).unwrap();
+    for entry in std::fs::read_dir(ckpt_dir(run, older)).unwrap().flatten() {
+        std::fs::copy(entry.path(), ckpt.join(entry.file_name())).unwrap();
+    }
+    assert_exit(&eval(&alone, &["--episodes", "3"]), 0);
+    assert_same_bytes(&alone.join("perturbed.csv"), &run.join(format!("perturbed_step{older}.csv")));
+
+    let out = eval(run, &["--episodes", "1", "--checkpoint", "7"]);
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("--checkpoint 7") && stderr(&out).contains(&step), "{}", stderr(&out));
+    let out = eval(run, &["--checkpoint", &step]);
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("--checkpoint needs"), "{}", stderr(&out));
 }
 
 #[test]

@@ -437,7 +437,9 @@ struct Imagination {
     rows: usize,
     obs: Tensor,
     action: Tensor,
-    /// u32 (rows): member·rows + row, the row of the (E·rows, 2·out) head each row takes.
+    /// The elite members alone (member j is `elites[j]`), so that the non-elites are not evaluated.
+    elite_mlp: Mlp,
+    /// u32 (rows): j·rows + row, the row of the (elites·rows, 2·out) head each row takes (elite j).
     pick: Tensor,
     /// (rows, out): [s' | r] sampled.
     out: Tensor,
@@ -763,16 +765,17 @@ impl EnsembleDynamics {
             t("out", &[rows, d])?,
         );
         let pick = device.tensor_u32(&format!("{label}.pick"), &[rows])?;
-        let acts = self.mlp.inference_activations(device, &label, xn, rows)?;
+        let elite_mlp = self.mlp.members_of(device, &format!("{label}.elites"), &self.elites)?;
+        let acts = elite_mlp.inference_activations(device, &label, xn, rows)?;
         let (seed, stream, counter) = (self.seed, format!("{}.rollout.noise", self.name), self.noise_counter);
         let program = device.program(&label, |b| {
             b.copy_columns(obs, 0, x, 0, o, false)?;
             b.copy_columns(action, 0, x, o, a, false)?;
             b.binary(x, self.scaler_mean, centred, BinaryOp::Sub, 1.0, false)?;
             b.binary(centred, self.scaler_std, xn, BinaryOp::Div, 1.0, false)?;
-            self.mlp.forward(b, &acts)?;
-            // Every member predicts; each row keeps its chosen elite's head before sampling, which
-            // draws the same distribution as sampling all members and choosing after, with 1/E the noise.
+            elite_mlp.forward(b, &acts)?;
+            // Every elite predicts; each row keeps its chosen elite's head before sampling, which
+            // draws the same distribution as sampling all elites and choosing after, with 1/E the noise.
             b.gather_rows(acts.output(), pick, head)?;
             b.copy_columns(head, 0, mean, 0, d, false)?;
             b.copy_columns(head, d, raw, 0, d, false)?;
@@ -787,7 +790,7 @@ impl EnsembleDynamics {
             b.binary(sample, s_pad, out, BinaryOp::Add, 1.0, false)?;
             b.increment(counter)
         })?;
-        Ok(Imagination { rows, obs, action, pick, out, program })
+        Ok(Imagination { rows, obs, action, elite_mlp, pick, out, program })
     }
 
     /// One imagined step for `obs` (rows × obs_dim) and `action` (rows × act_dim): next observation,
@@ -810,6 +813,10 @@ impl EnsembleDynamics {
             self.imagination = Some(self.build_imagination(device)?);
         }
         let im = self.imagination.as_ref().expect("built above");
+        // The elites' weights and the elite list change with training and loading (and tests set
+        // weights directly). Copying them per step costs, by arithmetic, about 1 % of the products
+        // of one 10k-row chunk.
+        self.mlp.copy_members_into(device, &self.elites, &im.elite_mlp)?;
         let mut result =
             StepOutput { next_obs: Vec::with_capacity(rows * o), reward: Vec::new(), terminated: Vec::new() };
         let mut pick = vec![0u32; im.rows];
@@ -819,8 +826,8 @@ impl EnsembleDynamics {
             device.write_at(im.action, 0, &action[lo * a..(lo + n) * a])?;
             // Rows past n keep stale values from the previous chunk; their results are ignored.
             for (r, p) in pick.iter_mut().enumerate().take(n) {
-                let member = self.elites[self.rollout_stream.choose_index(self.elites.len())];
-                *p = (member * im.rows + r) as u32;
+                let elite = self.rollout_stream.choose_index(self.elites.len());
+                *p = (elite * im.rows + r) as u32;
             }
             device.write_u32(im.pick, &pick)?;
             device.run(&im.program)?;

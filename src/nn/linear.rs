@@ -105,6 +105,38 @@ impl Mlp {
         self.layers.iter().flat_map(Linear::params)
     }
 
+    /// A new MLP named `name` whose member j is this one's member `members[j]` (same layers and
+    /// activations); [`Mlp::copy_members_into`] fills its weights.
+    pub fn members_of(&self, device: &mut Device, name: &str, members: &[usize]) -> Result<Mlp> {
+        let e = members.len();
+        let mut layers = Vec::with_capacity(self.layers.len());
+        for (k, l) in self.layers.iter().enumerate() {
+            let (i, o) = (l.d_in, l.d_out);
+            let weight = Param::new(device, &format!("{name}.l{k}.weight"), &[e, i, o], &vec![0.0; e * i * o])?;
+            let bias = match l.bias {
+                Some(_) => Some(Param::new(device, &format!("{name}.l{k}.bias"), &[e, o], &vec![0.0; e * o])?),
+                None => None,
+            };
+            layers.push(Linear { weight, bias, members: e, d_in: i, d_out: o, act: l.act });
+        }
+        let subset = Mlp { name: name.to_string(), layers };
+        self.copy_members_into(device, members, &subset)?;
+        Ok(subset)
+    }
+
+    /// Writes this MLP's members `members` into `dst`'s members 0, 1, … (an MLP made by
+    /// [`Mlp::members_of`]): one readback and one upload per parameter.
+    pub fn copy_members_into(&self, device: &mut Device, members: &[usize], dst: &Mlp) -> Result<()> {
+        for (src, dst) in self.params().zip(dst.params()) {
+            let per_member = src.len() / self.members();
+            let all = device.read(src.value)?;
+            let picked: Vec<f32> =
+                members.iter().flat_map(|&m| all[m * per_member..(m + 1) * per_member].iter().copied()).collect();
+            device.write(dst.value, &picked)?;
+        }
+        Ok(())
+    }
+
     /// Allocates the intermediates for `input` ((E or 1, batch, d_in)).
     pub fn activations(
         &self,

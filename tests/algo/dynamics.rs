@@ -1,6 +1,7 @@
 //! The dynamics ensemble: its loss and gradients against an f64 reference, the learned log-variance
-//! bounds, early stopping and elites, learning a noisy linear system, termination rules, rollouts,
-//! the artifact round trip and its errors, and cpu vs the software adapter for a training epoch.
+//! bounds, early stopping and elites, learning a noisy linear system, termination rules, rollouts
+//! (each row's step from one elite), the artifact round trip and its errors, and cpu vs the
+//! software adapter for a training epoch.
 
 use relce_gpu::algo::dynamics::{DynamicsConfig, EarlyStopping, EnsembleDynamics, UniformActions};
 use relce_gpu::algo::termination::is_terminal;
@@ -364,6 +365,48 @@ fn rollouts_respect_horizon_and_drop_terminated_rows() {
     let (t, stats) = model.rollout(&mut dev, Task::Hopper, &fallen, 20, 5, &mut actions).unwrap();
     assert_eq!((stats.rows_per_step, stats.terminated, t.len()), (vec![20], 20, 20));
     assert!(t.terminated.iter().all(|&d| d == 1.0));
+}
+
+/// Each row's step comes from one elite, drawn uniformly: with member e predicting Δ = r =
+/// 0.01·(e + 1) (and almost no noise), the steps show which member each row took.
+#[test]
+fn imagination_steps_use_only_the_elites_each_row_one_of_them() {
+    let mut dev = device(DeviceChoice::Cpu);
+    let mut c = tiny_config(4, 1);
+    c.members = 7;
+    c.elites = 3;
+    c.max_logvar_init = -30.0;
+    c.min_logvar_init = -40.0;
+    let mut model = EnsembleDynamics::new(&mut dev, "dyn", c, 4).unwrap();
+    let out = model.mlp.layers.last().unwrap();
+    let (d, bias) = (5, out.bias.as_ref().unwrap());
+    dev.write(out.weight.value, &vec![0.0; out.weight.len()]).unwrap();
+    let heads: Vec<f32> = (0..7)
+        .flat_map(|e| std::iter::repeat_n(0.01 * (e + 1) as f32, d).chain(std::iter::repeat_n(-50.0, d)))
+        .collect();
+    dev.write(bias.value, &heads).unwrap();
+    let step_members = |model: &mut EnsembleDynamics, dev: &mut Device| -> Vec<usize> {
+        let obs = vec![0.0f32; 4 * 100];
+        let step = model.step(dev, Task::InvertedPendulum, &obs, &[0.0; 100]).unwrap();
+        step.reward
+            .iter()
+            .zip(step.next_obs.chunks(4))
+            .map(|(&r, next)| {
+                let e = (r / 0.01).round() as usize - 1;
+                assert!(next.iter().all(|&x| (x - r).abs() < 1e-5), "Δs {next:?} and r {r} from different members");
+                e
+            })
+            .collect()
+    };
+    for elites in [vec![5, 2, 6], vec![0, 3, 1]] {
+        model.elites = elites.clone();
+        let mut members = step_members(&mut model, &mut dev);
+        members.sort();
+        members.dedup();
+        let mut want = elites.clone();
+        want.sort();
+        assert_eq!(members, want, "100 rows drew members {members:?} with elites {elites:?}");
+    }
 }
 
 fn trained_tiny(dev: &mut Device, seed: u64) -> EnsembleDynamics {

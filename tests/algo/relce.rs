@@ -566,6 +566,8 @@ fn check_eval_of_an_older_checkpoint(run: &Path) {
             assert!(run.join(format!("{stem}_step{older}.{ext}")).is_file(), "{stem}_step{older}.{ext} missing");
         }
     }
+    let svg = std::fs::read_to_string(run.join(format!("ood_mass_relce_step{older}.svg"))).unwrap();
+    assert!(svg.contains(&format!("ReLCE at step {older}")), "the legend names the checkpoint's step");
     for (path, bytes) in newest_files.iter().zip(before) {
         assert_eq!(std::fs::read(path).unwrap(), bytes, "{} was rewritten", path.display());
     }

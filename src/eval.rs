@@ -147,8 +147,11 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
     let mut written = vec![csv_path];
     // The step goes into ReLCE's legend entry (a longer title would not fit a narrow figure); the
     // offline policy is the same at every checkpoint.
-    let legends = [format!("ReLCE at step {step}"), "offline policy alone".to_string()];
-    for (i, (policy, label)) in [("relce", "ReLCE"), ("offline", "offline policy alone")].into_iter().enumerate() {
+    let policies = [
+        ("relce", "ReLCE", format!("ReLCE at step {step}")),
+        ("offline", "offline policy alone", "offline policy alone".to_string()),
+    ];
+    for (i, (policy, label, legend)) in policies.into_iter().enumerate() {
         let plot = BoxPlot {
             title: format!("{}: {label}, {factor} scaled (others nominal), {episodes} episodes each", task.name()),
             x_label: format!("{factor} scale"),
@@ -158,7 +161,7 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
                 .zip(&scores[i])
                 .map(|(&v, s)| BoxGroup { label: value_label(v), values: s.clone() })
                 .collect(),
-            series_label: legends[i].clone(),
+            series_label: legend,
             marked: marked.clone(),
         };
         written.extend(box_plot(&dir.join(format!("ood_{factor}_{policy}{suffix}")), &plot)?);

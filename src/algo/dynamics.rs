@@ -437,8 +437,9 @@ struct Imagination {
     rows: usize,
     obs: Tensor,
     action: Tensor,
-    /// The elite members alone (member j is `elites[j]`), so that the non-elites are not evaluated.
-    elite_mlp: Mlp,
+    /// u32, one per parameter: the ensemble rows (`Mlp::member_rows` of the elites) the program
+    /// gathers into its own elites-only MLP first, so that the non-elites are not evaluated.
+    elite_rows: Vec<Tensor>,
     /// u32 (rows): j·rows + row, the row of the (elites·rows, 2·out) head each row takes (elite j).
     pick: Tensor,
     /// (rows, out): [s' | r] sampled.
@@ -765,10 +766,15 @@ impl EnsembleDynamics {
             t("out", &[rows, d])?,
         );
         let pick = device.tensor_u32(&format!("{label}.pick"), &[rows])?;
-        let elite_mlp = self.mlp.members_of(device, &format!("{label}.elites"), &self.elites)?;
+        let elite_mlp = self.mlp.members_like(device, &format!("{label}.elites"), self.elites.len())?;
+        let elite_rows = (self.mlp.member_rows(&self.elites).iter().enumerate())
+            .map(|(k, rows)| device.tensor_u32(&format!("{label}.elite_rows{k}"), &[rows.len()]))
+            .collect::<Result<Vec<_>>>()?;
         let acts = elite_mlp.inference_activations(device, &label, xn, rows)?;
         let (seed, stream, counter) = (self.seed, format!("{}.rollout.noise", self.name), self.noise_counter);
         let program = device.program(&label, |b| {
+            // The elites' current weights: training, loading and tests change them and the elite list.
+            self.mlp.record_copy_members(b, &elite_rows, &elite_mlp)?;
             b.copy_columns(obs, 0, x, 0, o, false)?;
             b.copy_columns(action, 0, x, o, a, false)?;
             b.binary(x, self.scaler_mean, centred, BinaryOp::Sub, 1.0, false)?;
@@ -790,7 +796,7 @@ impl EnsembleDynamics {
             b.binary(sample, s_pad, out, BinaryOp::Add, 1.0, false)?;
             b.increment(counter)
         })?;
-        Ok(Imagination { rows, obs, action, elite_mlp, pick, out, program })
+        Ok(Imagination { rows, obs, action, elite_rows, pick, out, program })
     }
 
     /// One imagined step for `obs` (rows × obs_dim) and `action` (rows × act_dim): next observation,
@@ -813,10 +819,9 @@ impl EnsembleDynamics {
             self.imagination = Some(self.build_imagination(device)?);
         }
         let im = self.imagination.as_ref().expect("built above");
-        // The elites' weights and the elite list change with training and loading (and tests set
-        // weights directly). Copying them per step costs, by arithmetic, about 1 % of the products
-        // of one 10k-row chunk.
-        self.mlp.copy_members_into(device, &self.elites, &im.elite_mlp)?;
+        for (&t, rows) in im.elite_rows.iter().zip(self.mlp.member_rows(&self.elites)) {
+            device.write_u32(t, &rows)?;
+        }
         let mut result =
             StepOutput { next_obs: Vec::with_capacity(rows * o), reward: Vec::new(), terminated: Vec::new() };
         let mut pick = vec![0u32; im.rows];

@@ -105,34 +105,38 @@ impl Mlp {
         self.layers.iter().flat_map(Linear::params)
     }
 
-    /// A new MLP named `name` whose member j is this one's member `members[j]` (same layers and
-    /// activations); [`Mlp::copy_members_into`] fills its weights.
-    pub fn members_of(&self, device: &mut Device, name: &str, members: &[usize]) -> Result<Mlp> {
-        let e = members.len();
+    /// A new MLP named `name` shaped like this one with `count` members (zeros), for
+    /// [`Mlp::record_copy_members`] to fill.
+    pub fn members_like(&self, device: &mut Device, name: &str, count: usize) -> Result<Mlp> {
         let mut layers = Vec::with_capacity(self.layers.len());
         for (k, l) in self.layers.iter().enumerate() {
             let (i, o) = (l.d_in, l.d_out);
-            let weight = Param::new(device, &format!("{name}.l{k}.weight"), &[e, i, o], &vec![0.0; e * i * o])?;
+            let weight = Param::new(device, &format!("{name}.l{k}.weight"), &[count, i, o], &vec![0.0; count * i * o])?;
             let bias = match l.bias {
-                Some(_) => Some(Param::new(device, &format!("{name}.l{k}.bias"), &[e, o], &vec![0.0; e * o])?),
+                Some(_) => Some(Param::new(device, &format!("{name}.l{k}.bias"), &[count, o], &vec![0.0; count * o])?),
                 None => None,
             };
-            layers.push(Linear { weight, bias, members: e, d_in: i, d_out: o, act: l.act });
+            layers.push(Linear { weight, bias, members: count, d_in: i, d_out: o, act: l.act });
         }
-        let subset = Mlp { name: name.to_string(), layers };
-        self.copy_members_into(device, members, &subset)?;
-        Ok(subset)
+        Ok(Mlp { name: name.to_string(), layers })
     }
 
-    /// Writes this MLP's members `members` into `dst`'s members 0, 1, … (an MLP made by
-    /// [`Mlp::members_of`]): one readback and one upload per parameter.
-    pub fn copy_members_into(&self, device: &mut Device, members: &[usize], dst: &Mlp) -> Result<()> {
-        for (src, dst) in self.params().zip(dst.params()) {
-            let per_member = src.len() / self.members();
-            let all = device.read(src.value)?;
-            let picked: Vec<f32> =
-                members.iter().flat_map(|&m| all[m * per_member..(m + 1) * per_member].iter().copied()).collect();
-            device.write(dst.value, &picked)?;
+    /// For each parameter, the rows (of its (E·rows, last axis) view) that hold `members`, in order:
+    /// what [`Mlp::record_copy_members`] gathers.
+    pub fn member_rows(&self, members: &[usize]) -> Vec<Vec<u32>> {
+        self.params()
+            .map(|p| {
+                let per_member = p.len() / p.shape.last().expect("parameters have rank ≥ 1") / self.members();
+                members.iter().flat_map(|&m| (m * per_member..(m + 1) * per_member).map(|r| r as u32)).collect()
+            })
+            .collect()
+    }
+
+    /// Records copying members of this MLP into `dst` (made by [`Mlp::members_like`]): parameter k's
+    /// rows `rows[k]` (u32 tensors holding [`Mlp::member_rows`]) become dst's parameter k.
+    pub fn record_copy_members(&self, b: &mut ProgramBuilder<'_>, rows: &[Tensor], dst: &Mlp) -> Result<()> {
+        for ((src, dst), &index) in self.params().zip(dst.params()).zip(rows) {
+            b.gather_rows(src.value, index, dst.value)?;
         }
         Ok(())
     }

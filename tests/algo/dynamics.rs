@@ -368,44 +368,46 @@ fn rollouts_respect_horizon_and_drop_terminated_rows() {
 }
 
 /// Each row's step comes from one elite, drawn uniformly: with member e predicting Δ = r =
-/// 0.01·(e + 1) (and almost no noise), the steps show which member each row took.
+/// 0.01·(e + 1) (and almost no noise), the steps show which member each row took; on both backends.
 #[test]
 fn imagination_steps_use_only_the_elites_each_row_one_of_them() {
-    let mut dev = device(DeviceChoice::Cpu);
-    let mut c = tiny_config(4, 1);
-    c.members = 7;
-    c.elites = 3;
-    c.max_logvar_init = -30.0;
-    c.min_logvar_init = -40.0;
-    let mut model = EnsembleDynamics::new(&mut dev, "dyn", c, 4).unwrap();
-    let out = model.mlp.layers.last().unwrap();
-    let (d, bias) = (5, out.bias.as_ref().unwrap());
-    dev.write(out.weight.value, &vec![0.0; out.weight.len()]).unwrap();
-    let heads: Vec<f32> = (0..7)
-        .flat_map(|e| std::iter::repeat_n(0.01 * (e + 1) as f32, d).chain(std::iter::repeat_n(-50.0, d)))
-        .collect();
-    dev.write(bias.value, &heads).unwrap();
-    let step_members = |model: &mut EnsembleDynamics, dev: &mut Device| -> Vec<usize> {
-        let obs = vec![0.0f32; 4 * 100];
-        let step = model.step(dev, Task::InvertedPendulum, &obs, &[0.0; 100]).unwrap();
-        step.reward
-            .iter()
-            .zip(step.next_obs.chunks(4))
-            .map(|(&r, next)| {
-                let e = (r / 0.01).round() as usize - 1;
-                assert!(next.iter().all(|&x| (x - r).abs() < 1e-5), "Δs {next:?} and r {r} from different members");
-                e
-            })
-            .collect()
-    };
-    for elites in [vec![5, 2, 6], vec![0, 3, 1]] {
-        model.elites = elites.clone();
-        let mut members = step_members(&mut model, &mut dev);
-        members.sort();
-        members.dedup();
-        let mut want = elites.clone();
-        want.sort();
-        assert_eq!(members, want, "100 rows drew members {members:?} with elites {elites:?}");
+    for choice in [DeviceChoice::Cpu, DeviceChoice::Software] {
+        let mut dev = device(choice);
+        let mut c = tiny_config(4, 1);
+        c.members = 7;
+        c.elites = 3;
+        c.max_logvar_init = -30.0;
+        c.min_logvar_init = -40.0;
+        let mut model = EnsembleDynamics::new(&mut dev, "dyn", c, 4).unwrap();
+        let out = model.mlp.layers.last().unwrap();
+        let (d, bias) = (5, out.bias.as_ref().unwrap());
+        dev.write(out.weight.value, &vec![0.0; out.weight.len()]).unwrap();
+        let heads: Vec<f32> = (0..7)
+            .flat_map(|e| std::iter::repeat_n(0.01 * (e + 1) as f32, d).chain(std::iter::repeat_n(-50.0, d)))
+            .collect();
+        dev.write(bias.value, &heads).unwrap();
+        let step_members = |model: &mut EnsembleDynamics, dev: &mut Device| -> Vec<usize> {
+            let obs = vec![0.0f32; 4 * 100];
+            let step = model.step(dev, Task::InvertedPendulum, &obs, &[0.0; 100]).unwrap();
+            step.reward
+                .iter()
+                .zip(step.next_obs.chunks(4))
+                .map(|(&r, next)| {
+                    let e = (r / 0.01).round() as usize - 1;
+                    assert!(next.iter().all(|&x| (x - r).abs() < 1e-5), "Δs {next:?} and r {r} from different members");
+                    e
+                })
+                .collect()
+        };
+        for elites in [vec![5, 2, 6], vec![0, 3, 1]] {
+            model.elites = elites.clone();
+            let mut members = step_members(&mut model, &mut dev);
+            members.sort();
+            members.dedup();
+            let mut want = elites.clone();
+            want.sort();
+            assert_eq!(members, want, "{choice:?}: 100 rows drew members {members:?} with elites {elites:?}");
+        }
     }
 }
 

@@ -1,5 +1,17 @@
 //! The single integration-test binary: each `mod` below is one area of the suite.
 
+use relce_gpu::compute::DeviceChoice;
+
+/// The wgpu adapter of the suite's cpu-vs-wgpu comparisons: wgpu's fallback adapter (lavapipe), or
+/// the hardware GPU with `RELCE_TEST_WGPU=gpu` (how `.ci/gpu-check` runs them on a GPU machine).
+pub fn wgpu_choice() -> DeviceChoice {
+    match std::env::var("RELCE_TEST_WGPU").as_deref() {
+        Ok("gpu") => DeviceChoice::Gpu,
+        Ok("software") | Err(_) => DeviceChoice::Software,
+        Ok(other) => panic!("RELCE_TEST_WGPU={other:?}: expected \"gpu\" or \"software\""),
+    }
+}
+
 /// Compute core: ops vs f64 reference on cpu and the software adapter, layers, determinism, errors.
 mod compute;
 

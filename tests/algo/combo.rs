@@ -239,7 +239,7 @@ fn three_steps(choice: DeviceChoice) -> (Vec<Vec<f32>>, Vec<f32>) {
 #[test]
 fn combo_steps_agree_on_cpu_and_software() {
     let (cpu, cpu_metrics) = three_steps(DeviceChoice::Cpu);
-    let (sw, sw_metrics) = three_steps(DeviceChoice::Software);
+    let (sw, sw_metrics) = three_steps(crate::wgpu_choice());
     for (k, (c, s)) in cpu.iter().zip(&sw).enumerate() {
         let worst = c.iter().zip(s).map(|(a, b)| (a - b).abs() / (1e-3 + a.abs())).fold(0.0f32, f32::max);
         assert!(worst < 1e-3, "parameter tensor {k}: software differs from cpu by {worst:.2e} (relative)");

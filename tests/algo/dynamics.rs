@@ -371,7 +371,7 @@ fn rollouts_respect_horizon_and_drop_terminated_rows() {
 /// 0.01·(e + 1) (and almost no noise), the steps show which member each row took; on both backends.
 #[test]
 fn imagination_steps_use_only_the_elites_each_row_one_of_them() {
-    for choice in [DeviceChoice::Cpu, DeviceChoice::Software] {
+    for choice in [DeviceChoice::Cpu, crate::wgpu_choice()] {
         let mut dev = device(choice);
         let mut c = tiny_config(4, 1);
         c.members = 7;
@@ -481,7 +481,7 @@ fn training_epochs_agree_on_cpu_and_software() {
         (values, model.elites)
     };
     let (cpu, cpu_elites) = run(DeviceChoice::Cpu);
-    let (sw, sw_elites) = run(DeviceChoice::Software);
+    let (sw, sw_elites) = run(crate::wgpu_choice());
     for (k, (c, s)) in cpu.iter().zip(&sw).enumerate() {
         let worst = c.iter().zip(s).map(|(a, b)| (a - b).abs() / (1e-3 + a.abs())).fold(0.0f32, f32::max);
         assert!(worst < 1e-3, "tensor {k}: software differs from cpu by {worst:.2e} (relative)");

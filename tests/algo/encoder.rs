@@ -374,7 +374,7 @@ fn encoder_update_agrees_on_cpu_and_software() {
         (metrics_vec(&mut dev, &enc), read_params(&mut dev, &enc, false), read_params(&mut dev, &enc, true))
     };
     let (cpu_m, cpu_p, cpu_g) = run(DeviceChoice::Cpu);
-    let (sw_m, sw_p, sw_g) = run(DeviceChoice::Software);
+    let (sw_m, sw_p, sw_g) = run(crate::wgpu_choice());
     assert_close("metrics", &sw_m, &cpu_m, 1e-5, 1e-4);
     assert_close("params", &sw_p, &cpu_p, 1e-6, 1e-5);
     assert_close("gradients", &sw_g, &cpu_g, 1e-5, 1e-3);

@@ -332,7 +332,7 @@ fn residual_agent_agrees_on_cpu_and_software() {
         (metrics, batch, params, f64s(&acts))
     };
     let (cpu_m, cpu_b, cpu_p, cpu_a) = run(DeviceChoice::Cpu);
-    let (sw_m, sw_b, sw_p, sw_a) = run(DeviceChoice::Software);
+    let (sw_m, sw_b, sw_p, sw_a) = run(crate::wgpu_choice());
     // The encoder test's tolerances (the observed differences are about 100 times smaller).
     assert_close("metrics", &sw_m, &cpu_m, 1e-5, 1e-4);
     assert_close("minibatch", &sw_b, &cpu_b, 1e-6, 1e-5);

@@ -207,7 +207,7 @@ on_every_backend!(mlp_relu_tanh, ensemble_mlp_swish, conv1d_stack, same_seed_is_
 #[test]
 fn cpu_and_software_agree_noise_included() {
     let (cpu, noise_cpu) = noisy_training(DeviceChoice::Cpu, 9, 4);
-    let (sw, noise_sw) = noisy_training(DeviceChoice::Software, 9, 4);
+    let (sw, noise_sw) = noisy_training(crate::wgpu_choice(), 9, 4);
     let want: Vec<f64> = noise_cpu.iter().map(|&v| f64::from(v)).collect();
     assert_close("input noise, software vs cpu", &noise_sw, &want, Tolerance::TRANSCENDENTAL);
     for (k, (c, s)) in cpu.iter().zip(&sw).enumerate() {
@@ -234,5 +234,5 @@ fn minibatch_indices_are_bit_identical_across_backends() {
         dev.run(&program).unwrap();
         dev.read_u32(idx).unwrap()
     };
-    assert_eq!(draw(DeviceChoice::Cpu), draw(DeviceChoice::Software));
+    assert_eq!(draw(DeviceChoice::Cpu), draw(crate::wgpu_choice()));
 }

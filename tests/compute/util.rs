@@ -103,7 +103,7 @@ macro_rules! on_every_backend {
                 }
                 #[test]
                 fn software() {
-                    super::$name(relce_gpu::compute::DeviceChoice::Software)
+                    super::$name($crate::wgpu_choice())
                 }
             }
         )*

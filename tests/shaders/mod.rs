@@ -9,9 +9,10 @@ use relce_gpu::Result;
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{DType, Device, DeviceChoice, Tensor};
 
-/// A software device, or `None` (with a note) when this machine has no Vulkan at all.
+/// The software device (or the GPU, see `wgpu_choice`), or `None` (with a note) when this machine
+/// has no Vulkan at all and `RELCE_REQUIRE_SOFTWARE` is unset.
 pub fn software() -> Option<Device> {
-    match Device::new(DeviceChoice::Software) {
+    match Device::new(crate::wgpu_choice()) {
         Ok(d) => Some(d),
         Err(e) if std::env::var_os("RELCE_REQUIRE_SOFTWARE").is_none() => {
             eprintln!("skipping: no software adapter ({e})");

@@ -10,8 +10,9 @@
 //!   10 steps open loop (fewer where the episode ends) from the true state with the executed actions
 //!   and the latent of the preceding window; `predictions.csv` and one panel per state dimension.
 //!
-//! Each loads the run's newest checkpoint, or the one the user names; files written from a named
-//! checkpoint carry its step (`ood_mass_step40000.csv`), so the newest checkpoint's files stay.
+//! Each loads the run's newest checkpoint, or the one the user names (a step, or `best`: the state at
+//! the best evaluation); files written from a named checkpoint carry its step
+//! (`ood_mass_step40000.csv`), so the newest checkpoint's files stay.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -21,6 +22,7 @@ use crate::compute::DeviceChoice;
 use crate::env::{Env, EnvConfig, Perturbation, PerturbationSpec, Task};
 use crate::error::{Error, Result};
 use crate::plot::{BoxGroup, BoxPlot, LineChart, Panels, Series, box_plot, panels};
+use crate::run::checkpoint::Choice;
 use crate::run::dir::write_atomic;
 
 /// The sweepable factors.
@@ -36,17 +38,17 @@ pub struct Target<'a> {
     pub dir: &'a Path,
     /// Where the networks run (`None`: the run's own device).
     pub device: Option<DeviceChoice>,
-    /// The step of the checkpoint to load (`None`: the newest).
-    pub checkpoint: Option<u64>,
+    /// The checkpoint to load.
+    pub checkpoint: Choice,
 }
 
 impl Target<'_> {
     /// The run as the checkpoint left it, the checkpoint's step, and the suffix of the files written
-    /// from it: none for the newest checkpoint, `_step<N>` for a named one.
+    /// from it: none for the newest checkpoint, `_step<N>` for a named one (the best one too).
     fn open(&self) -> Result<(RelceConfig, Relce, u64, String)> {
         let (config, job, step) = Relce::open_run(self.dir, self.device, self.checkpoint)?;
         eprintln!("{}: the checkpoint at step {step}", self.dir.display());
-        let suffix = self.checkpoint.map_or_else(String::new, |s| format!("_step{s}"));
+        let suffix = if self.checkpoint == Choice::Newest { String::new() } else { format!("_step{step}") };
         Ok((config, job, step, suffix))
     }
 }

@@ -339,6 +339,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     }
     let status = run_stage(root, "relce", relce, wanted("relce"), crate::algo::relce::run)?;
     let mut artifacts = vec![relce.dir.join("eval.csv"), relce.dir.join("ckpt")];
+    let best = relce.dir.join(crate::run::dir::BEST_DIR);
+    if best.is_dir() {
+        artifacts.push(best);
+    }
     if status != "pending" {
         // A reused stage's plots are left as they are (its directory is never written to again),
         // unless they are missing.

@@ -1,7 +1,8 @@
 //! What a ReLCE run reports, read back from its `eval.csv`: the score table (the offline policy
 //! alone at step 0 against ReLCE at its last evaluation, both under the run's perturbations, by
-//! mass and damping ratio where those vary, and ReLCE's score at every evaluation, so that a dip
-//! before the end shows) and the learning curve with the offline score as a reference line.
+//! mass and damping ratio where those vary, ReLCE's best evaluation where the run ended below it, and
+//! its score at every evaluation, so that a dip before the end shows) and the learning curve with the
+//! offline score as a reference line.
 
 use std::path::{Path, PathBuf};
 
@@ -56,6 +57,18 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
     let mut text = format!("\nnormalised score under perturbation `{perturbation}`:\n");
     text.push_str(&line("offline policy (COMBO)", offline));
     text.push_str(&line("ReLCE", last));
+    // The best evaluation's state is kept (`best/`); worth a line when the run ended below it.
+    let best_step = crate::run::checkpoint::best(&dir.join(crate::run::dir::BEST_DIR))?.map(|(step, _, _)| step);
+    if let Some(best) = scores.iter().find(|s| Some(s.step) == best_step)
+        && last.is_some_and(|l| best.mean > l.mean)
+    {
+        text.push_str(&line("ReLCE, best evaluation", Some(best)));
+        text.push_str(&format!(
+            "    kept in {}: `relce-gpu eval --run {} --checkpoint best --episodes 10` evaluates it\n",
+            dir.join(crate::run::dir::BEST_DIR).display(),
+            dir.display()
+        ));
+    }
     if let Some(last) = last {
         let at = |step: u64| -> Vec<&EvalEpisode> { rows.iter().filter(|r| r.0 == step).map(|r| &r.1).collect() };
         let (first, final_rows) = (at(0), at(last.step));

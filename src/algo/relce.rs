@@ -10,7 +10,9 @@
 //!    a = w·a_off + (1 − w)·a_res with a_res sampled at [s, a_off, z(last H states and actions)];
 //!    after every environment step one encoder update and one residual update on the same 64 items
 //!    (one device program). Finished episodes enter the trajectory buffer.
-//! 4. Every `eval_every` steps (and at the last): 10 deterministic episodes, perturbed.
+//! 4. Every `eval_every` steps (and at the last): 10 deterministic episodes, perturbed. The state at
+//!    the best of these evaluations so far is kept in `best/` (networks, no buffers), since they fall
+//!    mid-episode, between checkpoints.
 //!
 //! The job's state is restorable at episode ends, so checkpoints happen there: the networks, Adam
 //! moments and counters, the random streams, the environment's streams before its next reset, and the
@@ -591,34 +593,19 @@ impl Relce {
         })
     }
 
-    /// The run in `dir` as its checkpoint at `step` left it (its newest when `None`): its config, the
-    /// agent and its buffers on `device` (`None`: the run's own), and the checkpoint's step.
+    /// The run in `dir` as the checkpoint `choice` names left it: its config, the agent and its
+    /// buffers on `device` (`None`: the run's own), and the checkpoint's step.
     pub fn open_run(
         dir: &Path,
         device: Option<crate::compute::DeviceChoice>,
-        step: Option<u64>,
+        choice: crate::run::checkpoint::Choice,
     ) -> Result<(RelceConfig, Relce, u64)> {
         let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
         let config: RelceConfig = crate::run::config::resolve(&src)?;
-        let root = dir.join(crate::run::dir::CKPT_DIR);
-        let checkpoints = crate::run::checkpoint::list(&root)?;
-        let Some(newest) = checkpoints.last() else {
-            return Err(Error::Input(format!("--run `{}`: holds no checkpoint of a ReLCE run yet", dir.display())));
-        };
-        let (ckpt_step, ckpt_dir) = match step {
-            None => newest,
-            Some(step) => checkpoints.iter().find(|(s, _)| *s == step).ok_or_else(|| {
-                let steps: Vec<String> = checkpoints.iter().map(|(s, _)| s.to_string()).collect();
-                Error::Input(format!(
-                    "--checkpoint {step}: `{}` holds checkpoints at steps {}; pass one of them",
-                    root.display(),
-                    steps.join(", ")
-                ))
-            })?,
-        };
+        let (step, ckpt_dir) = crate::run::checkpoint::choose(dir, choice)?;
         let device = Device::new(device.unwrap_or(config.run.device))?;
-        let job = Relce::new(&config, device, Some(&Checkpoint::load(ckpt_dir)?))?;
-        Ok((config, job, *ckpt_step))
+        let job = Relce::new(&config, device, Some(&Checkpoint::load(&ckpt_dir)?))?;
+        Ok((config, job, step))
     }
 
     /// The environment seed of evaluations, apart from training's.
@@ -724,6 +711,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
             if step.is_multiple_of(o.eval_every) || step == o.total_steps {
                 let episodes = job.evaluate(o.eval_episodes)?;
                 evaluate(&mut run, step, &episodes)?;
+                run.keep_best(step, &mut job)?;
             }
             run.advance(step);
             if info.terminated || info.truncated {

@@ -1,5 +1,5 @@
 //! `relce-gpu eval --run DIR [--sweep FACTOR [--values LIST]] [--episodes N] [--predict]
-//! [--checkpoint STEP]`: a trained ReLCE run's score table (or, with `--episodes` alone, both policies
+//! [--checkpoint STEP|best]`: a trained ReLCE run's score table (or, with `--episodes` alone, both policies
 //! re-evaluated under its perturbations), out-of-distribution sweeps and decoder predictions (computed
 //! in `crate::eval`), from the newest checkpoint or the named one.
 
@@ -10,6 +10,7 @@ use clap::Args;
 
 use crate::compute::DeviceChoice;
 use crate::error::{Error, Result};
+use crate::run::checkpoint::Choice;
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
@@ -31,9 +32,10 @@ pub struct EvalArgs {
     #[arg(long)]
     predict: bool,
     /// Evaluate the checkpoint written at this step instead of the newest (the steps are the names of
-    /// the run's `ckpt/step_*` directories); the files written carry the step (`ood_mass_step<N>.csv`).
-    #[arg(long, value_name = "STEP")]
-    checkpoint: Option<u64>,
+    /// the run's `ckpt/step_*` directories), or `best`: the state at the run's best evaluation
+    /// (`best/`); the files written carry the step (`ood_mass_step<N>.csv`).
+    #[arg(long, value_name = "STEP|best")]
+    checkpoint: Option<Choice>,
     /// Where the networks run (default: the run's device).
     #[arg(long, value_enum)]
     device: Option<DeviceChoice>,
@@ -67,7 +69,8 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
         )
         .into());
     }
-    let target = crate::eval::Target { dir: &dir, device: args.device, checkpoint: args.checkpoint };
+    let checkpoint = args.checkpoint.unwrap_or(Choice::Newest);
+    let target = crate::eval::Target { dir: &dir, device: args.device, checkpoint };
     let mut written = Vec::new();
     if let Some(factor) = &args.sweep {
         let episodes = args.episodes.unwrap_or(100);

@@ -4,8 +4,9 @@
 //! score, log offsets, and the job's own serde state: counters, scalars, RNG stream states). Writes are
 //! atomic: everything goes into a hidden temporary directory, each file and the directory are fsynced,
 //! then one `rename` publishes it, so a crash at any moment leaves either the old set of checkpoints or
-//! the new one. Keeps the newest N plus the best by evaluation score. Knows nothing of what the tensors
-//! or the state mean.
+//! the new one. Keeps the newest N plus the best by evaluation score; `best/` holds, in the same
+//! layout, the state of a job that evaluates between its checkpoints at its best evaluation. Knows
+//! nothing of what the tensors or the state mean.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -356,26 +357,89 @@ fn discard(root: &Path, dir: &Path) -> Result<()> {
     std::fs::remove_dir_all(&doomed).map_err(|e| Error::io("removing", &doomed, e))
 }
 
+/// The checkpoint under `root` with the highest evaluation score (ties: the earliest): its step,
+/// score and directory; `None` when no checkpoint has a score.
+pub fn best(root: &Path) -> Result<Option<(u64, f64, PathBuf)>> {
+    let mut best: Option<(u64, f64, PathBuf)> = None;
+    for (step, dir) in list(root)? {
+        if let Some(score) = read_state(&dir).ok().and_then(|h| h.eval_score)
+            && best.as_ref().is_none_or(|(_, b, _)| score > *b)
+        {
+            best = Some((step, score, dir));
+        }
+    }
+    Ok(best)
+}
+
 /// Deletes checkpoints except the newest `keep_last` and the best by evaluation score (ties: the
 /// earliest). Returns the best one's directory, if any checkpoint has a score.
 pub fn prune(root: &Path, keep_last: usize) -> Result<Option<PathBuf>> {
     let all = list(root)?;
-    let mut best: Option<(f64, u64)> = None;
-    for (step, dir) in &all {
-        if let Some(score) = read_state(dir).ok().and_then(|h| h.eval_score)
-            && best.is_none_or(|(b, _)| score > b)
-        {
-            best = Some((score, *step));
-        }
-    }
+    let best = best(root)?;
     let keep_from = all.len().saturating_sub(keep_last);
     for (i, (step, dir)) in all.iter().enumerate() {
-        let is_best = best.is_some_and(|(_, s)| s == *step);
+        let is_best = best.as_ref().is_some_and(|(s, _, _)| s == step);
         if i < keep_from && !is_best {
             discard(root, dir)?;
         }
     }
-    Ok(best.map(|(_, s)| root.join(dir_name(s))))
+    Ok(best.map(|(_, _, dir)| dir))
+}
+
+/// Which checkpoint of a run to open: the newest, the one of a step, or the best evaluation's.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Choice {
+    Newest,
+    Step(u64),
+    /// The state a job kept at its best evaluation (`best/`, see `Run::keep_best`).
+    Best,
+}
+
+impl std::str::FromStr for Choice {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "best" => Ok(Choice::Best),
+            "newest" => Ok(Choice::Newest),
+            _ => s
+                .parse()
+                .map(Choice::Step)
+                .map_err(|_| format!("`{s}`: expected a step (a number), `best` or `newest`")),
+        }
+    }
+}
+
+/// The step and directory of the checkpoint `choice` names in the run directory `run_dir`, or an
+/// error listing what the run holds.
+pub fn choose(run_dir: &Path, choice: Choice) -> Result<(u64, PathBuf)> {
+    let root = run_dir.join(super::dir::CKPT_DIR);
+    let checkpoints = list(&root)?;
+    match choice {
+        Choice::Newest => checkpoints
+            .last()
+            .cloned()
+            .ok_or_else(|| Error::Input(format!("--run `{}`: holds no checkpoint yet", run_dir.display()))),
+        Choice::Step(step) => checkpoints.iter().find(|(s, _)| *s == step).cloned().ok_or_else(|| {
+            let steps: Vec<String> = checkpoints.iter().map(|(s, _)| s.to_string()).collect();
+            Error::Input(format!(
+                "--checkpoint {step}: `{}` holds checkpoints at steps {}; pass one of them, or `best`",
+                root.display(),
+                steps.join(", ")
+            ))
+        }),
+        Choice::Best => {
+            let root = run_dir.join(super::dir::BEST_DIR);
+            best(&root)?.map(|(step, _, dir)| (step, dir)).ok_or_else(|| {
+                Error::Input(format!(
+                    "--checkpoint best: `{}` holds no evaluated checkpoint (the run has not evaluated yet, or \
+                     was trained by a relce-gpu that did not keep its best evaluation); pass a step of `{}`",
+                    root.display(),
+                    run_dir.join(super::dir::CKPT_DIR).display()
+                ))
+            })
+        }
+    }
 }
 
 /// Removes checkpoints newer than `step` (when a run resumes from an older one, they belong to the

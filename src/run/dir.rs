@@ -17,6 +17,8 @@ pub const CONFIG_FILE: &str = "config.toml";
 pub const META_FILE: &str = "meta.json";
 /// Checkpoints.
 pub const CKPT_DIR: &str = "ckpt";
+/// The state at the best evaluation, for a job that evaluates between its checkpoints (ReLCE).
+pub const BEST_DIR: &str = "best";
 
 /// The git commit relce-gpu was built from (`unknown` outside a git checkout).
 pub const GIT_COMMIT: &str = env!("RELCE_GPU_GIT_COMMIT");

@@ -40,7 +40,7 @@ pub use names::Metric;
 
 use crate::error::{Error, Result};
 use config::ConfigSource;
-use dir::{CKPT_DIR, CONFIG_FILE, Meta, Session};
+use dir::{BEST_DIR, CKPT_DIR, CONFIG_FILE, Meta, Session};
 use log::Logs;
 use progress::Progress;
 use signal::Signals;
@@ -250,6 +250,7 @@ impl<C: RunConfig> Run<C> {
         let ckpt_root = dir.join(CKPT_DIR);
         std::fs::create_dir_all(&ckpt_root).map_err(|e| Error::io("creating directory", &ckpt_root, e))?;
         checkpoint::remove_stale_temporaries(&ckpt_root)?;
+        checkpoint::remove_stale_temporaries(&dir.join(BEST_DIR))?;
 
         let ckpt_dir = match (&path_target, continuing) {
             (Some((_, Some(c))), _) => Some(c.clone()),
@@ -272,8 +273,10 @@ impl<C: RunConfig> Run<C> {
         session.argv = std::env::args().collect();
         let logs = match &ckpt {
             Some(c) => {
-                for removed in checkpoint::remove_newer_than(&ckpt_root, c.step)? {
-                    eprintln!("removed checkpoint `{}`: newer than the one resumed from", removed.display());
+                for root in [&ckpt_root, &dir.join(BEST_DIR)] {
+                    for removed in checkpoint::remove_newer_than(root, c.step)? {
+                        eprintln!("removed checkpoint `{}`: newer than the one resumed from", removed.display());
+                    }
                 }
                 let logs = Logs::reopen(&dir, &columns, &c.logs)?;
                 let mut meta = dir::read_meta(&dir)?;
@@ -469,6 +472,27 @@ impl<C: RunConfig> Run<C> {
         self.last_good = Some(dir.clone());
         self.last_checkpoint = step;
         Ok(dir)
+    }
+
+    /// For a job that evaluates between the steps it can checkpoint at (ReLCE evaluates mid-episode):
+    /// after [`Run::log_eval`] at `step`, keeps the job's state in `best/` when this evaluation's
+    /// score beats every earlier one of the run (ties keep the earlier), in place of the previous
+    /// best. It holds no buffers: it is for evaluating (`eval --checkpoint best`), not for resuming.
+    pub fn keep_best(&mut self, step: u64, job: &mut impl Checkpointable) -> Result<()> {
+        let Some((_, score)) = self.last_eval.filter(|(s, _)| *s == step) else {
+            return Ok(());
+        };
+        let root = self.dir.join(BEST_DIR);
+        if checkpoint::best(&root)?.is_some_and(|(_, best, _)| score <= best) {
+            return Ok(());
+        }
+        let snapshot = job.snapshot(false)?;
+        for t in &snapshot.tensors {
+            self.check_tensor(step, &t.name, &t.data)?;
+        }
+        checkpoint::write(&root, step, Some(score), &self.logs.offsets(), &snapshot, false)?;
+        checkpoint::prune(&root, 0)?;
+        Ok(())
     }
 
     /// Ends the run at `step`: a final checkpoint, and the console's last line.

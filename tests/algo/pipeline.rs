@@ -438,4 +438,15 @@ fn score_table_breaks_the_scores_down_by_mass_ratio() {
     assert_eq!(words(block + 2), ["×1", "6.0", "90.0", "2"], "{table}");
     assert!(!table.contains("by damping ratio"), "{table}");
     assert_eq!(lines[after("ReLCE at each evaluation") + 1], "5k 100.0, 10k 66.7", "{table}");
+    assert!(!table.contains("best evaluation"), "no best/ yet:\n{table}");
+
+    // With the state of the 5k evaluation kept in best/, the table names it.
+    let offsets = relce_gpu::run::log::LogOffsets { progress: 0, metrics: 0, eval: 0, events: None };
+    let snapshot = relce_gpu::run::checkpoint::Snapshot::new(&()).unwrap();
+    relce_gpu::run::checkpoint::write(&dir.join("best"), 5000, Some(100.0), &offsets, &snapshot, false).unwrap();
+    let table = relce_gpu::report::score_table(&dir, "random").unwrap();
+    let lines: Vec<&str> = table.lines().map(str::trim).collect();
+    let best = lines.iter().position(|l| l.starts_with("ReLCE, best evaluation")).unwrap_or_else(|| panic!("{table}"));
+    assert_eq!(lines[best].split_whitespace().collect::<Vec<_>>()[3..9], ["100.0", "±", "0.0", "(step", "5000,", "3"]);
+    assert!(lines[best + 1].contains("--checkpoint best"), "{table}");
 }

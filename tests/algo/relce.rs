@@ -455,6 +455,14 @@ fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
     assert!(masses.iter().any(|&m| m != masses[0]), "every training episode had mass ratio {}", masses[0]);
     assert_eq!(logged("charts/episode_damping_ratio"), vec![1.0; returns.len()], "damping ratios");
 
+    // best/: the state at ReLCE's best evaluation (ties: the earliest), its score, and no buffers.
+    let (best_step, best_score) = best_evaluation(&run);
+    let best = run.join(format!("best/step_{best_step:010}"));
+    assert_eq!(std::fs::read_dir(run.join("best")).unwrap().count(), 1, "best/ holds one checkpoint");
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(best.join("state.json")).unwrap()).unwrap();
+    assert_eq!((state["eval_score"].as_f64(), state["has_buffers"].as_bool()), (Some(best_score), Some(false)));
+
     // Resume from a checkpoint written mid-run (after the first evaluation if there is one): the
     // same final networks and the same log rows (fixed clock).
     let ckpts = checkpoint_steps(&run);
@@ -473,6 +481,10 @@ fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
     for f in logs {
         std::fs::copy(run.join(f), reference.join(f)).unwrap();
     }
+    let best_files = ["model.safetensors", "state.json"];
+    for f in best_files {
+        std::fs::copy(best.join(f), reference.join(format!("best-{f}"))).unwrap();
+    }
     let out = relce(&cfg, &run, &["--resume", ckpt_dir(&run, resume_at).to_str().unwrap()]);
     assert_exit(&out, 0);
     for f in files {
@@ -481,7 +493,50 @@ fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
     for f in logs {
         assert_same_bytes(&reference.join(f), &run.join(f));
     }
+    for f in best_files {
+        assert_same_bytes(&reference.join(format!("best-{f}")), &best.join(f));
+    }
     check_eval(&run);
+    check_eval_of_the_best(&run, best_step);
+}
+
+/// The step and mean normalised score of ReLCE's best evaluation in `eval.csv` (after step 0; ties:
+/// the earliest).
+fn best_evaluation(run: &Path) -> (u64, f64) {
+    let (header, rows) = csv(&run.join("eval.csv"));
+    let (step, normalized) = (column(&header, "step"), column(&header, "normalized"));
+    let mut evaluations: Vec<(u64, Vec<f64>)> = Vec::new();
+    for r in &rows {
+        let (s, v): (u64, f64) = (r[step].parse().unwrap(), r[normalized].parse().unwrap());
+        match evaluations.last_mut() {
+            Some((last, values)) if *last == s => values.push(v),
+            _ => evaluations.push((s, vec![v])),
+        }
+    }
+    let mut best: Option<(u64, f64)> = None;
+    for (s, values) in evaluations.into_iter().filter(|(s, _)| *s > 0) {
+        let mean = values.iter().sum::<f64>() / values.len() as f64;
+        if best.is_none_or(|(_, b)| mean > b) {
+            best = Some((s, mean));
+        }
+    }
+    best.expect("ReLCE evaluated after step 0")
+}
+
+/// `eval --checkpoint best` loads the networks of the best evaluation: its episodes, re-run on the
+/// run's evaluation seed, have exactly that evaluation's returns.
+fn check_eval_of_the_best(run: &Path, best_step: u64) {
+    let out = eval(run, &["--episodes", "2", "--checkpoint", "best"]);
+    assert_exit(&out, 0);
+    assert!(stderr(&out).contains(&format!("checkpoint at step {best_step}")), "{}", stderr(&out));
+    let (header, rows) = csv(&run.join(format!("perturbed_step{best_step}.csv")));
+    let (policy, ret) = (column(&header, "policy"), column(&header, "return"));
+    let rerun: Vec<f64> = rows.iter().filter(|r| r[policy] == "relce").map(|r| r[ret].parse().unwrap()).collect();
+    let (header, rows) = csv(&run.join("eval.csv"));
+    let (step, ret) = (column(&header, "step"), column(&header, "return"));
+    let logged: Vec<f64> =
+        rows.iter().filter(|r| r[step] == best_step.to_string()).map(|r| r[ret].parse().unwrap()).collect();
+    assert_eq!(rerun, logged, "ReLCE's returns from best/ against eval.csv at step {best_step}");
 }
 
 fn eval(run: &Path, extra: &[&str]) -> std::process::Output {
@@ -582,6 +637,17 @@ fn check_eval_of_an_older_checkpoint(run: &Path) {
     }
     assert_exit(&eval(&alone, &["--episodes", "3"]), 0);
     assert_same_bytes(&alone.join("perturbed.csv"), &run.join(format!("perturbed_step{older}.csv")));
+    // That copy has no best/.
+    let out = eval(&alone, &["--episodes", "1", "--checkpoint", "best"]);
+    assert_exit(&out, 2);
+    assert!(
+        stderr(&out).contains("--checkpoint best: ") && stderr(&out).contains("holds no evaluated"),
+        "{}",
+        stderr(&out)
+    );
+    let out = eval(run, &["--episodes", "1", "--checkpoint", "soon"]);
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("`soon`: expected a step"), "{}", stderr(&out));
 
     let out = eval(run, &["--episodes", "1", "--checkpoint", "7"]);
     assert_exit(&out, 2);

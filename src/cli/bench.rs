@@ -44,7 +44,8 @@ pub struct SacUpdateArgs {
     /// Hidden widths, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "256,256")]
     hidden: Vec<usize>,
-    /// Also time every kernel (cpu backend) and print where the time goes, largest first.
+    /// Also time every kernel (cpu: the clock; wgpu: timestamp queries) and print where the time
+    /// goes, largest first.
     #[arg(long)]
     profile: bool,
     /// Print one JSON record instead of a line of text.
@@ -63,7 +64,8 @@ pub struct RelceStepArgs {
     /// The environment: hopper, walker2d, halfcheetah or invertedpendulum.
     #[arg(long, default_value = "hopper")]
     task: String,
-    /// Also time every kernel (cpu backend) and print where the time goes, largest first.
+    /// Also time every kernel (cpu: the clock; wgpu: timestamp queries) and print where the time
+    /// goes, largest first.
     #[arg(long)]
     profile: bool,
     /// Print one JSON record instead of a line of text.
@@ -103,7 +105,8 @@ pub struct ComboUpdateArgs {
     /// Steps of that rollout (SPEC: 5).
     #[arg(long, default_value_t = 5)]
     rollout_length: usize,
-    /// Also time every kernel (cpu backend) and print where the time goes, largest first.
+    /// Also time every kernel (cpu: the clock; wgpu: timestamp queries) and print where the time
+    /// goes, largest first.
     #[arg(long)]
     profile: bool,
     /// Print one JSON record instead of a line of text.

@@ -126,8 +126,8 @@ pub(crate) trait Backend {
     fn run(&mut self, program: usize) -> Result<()>;
     /// Waits until all queued work has finished (benchmarks only).
     fn sync(&mut self) -> Result<()>;
-    /// Starts timing every kernel of every run from now on (`bench … --profile`). Only the cpu
-    /// backend times kernels; wgpu answers with an error.
+    /// Starts timing every kernel of every run from now on (`bench … --profile`): by the clock on
+    /// the cpu backend, by timestamp queries on wgpu (an adapter without them answers with an error).
     fn start_profile(&mut self) -> Result<()>;
     /// Time per kernel since `start_profile`, in program and kernel order.
     fn profile(&self) -> Vec<KernelTime>;
@@ -322,7 +322,7 @@ impl Device {
         self.backend.sync()
     }
 
-    /// Starts timing every kernel (cpu backend only; see `Backend::start_profile`).
+    /// Starts timing every kernel (see `Backend::start_profile`).
     pub fn start_profile(&mut self) -> Result<()> {
         self.backend.start_profile()
     }

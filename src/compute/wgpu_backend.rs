@@ -8,6 +8,11 @@
 //! was written by an earlier one (on Vulkan only read-only uses are "ordered"; `read_write`
 //! storage is exclusive, so wgpu-core's `skip_barrier` never skips it), which is what dependent
 //! kernels need. The tests check dependent chains against the CPU backend.
+//!
+//! Profiling (`bench … --profile`, adapters with timestamp queries): each dispatch then runs in a
+//! compute pass of its own that writes a timestamp at its start and end, and each run waits for its
+//! timestamps (a program's query sets and their buffers are created at its first profiled run); so a
+//! profiled run is slower than a plain one, and the times are per kernel.
 
 use std::collections::HashMap;
 use std::sync::{Arc, Mutex};
@@ -34,6 +39,21 @@ struct Dispatch {
 struct CompiledProgram {
     label: String,
     dispatches: Vec<Dispatch>,
+    /// `Kernel::summary` of each dispatch, for the profile.
+    summaries: Vec<String>,
+}
+
+/// Timestamps per query set: two per dispatch.
+const QUERIES_PER_SET: u32 = wgpu::QUERY_SET_MAX_QUERIES;
+
+/// The timestamps of one program's profiled runs: its query sets (two queries per dispatch), the
+/// buffer they resolve into and its readable copy, and the time of each dispatch so far.
+struct ProgramTimes {
+    sets: Vec<wgpu::QuerySet>,
+    resolved: wgpu::Buffer,
+    readback: wgpu::Buffer,
+    runs: u64,
+    nanoseconds: Vec<f64>,
 }
 
 /// Pipelines are shared by every program: one per (entry, override constants).
@@ -59,6 +79,10 @@ pub(crate) struct WgpuBackend {
     staging: HashMap<u64, wgpu::Buffer>,
     /// Errors no error scope caught (reported by the next call that checks).
     uncaptured: Arc<Mutex<Vec<String>>>,
+    /// Whether the device was opened with timestamp queries (the adapter offers them).
+    timestamps: bool,
+    /// While profiling: per program index, its timestamps (created at its first profiled run).
+    profile: Option<Vec<Option<ProgramTimes>>>,
 }
 
 /// Names the packages that provide Vulkan on Debian/Ubuntu.
@@ -119,9 +143,10 @@ impl WgpuBackend {
         };
         let ainfo = adapter.get_info();
         let limits = adapter.limits();
+        let timestamps = adapter.features().contains(wgpu::Features::TIMESTAMP_QUERY);
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
             label: Some("relce-gpu"),
-            required_features: wgpu::Features::empty(),
+            required_features: if timestamps { wgpu::Features::TIMESTAMP_QUERY } else { wgpu::Features::empty() },
             // The adapter's own limits: lavapipe offers 32 storage buffers per stage, the default is 8.
             required_limits: limits.clone(),
             experimental_features: wgpu::ExperimentalFeatures::disabled(),
@@ -177,6 +202,8 @@ impl WgpuBackend {
             programs: Vec::new(),
             staging: HashMap::new(),
             uncaptured,
+            timestamps,
+            profile: None,
         })
     }
 
@@ -318,6 +345,107 @@ impl WgpuBackend {
         Ok(())
     }
 
+    /// One run of a program with a timestamp at the start and end of every dispatch (each in a pass
+    /// of its own); waits for them and adds each dispatch's time to the profile.
+    fn run_profiled(&mut self, program: usize) -> Result<()> {
+        let label = self.programs[program].label.clone();
+        let what = format!("profiling program `{label}`");
+        let n = self.programs[program].dispatches.len();
+        if n == 0 {
+            return Ok(());
+        }
+        let profile = self.profile.get_or_insert_with(Vec::new);
+        if profile.len() <= program {
+            profile.resize_with(program + 1, || None);
+        }
+        if profile[program].is_none() {
+            profile[program] = Some(Self::program_times(&self.device, &label, n));
+        }
+        self.scoped(&what, |s| {
+            let p = &s.programs[program];
+            let t = s.profile.as_ref().and_then(|v| v[program].as_ref()).expect("created above");
+            let mut encoder =
+                s.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(&p.label) });
+            for (i, d) in p.dispatches.iter().enumerate() {
+                let (set, query) = (i * 2 / QUERIES_PER_SET as usize, (i * 2) as u32 % QUERIES_PER_SET);
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some(&p.label),
+                    timestamp_writes: Some(wgpu::ComputePassTimestampWrites {
+                        query_set: &t.sets[set],
+                        beginning_of_pass_write_index: Some(query),
+                        end_of_pass_write_index: Some(query + 1),
+                    }),
+                });
+                pass.set_pipeline(&d.pipeline);
+                pass.set_bind_group(0, &d.bind_group, &[]);
+                pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
+            }
+            let set_bytes = u64::from(QUERIES_PER_SET) * wgpu::QUERY_SIZE as u64;
+            let mut left = 2 * n as u32;
+            for (k, set) in t.sets.iter().enumerate() {
+                let count = left.min(QUERIES_PER_SET);
+                encoder.resolve_query_set(set, 0..count, &t.resolved, k as u64 * set_bytes);
+                left -= count;
+            }
+            encoder.copy_buffer_to_buffer(&t.resolved, 0, &t.readback, 0, t.resolved.size());
+            s.queue.submit([encoder.finish()]);
+            Ok(())
+        })?;
+        let t = self.profile.as_mut().and_then(|v| v[program].as_mut()).expect("created above");
+        let (tx, rx) = std::sync::mpsc::channel();
+        t.readback.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu(format!("{what}: waiting for the device failed: {e}")))?;
+        rx.recv()
+            .map_err(|_| Error::Gpu(format!("{what}: the map callback never ran")))?
+            .map_err(|e| Error::Gpu(format!("{what}: mapping the timestamps failed: {e}")))?;
+        let period = f64::from(self.queue.get_timestamp_period());
+        {
+            let view = t.readback.get_mapped_range(..).map_err(|e| Error::Gpu(format!("{what}: {e}")))?;
+            let ticks: &[u64] = bytemuck::cast_slice(&view);
+            for (ns, pair) in t.nanoseconds.iter_mut().zip(ticks.chunks_exact(2)) {
+                *ns += pair[1].saturating_sub(pair[0]) as f64 * period;
+            }
+        }
+        t.readback.unmap();
+        t.runs += 1;
+        self.check_uncaptured(&what)
+    }
+
+    /// Query sets for `dispatches` dispatches (two timestamps each) and the buffers they resolve
+    /// through.
+    fn program_times(device: &wgpu::Device, label: &str, dispatches: usize) -> ProgramTimes {
+        let queries = 2 * dispatches as u32;
+        let sets = (0..queries.div_ceil(QUERIES_PER_SET))
+            .map(|k| {
+                device.create_query_set(&wgpu::QuerySetDescriptor {
+                    label: Some(&format!("{label}.timestamps.{k}")),
+                    ty: wgpu::QueryType::Timestamp,
+                    count: (queries - k * QUERIES_PER_SET).min(QUERIES_PER_SET),
+                })
+            })
+            .collect::<Vec<_>>();
+        let size = sets.len() as u64 * u64::from(QUERIES_PER_SET) * wgpu::QUERY_SIZE as u64;
+        let buffer = |what: &str, usage| {
+            device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(&format!("{label}.timestamps.{what}")),
+                size,
+                usage,
+                mapped_at_creation: false,
+            })
+        };
+        ProgramTimes {
+            resolved: buffer("resolved", wgpu::BufferUsages::QUERY_RESOLVE | wgpu::BufferUsages::COPY_SRC),
+            readback: buffer("readback", wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST),
+            sets,
+            runs: 0,
+            nanoseconds: vec![0.0; dispatches],
+        }
+    }
+
     /// The workgroup shapes this backend uses (chosen per adapter kind).
     #[allow(dead_code)]
     pub(crate) fn tuning(&self) -> Tuning {
@@ -415,11 +543,15 @@ impl Backend for WgpuBackend {
                 .map(|(i, k)| s.dispatch(label, i, &shaders::lower(k, &tuning)))
                 .collect::<Vec<_>>())
         })?;
-        self.programs.push(CompiledProgram { label: label.to_string(), dispatches });
+        let summaries = kernels.iter().map(Kernel::summary).collect();
+        self.programs.push(CompiledProgram { label: label.to_string(), dispatches, summaries });
         Ok(self.programs.len() - 1)
     }
 
     fn run(&mut self, program: usize) -> Result<()> {
+        if self.profile.is_some() {
+            return self.run_profiled(program);
+        }
         let label = self.programs[program].label.clone();
         self.scoped(&format!("running program `{label}`"), |s| {
             let p = &s.programs[program];
@@ -445,14 +577,31 @@ impl Backend for WgpuBackend {
     }
 
     fn start_profile(&mut self) -> Result<()> {
-        Err(Error::Input(
-            "kernel profiling times kernels on the cpu backend only: run with --device cpu \
-             (a GPU profile needs timestamp queries, which this backend does not record)"
-                .into(),
-        ))
+        if !self.timestamps {
+            return Err(Error::Input(format!(
+                "kernel profiling on wgpu needs timestamp queries, which adapter `{}` does not offer: run with \
+                 --device cpu",
+                self.info.adapter
+            )));
+        }
+        self.profile = Some(Vec::new());
+        Ok(())
     }
 
     fn profile(&self) -> Vec<super::device::KernelTime> {
-        Vec::new()
+        let Some(profile) = &self.profile else { return Vec::new() };
+        let mut rows = Vec::new();
+        for (p, times) in self.programs.iter().zip(profile) {
+            let Some(t) = times else { continue };
+            for (summary, ns) in p.summaries.iter().zip(&t.nanoseconds) {
+                rows.push(super::device::KernelTime {
+                    program: p.label.clone(),
+                    kernel: summary.clone(),
+                    runs: t.runs,
+                    seconds: ns * 1e-9,
+                });
+            }
+        }
+        rows
     }
 }

@@ -685,23 +685,45 @@ fn bench_relce_step_prints_a_json_record_at_the_task_shapes() {
 }
 
 #[test]
-fn bench_profile_times_every_kernel_on_cpu_and_refuses_wgpu() {
-    let out = bin()
-        .args(["bench", "relce-step", "--device", "cpu", "--task", "invertedpendulum"])
-        .args(["--seconds", "0.05", "--json", "--profile"])
-        .output()
-        .unwrap();
-    assert_exit(&out, 0);
-    let text = String::from_utf8_lossy(&out.stdout);
-    let rows: Vec<serde_json::Value> = text.lines().skip(1).map(|l| serde_json::from_str(l).unwrap()).collect();
-    let shares: f64 = rows.iter().map(|r| r["share"].as_f64().unwrap()).sum();
-    assert!((shares - 1.0).abs() < 1e-9, "shares sum to {shares}");
-    let seconds: Vec<f64> = rows.iter().map(|r| r["seconds"].as_f64().unwrap()).collect();
-    assert!(seconds.windows(2).all(|w| w[0] >= w[1]), "largest first: {seconds:?}");
+fn bench_profile_times_every_kernel_on_cpu_and_software() {
+    let profile = |device: &str| -> Vec<serde_json::Value> {
+        let out = bin()
+            .args(["bench", "relce-step", "--device", device, "--task", "invertedpendulum"])
+            .args(["--seconds", "0.05", "--json", "--profile"])
+            .output()
+            .unwrap();
+        assert_exit(&out, 0);
+        let text = String::from_utf8_lossy(&out.stdout);
+        let rows: Vec<serde_json::Value> = text.lines().skip(1).map(|l| serde_json::from_str(l).unwrap()).collect();
+        let shares: f64 = rows.iter().map(|r| r["share"].as_f64().unwrap()).sum();
+        assert!((shares - 1.0).abs() < 1e-9, "{device}: shares sum to {shares}");
+        let seconds: Vec<f64> = rows.iter().map(|r| r["seconds"].as_f64().unwrap()).collect();
+        assert!(seconds.windows(2).all(|w| w[0] >= w[1]), "{device}: largest first: {seconds:?}");
+        assert!(seconds.iter().all(|&s| s >= 0.0) && seconds[0] > 0.0, "{device}: {seconds:?}");
+        rows
+    };
+    let (cpu, software) = (profile("cpu"), profile("software"));
     // The decoder's middle layer over B·N = 256 rows is one of the update's products.
-    assert!(rows.iter().any(|r| r["name"] == "Matmul (256·256→256) Relu"), "{text}");
-    let out =
-        bin().args(["bench", "relce-step", "--device", "software", "--seconds", "0.05", "--profile"]).output().unwrap();
-    assert_exit(&out, 2);
-    assert!(stderr(&out).contains("--device cpu"), "{}", stderr(&out));
+    assert!(cpu.iter().any(|r| r["name"] == "Matmul (256·256→256) Relu"), "{cpu:?}");
+    // lavapipe spends its time in the products (0.5 GFLOP/s; elementwise kernels are cheap).
+    assert!(software[0]["name"].as_str().unwrap().starts_with("Matmul"), "largest on software: {}", software[0]);
+    // The same programs on both backends: the same kinds of kernel, each as often (timestamps on
+    // the software adapter).
+    let kinds = |rows: &[serde_json::Value]| {
+        let mut k: Vec<(String, u64)> =
+            rows.iter().map(|r| (r["name"].as_str().unwrap().to_string(), r["calls"].as_u64().unwrap())).collect();
+        k.sort();
+        k
+    };
+    let runs = |rows: &[serde_json::Value], name: &str| {
+        rows.iter().find(|r| r["name"] == name).map(|r| r["calls"].as_u64().unwrap()).unwrap()
+    };
+    let (kc, ks) = (kinds(&cpu), kinds(&software));
+    assert_eq!(kc.len(), ks.len(), "kinds of kernel: cpu {kc:?}\nsoftware {ks:?}");
+    let name = "Matmul (256·256→256) Relu";
+    let (rc, rs) = (runs(&cpu, name), runs(&software, name));
+    for ((nc, cc), (ns, cs)) in kc.iter().zip(&ks) {
+        assert_eq!(nc, ns);
+        assert_eq!(cc * rs, cs * rc, "{nc}: {cc} calls in {rc} runs on cpu, {cs} in {rs} on software");
+    }
 }

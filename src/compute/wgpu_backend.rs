@@ -345,6 +345,25 @@ impl WgpuBackend {
         Ok(())
     }
 
+    /// Maps `buffer` (a MAP_READ copy the queue has been told to fill), waits for it, and returns
+    /// `f` of its bytes.
+    fn mapped<T>(&self, buffer: &wgpu::Buffer, what: &str, f: impl FnOnce(&[u8]) -> T) -> Result<T> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        buffer.map_async(wgpu::MapMode::Read, .., move |r| {
+            let _ = tx.send(r);
+        });
+        self.wait(what)?;
+        rx.recv()
+            .map_err(|_| Error::Gpu(format!("{what}: the map callback never ran")))?
+            .map_err(|e| Error::Gpu(format!("{what}: mapping failed: {e}")))?;
+        let out = {
+            let view = buffer.get_mapped_range(..).map_err(|e| Error::Gpu(format!("{what}: {e}")))?;
+            f(&view)
+        };
+        buffer.unmap();
+        Ok(out)
+    }
+
     /// One run of a program with a timestamp at the start and end of every dispatch (each in a pass
     /// of its own); waits for them and adds each dispatch's time to the profile.
     fn run_profiled(&mut self, program: usize) -> Result<()> {
@@ -391,26 +410,14 @@ impl WgpuBackend {
             s.queue.submit([encoder.finish()]);
             Ok(())
         })?;
-        let t = self.profile.as_mut().and_then(|v| v[program].as_mut()).expect("created above");
-        let (tx, rx) = std::sync::mpsc::channel();
-        t.readback.map_async(wgpu::MapMode::Read, .., move |r| {
-            let _ = tx.send(r);
-        });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::Gpu(format!("{what}: waiting for the device failed: {e}")))?;
-        rx.recv()
-            .map_err(|_| Error::Gpu(format!("{what}: the map callback never ran")))?
-            .map_err(|e| Error::Gpu(format!("{what}: mapping the timestamps failed: {e}")))?;
+        let readback = self.profile.as_ref().and_then(|v| v[program].as_ref()).expect("created above").readback.clone();
         let period = f64::from(self.queue.get_timestamp_period());
-        {
-            let view = t.readback.get_mapped_range(..).map_err(|e| Error::Gpu(format!("{what}: {e}")))?;
-            let ticks: &[u64] = bytemuck::cast_slice(&view);
-            for (ns, pair) in t.nanoseconds.iter_mut().zip(ticks.chunks_exact(2)) {
-                *ns += pair[1].saturating_sub(pair[0]) as f64 * period;
-            }
-        }
-        t.readback.unmap();
+        let times: Vec<f64> = self.mapped(&readback, &what, |bytes| {
+            let ticks: &[u64] = bytemuck::cast_slice(bytes);
+            ticks.chunks_exact(2).take(n).map(|pair| pair[1].saturating_sub(pair[0]) as f64 * period).collect()
+        })?;
+        let t = self.profile.as_mut().and_then(|v| v[program].as_mut()).expect("created above");
+        t.nanoseconds.iter_mut().zip(times).for_each(|(ns, dt)| *ns += dt);
         t.runs += 1;
         self.check_uncaptured(&what)
     }
@@ -517,19 +524,7 @@ impl Backend for WgpuBackend {
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(&format!("{label}.read")) });
         encoder.copy_buffer_to_buffer(&self.buffers[id as usize], 0, &staging, 0, size);
         self.queue.submit([encoder.finish()]);
-        let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, .., move |r| {
-            let _ = tx.send(r);
-        });
-        self.wait(&what)?;
-        rx.recv()
-            .map_err(|_| Error::Gpu(format!("{what}: the map callback never ran")))?
-            .map_err(|e| Error::Gpu(format!("{what}: mapping failed: {e}")))?;
-        let words = {
-            let view = staging.get_mapped_range(..).map_err(|e| Error::Gpu(format!("{what}: {e}")))?;
-            bytemuck::cast_slice::<u8, u32>(&view)[..len].to_vec()
-        };
-        staging.unmap();
+        let words = self.mapped(&staging, &what, |bytes| bytemuck::cast_slice::<u8, u32>(bytes)[..len].to_vec())?;
         self.check_uncaptured(&what)?;
         Ok(words)
     }

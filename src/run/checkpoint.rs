@@ -429,13 +429,13 @@ pub fn choose(run_dir: &Path, choice: Choice) -> Result<(u64, PathBuf)> {
             ))
         }),
         Choice::Best => {
-            let root = run_dir.join(super::dir::BEST_DIR);
-            best(&root)?.map(|(step, _, dir)| (step, dir)).ok_or_else(|| {
+            let best_root = run_dir.join(super::dir::BEST_DIR);
+            best(&best_root)?.map(|(step, _, dir)| (step, dir)).ok_or_else(|| {
                 Error::Input(format!(
                     "--checkpoint best: `{}` holds no evaluated checkpoint (the run has not evaluated yet, or \
                      was trained by a relce-gpu that did not keep its best evaluation); pass a step of `{}`",
-                    root.display(),
-                    run_dir.join(super::dir::CKPT_DIR).display()
+                    best_root.display(),
+                    root.display()
                 ))
             })
         }

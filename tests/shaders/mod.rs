@@ -12,13 +12,18 @@ use relce_gpu::compute::{DType, Device, DeviceChoice, Tensor};
 /// The software device (or the GPU, see `wgpu_choice`), or `None` (with a note) when this machine
 /// has no Vulkan at all and `RELCE_REQUIRE_SOFTWARE` is unset.
 pub fn software() -> Option<Device> {
-    match Device::new(crate::wgpu_choice()) {
+    open(crate::wgpu_choice())
+}
+
+/// The wgpu device `choice` names, or `None` as for [`software`].
+pub fn open(choice: DeviceChoice) -> Option<Device> {
+    match Device::new(choice) {
         Ok(d) => Some(d),
         Err(e) if std::env::var_os("RELCE_REQUIRE_SOFTWARE").is_none() => {
-            eprintln!("skipping: no software adapter ({e})");
+            eprintln!("skipping: no {choice:?} adapter ({e})");
             None
         }
-        Err(e) => panic!("RELCE_REQUIRE_SOFTWARE is set but the software adapter failed: {e}"),
+        Err(e) => panic!("RELCE_REQUIRE_SOFTWARE is set but the {choice:?} adapter failed: {e}"),
     }
 }
 

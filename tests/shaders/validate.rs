@@ -142,7 +142,7 @@ fn registry_matches_shader_interfaces() {
 
 #[test]
 fn software_device_opens_lavapipe() {
-    let Some(d) = super::software() else { return };
+    let Some(d) = super::open(DeviceChoice::Software) else { return };
     let info = d.info();
     assert_eq!(info.backend, "wgpu");
     assert!(info.software, "{info:?}");

@@ -401,11 +401,7 @@ impl std::str::FromStr for Choice {
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         match s {
             "best" => Ok(Choice::Best),
-            "newest" => Ok(Choice::Newest),
-            _ => s
-                .parse()
-                .map(Choice::Step)
-                .map_err(|_| format!("`{s}`: expected a step (a number), `best` or `newest`")),
+            _ => s.parse().map(Choice::Step).map_err(|_| format!("`{s}`: expected a step (a number) or `best`")),
         }
     }
 }

@@ -249,8 +249,11 @@ impl<C: RunConfig> Run<C> {
 
         let ckpt_root = dir.join(CKPT_DIR);
         std::fs::create_dir_all(&ckpt_root).map_err(|e| Error::io("creating directory", &ckpt_root, e))?;
-        checkpoint::remove_stale_temporaries(&ckpt_root)?;
-        checkpoint::remove_stale_temporaries(&dir.join(BEST_DIR))?;
+        // `best/` (see `keep_best`) is cleaned and cut back on resume as `ckpt/` is.
+        let roots = [ckpt_root.clone(), dir.join(BEST_DIR)];
+        for root in &roots {
+            checkpoint::remove_stale_temporaries(root)?;
+        }
 
         let ckpt_dir = match (&path_target, continuing) {
             (Some((_, Some(c))), _) => Some(c.clone()),
@@ -273,7 +276,7 @@ impl<C: RunConfig> Run<C> {
         session.argv = std::env::args().collect();
         let logs = match &ckpt {
             Some(c) => {
-                for root in [&ckpt_root, &dir.join(BEST_DIR)] {
+                for root in &roots {
                     for removed in checkpoint::remove_newer_than(root, c.step)? {
                         eprintln!("removed checkpoint `{}`: newer than the one resumed from", removed.display());
                     }
@@ -461,10 +464,7 @@ impl<C: RunConfig> Run<C> {
     /// [`Error::Diverged`], a snapshot whose tensors are not finite: the last good checkpoint stays.
     pub fn checkpoint(&mut self, step: u64, job: &mut impl Checkpointable) -> Result<PathBuf> {
         let with_buffers = self.config.run().checkpoint_buffers;
-        let snapshot = job.snapshot(with_buffers)?;
-        for t in &snapshot.tensors {
-            self.check_tensor(step, &t.name, &t.data)?;
-        }
+        let snapshot = self.finite_snapshot(step, job, with_buffers)?;
         self.logs.sync()?;
         let score = self.last_eval.filter(|(s, _)| *s == step).map(|(_, v)| v);
         let dir = checkpoint::write(&self.ckpt_root, step, score, &self.logs.offsets(), &snapshot, with_buffers)?;
@@ -486,13 +486,19 @@ impl<C: RunConfig> Run<C> {
         if checkpoint::best(&root)?.is_some_and(|(_, best, _)| score <= best) {
             return Ok(());
         }
-        let snapshot = job.snapshot(false)?;
-        for t in &snapshot.tensors {
-            self.check_tensor(step, &t.name, &t.data)?;
-        }
+        let snapshot = self.finite_snapshot(step, job, false)?;
         checkpoint::write(&root, step, Some(score), &self.logs.offsets(), &snapshot, false)?;
         checkpoint::prune(&root, 0)?;
         Ok(())
+    }
+
+    /// The job's snapshot, refused with [`Error::Diverged`] unless every tensor is finite.
+    fn finite_snapshot(&self, step: u64, job: &mut impl Checkpointable, with_buffers: bool) -> Result<Snapshot> {
+        let snapshot = job.snapshot(with_buffers)?;
+        for t in &snapshot.tensors {
+            self.check_tensor(step, &t.name, &t.data)?;
+        }
+        Ok(snapshot)
     }
 
     /// Ends the run at `step`: a final checkpoint, and the console's last line.

@@ -408,12 +408,12 @@ impl LossBatch {
             max.value,
             self.d_logvar,
             self.d_raw_logvar,
-            min.grad,
-            max.grad,
+            min.grad()?,
+            max.grad()?,
             false,
         )?;
-        b.unary(max.value, max.grad, UnaryOp::Affine, 0.0, c, true)?;
-        b.unary(min.value, min.grad, UnaryOp::Affine, 0.0, -c, true)?;
+        b.unary(max.value, max.grad()?, UnaryOp::Affine, 0.0, c, true)?;
+        b.unary(min.value, min.grad()?, UnaryOp::Affine, 0.0, -c, true)?;
         let d_head = self.acts.d_output();
         b.copy_columns(self.d_mean, 0, d_head, 0, d, false)?;
         b.copy_columns(self.d_raw_logvar, 0, d_head, d, d, false)?;
@@ -423,7 +423,7 @@ impl LossBatch {
         // tensors hold the gradient of the whole SPEC loss and can be checked against it. Biases and
         // the log-variance bounds are not decayed (SPEC: weights only).
         for (layer, &wd) in mlp.layers.iter().zip(&config.weight_decays) {
-            b.unary(layer.weight.value, layer.weight.grad, UnaryOp::Affine, wd, 0.0, true)?;
+            b.unary(layer.weight.value, layer.weight.grad()?, UnaryOp::Affine, wd, 0.0, true)?;
         }
         Ok(())
     }

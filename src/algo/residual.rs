@@ -12,7 +12,6 @@
 
 use super::encoder::ContextEncoder;
 use super::sac::{Actor, Minibatch, PolicySample, SacConfig, SacNets, SacStep, Transitions, UpdateMetrics};
-use crate::compute::rng::HostStream;
 use crate::compute::{BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
 use crate::nn::{Activations, Param};
 use crate::{Error, Result};
@@ -170,9 +169,7 @@ impl ResidualAgent {
 
     /// The frozen offline actor of a COMBO agent, with the layout `Combo` gives it (`combo.actor`).
     pub fn offline_actor(device: &mut Device, config: &SacConfig) -> Result<Actor> {
-        // The values are overwritten from the offline checkpoint; the init stream only fills them.
-        let mut init = HostStream::new(0, "combo.init");
-        Actor::new(device, "combo.actor", config.obs_dim, config, &mut init)
+        Actor::frozen(device, "combo.actor", config.obs_dim, config)
     }
 
     /// Queues one step's updates on `items` (sampled from the trajectory buffer with the encoder's

@@ -278,11 +278,26 @@ impl Actor {
         config: &SacConfig,
         init: &mut HostStream,
     ) -> Result<Self> {
-        let sizes: Vec<usize> =
-            std::iter::once(obs_dim).chain(config.hidden.iter().copied()).chain([2 * config.act_dim]).collect();
+        let sizes = Actor::sizes(obs_dim, config);
         let mlp =
             Mlp::new(device, name, 1, &sizes, Activation::Relu, Activation::Identity, true, Init::UniformFanIn, init)?;
-        Ok(Actor { mlp, act_dim: config.act_dim, log_std_min: config.log_std_min, log_std_max: config.log_std_max })
+        Ok(Actor::around(mlp, config))
+    }
+
+    /// An actor of frozen parameters (zeros), for a loaded policy that is never trained.
+    pub fn frozen(device: &mut Device, name: &str, obs_dim: usize, config: &SacConfig) -> Result<Self> {
+        let sizes = Actor::sizes(obs_dim, config);
+        let mlp = Mlp::frozen(device, name, 1, &sizes, Activation::Relu, Activation::Identity, true)?;
+        Ok(Actor::around(mlp, config))
+    }
+
+    /// [obs, hidden…, 2·act]: the network outputs each action dimension's mean and log-std.
+    fn sizes(obs_dim: usize, config: &SacConfig) -> Vec<usize> {
+        std::iter::once(obs_dim).chain(config.hidden.iter().copied()).chain([2 * config.act_dim]).collect()
+    }
+
+    fn around(mlp: Mlp, config: &SacConfig) -> Self {
+        Actor { mlp, act_dim: config.act_dim, log_std_min: config.log_std_min, log_std_max: config.log_std_max }
     }
 
     /// Tensors for sampling actions at the `rows` observations in `obs`.
@@ -386,13 +401,9 @@ impl TwinCritic {
         init: &mut HostStream,
     ) -> Result<Self> {
         let sizes: Vec<usize> = std::iter::once(in_dim).chain(hidden.iter().copied()).chain([1]).collect();
-        // The target starts as an exact copy: it draws the same values from a copy of the stream.
-        let mut target_init = init.clone();
-        let critic = |device: &mut Device, name: &str, init: &mut HostStream| {
-            Mlp::new(device, name, 2, &sizes, Activation::Relu, Activation::Identity, true, Init::UniformFanIn, init)
-        };
-        let online = critic(device, name, init)?;
-        let target = critic(device, &format!("{name}_target"), &mut target_init)?;
+        let online =
+            Mlp::new(device, name, 2, &sizes, Activation::Relu, Activation::Identity, true, Init::UniformFanIn, init)?;
+        let target = online.frozen_copy(device, &format!("{name}_target"))?;
         Ok(TwinCritic { online, target })
     }
 
@@ -460,7 +471,7 @@ impl Temperature {
     /// Records the gradient of −mean(log α · (log π + target)) w.r.t. log α, given mean log π
     /// (which carries no gradient): −(mean log π + target).
     pub fn record_grad(&self, b: &mut ProgramBuilder<'_>, mean_log_prob: Tensor, target_entropy: f32) -> Result<()> {
-        b.unary(mean_log_prob, self.log_alpha.grad, UnaryOp::Affine, -1.0, -target_entropy, false)
+        b.unary(mean_log_prob, self.log_alpha.grad()?, UnaryOp::Affine, -1.0, -target_entropy, false)
     }
 }
 

@@ -7,7 +7,7 @@ use crate::compute::{Device, Tensor};
 use crate::nn::Param;
 use crate::run::{Checkpoint, Snapshot};
 
-/// Adds each parameter's value, and its Adam moments as `<name>.adam_m` / `<name>.adam_v`.
+/// Adds each parameter's value, and a trained one's Adam moments as `<name>.adam_m` / `<name>.adam_v`.
 pub fn save_params<'a>(
     device: &mut Device,
     snapshot: &mut Snapshot,
@@ -35,8 +35,11 @@ pub fn load_params<'a>(
     Ok(())
 }
 
-fn moments(p: &Param) -> [(&'static str, Tensor); 3] {
-    [("", p.value), (".adam_m", p.m), (".adam_v", p.v)]
+/// The value, then a trained parameter's Adam moments.
+fn moments(p: &Param) -> Vec<(&'static str, Tensor)> {
+    let mut tensors = vec![("", p.value)];
+    tensors.extend(p.slots.iter().flat_map(|s| [(".adam_m", s.m), (".adam_v", s.v)]));
+    tensors
 }
 
 /// The first element of each u32 counter tensor.

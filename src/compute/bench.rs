@@ -153,11 +153,12 @@ pub fn prepare(device: &mut Device, case: &Case) -> Result<Prepared> {
         }
         CaseKind::Adam { params } => {
             let p = crate::nn::Param::new(device, "bench.param", &[params], &init_data(&mut init, params))?;
-            device.write(p.grad, &init_data(&mut init, params))?;
+            let slots = p.slots()?;
+            device.write(slots.grad, &init_data(&mut init, params))?;
             let step = device.tensor_u32("bench.adam.step", &[1])?;
             let program = device.program("bench/adam", |b| {
                 b.increment(step)?;
-                b.adam(p.value, p.grad, p.m, p.v, step, AdamConfig::new(1e-4))
+                b.adam(p.value, slots.grad, slots.m, slots.v, step, AdamConfig::new(1e-4))
             })?;
             Ok(Prepared { program, flops: 0.0 })
         }

@@ -104,8 +104,8 @@ impl Conv1dStack {
         for (k, layer) in self.layers.iter().enumerate().rev() {
             let d_pre = acts.record_d_pre(b, k, layer.act)?;
             if let Some(accumulate) = grads.mode() {
-                let d_bias = layer.bias.as_ref().map(|p| p.grad);
-                b.conv1d_backward_weight(d_pre, acts.layer_input(k), layer.weight.grad, d_bias, accumulate)?;
+                let d_bias = layer.bias.as_ref().map(Param::grad).transpose()?;
+                b.conv1d_backward_weight(d_pre, acts.layer_input(k), layer.weight.grad()?, d_bias, accumulate)?;
             }
             if let Some(d_x) = acts.d_layer_input(k) {
                 b.conv1d_backward_input(d_pre, layer.weight.value, d_x, false)?;

@@ -44,6 +44,20 @@ impl Linear {
         Ok(Linear { weight, bias, members, d_in, d_out, act })
     }
 
+    /// A layer of frozen parameters (zeros, for the caller to fill).
+    pub fn frozen(
+        device: &mut Device,
+        name: &str,
+        members: usize,
+        (d_in, d_out): (usize, usize),
+        bias: bool,
+        act: Activation,
+    ) -> Result<Linear> {
+        let weight = Param::frozen(device, &format!("{name}.weight"), &[members, d_in, d_out])?;
+        let bias = if bias { Some(Param::frozen(device, &format!("{name}.bias"), &[members, d_out])?) } else { None };
+        Ok(Linear { weight, bias, members, d_in, d_out, act })
+    }
+
     pub fn params(&self) -> impl Iterator<Item = &Param> {
         std::iter::once(&self.weight).chain(self.bias.as_ref())
     }
@@ -70,22 +84,44 @@ impl Mlp {
         init: Init,
         stream: &mut HostStream,
     ) -> Result<Mlp> {
+        Mlp::build(name, sizes, hidden_act, out_act, |layer, d_in, d_out, act| {
+            Linear::new(device, layer, members, d_in, d_out, bias, act, init, stream)
+        })
+    }
+
+    /// An MLP shaped as [`Mlp::new`] makes it, of frozen parameters (zeros, for the caller to fill):
+    /// a network that is loaded or copied, never trained.
+    pub fn frozen(
+        device: &mut Device,
+        name: &str,
+        members: usize,
+        sizes: &[usize],
+        hidden_act: Activation,
+        out_act: Activation,
+        bias: bool,
+    ) -> Result<Mlp> {
+        Mlp::build(name, sizes, hidden_act, out_act, |layer, d_in, d_out, act| {
+            Linear::frozen(device, layer, members, (d_in, d_out), bias, act)
+        })
+    }
+
+    /// Layer k of `sizes` ([d_in, hidden…, d_out]) from `layer(name.l<k>, d_in, d_out, act)`:
+    /// `hidden_act` after every layer but the last, `out_act` after it.
+    fn build(
+        name: &str,
+        sizes: &[usize],
+        hidden_act: Activation,
+        out_act: Activation,
+        mut layer: impl FnMut(&str, usize, usize, Activation) -> Result<Linear>,
+    ) -> Result<Mlp> {
         assert!(sizes.len() >= 2, "an MLP needs an input and an output size");
-        let mut layers = Vec::with_capacity(sizes.len() - 1);
-        for (k, pair) in sizes.windows(2).enumerate() {
-            let act = if k + 2 == sizes.len() { out_act } else { hidden_act };
-            layers.push(Linear::new(
-                device,
-                &format!("{name}.l{k}"),
-                members,
-                pair[0],
-                pair[1],
-                bias,
-                act,
-                init,
-                stream,
-            )?);
-        }
+        let last = sizes.len() - 2;
+        let layers = (sizes.windows(2).enumerate())
+            .map(|(k, pair)| {
+                let act = if k == last { out_act } else { hidden_act };
+                layer(&format!("{name}.l{k}"), pair[0], pair[1], act)
+            })
+            .collect::<Result<_>>()?;
         Ok(Mlp { name: name.to_string(), layers })
     }
 
@@ -105,20 +141,25 @@ impl Mlp {
         self.layers.iter().flat_map(Linear::params)
     }
 
-    /// A new MLP named `name` shaped like this one with `count` members (zeros), for
-    /// [`Mlp::record_copy_members`] to fill.
+    /// A new MLP named `name` shaped like this one with `count` members, of frozen parameters
+    /// (zeros), for [`Mlp::record_copy_members`] to fill.
     pub fn members_like(&self, device: &mut Device, name: &str, count: usize) -> Result<Mlp> {
-        let mut layers = Vec::with_capacity(self.layers.len());
-        for (k, l) in self.layers.iter().enumerate() {
-            let (i, o) = (l.d_in, l.d_out);
-            let weight = Param::new(device, &format!("{name}.l{k}.weight"), &[count, i, o], &vec![0.0; count * i * o])?;
-            let bias = match l.bias {
-                Some(_) => Some(Param::new(device, &format!("{name}.l{k}.bias"), &[count, o], &vec![0.0; count * o])?),
-                None => None,
-            };
-            layers.push(Linear { weight, bias, members: count, d_in: i, d_out: o, act: l.act });
-        }
+        let layers = (self.layers.iter().enumerate())
+            .map(|(k, l)| {
+                Linear::frozen(device, &format!("{name}.l{k}"), count, (l.d_in, l.d_out), l.bias.is_some(), l.act)
+            })
+            .collect::<Result<_>>()?;
         Ok(Mlp { name: name.to_string(), layers })
+    }
+
+    /// A frozen copy of this MLP named `name` (a Polyak target's starting point).
+    pub fn frozen_copy(&self, device: &mut Device, name: &str) -> Result<Mlp> {
+        let copy = self.members_like(device, name, self.members())?;
+        for (dst, src) in copy.params().zip(self.params()) {
+            let values = device.read(src.value)?;
+            device.write(dst.value, &values)?;
+        }
+        Ok(copy)
     }
 
     /// For each parameter, the rows (of its (E·rows, last axis) view) that hold `members`, in order:
@@ -226,9 +267,9 @@ impl Mlp {
         for (k, layer) in self.layers.iter().enumerate().rev() {
             let d_pre = acts.record_d_pre(b, k, layer.act)?;
             if let Some(accumulate) = grads.mode() {
-                b.linear_backward_weight(acts.layer_input(k), d_pre, layer.weight.grad, accumulate)?;
+                b.linear_backward_weight(acts.layer_input(k), d_pre, layer.weight.grad()?, accumulate)?;
                 if let Some(bias) = &layer.bias {
-                    b.bias_backward(d_pre, bias.grad, accumulate)?;
+                    b.bias_backward(d_pre, bias.grad()?, accumulate)?;
                 }
             }
             if let Some(d_x) = acts.d_layer_input(k) {

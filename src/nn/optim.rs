@@ -1,7 +1,7 @@
 //! Adam over a set of parameters with a device-resident step counter (so an update step needs no
 //! host write), gradient zeroing, and Polyak averaging of target parameters.
 
-use super::param::Param;
+use super::param::{Param, Slots};
 use crate::Result;
 use crate::compute::{AdamConfig, Device, ProgramBuilder, Tensor};
 
@@ -31,7 +31,8 @@ impl Adam {
     pub fn record_step(&self, b: &mut ProgramBuilder<'_>) -> Result<()> {
         b.increment(self.step)?;
         for (p, config) in &self.entries {
-            b.adam(p.value, p.grad, p.m, p.v, self.step, *config)?;
+            let Slots { grad, m, v } = p.slots()?;
+            b.adam(p.value, grad, m, v, self.step, *config)?;
         }
         Ok(())
     }
@@ -39,7 +40,7 @@ impl Adam {
     /// Records zeroing of every gradient (needed before accumulating backward passes).
     pub fn record_zero_grad(&self, b: &mut ProgramBuilder<'_>) -> Result<()> {
         for (p, _) in &self.entries {
-            b.fill(p.grad, 0.0)?;
+            b.fill(p.grad()?, 0.0)?;
         }
         Ok(())
     }

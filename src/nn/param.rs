@@ -1,9 +1,10 @@
-//! A trainable tensor with its gradient and Adam moments, and the host-side initialisers that
-//! fill it from a seeded Philox stream (so initial weights are identical on every backend).
+//! A parameter tensor with, when something trains it, its gradient and Adam moments, and the
+//! host-side initialisers that fill it from a seeded Philox stream (so initial weights are
+//! identical on every backend).
 
-use crate::Result;
 use crate::compute::rng::{self, HostStream};
 use crate::compute::{Device, Tensor};
+use crate::{Error, Result};
 
 /// How a layer's weights (and biases) are initialised.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -14,29 +15,52 @@ pub enum Init {
     TruncatedNormalFanIn,
 }
 
-/// One parameter tensor: value, gradient and Adam moments, all the same shape.
+/// One parameter tensor: its value and, when it is trained, its gradient and Adam moments.
 #[derive(Clone, Debug)]
 pub struct Param {
     /// Dotted name used in checkpoints, e.g. `actor.l0.weight`.
     pub name: String,
     pub value: Tensor,
-    pub grad: Tensor,
-    pub m: Tensor,
-    pub v: Tensor,
+    /// `None` for a parameter no optimiser updates (a Polyak target, a frozen or copied network):
+    /// it has no gradient buffers on the device and checkpoints its value only.
+    pub slots: Option<Slots>,
     pub shape: Vec<usize>,
 }
 
+/// A trained parameter's gradient and Adam moments, each of the value's shape.
+#[derive(Clone, Copy, Debug)]
+pub struct Slots {
+    pub grad: Tensor,
+    pub m: Tensor,
+    pub v: Tensor,
+}
+
 impl Param {
-    /// Creates the four tensors and uploads `init_values`.
+    /// A trained parameter: creates its value (uploading `init_values`), gradient and moments.
     pub fn new(device: &mut Device, name: &str, shape: &[usize], init_values: &[f32]) -> Result<Param> {
-        Ok(Param {
-            name: name.to_string(),
-            value: device.tensor_from(name, shape, init_values)?,
+        let mut p = Param::frozen(device, name, shape)?;
+        device.write(p.value, init_values)?;
+        p.slots = Some(Slots {
             grad: device.tensor(&format!("{name}.grad"), shape)?,
             m: device.tensor(&format!("{name}.adam_m"), shape)?,
             v: device.tensor(&format!("{name}.adam_v"), shape)?,
-            shape: shape.to_vec(),
-        })
+        });
+        Ok(p)
+    }
+
+    /// A parameter nothing trains: its value only, zeros until loaded or copied into.
+    pub fn frozen(device: &mut Device, name: &str, shape: &[usize]) -> Result<Param> {
+        Ok(Param { name: name.to_string(), value: device.tensor(name, shape)?, slots: None, shape: shape.to_vec() })
+    }
+
+    /// The gradient and moments; an error for a frozen parameter.
+    pub fn slots(&self) -> Result<Slots> {
+        self.slots.ok_or_else(|| Error::Input(format!("parameter `{}` is frozen: it has no gradient", self.name)))
+    }
+
+    /// The gradient tensor; an error for a frozen parameter.
+    pub fn grad(&self) -> Result<Tensor> {
+        self.slots().map(|s| s.grad)
     }
 
     pub fn len(&self) -> usize {

@@ -281,10 +281,23 @@ fn restored_agent_continues_exactly() {
     let counters = first.counters(&mut dev).unwrap();
     let mut snapshot = Snapshot::new(&counters).unwrap();
     first.snapshot_tensors(&mut dev, &mut snapshot).unwrap();
+    // Checkpoints written before the Polyak targets lost their unused moments still load.
+    let stale = first.nets.critic.target.layers[0].weight.clone();
+    snapshot.tensor(format!("{}.adam_m", stale.name), &stale.shape, &vec![0.0; stale.len()]);
     let root = std::env::temp_dir().join(format!("relce-combo-ckpt-{}", std::process::id()));
     let offsets = LogOffsets { progress: 0, metrics: 0, eval: 0, events: None };
     let dir = checkpoint::write(&root, 3, None, &offsets, &snapshot, false).unwrap();
     let loaded = checkpoint::Checkpoint::load(&dir).unwrap();
+    // Trained parameters carry their Adam moments; the targets, which no optimiser updates, do not.
+    let names: Vec<&str> = loaded.tensor_names().collect();
+    for p in first.params() {
+        let trained = !p.name.contains("critic_target");
+        assert_eq!(trained, p.slots.is_some(), "{}", p.name);
+        for suffix in [".adam_m", ".adam_v"] {
+            let saved = names.contains(&format!("{}{suffix}", p.name).as_str());
+            assert_eq!(saved, trained || (p.name == stale.name && suffix == ".adam_m"), "{}{suffix}", p.name);
+        }
+    }
     // A fresh agent of the same seed (the seed keys the random streams, it is not state): the
     // trained weights, moments and counters must all come from the checkpoint.
     let mut second = Combo::new(&mut dev, "combo", config, &real, &model, 5).unwrap();

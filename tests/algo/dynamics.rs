@@ -127,8 +127,8 @@ fn ensemble_loss_and_gradients_match_f64_reference() {
         );
     };
     for (k, layer) in model.mlp.layers.iter().enumerate() {
-        let dw = dev.read(layer.weight.grad).unwrap();
-        let db = dev.read(layer.bias.as_ref().unwrap().grad).unwrap();
+        let dw = dev.read(layer.weight.grad().unwrap()).unwrap();
+        let db = dev.read(layer.bias.as_ref().unwrap().grad().unwrap()).unwrap();
         for idx in [0, dw.len() / 2 + 1, dw.len() - 1] {
             check(&format!("l{k}.weight[{idx}]"), dw[idx], fd(&|p: &mut Params, h| p.layers[k].0[idx] += h));
         }
@@ -136,7 +136,8 @@ fn ensemble_loss_and_gradients_match_f64_reference() {
             check(&format!("l{k}.bias[{idx}]"), db[idx], fd(&|p: &mut Params, h| p.layers[k].1[idx] += h));
         }
     }
-    let (dmax, dmin) = (dev.read(model.max_logvar.grad).unwrap(), dev.read(model.min_logvar.grad).unwrap());
+    let (dmax, dmin) =
+        (dev.read(model.max_logvar.grad().unwrap()).unwrap(), dev.read(model.min_logvar.grad().unwrap()).unwrap());
     for j in 0..config.out_dim() {
         check(&format!("max_logvar[{j}]"), dmax[j], fd(&|p: &mut Params, h| p.max[j] += h));
         check(&format!("min_logvar[{j}]"), dmin[j], fd(&|p: &mut Params, h| p.min[j] += h));
@@ -154,7 +155,9 @@ fn far_bounds_pass_only_the_penalty_gradient_and_tight_bounds_cap_the_noise() {
     let (x, y) = (uniform(&mut s, 3 * 13 * 7, -1.0, 1.0), uniform(&mut s, 3 * 13 * 6, -1.0, 1.0));
     let loss_far = model.loss_and_gradients(&mut dev, &x, &y).unwrap();
     // Far from the outputs the clamp is the identity: the bounds' gradients are the penalty's ±0.01.
-    for (name, grad, want) in [("max", model.max_logvar.grad, 0.01f32), ("min", model.min_logvar.grad, -0.01)] {
+    for (name, grad, want) in
+        [("max", model.max_logvar.grad().unwrap(), 0.01f32), ("min", model.min_logvar.grad().unwrap(), -0.01)]
+    {
         for g in dev.read(grad).unwrap() {
             assert!((g - want).abs() < 1e-6, "{name}_logvar gradient {g}, expected the penalty's {want}");
         }

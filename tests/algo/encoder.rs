@@ -72,7 +72,7 @@ fn shapes(enc: &ContextEncoder) -> Shapes {
 }
 
 fn read_params(dev: &mut Device, enc: &ContextEncoder, grads: bool) -> Vec<f64> {
-    let tensors: Vec<_> = enc.params().map(|p| if grads { p.grad } else { p.value }).collect();
+    let tensors: Vec<_> = enc.params().map(|p| if grads { p.grad().unwrap() } else { p.value }).collect();
     tensors.into_iter().flat_map(|t| dev.read(t).unwrap()).map(f64::from).collect()
 }
 

@@ -187,6 +187,9 @@ fn updates_never_touch_the_offline_actor_and_train_the_encoder_only_through_its_
         a.update(&mut dev, b).unwrap();
     }
     assert!(read_params(&mut dev, a.offline.mlp.params()) == offline_before, "the offline actor changed");
+    // Frozen: no gradient or Adam moments are allocated for it (nor for the Polyak targets).
+    let targets = a.nets.critic.target.params();
+    assert!(a.offline.mlp.params().chain(targets).all(|p| p.slots.is_none()), "frozen parameters with slots");
     let encoder_after = read_params(&mut dev, a.encoder.params());
     assert_eq!(moved(&encoder_before, &encoder_after), names(&encoder_before), "every encoder tensor should move");
     let residual_after = read_params(&mut dev, a.nets.params());

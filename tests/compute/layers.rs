@@ -38,7 +38,7 @@ fn check_stack(
             },
             &values[k],
         );
-        assert_close(&format!("{name}: d {}", p.name), &read(dev, p.grad), &fd, Tolerance::GRADIENT);
+        assert_close(&format!("{name}: d {}", p.name), &read(dev, p.grad().unwrap()), &fd, Tolerance::GRADIENT);
     }
 }
 

@@ -19,7 +19,10 @@ use super::log::LogOffsets;
 use crate::error::{Error, Result};
 
 /// Version of the checkpoint layout and `state.json` envelope; bumped on incompatible changes.
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: frozen parameters (Polyak targets, a loaded offline actor) carry no Adam moments.
+pub const FORMAT_VERSION: u32 = 2;
+/// The versions this build reads: a version-1 checkpoint's extra moments are simply never looked up.
+const READABLE_VERSIONS: std::ops::RangeInclusive<u32> = 1..=FORMAT_VERSION;
 /// Weights, targets and optimizer state.
 pub const MODEL_FILE: &str = "model.safetensors";
 /// Optional large buffers.
@@ -179,10 +182,15 @@ fn read_state(dir: &Path) -> Result<StateFile> {
     let text = std::fs::read_to_string(&path).map_err(|e| Error::io("reading", &path, e))?;
     let head: StateFile = serde_json::from_str(&text)
         .map_err(|e| Error::Checkpoint { path: path.clone(), detail: format!("not a relce-gpu state.json: {e}") })?;
-    if head.format_version != FORMAT_VERSION {
+    if !READABLE_VERSIONS.contains(&head.format_version) {
         return Err(Error::Checkpoint {
             path,
-            detail: format!("format version {} (this relce-gpu reads {FORMAT_VERSION})", head.format_version),
+            detail: format!(
+                "format version {} (this relce-gpu reads {} to {}); use the relce-gpu version that wrote it",
+                head.format_version,
+                READABLE_VERSIONS.start(),
+                READABLE_VERSIONS.end()
+            ),
         });
     }
     Ok(head)

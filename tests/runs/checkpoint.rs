@@ -6,7 +6,7 @@ use std::path::Path;
 use std::process::Stdio;
 
 use relce_gpu::Error;
-use relce_gpu::run::checkpoint::{self, Checkpoint, Snapshot};
+use relce_gpu::run::checkpoint::{self, Checkpoint, FORMAT_VERSION, Snapshot};
 use relce_gpu::run::log::LogOffsets;
 use relce_gpu::run::{Checkpointable, Run, RunArgs};
 
@@ -51,10 +51,17 @@ fn checkpoint_of_another_format_version_is_refused() {
     let root = scratch("ckpt-version").join("ckpt");
     let dir = checkpoint::write(&root, 1, None, &offsets(), &snapshot(0.0), true).unwrap();
     let state = dir.join("state.json");
-    let text = std::fs::read_to_string(&state).unwrap().replace("\"format_version\": 1", "\"format_version\": 99");
-    std::fs::write(&state, text).unwrap();
+    let original = std::fs::read_to_string(&state).unwrap();
+    assert!(original.contains(&format!("\"format_version\": {FORMAT_VERSION}")), "{original}");
+    let with_version = |v: u32| {
+        original.replace(&format!("\"format_version\": {FORMAT_VERSION}"), &format!("\"format_version\": {v}"))
+    };
+    std::fs::write(&state, with_version(99)).unwrap();
     let err = Checkpoint::load(&dir).unwrap_err().to_string();
-    assert!(err.contains("format version 99"), "{err}");
+    assert!(err.contains("format version 99") && err.contains("reads 1 to 2"), "{err}");
+    // Version 1 (frozen parameters still carried zero Adam moments) stays readable.
+    std::fs::write(&state, with_version(1)).unwrap();
+    assert!(Checkpoint::load(&dir).is_ok());
 }
 
 #[test]

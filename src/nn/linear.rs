@@ -49,7 +49,8 @@ impl Linear {
         device: &mut Device,
         name: &str,
         members: usize,
-        (d_in, d_out): (usize, usize),
+        d_in: usize,
+        d_out: usize,
         bias: bool,
         act: Activation,
     ) -> Result<Linear> {
@@ -101,7 +102,7 @@ impl Mlp {
         bias: bool,
     ) -> Result<Mlp> {
         Mlp::build(name, sizes, hidden_act, out_act, |layer, d_in, d_out, act| {
-            Linear::frozen(device, layer, members, (d_in, d_out), bias, act)
+            Linear::frozen(device, layer, members, d_in, d_out, bias, act)
         })
     }
 
@@ -146,7 +147,7 @@ impl Mlp {
     pub fn members_like(&self, device: &mut Device, name: &str, count: usize) -> Result<Mlp> {
         let layers = (self.layers.iter().enumerate())
             .map(|(k, l)| {
-                Linear::frozen(device, &format!("{name}.l{k}"), count, (l.d_in, l.d_out), l.bias.is_some(), l.act)
+                Linear::frozen(device, &format!("{name}.l{k}"), count, l.d_in, l.d_out, l.bias.is_some(), l.act)
             })
             .collect::<Result<_>>()?;
         Ok(Mlp { name: name.to_string(), layers })

@@ -88,7 +88,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
                 let quoted = toml::Value::String(path.to_string_lossy().into_owned()).to_string();
                 args.run.overrides.set.push(format!("dynamics.path={quoted}"));
             }
-            crate::algo::offline::run(&args.run)?;
+            crate::algo::combo::offline::run(&args.run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Train(args) => {

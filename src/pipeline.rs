@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::algo::collect::CollectConfig;
-use crate::algo::offline::OfflineConfig;
+use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::relce::RelceConfig;
 use crate::error::{Error, Result};
 use crate::run::config::{self, ConfigSource, Override};
@@ -329,8 +329,9 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     if wanted("offline") {
         needs("dataset", &records)?;
     }
-    let status = run_stage(root, "offline", offline, wanted("offline"), crate::algo::offline::run)?;
-    let offline_artifacts = vec![offline.dir.join("ckpt"), offline.dir.join(crate::algo::offline::DYNAMICS_FILE)];
+    let status = run_stage(root, "offline", offline, wanted("offline"), crate::algo::combo::offline::run)?;
+    let offline_artifacts =
+        vec![offline.dir.join("ckpt"), offline.dir.join(crate::algo::combo::offline::DYNAMICS_FILE)];
     records.push(record("offline", offline.dir.clone(), &offline.hash, status, offline_artifacts));
 
     let relce = &plan.relce;

@@ -7,14 +7,16 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::combo::{Combo, ComboConfig};
-use super::dynamics::{DynamicsConfig, EnsembleDynamics, UniformActions};
-use super::encoder::{ContextEncoder, EncoderConfig};
-use super::relce::Interaction;
-use super::residual::{ResidualAgent, ResidualConfig};
-use super::sac::{Acting, ReplayBuffer, Sac, SacConfig, Transitions};
-use super::trajectory::{Episode, TrajectoryBuffer};
 use crate::Result;
+use crate::algo::combo::dynamics::{DynamicsConfig, EnsembleDynamics};
+use crate::algo::combo::rollout::UniformActions;
+use crate::algo::combo::{Combo, ComboConfig};
+use crate::algo::relce::Interaction;
+use crate::algo::relce::encoder::{ContextEncoder, EncoderConfig};
+use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
+use crate::algo::relce::trajectory::{Episode, TrajectoryBuffer};
+use crate::algo::replay::{ReplayBuffer, Transitions};
+use crate::algo::sac::{Acting, Sac, SacConfig};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
 use crate::env::{Env, EnvConfig, PerturbationSpec, Task};

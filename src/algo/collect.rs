@@ -20,8 +20,9 @@ use std::path::PathBuf;
 use serde::{Deserialize, Serialize};
 
 use crate::algo::evaluation::eval_rows;
-use crate::algo::sac::{SacConfig, Transitions};
-use crate::algo::sac_online::{OnlineConfig, OnlineSac, evaluate};
+use crate::algo::replay::Transitions;
+use crate::algo::sac::SacConfig;
+use crate::algo::sac::online::{OnlineConfig, OnlineSac, evaluate};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
 use crate::compute::rng::HostStream;
 use crate::compute::{Device, Tensor};

@@ -1,16 +1,13 @@
-//! Algorithms built on `nn` and `compute`: each one readable top to bottom in its own file.
+//! Algorithms built on `nn` and `compute`: one folder per method, its update and its job readable top
+//! to bottom there (`sac/`, `combo/`, `relce/`), and beside them what the methods share: replay
+//! buffers (`replay`), evaluation episodes (`evaluation`), device-state checkpointing (`state`) and
+//! dataset collection (`collect`).
 
 pub mod bench;
 pub mod collect;
 pub mod combo;
-pub mod dynamics;
-pub mod encoder;
 pub mod evaluation;
-pub mod offline;
 pub mod relce;
-pub mod residual;
+pub mod replay;
 pub mod sac;
-pub mod sac_online;
 pub mod state;
-pub mod termination;
-pub mod trajectory;

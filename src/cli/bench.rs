@@ -7,7 +7,7 @@ use clap::{Args, Subcommand};
 
 use crate::algo::bench::UpdateRecord;
 use crate::algo::combo::ComboConfig;
-use crate::algo::dynamics::DynamicsConfig;
+use crate::algo::combo::dynamics::DynamicsConfig;
 use crate::algo::sac::SacConfig;
 use crate::compute::{Device, DeviceChoice, bench};
 
@@ -276,8 +276,8 @@ fn relce_step(args: RelceStepArgs) -> anyhow::Result<ExitCode> {
     let task: crate::env::Task = args.task.parse()?;
     let mut device = open_device(args.device, args.profile)?;
     let (o, a) = (task.obs_dim(), task.act_dim());
-    let encoder = crate::algo::encoder::EncoderConfig::new(o, a);
-    let residual = crate::algo::residual::ResidualConfig::new(o, a, encoder.latent_dim);
+    let encoder = crate::algo::relce::encoder::EncoderConfig::new(o, a);
+    let residual = crate::algo::relce::residual::ResidualConfig::new(o, a, encoder.latent_dim);
     let offline_hidden = crate::algo::combo::ComboConfig::new(o, a).hidden;
     let record = crate::algo::bench::relce_step(&mut device, task, (encoder, residual, offline_hidden), budget)?;
     print_record(&record, args.json, "step")?;

@@ -14,7 +14,7 @@ use crate::run::config::{self, AlgoEntry, ConfigSource, Format};
 pub const ALGO_CONFIGS: &[AlgoEntry] = &[
     AlgoEntry::of::<crate::toy::ToyConfig>("toy"),
     AlgoEntry::of::<crate::algo::collect::CollectConfig>("collect"),
-    AlgoEntry::of::<crate::algo::offline::OfflineConfig>("combo"),
+    AlgoEntry::of::<crate::algo::combo::offline::OfflineConfig>("combo"),
     AlgoEntry::of::<crate::algo::relce::RelceConfig>("relce"),
 ];
 

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use clap::Args;
 
-use crate::algo::sac_online::{OnlineConfig, train};
+use crate::algo::sac::online::{OnlineConfig, train};
 use crate::compute::{Device, DeviceChoice};
 
 #[derive(Debug, Args)]

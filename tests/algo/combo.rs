@@ -4,7 +4,7 @@
 
 use relce_gpu::algo::bench::random_transitions;
 use relce_gpu::algo::combo::{Combo, ComboConfig};
-use relce_gpu::algo::sac::{ReplayBuffer, Transitions};
+use relce_gpu::algo::replay::{ReplayBuffer, Transitions};
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Device, DeviceChoice};
 use relce_gpu::run::Snapshot;

@@ -3,8 +3,9 @@
 //! (each row's step from one elite), the artifact round trip and its errors, and cpu vs the
 //! software adapter for a training epoch.
 
-use relce_gpu::algo::dynamics::{DynamicsConfig, EarlyStopping, EnsembleDynamics, UniformActions};
-use relce_gpu::algo::termination::is_terminal;
+use relce_gpu::algo::combo::dynamics::{DynamicsConfig, EarlyStopping, EnsembleDynamics};
+use relce_gpu::algo::combo::rollout::UniformActions;
+use relce_gpu::algo::combo::termination::is_terminal;
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Device, DeviceChoice};
 use relce_gpu::env::Task;
@@ -505,7 +506,7 @@ fn dynamics_benchmarks_run_at_small_shapes() {
 
 #[test]
 fn model_data_is_state_action_to_delta_and_reward() {
-    use relce_gpu::algo::dynamics::model_data;
+    use relce_gpu::algo::combo::dynamics::model_data;
     use relce_gpu::data::{Dataset, Transition};
     let mut data = Dataset::with_dims(None, 2, 1);
     for (s, a, r, s2) in [([1.0, 2.0], 0.5, 3.0, [1.5, 1.0]), ([0.0, -1.0], -0.5, -2.0, [0.25, -1.0])] {

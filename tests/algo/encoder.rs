@@ -4,8 +4,8 @@
 //! software adapter for one update.
 
 use super::assert_close;
-use relce_gpu::algo::encoder::{ContextEncoder, EncoderConfig};
-use relce_gpu::algo::trajectory::{Episode, TrajectoryBatch, TrajectoryBuffer};
+use relce_gpu::algo::relce::encoder::{ContextEncoder, EncoderConfig};
+use relce_gpu::algo::relce::trajectory::{Episode, TrajectoryBatch, TrajectoryBuffer};
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Activation, Device, DeviceChoice};
 

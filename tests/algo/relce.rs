@@ -6,11 +6,11 @@
 
 use std::path::{Path, PathBuf};
 
-use relce_gpu::algo::encoder::{ContextEncoder, EncoderConfig};
 use relce_gpu::algo::relce::Context;
-use relce_gpu::algo::residual::{ResidualAgent, ResidualConfig};
+use relce_gpu::algo::relce::encoder::{ContextEncoder, EncoderConfig};
+use relce_gpu::algo::relce::residual::{ResidualAgent, ResidualConfig};
+use relce_gpu::algo::relce::trajectory::{Episode, TrajectoryBatch, TrajectoryBuffer};
 use relce_gpu::algo::sac::SacConfig;
-use relce_gpu::algo::trajectory::{Episode, TrajectoryBatch, TrajectoryBuffer};
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Device, DeviceChoice, Tensor};
 use relce_gpu::nn::Param;

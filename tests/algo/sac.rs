@@ -1,7 +1,8 @@
 //! SAC: the device replay buffer (FIFO, sampling only its filled part) and the update program
 //! (cpu and the software adapter agree from the same seed; updates change what they should).
 
-use relce_gpu::algo::sac::{ReplayBuffer, Sac, SacConfig, Transitions};
+use relce_gpu::algo::replay::{ReplayBuffer, Transitions};
+use relce_gpu::algo::sac::{Sac, SacConfig};
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Device, DeviceChoice};
 
@@ -110,7 +111,7 @@ fn acting_returns_bounded_actions_and_deterministic_is_repeatable() {
 
 #[test]
 fn tiny_sac_run_on_inverted_pendulum_improves_its_return() {
-    use relce_gpu::algo::sac_online::{OnlineConfig, evaluate, train};
+    use relce_gpu::algo::sac::online::{OnlineConfig, evaluate, train};
     use relce_gpu::env::Task;
     let mut config = OnlineConfig::new(Task::InvertedPendulum, 3, 3_000);
     config.warmup_steps = 300;

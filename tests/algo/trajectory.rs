@@ -2,7 +2,7 @@
 //! padding, the terminal flag only on a terminated episode's last transition, FIFO capacity,
 //! rejected malformed episodes, and deterministic sampling.
 
-use relce_gpu::algo::trajectory::{Episode, TrajectoryBuffer};
+use relce_gpu::algo::relce::trajectory::{Episode, TrajectoryBuffer};
 use relce_gpu::compute::rng::HostStream;
 
 const OBS: usize = 3;

@@ -10,8 +10,9 @@
 //! window's latent, the offline action, the residual action and their mix, with one readback of
 //! [a_off | a] per call.
 
-use super::encoder::ContextEncoder;
-use super::sac::{Actor, Minibatch, PolicySample, SacConfig, SacNets, SacStep, Transitions, UpdateMetrics};
+use crate::algo::relce::encoder::ContextEncoder;
+use crate::algo::replay::{Minibatch, Transitions};
+use crate::algo::sac::{Actor, PolicySample, SacConfig, SacNets, SacStep, UpdateMetrics};
 use crate::compute::{BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
 use crate::nn::{Activations, Param};
 use crate::{Error, Result};

@@ -19,19 +19,23 @@
 //! trajectory buffer. A resumed run continues exactly (the final checkpoint, taken wherever the budget
 //! ran out, only ends the run).
 
+pub mod encoder;
+pub mod residual;
+pub mod trajectory;
+
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::combo::ComboConfig;
-use super::encoder::{ContextEncoder, EncoderConfig};
-use super::evaluation::{eval_rows, run_episodes};
-use super::offline::OfflineConfig;
-use super::residual::{ResidualAgent, ResidualConfig};
-use super::sac::Acting;
-use super::state::{load_params, read_counters, save_params, write_counters};
-use super::trajectory::{Episode, TrajectoryBuffer};
+use crate::algo::combo::ComboConfig;
+use crate::algo::combo::offline::OfflineConfig;
+use crate::algo::evaluation::{eval_rows, run_episodes};
+use crate::algo::relce::encoder::{ContextEncoder, EncoderConfig};
+use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
+use crate::algo::relce::trajectory::{Episode, TrajectoryBuffer};
+use crate::algo::sac::Acting;
+use crate::algo::state::{load_params, read_counters, save_params, write_counters};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
 use crate::data::Dataset;
@@ -216,7 +220,7 @@ impl OfflineSource {
         let dataset = Dataset::load(&offline.dataset_path()?, Some(task))?;
         let deltas: Vec<f32> =
             dataset.next_observations.data.iter().zip(&dataset.observations.data).map(|(n, s)| n - s).collect();
-        let stats = super::dynamics::Scaler::fit_unbiased(&deltas, task.obs_dim());
+        let stats = crate::algo::combo::dynamics::Scaler::fit_unbiased(&deltas, task.obs_dim());
         Ok(OfflineSource {
             task,
             combo: offline.combo_config(),

@@ -21,7 +21,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::trajectory::TrajectoryBatch;
+use crate::algo::relce::trajectory::TrajectoryBatch;
 use crate::compute::rng::HostStream;
 use crate::compute::{Activation, AdamConfig, BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
 use crate::nn::param::init_weight;

@@ -9,13 +9,17 @@
 //! version is a bug). The dynamics model and the rollouts that fill the model buffer live elsewhere.
 //! Reference implementation: OfflineRL-Kit `offlinerlkit/policy/model_based/combo.py`.
 
+pub mod dynamics;
+pub mod offline;
+pub mod rollout;
+pub mod termination;
+
 use serde::{Deserialize, Serialize};
 
-use super::sac::{
-    Acting, Actor, CriticEval, Minibatch, PolicySample, PolicyStep, ReplayBuffer, SacConfig, SacNets, TwinCritic,
-};
-use super::state::{load_params, read_counters, save_params, write_counters};
 use crate::Result;
+use crate::algo::replay::{Minibatch, ReplayBuffer};
+use crate::algo::sac::{Acting, Actor, CriticEval, PolicySample, PolicyStep, SacConfig, SacNets, TwinCritic};
+use crate::algo::state::{load_params, read_counters, save_params, write_counters};
 use crate::compute::{BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
 use crate::nn::{Activations, Param, ParamGrads, record_polyak};
 use crate::run::{Checkpoint, Snapshot};

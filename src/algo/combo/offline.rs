@@ -20,10 +20,11 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+use crate::algo::combo::dynamics::{DynamicsConfig, EnsembleDynamics, TrainReport};
+use crate::algo::combo::rollout::{ActionSource, UniformActions};
 use crate::algo::combo::{Combo, ComboConfig, ComboCounters};
-use crate::algo::dynamics::{ActionSource, DynamicsConfig, EnsembleDynamics, TrainReport, UniformActions};
 use crate::algo::evaluation::{eval_rows, run_episodes};
-use crate::algo::sac::{ReplayBuffer, Transitions};
+use crate::algo::replay::{ReplayBuffer, Transitions};
 use crate::algo::state::{read_counters, write_counters};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;

@@ -6,7 +6,8 @@
 
 use crate::Result;
 use crate::algo::evaluation::run_episodes;
-use crate::algo::sac::{Sac, SacConfig, Transitions, UpdateMetrics};
+use crate::algo::replay::Transitions;
+use crate::algo::sac::{Sac, SacConfig, UpdateMetrics};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
 use crate::env::{EnvConfig, EpisodeSummary, Task, VecEnv};

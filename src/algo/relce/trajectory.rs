@@ -4,13 +4,13 @@
 //! with masks saying which rows are real) and one transition of the same episode.
 //!
 //! It only produces flat row-major host arrays; uploading them and every loss belong to the
-//! encoder (`encoder.rs`) and the agent. Time-outs bootstrap: a transition is terminal only when it
-//! is the last one of an episode that ended by termination (the released code flags every last
-//! transition; SPEC Decisions 1).
+//! encoder (`encoder.rs`) and the residual agent (`residual.rs`). Time-outs bootstrap: a transition
+//! is terminal only when it is the last one of an episode that ended by termination (the released
+//! code flags every last transition; SPEC Decisions 1).
 
 use std::collections::VecDeque;
 
-use super::sac::Transitions;
+use crate::algo::replay::Transitions;
 use crate::compute::rng::HostStream;
 use crate::{Error, Result};
 

@@ -28,7 +28,8 @@ use std::time::{Duration, Instant};
 use faer::linalg::matmul::matmul as matmul_into;
 use faer::{Accum, MatMut, MatRef, Par};
 
-use super::device::{Backend, BackendInfo, DType, KernelTime, TensorInfo};
+use super::backend::Backend;
+use super::device::{BackendInfo, DType, KernelTime, TensorInfo};
 use super::kernel::{Activation, BinaryOp, Broadcast, BufferId, Distribution, Kernel, Matmul, ReduceOp, UnaryOp};
 use super::rng;
 use super::schedule::{Fork, plan_fork};

@@ -1,11 +1,12 @@
 //! The device front end: the tensor table (label, shape, dtype), device selection, host reads and
 //! writes, and compiled programs. It owns no math; it validates, then hands lowered kernels to a
-//! `Backend` (`cpu.rs` or `wgpu_backend.rs`).
+//! `Backend` (`backend.rs`: `cpu.rs` or `wgpu_backend.rs`).
 
 use std::fmt;
 
 use serde::{Deserialize, Serialize};
 
+use super::backend::Backend;
 use super::kernel::{BufferId, Kernel};
 use super::program::ProgramBuilder;
 use crate::{Error, Result};
@@ -109,28 +110,6 @@ impl fmt::Display for BackendInfo {
             write!(f, "wgpu {} adapter `{}`, driver `{}`", self.api, self.adapter, self.driver)
         }
     }
-}
-
-/// The interface both backends implement. Ids are dense and assigned by the front end.
-pub(crate) trait Backend {
-    fn info(&self) -> BackendInfo;
-    /// Creates storage for tensor `id` (ids arrive in order 0, 1, 2, …), zero-filled.
-    fn create(&mut self, id: BufferId, info: &TensorInfo) -> Result<()>;
-    /// Writes 32-bit words at a word offset.
-    fn write(&mut self, id: BufferId, offset: usize, words: &[u32]) -> Result<()>;
-    /// Reads the whole tensor back as 32-bit words (waits for queued work).
-    fn read(&mut self, id: BufferId) -> Result<Vec<u32>>;
-    /// Prepares a program once; returns its index for `run`.
-    fn compile(&mut self, label: &str, kernels: &[Kernel], tensors: &[TensorInfo]) -> Result<usize>;
-    /// Queues one run of a program (one submission on wgpu; executed at once on cpu).
-    fn run(&mut self, program: usize) -> Result<()>;
-    /// Waits until all queued work has finished (benchmarks only).
-    fn sync(&mut self) -> Result<()>;
-    /// Starts timing every kernel of every run from now on (`bench … --profile`): by the clock on
-    /// the cpu backend, by timestamp queries on wgpu (an adapter without them answers with an error).
-    fn start_profile(&mut self) -> Result<()>;
-    /// Time per kernel since `start_profile`, in program and kernel order.
-    fn profile(&self) -> Vec<KernelTime>;
 }
 
 /// The time one kernel of one program took over the profiled runs.

@@ -5,6 +5,7 @@
 //! Use: open a `Device`, create tensors, record a `Program` once with `Device::program`, then
 //! `run` it every step (one submission on wgpu, nothing read back) and `read` only what you log.
 
+mod backend;
 pub mod bench;
 pub mod cpu;
 pub mod device;

@@ -19,7 +19,8 @@ use std::sync::{Arc, Mutex};
 
 use wgpu::util::DeviceExt;
 
-use super::device::{Backend, BackendInfo, TensorInfo};
+use super::backend::Backend;
+use super::device::{BackendInfo, TensorInfo};
 use super::kernel::{BufferId, Kernel};
 use super::shaders::{self, Access, Entry, Launch, Slot, Tuning};
 use crate::{Error, Result};

@@ -1,5 +1,5 @@
 // optim: in-place parameter updates (kernel.rs `Adam`, `Polyak`); one invocation per element i < len.
-//   adam:   t = step[0] (u32, ≥ 1); g = grad + wd·param; m = β1·m + (1−β1)g; v = β2·v + (1−β2)g²;
+//   adam:   t = step[0] (u32, ≥ 1); m = β1·m + (1−β1)·grad; v = β2·v + (1−β2)·grad²;
 //           param −= lr·(m / (1 − β1ᵗ)) / (√(v / (1 − β2ᵗ)) + ε). βᵗ by repeated squaring, the same
 //           as Rust's f32::powi (compiler-rt __powisf2), so both backends agree.
 //   polyak: target = (1 − τ)·target + τ·source.
@@ -35,9 +35,9 @@ struct AdamParams {
     beta1: f32,
     beta2: f32,
     eps: f32,
-    weight_decay: f32,
     _pad0: u32,
     _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> adam_p: AdamParams;
@@ -59,13 +59,12 @@ fn adam(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let b2 = adam_p.beta2;
     let bc1 = 1.0 - powi(b1, t);
     let bc2 = 1.0 - powi(b2, t);
-    let p = adam_param[i];
-    let g = adam_grad[i] + adam_p.weight_decay * p;
+    let g = adam_grad[i];
     let m = b1 * adam_m[i] + (1.0 - b1) * g;
     let v = b2 * adam_v[i] + (1.0 - b2) * g * g;
     adam_m[i] = m;
     adam_v[i] = v;
-    adam_param[i] = p - adam_p.lr * (m / bc1) / (sqrt(v / bc2) + adam_p.eps);
+    adam_param[i] = adam_param[i] - adam_p.lr * (m / bc1) / (sqrt(v / bc2) + adam_p.eps);
 }
 
 struct PolyakParams {

@@ -480,7 +480,7 @@ impl Worker {
                 let c = &mut self.buffers[counter as usize][0];
                 *c = c.wrapping_add(1);
             }
-            Kernel::Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps, weight_decay } => {
+            Kernel::Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps } => {
                 let t = self.buffers[step as usize][0] as i32;
                 let (bc1, bc2) = (1.0 - beta1.powi(t), 1.0 - beta2.powi(t));
                 let (mut p_out, mut m_out, mut v_out) = (self.take(param), self.take(m), self.take(v));
@@ -493,9 +493,8 @@ impl Worker {
                 let len = len as usize;
                 let update = |ps: &mut [f32], ms: &mut [f32], vs: &mut [f32], g: &[f32]| {
                     for (((p, m), v), &g) in ps.iter_mut().zip(ms).zip(vs).zip(g) {
-                        let gi = g + weight_decay * *p;
-                        *m = beta1 * *m + (1.0 - beta1) * gi;
-                        *v = beta2 * *v + (1.0 - beta2) * gi * gi;
+                        *m = beta1 * *m + (1.0 - beta1) * g;
+                        *v = beta2 * *v + (1.0 - beta2) * g * g;
                         *p -= lr * (*m / bc1) / ((*v / bc2).sqrt() + eps);
                     }
                 };

@@ -410,7 +410,7 @@ pub enum Kernel {
         counter: BufferId,
     },
     /// In place on param, m, v (len each), with t = step[0] (u32, already incremented, ≥ 1):
-    /// g = grad + wd·param; m = β1·m + (1−β1)g; v = β2·v + (1−β2)g²;
+    /// m = β1·m + (1−β1)·grad; v = β2·v + (1−β2)·grad²;
     /// param −= lr · (m / (1 − β1ᵗ)) / (√(v / (1 − β2ᵗ)) + ε).
     Adam {
         param: BufferId,
@@ -423,7 +423,6 @@ pub enum Kernel {
         beta1: f32,
         beta2: f32,
         eps: f32,
-        weight_decay: f32,
     },
     /// In place: `target = (1 − τ)·target + τ·source`.
     Polyak {

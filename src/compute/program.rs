@@ -19,18 +19,12 @@ pub struct AdamConfig {
     pub beta1: f32,
     pub beta2: f32,
     pub eps: f32,
-    /// L2 weight decay added to the gradient (0 = none).
-    pub weight_decay: f32,
 }
 
 impl AdamConfig {
     /// PyTorch's defaults (β 0.9/0.999, ε 1e-8) at learning rate `lr`.
     pub fn new(lr: f32) -> Self {
-        AdamConfig { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 }
-    }
-
-    pub fn with_weight_decay(self, weight_decay: f32) -> Self {
-        AdamConfig { weight_decay, ..self }
+        AdamConfig { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
     }
 }
 
@@ -1205,7 +1199,6 @@ impl<'d> ProgramBuilder<'d> {
             beta1: config.beta1,
             beta2: config.beta2,
             eps: config.eps,
-            weight_decay: config.weight_decay,
         });
         Ok(())
     }

@@ -373,8 +373,7 @@ pub struct AdamParams {
     pub beta1: f32,
     pub beta2: f32,
     pub eps: f32,
-    pub weight_decay: f32,
-    pub _pad: [u32; 2],
+    pub _pad: [u32; 3],
 }
 
 #[repr(C)]
@@ -732,9 +731,9 @@ pub fn lower(kernel: &Kernel, tuning: &Tuning) -> Launch {
             slots: vec![t(counter)],
             groups: [1, 1, 1],
         },
-        Kernel::Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps, weight_decay } => flat(
+        Kernel::Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps } => flat(
             Entry::Adam,
-            bytes(AdamParams { len, lr, beta1, beta2, eps, weight_decay, _pad: [0; 2] }),
+            bytes(AdamParams { len, lr, beta1, beta2, eps, _pad: [0; 3] }),
             vec![t(grad), t(step), t(param), t(m), t(v)],
             len,
         ),

@@ -595,7 +595,7 @@ fn adam_polyak_fill(choice: DeviceChoice) {
     let p0 = random(&mut s, n, -1.0, 1.0);
     let grads: Vec<Vec<f64>> = (0..3).map(|_| random(&mut s, n, -1.0, 1.0)).collect();
     let src = random(&mut s, n, -1.0, 1.0);
-    let (lr, wd) = (1e-2, 1e-3);
+    let lr = 1e-2;
     let mut dev = device(choice);
     let p = upload(&mut dev, "p", &[n], &p0);
     let g = dev.tensor("g", &[n]).unwrap();
@@ -604,7 +604,7 @@ fn adam_polyak_fill(choice: DeviceChoice) {
     let target = upload(&mut dev, "target", &[n], &p0);
     let source = upload(&mut dev, "source", &[n], &src);
     let filled = dev.tensor("filled", &[n]).unwrap();
-    let config = relce_gpu::compute::AdamConfig::new(lr as f32).with_weight_decay(wd as f32);
+    let config = relce_gpu::compute::AdamConfig::new(lr as f32);
     let program = dev
         .program("adam", |b| {
             b.increment(step)?;
@@ -621,9 +621,8 @@ fn adam_polyak_fill(choice: DeviceChoice) {
         dev.run(&program).unwrap();
         let t = (t + 1) as i32;
         for i in 0..n {
-            let gi = grad[i] + wd * pr[i];
-            mr[i] = 0.9 * mr[i] + 0.1 * gi;
-            vr[i] = 0.999 * vr[i] + 0.001 * gi * gi;
+            mr[i] = 0.9 * mr[i] + 0.1 * grad[i];
+            vr[i] = 0.999 * vr[i] + 0.001 * grad[i] * grad[i];
             let (mh, vh) = (mr[i] / (1.0 - 0.9f64.powi(t)), vr[i] / (1.0 - 0.999f64.powi(t)));
             pr[i] -= lr * mh / (vh.sqrt() + 1e-8);
             tr[i] = 0.995 * tr[i] + 0.005 * src[i];

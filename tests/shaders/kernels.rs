@@ -474,26 +474,24 @@ fn random_should_match_cpu() {
 
 #[test]
 fn adam_polyak_fill_should_match_cpu() {
-    for wd in [0.0, 0.01] {
-        cpu_vs_software(&format!("adam wd={wd}"), Tolerance::DEFAULT, |d| {
-            let n = 1000;
-            let param = input(d, "param", &[n], -1.0, 1.0);
-            let grad = input(d, "grad", &[n], -1.0, 1.0);
-            let m = d.tensor("m", &[n])?;
-            let v = d.tensor("v", &[n])?;
-            let step = d.tensor_u32("step", &[1])?;
-            let target = input(d, "target", &[n], -1.0, 1.0);
-            let p = d.program("t", |r| {
-                r.increment(step)?;
-                r.adam(param, grad, m, v, step, AdamConfig::new(3e-4).with_weight_decay(wd))?;
-                r.polyak(target, param, 0.005)
-            })?;
-            for _ in 0..5 {
-                d.run(&p)?;
-            }
-            Ok(vec![param, m, v, step, target])
-        });
-    }
+    cpu_vs_software("adam", Tolerance::DEFAULT, |d| {
+        let n = 1000;
+        let param = input(d, "param", &[n], -1.0, 1.0);
+        let grad = input(d, "grad", &[n], -1.0, 1.0);
+        let m = d.tensor("m", &[n])?;
+        let v = d.tensor("v", &[n])?;
+        let step = d.tensor_u32("step", &[1])?;
+        let target = input(d, "target", &[n], -1.0, 1.0);
+        let p = d.program("t", |r| {
+            r.increment(step)?;
+            r.adam(param, grad, m, v, step, AdamConfig::new(3e-4))?;
+            r.polyak(target, param, 0.005)
+        })?;
+        for _ in 0..5 {
+            d.run(&p)?;
+        }
+        Ok(vec![param, m, v, step, target])
+    });
     cpu_vs_software("fill", Tolerance::DEFAULT, |d| {
         let y = input(d, "y", &[37, 17], -1.0, 1.0);
         let u = d.tensor_u32("u", &[70])?;

@@ -372,10 +372,10 @@ impl LossBatch {
         b.copy_columns(self.d_mean, 0, d_head, 0, d, false)?;
         b.copy_columns(self.d_raw_logvar, 0, d_head, d, d, false)?;
         mlp.backward(b, &self.acts, ParamGrads::Overwrite)?;
-        // Weight decay as an explicit loss term: the gradient of wd·½ΣW² is wd·W, added here rather
-        // than through Adam's weight_decay (which adds the same wd·W to the gradient), so the gradient
-        // tensors hold the gradient of the whole SPEC loss and can be checked against it. Biases and
-        // the log-variance bounds are not decayed (SPEC: weights only).
+        // Weight decay as an explicit loss term: the gradient of wd·½ΣW² is wd·W, added here to the
+        // gradient (Adam itself decays nothing), so the gradient tensors hold the gradient of the
+        // whole SPEC loss and can be checked against it. Biases and the log-variance bounds are not
+        // decayed (SPEC: weights only).
         for (layer, &wd) in mlp.layers.iter().zip(&config.weight_decays) {
             b.unary(layer.weight.value, layer.weight.grad()?, UnaryOp::Affine, wd, 0.0, true)?;
         }

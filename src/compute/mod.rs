@@ -10,6 +10,7 @@ pub mod bench;
 pub mod cpu;
 pub mod device;
 pub mod kernel;
+mod ops;
 pub mod program;
 pub mod rng;
 pub mod schedule;
@@ -18,4 +19,5 @@ pub mod wgpu_backend;
 
 pub use device::{BackendInfo, DType, Device, DeviceChoice, Program, Tensor, TensorInfo};
 pub use kernel::{Activation, BinaryOp, Distribution, Kernel, ReduceOp, UnaryOp};
-pub use program::{AdamConfig, ProgramBuilder};
+pub use ops::optim::AdamConfig;
+pub use program::ProgramBuilder;

@@ -1,4 +1,4 @@
-// conv1d: stride 1, no padding, channels first (kernel.rs `Conv1d`, `Conv1dBackwardInput`,
+// conv1d: stride 1, no padding, channels first (ops/conv1d.rs `Conv1d`, `Conv1dBackwardInput`,
 // `Conv1dBackwardWeight`). B = batch, Ci = c_in, Co = c_out, L = len_in, K = kernel,
 // Lo = L − K + 1. x: (B, Ci, L), w: (Co, Ci, K), bias: (Co), y and pre: (B, Co, Lo).
 //   conv1d:                 y[b,o,l] = act(Σ_{i,k} x[b,i,l+k]·w[o,i,k] + bias[o]); i then k increasing;

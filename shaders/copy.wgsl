@@ -1,4 +1,4 @@
-// copy: data movement (kernel.rs `CopyColumns`, `GatherRows`). R = rows.
+// copy: data movement (ops/copy.rs `CopyColumns`, `GatherRows`). R = rows.
 //   copy_columns: y[r·y_stride + y_off + j] (+)= x[r·x_stride + x_off + j] for r < R, j < width
 //                 (column blocks: concat, split and their gradients); one invocation per (r, j).
 //   gather_rows:  y[r, j] = x[index[r], j] for r < R, j < cols; index u32, an index ≥ x_rows gives 0;

@@ -1,4 +1,4 @@
-// elementwise: one invocation per element i < len, for kernel.rs `Unary`, `Binary`,
+// elementwise: one invocation per element i < len, for ops/elementwise.rs `Unary`, `Binary`,
 // `ActivationBackward` and `Fill`.
 //   unary:               y[i] (+)= f(x[i]; p0, p1)
 //   binary:              y[i] (+)= scale · f(a[(i / a_div) % a_len], b[(i / b_div) % b_len])

@@ -1,4 +1,4 @@
-// losses: the policy head and loss kernels (kernel.rs `TanhGaussian`, `TanhGaussianBackward`,
+// losses: the policy head and loss kernels (ops/losses.rs `TanhGaussian`, `TanhGaussianBackward`,
 // `SoftClamp`, `SoftClampBackward`, `GaussianNll`, `GaussianNllBackward`). R = rows, C = cols.
 //   tanh_gaussian:          head (R, 2C) = [mean | raw log-std], noise ε (R, C); ls = clamp(raw, ls_min, ls_max),
 //                           action = tanh(mean + e^ls·ε) (R, C), log_prob (R) = Σ_j [−ε²/2 − ls − ln(2π)/2

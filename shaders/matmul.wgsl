@@ -1,4 +1,4 @@
-// matmul: the generic strided batched matrix product with a fused epilogue (kernel.rs `Matmul`).
+// matmul: the generic strided batched matrix product with a fused epilogue (ops/matmul.rs `Matmul`).
 //   for e < batch, m < rows, n < cols:
 //   c[c_off + e·c_se + m·cols + n] (+)= act(Σ_{k<depth} a[a_off + e·a_se + m·a_sm + k·a_sk]
 //                                           · b[b_off + e·b_se + k·b_sk + n·b_sn] + bias[e·cols + n])

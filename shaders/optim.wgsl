@@ -1,4 +1,4 @@
-// optim: in-place parameter updates (kernel.rs `Adam`, `Polyak`); one invocation per element i < len.
+// optim: in-place parameter updates (ops/optim.rs `Adam`, `Polyak`); one invocation per element i < len.
 //   adam:   t = step[0] (u32, ≥ 1); m = β1·m + (1−β1)·grad; v = β2·v + (1−β2)·grad²;
 //           param −= lr·(m / (1 − β1ᵗ)) / (√(v / (1 − β2ᵗ)) + ε). βᵗ by repeated squaring, the same
 //           as Rust's f32::powi (compiler-rt __powisf2), so both backends agree.

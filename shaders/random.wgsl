@@ -1,5 +1,5 @@
 // random: counter-based random numbers, word for word the same as src/compute/rng.rs
-// (kernel.rs `Random`, `Increment`).
+// (ops/random.rs `Random`, `Increment`).
 //   random:    element i < len of y gets Philox4x32-10 of counter [i, counter[0], stream, 0] under
 //              `key`, turned into dist 0 = normal(mean p0, std p1) (Box–Muller, cosine branch),
 //              1 = uniform [p0, p1), 2 = u32 index in [0, n) (multiply-high), 3 = u32 index in

@@ -1,5 +1,5 @@
 // reduce: reductions and row-wise normalisations with fixed summation order (deterministic: one
-// invocation owns one output and loops in increasing index; no atomics). Kernel.rs `Reduce`,
+// invocation owns one output and loops in increasing index; no atomics). ops/reduce.rs `Reduce`,
 // `ReduceBackward`, `LogSumExp`, `LogSumExpBackward`, `L2Normalize`, `L2NormalizeBackward`.
 //   reduce:          x viewed as (outer, n, inner): y[o·inner + j] (+)= op_{k<n} x[(o·n + k)·inner + j]
 //                    one invocation per (o, j); op: 0 sum, 1 mean, 2 max, 3 min.

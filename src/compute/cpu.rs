@@ -33,8 +33,8 @@ use faer::{Accum, MatMut, MatRef, Par};
 use super::backend::Backend;
 use super::device::{BackendInfo, DType, KernelTime, TensorInfo};
 use super::kernel::{
-    Activation, ActivationBackward, Adam, Binary, BufferId, Conv1d, Conv1dBackwardInput, Conv1dBackwardWeight, Kernel,
-    Polyak, Reduce, Unary,
+    Accumulate, Activation, ActivationBackward, Adam, Binary, BufferId, Conv1d, Conv1dBackwardInput,
+    Conv1dBackwardWeight, Kernel, Polyak, Reduce, Unary,
 };
 use super::ops::conv1d::ConvDims;
 use super::ops::matmul::member_macs;
@@ -260,16 +260,15 @@ impl Backend for CpuBackend {
 // Machinery the op families share: element-wise passes, threads, products and their epilogue
 // -------------------------------------------------------------------------------------------------
 
-pub(crate) fn store(slot: &mut f32, value: f32, accumulate: bool) {
-    if accumulate {
-        *slot += value;
-    } else {
-        *slot = value;
+pub(crate) fn store(slot: &mut f32, value: f32, accumulate: Accumulate) {
+    match accumulate {
+        Accumulate::Add => *slot += value,
+        Accumulate::Overwrite => *slot = value,
     }
 }
 
 /// `y[i] (+)= f(a[i], b[i])` over `y`'s length, in two halves on two threads when long.
-pub(crate) fn map2(ys: &mut [f32], a: &[f32], b: &[f32], accumulate: bool, f: impl Fn(f32, f32) -> f32 + Sync) {
+pub(crate) fn map2(ys: &mut [f32], a: &[f32], b: &[f32], accumulate: Accumulate, f: impl Fn(f32, f32) -> f32 + Sync) {
     in_halves(ys, 1, ys.len(), |ys, start| {
         let (a, b) = (&a[start..start + ys.len()], &b[start..start + ys.len()]);
         pulp::Arch::new().dispatch(Map2 { ys, a, b, accumulate, f: &f })
@@ -282,7 +281,7 @@ struct Map2<'a, F> {
     ys: &'a mut [f32],
     a: &'a [f32],
     b: &'a [f32],
-    accumulate: bool,
+    accumulate: Accumulate,
     f: &'a F,
 }
 
@@ -292,7 +291,7 @@ impl<F: Fn(f32, f32) -> f32> pulp::WithSimd for Map2<'_, F> {
     #[inline(always)]
     fn with_simd<S: pulp::Simd>(self, _: S) {
         let Map2 { ys, a, b, accumulate, f } = self;
-        if accumulate {
+        if accumulate == Accumulate::Add {
             for ((y, &a), &b) in ys.iter_mut().zip(a).zip(b) {
                 *y += f(a, b);
             }
@@ -389,7 +388,7 @@ pub(crate) struct Gemm {
     pub a: (usize, usize, usize),
     pub b: (usize, usize, usize),
     pub c: (usize, usize, usize),
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 impl Gemm {
@@ -409,7 +408,10 @@ impl Gemm {
         let av = view(a, self.a, self.m, self.k).expect(unit);
         let bv = view(b, self.b, self.k, self.n).expect(unit);
         let cv = view_mut(c, self.c, self.m, self.n).expect(unit);
-        let beta = if self.accumulate { Accum::Add } else { Accum::Replace };
+        let beta = match self.accumulate {
+            Accumulate::Add => Accum::Add,
+            Accumulate::Overwrite => Accum::Replace,
+        };
         how(cv, beta, av, bv);
     }
 }

@@ -7,9 +7,10 @@
 //!
 //! Conventions for every kernel:
 //! - Buffers are flat, row-major, f32 unless a field says u32.
-//! - `accumulate: true` means "add the result to what the output holds" (gradient accumulation);
-//!   `false` overwrites. Outputs never alias inputs (the builder rejects it), except where a kernel
-//!   documents an in-place update (Adam, Polyak, Increment).
+//! - `(+)=` in a kernel's doc is its `accumulate` field: `Accumulate::Add` adds the result to what
+//!   the output holds (gradient accumulation), `Accumulate::Overwrite` writes it. Outputs never
+//!   alias inputs (the builder rejects it), except where a kernel documents an in-place update
+//!   (Adam, Polyak, Increment).
 //! - Reductions run in a fixed order so the same inputs give bit-identical results on a backend.
 
 use serde::Serialize;
@@ -30,6 +31,30 @@ pub use super::ops::reduce::{
 
 /// Index of a tensor in its device's table.
 pub type BufferId = u32;
+
+/// Whether an op writes its result or adds it to what its output holds (several gradient terms
+/// into one tensor). Serialised as the flag it is (`Kernel::summary` shows `Add` as `+=`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(into = "bool")]
+pub enum Accumulate {
+    /// `y = result`
+    Overwrite,
+    /// `y += result`
+    Add,
+}
+
+impl From<Accumulate> for bool {
+    fn from(accumulate: Accumulate) -> bool {
+        accumulate == Accumulate::Add
+    }
+}
+
+/// The params field of the WGSL kernels: 1 adds, 0 overwrites.
+impl From<Accumulate> for u32 {
+    fn from(accumulate: Accumulate) -> u32 {
+        bool::from(accumulate).into()
+    }
+}
 
 /// Activation fused into a linear or conv1d forward, and undone by `ActivationBackward`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
@@ -135,7 +160,7 @@ impl Kernel {
     pub fn summary(&self) -> String {
         if let Kernel::Matmul(m) = self {
             let ensemble = if m.batch > 1 { format!("{}×", m.batch) } else { String::new() };
-            let accumulate = if m.accumulate { " +=" } else { "" };
+            let accumulate = if m.accumulate == Accumulate::Add { " +=" } else { "" };
             return format!("Matmul {ensemble}({}·{}→{}) {:?}{accumulate}", m.rows, m.depth, m.cols, m.act);
         }
         // Every other kernel: its variant name, then its size fields and op codes in field order.

@@ -3,7 +3,7 @@
 //! Shared by `Mlp` and `Conv1dStack`, whose backward passes walk it from the last layer down.
 
 use crate::Result;
-use crate::compute::{Activation, Device, ProgramBuilder, Tensor};
+use crate::compute::{Accumulate, Activation, Device, ProgramBuilder, Tensor};
 
 /// What a backward pass does with parameter gradients.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -11,17 +11,17 @@ pub enum ParamGrads {
     /// Write them (the usual case: one loss per parameter set).
     Overwrite,
     /// Add them to what the gradients hold (several losses into one set).
-    Accumulate,
+    Add,
     /// Leave them alone: only the input gradient is wanted (e.g. the actor's loss through the critic).
     Skip,
 }
 
 impl ParamGrads {
     /// Whether the backward pass records parameter gradients, and if so whether it accumulates.
-    pub(crate) fn mode(self) -> Option<bool> {
+    pub(crate) fn mode(self) -> Option<Accumulate> {
         match self {
-            ParamGrads::Overwrite => Some(false),
-            ParamGrads::Accumulate => Some(true),
+            ParamGrads::Overwrite => Some(Accumulate::Overwrite),
+            ParamGrads::Add => Some(Accumulate::Add),
             ParamGrads::Skip => None,
         }
     }
@@ -106,7 +106,7 @@ impl Activations {
         match self.d_pres[k] {
             Some(d_pre) => {
                 let saved = self.pres[k].unwrap_or(self.outputs[k]);
-                b.activation_backward(self.d_outputs[k], saved, d_pre, act, false)?;
+                b.activation_backward(self.d_outputs[k], saved, d_pre, act, Accumulate::Overwrite)?;
                 Ok(d_pre)
             }
             None => Ok(self.d_outputs[k]),

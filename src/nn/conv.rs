@@ -5,7 +5,7 @@ use super::activations::{Activations, ParamGrads};
 use super::param::{Init, Param, init_bias, init_weight};
 use crate::Result;
 use crate::compute::rng::HostStream;
-use crate::compute::{Activation, Device, ProgramBuilder, Tensor};
+use crate::compute::{Accumulate, Activation, Device, ProgramBuilder, Tensor};
 
 /// One conv1d layer: weight (C_out, C_in, K), optional bias (C_out).
 #[derive(Clone, Debug)]
@@ -108,7 +108,7 @@ impl Conv1dStack {
                 b.conv1d_backward_weight(d_pre, acts.layer_input(k), layer.weight.grad()?, d_bias, accumulate)?;
             }
             if let Some(d_x) = acts.d_layer_input(k) {
-                b.conv1d_backward_input(d_pre, layer.weight.value, d_x, false)?;
+                b.conv1d_backward_input(d_pre, layer.weight.value, d_x, Accumulate::Overwrite)?;
             }
         }
         Ok(())

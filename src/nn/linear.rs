@@ -6,7 +6,7 @@ use super::activations::{Activations, ParamGrads};
 use super::param::{Init, Param, init_bias, init_weight};
 use crate::Result;
 use crate::compute::rng::HostStream;
-use crate::compute::{Activation, Device, ProgramBuilder, Tensor};
+use crate::compute::{Accumulate, Activation, Device, ProgramBuilder, Tensor};
 
 /// y[e] = act(x[e]·W[e] + b[e]) with W (E, I, O) and b (E, O).
 #[derive(Clone, Debug)]
@@ -274,7 +274,7 @@ impl Mlp {
                 }
             }
             if let Some(d_x) = acts.d_layer_input(k) {
-                b.linear_backward_input(d_pre, layer.weight.value, d_x, false)?;
+                b.linear_backward_input(d_pre, layer.weight.value, d_x, Accumulate::Overwrite)?;
             }
         }
         Ok(())

@@ -2,7 +2,7 @@
 //! the op, the tensors and their shapes — never a panic.
 
 use relce_gpu::Error;
-use relce_gpu::compute::{Activation, Device, DeviceChoice, Distribution};
+use relce_gpu::compute::{Accumulate, Activation, Device, DeviceChoice, Distribution};
 
 fn cpu() -> Device {
     Device::new(DeviceChoice::Cpu).unwrap()
@@ -41,7 +41,9 @@ fn conv_and_reduce_shape_errors() {
     let err = dev.program("enc", |p| p.conv1d(x, w, None, y, None, Activation::Relu)).unwrap_err();
     assert!(err.to_string().contains("K ≤ L"), "{err}");
     let r = dev.tensor("r", &[5]).unwrap();
-    let err = dev.program("enc", |p| p.reduce(x, 3, r, relce_gpu::compute::ReduceOp::Sum, false)).unwrap_err();
+    let err = dev
+        .program("enc", |p| p.reduce(x, 3, r, relce_gpu::compute::ReduceOp::Sum, Accumulate::Overwrite))
+        .unwrap_err();
     assert!(err.to_string().contains("axis 3 out of range"), "{err}");
 }
 
@@ -50,7 +52,9 @@ fn clamp_with_inverted_bounds_is_rejected() {
     let mut dev = cpu();
     let x = dev.tensor("alpha", &[1]).unwrap();
     let y = dev.tensor("alpha_clamped", &[1]).unwrap();
-    let err = dev.program("p", |p| p.unary(x, y, relce_gpu::compute::UnaryOp::Clamp, 1.0, 0.0, false)).unwrap_err();
+    let err = dev
+        .program("p", |p| p.unary(x, y, relce_gpu::compute::UnaryOp::Clamp, 1.0, 0.0, Accumulate::Overwrite))
+        .unwrap_err();
     assert!(err.to_string().contains("lo ≤ hi, got [1, 0]"), "{err}");
 }
 

@@ -2,7 +2,7 @@
 //! differences; same seed → bit-identical training steps; cpu vs software agreement, noise included.
 
 use relce_gpu::compute::rng::HostStream;
-use relce_gpu::compute::{Activation, AdamConfig, Device, DeviceChoice, Distribution, Tensor};
+use relce_gpu::compute::{Accumulate, Activation, AdamConfig, Device, DeviceChoice, Distribution, Tensor};
 use relce_gpu::nn::{Activations, Adam, Conv1dStack, Init, Mlp, Param, ParamGrads};
 
 use super::reference as refr;
@@ -171,7 +171,7 @@ fn noisy_training(choice: DeviceChoice, seed: u64, steps: usize) -> (Vec<Vec<f32
         .program("train_step", |p| {
             p.random(noise, counter, seed, "input_noise", Distribution::Normal { mean: 0.0, std: 0.1 })?;
             p.increment(counter)?;
-            p.binary(x, noise, noisy, relce_gpu::compute::BinaryOp::Add, 1.0, false)?;
+            p.binary(x, noise, noisy, relce_gpu::compute::BinaryOp::Add, 1.0, Accumulate::Overwrite)?;
             mlp.forward(p, &acts)?;
             p.binary(
                 acts.output(),
@@ -179,7 +179,7 @@ fn noisy_training(choice: DeviceChoice, seed: u64, steps: usize) -> (Vec<Vec<f32
                 acts.d_output(),
                 relce_gpu::compute::BinaryOp::Sub,
                 2.0 / (bsz * 2) as f32,
-                false,
+                Accumulate::Overwrite,
             )?;
             mlp.backward(p, &acts, ParamGrads::Overwrite)?;
             adam.record_step(p)

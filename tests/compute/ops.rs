@@ -2,7 +2,7 @@
 //! shapes (37 rows, 17 inputs, 5 outputs, E = 7: nothing a multiple of a workgroup). Gradients
 //! are compared with central differences (in f64) of the reference forward under the loss Σ g·y.
 
-use relce_gpu::compute::{Activation, BinaryOp, DeviceChoice, Distribution, ReduceOp, UnaryOp};
+use relce_gpu::compute::{Accumulate, Activation, BinaryOp, DeviceChoice, Distribution, ReduceOp, UnaryOp};
 
 use super::reference as refr;
 use super::util::{
@@ -13,6 +13,7 @@ use crate::on_every_backend;
 
 const ACTIVATIONS: [Activation; 4] = [Activation::Identity, Activation::Relu, Activation::Swish, Activation::Tanh];
 
+#[allow(clippy::too_many_arguments)]
 fn linear_case(
     choice: DeviceChoice,
     e: usize,
@@ -45,10 +46,10 @@ fn linear_case(
         .program("test", |p| {
             p.linear(xt, wt, bias_t, y, Some(pre), act)?;
             let saved = if act.backward_needs_pre() { pre } else { y };
-            p.activation_backward(gt, saved, dpre, act, false)?;
-            p.linear_backward_input(dpre, wt, dx, false)?;
-            p.linear_backward_weight(xt, dpre, dw, false)?;
-            p.bias_backward(dpre, db, false)
+            p.activation_backward(gt, saved, dpre, act, Accumulate::Overwrite)?;
+            p.linear_backward_input(dpre, wt, dx, Accumulate::Overwrite)?;
+            p.linear_backward_weight(xt, dpre, dw, Accumulate::Overwrite)?;
+            p.bias_backward(dpre, db, Accumulate::Overwrite)
         })
         .unwrap();
     dev.run(&program).unwrap();
@@ -115,7 +116,7 @@ fn linear_weight_gradient_over_many_rows(choice: DeviceChoice) {
         let xt = upload(&mut dev, "x", &[e, bsz, i], &x);
         let gt = upload(&mut dev, "g", &[e, bsz, o], &g);
         let dw = upload(&mut dev, "dw", &[e, i, o], &before);
-        let program = dev.program("dw", |p| p.linear_backward_weight(xt, gt, dw, true)).unwrap();
+        let program = dev.program("dw", |p| p.linear_backward_weight(xt, gt, dw, Accumulate::Add)).unwrap();
         dev.run(&program).unwrap();
         let mut want = before.clone();
         for m in 0..e {
@@ -148,6 +149,7 @@ fn linear_large_values(choice: DeviceChoice) {
     assert_close("linear ±1e4", &read(&mut dev, y), &want, Tolerance { abs: 1e-1, rel: 1e-4 });
 }
 
+#[allow(clippy::too_many_arguments)]
 fn conv1d_case(
     choice: DeviceChoice,
     batch: usize,
@@ -217,8 +219,8 @@ fn reduce_every_axis(choice: DeviceChoice) {
             let dx = dev.tensor("dx", &shape).unwrap();
             let program = dev
                 .program("reduce", |p| {
-                    p.reduce(xt, axis, y, op, false)?;
-                    p.reduce_backward(xt, axis, y, gt, dx, op, false)
+                    p.reduce(xt, axis, y, op, Accumulate::Overwrite)?;
+                    p.reduce_backward(xt, axis, y, gt, dx, op, Accumulate::Overwrite)
                 })
                 .unwrap();
             dev.run(&program).unwrap();
@@ -245,8 +247,8 @@ fn reduce_all_and_accumulate(choice: DeviceChoice) {
     let dx = dev.tensor("dx", &[7, 11, 13]).unwrap();
     let program = dev
         .program("mean_all", |p| {
-            p.reduce_all(xt, y, ReduceOp::Mean, true)?;
-            p.reduce_all_backward(xt, y, g, dx, ReduceOp::Mean, false)
+            p.reduce_all(xt, y, ReduceOp::Mean, Accumulate::Add)?;
+            p.reduce_all_backward(xt, y, g, dx, ReduceOp::Mean, Accumulate::Overwrite)
         })
         .unwrap();
     dev.run(&program).unwrap();
@@ -255,8 +257,11 @@ fn reduce_all_and_accumulate(choice: DeviceChoice) {
     assert_close("d mean / dx", &read(&mut dev, dx), &vec![2.0 / 1001.0; 1001], Tolerance::FORWARD);
 }
 
+/// An op with its constants p0, p1, its f64 reference and the lowest input it is tested on.
+type UnaryCase = (UnaryOp, f32, f32, fn(f64) -> f64, f64);
+
 fn unary_every_op(choice: DeviceChoice) {
-    let ops: [(UnaryOp, f32, f32, fn(f64) -> f64, f64); 11] = [
+    let ops: [UnaryCase; 11] = [
         (UnaryOp::Affine, 1.5, -0.25, |x| 1.5 * x - 0.25, -3.0),
         (UnaryOp::Exp, 0.0, 0.0, f64::exp, -3.0),
         (UnaryOp::Log, 0.0, 0.0, f64::ln, 0.01),
@@ -279,8 +284,8 @@ fn unary_every_op(choice: DeviceChoice) {
         let ya = upload(&mut dev, "y_acc", &[37, 17], &acc);
         let program = dev
             .program("unary", |p| {
-                p.unary(xt, y, op, p0, p1, false)?;
-                p.unary(xt, ya, op, p0, p1, true)
+                p.unary(xt, y, op, p0, p1, Accumulate::Overwrite)?;
+                p.unary(xt, ya, op, p0, p1, Accumulate::Add)
             })
             .unwrap();
         dev.run(&program).unwrap();
@@ -291,8 +296,11 @@ fn unary_every_op(choice: DeviceChoice) {
     }
 }
 
+/// An op with its f64 reference.
+type BinaryCase = (BinaryOp, fn(f64, f64) -> f64);
+
 fn binary_every_op_and_broadcast(choice: DeviceChoice) {
-    let ops: [(BinaryOp, fn(f64, f64) -> f64); 8] = [
+    let ops: [BinaryCase; 8] = [
         (BinaryOp::Add, |a, b| a + b),
         (BinaryOp::Sub, |a, b| a - b),
         (BinaryOp::Mul, |a, b| a * b),
@@ -315,7 +323,7 @@ fn binary_every_op_and_broadcast(choice: DeviceChoice) {
             let at = upload(&mut dev, "a", &[e, r, c], &a);
             let bt = upload(&mut dev, "b", shape, &b);
             let y = dev.tensor("y", &[e, r, c]).unwrap();
-            let program = dev.program("binary", |p| p.binary(at, bt, y, op, 0.5, false)).unwrap();
+            let program = dev.program("binary", |p| p.binary(at, bt, y, op, 0.5, Accumulate::Overwrite)).unwrap();
             dev.run(&program).unwrap();
             let want: Vec<f64> = (0..e * r * c)
                 .map(|i| {
@@ -355,7 +363,18 @@ fn tanh_gaussian_forward_and_gradients(choice: DeviceChoice) {
     let program = dev
         .program("tanh_gaussian", |p| {
             p.tanh_gaussian(ht, nt, action, logp, ls_min, ls_max)?;
-            p.tanh_gaussian_backward(ht, nt, action, logp, Some(gat), Some(glt), dh, ls_min, ls_max, false)
+            p.tanh_gaussian_backward(
+                ht,
+                nt,
+                action,
+                logp,
+                Some(gat),
+                Some(glt),
+                dh,
+                ls_min,
+                ls_max,
+                Accumulate::Overwrite,
+            )
         })
         .unwrap();
     dev.run(&program).unwrap();
@@ -393,7 +412,7 @@ fn soft_clamp_forward_and_gradients(choice: DeviceChoice) {
     let program = dev
         .program("soft_clamp", |p| {
             p.soft_clamp(xt, lt, ht, y)?;
-            p.soft_clamp_backward(xt, lt, ht, gt, dx, dlo, dhi, false)
+            p.soft_clamp_backward(xt, lt, ht, gt, dx, dlo, dhi, Accumulate::Overwrite)
         })
         .unwrap();
     dev.run(&program).unwrap();
@@ -440,7 +459,7 @@ fn gaussian_nll_forward_and_gradients(choice: DeviceChoice) {
     let program = dev
         .program("nll", |p| {
             p.gaussian_nll(mt, lt, tt, loss)?;
-            p.gaussian_nll_backward(mt, lt, tt, gt, dm, dl, false)
+            p.gaussian_nll_backward(mt, lt, tt, gt, dm, dl, Accumulate::Overwrite)
         })
         .unwrap();
     dev.run(&program).unwrap();
@@ -463,9 +482,9 @@ fn mse_from_elementwise_ops(choice: DeviceChoice) {
     let da = dev.tensor("da", &[37, 3]).unwrap();
     let program = dev
         .program("mse", |p| {
-            p.binary(at, bt, sq, BinaryOp::SquaredDiff, 1.0, false)?;
-            p.reduce_all(sq, mse, ReduceOp::Mean, false)?;
-            p.binary(at, bt, da, BinaryOp::Sub, 2.0 / n as f32, false)
+            p.binary(at, bt, sq, BinaryOp::SquaredDiff, 1.0, Accumulate::Overwrite)?;
+            p.reduce_all(sq, mse, ReduceOp::Mean, Accumulate::Overwrite)?;
+            p.binary(at, bt, da, BinaryOp::Sub, 2.0 / n as f32, Accumulate::Overwrite)
         })
         .unwrap();
     dev.run(&program).unwrap();
@@ -488,7 +507,7 @@ fn logsumexp_forward_and_gradients(choice: DeviceChoice) {
         let program = dev
             .program("lse", |p| {
                 p.logsumexp(xt, y, t as f32)?;
-                p.logsumexp_backward(xt, y, gt, dx, t as f32, false)
+                p.logsumexp_backward(xt, y, gt, dx, t as f32, Accumulate::Overwrite)
             })
             .unwrap();
         dev.run(&program).unwrap();
@@ -520,11 +539,11 @@ fn l2_normalize_and_cosine(choice: DeviceChoice) {
         .program("cosine", |p| {
             p.l2_normalize(at, na)?;
             p.l2_normalize(bt, nb)?;
-            p.binary(na, nb, prod, BinaryOp::Mul, 1.0, false)?;
-            p.reduce(prod, 1, cos, ReduceOp::Sum, false)?;
+            p.binary(na, nb, prod, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
+            p.reduce(prod, 1, cos, ReduceOp::Sum, Accumulate::Overwrite)?;
             // d cos / d na = g · nb (column broadcast of g), then through the normalisation.
-            p.binary(nb, gt, dna, BinaryOp::Mul, 1.0, false)?;
-            p.l2_normalize_backward(at, na, dna, da, false)
+            p.binary(nb, gt, dna, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
+            p.l2_normalize_backward(at, na, dna, da, Accumulate::Overwrite)
         })
         .unwrap();
     dev.run(&program).unwrap();
@@ -562,13 +581,13 @@ fn copy_columns_and_gather(choice: DeviceChoice) {
     let strided = dev.tensor("strided", &[rows * cb * 2]).unwrap();
     let program = dev
         .program("copy", |p| {
-            p.copy_columns(at, 0, cat, 0, ca, false)?;
-            p.copy_columns(bt, 0, cat, ca, cb, false)?;
-            p.copy_columns(cat, ca, back, 0, cb, false)?;
-            p.copy_columns(cat, ca, back, 0, cb, true)?;
-            p.copy_strided(at, (0, rows * ca), stacked, (0, rows * ca), 1, rows * ca, false)?;
-            p.copy_strided(bt, (0, rows * cb), stacked, (rows * ca, rows * cb), 1, rows * cb, false)?;
-            p.copy_strided(bt, (0, cb), strided, (cb, 2 * cb), rows, cb, false)?;
+            p.copy_columns(at, 0, cat, 0, ca, Accumulate::Overwrite)?;
+            p.copy_columns(bt, 0, cat, ca, cb, Accumulate::Overwrite)?;
+            p.copy_columns(cat, ca, back, 0, cb, Accumulate::Overwrite)?;
+            p.copy_columns(cat, ca, back, 0, cb, Accumulate::Add)?;
+            p.copy_strided(at, (0, rows * ca), stacked, (0, rows * ca), 1, rows * ca, Accumulate::Overwrite)?;
+            p.copy_strided(bt, (0, rows * cb), stacked, (rows * ca, rows * cb), 1, rows * cb, Accumulate::Overwrite)?;
+            p.copy_strided(bt, (0, cb), strided, (cb, 2 * cb), rows, cb, Accumulate::Overwrite)?;
             p.gather_rows(tt, it, gathered)
         })
         .unwrap();

@@ -6,7 +6,7 @@
 //! (`compute::schedule`): it must give the bits of the program's order.
 
 use relce_gpu::compute::schedule::plan_fork;
-use relce_gpu::compute::{Activation, Device, DeviceChoice, Kernel, ReduceOp, Tensor, UnaryOp};
+use relce_gpu::compute::{Accumulate, Activation, Device, DeviceChoice, Kernel, ReduceOp, Tensor};
 
 use super::reference as refr;
 use super::util::{ConvCase, Tolerance, assert_close, conv1d_with_gradients, device, random, read, stream, upload};
@@ -34,8 +34,8 @@ fn linear_with_gradients((e, rows, i, o): Shape) -> ([Vec<f32>; 3], [Vec<f64>; 4
     let program = dev
         .program("split", |p| {
             p.linear(xt, wt, Some(bt), y, None, Activation::Identity)?;
-            p.linear_backward_input(gt, wt, dx, false)?;
-            p.linear_backward_weight(xt, gt, dw, false)
+            p.linear_backward_input(gt, wt, dx, Accumulate::Overwrite)?;
+            p.linear_backward_weight(xt, gt, dw, Accumulate::Overwrite)
         })
         .unwrap();
     dev.run(&program).unwrap();
@@ -160,7 +160,7 @@ fn twin_members_give_the_bits_of_the_same_products_split_in_halves() {
             let program = dev
                 .program("layer", |p| {
                     p.linear(xt, wt, None, y, None, Activation::Identity)?;
-                    p.linear_backward_weight(xt, gt, dw, false)
+                    p.linear_backward_weight(xt, gt, dw, Accumulate::Overwrite)
                 })
                 .unwrap();
             dev.run(&program).unwrap();
@@ -225,8 +225,8 @@ fn split_reductions_match_the_reference_on_one_thread_and_two() {
             let acc = upload(&mut dev, "acc", &[outer * inner], &start);
             let program = dev
                 .program("reduce", |p| {
-                    p.reduce(xt, 1, y, op, false)?;
-                    p.reduce(xt, 1, acc, op, true)
+                    p.reduce(xt, 1, y, op, Accumulate::Overwrite)?;
+                    p.reduce(xt, 1, acc, op, Accumulate::Add)
                 })
                 .unwrap();
             dev.run(&program).unwrap();
@@ -280,8 +280,8 @@ fn two_chains(dev: &mut Device, crossed: bool) -> (Vec<Kernel>, Vec<Tensor>) {
     b.linear(x, w0, None, h, None, Activation::Relu).unwrap();
     for (y, w, dw, w_in) in [(y_a, w_a, dw_a, w_a), (y_b, w_b, dw_b, if crossed { w_a } else { w_b })] {
         b.linear(h, w_in, None, y, None, Activation::Relu).unwrap();
-        b.linear_backward_weight(h, y, dw, false).unwrap();
-        b.unary(dw, w, UnaryOp::Affine, -0.01, 0.0, true).unwrap();
+        b.linear_backward_weight(h, y, dw, Accumulate::Overwrite).unwrap();
+        b.add_scaled(dw, -0.01, w).unwrap();
     }
     (b.finish(), vec![h, y_a, w_a, y_b, w_b])
 }

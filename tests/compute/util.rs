@@ -2,7 +2,7 @@
 //! differences in f64.
 
 use relce_gpu::compute::rng::HostStream;
-use relce_gpu::compute::{Activation, Device, DeviceChoice, Tensor};
+use relce_gpu::compute::{Accumulate, Activation, Device, DeviceChoice, Tensor};
 
 /// Opens a device, failing loudly (never skipping) when it is unavailable: CI has lavapipe.
 pub fn device(choice: DeviceChoice) -> Device {
@@ -145,9 +145,15 @@ pub fn conv1d_with_gradients(
     let program = dev
         .program("conv", |p| {
             p.conv1d(xt, wt, bt, y, Some(pre), act)?;
-            p.activation_backward(gt, if act.backward_needs_pre() { pre } else { y }, dpre, act, false)?;
-            p.conv1d_backward_input(dpre, wt, dx, false)?;
-            p.conv1d_backward_weight(dpre, xt, dw, bt.map(|_| db), false)
+            p.activation_backward(
+                gt,
+                if act.backward_needs_pre() { pre } else { y },
+                dpre,
+                act,
+                Accumulate::Overwrite,
+            )?;
+            p.conv1d_backward_input(dpre, wt, dx, Accumulate::Overwrite)?;
+            p.conv1d_backward_weight(dpre, xt, dw, bt.map(|_| db), Accumulate::Overwrite)
         })
         .unwrap();
     dev.run(&program).unwrap();

@@ -2,7 +2,7 @@
 //! awkward shapes (37×17×5, E = 7, lengths not a multiple of the workgroup size).
 
 use relce_gpu::compute::kernel::Matmul;
-use relce_gpu::compute::{Activation, AdamConfig, BinaryOp, Distribution, Kernel, ReduceOp, UnaryOp};
+use relce_gpu::compute::{Accumulate, Activation, AdamConfig, BinaryOp, Distribution, Kernel, ReduceOp, UnaryOp};
 
 use super::{Tolerance, cpu_vs_software, input};
 
@@ -34,8 +34,8 @@ fn linear_forward_should_match_cpu() {
 #[test]
 fn linear_backward_should_match_cpu() {
     for (e, shared_x) in [(1, false), (7, false), (7, true)] {
-        for accumulate in [false, true] {
-            let case = format!("linear backward e={e} shared_x={shared_x} acc={accumulate}");
+        for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
+            let case = format!("linear backward e={e} shared_x={shared_x} acc={accumulate:?}");
             cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                 let (b, i, o) = (37, 17, 5);
                 let xs: &[usize] = if shared_x { &[b, i] } else { &[e, b, i] };
@@ -77,7 +77,7 @@ fn strided_matmul_should_match_cpu() {
     for (batch, m, n, k, a_t, b_t, a_bcast, accumulate) in shapes {
         for (pad, offsets) in [(false, [3u32, 5, 2]), (true, [4, 8, 0]), (true, [0, 0, 0]), (false, [0, 0, 0])] {
             let case = format!(
-                "matmul {batch}×({m}×{n}×{k}) a_t={a_t} b_t={b_t} bcast={a_bcast} acc={accumulate} pad={pad} off={offsets:?}"
+                "matmul {batch}×({m}×{n}×{k}) a_t={a_t} b_t={b_t} bcast={a_bcast} acc={accumulate:?} pad={pad} off={offsets:?}"
             );
             cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                 let [a_off, b_off, c_off] = offsets;
@@ -110,7 +110,7 @@ fn strided_matmul_should_match_cpu() {
                     c_off,
                     c_se: m * n,
                     act: Activation::Identity,
-                    accumulate,
+                    accumulate: if accumulate { Accumulate::Add } else { Accumulate::Overwrite },
                 });
                 let p = d.compile("t", vec![kernel])?;
                 d.run(&p)?;
@@ -136,8 +136,8 @@ fn aligned_linear_should_match_cpu() {
                 let dw = d.tensor("dw", &[e, i, o])?;
                 let p = d.program("t", |r| {
                     r.linear(x, w, Some(bias), y, Some(pre), act)?;
-                    r.linear_backward_input(dy, w, dx, false)?;
-                    r.linear_backward_weight(x, dy, dw, false)
+                    r.linear_backward_input(dy, w, dx, Accumulate::Overwrite)?;
+                    r.linear_backward_weight(x, dy, dw, Accumulate::Overwrite)
                 })?;
                 d.run(&p)?;
                 Ok(vec![y, pre, dx, dw])
@@ -162,8 +162,8 @@ fn unary_should_match_cpu() {
         (UnaryOp::Square, -5.0, 5.0),
     ];
     for (op, lo, hi) in ops {
-        for accumulate in [false, true] {
-            let case = format!("unary {op:?} acc={accumulate}");
+        for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
+            let case = format!("unary {op:?} acc={accumulate:?}");
             cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                 let x = input(d, "x", &[37, 17, 5], lo, hi);
                 let y = input(d, "y", &[37, 17, 5], -1.0, 1.0);
@@ -182,7 +182,7 @@ fn tanh_small_arguments_should_match_cpu() {
     cpu_vs_software("tanh small", Tolerance::loose(1e-9, 1e-5), |d| {
         let x = input(d, "x", &[1000], -1e-3, 1e-3);
         let y = d.tensor("y", &[1000])?;
-        let p = d.program("t", |r| r.unary(x, y, UnaryOp::Tanh, 0.0, 0.0, false))?;
+        let p = d.program("t", |r| r.unary(x, y, UnaryOp::Tanh, 0.0, 0.0, Accumulate::Overwrite))?;
         d.run(&p)?;
         Ok(vec![y])
     });
@@ -205,8 +205,8 @@ fn binary_should_match_cpu() {
         [(&[37, 17], &[37, 17]), (&[37, 17], &[1]), (&[17], &[37, 17]), (&[37, 17], &[37, 1])];
     for op in ops {
         for (sa, sb) in shapes {
-            for accumulate in [false, true] {
-                let case = format!("binary {op:?} {sa:?} {sb:?} acc={accumulate}");
+            for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
+                let case = format!("binary {op:?} {sa:?} {sb:?} acc={accumulate:?}");
                 cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                     let a = input(d, "a", sa, 0.5, 2.0);
                     let b = input(d, "b", sb, 0.5, 2.0);
@@ -223,8 +223,8 @@ fn binary_should_match_cpu() {
 #[test]
 fn activation_backward_should_match_cpu() {
     for act in ACTS {
-        for accumulate in [false, true] {
-            let case = format!("activation_backward {act:?} acc={accumulate}");
+        for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
+            let case = format!("activation_backward {act:?} acc={accumulate:?}");
             cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                 let dy = input(d, "dy", &[37, 17], -1.0, 1.0);
                 let saved = input(d, "saved", &[37, 17], -3.0, 3.0);
@@ -241,8 +241,8 @@ fn activation_backward_should_match_cpu() {
 fn reduce_and_backward_should_match_cpu() {
     for op in [ReduceOp::Sum, ReduceOp::Mean, ReduceOp::Max, ReduceOp::Min] {
         for axis in 0..3 {
-            for accumulate in [false, true] {
-                let case = format!("reduce {op:?} axis={axis} acc={accumulate}");
+            for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
+                let case = format!("reduce {op:?} axis={axis} acc={accumulate:?}");
                 cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                     let shape = [7usize, 37, 5];
                     let x = input(d, "x", &shape, -2.0, 2.0);
@@ -252,7 +252,7 @@ fn reduce_and_backward_should_match_cpu() {
                     let dy = input(d, "dy", &yshape, -1.0, 1.0);
                     let dx = input(d, "dx", &shape, -1.0, 1.0);
                     let p = d.program("t", |r| {
-                        r.reduce(x, axis, y, op, false)?;
+                        r.reduce(x, axis, y, op, Accumulate::Overwrite)?;
                         r.reduce_backward(x, axis, y, dy, dx, op, accumulate)
                     })?;
                     d.run(&p)?;
@@ -264,7 +264,7 @@ fn reduce_and_backward_should_match_cpu() {
     cpu_vs_software("reduce_all sum", Tolerance::DEFAULT, |d| {
         let x = input(d, "x", &[5000], -1.0, 1.0);
         let y = d.tensor("y", &[1])?;
-        let p = d.program("t", |r| r.reduce_all(x, y, ReduceOp::Sum, false))?;
+        let p = d.program("t", |r| r.reduce_all(x, y, ReduceOp::Sum, Accumulate::Overwrite))?;
         d.run(&p)?;
         Ok(vec![y])
     });
@@ -275,9 +275,9 @@ fn conv1d_and_backward_should_match_cpu() {
     for (batch, c_in, c_out, len, k) in [(5, 16, 16, 20, 4), (3, 7, 5, 11, 2), (37, 3, 2, 9, 1), (2, 4, 6, 5, 5)] {
         for act in ACTS {
             for with_bias in [true, false] {
-                for accumulate in [false, true] {
+                for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
                     let case = format!(
-                        "conv1d b={batch} ci={c_in} co={c_out} l={len} k={k} {act:?} bias={with_bias} acc={accumulate}"
+                        "conv1d b={batch} ci={c_in} co={c_out} l={len} k={k} {act:?} bias={with_bias} acc={accumulate:?}"
                     );
                     cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                         let lo = len - k + 1;
@@ -307,8 +307,8 @@ fn conv1d_and_backward_should_match_cpu() {
 #[test]
 fn tanh_gaussian_and_backward_should_match_cpu() {
     for (with_da, with_dlp) in [(true, true), (true, false), (false, true)] {
-        for accumulate in [false, true] {
-            let case = format!("tanh_gaussian d_action={with_da} d_log_prob={with_dlp} acc={accumulate}");
+        for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
+            let case = format!("tanh_gaussian d_action={with_da} d_log_prob={with_dlp} acc={accumulate:?}");
             // 1 − tanh² is computed as sech²(u) on both backends, so saturated actions compare well.
             cpu_vs_software(&case, Tolerance::loose(1e-4, 1e-4), |d| {
                 let (rows, cols) = (37, 5);
@@ -343,8 +343,8 @@ fn tanh_gaussian_and_backward_should_match_cpu() {
 
 #[test]
 fn soft_clamp_and_backward_should_match_cpu() {
-    for accumulate in [false, true] {
-        cpu_vs_software(&format!("soft_clamp acc={accumulate}"), Tolerance::DEFAULT, |d| {
+    for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
+        cpu_vs_software(&format!("soft_clamp acc={accumulate:?}"), Tolerance::DEFAULT, |d| {
             let (rows, cols) = (37, 17);
             let x = input(d, "x", &[rows, cols], -15.0, 5.0);
             let lo = input(d, "lo", &[cols], -10.0, -5.0);
@@ -367,8 +367,8 @@ fn soft_clamp_and_backward_should_match_cpu() {
 #[test]
 fn gaussian_nll_and_backward_should_match_cpu() {
     for (target_shape, dloss_shape) in [(&[7usize, 37, 5][..], &[7usize, 37, 5][..]), (&[37, 5][..], &[1][..])] {
-        for accumulate in [false, true] {
-            let case = format!("gaussian_nll target={target_shape:?} d_loss={dloss_shape:?} acc={accumulate}");
+        for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
+            let case = format!("gaussian_nll target={target_shape:?} d_loss={dloss_shape:?} acc={accumulate:?}");
             cpu_vs_software(&case, Tolerance::DEFAULT, |d| {
                 let shape = [7usize, 37, 5];
                 let mean = input(d, "mean", &shape, -2.0, 2.0);
@@ -391,8 +391,8 @@ fn gaussian_nll_and_backward_should_match_cpu() {
 
 #[test]
 fn logsumexp_and_l2_normalize_should_match_cpu() {
-    for accumulate in [false, true] {
-        cpu_vs_software(&format!("logsumexp/l2 acc={accumulate}"), Tolerance::DEFAULT, |d| {
+    for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
+        cpu_vs_software(&format!("logsumexp/l2 acc={accumulate:?}"), Tolerance::DEFAULT, |d| {
             let (rows, cols) = (37, 17);
             let x = input(d, "x", &[rows, cols], -20.0, 20.0);
             let y = d.tensor("y", &[rows])?;
@@ -418,7 +418,7 @@ fn logsumexp_and_l2_normalize_should_match_cpu() {
         let dx = d.tensor("dx", &[3, 4])?;
         let p = d.program("t", |r| {
             r.l2_normalize(x, n)?;
-            r.l2_normalize_backward(x, n, dn, dx, false)
+            r.l2_normalize_backward(x, n, dn, dx, Accumulate::Overwrite)
         })?;
         d.run(&p)?;
         Ok(vec![n, dx])
@@ -427,8 +427,8 @@ fn logsumexp_and_l2_normalize_should_match_cpu() {
 
 #[test]
 fn copy_columns_and_gather_rows_should_match_cpu() {
-    for accumulate in [false, true] {
-        cpu_vs_software(&format!("copy_columns acc={accumulate}"), Tolerance::DEFAULT, |d| {
+    for accumulate in [Accumulate::Overwrite, Accumulate::Add] {
+        cpu_vs_software(&format!("copy_columns acc={accumulate:?}"), Tolerance::DEFAULT, |d| {
             let x = input(d, "x", &[37, 17], -1.0, 1.0);
             let y = input(d, "y", &[37, 23], -1.0, 1.0);
             let p = d.program("t", |r| r.copy_columns(x, 3, y, 11, 9, accumulate))?;
@@ -511,7 +511,7 @@ fn long_elementwise_dispatch_should_match_cpu() {
         let n = 65535 * 64 + 1000;
         let x = input(d, "x", &[n], -1.0, 1.0);
         let y = input(d, "y", &[n], -1.0, 1.0);
-        let p = d.program("t", |r| r.unary(x, y, UnaryOp::Affine, 2.0, 1.0, true))?;
+        let p = d.program("t", |r| r.affine(x, 2.0, 1.0, y, Accumulate::Add))?;
         d.run(&p)?;
         Ok(vec![y])
     });
@@ -532,10 +532,10 @@ fn dependent_chain_in_one_pass_should_match_cpu() {
             r.linear(x, w1, None, h1, None, Activation::Tanh)?;
             for _ in 0..10 {
                 r.linear(h1, w2, None, h2, None, Activation::Tanh)?;
-                r.binary(h2, h1, acc, BinaryOp::Add, 1.0, true)?;
+                r.binary(h2, h1, acc, BinaryOp::Add, 1.0, Accumulate::Add)?;
                 r.linear(h2, w2, None, h1, None, Activation::Tanh)?;
             }
-            r.reduce_all(acc, s, ReduceOp::Sum, false)
+            r.reduce_all(acc, s, ReduceOp::Sum, Accumulate::Overwrite)
         })?;
         d.run(&p)?;
         Ok(vec![h1, acc, s])

@@ -136,7 +136,7 @@ fn registry_matches_shader_interfaces() {
                 "{entry:?}: read-only binding after an output"
             );
         }
-        assert!(used.len() > 0, "{entry:?} uses no bindings");
+        assert!(!used.is_empty(), "{entry:?} uses no bindings");
     }
 }
 

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::combo::rollout::Imagination;
 use crate::compute::rng::HostStream;
-use crate::compute::{Activation, AdamConfig, BinaryOp, Device, Program, ProgramBuilder, ReduceOp};
+use crate::compute::{Accumulate, Activation, AdamConfig, BinaryOp, Device, Program, ProgramBuilder, ReduceOp};
 use crate::compute::{Tensor, UnaryOp};
 use crate::data::Dataset;
 use crate::nn::{Activations, Adam, Init, Mlp, Param, ParamGrads};
@@ -337,25 +337,33 @@ impl LossBatch {
         // Forward: head = [μ | raw logvar], logvar soft-clamped between the learned bounds.
         mlp.forward(b, &self.acts)?;
         let head = self.acts.output();
-        b.copy_columns(head, 0, self.mean, 0, d, false)?;
-        b.copy_columns(head, d, self.raw_logvar, 0, d, false)?;
+        b.copy_columns(head, 0, self.mean, 0, d, Accumulate::Overwrite)?;
+        b.copy_columns(head, d, self.raw_logvar, 0, d, Accumulate::Overwrite)?;
         b.soft_clamp(self.raw_logvar, min.value, max.value, self.logvar)?;
         b.gaussian_nll(self.mean, self.logvar, self.targets, self.nll)?;
         // Loss value: E · mean over (E, B, out) is the sum over members of per-member means.
-        b.reduce_all(self.nll, self.nll_mean, ReduceOp::Mean, false)?;
-        b.unary(self.nll_mean, self.loss, UnaryOp::Affine, e, 0.0, false)?;
+        b.reduce_all(self.nll, self.nll_mean, ReduceOp::Mean, Accumulate::Overwrite)?;
+        b.scale(self.nll_mean, e, self.loss)?;
         for ((layer, &wd), sq) in mlp.layers.iter().zip(&config.weight_decays).zip(&self.squares) {
-            b.unary(layer.weight.value, *sq, UnaryOp::Square, 0.0, 0.0, false)?;
-            b.reduce_all(*sq, self.square_sum, ReduceOp::Sum, false)?;
-            b.unary(self.square_sum, self.loss, UnaryOp::Affine, 0.5 * wd, 0.0, true)?;
+            b.unary(layer.weight.value, *sq, UnaryOp::Square, 0.0, 0.0, Accumulate::Overwrite)?;
+            b.reduce_all(*sq, self.square_sum, ReduceOp::Sum, Accumulate::Overwrite)?;
+            b.add_scaled(self.square_sum, 0.5 * wd, self.loss)?;
         }
-        b.reduce_all(max.value, self.bound_sum, ReduceOp::Sum, false)?;
-        b.unary(self.bound_sum, self.loss, UnaryOp::Affine, c, 0.0, true)?;
-        b.reduce_all(min.value, self.bound_sum, ReduceOp::Sum, false)?;
-        b.unary(self.bound_sum, self.loss, UnaryOp::Affine, -c, 0.0, true)?;
+        b.reduce_all(max.value, self.bound_sum, ReduceOp::Sum, Accumulate::Overwrite)?;
+        b.add_scaled(self.bound_sum, c, self.loss)?;
+        b.reduce_all(min.value, self.bound_sum, ReduceOp::Sum, Accumulate::Overwrite)?;
+        b.add_scaled(self.bound_sum, -c, self.loss)?;
         // Backward: NLL → (μ, logvar) → soft clamp → head → network; the bounds get the clamp's
         // gradient summed over rows plus the constant penalty gradient ±c.
-        b.gaussian_nll_backward(self.mean, self.logvar, self.targets, self.d_nll, self.d_mean, self.d_logvar, false)?;
+        b.gaussian_nll_backward(
+            self.mean,
+            self.logvar,
+            self.targets,
+            self.d_nll,
+            self.d_mean,
+            self.d_logvar,
+            Accumulate::Overwrite,
+        )?;
         b.soft_clamp_backward(
             self.raw_logvar,
             min.value,
@@ -364,20 +372,20 @@ impl LossBatch {
             self.d_raw_logvar,
             min.grad()?,
             max.grad()?,
-            false,
+            Accumulate::Overwrite,
         )?;
-        b.unary(max.value, max.grad()?, UnaryOp::Affine, 0.0, c, true)?;
-        b.unary(min.value, min.grad()?, UnaryOp::Affine, 0.0, -c, true)?;
+        b.affine(max.value, 0.0, c, max.grad()?, Accumulate::Add)?;
+        b.affine(min.value, 0.0, -c, min.grad()?, Accumulate::Add)?;
         let d_head = self.acts.d_output();
-        b.copy_columns(self.d_mean, 0, d_head, 0, d, false)?;
-        b.copy_columns(self.d_raw_logvar, 0, d_head, d, d, false)?;
+        b.copy_columns(self.d_mean, 0, d_head, 0, d, Accumulate::Overwrite)?;
+        b.copy_columns(self.d_raw_logvar, 0, d_head, d, d, Accumulate::Overwrite)?;
         mlp.backward(b, &self.acts, ParamGrads::Overwrite)?;
         // Weight decay as an explicit loss term: the gradient of wd·½ΣW² is wd·W, added here to the
         // gradient (Adam itself decays nothing), so the gradient tensors hold the gradient of the
         // whole SPEC loss and can be checked against it. Biases and the log-variance bounds are not
         // decayed (SPEC: weights only).
         for (layer, &wd) in mlp.layers.iter().zip(&config.weight_decays) {
-            b.unary(layer.weight.value, layer.weight.grad()?, UnaryOp::Affine, wd, 0.0, true)?;
+            b.add_scaled(layer.weight.value, wd, layer.weight.grad()?)?;
         }
         Ok(())
     }
@@ -641,7 +649,7 @@ impl EnsembleDynamics {
             b.gather_rows(train_y, index, batch.targets)?;
             batch.record(b, &net)?;
             self.adam.record_step(b)?;
-            b.unary(batch.loss, epoch_loss, UnaryOp::Affine, 1.0, 0.0, true)
+            b.add_scaled(batch.loss, 1.0, epoch_loss)
         })?;
         Ok(StepProgram { index, program })
     }
@@ -662,10 +670,10 @@ impl EnsembleDynamics {
             (t("mean", &[e, rows, d])?, t("squared", &[e, rows, d])?, t("per_dim", &[e, d])?, t("mse", &[e])?);
         let program = device.program(&label, |b| {
             self.mlp.forward(b, &acts)?;
-            b.copy_columns(acts.output(), 0, mean, 0, d, false)?;
-            b.binary(mean, holdout_y, squared, BinaryOp::SquaredDiff, 1.0, false)?;
-            b.reduce(squared, 1, per_dim, ReduceOp::Mean, false)?;
-            b.reduce(per_dim, 1, mse, ReduceOp::Mean, false)
+            b.copy_columns(acts.output(), 0, mean, 0, d, Accumulate::Overwrite)?;
+            b.binary(mean, holdout_y, squared, BinaryOp::SquaredDiff, 1.0, Accumulate::Overwrite)?;
+            b.reduce(squared, 1, per_dim, ReduceOp::Mean, Accumulate::Overwrite)?;
+            b.reduce(per_dim, 1, mse, ReduceOp::Mean, Accumulate::Overwrite)
         })?;
         Ok((program, mse))
     }
@@ -859,8 +867,8 @@ impl Snapshots {
         }
         let save = device.program(&format!("{name}.snapshot"), |b| {
             for ((p, entry), select) in params.iter().zip(&entries).zip(&scratch) {
-                b.binary(p.value, entry.mask, *select, BinaryOp::Mul, 1.0, false)?;
-                b.binary(entry.snap, entry.keep, *select, BinaryOp::Mul, 1.0, true)?;
+                b.binary(p.value, entry.mask, *select, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
+                b.binary(entry.snap, entry.keep, *select, BinaryOp::Mul, 1.0, Accumulate::Add)?;
                 b.copy(*select, entry.snap)?;
             }
             Ok(())

@@ -20,7 +20,7 @@ use crate::Result;
 use crate::algo::replay::{Minibatch, ReplayBuffer};
 use crate::algo::sac::{Acting, Actor, CriticEval, PolicySample, PolicyStep, SacConfig, SacNets, TwinCritic};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
-use crate::compute::{BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
+use crate::compute::{Accumulate, BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor};
 use crate::nn::{Activations, Param, ParamGrads, record_polyak};
 use crate::run::{Checkpoint, Snapshot};
 
@@ -276,33 +276,33 @@ impl Combo {
             // y = r + γ(1 − terminated)·min Q'(s', a'), a' ~ π(s').
             actor.record_sample(b, &next, update_counter, seed, "combo.noise.next")?;
             critic.record_eval(b, &critic.target, &target_eval, mix.next_obs, next.action)?;
-            b.unary(mix.terminated, not_done, UnaryOp::Affine, -1.0, 1.0, false)?;
-            b.binary(not_done, target_eval.q_min, discounted, BinaryOp::Mul, config.gamma, false)?;
-            b.binary(mix.reward, discounted, y, BinaryOp::Add, 1.0, false)?;
+            b.affine(mix.terminated, -1.0, 1.0, not_done, Accumulate::Overwrite)?;
+            b.binary(not_done, target_eval.q_min, discounted, BinaryOp::Mul, config.gamma, Accumulate::Overwrite)?;
+            b.binary(mix.reward, discounted, y, BinaryOp::Add, 1.0, Accumulate::Overwrite)?;
             // TD loss and the real-row part of the conservative term, on the mixed rows.
             critic.record_eval(b, &critic.online, &q_eval, mix.obs, mix.action)?;
             let q = q_eval.acts.output();
-            b.binary(q, y, squared_error, BinaryOp::SquaredDiff, 2.0, false)?;
-            b.reduce_all(squared_error, metrics.td_loss, ReduceOp::Mean, false)?;
-            b.binary(y, real_shift, y_shifted, BinaryOp::Add, 1.0, false)?;
-            b.binary(q, y_shifted, q_eval.acts.d_output(), BinaryOp::Sub, 2.0 * inv_n, false)?;
-            b.copy_strided(q, (0, n), q_real, (0, n_real), 2, n_real, false)?;
-            b.reduce_all(q_real, metrics.q_real, ReduceOp::Mean, false)?;
+            b.binary(q, y, squared_error, BinaryOp::SquaredDiff, 2.0, Accumulate::Overwrite)?;
+            b.reduce_all(squared_error, metrics.td_loss, ReduceOp::Mean, Accumulate::Overwrite)?;
+            b.binary(y, real_shift, y_shifted, BinaryOp::Add, 1.0, Accumulate::Overwrite)?;
+            b.binary(q, y_shifted, q_eval.acts.d_output(), BinaryOp::Sub, 2.0 * inv_n, Accumulate::Overwrite)?;
+            b.copy_strided(q, (0, n), q_real, (0, n_real), 2, n_real, Accumulate::Overwrite)?;
+            b.reduce_all(q_real, metrics.q_real, ReduceOp::Mean, Accumulate::Overwrite)?;
             critic.online.backward(b, &q_eval.acts, ParamGrads::Overwrite)?;
             // (4) the logsumexp part of the conservative term at the model states, gradients into
             // the critics only (the sampled actions and log π are constants here).
             cql.record(b, actor, critic, &model_batch, update_counter, seed)?;
-            critic.online.backward(b, &cql.eval.acts, ParamGrads::Accumulate)?;
+            critic.online.backward(b, &cql.eval.acts, ParamGrads::Add)?;
             critic_adam.record_step(b)?;
             // Σ_i β(mean_s lse_i − mean_real Q_i) = 2β(mean over both critics of each).
-            b.reduce_all(cql.logsumexp, metrics.logsumexp, ReduceOp::Mean, false)?;
+            b.reduce_all(cql.logsumexp, metrics.logsumexp, ReduceOp::Mean, Accumulate::Overwrite)?;
             b.binary(
                 metrics.logsumexp,
                 metrics.q_real,
                 metrics.conservative,
                 BinaryOp::Sub,
                 2.0 * config.cql_weight,
-                false,
+                Accumulate::Overwrite,
             )?;
             // (5) targets.
             record_polyak(b, critic.target.params(), critic.online.params(), config.tau)?;
@@ -388,8 +388,8 @@ impl Combo {
 fn stack_rows(b: &mut ProgramBuilder<'_>, top: Tensor, bottom: Tensor, out: Tensor) -> Result<()> {
     let len = |t: Tensor| b.shape_of(t).iter().product::<usize>();
     let (top_len, bottom_len) = (len(top), len(bottom));
-    b.copy_strided(top, (0, top_len), out, (0, top_len), 1, top_len, false)?;
-    b.copy_strided(bottom, (0, bottom_len), out, (top_len, bottom_len), 1, bottom_len, false)
+    b.copy_strided(top, (0, top_len), out, (0, top_len), 1, top_len, Accumulate::Overwrite)?;
+    b.copy_strided(bottom, (0, bottom_len), out, (top_len, bottom_len), 1, bottom_len, Accumulate::Overwrite)
 }
 
 impl CqlTensors {
@@ -449,7 +449,15 @@ impl CqlTensors {
         actor.record_tanh_gaussian(b, self.heads, sample, counter, (seed, "combo.noise.cql"))?;
         b.random(self.uniform, counter, seed, "combo.uniform", Distribution::Uniform { lo: -1.0, hi: 1.0 })?;
         // Each state's G actions side by side: 2R policy actions, then R uniform ones.
-        b.copy_strided(self.policy_action, (0, two_r * a), self.actions, (0, g * a), m, two_r * a, false)?;
+        b.copy_strided(
+            self.policy_action,
+            (0, two_r * a),
+            self.actions,
+            (0, g * a),
+            m,
+            two_r * a,
+            Accumulate::Overwrite,
+        )?;
         b.copy_strided(
             self.uniform,
             (0, (g - two_r) * a),
@@ -457,15 +465,15 @@ impl CqlTensors {
             (two_r * a, g * a),
             m,
             (g - two_r) * a,
-            false,
+            Accumulate::Overwrite,
         )?;
         b.gather_rows(model.obs, self.rep_index, self.rep_obs)?;
         critic.record_eval(b, &critic.online, &self.eval, self.rep_obs, self.actions)?;
         // values = Q − log π for policy actions, Q − ln(0.5^A) for uniform ones.
         b.fill(self.offsets, a as f32 * std::f32::consts::LN_2)?;
-        b.unary(self.log_prob, self.neg_log_prob, UnaryOp::Affine, -1.0, 0.0, false)?;
-        b.copy_strided(self.neg_log_prob, (0, two_r), self.offsets, (0, g), m, two_r, false)?;
-        b.binary(self.eval.acts.output(), self.offsets, self.values, BinaryOp::Add, 1.0, false)?;
+        b.scale(self.log_prob, -1.0, self.neg_log_prob)?;
+        b.copy_strided(self.neg_log_prob, (0, two_r), self.offsets, (0, g), m, two_r, Accumulate::Overwrite)?;
+        b.binary(self.eval.acts.output(), self.offsets, self.values, BinaryOp::Add, 1.0, Accumulate::Overwrite)?;
         // conservative_i = β·mean_s T·logsumexp(values_i[s]/T) − …: its gradient per state is β/M.
         b.logsumexp(self.values, self.logsumexp, self.temperature)?;
         b.fill(self.d_logsumexp, self.weight / m as f32)?;
@@ -475,7 +483,7 @@ impl CqlTensors {
             self.d_logsumexp,
             self.eval.acts.d_output(),
             self.temperature,
-            false,
+            Accumulate::Overwrite,
         )
     }
 }

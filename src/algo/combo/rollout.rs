@@ -10,7 +10,7 @@ use crate::algo::combo::dynamics::EnsembleDynamics;
 use crate::algo::combo::termination::is_terminal;
 use crate::algo::replay::Transitions;
 use crate::compute::rng::HostStream;
-use crate::compute::{BinaryOp, Device, Distribution, Program, Tensor, UnaryOp};
+use crate::compute::{Accumulate, BinaryOp, Device, Distribution, Program, Tensor, UnaryOp};
 use crate::env::Task;
 use crate::{Error, Result};
 
@@ -111,25 +111,25 @@ impl EnsembleDynamics {
         let program = device.program(&label, |b| {
             // The elites' current weights: training, loading and tests change them and the elite list.
             self.mlp.record_copy_members(b, &elite_rows, &elite_mlp)?;
-            b.copy_columns(obs, 0, x, 0, o, false)?;
-            b.copy_columns(action, 0, x, o, a, false)?;
-            b.binary(x, self.scaler_mean, centred, BinaryOp::Sub, 1.0, false)?;
-            b.binary(centred, self.scaler_std, xn, BinaryOp::Div, 1.0, false)?;
+            b.copy_columns(obs, 0, x, 0, o, Accumulate::Overwrite)?;
+            b.copy_columns(action, 0, x, o, a, Accumulate::Overwrite)?;
+            b.binary(x, self.scaler_mean, centred, BinaryOp::Sub, 1.0, Accumulate::Overwrite)?;
+            b.binary(centred, self.scaler_std, xn, BinaryOp::Div, 1.0, Accumulate::Overwrite)?;
             elite_mlp.forward(b, &acts)?;
             // Every elite predicts; each row keeps its chosen elite's head before sampling, which
             // draws the same distribution as sampling all elites and choosing after, with 1/E the noise.
             b.gather_rows(acts.output(), pick, head)?;
-            b.copy_columns(head, 0, mean, 0, d, false)?;
-            b.copy_columns(head, d, raw, 0, d, false)?;
+            b.copy_columns(head, 0, mean, 0, d, Accumulate::Overwrite)?;
+            b.copy_columns(head, d, raw, 0, d, Accumulate::Overwrite)?;
             b.soft_clamp(raw, self.min_logvar.value, self.max_logvar.value, logvar)?;
-            b.unary(logvar, half, UnaryOp::Affine, 0.5, 0.0, false)?;
-            b.unary(half, std, UnaryOp::Exp, 0.0, 0.0, false)?;
+            b.scale(logvar, 0.5, half)?;
+            b.unary(half, std, UnaryOp::Exp, 0.0, 0.0, Accumulate::Overwrite)?;
             b.random(noise, counter, seed, &stream, Distribution::Normal { mean: 0.0, std: 1.0 })?;
-            b.binary(noise, std, scaled, BinaryOp::Mul, 1.0, false)?;
-            b.binary(mean, scaled, sample, BinaryOp::Add, 1.0, false)?;
+            b.binary(noise, std, scaled, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
+            b.binary(mean, scaled, sample, BinaryOp::Add, 1.0, Accumulate::Overwrite)?;
             // s' = s + Δ: s_pad is [s | 0], its reward column never written.
-            b.copy_columns(obs, 0, s_pad, 0, o, false)?;
-            b.binary(sample, s_pad, out, BinaryOp::Add, 1.0, false)?;
+            b.copy_columns(obs, 0, s_pad, 0, o, Accumulate::Overwrite)?;
+            b.binary(sample, s_pad, out, BinaryOp::Add, 1.0, Accumulate::Overwrite)?;
             b.increment(counter)
         })?;
         Ok(Imagination { rows, obs, action, elite_rows, pick, out, program })

@@ -23,7 +23,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::relce::trajectory::TrajectoryBatch;
 use crate::compute::rng::HostStream;
-use crate::compute::{Activation, AdamConfig, BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
+use crate::compute::{
+    Accumulate, Activation, AdamConfig, BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp,
+};
 use crate::nn::param::init_weight;
 use crate::nn::{Activations, Adam, Conv1d, Conv1dStack, Init, Mlp, Param, ParamGrads};
 use crate::{Error, Result};
@@ -463,7 +465,7 @@ impl ContextEncoder {
         let program = device.program(&label, |b| {
             self.encoder.forward(b, &acts)?;
             b.copy(acts.output(), z)?;
-            b.reduce(z, 1, mean, ReduceOp::Mean, false)
+            b.reduce(z, 1, mean, ReduceOp::Mean, Accumulate::Overwrite)
         })?;
         Ok(LatentRows { items, group, tokens, mean, program })
     }
@@ -653,35 +655,43 @@ impl UpdateTensors {
 
         // One-step loss: d(s, a, z_{b,n*}) against n(s′ − s), mean over items and dimensions.
         let one_out = t.one_acts.output();
-        b.binary(t.z, t.select, t.weighted, BinaryOp::Mul, 1.0, false)?;
-        b.reduce(t.weighted, 1, t.selected, ReduceOp::Sum, false)?;
-        b.copy_columns(t.one_sa, 0, t.one_input, 0, o + a, false)?;
-        b.copy_columns(t.selected, 0, t.one_input, o + a, l, false)?;
+        b.binary(t.z, t.select, t.weighted, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
+        b.reduce(t.weighted, 1, t.selected, ReduceOp::Sum, Accumulate::Overwrite)?;
+        b.copy_columns(t.one_sa, 0, t.one_input, 0, o + a, Accumulate::Overwrite)?;
+        b.copy_columns(t.selected, 0, t.one_input, o + a, l, Accumulate::Overwrite)?;
         decoder.forward(b, &t.one_acts)?;
-        b.binary(one_out, t.one_target, t.one_sq, BinaryOp::SquaredDiff, 1.0, false)?;
-        b.reduce_all(t.one_sq, t.one_step_loss, ReduceOp::Mean, false)?;
-        b.binary(one_out, t.one_target, t.one_acts.d_output(), BinaryOp::Sub, 2.0 / (items * o as f32), false)?;
+        b.binary(one_out, t.one_target, t.one_sq, BinaryOp::SquaredDiff, 1.0, Accumulate::Overwrite)?;
+        b.reduce_all(t.one_sq, t.one_step_loss, ReduceOp::Mean, Accumulate::Overwrite)?;
+        b.binary(
+            one_out,
+            t.one_target,
+            t.one_acts.d_output(),
+            BinaryOp::Sub,
+            2.0 / (items * o as f32),
+            Accumulate::Overwrite,
+        )?;
         decoder.backward(b, &t.one_acts, ParamGrads::Overwrite)?;
         let one_d_in = t.one_acts.d_input.expect("allocated with input_grad");
-        b.copy_columns(one_d_in, o + a, t.d_selected, 0, l, false)?;
-        b.reduce_backward(t.weighted, 1, t.selected, t.d_selected, t.d_weighted, ReduceOp::Sum, false)?;
-        b.binary(t.d_weighted, t.select, t.dz, BinaryOp::Mul, 1.0, true)?;
+        b.copy_columns(one_d_in, o + a, t.d_selected, 0, l, Accumulate::Overwrite)?;
+        b.reduce_backward(t.weighted, 1, t.selected, t.d_selected, t.d_weighted, ReduceOp::Sum, Accumulate::Overwrite)?;
+        b.binary(t.d_weighted, t.select, t.dz, BinaryOp::Mul, 1.0, Accumulate::Add)?;
 
         // K-step open-loop rollout from the context's last state, each step's loss weighted per row.
         let [sq, weighted_sq] = t.scratch;
         for (k, step) in t.steps.iter().enumerate() {
             let state = if k == 0 { t.start } else { t.steps[k - 1].next_state.expect("every step but the last") };
-            b.copy_columns(state, 0, step.input, 0, o, false)?;
-            b.copy_columns(step.action, 0, step.input, o, a, false)?;
-            b.copy_columns(t.z, 0, step.input, o + a, l, false)?;
+            b.copy_columns(state, 0, step.input, 0, o, Accumulate::Overwrite)?;
+            b.copy_columns(step.action, 0, step.input, o, a, Accumulate::Overwrite)?;
+            b.copy_columns(t.z, 0, step.input, o + a, l, Accumulate::Overwrite)?;
             decoder.forward(b, &step.acts)?;
             let pred = step.acts.output();
-            b.binary(pred, step.target, sq, BinaryOp::SquaredDiff, 1.0 / o as f32, false)?;
-            b.binary(sq, step.weight, weighted_sq, BinaryOp::Mul, 1.0, false)?;
-            b.reduce_all(weighted_sq, t.rollout_loss, ReduceOp::Sum, k > 0)?;
+            b.binary(pred, step.target, sq, BinaryOp::SquaredDiff, 1.0 / o as f32, Accumulate::Overwrite)?;
+            b.binary(sq, step.weight, weighted_sq, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
+            let into_loss = if k == 0 { Accumulate::Overwrite } else { Accumulate::Add };
+            b.reduce_all(weighted_sq, t.rollout_loss, ReduceOp::Sum, into_loss)?;
             if let Some(next) = step.next_state {
-                b.binary(pred, t.delta_std, next, BinaryOp::Mul, 1.0, false)?;
-                b.binary(t.delta_mean, state, next, BinaryOp::Add, 1.0, true)?;
+                b.binary(pred, t.delta_std, next, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
+                b.binary(t.delta_mean, state, next, BinaryOp::Add, 1.0, Accumulate::Add)?;
             }
         }
         // Backward through the rollout, last step first: ŝ_{k+1} passes σ_Δ·dL/dŝ_{k+1} to pred_k
@@ -689,18 +699,18 @@ impl UpdateTensors {
         for (k, step) in t.steps.iter().enumerate().rev() {
             let (pred, d_pred) = (step.acts.output(), step.acts.d_output());
             let later = t.steps.get(k + 1).map(|s| s.d_state.expect("every step but the first"));
-            b.binary(pred, step.target, sq, BinaryOp::Sub, 2.0 / o as f32, false)?;
-            b.binary(sq, step.weight, d_pred, BinaryOp::Mul, 1.0, false)?;
+            b.binary(pred, step.target, sq, BinaryOp::Sub, 2.0 / o as f32, Accumulate::Overwrite)?;
+            b.binary(sq, step.weight, d_pred, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
             if let Some(d_next) = later {
-                b.binary(d_next, t.delta_std, d_pred, BinaryOp::Mul, 1.0, true)?;
+                b.binary(d_next, t.delta_std, d_pred, BinaryOp::Mul, 1.0, Accumulate::Add)?;
             }
-            decoder.backward(b, &step.acts, ParamGrads::Accumulate)?;
+            decoder.backward(b, &step.acts, ParamGrads::Add)?;
             let d_in = step.acts.d_input.expect("allocated with input_grad");
-            b.copy_columns(d_in, o + a, t.dz, 0, l, true)?;
+            b.copy_columns(d_in, o + a, t.dz, 0, l, Accumulate::Add)?;
             if let Some(d_state) = step.d_state {
-                b.copy_columns(d_in, 0, d_state, 0, o, false)?;
+                b.copy_columns(d_in, 0, d_state, 0, o, Accumulate::Overwrite)?;
                 if let Some(d_next) = later {
-                    b.unary(d_next, d_state, UnaryOp::Affine, 1.0, 0.0, true)?;
+                    b.add_scaled(d_next, 1.0, d_state)?;
                 }
             }
         }
@@ -711,18 +721,18 @@ impl UpdateTensors {
         let [unit_sq, sum_sq] = t.squares;
         let [self_sim, total_sim] = t.similarity;
         b.l2_normalize(t.z, t.z_unit)?;
-        b.reduce(t.z_unit, 1, t.z_sum, ReduceOp::Sum, false)?;
-        b.unary(t.z_unit, unit_sq, UnaryOp::Square, 0.0, 0.0, false)?;
-        b.reduce_all(unit_sq, self_sim, ReduceOp::Sum, false)?;
-        b.unary(t.z_sum, sum_sq, UnaryOp::Square, 0.0, 0.0, false)?;
-        b.reduce_all(sum_sq, total_sim, ReduceOp::Sum, false)?;
-        b.binary(total_sim, self_sim, t.consistency_loss, BinaryOp::Sub, scale, false)?;
-        b.reduce_backward(t.z_unit, 1, t.z_sum, t.z_sum, t.z_sum_spread, ReduceOp::Sum, false)?;
-        b.binary(t.z_sum_spread, t.z_unit, t.d_z_unit, BinaryOp::Sub, 2.0 * omega * scale, false)?;
-        b.l2_normalize_backward(t.z, t.z_unit, t.d_z_unit, t.dz, true)?;
+        b.reduce(t.z_unit, 1, t.z_sum, ReduceOp::Sum, Accumulate::Overwrite)?;
+        b.unary(t.z_unit, unit_sq, UnaryOp::Square, 0.0, 0.0, Accumulate::Overwrite)?;
+        b.reduce_all(unit_sq, self_sim, ReduceOp::Sum, Accumulate::Overwrite)?;
+        b.unary(t.z_sum, sum_sq, UnaryOp::Square, 0.0, 0.0, Accumulate::Overwrite)?;
+        b.reduce_all(sum_sq, total_sim, ReduceOp::Sum, Accumulate::Overwrite)?;
+        b.binary(total_sim, self_sim, t.consistency_loss, BinaryOp::Sub, scale, Accumulate::Overwrite)?;
+        b.reduce_backward(t.z_unit, 1, t.z_sum, t.z_sum, t.z_sum_spread, ReduceOp::Sum, Accumulate::Overwrite)?;
+        b.binary(t.z_sum_spread, t.z_unit, t.d_z_unit, BinaryOp::Sub, 2.0 * omega * scale, Accumulate::Overwrite)?;
+        b.l2_normalize_backward(t.z, t.z_unit, t.d_z_unit, t.dz, Accumulate::Add)?;
 
-        b.binary(t.one_step_loss, t.rollout_loss, t.total_loss, BinaryOp::Add, 1.0, false)?;
-        b.unary(t.consistency_loss, t.total_loss, UnaryOp::Affine, omega, 0.0, true)?;
+        b.binary(t.one_step_loss, t.rollout_loss, t.total_loss, BinaryOp::Add, 1.0, Accumulate::Overwrite)?;
+        b.add_scaled(t.consistency_loss, omega, t.total_loss)?;
 
         // Encoder backward from every latent gradient, then one step over both networks.
         b.copy(t.dz, t.encoder.d_output())?;

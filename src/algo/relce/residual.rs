@@ -13,7 +13,7 @@
 use crate::algo::relce::encoder::ContextEncoder;
 use crate::algo::replay::{Minibatch, Transitions};
 use crate::algo::sac::{Actor, PolicySample, SacConfig, SacNets, SacStep, UpdateMetrics};
-use crate::compute::{BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp};
+use crate::compute::{Accumulate, BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor};
 use crate::nn::{Activations, Param};
 use crate::{Error, Result};
 
@@ -94,9 +94,9 @@ impl OfflineAction {
 fn record_state(b: &mut ProgramBuilder<'_>, (obs, a_off, z): (Tensor, Tensor, Tensor), state: Tensor) -> Result<()> {
     let cols = |b: &ProgramBuilder<'_>, t: Tensor| *b.shape_of(t).last().expect("rank ≥ 1");
     let (o, a, l) = (cols(b, obs), cols(b, a_off), cols(b, z));
-    b.copy_columns(obs, 0, state, 0, o, false)?;
-    b.copy_columns(a_off, 0, state, o, a, false)?;
-    b.copy_columns(z, 0, state, o + a, l, false)
+    b.copy_columns(obs, 0, state, 0, o, Accumulate::Overwrite)?;
+    b.copy_columns(a_off, 0, state, o, a, Accumulate::Overwrite)?;
+    b.copy_columns(z, 0, state, o + a, l, Accumulate::Overwrite)
 }
 
 impl ResidualAgent {
@@ -140,14 +140,14 @@ impl ResidualAgent {
             SacStep::new(device, u, &nets, &config.sac, &batch, (seed, ["residual.noise.next", "residual.noise.pi"]))?;
         let update = device.program(u, |b| {
             encoder.record_update(b)?;
-            b.reduce(encoder.batch_latents(), 1, z_mean, ReduceOp::Mean, false)?;
+            b.reduce(encoder.batch_latents(), 1, z_mean, ReduceOp::Mean, Accumulate::Overwrite)?;
             off_now.record(b, &offline)?;
             off_next.record(b, &offline)?;
             record_state(b, (raw[0], off_now.action, z_mean), batch.obs)?;
             record_state(b, (raw[2], off_next.action, z_mean), batch.next_obs)?;
             // a_res = (a − w·a_off)/(1 − w)
-            b.unary(off_now.action, scaled_off, UnaryOp::Affine, w, 0.0, false)?;
-            b.binary(raw[1], scaled_off, batch.action, BinaryOp::Sub, 1.0 / (1.0 - w), false)?;
+            b.scale(off_now.action, w, scaled_off)?;
+            b.binary(raw[1], scaled_off, batch.action, BinaryOp::Sub, 1.0 / (1.0 - w), Accumulate::Overwrite)?;
             step.record(b, &nets, &batch)
         })?;
         let act_counter = device.tensor_u32("residual.act.counter", &[1])?;
@@ -278,10 +278,10 @@ impl ResidualAgent {
                 b.increment(self.act_counter)?;
                 residual.action
             };
-            b.unary(a_res, mixed, UnaryOp::Affine, 1.0 - w, 0.0, false)?;
-            b.unary(off.action, mixed, UnaryOp::Affine, w, 0.0, true)?;
-            b.copy_columns(off.action, 0, out, 0, a, false)?;
-            b.copy_columns(mixed, 0, out, a, a, false)
+            b.scale(a_res, 1.0 - w, mixed)?;
+            b.add_scaled(off.action, w, mixed)?;
+            b.copy_columns(off.action, 0, out, 0, a, Accumulate::Overwrite)?;
+            b.copy_columns(mixed, 0, out, a, a, Accumulate::Overwrite)
         };
         let stochastic = device.program(&format!("{label}.stochastic"), |b| record(b, false))?;
         let deterministic = device.program(&format!("{label}.deterministic"), |b| record(b, true))?;

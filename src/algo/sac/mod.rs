@@ -15,7 +15,8 @@ use crate::Result;
 use crate::algo::replay::{Minibatch, ReplayBuffer};
 use crate::compute::rng::HostStream;
 use crate::compute::{
-    Activation, AdamConfig, BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor, UnaryOp,
+    Accumulate, Activation, AdamConfig, BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor,
+    UnaryOp,
 };
 use crate::nn::{Activations, Adam, Init, Mlp, Param, ParamGrads, record_polyak};
 
@@ -175,7 +176,7 @@ impl Actor {
             d_head,
             min,
             max,
-            false,
+            Accumulate::Overwrite,
         )?;
         self.mlp.backward(b, &s.acts, ParamGrads::Overwrite)
     }
@@ -189,8 +190,8 @@ impl Actor {
         action: Tensor,
     ) -> Result<()> {
         self.mlp.forward(b, &s.acts)?;
-        b.copy_columns(s.acts.output(), 0, mean, 0, self.act_dim, false)?;
-        b.unary(mean, action, UnaryOp::Tanh, 0.0, 0.0, false)
+        b.copy_columns(s.acts.output(), 0, mean, 0, self.act_dim, Accumulate::Overwrite)?;
+        b.unary(mean, action, UnaryOp::Tanh, 0.0, 0.0, Accumulate::Overwrite)
     }
 }
 
@@ -253,10 +254,10 @@ impl TwinCritic {
         action: Tensor,
     ) -> Result<()> {
         let (s_dim, a_dim) = (b_cols(b, state), b_cols(b, action));
-        b.copy_columns(state, 0, eval.input, 0, s_dim, false)?;
-        b.copy_columns(action, 0, eval.input, s_dim, a_dim, false)?;
+        b.copy_columns(state, 0, eval.input, 0, s_dim, Accumulate::Overwrite)?;
+        b.copy_columns(action, 0, eval.input, s_dim, a_dim, Accumulate::Overwrite)?;
         net.forward(b, &eval.acts)?;
-        b.reduce(eval.acts.output(), 0, eval.q_min, ReduceOp::Min, false)
+        b.reduce(eval.acts.output(), 0, eval.q_min, ReduceOp::Min, Accumulate::Overwrite)
     }
 }
 
@@ -285,14 +286,14 @@ impl Temperature {
 
     /// Records α = min(exp(log α), α_max).
     pub fn record_alpha(&self, b: &mut ProgramBuilder<'_>) -> Result<()> {
-        b.unary(self.log_alpha.value, self.exp_log_alpha, UnaryOp::Exp, 0.0, 0.0, false)?;
-        b.unary(self.exp_log_alpha, self.alpha, UnaryOp::Clamp, 0.0, self.alpha_max, false)
+        b.unary(self.log_alpha.value, self.exp_log_alpha, UnaryOp::Exp, 0.0, 0.0, Accumulate::Overwrite)?;
+        b.unary(self.exp_log_alpha, self.alpha, UnaryOp::Clamp, 0.0, self.alpha_max, Accumulate::Overwrite)
     }
 
     /// Records the gradient of −mean(log α · (log π + target)) w.r.t. log α, given mean log π
     /// (which carries no gradient): −(mean log π + target).
     pub fn record_grad(&self, b: &mut ProgramBuilder<'_>, mean_log_prob: Tensor, target_entropy: f32) -> Result<()> {
-        b.unary(mean_log_prob, self.log_alpha.grad()?, UnaryOp::Affine, -1.0, -target_entropy, false)
+        b.affine(mean_log_prob, -1.0, -target_entropy, self.log_alpha.grad()?, Accumulate::Overwrite)
     }
 }
 
@@ -369,20 +370,28 @@ impl PolicyStep {
         let inv_rows = 1.0 / b_rows(b, pi.log_prob) as f32;
         actor.record_sample(b, pi, counter, self.seed, self.stream)?;
         critic.record_eval(b, &critic.online, q_pi, pi.acts.input, pi.action)?;
-        b.binary(pi.log_prob, temperature.alpha, self.actor_terms, BinaryOp::Mul, 1.0, false)?;
-        b.binary(self.actor_terms, q_pi.q_min, self.alpha_log_prob, BinaryOp::Sub, 1.0, false)?;
-        b.reduce_all(self.alpha_log_prob, self.actor_loss, ReduceOp::Mean, false)?;
-        b.reduce_all(q_pi.q_min, self.mean_q, ReduceOp::Mean, false)?;
+        b.binary(pi.log_prob, temperature.alpha, self.actor_terms, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
+        b.binary(self.actor_terms, q_pi.q_min, self.alpha_log_prob, BinaryOp::Sub, 1.0, Accumulate::Overwrite)?;
+        b.reduce_all(self.alpha_log_prob, self.actor_loss, ReduceOp::Mean, Accumulate::Overwrite)?;
+        b.reduce_all(q_pi.q_min, self.mean_q, ReduceOp::Mean, Accumulate::Overwrite)?;
         b.fill(self.d_q_min, -inv_rows)?;
-        b.reduce_backward(q_pi.acts.output(), 0, q_pi.q_min, self.d_q_min, q_pi.acts.d_output(), ReduceOp::Min, false)?;
+        b.reduce_backward(
+            q_pi.acts.output(),
+            0,
+            q_pi.q_min,
+            self.d_q_min,
+            q_pi.acts.d_output(),
+            ReduceOp::Min,
+            Accumulate::Overwrite,
+        )?;
         critic.online.backward(b, &q_pi.acts, ParamGrads::Skip)?;
         let d_input = q_pi.acts.d_input.expect("allocated with input_grad");
         let (o, a) = (b_cols(b, pi.acts.input), actor.act_dim);
-        b.copy_columns(d_input, o, pi.d_action, 0, a, false)?;
-        b.binary(self.ones, temperature.alpha, pi.d_log_prob, BinaryOp::Mul, inv_rows, false)?;
+        b.copy_columns(d_input, o, pi.d_action, 0, a, Accumulate::Overwrite)?;
+        b.binary(self.ones, temperature.alpha, pi.d_log_prob, BinaryOp::Mul, inv_rows, Accumulate::Overwrite)?;
         actor.record_backward(b, pi)?;
         actor_adam.record_step(b)?;
-        b.reduce_all(pi.log_prob, self.mean_log_prob, ReduceOp::Mean, false)?;
+        b.reduce_all(pi.log_prob, self.mean_log_prob, ReduceOp::Mean, Accumulate::Overwrite)?;
         temperature.record_grad(b, self.mean_log_prob, self.target_entropy)?;
         alpha_adam.record_step(b)
     }
@@ -603,16 +612,16 @@ impl SacStep {
         temperature.record_alpha(b)?;
         actor.record_sample(b, next, nets.update_counter, self.seed, self.next_stream)?;
         critic.record_eval(b, &critic.target, target_eval, batch.next_obs, next.action)?;
-        b.binary(next.log_prob, temperature.alpha, alpha_log_prob, BinaryOp::Mul, 1.0, false)?;
-        b.binary(target_eval.q_min, alpha_log_prob, soft_value, BinaryOp::Sub, 1.0, false)?;
-        b.unary(batch.terminated, not_done, UnaryOp::Affine, -1.0, 1.0, false)?;
-        b.binary(not_done, soft_value, discounted, BinaryOp::Mul, self.gamma, false)?;
-        b.binary(batch.reward, discounted, y, BinaryOp::Add, 1.0, false)?;
+        b.binary(next.log_prob, temperature.alpha, alpha_log_prob, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
+        b.binary(target_eval.q_min, alpha_log_prob, soft_value, BinaryOp::Sub, 1.0, Accumulate::Overwrite)?;
+        b.affine(batch.terminated, -1.0, 1.0, not_done, Accumulate::Overwrite)?;
+        b.binary(not_done, soft_value, discounted, BinaryOp::Mul, self.gamma, Accumulate::Overwrite)?;
+        b.binary(batch.reward, discounted, y, BinaryOp::Add, 1.0, Accumulate::Overwrite)?;
         critic.record_eval(b, &critic.online, q_eval, batch.obs, batch.action)?;
         let q = q_eval.acts.output();
-        b.binary(q, y, q_eval.acts.d_output(), BinaryOp::Sub, 2.0 * inv_rows, false)?;
-        b.binary(q, y, self.squared_error, BinaryOp::SquaredDiff, 2.0, false)?;
-        b.reduce_all(self.squared_error, self.critic_loss, ReduceOp::Mean, false)?;
+        b.binary(q, y, q_eval.acts.d_output(), BinaryOp::Sub, 2.0 * inv_rows, Accumulate::Overwrite)?;
+        b.binary(q, y, self.squared_error, BinaryOp::SquaredDiff, 2.0, Accumulate::Overwrite)?;
+        b.reduce_all(self.squared_error, self.critic_loss, ReduceOp::Mean, Accumulate::Overwrite)?;
         critic.online.backward(b, &q_eval.acts, ParamGrads::Overwrite)?;
         nets.critic_adam.record_step(b)?;
         let adams = (&nets.actor_adam, &nets.alpha_adam);

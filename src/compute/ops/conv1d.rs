@@ -7,7 +7,7 @@ use super::KernelOp;
 use crate::Result;
 use crate::compute::cpu::{BiasLayout, Gemm, Worker, epilogue, in_halves, store};
 use crate::compute::device::{DType, Tensor};
-use crate::compute::kernel::{Activation, BufferId, Kernel};
+use crate::compute::kernel::{Accumulate, Activation, BufferId, Kernel};
 use crate::compute::program::ProgramBuilder;
 use crate::compute::shaders::{Entry, Launch, Tuning, flat, optional_input, optional_output, slot};
 
@@ -41,7 +41,7 @@ pub struct Conv1dBackwardInput {
     pub c_out: u32,
     pub len_in: u32,
     pub kernel: u32,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 /// `dw[o,i,k] (+)= Σ_{b,l} dy[b,o,l] · x[b,i,l+k]`, and when `d_bias`
@@ -57,7 +57,7 @@ pub struct Conv1dBackwardWeight {
     pub c_out: u32,
     pub len_in: u32,
     pub kernel: u32,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 impl ProgramBuilder<'_> {
@@ -118,7 +118,7 @@ impl ProgramBuilder<'_> {
     }
 
     /// Gradient of conv1d w.r.t. its input.
-    pub fn conv1d_backward_input(&mut self, dy: Tensor, w: Tensor, dx: Tensor, accumulate: bool) -> Result<()> {
+    pub fn conv1d_backward_input(&mut self, dy: Tensor, w: Tensor, dx: Tensor, accumulate: Accumulate) -> Result<()> {
         const OP: &str = "conv1d_backward_input";
         self.check(OP, &[dy, w], &[dx], DType::F32)?;
         let [batch, c_in, c_out, len_in, kernel] = self.conv_dims(OP, dx, w, dy)?;
@@ -143,7 +143,7 @@ impl ProgramBuilder<'_> {
         x: Tensor,
         dw: Tensor,
         d_bias: Option<Tensor>,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "conv1d_backward_weight";
         let outputs: Vec<Tensor> = [Some(dw), d_bias].into_iter().flatten().collect();
@@ -228,8 +228,8 @@ impl KernelOp for Conv1dBackwardInput {
         } else {
             conv.channels_to_rows(f(dy), conv_rows);
             resize(conv_cols, conv.positions() * conv.c_in * conv.kernel);
-            conv.backward_input(false).run(f(w), conv_rows, conv_cols);
-            if !accumulate {
+            conv.backward_input(Accumulate::Overwrite).run(f(w), conv_rows, conv_cols);
+            if accumulate == Accumulate::Overwrite {
                 d.fill(0.0);
             }
             conv.col2im_add(conv_cols, d);
@@ -405,18 +405,18 @@ impl ConvDims {
     fn forward(&self) -> Gemm {
         let ck = self.c_in * self.kernel;
         let (b, c) = (self.cols_layout(), self.rows_layout());
-        Gemm { m: self.c_out, k: ck, n: self.positions(), a: (0, ck, 1), b, c, accumulate: false }
+        Gemm { m: self.c_out, k: ck, n: self.positions(), a: (0, ck, 1), b, c, accumulate: Accumulate::Overwrite }
     }
 
     /// dcols (+)= Wᵀ · drows: a = w, b = drows, c = dcols.
-    fn backward_input(&self, accumulate: bool) -> Gemm {
+    fn backward_input(&self, accumulate: Accumulate) -> Gemm {
         let ck = self.c_in * self.kernel;
         let (b, c) = (self.rows_layout(), self.cols_layout());
         Gemm { m: ck, k: self.c_out, n: self.positions(), a: (0, 1, ck), b, c, accumulate }
     }
 
     /// dW (C_out, C_in·K) (+)= drows · colsᵀ: a = drows, b = cols, c = dw.
-    fn backward_weight(&self, accumulate: bool) -> Gemm {
+    fn backward_weight(&self, accumulate: Accumulate) -> Gemm {
         let ck = self.c_in * self.kernel;
         let (off, rs, cs) = self.cols_layout();
         Gemm {

@@ -7,7 +7,7 @@ use super::KernelOp;
 use crate::Result;
 use crate::compute::cpu::{Worker, store};
 use crate::compute::device::{DType, Tensor};
-use crate::compute::kernel::{BufferId, Kernel};
+use crate::compute::kernel::{Accumulate, BufferId, Kernel};
 use crate::compute::program::ProgramBuilder;
 use crate::compute::shaders::{Entry, Launch, Tuning, flat, slot};
 
@@ -23,7 +23,7 @@ pub struct CopyColumns {
     pub x_off: u32,
     pub y_stride: u32,
     pub y_off: u32,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 /// `y[r, :] = x[index[r], :]` for r < rows; index is u32 and every value must be < x_rows
@@ -47,7 +47,7 @@ impl ProgramBuilder<'_> {
         y: Tensor,
         y_off: usize,
         width: usize,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "copy_columns";
         self.check(OP, &[x], &[y], DType::F32)?;
@@ -90,7 +90,7 @@ impl ProgramBuilder<'_> {
         (y_off, y_stride): (usize, usize),
         rows: usize,
         width: usize,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "copy_strided";
         self.check(OP, &[x], &[y], DType::F32)?;

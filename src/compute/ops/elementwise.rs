@@ -7,7 +7,7 @@ use super::KernelOp;
 use crate::Result;
 use crate::compute::cpu::{Worker, map2, sigmoid, softplus, store};
 use crate::compute::device::{DType, Tensor};
-use crate::compute::kernel::{Activation, BufferId, Kernel};
+use crate::compute::kernel::{Accumulate, Activation, BufferId, Kernel};
 use crate::compute::program::ProgramBuilder;
 use crate::compute::shaders::{Entry, Launch, Tuning, flat, slot};
 
@@ -77,7 +77,7 @@ pub struct Unary {
     pub op: UnaryOp,
     pub p0: f32,
     pub p1: f32,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 /// `y[i] (+)= scale · f(a[ia], b[ib])` for i < len, with ia, ib given by the broadcasts.
@@ -91,7 +91,7 @@ pub struct Binary {
     pub a_bcast: Broadcast,
     pub b_bcast: Broadcast,
     pub scale: f32,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 /// `dx[i] (+)= dy[i] · act'(saved[i])`, where `saved` is the pre-activation for Swish and the
@@ -103,7 +103,7 @@ pub struct ActivationBackward {
     pub dx: BufferId,
     pub len: u32,
     pub act: Activation,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 /// `y[i] = value` (f32 bits written as given; u32 tensors take the raw bits).
@@ -116,11 +116,11 @@ pub struct Fill {
 
 impl ProgramBuilder<'_> {
     /// `y (+)= f(x)` elementwise; see `UnaryOp` for the meaning of p0, p1.
-    pub fn unary(&mut self, x: Tensor, y: Tensor, op: UnaryOp, p0: f32, p1: f32, accumulate: bool) -> Result<()> {
+    pub fn unary(&mut self, x: Tensor, y: Tensor, op: UnaryOp, p0: f32, p1: f32, accumulate: Accumulate) -> Result<()> {
         const OP: &str = "unary";
         self.check(OP, &[x], &[y], DType::F32)?;
         let len = self.same_len(OP, x, y)?;
-        if op == UnaryOp::Clamp && !(p0 <= p1) {
+        if op == UnaryOp::Clamp && (p0 > p1 || p0.is_nan() || p1.is_nan()) {
             return Err(self.err(OP, format!("clamp of {} needs lo ≤ hi, got [{p0}, {p1}]", self.describe(x))));
         }
         self.push(Kernel::Unary(Unary { x: x.id(), y: y.id(), len, op, p0, p1, accumulate }));
@@ -129,7 +129,22 @@ impl ProgramBuilder<'_> {
 
     /// `y = x`.
     pub fn copy(&mut self, x: Tensor, y: Tensor) -> Result<()> {
-        self.unary(x, y, UnaryOp::Affine, 1.0, 0.0, false)
+        self.unary(x, y, UnaryOp::Affine, 1.0, 0.0, Accumulate::Overwrite)
+    }
+
+    /// `y = c·x`.
+    pub fn scale(&mut self, x: Tensor, c: f32, y: Tensor) -> Result<()> {
+        self.unary(x, y, UnaryOp::Affine, c, 0.0, Accumulate::Overwrite)
+    }
+
+    /// `y += c·x`: one more term of a sum (a loss, a gradient).
+    pub fn add_scaled(&mut self, x: Tensor, c: f32, y: Tensor) -> Result<()> {
+        self.unary(x, y, UnaryOp::Affine, c, 0.0, Accumulate::Add)
+    }
+
+    /// `y (+)= a·x + c`.
+    pub fn affine(&mut self, x: Tensor, a: f32, c: f32, y: Tensor, accumulate: Accumulate) -> Result<()> {
+        self.unary(x, y, UnaryOp::Affine, a, c, accumulate)
     }
 
     /// `y (+)= scale · f(a, b)` elementwise, a and b broadcast to y's shape (see `Broadcast`).
@@ -140,7 +155,7 @@ impl ProgramBuilder<'_> {
         y: Tensor,
         op: BinaryOp,
         scale: f32,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "binary";
         self.check(OP, &[a, b], &[y], DType::F32)?;
@@ -191,7 +206,7 @@ impl ProgramBuilder<'_> {
         saved: Tensor,
         dx: Tensor,
         act: Activation,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "activation_backward";
         self.check(OP, &[dy, saved], &[dx], DType::F32)?;

@@ -8,7 +8,7 @@ use super::KernelOp;
 use crate::Result;
 use crate::compute::cpu::{Worker, sigmoid, softplus, store};
 use crate::compute::device::{DType, Tensor};
-use crate::compute::kernel::{BufferId, Kernel};
+use crate::compute::kernel::{Accumulate, BufferId, Kernel};
 use crate::compute::program::ProgramBuilder;
 use crate::compute::shaders::{Entry, Launch, Tuning, flat, optional_input, slot};
 
@@ -44,7 +44,7 @@ pub struct TanhGaussianBackward {
     pub cols: u32,
     pub ls_min: f32,
     pub ls_max: f32,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 /// x: (rows, cols), lo/hi: (cols). `t = hi − softplus(hi − x)`, `y = lo + softplus(t − lo)`.
@@ -71,7 +71,7 @@ pub struct SoftClampBackward {
     pub dhi: BufferId,
     pub rows: u32,
     pub cols: u32,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 /// Elementwise `loss[i] = (mean[i] − target[i % target_len])² · e^{−logvar[i]} + logvar[i]`.
@@ -98,7 +98,7 @@ pub struct GaussianNllBackward {
     pub len: u32,
     pub target_len: u32,
     pub d_loss_len: u32,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 impl ProgramBuilder<'_> {
@@ -170,7 +170,7 @@ impl ProgramBuilder<'_> {
         d_head: Tensor,
         ls_min: f32,
         ls_max: f32,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "tanh_gaussian_backward";
         let inputs: Vec<Tensor> =
@@ -240,7 +240,7 @@ impl ProgramBuilder<'_> {
         dx: Tensor,
         dlo: Tensor,
         dhi: Tensor,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "soft_clamp_backward";
         self.check(OP, &[x, lo, hi, dy], &[dx, dlo, dhi], DType::F32)?;
@@ -308,7 +308,7 @@ impl ProgramBuilder<'_> {
         d_loss: Tensor,
         d_mean: Tensor,
         d_logvar: Tensor,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "gaussian_nll_backward";
         self.check(OP, &[mean, logvar, target, d_loss], &[d_mean, d_logvar], DType::F32)?;

@@ -8,7 +8,7 @@ use super::reduce::{Reduce, ReduceOp};
 use crate::Result;
 use crate::compute::cpu::{BiasLayout, Gemm, SPLIT_MACS, Worker, epilogue, faer_product, product, split_optional};
 use crate::compute::device::{DType, Tensor};
-use crate::compute::kernel::{Activation, BufferId, Kernel};
+use crate::compute::kernel::{Accumulate, Activation, BufferId, Kernel};
 use crate::compute::program::ProgramBuilder;
 use crate::compute::shaders::{Entry, Launch, MAX_GROUPS, Tuning, bytes, optional_input, optional_output, slot};
 
@@ -39,7 +39,7 @@ pub struct Matmul {
     pub c_off: u32,
     pub c_se: u32,
     pub act: Activation,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 impl ProgramBuilder<'_> {
@@ -98,14 +98,14 @@ impl ProgramBuilder<'_> {
             c_off: 0,
             c_se: (bsz * o) as u32,
             act,
-            accumulate: false,
+            accumulate: Accumulate::Overwrite,
         }));
         Ok(())
     }
 
     /// Gradient of a linear layer w.r.t. its input: `dx[e] (+)= dy[e]·w[e]ᵀ`, summed over members
     /// when one x fed them all.
-    pub fn linear_backward_input(&mut self, dy: Tensor, w: Tensor, dx: Tensor, accumulate: bool) -> Result<()> {
+    pub fn linear_backward_input(&mut self, dy: Tensor, w: Tensor, dx: Tensor, accumulate: Accumulate) -> Result<()> {
         const OP: &str = "linear_backward_input";
         self.check(OP, &[dy, w], &[dx], DType::F32)?;
         let (dys, ws, dxs) = (self.ebd(OP, dy)?, self.ebd(OP, w)?, self.ebd(OP, dx)?);
@@ -122,7 +122,7 @@ impl ProgramBuilder<'_> {
             ));
         }
         let bsz = dys.b;
-        let member_product = |batch: usize, a_off: usize, b_off: usize, accumulate: bool| {
+        let member_product = |batch: usize, a_off: usize, b_off: usize, accumulate: Accumulate| {
             Kernel::Matmul(Matmul {
                 a: dy.id(),
                 b: w.id(),
@@ -152,14 +152,19 @@ impl ProgramBuilder<'_> {
         } else {
             // One x fed every member: dx = Σ_e dy[e]·w[e]ᵀ, as E accumulating products in member order.
             for member in 0..e {
-                self.push(member_product(1, member * bsz * o, member * i * o, accumulate || member > 0));
+                self.push(member_product(
+                    1,
+                    member * bsz * o,
+                    member * i * o,
+                    if member > 0 { Accumulate::Add } else { accumulate },
+                ));
             }
         }
         Ok(())
     }
 
     /// Gradient of a linear layer w.r.t. its weights: `dw[e] (+)= x[e]ᵀ·dy[e]`.
-    pub fn linear_backward_weight(&mut self, x: Tensor, dy: Tensor, dw: Tensor, accumulate: bool) -> Result<()> {
+    pub fn linear_backward_weight(&mut self, x: Tensor, dy: Tensor, dw: Tensor, accumulate: Accumulate) -> Result<()> {
         const OP: &str = "linear_backward_weight";
         self.check(OP, &[x, dy], &[dw], DType::F32)?;
         let (xs, dys, dws) = (self.ebd(OP, x)?, self.ebd(OP, dy)?, self.ebd(OP, dw)?);
@@ -203,7 +208,7 @@ impl ProgramBuilder<'_> {
     }
 
     /// Gradient w.r.t. a bias: `db[e] (+)= Σ_b dy[e, b]`.
-    pub fn bias_backward(&mut self, dy: Tensor, db: Tensor, accumulate: bool) -> Result<()> {
+    pub fn bias_backward(&mut self, dy: Tensor, db: Tensor, accumulate: Accumulate) -> Result<()> {
         const OP: &str = "bias_backward";
         self.check(OP, &[dy], &[db], DType::F32)?;
         let dys = self.ebd(OP, dy)?;

@@ -7,7 +7,7 @@ use super::KernelOp;
 use crate::Result;
 use crate::compute::cpu::{Worker, in_halves, store};
 use crate::compute::device::{DType, Tensor};
-use crate::compute::kernel::{BufferId, Kernel};
+use crate::compute::kernel::{Accumulate, BufferId, Kernel};
 use crate::compute::program::ProgramBuilder;
 use crate::compute::shaders::{Entry, Launch, Tuning, flat, slot};
 
@@ -35,7 +35,7 @@ pub struct Reduce {
     pub n: u32,
     pub inner: u32,
     pub op: ReduceOp,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 /// Gradient of `Reduce` (y is its output): Sum: dx = dy; Mean: dx = dy / n; Max/Min: dx = dy at
@@ -50,7 +50,7 @@ pub struct ReduceBackward {
     pub n: u32,
     pub inner: u32,
     pub op: ReduceOp,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 /// x: (rows, cols) → y (rows) = T · ln Σ_j exp(x[r,j] / T), computed around the row max.
@@ -73,7 +73,7 @@ pub struct LogSumExpBackward {
     pub rows: u32,
     pub cols: u32,
     pub temperature: f32,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 /// x: (rows, cols) → `y[r] = x[r] / max(‖x[r]‖₂, 1e-12)`.
@@ -94,7 +94,7 @@ pub struct L2NormalizeBackward {
     pub dx: BufferId,
     pub rows: u32,
     pub cols: u32,
-    pub accumulate: bool,
+    pub accumulate: Accumulate,
 }
 
 impl ProgramBuilder<'_> {
@@ -121,7 +121,7 @@ impl ProgramBuilder<'_> {
     }
 
     /// `y (+)= op over axis of x`, in a fixed order.
-    pub fn reduce(&mut self, x: Tensor, axis: usize, y: Tensor, op: ReduceOp, accumulate: bool) -> Result<()> {
+    pub fn reduce(&mut self, x: Tensor, axis: usize, y: Tensor, op: ReduceOp, accumulate: Accumulate) -> Result<()> {
         const OP: &str = "reduce";
         self.check(OP, &[x], &[y], DType::F32)?;
         let (outer, n, inner) = self.reduce_view(OP, x, axis, y)?;
@@ -130,7 +130,7 @@ impl ProgramBuilder<'_> {
     }
 
     /// Sum or mean of all elements into a one-element tensor.
-    pub fn reduce_all(&mut self, x: Tensor, y: Tensor, op: ReduceOp, accumulate: bool) -> Result<()> {
+    pub fn reduce_all(&mut self, x: Tensor, y: Tensor, op: ReduceOp, accumulate: Accumulate) -> Result<()> {
         const OP: &str = "reduce_all";
         self.check(OP, &[x], &[y], DType::F32)?;
         if self.len(y) != 1 {
@@ -158,7 +158,7 @@ impl ProgramBuilder<'_> {
         dy: Tensor,
         dx: Tensor,
         op: ReduceOp,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "reduce_backward";
         self.check(OP, &[x, y, dy], &[dx], DType::F32)?;
@@ -187,7 +187,7 @@ impl ProgramBuilder<'_> {
         dy: Tensor,
         dx: Tensor,
         op: ReduceOp,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "reduce_all_backward";
         self.check(OP, &[x, y, dy], &[dx], DType::F32)?;
@@ -240,7 +240,7 @@ impl ProgramBuilder<'_> {
         dy: Tensor,
         dx: Tensor,
         temperature: f32,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "logsumexp_backward";
         self.check(OP, &[x, y, dy], &[dx], DType::F32)?;
@@ -277,7 +277,7 @@ impl ProgramBuilder<'_> {
         y: Tensor,
         dy: Tensor,
         dx: Tensor,
-        accumulate: bool,
+        accumulate: Accumulate,
     ) -> Result<()> {
         const OP: &str = "l2_normalize_backward";
         self.check(OP, &[x, y, dy], &[dx], DType::F32)?;
@@ -458,7 +458,15 @@ fn row_norm(row: &[f32]) -> f32 {
 /// The outputs `start..start + ys.len()` of a reduction over the middle axis of x (outer, n, inner).
 /// Whole row segments at a time (contiguous, vectorised) rather than one strided column per output:
 /// each output still combines k = 0, 1, … in order, so results are unchanged.
-fn reduce_outputs(xs: &[f32], ys: &mut [f32], start: usize, n: usize, inner: usize, op: ReduceOp, accumulate: bool) {
+fn reduce_outputs(
+    xs: &[f32],
+    ys: &mut [f32],
+    start: usize,
+    n: usize,
+    inner: usize,
+    op: ReduceOp,
+    accumulate: Accumulate,
+) {
     let mut acc = Vec::with_capacity(inner.min(ys.len()));
     let mut done = 0;
     while done < ys.len() {

@@ -399,37 +399,25 @@ impl KernelOp for TanhGaussianBackward {
     }
 
     fn lower(&self, tuning: &Tuning) -> Launch {
-        let TanhGaussianBackward {
-            head,
-            noise,
-            action,
-            d_action,
-            d_log_prob,
-            d_head,
-            rows,
-            cols,
-            ls_min,
-            ls_max,
-            accumulate,
-        } = *self;
+        let k = self;
         let params = TanhGaussianParams {
-            rows,
-            cols,
-            ls_min,
-            ls_max,
-            flags: u32::from(d_action.is_some()) | (u32::from(d_log_prob.is_some()) << 1),
-            accumulate: accumulate.into(),
+            rows: k.rows,
+            cols: k.cols,
+            ls_min: k.ls_min,
+            ls_max: k.ls_max,
+            flags: u32::from(k.d_action.is_some()) | (u32::from(k.d_log_prob.is_some()) << 1),
+            accumulate: k.accumulate.into(),
             _pad: [0; 2],
         };
         let slots = vec![
-            slot(head),
-            slot(noise),
-            slot(action),
-            optional_input(d_action),
-            optional_input(d_log_prob),
-            slot(d_head),
+            slot(k.head),
+            slot(k.noise),
+            slot(k.action),
+            optional_input(k.d_action),
+            optional_input(k.d_log_prob),
+            slot(k.d_head),
         ];
-        flat(Entry::TanhGaussianBackward, params, slots, rows * cols, tuning)
+        flat(Entry::TanhGaussianBackward, params, slots, k.rows * k.cols, tuning)
     }
 }
 
@@ -528,21 +516,16 @@ impl KernelOp for GaussianNllBackward {
     }
 
     fn lower(&self, tuning: &Tuning) -> Launch {
-        let GaussianNllBackward {
-            mean,
-            logvar,
-            target,
-            d_loss,
-            d_mean,
-            d_logvar,
-            len,
-            target_len,
-            d_loss_len,
-            accumulate,
-        } = *self;
-        let params = NllParams { len, target_len, d_loss_len, accumulate: accumulate.into() };
-        let slots = vec![slot(mean), slot(logvar), slot(target), slot(d_loss), slot(d_mean), slot(d_logvar)];
-        flat(Entry::GaussianNllBackward, params, slots, len, tuning)
+        let k = self;
+        let params = NllParams {
+            len: k.len,
+            target_len: k.target_len,
+            d_loss_len: k.d_loss_len,
+            accumulate: k.accumulate.into(),
+        };
+        let slots =
+            vec![slot(k.mean), slot(k.logvar), slot(k.target), slot(k.d_loss), slot(k.d_mean), slot(k.d_logvar)];
+        flat(Entry::GaussianNllBackward, params, slots, k.len, tuning)
     }
 }
 

@@ -151,8 +151,9 @@ fn render(r: &Report) -> String {
     if n.built_next_observations {
         let _ = writeln!(
             s,
-            "loads as      {} transitions (no next_observations: built from the next row; the last transition of \
-             each episode dropped: {} rows, {} of them terminal)",
+            "loads as      {} transitions (no next_observations: built from the next row as D4RL's qlearning_dataset \
+             does; time-outs and the file's last row have none: {} rows dropped, {} of them terminal; terminal rows \
+             stay done transitions)",
             r.loaded.transitions, n.dropped_rows, n.dropped_terminals
         );
     } else {

@@ -9,13 +9,15 @@
 //! bootstraps), optionally `next_observations` (N, obs_dim), `infos/qpos`, `infos/qvel`,
 //! `infos/action_log_probs` and `metadata/*`. `terminals` and `timeouts` stay two separate flags.
 //!
-//! **Files without `next_observations`.** The next observation of row i is row i+1 only when row i
-//! does not end an episode (neither terminal nor timeout, and not the file's last row). The last
-//! transition of every episode has no next observation in the file, so it is dropped (as OfflineRL-Kit's
-//! `qlearning_dataset` does), and with it its terminal flag; the transition before it becomes the
-//! episode's last and is marked as a timeout (truncation: its next observation is real and not
-//! terminal, so it bootstraps), which keeps episode boundaries where they were. [`LoadNotes`] counts
-//! what was dropped.
+//! **Files without `next_observations`.** As D4RL's `qlearning_dataset` builds them: the next
+//! observation of row i is row i + 1. A time-out row is dropped (its next row starts another episode,
+//! and a truncation must bootstrap from a real next state), and so is the file's last row (nothing
+//! follows it), whatever their terminal flags say. A terminal row stays a done transition: its next
+//! observation is the next episode's first state, which no target uses because a termination
+//! bootstraps nothing (a dynamics model fitted to every transition does see that jump). The kept row
+//! before a dropped time-out, or before a dropped terminal last row, becomes its episode's last and
+//! is marked as a time-out (truncation: its next observation is real), which keeps episode boundaries
+//! where they were. [`LoadNotes`] counts what was dropped.
 
 pub mod d4rl;
 pub mod stats;
@@ -200,11 +202,11 @@ impl Metadata {
 pub struct LoadNotes {
     /// Rows in the file.
     pub file_rows: usize,
-    /// `next_observations` was missing and was built from the next row within each episode.
+    /// `next_observations` was missing and was built from the next row (see the module docs).
     pub built_next_observations: bool,
-    /// Rows dropped because their next observation is not in the file (last transition of each episode).
+    /// Rows dropped because their next observation is not in the file: time-outs and the file's last row.
     pub dropped_rows: usize,
-    /// How many of the dropped rows were terminal.
+    /// How many of the dropped rows were terminal (a time-out flagged terminal too, or a terminal last row).
     pub dropped_terminals: usize,
     /// Rows with neither flag whose `next_observations` differ from the next row's observation: episode
     /// ends the file does not flag (D4RL issue #162, medium-replay). Statistics do not split there.
@@ -458,23 +460,22 @@ pub fn resolve_path(name: &Path, data_dir: &Path) -> PathBuf {
 
 /// Builds `next_observations` for a file without them (see the module docs): returns which rows to keep
 /// and, for the kept rows, the next observation, with the new episode ends marked as timeouts.
-/// `ends[i]`: row i ends an episode (terminal or timeout).
 pub(crate) fn build_next_observations(
     observations: &Table,
     terminals: &[bool],
     timeouts: &[bool],
 ) -> (Vec<bool>, Table, Vec<bool>) {
     let n = terminals.len();
-    let ends = |i: usize| terminals[i] || timeouts[i] || i + 1 == n;
-    let keep: Vec<bool> = (0..n).map(|i| !ends(i)).collect();
+    let keep: Vec<bool> = (0..n).map(|i| i + 1 < n && !timeouts[i]).collect();
     let mut next = Table::new(observations.cols);
     let mut new_timeouts = Vec::with_capacity(n);
     for i in (0..n).filter(|&i| keep[i]) {
         next.data.extend_from_slice(observations.row(i + 1));
-        // Row i+1 ends its episode by a flag and is dropped: row i is now the episode's last, cut short
-        // with a real next observation. (Row i+1 being the file's unflagged last row leaves the episode
-        // unfinished, as it was.)
-        new_timeouts.push(terminals[i + 1] || timeouts[i + 1]);
+        // Row i + 1 ends an episode by a flag and is dropped: row i, unless it terminates itself, is
+        // now the episode's last, cut short with a real next observation. (Row i + 1 being the file's
+        // unflagged last row leaves the episode unfinished, as it was.)
+        let next_dropped_end = timeouts[i + 1] || (i + 2 == n && terminals[i + 1]);
+        new_timeouts.push(!terminals[i] && next_dropped_end);
     }
     (keep, next, new_timeouts)
 }

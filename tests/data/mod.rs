@@ -145,9 +145,10 @@ fn h5py_d4rl_conventions_load() {
     assert_eq!(ds.notes.task_source, Some("file name"));
     assert!(ds.notes.built_next_observations);
     assert_eq!(ds.notes.file_rows, 10);
-    // The last row of each episode (3: terminal, 6: timeout, 9: end of file) has no next observation.
-    assert_eq!((ds.notes.dropped_rows, ds.notes.dropped_terminals), (3, 1));
-    let kept = [0usize, 1, 2, 4, 5, 7, 8];
+    // D4RL's `qlearning_dataset`: the time-out (row 6) and the file's last row (9) are dropped; the
+    // terminal row 3 stays a done transition whose next observation is row 4, the next episode's first.
+    assert_eq!((ds.notes.dropped_rows, ds.notes.dropped_terminals), (2, 0));
+    let kept = [0usize, 1, 2, 3, 4, 5, 7, 8];
     assert_eq!(ds.len(), kept.len());
     for (t, &i) in kept.iter().enumerate() {
         assert_eq!(ds.observations.row(t)[0], i as f32, "observation of transition {t}");
@@ -158,11 +159,12 @@ fn h5py_d4rl_conventions_load() {
         assert_eq!(ds.qpos.as_ref().unwrap().row(t)[1], (i * 6 + 1) as f32);
         assert_eq!(ds.action_log_probs.as_ref().unwrap()[t], -(i as f32));
     }
-    // Episode ends stay where they were: the row before a dropped flagged row is cut as a timeout.
-    assert_eq!(ds.timeouts, vec![false, false, true, false, true, false, false]);
-    assert_eq!(ds.terminals, vec![false; 7]);
+    // The fall stays a termination; episode ends stay where they were: the row before the dropped
+    // time-out is cut as a time-out (its next observation is real: it bootstraps).
+    assert_eq!(ds.terminals, vec![false, false, false, true, false, false, false, false]);
+    assert_eq!(ds.timeouts, vec![false, false, false, false, false, true, false, false]);
     let stats = ds.episode_stats();
-    assert_eq!((stats.episodes, stats.timed_out, stats.unfinished_last), (3, 2, true));
+    assert_eq!((stats.episodes, stats.terminated, stats.timed_out, stats.unfinished_last), (3, 1, 1, true));
     assert_eq!(ds.metadata.get_str("algorithm"), Some("SAC"));
     assert_eq!(ds.metadata.get("iteration"), Some(&MetaValue::Int(7)));
     assert_eq!(ds.metadata.get("policy/fc0/weight"), None, "arrays are not metadata values");
@@ -173,10 +175,55 @@ fn h5py_d4rl_conventions_load() {
     let j: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!((j["transitions"].as_u64(), j["episodes"].as_u64()), (Some(10), Some(3)));
     assert_eq!(j["return"]["max"], 7.0 + 8.0 + 9.0, "the unfinished episode keeps its last reward (row 9)");
-    assert_eq!(j["loaded"]["transitions"], 7);
-    assert_eq!(j["loaded"]["dropped_rows"], 3);
+    assert_eq!(j["loaded"]["transitions"], 8);
+    assert_eq!((j["loaded"]["dropped_rows"].as_u64(), j["loaded"]["dropped_terminals"].as_u64()), (Some(2), Some(0)));
     assert_eq!(j["keys"][3]["key"], "terminals");
     assert_eq!(j["keys"][3]["dtype"], "bool");
+}
+
+/// No next_observations, with D4RL's edge cases: row 4 is both terminal and a time-out, row 5 a one-row
+/// terminated episode, and the file ends on a terminal row (7).
+const D4RL_EDGES: &str = r#"
+import sys, h5py, numpy as np
+n = 8
+obs = np.array([[i + j / 100 for j in range(11)] for i in range(n)], dtype=np.float32)
+term = np.zeros(n, dtype=bool); term[[2, 4, 5, 7]] = True
+tout = np.zeros(n, dtype=bool); tout[4] = True
+with h5py.File(sys.argv[1], 'w') as f:
+    f.create_dataset('observations', data=obs)
+    f.create_dataset('actions', data=np.zeros((n, 3), dtype=np.float32))
+    f.create_dataset('rewards', data=np.arange(n, dtype=np.float32))
+    f.create_dataset('terminals', data=term)
+    f.create_dataset('timeouts', data=tout)
+"#;
+
+#[test]
+fn built_next_observations_keep_terminations_and_drop_only_time_outs_and_the_last_row() {
+    let dir = scratch("data-h5py-edges");
+    let path = dir.join("hopper-edges.hdf5");
+    h5py(D4RL_EDGES, &[&path]);
+    let ds = Dataset::load(&path, None).unwrap();
+    // As D4RL's `qlearning_dataset`: a time-out is dropped even when it is terminal too (row 4), and the
+    // file's last row has no next observation (7); both were terminal.
+    let kept = [0usize, 1, 2, 3, 5, 6];
+    let rows: Vec<f32> = (0..ds.len()).map(|t| ds.observations.row(t)[0]).collect();
+    assert_eq!(rows, kept.map(|i| i as f32), "kept rows");
+    assert_eq!((ds.notes.dropped_rows, ds.notes.dropped_terminals), (2, 2));
+    let next: Vec<f32> = (0..ds.len()).map(|t| ds.next_observations.row(t)[0]).collect();
+    assert_eq!(next, kept.map(|i| (i + 1) as f32), "every next observation is the next row's");
+    assert_eq!(ds.terminals, vec![false, false, true, false, true, false], "rows 2 and 5 stay terminal");
+    // Row 3 ends its episode once row 4 is dropped, row 6 once the last row is: both are cut short.
+    assert_eq!(ds.timeouts, vec![false, false, false, true, false, true]);
+    let stats = ds.episode_stats();
+    assert_eq!((stats.episodes, stats.terminated, stats.timed_out, stats.unfinished_last), (4, 2, 2, false));
+
+    let out = bin().args(["data", "inspect"]).arg(&path).output().unwrap();
+    assert_exit(&out, 0);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("loads as      6 transitions") && text.contains("2 rows dropped, 2 of them terminal"),
+        "{text}"
+    );
 }
 
 /// uint8 terminals, float32 timeouts, (N,) rewards and next_observations present: used as they are.

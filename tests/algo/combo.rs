@@ -11,6 +11,8 @@ use relce_gpu::run::Snapshot;
 use relce_gpu::run::checkpoint;
 use relce_gpu::run::log::LogOffsets;
 
+use super::{HostMlp, tanh_gaussian};
+
 /// Real and model buffers of 40 random transitions each (different streams).
 fn buffers(dev: &mut Device, obs: usize, act: usize) -> (ReplayBuffer, ReplayBuffer) {
     let mut real = ReplayBuffer::new(dev, "real", 40, obs, act).unwrap();
@@ -33,49 +35,6 @@ fn tiny_config() -> ComboConfig {
 // -------------------------------------------------------------------------------------------------
 // f64 host reference
 // -------------------------------------------------------------------------------------------------
-
-/// An MLP's parameters read back: per layer (weight (E, I, O), bias (E, O), I, O).
-struct HostMlp {
-    layers: Vec<super::HostLayer>,
-}
-
-impl HostMlp {
-    fn read(dev: &mut Device, mlp: &relce_gpu::nn::Mlp) -> HostMlp {
-        HostMlp { layers: super::read_layers(dev, mlp) }
-    }
-
-    /// Member `e` on one input row: ReLU after every layer but the last.
-    fn forward(&self, e: usize, x: &[f64]) -> Vec<f64> {
-        let mut h = x.to_vec();
-        for (k, (w, b, i, o)) in self.layers.iter().enumerate() {
-            let last = k + 1 == self.layers.len();
-            h = (0..*o)
-                .map(|n| {
-                    let z = b[e * o + n] + (0..*i).map(|m| h[m] * w[e * i * o + m * o + n]).sum::<f64>();
-                    if last { z } else { z.max(0.0) }
-                })
-                .collect();
-        }
-        h
-    }
-}
-
-/// tanh-Gaussian action and log π from the actor head [mean | log-std] and noise ε (SPEC §5.1).
-fn tanh_gaussian(head: &[f64], noise: &[f64]) -> (Vec<f64>, f64) {
-    let a = noise.len();
-    let mut log_prob = 0.0;
-    let action = (0..a)
-        .map(|j| {
-            let ls = head[a + j].clamp(-5.0, 2.0);
-            let u = head[j] + ls.exp() * noise[j];
-            let t = u.tanh();
-            log_prob +=
-                -0.5 * noise[j] * noise[j] - ls - 0.5 * (2.0 * std::f64::consts::PI).ln() - (1.0 - t * t + 1e-6).ln();
-            t
-        })
-        .collect();
-    (action, log_prob)
-}
 
 fn logsumexp(values: &[f64], t: f64) -> f64 {
     let max = values.iter().fold(f64::NEG_INFINITY, |m, &v| m.max(v));

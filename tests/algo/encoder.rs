@@ -3,7 +3,7 @@
 //! out, the consistency term of identical windows, the Adam step, latents, and cpu vs the
 //! software adapter for one update.
 
-use super::assert_close;
+use super::{assert_close, central_differences};
 use relce_gpu::algo::relce::encoder::{ContextEncoder, EncoderConfig};
 use relce_gpu::algo::relce::trajectory::{Episode, TrajectoryBatch, TrajectoryBuffer};
 use relce_gpu::compute::rng::HostStream;
@@ -205,21 +205,6 @@ fn reference_loss(s: &Shapes, p: &[f64], c: &EncoderConfig, batch: &TrajectoryBa
     [one_step, rollout, consistency, total]
 }
 
-fn finite_difference(f: impl Fn(&[f64]) -> f64, x: &[f64]) -> Vec<f64> {
-    let mut probe = x.to_vec();
-    (0..x.len())
-        .map(|i| {
-            let step = 1e-6;
-            probe[i] = x[i] + step;
-            let up = f(&probe);
-            probe[i] = x[i] - step;
-            let down = f(&probe);
-            probe[i] = x[i];
-            (up - down) / (2.0 * step)
-        })
-        .collect()
-}
-
 fn metrics_vec(dev: &mut Device, enc: &ContextEncoder) -> Vec<f64> {
     let m = enc.metrics(dev).unwrap();
     [m.one_step, m.rollout, m.consistency, m.total].into_iter().map(f64::from).collect()
@@ -246,7 +231,7 @@ fn update_loss_and_gradients_match_the_f64_reference_and_its_central_differences
 
     let want = reference_loss(&s, &before, &c, &batch, window);
     assert_close("loss terms", &metrics_vec(&mut dev, &enc), &want, 2e-5, 2e-4);
-    let fd = finite_difference(|p| reference_loss(&s, p, &c, &batch, window)[3], &before);
+    let fd = central_differences(|p| reference_loss(&s, p, &c, &batch, window)[3], &before);
     let grads = read_params(&mut dev, &enc, true);
     assert_close("gradients", &grads, &fd, 1e-4, 1e-3);
     // Every parameter tensor gets a gradient (nothing is cut off the graph).

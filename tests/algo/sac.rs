@@ -1,10 +1,15 @@
-//! SAC: the device replay buffer (FIFO, sampling only its filled part) and the update program
-//! (cpu and the software adapter agree from the same seed; updates change what they should).
+//! SAC: the device replay buffer (FIFO, sampling only its filled part), the update step against an
+//! f64 reference (TD target with varying rewards, terminations, truncations and α > 0, critic loss and
+//! gradients, actor loss and gradient, α, Polyak), and the update program (cpu and the software adapter
+//! agree from the same seed; updates change what they should).
 
-use relce_gpu::algo::replay::{ReplayBuffer, Transitions};
-use relce_gpu::algo::sac::{Sac, SacConfig};
+use relce_gpu::algo::replay::{Minibatch, ReplayBuffer, Transitions};
+use relce_gpu::algo::sac::{Sac, SacConfig, SacNets, SacStep};
 use relce_gpu::compute::rng::HostStream;
-use relce_gpu::compute::{Device, DeviceChoice};
+use relce_gpu::compute::{Device, DeviceChoice, Tensor};
+use relce_gpu::nn::Mlp;
+
+use super::{HostMlp, assert_close, central_differences, device_normals, tanh_gaussian};
 
 fn transitions(stream: &mut HostStream, rows: usize, obs: usize, act: usize, first_reward: f32) -> Transitions {
     let mut values = |n: usize| (0..n).map(|_| stream.uniform(-1.0, 1.0)).collect::<Vec<f32>>();
@@ -173,4 +178,160 @@ fn critic_bootstraps_through_non_terminal_transitions() {
     }
     let m = sac.metrics(&mut dev).unwrap();
     assert!((m.q - 2.0).abs() < 0.2, "mean min-Q {} after 600 updates toward the fixed point 2", m.q);
+}
+
+// -------------------------------------------------------------------------------------------------
+// One update step against an f64 reference
+// -------------------------------------------------------------------------------------------------
+
+const STEP_SEED: u64 = 31;
+const NEXT_STREAM: &str = "test.sac.noise.next";
+const PI_STREAM: &str = "test.sac.noise.pi";
+/// Rows of the step's minibatch: 0, 3 and 6 end their episodes by termination; 2 and 5 are the last
+/// steps of episodes the time limit cut (truncations reach the step as terminated = 0 and bootstrap).
+const TERMINATED: [f32; 8] = [1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0];
+
+/// obs 3, act 2, hidden [8, 8], batch 8; γ and τ far from their defaults so both show.
+fn step_config(init_log_alpha: f32, alpha_max: Option<f32>) -> SacConfig {
+    let mut c = SacConfig::new(3, 2);
+    c.hidden = vec![8, 8];
+    c.batch = TERMINATED.len();
+    c.gamma = 0.9;
+    c.tau = 0.1;
+    c.actor_lr = 1e-3;
+    c.critic_lr = 2e-3;
+    c.alpha_lr = 5e-3;
+    c.init_log_alpha = init_log_alpha;
+    c.alpha_max = alpha_max;
+    c
+}
+
+fn read64(dev: &mut Device, t: Tensor) -> Vec<f64> {
+    dev.read(t).unwrap().into_iter().map(f64::from).collect()
+}
+
+fn read_grads(dev: &mut Device, mlp: &Mlp) -> Vec<f64> {
+    let tensors: Vec<Tensor> = mlp.params().map(|p| p.grad().unwrap()).collect();
+    tensors.into_iter().flat_map(|t| read64(dev, t)).collect()
+}
+
+/// min over the twin critics of Q(s, a).
+fn min_q(critic: &HostMlp, s: &[f64], a: &[f64]) -> f64 {
+    let input = [s, a].concat();
+    critic.forward(0, &input)[0].min(critic.forward(1, &input)[0])
+}
+
+/// One [`SacStep`] on a hand-filled minibatch, checked term by term against the f64 reference of
+/// CleanRL's order: y = r + γ(1 − d)(min Q_targ(s′, a′) − α log π(a′|s′)) with a′ ~ π(s′); the critic
+/// loss Σ_i mean (Q_i(s, a) − y)², its gradient and first Adam step; the actor loss
+/// mean(α log π(ã|s) − min Q(s, ã)) through the stepped critics and its gradient; the α gradient
+/// −(mean log π + target entropy) (α as it was before the step); Polyak targets.
+fn check_step_against_the_reference(config: &SacConfig) {
+    let (o, a, rows) = (config.obs_dim, config.act_dim, config.batch);
+    let mut dev = Device::new(DeviceChoice::Cpu).unwrap();
+    let nets = SacNets::new(&mut dev, "sac", config, STEP_SEED).unwrap();
+    let mut s = HostStream::new(STEP_SEED, "test.sac.step");
+    let mut values = |n: usize, lo: f32, hi: f32| (0..n).map(|_| s.uniform(lo, hi)).collect::<Vec<f32>>();
+    // Targets away from the online critics, so a target read from the wrong network shows.
+    let targets: Vec<(Tensor, usize)> = nets.critic.target.params().map(|p| (p.value, p.len())).collect();
+    for (t, n) in targets {
+        let moved: Vec<f32> = dev.read(t).unwrap().iter().zip(values(n, -0.3, 0.3)).map(|(v, d)| v + d).collect();
+        dev.write(t, &moved).unwrap();
+    }
+    let batch = Minibatch::new(&mut dev, "mb", rows, o, a).unwrap();
+    let (obs, action, next_obs) =
+        (values(rows * o, -1.0, 1.0), values(rows * a, -0.9, 0.9), values(rows * o, -1.0, 1.0));
+    let reward = values(rows, -2.0, 3.0);
+    for (t, v) in [(batch.obs, &obs), (batch.action, &action), (batch.next_obs, &next_obs), (batch.reward, &reward)] {
+        dev.write(t, v).unwrap();
+    }
+    dev.write(batch.terminated, &TERMINATED).unwrap();
+    let step = SacStep::new(&mut dev, "step", &nets, config, &batch, (STEP_SEED, [NEXT_STREAM, PI_STREAM])).unwrap();
+    let program = dev.program("step", |b| step.record(b, &nets, &batch)).unwrap();
+
+    let actor0 = HostMlp::read(&mut dev, &nets.actor.mlp);
+    let critic0 = HostMlp::read(&mut dev, &nets.critic.online);
+    let target0 = HostMlp::read(&mut dev, &nets.critic.target);
+    let log_alpha0 = read64(&mut dev, nets.temperature.log_alpha.value)[0];
+    dev.run(&program).unwrap();
+    let m = step.metrics(&mut dev, &nets).unwrap();
+    let critic1 = HostMlp::read(&mut dev, &nets.critic.online);
+    let target1 = HostMlp::read(&mut dev, &nets.critic.target);
+    let log_alpha1 = read64(&mut dev, nets.temperature.log_alpha.value)[0];
+    let (critic_grad, actor_grad) = (read_grads(&mut dev, &nets.critic.online), read_grads(&mut dev, &nets.actor.mlp));
+    let alpha_grad = read64(&mut dev, nets.temperature.log_alpha.grad().unwrap())[0];
+
+    let f = |v: &[f32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<f64>>();
+    let (obs, action, next_obs, reward, done) = (f(&obs), f(&action), f(&next_obs), f(&reward), f(&TERMINATED));
+    let row = |v: &[f64], i: usize, d: usize| v[i * d..(i + 1) * d].to_vec();
+    // Both policy samples draw at the step's first counter value, from their own streams.
+    let (next_noise, pi_noise) =
+        (device_normals(STEP_SEED, NEXT_STREAM, 0, rows * a), device_normals(STEP_SEED, PI_STREAM, 0, rows * a));
+    let alpha = log_alpha0.exp().min(config.alpha_max.map_or(f64::INFINITY, f64::from));
+    let gamma = f64::from(config.gamma);
+
+    // TD target.
+    let mut entropy_terms = 0.0;
+    let y: Vec<f64> = (0..rows)
+        .map(|i| {
+            let (a_next, log_prob) = tanh_gaussian(&actor0.forward(0, &row(&next_obs, i, o)), &row(&next_noise, i, a));
+            entropy_terms += (alpha * log_prob).abs();
+            reward[i] + gamma * (1.0 - done[i]) * (min_q(&target0, &row(&next_obs, i, o), &a_next) - alpha * log_prob)
+        })
+        .collect();
+    assert!(entropy_terms > 0.1 * rows as f64, "the entropy term should weigh in the target: {entropy_terms}");
+    let critic_loss = |p: &[f64]| {
+        let critic = critic0.with_flat(p);
+        (0..2)
+            .map(|e| {
+                (0..rows)
+                    .map(|i| (critic.forward(e, &[row(&obs, i, o), row(&action, i, a)].concat())[0] - y[i]).powi(2))
+                    .sum::<f64>()
+                    / rows as f64
+            })
+            .sum::<f64>()
+    };
+    let phi0 = critic0.flat();
+    assert_close("critic loss", &[f64::from(m.critic_loss)], &[critic_loss(&phi0)], 1e-6, 1e-5);
+    assert_close("critic gradient", &critic_grad, &central_differences(critic_loss, &phi0), 1e-5, 1e-4);
+    // Adam's first step: m̂ = g, v̂ = g², so each value moves by lr·g/(|g| + ε).
+    let lr = f64::from(config.critic_lr);
+    let stepped: Vec<f64> = phi0.iter().zip(&critic_grad).map(|(p, g)| p - lr * g / (g.abs() + 1e-8)).collect();
+    assert_close("critic after its Adam step", &critic1.flat(), &stepped, 1e-6, 1e-5);
+
+    // Actor and α through the stepped critics, with α as it was before the step.
+    let sample = |actor: &HostMlp, i: usize| tanh_gaussian(&actor.forward(0, &row(&obs, i, o)), &row(&pi_noise, i, a));
+    let actor_loss = |p: &[f64]| {
+        let actor = actor0.with_flat(p);
+        (0..rows)
+            .map(|i| {
+                let (a_pi, log_prob) = sample(&actor, i);
+                alpha * log_prob - min_q(&critic1, &row(&obs, i, o), &a_pi)
+            })
+            .sum::<f64>()
+            / rows as f64
+    };
+    let theta0 = actor0.flat();
+    assert_close("actor loss", &[f64::from(m.actor_loss)], &[actor_loss(&theta0)], 1e-5, 1e-5);
+    assert_close("actor gradient", &actor_grad, &central_differences(actor_loss, &theta0), 1e-5, 1e-4);
+    let mean_log_prob = (0..rows).map(|i| sample(&actor0, i).1).sum::<f64>() / rows as f64;
+    let mean_q = (0..rows).map(|i| min_q(&critic1, &row(&obs, i, o), &sample(&actor0, i).0)).sum::<f64>() / rows as f64;
+    assert_close("α, log π, Q", &f(&[m.alpha, m.log_prob, m.q]), &[alpha, mean_log_prob, mean_q], 1e-6, 1e-5);
+    let want_alpha_grad = -(mean_log_prob + f64::from(config.target_entropy));
+    assert_close("α loss gradient", &[alpha_grad], &[want_alpha_grad], 1e-6, 1e-5);
+    let alpha_step = f64::from(config.alpha_lr) * want_alpha_grad.signum();
+    assert_close("log α after its Adam step", &[log_alpha1], &[log_alpha0 - alpha_step], 1e-6, 1e-5);
+
+    // Polyak: θ′ ← (1 − τ)θ′ + τθ with the stepped online critics.
+    let tau = f64::from(config.tau);
+    let polyak: Vec<f64> = target0.flat().iter().zip(critic1.flat()).map(|(t, c)| (1.0 - tau) * t + tau * c).collect();
+    assert_close("Polyak targets", &target1.flat(), &polyak, 1e-7, 1e-6);
+}
+
+#[test]
+fn update_step_matches_the_f64_reference_with_terminations_truncations_and_entropy() {
+    // α = e^0.3 ≈ 1.35, unclamped (SAC's own agent).
+    check_step_against_the_reference(&step_config(0.3, None));
+    // α = e^0.4 clamped to α_max = 1, as the residual agent configures the same step.
+    check_step_against_the_reference(&step_config(0.4, Some(1.0)));
 }

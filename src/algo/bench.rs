@@ -7,7 +7,6 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use crate::Result;
 use crate::algo::combo::dynamics::{DynamicsConfig, EnsembleDynamics};
 use crate::algo::combo::rollout::UniformActions;
 use crate::algo::combo::{Combo, ComboConfig};
@@ -20,6 +19,7 @@ use crate::algo::sac::{Acting, Sac, SacConfig};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
 use crate::env::{Env, EnvConfig, PerturbationSpec, Task};
+use crate::{Error, Result};
 
 /// One measured update benchmark.
 #[derive(Clone, Debug, Serialize)]
@@ -142,7 +142,9 @@ pub fn relce_step(
             interaction.finish();
             interaction.reset();
         }
-        let batch = trajectories.sample(&mut items, c.batch, c.windows, c.window_rows());
+        let batch = trajectories.sample(&mut items, c.batch, c.windows, (c.context, c.horizon)).ok_or_else(|| {
+            Error::Input(format!("bench relce-step: context H = {} is longer than its 200-step episodes", c.context))
+        })?;
         agent.update(device, &batch)
     })?;
     Ok(record(device, "relce-step", batch, obs, act, hidden, steps, seconds))

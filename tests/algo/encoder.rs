@@ -43,14 +43,14 @@ fn random_episode(stream: &mut HostStream, t: usize, c: &EncoderConfig, terminat
     Episode { states: values((t + 1) * c.obs_dim), actions: values(t * c.act_dim), rewards: values(t), terminated }
 }
 
-/// A batch from a buffer with a 3-step episode (its windows run past the end) and longer ones.
+/// A batch from a buffer with an H-step episode (its rollout targets run past the end) and longer ones.
 fn tiny_batch(c: &EncoderConfig, seed: u64) -> TrajectoryBatch {
     let mut stream = HostStream::new(seed, "test.encoder.data");
     let mut buf = TrajectoryBuffer::new(c.obs_dim, c.act_dim, 10);
     for (t, terminated) in [(3, true), (9, false), (4, true)] {
         buf.push(random_episode(&mut stream, t, c, terminated)).unwrap();
     }
-    buf.sample(&mut stream, c.batch, c.windows, c.window_rows())
+    buf.sample(&mut stream, c.batch, c.windows, (c.context, c.horizon)).unwrap()
 }
 
 // -------------------------------------------------------------------------------------------------
@@ -290,21 +290,20 @@ fn padded_rollout_targets_do_not_change_the_loss_and_real_ones_do() {
 
 #[test]
 fn identical_windows_give_consistency_minus_n() {
-    // One-step episodes: every window starts at 0, so an item's N windows (and latents) coincide.
+    // Episodes of exactly H steps: every window starts at 0, so an item's N windows (and latents) coincide.
     let c = EncoderConfig { windows: 3, ..tiny_config() };
     let mut stream = HostStream::new(5, "test.encoder.same");
     let mut buf = TrajectoryBuffer::new(c.obs_dim, c.act_dim, 10);
     for _ in 0..4 {
-        buf.push(random_episode(&mut stream, 1, &c, false)).unwrap();
+        buf.push(random_episode(&mut stream, c.context, &c, false)).unwrap();
     }
-    let batch = buf.sample(&mut stream, c.batch, c.windows, c.window_rows());
+    let batch = buf.sample(&mut stream, c.batch, c.windows, (c.context, c.horizon)).unwrap();
+    assert!(batch.starts.iter().all(|&s| s == 0), "starts {:?}", batch.starts);
     let mut dev = device(DeviceChoice::Cpu);
     let mut enc = encoder(&mut dev, c.clone());
     enc.update(&mut dev, &batch).unwrap();
     let m = enc.metrics(&mut dev).unwrap();
     assert!((m.consistency + c.windows as f32).abs() < 1e-5, "consistency {} for N = {}", m.consistency, c.windows);
-    // Every rollout target (row H + k ≥ 3) lies past a one-step episode's final state: all masked.
-    assert_eq!(m.rollout, 0.0);
 }
 
 #[test]
@@ -391,7 +390,7 @@ fn default_sizes_update_on_hopper_dimensions() {
     for t in [12, 40, 100] {
         buf.push(random_episode(&mut stream, t, &c, t == 12)).unwrap();
     }
-    let batch = buf.sample(&mut stream, c.batch, c.windows, c.window_rows());
+    let batch = buf.sample(&mut stream, c.batch, c.windows, (c.context, c.horizon)).unwrap();
     let mut dev = device(DeviceChoice::Cpu);
     let mut enc = ContextEncoder::new(&mut dev, "enc", c.clone(), vec![0.0; 11], vec![1.0; 11], SEED).unwrap();
     let head = enc.encoder.layers.last().unwrap();

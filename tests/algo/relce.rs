@@ -58,20 +58,21 @@ fn agent(dev: &mut Device, c: &EncoderConfig) -> ResidualAgent {
     ResidualAgent::new(dev, config, offline, encoder, SEED).unwrap()
 }
 
-fn random_episode(stream: &mut HostStream, t: usize, terminated: bool) -> Episode {
+fn random_episode(stream: &mut HostStream, t: usize, (o, a): (usize, usize), terminated: bool) -> Episode {
     let mut values = |n: usize| (0..n).map(|_| stream.uniform(-1.0, 1.0)).collect::<Vec<f32>>();
-    Episode { states: values((t + 1) * OBS), actions: values(t * ACT), rewards: values(t), terminated }
+    Episode { states: values((t + 1) * o), actions: values(t * a), rewards: values(t), terminated }
 }
 
-/// A batch from a buffer of four random episodes, two of them one or two steps long and terminated
+/// A batch from a buffer of four random episodes, two of them H = 3 or 4 steps long and terminated
 /// (so terminal transitions are likely), two longer ones.
 fn trajectory_batch(c: &EncoderConfig, seed: u64) -> TrajectoryBatch {
     let mut stream = HostStream::new(seed, "test.relce.data");
-    let mut buf = TrajectoryBuffer::new(OBS, ACT, 10);
-    for (t, terminated) in [(1, true), (7, false), (2, true), (5, false)] {
-        buf.push(random_episode(&mut stream, t, terminated)).unwrap();
+    let dims = (c.obs_dim, c.act_dim);
+    let mut buf = TrajectoryBuffer::new(dims.0, dims.1, 10);
+    for (t, terminated) in [(3, true), (7, false), (4, true), (5, false)] {
+        buf.push(random_episode(&mut stream, t, dims, terminated)).unwrap();
     }
-    buf.sample(&mut stream, c.batch, c.windows, c.window_rows())
+    buf.sample(&mut stream, c.batch, c.windows, (c.context, c.horizon)).unwrap()
 }
 
 fn read64(dev: &mut Device, t: Tensor) -> Vec<f64> {
@@ -120,7 +121,7 @@ fn max_abs_diff(x: &[f64], y: &[f64]) -> f64 {
 fn update_minibatch_reconstructs_the_residual_action_and_uses_pre_step_mean_latents() {
     // A large encoder step, so latents before and after it are far apart.
     let c = EncoderConfig { lr: 1e-2, ..encoder_config() };
-    let batch = trajectory_batch(&c, 1);
+    let batch = trajectory_batch(&c, 2);
     let tr = &batch.transitions;
     assert!(
         tr.terminated.contains(&1.0) && tr.terminated.contains(&0.0),
@@ -501,6 +502,22 @@ fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
     }
     check_eval(&run);
     check_eval_of_the_best(&run, best_step);
+    check_updates_wait_for_an_episode_as_long_as_the_context(&cfg, &dir.join("relce-long-context"));
+}
+
+/// A context longer than any episode (the pendulum falls within a few steps, and no episode reaches
+/// 1001): the job acts, evaluates and finishes, says why it does not learn, and never updates, since
+/// no window of real context rows exists.
+fn check_updates_wait_for_an_episode_as_long_as_the_context(cfg: &Path, run: &Path) {
+    let out = relce(cfg, run, &["--set", "encoder.context=1001", "--set", "online.total_steps=300"]);
+    assert_exit(&out, 0);
+    assert!(stderr(&out).contains("updates wait for an episode of at least H = 1001 steps"), "{}", stderr(&out));
+    let (header, rows) = csv(&run.join("progress.csv"));
+    let logged = |name: &str| {
+        header.iter().position(|h| h == name).map_or(0, |k| rows.iter().filter(|r| !r[k].is_empty()).count())
+    };
+    assert_eq!((logged("losses/encoder"), logged("losses/critic")), (0, 0), "updates without a real context");
+    assert!(logged("charts/episodic_return") >= 3, "training episodes are still logged");
 }
 
 /// The step and mean normalised score of ReLCE's best evaluation in `eval.csv` (after step 0; ties:

@@ -1,6 +1,7 @@
 //! The trajectory buffer: windows stay inside their episode with masks covering exactly the
-//! padding, the terminal flag only on a terminated episode's last transition, FIFO capacity,
-//! rejected malformed episodes, and deterministic sampling.
+//! padding, context rows are never padding and episodes shorter than the context never items (no
+//! batch at all while none is long enough), the terminal flag only on a terminated episode's last
+//! transition, FIFO capacity, rejected malformed episodes, and deterministic sampling.
 
 use relce_gpu::algo::relce::trajectory::{Episode, TrajectoryBuffer};
 use relce_gpu::compute::rng::HostStream;
@@ -29,11 +30,11 @@ fn buffer(lengths: &[(usize, bool)]) -> TrajectoryBuffer {
 
 #[test]
 fn windows_stay_inside_their_episode_and_masks_cover_exactly_the_padding() {
-    // Lengths shorter than, equal to and longer than the 15-row window.
+    // H = 5, K = 10: lengths shorter than the context, equal to the 15-row window and longer.
     let lengths = [(3, true), (15, false), (40, true), (1, false)];
     let buf = buffer(&lengths);
-    let (items, windows, rows) = (64, 4, 15);
-    let batch = buf.sample(&mut HostStream::new(7, "test.trajectory"), items, windows, rows);
+    let (items, windows, h, rows) = (64, 4, 5, 15);
+    let batch = buf.sample(&mut HostStream::new(7, "test.trajectory"), items, windows, (h, rows - h)).unwrap();
     assert_eq!(batch.states.len(), items * windows * rows * OBS);
     assert_eq!(batch.actions.len(), items * windows * rows * ACT);
     let mut padded_windows = 0;
@@ -44,7 +45,7 @@ fn windows_stay_inside_their_episode_and_masks_cover_exactly_the_padding() {
         for n in 0..windows {
             let w = item * windows + n;
             let start = batch.starts[w];
-            assert!(start < t, "window start {start} outside an episode of {t} steps");
+            assert!(start + h <= t, "window start {start} leaves the context of an episode of {t} steps");
             for r in 0..rows {
                 let row = w * rows + r;
                 let (state_real, action_real) = (start + r <= t, start + r < t);
@@ -64,10 +65,61 @@ fn windows_stay_inside_their_episode_and_masks_cover_exactly_the_padding() {
 }
 
 #[test]
+fn context_rows_are_never_padding_and_episodes_shorter_than_the_context_are_never_items() {
+    // H = 5, K = 3: episodes shorter than the context (1, 4), as long as it (5), one step longer (6)
+    // and long (20).
+    let (h, k) = (5, 3);
+    let lengths = [(4, true), (5, false), (6, true), (20, false), (1, false)];
+    let buf = buffer(&lengths);
+    let (items, windows, rows) = (300, 4, h + k);
+    let batch = buf.sample(&mut HostStream::new(11, "test.trajectory"), items, windows, (h, k)).unwrap();
+    let mut starts = vec![std::collections::BTreeSet::new(); lengths.len()];
+    for item in 0..items {
+        let e = batch.episodes[item];
+        let t = lengths[e].0;
+        assert!(t >= h, "item {item} is episode {e} of {t} < H = {h} steps");
+        let ep = episode(e, t, lengths[e].1);
+        for n in 0..windows {
+            let w = item * windows + n;
+            let start = batch.starts[w];
+            starts[e].insert(start);
+            for r in 0..h {
+                let row = w * rows + r;
+                assert_eq!(
+                    (batch.state_mask[row], batch.action_mask[row]),
+                    (1.0, 1.0),
+                    "context row {r} of window {w}"
+                );
+                assert_eq!(batch.states[row * OBS..][..OBS], ep.states[(start + r) * OBS..][..OBS]);
+                assert_eq!(batch.actions[row * ACT..][..ACT], ep.actions[(start + r) * ACT..][..ACT]);
+            }
+        }
+    }
+    // Every start that keeps the context inside the episode, [0, T − H], is drawn.
+    for (e, &(t, _)) in lengths.iter().enumerate().filter(|(_, (t, _))| *t >= h) {
+        assert_eq!(starts[e], (0..=t - h).collect(), "window starts in episode {e} of {t} steps");
+    }
+}
+
+#[test]
+fn without_an_episode_as_long_as_the_context_there_is_no_batch_and_no_draw() {
+    let mut buf = buffer(&[(4, true), (1, false), (3, false)]);
+    let mut stream = HostStream::new(5, "test.trajectory");
+    let before = stream.clone();
+    assert_eq!(buf.sample(&mut stream, 8, 2, (5, 3)), None, "no stored episode has H = 5 steps");
+    assert_eq!(stream, before, "nothing drawn");
+    assert_eq!(TrajectoryBuffer::new(OBS, ACT, 4).sample(&mut stream, 8, 2, (1, 3)), None, "an empty buffer");
+    buf.push(episode(3, 5, false)).unwrap();
+    let batch = buf.sample(&mut stream, 8, 2, (5, 3)).expect("an episode of H steps is stored");
+    assert!(batch.episodes.iter().all(|&e| e == 3) && batch.starts.iter().all(|&s| s == 0));
+}
+
+#[test]
 fn transitions_come_from_the_items_episode_and_only_terminations_are_terminal() {
     let lengths = [(2, true), (3, false), (1, true), (1, false)];
     let buf = buffer(&lengths);
-    let batch = buf.sample(&mut HostStream::new(3, "test.trajectory"), 200, 2, 5);
+    // H = 1: every episode is an item.
+    let batch = buf.sample(&mut HostStream::new(3, "test.trajectory"), 200, 2, (1, 4)).unwrap();
     let tr = &batch.transitions;
     assert_eq!(tr.len(), 200);
     let mut seen_terminal = false;
@@ -105,7 +157,7 @@ fn the_buffer_drops_the_oldest_episode_when_full_and_rejects_malformed_ones() {
 #[test]
 fn sampling_is_deterministic_in_the_stream() {
     let buf = buffer(&[(5, true), (30, false), (12, false)]);
-    let draw = |seed| buf.sample(&mut HostStream::new(seed, "test.trajectory"), 8, 4, 15);
+    let draw = |seed| buf.sample(&mut HostStream::new(seed, "test.trajectory"), 8, 4, (5, 10)).unwrap();
     assert_eq!(draw(1), draw(1));
     assert_ne!(draw(1).starts, draw(2).starts);
 }

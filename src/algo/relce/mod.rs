@@ -9,7 +9,9 @@
 //! 3. Then every episode: the offline action alone for its first H steps, afterwards
 //!    a = w·a_off + (1 − w)·a_res with a_res sampled at [s, a_off, z(last H states and actions)];
 //!    after every environment step one encoder update and one residual update on the same 64 items
-//!    (one device program). Finished episodes enter the trajectory buffer.
+//!    (one device program). Finished episodes enter the trajectory buffer. Items come only from
+//!    episodes of at least H steps, whose windows have a real context (see `trajectory`): until one
+//!    is stored, steps run without updates (the job says so once).
 //! 4. Every `eval_every` steps (and at the last): 10 deterministic episodes, perturbed. The state at
 //!    the best of these evaluations so far is kept in `best/` (networks, no buffers), since they fall
 //!    mid-episode, between checkpoints.
@@ -669,6 +671,8 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let task = job.task;
     let o = &config.online;
     let c = job.agent.encoder.config.clone();
+    let window = (c.context, c.horizon);
+    let mut said_updates_wait = false;
 
     run.begin(o.total_steps);
     let mut step = run.start_step();
@@ -691,8 +695,15 @@ pub fn run(args: &RunArgs) -> Result<()> {
         let ended = loop {
             let info = job.interaction.step(&mut job.device, &mut job.agent, &mut job.offline_acting, warmup)?;
             step += 1;
-            if !warmup {
-                let items = job.trajectories.sample(&mut job.items, c.batch, c.windows, c.window_rows());
+            let items = if warmup { None } else { job.trajectories.sample(&mut job.items, c.batch, c.windows, window) };
+            if !warmup && items.is_none() && !said_updates_wait {
+                run.println(&format!(
+                    "updates wait for an episode of at least H = {} steps (encoder.context): none is stored yet",
+                    c.context
+                ));
+                said_updates_wait = true;
+            }
+            if let Some(items) = items {
                 job.agent.update(&mut job.device, &items)?;
                 if run.is_log_step(step) {
                     let e = job.agent.encoder.metrics(&mut job.device)?;

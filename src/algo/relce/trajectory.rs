@@ -1,7 +1,16 @@
 //! The ReLCE trajectory buffer (SPEC §7.4): whole episodes in host memory, FIFO by episode, and the
 //! sampling of training items for the context encoder and the residual agent. An item is one
-//! episode chosen uniformly, N windows of H + K rows from it (zero-padded past the episode's end,
-//! with masks saying which rows are real) and one transition of the same episode.
+//! episode chosen uniformly among those of at least H steps, N windows of H + K rows from it and
+//! one transition of the same episode.
+//!
+//! A window's first H rows are the context the encoder turns into the latent of the one-step,
+//! consistency and residual losses, so they are always real: a window starts uniformly in [0, T − H],
+//! its H context states and actions lie inside the episode, and so do its first rollout action and
+//! target (row H is at most the final state T). Rollout rows after that may run past the episode's
+//! end; they are zero-padded and masked (`state_mask`, `action_mask`), and the encoder leaves them
+//! out of its rollout loss. An episode shorter than H has no such window and is never an item; while
+//! no stored episode has H steps, [`TrajectoryBuffer::sample`] gives no batch (the job then skips its
+//! updates).
 //!
 //! It only produces flat row-major host arrays; uploading them and every loss belong to the
 //! encoder (`encoder.rs`) and the residual agent (`residual.rs`). Time-outs bootstrap: a transition
@@ -46,7 +55,7 @@ pub struct TrajectoryBatch {
     pub rows: usize,
     pub obs_dim: usize,
     pub act_dim: usize,
-    /// (B, N, R, obs): states[start + r], zero past the episode's final state.
+    /// (B, N, R, obs): states[start + r], zero past the episode's final state (never in the first H rows).
     pub states: Vec<f32>,
     /// (B, N, R, act): actions[start + r], zero past the episode's last action.
     pub actions: Vec<f32>,
@@ -113,11 +122,22 @@ impl TrajectoryBuffer {
         Ok(())
     }
 
-    /// `items` items of `windows` windows of `rows` rows each, drawn from `stream`: per item the
-    /// episode, then the window starts, then the transition, each uniform. The buffer must not be empty.
-    pub fn sample(&self, stream: &mut HostStream, items: usize, windows: usize, rows: usize) -> TrajectoryBatch {
-        assert!(!self.episodes.is_empty(), "sampling from an empty trajectory buffer");
+    /// `items` items of `windows` windows of `context + horizon` rows each, drawn from `stream`: per item
+    /// the episode (among those of at least `context` steps), then the window starts, then the
+    /// transition, each uniform. `None`, drawing nothing, when no stored episode has `context` steps.
+    pub fn sample(
+        &self,
+        stream: &mut HostStream,
+        items: usize,
+        windows: usize,
+        (context, horizon): (usize, usize),
+    ) -> Option<TrajectoryBatch> {
+        let long_enough: Vec<usize> = (0..self.episodes.len()).filter(|&e| self.episodes[e].len() >= context).collect();
+        if long_enough.is_empty() {
+            return None;
+        }
         let (o, a) = (self.obs_dim, self.act_dim);
+        let rows = context + horizon;
         let w = items * windows;
         let mut batch = TrajectoryBatch {
             items,
@@ -134,12 +154,12 @@ impl TrajectoryBuffer {
             transitions: Transitions::default(),
         };
         for item in 0..items {
-            let e = stream.choose_index(self.episodes.len());
+            let e = long_enough[stream.choose_index(long_enough.len())];
             let ep = &self.episodes[e];
             let t = ep.len();
             batch.episodes.push(e);
             for n in 0..windows {
-                let start = stream.choose_index(t);
+                let start = stream.choose_index(t + 1 - context);
                 batch.starts.push(start);
                 let first = (item * windows + n) * rows;
                 // States run to T inclusive, actions to T − 1: the tails past them stay zero.
@@ -159,6 +179,6 @@ impl TrajectoryBuffer {
             tr.next_obs.extend_from_slice(&ep.states[(i + 1) * o..][..o]);
             tr.terminated.push(if ep.terminated && i + 1 == t { 1.0 } else { 0.0 });
         }
-        batch
+        Some(batch)
     }
 }

@@ -6,16 +6,17 @@
 
 use std::path::{Path, PathBuf};
 
-use relce_gpu::algo::relce::Context;
 use relce_gpu::algo::relce::encoder::{ContextEncoder, EncoderConfig};
 use relce_gpu::algo::relce::residual::{ResidualAgent, ResidualConfig};
 use relce_gpu::algo::relce::trajectory::{Episode, TrajectoryBatch, TrajectoryBuffer};
-use relce_gpu::algo::sac::SacConfig;
+use relce_gpu::algo::relce::{Context, Interaction};
+use relce_gpu::algo::sac::{Acting, SacConfig};
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Device, DeviceChoice, Tensor};
+use relce_gpu::env::{Env, EnvConfig, Task};
 use relce_gpu::nn::Param;
 
-use super::{HostLayer, assert_close};
+use super::{HostLayer, HostMlp, assert_close};
 use crate::runs::{assert_exit, assert_same_bytes, bin, scratch, stderr};
 
 const SEED: u64 = 21;
@@ -44,14 +45,16 @@ fn encoder_config() -> EncoderConfig {
     }
 }
 
-/// A random offline actor (hidden [7, 6]), a fresh encoder and residual SAC (hidden [8, 8]), w = 0.6.
+/// An offline actor of zeros (hidden [7, 6]), a fresh encoder and residual SAC (hidden [8, 8]), w = 0.6,
+/// for the dimensions of `c` (the Δs statistics repeat [`DELTA_MEAN`] and [`DELTA_STD`]).
 fn agent(dev: &mut Device, c: &EncoderConfig) -> ResidualAgent {
-    let mut offline_config = SacConfig::new(OBS, ACT);
+    let (o, a) = (c.obs_dim, c.act_dim);
+    let mut offline_config = SacConfig::new(o, a);
     offline_config.hidden = vec![7, 6];
     let offline = ResidualAgent::offline_actor(dev, &offline_config).unwrap();
-    let encoder =
-        ContextEncoder::new(dev, "encoder", c.clone(), DELTA_MEAN.to_vec(), DELTA_STD.to_vec(), SEED).unwrap();
-    let mut config = ResidualConfig::new(OBS, ACT, c.latent_dim);
+    let stats = |v: &[f32]| v.iter().cycle().take(o).copied().collect::<Vec<f32>>();
+    let encoder = ContextEncoder::new(dev, "encoder", c.clone(), stats(&DELTA_MEAN), stats(&DELTA_STD), SEED).unwrap();
+    let mut config = ResidualConfig::new(o, a, c.latent_dim);
     config.sac.hidden = vec![8, 8];
     config.sac.batch = c.batch;
     config.offline_weight = W;
@@ -106,7 +109,8 @@ fn forward(layers: &[HostLayer], x: &[f64]) -> Vec<f64> {
 
 /// A tanh-Gaussian actor's deterministic action tanh(mean) (the head is [mean | log-std]).
 fn mean_action(layers: &[HostLayer], x: &[f64]) -> Vec<f64> {
-    forward(layers, x)[..ACT].iter().map(|m| m.tanh()).collect()
+    let head = forward(layers, x);
+    head[..head.len() / 2].iter().map(|m| m.tanh()).collect()
 }
 
 fn max_abs_diff(x: &[f64], y: &[f64]) -> f64 {
@@ -342,6 +346,95 @@ fn residual_agent_agrees_on_cpu_and_software() {
     assert_close("minibatch", &sw_b, &cpu_b, 1e-6, 1e-5);
     assert_close("params", &sw_p, &cpu_p, 1e-6, 1e-5);
     assert_close("actions", &sw_a, &cpu_a, 1e-6, 1e-5);
+}
+
+/// One episode of `interaction` (at most `cap` steps), stepped as warm-up or not.
+fn one_episode(
+    dev: &mut Device,
+    interaction: &mut Interaction,
+    (agent, offline_acting): (&mut ResidualAgent, &mut Acting),
+    warmup: bool,
+    cap: usize,
+) -> Episode {
+    interaction.reset();
+    for _ in 0..cap {
+        let info = interaction.step(dev, agent, offline_acting, warmup).unwrap();
+        if info.terminated || info.truncated {
+            break;
+        }
+    }
+    interaction.finish()
+}
+
+#[test]
+fn acting_in_the_job_samples_the_offline_policy_in_warm_up_then_acts_offline_for_h_steps_then_mixes() {
+    // The pendulum (obs 4, act 1) under a random offline actor, H = 3.
+    let task = Task::InvertedPendulum;
+    let c = EncoderConfig { obs_dim: task.obs_dim(), act_dim: task.act_dim(), ..encoder_config() };
+    let (o, a, h, l, w) = (c.obs_dim, c.act_dim, c.context, c.latent_dim, f64::from(W));
+    let mut dev = device(DeviceChoice::Cpu);
+    let mut agent = agent(&mut dev, &c);
+    let mut s = HostStream::new(SEED, "test.relce.offline_actor");
+    let offline_params: Vec<(Tensor, usize)> = agent.offline.mlp.params().map(|p| (p.value, p.len())).collect();
+    for (t, n) in offline_params {
+        dev.write(t, &(0..n).map(|_| s.uniform(-0.3, 0.3)).collect::<Vec<f32>>()).unwrap();
+    }
+    // Move the residual actor off its initial values.
+    agent.update(&mut dev, &trajectory_batch(&c, 5)).unwrap();
+    let offline = super::read_layers(&mut dev, &agent.offline.mlp);
+    let offline_host = HostMlp { layers: offline.clone() };
+    let mut offline_acting = Acting::new(&mut dev, "offline.act", SEED, "relce.noise.warmup").unwrap();
+    let mut interaction = Interaction::new(Env::new(task, &EnvConfig::default(), SEED, 0).unwrap(), h);
+    let state = |e: &Episode, t: usize| f64s(&e.states[t * o..][..o]);
+    let action = |e: &Episode, t: usize| f64s(&e.actions[t * a..][..a]);
+
+    // Warm-up: every action is a sample of the offline policy, from its own stream, one draw per step.
+    let mut draw = dev.read_u32(offline_acting.counter).unwrap()[0];
+    let (mut warm_steps, mut away_from_the_mean) = (0, 0.0f64);
+    for _ in 0..4 {
+        let warm = one_episode(&mut dev, &mut interaction, (&mut agent, &mut offline_acting), true, 50);
+        for t in 0..warm.len() {
+            let noise = super::device_normals(SEED, "relce.noise.warmup", draw, a);
+            let (want, _) = super::tanh_gaussian(&offline_host.forward(0, &state(&warm, t)), &noise);
+            assert_close(&format!("warm-up step {t}: a sample of π_off"), &action(&warm, t), &want, 1e-6, 1e-5);
+            let mean = mean_action(&offline, &state(&warm, t));
+            away_from_the_mean = away_from_the_mean.max(max_abs_diff(&want, &mean));
+            draw += 1;
+        }
+        warm_steps += warm.len();
+    }
+    assert!(warm_steps >= 10, "only {warm_steps} warm-up steps");
+    assert!(away_from_the_mean > 1e-2, "warm-up actions should be stochastic, not tanh(mean)");
+
+    // Afterwards: episodes long enough to pass H steps; the offline action alone for the first H,
+    // then w·a_off + (1 − w)·a_res with a_res sampled at [s, a_off, z(the last H real steps)].
+    let mut mixed_steps = 0;
+    for _ in 0..20 {
+        let draw = dev.read_u32(agent.act_counter).unwrap()[0];
+        let e = one_episode(&mut dev, &mut interaction, (&mut agent, &mut offline_acting), false, 50);
+        let residual = HostMlp::read(&mut dev, &agent.nets.actor.mlp);
+        for t in 0..e.len() {
+            let (st, a_off) = (state(&e, t), mean_action(&offline, &state(&e, t)));
+            if t < h {
+                assert_close(&format!("step {t} < H: the offline action"), &action(&e, t), &a_off, 1e-6, 1e-5);
+                continue;
+            }
+            let z = f64s(
+                &agent
+                    .encoder
+                    .latents(&mut dev, &e.states[(t - h) * o..t * o], &e.actions[(t - h) * a..t * a], 1)
+                    .unwrap(),
+            );
+            let input: Vec<f64> = st.iter().chain(&a_off).chain(&z[..l]).copied().collect();
+            // Acting draws once per step, the first H steps included.
+            let noise = super::device_normals(SEED, "residual.noise.act", draw + t as u32, a);
+            let (a_res, _) = super::tanh_gaussian(&residual.forward(0, &input), &noise);
+            let want: Vec<f64> = (0..a).map(|j| w * a_off[j] + (1.0 - w) * a_res[j]).collect();
+            assert_close(&format!("step {t} ≥ H: w·a_off + (1 − w)·a_res"), &action(&e, t), &want, 1e-6, 1e-5);
+            mixed_steps += 1;
+        }
+    }
+    assert!(mixed_steps >= 10, "only {mixed_steps} steps past H in 20 episodes");
 }
 
 // -------------------------------------------------------------------------------------------------

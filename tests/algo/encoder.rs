@@ -1,13 +1,16 @@
 //! The context encoder's update: total loss and every parameter gradient against an f64 reference
 //! of SPEC §7.3 (with the Decisions) and its central differences, padded rollout targets masked
-//! out, the consistency term of identical windows, the Adam step, latents, and cpu vs the
-//! software adapter for one update.
+//! out, the consistency term of identical windows, the Adam step, latents, cpu vs the software
+//! adapter for one update, and that training makes the latent encode the dynamics (a linear probe of
+//! the pendulum's mass ratio).
 
 use super::{assert_close, central_differences};
+use relce_gpu::algo::combo::dynamics::Scaler;
 use relce_gpu::algo::relce::encoder::{ContextEncoder, EncoderConfig};
 use relce_gpu::algo::relce::trajectory::{Episode, TrajectoryBatch, TrajectoryBuffer};
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Activation, Device, DeviceChoice};
+use relce_gpu::env::{Env, EnvConfig, PerturbationSpec, Ratio, Task};
 
 const SEED: u64 = 11;
 
@@ -404,4 +407,138 @@ fn default_sizes_update_on_hopper_dimensions() {
         m.consistency >= -(c.windows as f32) - 1e-4
             && m.consistency <= c.windows as f32 / (c.windows as f32 - 1.0) + 1e-4
     );
+}
+
+// -------------------------------------------------------------------------------------------------
+// Learning: the latent comes to encode the pendulum's mass
+// -------------------------------------------------------------------------------------------------
+
+/// Mass ratios of the probe's episodes, evenly spaced in log.
+const PROBE_MASSES: [f64; 5] = [0.25, 0.5, 1.0, 2.0, 4.0];
+
+/// `episodes` pendulum episodes of at most 60 steps, each under a mass ratio drawn from
+/// [`PROBE_MASSES`], with that ratio. The policy balances the pole (a PD rule on its angle) with
+/// uniform noise on top, so episodes last and the actions vary: how the cart answers them shows the mass.
+fn pendulum_episodes(seed: u64, episodes: usize) -> Vec<(Episode, f64)> {
+    let task = Task::InvertedPendulum;
+    let perturbation = PerturbationSpec { mass: Ratio::Choice(PROBE_MASSES.to_vec()), ..PerturbationSpec::nominal() };
+    let mut env = Env::new(task, &EnvConfig { perturbation, ..EnvConfig::default() }, seed, 0).unwrap();
+    let mut noise = HostStream::new(seed, "test.encoder.probe.policy");
+    let mut next = vec![0.0; task.obs_dim()];
+    (0..episodes)
+        .map(|_| {
+            let mut obs = env.reset().to_vec();
+            let mut e = Episode { states: f32s(&obs), actions: Vec::new(), rewards: Vec::new(), terminated: false };
+            for _ in 0..60 {
+                let action = (3.0 * obs[1] + 0.5 * obs[3] + f64::from(noise.uniform(-1.0, 1.0))).clamp(-1.0, 1.0);
+                let info = env.step_into(&[action], &mut next).unwrap();
+                e.actions.push(action as f32);
+                e.rewards.push(info.reward as f32);
+                e.states.extend(f32s(&next));
+                obs.copy_from_slice(&next);
+                if info.terminated || info.truncated {
+                    e.terminated = info.terminated;
+                    break;
+                }
+            }
+            (e, env.perturbation().mass)
+        })
+        .collect()
+}
+
+fn f32s(v: &[f64]) -> Vec<f32> {
+    v.iter().map(|&x| x as f32).collect()
+}
+
+/// R² on the rows not in `fit` of the least-squares line (with intercept) fitted on the rows in `fit`.
+fn linear_probe_r2(x: &[Vec<f64>], y: &[f64], fit: &[bool]) -> f64 {
+    let d = x[0].len() + 1;
+    let features = |i: usize| std::iter::once(1.0).chain(x[i].iter().copied()).collect::<Vec<f64>>();
+    // Normal equations (with a 1e-9 ridge against collinear latents), by Gauss-Jordan elimination.
+    let (mut a, mut b) = (vec![vec![0.0; d]; d], vec![0.0; d]);
+    for i in (0..x.len()).filter(|&i| fit[i]) {
+        let f = features(i);
+        for p in 0..d {
+            b[p] += f[p] * y[i];
+            for q in 0..d {
+                a[p][q] += f[p] * f[q];
+            }
+        }
+    }
+    for (p, row) in a.iter_mut().enumerate().skip(1) {
+        row[p] += 1e-9;
+    }
+    for c in 0..d {
+        let pivot = (c..d).max_by(|&i, &j| a[i][c].abs().total_cmp(&a[j][c].abs())).expect("rows left");
+        a.swap(c, pivot);
+        b.swap(c, pivot);
+        for r in (0..d).filter(|&r| r != c) {
+            let m = a[r][c] / a[c][c];
+            let pivot_row = a[c].clone();
+            a[r].iter_mut().zip(&pivot_row).for_each(|(v, p)| *v -= m * p);
+            b[r] -= m * b[c];
+        }
+    }
+    let beta: Vec<f64> = (0..d).map(|i| b[i] / a[i][i]).collect();
+    let held: Vec<usize> = (0..x.len()).filter(|&i| !fit[i]).collect();
+    let mean = held.iter().map(|&i| y[i]).sum::<f64>() / held.len() as f64;
+    let predict = |i: usize| features(i).iter().zip(&beta).map(|(f, w)| f * w).sum::<f64>();
+    let residual: f64 = held.iter().map(|&i| (y[i] - predict(i)).powi(2)).sum();
+    let total: f64 = held.iter().map(|&i| (y[i] - mean).powi(2)).sum();
+    1.0 - residual / total
+}
+
+/// (untrained, trained) R² of a linear probe of the log mass ratio on the latents of held-out windows:
+/// an encoder (H 8, K 3, B 32, decoder [64, 64], lr 1e-3) trained for 2000 updates on 120 episodes,
+/// probed on the windows (every other start) of 40 other episodes, fitted on half of those episodes'
+/// windows and scored on the other half's.
+fn mass_probe(seed: u64) -> (f64, f64) {
+    let c = EncoderConfig {
+        context: 8,
+        horizon: 3,
+        batch: 32,
+        decoder_hidden: vec![64, 64],
+        lr: 1e-3,
+        ..EncoderConfig::new(4, 1)
+    };
+    let (o, h) = (c.obs_dim, c.context);
+    let mut buf = TrajectoryBuffer::new(o, c.act_dim, TrajectoryBuffer::DEFAULT_CAPACITY);
+    let mut deltas = Vec::new();
+    for (e, _) in pendulum_episodes(seed, 120) {
+        deltas.extend(e.states.windows(2 * o).step_by(o).flat_map(|pair| (0..o).map(move |j| pair[o + j] - pair[j])));
+        buf.push(e).unwrap();
+    }
+    let stats = Scaler::fit_unbiased(&deltas, o);
+    let (mut states, mut actions, mut log_mass, mut fit) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (k, (e, mass)) in pendulum_episodes(seed + 1, 40).iter().enumerate().filter(|(_, (e, _))| e.len() >= h) {
+        for start in (0..=e.len() - h).step_by(2) {
+            states.extend_from_slice(&e.states[start * o..(start + h) * o]);
+            actions.extend_from_slice(&e.actions[start..start + h]);
+            log_mass.push(mass.ln());
+            fit.push(k % 2 == 0);
+        }
+    }
+    let mut dev = device(DeviceChoice::Cpu);
+    let mut enc = ContextEncoder::new(&mut dev, "enc", c.clone(), stats.mean, stats.std, seed).unwrap();
+    let probe = |enc: &mut ContextEncoder, dev: &mut Device| {
+        let z = enc.latents(dev, &states, &actions, 1).unwrap();
+        let x: Vec<Vec<f64>> = z.chunks(c.latent_dim).map(|r| r.iter().map(|&v| f64::from(v)).collect()).collect();
+        linear_probe_r2(&x, &log_mass, &fit)
+    };
+    let untrained = probe(&mut enc, &mut dev);
+    let mut items = HostStream::new(seed, "test.encoder.probe.items");
+    for _ in 0..2000 {
+        let batch = buf.sample(&mut items, c.batch, c.windows, (c.context, c.horizon)).expect("long episodes");
+        enc.update(&mut dev, &batch).unwrap();
+    }
+    (untrained, probe(&mut enc, &mut dev))
+}
+
+#[test]
+fn training_makes_the_latent_predict_the_mass_ratio_which_an_untrained_one_does_far_less() {
+    // Seeds 0–11 gave R² 0.60–0.92 trained and −0.21–0.55 untrained, the trained one higher by 0.25–0.97
+    // (seed 0: 0.771 and 0.291).
+    let (untrained, trained) = mass_probe(0);
+    assert!(trained >= 0.45, "trained encoder: probe R² {trained:.3} (untrained {untrained:.3})");
+    assert!(trained - untrained >= 0.15, "trained R² {trained:.3} should clearly beat the untrained {untrained:.3}");
 }

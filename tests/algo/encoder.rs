@@ -4,7 +4,8 @@
 //! adapter for one update, and that training makes the latent encode the dynamics (a linear probe of
 //! the pendulum's mass ratio).
 
-use super::{assert_close, central_differences};
+use super::assert_close;
+use crate::compute::util::finite_difference;
 use relce_gpu::algo::combo::dynamics::Scaler;
 use relce_gpu::algo::relce::encoder::{ContextEncoder, EncoderConfig};
 use relce_gpu::algo::relce::trajectory::{Episode, TrajectoryBatch, TrajectoryBuffer};
@@ -234,7 +235,7 @@ fn update_loss_and_gradients_match_the_f64_reference_and_its_central_differences
 
     let want = reference_loss(&s, &before, &c, &batch, window);
     assert_close("loss terms", &metrics_vec(&mut dev, &enc), &want, 2e-5, 2e-4);
-    let fd = central_differences(|p| reference_loss(&s, p, &c, &batch, window)[3], &before);
+    let fd = finite_difference(|p| reference_loss(&s, p, &c, &batch, window)[3], &before);
     let grads = read_params(&mut dev, &enc, true);
     assert_close("gradients", &grads, &fd, 1e-4, 1e-3);
     // Every parameter tensor gets a gradient (nothing is cut off the graph).

@@ -117,19 +117,3 @@ pub fn device_normals(seed: u64, stream: &str, draw: u32, len: usize) -> Vec<f64
         .map(|i| f64::from(normal_from_block(device_block(key_of_seed(seed), stream_id(stream), draw, i))))
         .collect()
 }
-
-/// Central differences of `f` at `x` (step 1e-6).
-pub fn central_differences(f: impl Fn(&[f64]) -> f64, x: &[f64]) -> Vec<f64> {
-    let mut probe = x.to_vec();
-    (0..x.len())
-        .map(|i| {
-            let step = 1e-6;
-            probe[i] = x[i] + step;
-            let up = f(&probe);
-            probe[i] = x[i] - step;
-            let down = f(&probe);
-            probe[i] = x[i];
-            (up - down) / (2.0 * step)
-        })
-        .collect()
-}

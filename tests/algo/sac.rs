@@ -9,7 +9,8 @@ use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Device, DeviceChoice, Tensor};
 use relce_gpu::nn::Mlp;
 
-use super::{HostMlp, assert_close, central_differences, device_normals, tanh_gaussian};
+use super::{HostMlp, assert_close, device_normals, tanh_gaussian};
+use crate::compute::util::finite_difference;
 
 fn transitions(stream: &mut HostStream, rows: usize, obs: usize, act: usize, first_reward: f32) -> Transitions {
     let mut values = |n: usize| (0..n).map(|_| stream.uniform(-1.0, 1.0)).collect::<Vec<f32>>();
@@ -293,7 +294,7 @@ fn check_step_against_the_reference(config: &SacConfig) {
     };
     let phi0 = critic0.flat();
     assert_close("critic loss", &[f64::from(m.critic_loss)], &[critic_loss(&phi0)], 1e-6, 1e-5);
-    assert_close("critic gradient", &critic_grad, &central_differences(critic_loss, &phi0), 1e-5, 1e-4);
+    assert_close("critic gradient", &critic_grad, &finite_difference(critic_loss, &phi0), 1e-5, 1e-4);
     // Adam's first step: m̂ = g, v̂ = g², so each value moves by lr·g/(|g| + ε).
     let lr = f64::from(config.critic_lr);
     let stepped: Vec<f64> = phi0.iter().zip(&critic_grad).map(|(p, g)| p - lr * g / (g.abs() + 1e-8)).collect();
@@ -313,7 +314,7 @@ fn check_step_against_the_reference(config: &SacConfig) {
     };
     let theta0 = actor0.flat();
     assert_close("actor loss", &[f64::from(m.actor_loss)], &[actor_loss(&theta0)], 1e-5, 1e-5);
-    assert_close("actor gradient", &actor_grad, &central_differences(actor_loss, &theta0), 1e-5, 1e-4);
+    assert_close("actor gradient", &actor_grad, &finite_difference(actor_loss, &theta0), 1e-5, 1e-4);
     let mean_log_prob = (0..rows).map(|i| sample(&actor0, i).1).sum::<f64>() / rows as f64;
     let mean_q = (0..rows).map(|i| min_q(&critic1, &row(&obs, i, o), &sample(&actor0, i).0)).sum::<f64>() / rows as f64;
     assert_close("α, log π, Q", &f(&[m.alpha, m.log_prob, m.q]), &[alpha, mean_log_prob, mean_q], 1e-6, 1e-5);

@@ -6,4 +6,4 @@ mod layers;
 mod ops;
 mod reference;
 mod threads;
-mod util;
+pub mod util;

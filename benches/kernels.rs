@@ -1,4 +1,4 @@
-//! Criterion benchmarks of the kernel table (`relce_gpu::compute::bench::cases`), the same cases as
+//! Criterion benchmarks of the kernel table (`relce_gpu::bench::kernels::cases`), the same cases as
 //! `relce-gpu bench kernels`. The device comes from `RELCE_BENCH_DEVICE` (auto|gpu|software|cpu,
 //! default cpu); every timed batch ends with a device sync, so queued GPU work is measured as done.
 //! Bench ids carry the backend: `cpu/linear_fwd/256x256->256`.
@@ -6,7 +6,8 @@
 use std::time::{Duration, Instant};
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
-use relce_gpu::compute::{Device, DeviceChoice, bench};
+use relce_gpu::bench::kernels as bench;
+use relce_gpu::compute::{Device, DeviceChoice};
 
 fn kernels(c: &mut Criterion) {
     let choice: DeviceChoice = std::env::var("RELCE_BENCH_DEVICE")

@@ -6,6 +6,7 @@ mod config;
 mod data;
 mod env;
 mod eval;
+pub mod run;
 mod sac;
 
 use std::process::ExitCode;
@@ -36,23 +37,23 @@ enum Command {
     #[command(subcommand)]
     Bench(bench::BenchCommand),
     /// Generate offline datasets in D4RL's schema: random, SAC replay, medium, medium-replay, expert.
-    Collect(crate::run::RunArgs),
+    Collect(run::RunArgs),
     /// Train COMBO on an offline dataset (dynamics ensemble, then conservative policy optimisation).
     Offline(OfflineArgs),
     /// The whole pipeline: dataset → COMBO → ReLCE, each stage reused while its config is unchanged
     /// (no flags: the InvertedPendulum quickstart).
-    Train(crate::pipeline::TrainArgs),
+    Train(run::TrainArgs),
     /// A trained ReLCE run: its score table, out-of-distribution sweeps (`--sweep`), decoder
     /// predictions (`--predict`).
     Eval(eval::EvalArgs),
     /// Fine-tune online with ReLCE (context encoder + residual SAC) from a trained COMBO run.
-    Relce(crate::run::RunArgs),
+    Relce(run::RunArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
     /// A small deterministic job that exercises the run machinery (checkpoints, resume, logs); for tests.
     #[command(hide = true)]
-    Toy(crate::run::RunArgs),
+    Toy(run::RunArgs),
     /// Inspect offline datasets (`data inspect FILE`): D4RL's HDF5 files and ours.
     Data(data::DataArgs),
     /// Inspect the MuJoCo environments (`env info --task T`).
@@ -67,7 +68,7 @@ enum Command {
 #[derive(Debug, clap::Args)]
 struct OfflineArgs {
     #[command(flatten)]
-    run: crate::run::RunArgs,
+    run: run::RunArgs,
     /// A trained dynamics ensemble (`dynamics.safetensors` of an earlier run) to use instead of
     /// training one (sets `dynamics.path`).
     #[arg(long, value_name = "PATH")]
@@ -80,7 +81,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Bench(command) => bench::run(command),
         Command::Collect(args) => {
-            crate::algo::collect::run(&args)?;
+            crate::algo::collect::run(&args.request()?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Offline(mut args) => {
@@ -88,21 +89,21 @@ pub fn run() -> anyhow::Result<ExitCode> {
                 let quoted = toml::Value::String(path.to_string_lossy().into_owned()).to_string();
                 args.run.overrides.set.push(format!("dynamics.path={quoted}"));
             }
-            crate::algo::combo::offline::run(&args.run)?;
+            crate::algo::combo::offline::run(&args.run.request()?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Train(args) => {
-            crate::pipeline::run(&args)?;
+            crate::pipeline::run(&args.request()?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Eval(args) => eval::run(args),
         Command::Relce(args) => {
-            crate::algo::relce::run(&args)?;
+            crate::algo::relce::run(&args.request()?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Config(cmd) => config::run(&cmd),
         Command::Toy(args) => {
-            crate::toy::run(&args)?;
+            crate::toy::run(&args.request()?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Data(args) => data::run(args),

@@ -6,6 +6,7 @@
 //! Nothing below `compute` knows about layers, and nothing in `compute` knows about RL.
 
 pub mod algo;
+pub mod bench;
 pub mod cli;
 pub mod compute;
 pub mod data;

@@ -24,7 +24,7 @@ use crate::algo::relce::RelceConfig;
 use crate::error::{Error, Result};
 use crate::run::config::{self, ConfigSource, Override};
 use crate::run::dir::{CONFIG_FILE, write_atomic};
-use crate::run::{DeviceChoice, OverrideArgs, RunArgs, RunConfig};
+use crate::run::{DeviceChoice, Resume, RunConfig, RunRequest};
 
 /// The stages, in order.
 pub const STAGES: [&str; 3] = ["dataset", "offline", "relce"];
@@ -95,17 +95,15 @@ pub struct DatasetStage {
     pub generate: Stage,
 }
 
-/// The arguments of `relce-gpu train` (`--set`, `--seed`, `--device`, `--run-dir` apply to the pipeline file).
-#[derive(Debug, Clone, clap::Args)]
-pub struct TrainArgs {
-    /// The pipeline config; default: the quickstart (`configs/quickstart.toml`).
-    #[arg(long, value_name = "FILE")]
+/// What `relce-gpu train` asks for (the CLI builds it from its flags).
+#[derive(Debug, Clone, Default)]
+pub struct TrainRequest {
+    /// The pipeline config; `None`: the quickstart ([`quickstart_config`]).
     pub config: Option<PathBuf>,
-    /// Run only this stage (`dataset`, `offline` or `relce`); the stages before it must have finished.
-    #[arg(long, value_name = "STAGE", value_parser = clap::builder::PossibleValuesParser::new(STAGES))]
+    /// Run only this stage (one of [`STAGES`]); the stages before it must have finished.
     pub stage: Option<String>,
-    #[command(flatten)]
-    pub overrides: OverrideArgs,
+    /// Overrides of the pipeline file, later ones winning.
+    pub overrides: Vec<Override>,
 }
 
 /// What `stages.json` says about one stage.
@@ -191,9 +189,9 @@ fn resolve_stage<C: RunConfig>(
 }
 
 /// Reads and checks the pipeline file, with command-line overrides.
-fn read_pipeline(file: &Path, overrides: &OverrideArgs) -> Result<TrainConfig> {
+fn read_pipeline(file: &Path, overrides: &[Override]) -> Result<TrainConfig> {
     let mut src = ConfigSource::read(file)?;
-    src.overrides = overrides.overrides()?;
+    src.overrides = overrides.to_vec();
     let merged: TrainConfig = config::resolve_plain(&src)?;
     if merged.run.algo != "train" {
         return Err(Error::Config {
@@ -225,7 +223,7 @@ pub struct Plan {
 }
 
 /// Resolves the pipeline in `file` (with command-line overrides) and every stage's config.
-pub fn plan(file: &Path, overrides: &OverrideArgs) -> Result<Plan> {
+pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
     let pipeline = read_pipeline(file, overrides)?;
     let run = &pipeline.run;
     let root = if run.run_dir.as_os_str().is_empty() {
@@ -293,7 +291,7 @@ impl Plan {
 }
 
 /// Runs the pipeline (or one stage of it) and prints the final table.
-pub fn run(args: &TrainArgs) -> Result<()> {
+pub fn run(args: &TrainRequest) -> Result<()> {
     let file = args.config.clone().unwrap_or_else(quickstart_config);
     let plan = plan(&file, &args.overrides)?;
     let root = &plan.root;
@@ -379,7 +377,7 @@ fn run_stage<C: RunConfig>(
     name: &str,
     stage: &Resolved<C>,
     wanted: bool,
-    job: fn(&RunArgs) -> Result<()>,
+    job: fn(&RunRequest) -> Result<()>,
 ) -> Result<&'static str> {
     let done = stage.dir.join("stage.json");
     if done.is_file() {
@@ -393,7 +391,7 @@ fn run_stage<C: RunConfig>(
     write_atomic(&file, &config::to_toml(&stage.config)?)?;
     let resuming = stage.dir.join(CONFIG_FILE).is_file();
     eprintln!("stage {name}: {} in {}", if resuming { "resuming" } else { "running" }, stage.dir.display());
-    let args = RunArgs { config: Some(file), overrides: OverrideArgs::default(), resume: Some("auto".into()) };
+    let args = RunRequest { config: Some(file), resume: Some(Resume::Auto), ..RunRequest::default() };
     job(&args)?;
     let marker = serde_json::json!({ "stage": name, "hash": stage.hash, "finished": crate::run::dir::utc_iso(crate::run::dir::unix_now()) });
     write_atomic(&done, serde_json::to_string_pretty(&marker).expect("json"))?;

@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::Result;
 use crate::run::names::{TOY_LOSS, TOY_SCORE};
 use crate::run::{
-    Checkpoint, Checkpointable, EvalEpisode, Run, RunArgs, RunConfig, RunSection, Snapshot, SystemInfo, Validator,
+    Checkpoint, Checkpointable, EvalEpisode, Run, RunConfig, RunRequest, RunSection, Snapshot, SystemInfo, Validator,
 };
 
 /// The toy job's config: `[run]` plus `[toy]`.
@@ -224,7 +224,7 @@ impl Checkpointable for Toy {
 }
 
 /// Runs the toy job to completion (or until a signal or divergence stops it).
-pub fn run(args: &RunArgs) -> Result<()> {
+pub fn run(args: &RunRequest) -> Result<()> {
     let system = SystemInfo { backend: "host".into(), adapter: "none (toy job)".into(), ..SystemInfo::default() };
     let (mut run, ckpt) = Run::<ToyConfig>::open(args, system, &[TOY_LOSS, TOY_SCORE])?;
     let config = run.config().clone();

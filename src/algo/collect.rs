@@ -32,7 +32,7 @@ use crate::error::{Error, Result};
 use crate::run::names::{
     ALPHA, EPISODE_LENGTH, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR, LOSS_CRITIC, NORMALIZED_RETURN, Q_MEAN,
 };
-use crate::run::{Checkpoint, Checkpointable, Run, RunArgs, RunConfig, RunSection, Snapshot, Validator};
+use crate::run::{Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Snapshot, Validator};
 
 /// The collection job's config: `[run]`, `[collect]` and `[sac]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -603,7 +603,7 @@ fn prefix(ds: &Dataset, rows: usize) -> Result<Dataset> {
 }
 
 /// Runs the collection job to completion (or until a signal stops it at an episode end).
-pub fn run(args: &RunArgs) -> Result<()> {
+pub fn run(args: &RunRequest) -> Result<()> {
     let metrics =
         [EPISODIC_RETURN, EPISODE_LENGTH, EVAL_RETURN, NORMALIZED_RETURN, LOSS_CRITIC, LOSS_ACTOR, ALPHA, Q_MEAN];
     let (mut run, ckpt) = Run::<CollectConfig>::open(args, Default::default(), &metrics)?;

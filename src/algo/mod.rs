@@ -3,7 +3,6 @@
 //! buffers (`replay`), evaluation episodes (`evaluation`), device-state checkpointing (`state`) and
 //! dataset collection (`collect`).
 
-pub mod bench;
 pub mod collect;
 pub mod combo;
 pub mod evaluation;

@@ -1,15 +1,15 @@
-//! `relce-gpu bench …`: runs a benchmark table and prints it as a text table or JSON lines.
+//! `relce-gpu bench …`: the benchmarks' flags, and their records printed as a text table or JSON
+//! lines (the benchmarks themselves are `crate::bench`).
 
 use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Args, Subcommand};
 
-use crate::algo::bench::UpdateRecord;
-use crate::algo::combo::ComboConfig;
 use crate::algo::combo::dynamics::DynamicsConfig;
-use crate::algo::sac::SacConfig;
-use crate::compute::{Device, DeviceChoice, bench};
+use crate::bench::steps::UpdateRecord;
+use crate::bench::{Shapes, kernels as bench};
+use crate::compute::{Device, DeviceChoice};
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
@@ -214,10 +214,8 @@ fn sac_update(args: SacUpdateArgs) -> anyhow::Result<ExitCode> {
     let budget = positive_seconds(args.seconds)?;
     check_shapes(args.batch, args.obs, args.act, &args.hidden)?;
     let mut device = open_device(args.device, args.profile)?;
-    let mut config = SacConfig::new(args.obs, args.act);
-    config.batch = args.batch;
-    config.hidden = args.hidden;
-    let record = crate::algo::bench::sac_update(&mut device, config, budget)?;
+    let shapes = Shapes { batch: args.batch, obs: args.obs, act: args.act, hidden: args.hidden };
+    let record = crate::bench::sac_update(&mut device, shapes, budget)?;
     print_record(&record, args.json, "update")?;
     if args.profile {
         print_profile(&device, args.json)?;
@@ -235,11 +233,8 @@ fn combo_update(args: ComboUpdateArgs) -> anyhow::Result<ExitCode> {
         .into());
     }
     let mut device = open_device(args.device, args.profile)?;
-    let mut config = ComboConfig::new(args.obs, args.act);
-    config.batch = args.batch;
-    config.hidden = args.hidden;
-    config.num_repeat_actions = args.repeat;
-    let record = crate::algo::bench::combo_update(&mut device, config, budget)?;
+    let shapes = Shapes { batch: args.batch, obs: args.obs, act: args.act, hidden: args.hidden };
+    let record = crate::bench::combo_update(&mut device, shapes, args.repeat, budget)?;
     print_record(&record, args.json, "step")?;
     if args.profile {
         print_profile(&device, args.json)?;
@@ -248,10 +243,10 @@ fn combo_update(args: ComboUpdateArgs) -> anyhow::Result<ExitCode> {
     let dynamics = DynamicsConfig::new(args.obs, args.act);
     let mut records = Vec::new();
     if args.dynamics_rows > 0 {
-        records.push(crate::algo::bench::dynamics_epoch(&mut device, dynamics.clone(), args.dynamics_rows)?);
+        records.push(crate::bench::steps::dynamics_epoch(&mut device, dynamics.clone(), args.dynamics_rows)?);
     }
     if args.rollout_rows > 0 {
-        records.push(crate::algo::bench::dynamics_rollout(
+        records.push(crate::bench::steps::dynamics_rollout(
             &mut device,
             dynamics,
             args.rollout_rows,
@@ -275,11 +270,7 @@ fn relce_step(args: RelceStepArgs) -> anyhow::Result<ExitCode> {
     let budget = positive_seconds(args.seconds)?;
     let task: crate::env::Task = args.task.parse()?;
     let mut device = open_device(args.device, args.profile)?;
-    let (o, a) = (task.obs_dim(), task.act_dim());
-    let encoder = crate::algo::relce::encoder::EncoderConfig::new(o, a);
-    let residual = crate::algo::relce::residual::ResidualConfig::new(o, a, encoder.latent_dim);
-    let offline_hidden = crate::algo::combo::ComboConfig::new(o, a).hidden;
-    let record = crate::algo::bench::relce_step(&mut device, task, (encoder, residual, offline_hidden), budget)?;
+    let record = crate::bench::relce_step(&mut device, task, budget)?;
     print_record(&record, args.json, "step")?;
     if args.profile {
         print_profile(&device, args.json)?;

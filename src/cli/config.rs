@@ -5,9 +5,10 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Args, Subcommand};
+use clap::builder::PossibleValue;
+use clap::{Args, Subcommand, ValueEnum};
 
-use crate::run::OverrideArgs;
+use super::run::OverrideArgs;
 use crate::run::config::{self, AlgoEntry, ConfigSource, Format};
 
 /// Every config type, by the `run.algo` value that selects it.
@@ -55,11 +56,11 @@ fn is_pipeline(args: &ConfigArgs) -> crate::Result<bool> {
 pub fn run(cmd: &ConfigCommand) -> anyhow::Result<ExitCode> {
     match cmd {
         ConfigCommand::Check(args) if is_pipeline(args)? => {
-            crate::pipeline::plan(&args.file, &args.overrides)?;
+            crate::pipeline::plan(&args.file, &args.overrides.overrides()?)?;
             println!("{}: ok (algo `train`: every stage resolves)", args.file.display());
         }
         ConfigCommand::Print { args, .. } if is_pipeline(args)? => {
-            print!("{}", crate::pipeline::plan(&args.file, &args.overrides)?.describe()?);
+            print!("{}", crate::pipeline::plan(&args.file, &args.overrides.overrides()?)?.describe()?);
         }
         ConfigCommand::Check(args) => {
             let src = source(args)?;
@@ -74,4 +75,18 @@ pub fn run(cmd: &ConfigCommand) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// `--format`'s values, with the help each one shows.
+impl ValueEnum for Format {
+    fn value_variants<'a>() -> &'a [Self] {
+        &[Format::Toml, Format::Json]
+    }
+
+    fn to_possible_value(&self) -> Option<PossibleValue> {
+        Some(match self {
+            Format::Toml => PossibleValue::new("toml").help("TOML, as written to a run's `config.toml`"),
+            Format::Json => PossibleValue::new("json").help("JSON, for tools without a TOML parser"),
+        })
+    }
 }

@@ -1,22 +1,18 @@
 //! The environment commands: `env info` (what a task's model compiles to), `rollout` (one episode to a
-//! JSON trajectory file) and `bench env` (env steps/s single and vectorised next to a bare `mj_step` loop).
-//! Parsing and printing only; the environments themselves are `crate::env`.
+//! JSON trajectory file) and `bench env`'s arguments and table (the measurements are `crate::bench::env`).
+//! The environments themselves are `crate::env`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Instant;
 
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
 use serde::Serialize;
 
 use crate::env::{
-    EnvConfig, HostStream, Integrator, Model, Perturbation, PerturbationSpec, Simulation, Task, VecEnv,
-    load_task_model, model_path, mujoco_version,
+    EnvConfig, HostStream, Integrator, Model, POLICY_STREAM, Perturbation, PerturbationSpec, Task, model_path,
+    mujoco_version,
 };
-
-/// Random stream of `rollout --policy random` (below `ENV_STREAM_BASE`, so it never meets env streams).
-const POLICY_STREAM: u32 = 0x3000_0000;
 
 /// `relce-gpu env …`
 #[derive(Debug, Args)]
@@ -106,26 +102,6 @@ pub struct BenchEnvArgs {
     /// Directory with the MJCF models (default: $RELCE_MODELS_DIR, else the crate's models/).
     #[arg(long)]
     models_dir: Option<PathBuf>,
-}
-
-/// `mj_step` × `frame_skip` per action row, resetting after the rows in `resets_after` the way the
-/// environment does (state reset + `mj_forward`, no reset noise), so the comparison isolates the
-/// environment's own overhead.
-fn bare_loop(sim: &mut Simulation, actions: &[f64], act_dim: usize, frame_skip: usize, resets_after: &[usize]) {
-    sim.reset_state();
-    sim.forward();
-    let mut next_reset = resets_after.iter().copied().peekable();
-    for (t, a) in actions.chunks(act_dim).enumerate() {
-        sim.ctrl_mut().copy_from_slice(a);
-        for _ in 0..frame_skip {
-            sim.step();
-        }
-        if next_reset.peek() == Some(&t) {
-            next_reset.next();
-            sim.reset_state();
-            sim.forward();
-        }
-    }
 }
 
 pub(super) fn parse_task(name: &str) -> anyhow::Result<Task> {
@@ -353,127 +329,21 @@ pub fn run_rollout(args: RolloutArgs) -> anyhow::Result<ExitCode> {
 // bench env
 // -------------------------------------------------------------------------------------------------
 
-#[derive(Debug, Serialize)]
-struct BenchReport {
-    task: &'static str,
-    frame_skip: usize,
-    integrator: Integrator,
-    timestep: f64,
-    steps_per_env: usize,
-    repeat: usize,
-    envs: usize,
-    threads: usize,
-    available_cores: usize,
-    /// Best of `repeat`, env steps per second (bare: mj_step calls / frame_skip).
-    bare_env_steps_per_s: f64,
-    /// The bare loop on `threads` threads at once (no synchronisation): the machine's ceiling.
-    bare_parallel_env_steps_per_s: f64,
-    single_env_steps_per_s: f64,
-    vec_env_steps_per_s: f64,
-    /// single / bare.
-    single_vs_bare: f64,
-    /// vectorised / single.
-    vec_speedup: f64,
-    /// bare parallel / bare: what `threads` threads can give on this machine now.
-    bare_parallel_speedup: f64,
-    /// Every measurement, env steps/s.
-    runs: Runs,
-}
-
-#[derive(Debug, Serialize)]
-struct Runs {
-    bare: Vec<f64>,
-    bare_parallel: Vec<f64>,
-    single: Vec<f64>,
-    vectorised: Vec<f64>,
-}
-
 /// Runs `bench env …`.
 pub fn run_bench(args: BenchEnvArgs) -> anyhow::Result<ExitCode> {
-    let task = parse_task(&args.task)?;
-    if args.envs == 0 || args.steps == 0 || args.repeat == 0 {
-        anyhow::bail!("--envs, --steps and --repeat must be at least 1");
-    }
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let threads = args.threads.unwrap_or(args.envs.min(cores));
-    let config = EnvConfig { models_dir: args.models_dir.clone(), perturbation: PerturbationSpec::nominal() };
-    let model = load_task_model(task, &config, 1.0)?;
-    let (frame_skip, act_dim) = (task.frame_skip(), task.act_dim());
-
-    // The same random actions for every kind of run, generated outside the timed regions.
-    let mut rng = HostStream::with_id(1, POLICY_STREAM);
-    let actions: Vec<f64> = (0..args.steps * act_dim).map(|_| rng.uniform_f64(-1.0, 1.0)).collect();
-
-    let mut runs = Runs { bare: vec![], bare_parallel: vec![], single: vec![], vectorised: vec![] };
-    for _ in 0..args.repeat {
-        // single environment, auto-reset on episode end; episode lengths are replayed by the bare loop
-        let mut env = crate::env::Env::from_model(task, model.try_clone()?, PerturbationSpec::nominal(), 0, 0)?;
-        env.reset();
-        let mut obs = vec![0.0; task.obs_dim()];
-        let mut resets_after = Vec::new();
-        let start = Instant::now();
-        for (t, a) in actions.chunks(act_dim).enumerate() {
-            let info = env.step_into(a, &mut obs)?;
-            if info.terminated || info.truncated {
-                env.reset();
-                resets_after.push(t);
-            }
-        }
-        runs.single.push(args.steps as f64 / start.elapsed().as_secs_f64());
-
-        // bare loop: same model, same controls, a state reset + mj_forward where the env reset
-        let mut sim = Simulation::new(model.try_clone()?)?;
-        let start = Instant::now();
-        bare_loop(&mut sim, &actions, act_dim, frame_skip, &resets_after);
-        runs.bare.push(args.steps as f64 / start.elapsed().as_secs_f64());
-
-        // the same bare loop on every thread at once, each on its own data, no synchronisation:
-        // what this machine's cores give right now (the ceiling for the vectorised run)
-        let mut sims = (0..threads).map(|_| Simulation::new(model.try_clone()?)).collect::<Result<Vec<_>, _>>()?;
-        let start = Instant::now();
-        std::thread::scope(|scope| {
-            for sim in &mut sims {
-                let (actions, resets_after) = (&actions, &resets_after);
-                scope.spawn(move || bare_loop(sim, actions, act_dim, frame_skip, resets_after));
-            }
-        });
-        runs.bare_parallel.push((args.steps * threads) as f64 / start.elapsed().as_secs_f64());
-
-        // vectorised: every environment gets the same action sequence, offset per env
-        let mut venv = VecEnv::new(task, &config, 0, args.envs, threads)?;
-        let mut batch = vec![0.0; args.envs * act_dim];
-        let start = Instant::now();
-        for t in 0..args.steps {
-            for (i, b) in batch.chunks_mut(act_dim).enumerate() {
-                let row = (t + 97 * i) % args.steps;
-                b.copy_from_slice(&actions[row * act_dim..(row + 1) * act_dim]);
-            }
-            venv.step(&batch)?;
-        }
-        runs.vectorised.push((args.steps * args.envs) as f64 / start.elapsed().as_secs_f64());
-    }
-    let best = |v: &[f64]| v.iter().copied().fold(0.0, f64::max);
-    let (bare, single, vectorised) = (best(&runs.bare), best(&runs.single), best(&runs.vectorised));
-    let bare_parallel = best(&runs.bare_parallel);
-    let report = BenchReport {
-        task: task.name(),
-        frame_skip,
-        integrator: model.integrator(),
-        timestep: model.timestep(),
-        steps_per_env: args.steps,
-        repeat: args.repeat,
+    let bench = crate::bench::env::EnvBench {
+        task: parse_task(&args.task)?,
         envs: args.envs,
-        threads,
-        available_cores: cores,
-        bare_env_steps_per_s: bare,
-        bare_parallel_env_steps_per_s: bare_parallel,
-        single_env_steps_per_s: single,
-        vec_env_steps_per_s: vectorised,
-        single_vs_bare: single / bare,
-        vec_speedup: vectorised / single,
-        bare_parallel_speedup: bare_parallel / bare,
-        runs,
+        threads: args.threads,
+        steps: args.steps,
+        repeat: args.repeat,
+        models_dir: args.models_dir,
     };
+    let report = crate::bench::env::run(&bench)?;
+    let (frame_skip, threads, cores) = (report.frame_skip, report.threads, report.available_cores);
+    let (bare, single, vectorised) =
+        (report.bare_env_steps_per_s, report.single_env_steps_per_s, report.vec_env_steps_per_s);
+    let bare_parallel = report.bare_parallel_env_steps_per_s;
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
         return Ok(ExitCode::SUCCESS);

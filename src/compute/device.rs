@@ -48,7 +48,7 @@ impl TensorInfo {
 }
 
 /// The user's device choice (`--device`, or `device` in a config).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DeviceChoice {
     /// A hardware GPU adapter if one exists, else the native CPU backend.
@@ -63,7 +63,8 @@ pub enum DeviceChoice {
 }
 
 impl DeviceChoice {
-    const ALL: [DeviceChoice; 4] = [DeviceChoice::Auto, DeviceChoice::Gpu, DeviceChoice::Software, DeviceChoice::Cpu];
+    pub const ALL: [DeviceChoice; 4] =
+        [DeviceChoice::Auto, DeviceChoice::Gpu, DeviceChoice::Software, DeviceChoice::Cpu];
 
     /// The config and command-line spelling (`auto`, `gpu`, `software`, `cpu`).
     pub fn as_str(self) -> &'static str {

@@ -62,7 +62,6 @@
 //!    by itself.
 
 mod backend;
-pub mod bench;
 pub mod cpu;
 pub mod device;
 pub mod kernel;

@@ -18,6 +18,10 @@ use crate::error::{Error, Result};
 /// (which use ids below the base) that share the run's seed.
 pub const ENV_STREAM_BASE: u32 = 0x4000_0000;
 
+/// Random stream of the command line's random policies (`rollout --policy random`, `bench env`'s
+/// actions): below [`ENV_STREAM_BASE`], so it never meets env streams.
+pub const POLICY_STREAM: u32 = 0x3000_0000;
+
 /// Loads the task's model from the models directory, with the foot length of `foot` (1: the file as is).
 pub fn load_task_model(task: Task, config: &EnvConfig, foot: f64) -> Result<Model> {
     let path = model_path(task, config.models_dir.as_deref());

@@ -23,7 +23,9 @@ pub mod vec_env;
 use std::path::{Path, PathBuf};
 
 pub use crate::compute::rng::HostStream;
-pub use environment::{ENV_STREAM_BASE, Env, EnvRngState, EpisodeSummary, Step, StepInfo, load_task_model};
+pub use environment::{
+    ENV_STREAM_BASE, Env, EnvRngState, EpisodeSummary, POLICY_STREAM, Step, StepInfo, load_task_model,
+};
 pub use ffi::{
     Integrator, MUJOCO_INCLUDE_DIR, MUJOCO_VERSION, Model, Simulation, StructLayout, c_layout, mujoco_version,
 };

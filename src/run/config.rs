@@ -479,7 +479,7 @@ pub struct AlgoEntry {
 }
 
 /// Output format of `config print`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
     /// TOML, as written to a run's `config.toml`.
     Toml,

@@ -50,54 +50,29 @@ use signal::Signals;
 /// compared byte for byte. For determinism tests; never set it for real runs.
 pub const FIXED_CLOCK_ENV: &str = "RELCE_GPU_FIXED_CLOCK";
 
-/// Config overrides from the command line, shared by every command that reads a run config.
-#[derive(Debug, Clone, Default, clap::Args)]
-pub struct OverrideArgs {
-    /// Override a config value (repeatable). VALUE is TOML (`3`, `0.5`, `true`, `"text"`, `[1, 2]`); a bare word is a string.
-    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
-    pub set: Vec<String>,
-    /// Master seed (overrides `run.seed`).
-    #[arg(long)]
-    pub seed: Option<u64>,
-    /// Device (overrides `run.device`).
-    #[arg(long, value_enum)]
-    pub device: Option<DeviceChoice>,
-    /// Run directory, used exactly as given (overrides `run.run_dir`).
-    #[arg(long, value_name = "DIR")]
-    pub run_dir: Option<PathBuf>,
-}
-
-impl OverrideArgs {
-    /// The overrides in the order they apply: `--set` first, then `--seed`, `--device`, `--run-dir`.
-    pub fn overrides(&self) -> Result<Vec<Override>> {
-        let mut out = self.set.iter().map(|s| Override::parse_set(s)).collect::<Result<Vec<_>>>()?;
-        if let Some(seed) = self.seed {
-            out.push(Override { key: "run.seed".into(), value: seed.to_string(), origin: format!("--seed {seed}") });
-        }
-        if let Some(device) = self.device {
-            out.push(Override::string("run.device", device.as_str(), format!("--device {}", device.as_str())));
-        }
-        if let Some(dir) = &self.run_dir {
-            let d = dir.to_string_lossy();
-            out.push(Override::string("run.run_dir", &d, format!("--run-dir {d}")));
-        }
-        Ok(out)
-    }
-}
-
-/// The arguments of every run command (`train`, `collect`, ...).
-#[derive(Debug, Clone, Default, clap::Args)]
-pub struct RunArgs {
-    /// The run's config file (TOML). With `--resume`, defaults to the run directory's `config.toml`.
-    #[arg(long, short = 'c', value_name = "FILE")]
+/// What a run command asks for (the CLI builds it from its flags): the config file, the overrides
+/// in the order they apply, and whether to continue a run.
+#[derive(Debug, Clone, Default)]
+pub struct RunRequest {
+    /// The run's config file. With `resume`, defaults to the run directory's `config.toml`.
     pub config: Option<PathBuf>,
-    /// Config overrides.
-    #[command(flatten)]
-    pub overrides: OverrideArgs,
-    /// Continue a run: `auto` (the newest checkpoint of the run directory, or of the newest run of
-    /// this task/algo/seed; a fresh start if there is none) or the path of a run directory or checkpoint.
-    #[arg(long, value_name = "auto|PATH")]
-    pub resume: Option<String>,
+    /// Config overrides, later ones winning.
+    pub overrides: Vec<Override>,
+    /// The run directory given on the command line (also in `overrides`): where `config.toml` is
+    /// looked for when resuming without a config file.
+    pub run_dir: Option<PathBuf>,
+    /// Continue a run instead of starting one.
+    pub resume: Option<Resume>,
+}
+
+/// How to continue a run.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Resume {
+    /// The newest checkpoint of the run directory, or of the newest run of this task/algo/seed; a
+    /// fresh start if there is none.
+    Auto,
+    /// A run directory or a checkpoint.
+    Path(PathBuf),
 }
 
 /// Mean results of one evaluation.
@@ -145,11 +120,6 @@ impl Clock {
     }
 }
 
-enum Resume {
-    Auto,
-    Path(PathBuf),
-}
-
 /// An open run: its directory, config, logs, checkpoints and stop signals.
 pub struct Run<C: RunConfig> {
     config: C,
@@ -172,21 +142,17 @@ impl<C: RunConfig> Run<C> {
     /// Resolves the config, prepares the run directory (new, or continued with `--resume`), opens
     /// the logs and installs the signal handlers. `metrics` are the job's metrics in column order
     /// (`perf/steps_per_sec` is added by the run). Returns the checkpoint to continue from.
-    pub fn open(args: &RunArgs, system: SystemInfo, metrics: &[Metric]) -> Result<(Self, Option<Checkpoint>)> {
-        let resume = match args.resume.as_deref() {
-            None => None,
-            Some("auto") => Some(Resume::Auto),
-            Some(p) => Some(Resume::Path(PathBuf::from(p))),
-        };
-        let path_target = match &resume {
+    pub fn open(args: &RunRequest, system: SystemInfo, metrics: &[Metric]) -> Result<(Self, Option<Checkpoint>)> {
+        let resume = &args.resume;
+        let path_target = match resume {
             Some(Resume::Path(p)) => Some(resume_target(p)?),
             _ => None,
         };
         let hinted_dir = match &path_target {
             Some((dir, _)) => Some(dir.clone()),
-            None => args.overrides.run_dir.clone(),
+            None => args.run_dir.clone(),
         };
-        let file = match (&args.config, &hinted_dir, &resume) {
+        let file = match (&args.config, &hinted_dir, resume) {
             (Some(f), _, _) => f.clone(),
             (None, Some(d), Some(_)) => d.join(CONFIG_FILE),
             _ => {
@@ -196,7 +162,7 @@ impl<C: RunConfig> Run<C> {
             }
         };
         let mut src = ConfigSource::read(&file)?;
-        src.overrides = args.overrides.overrides()?;
+        src.overrides = args.overrides.clone();
         if let Some((dir, _)) = &path_target {
             let d = dir.to_string_lossy();
             src.overrides.push(Override::string("run.run_dir", &d, format!("--resume {d}")));
@@ -204,7 +170,7 @@ impl<C: RunConfig> Run<C> {
         let mut config: C = config::resolve(&src)?;
 
         let section = config.run().clone();
-        let (dir, continuing) = match &resume {
+        let (dir, continuing) = match resume {
             None => {
                 let dir = if section.run_dir.as_os_str().is_empty() {
                     dir::new_auto_dir(&section.runs_root, &section.task, &section.algo, section.seed)

@@ -2,9 +2,9 @@
 //! gradient against an f64 host reference, cpu vs the software adapter, checkpoint round trip,
 //! a bandit where the conservative term must push out-of-distribution Q down, and `bench combo-update`.
 
-use relce_gpu::algo::bench::random_transitions;
 use relce_gpu::algo::combo::{Combo, ComboConfig};
 use relce_gpu::algo::replay::{ReplayBuffer, Transitions};
+use relce_gpu::bench::steps::random_transitions;
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Device, DeviceChoice};
 use relce_gpu::run::Snapshot;

@@ -495,7 +495,7 @@ fn training_epochs_agree_on_cpu_and_software() {
 
 #[test]
 fn dynamics_benchmarks_run_at_small_shapes() {
-    use relce_gpu::algo::bench::{dynamics_epoch, dynamics_rollout};
+    use relce_gpu::bench::steps::{dynamics_epoch, dynamics_rollout};
     let mut dev = device(DeviceChoice::Cpu);
     let epoch = dynamics_epoch(&mut dev, tiny_config(11, 3), 200).unwrap();
     assert_eq!((epoch.rows, epoch.steps), (200, 13), "160 training rows in batches of 13");

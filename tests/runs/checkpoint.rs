@@ -8,7 +8,7 @@ use std::process::Stdio;
 use relce_gpu::Error;
 use relce_gpu::run::checkpoint::{self, Checkpoint, FORMAT_VERSION, Snapshot};
 use relce_gpu::run::log::LogOffsets;
-use relce_gpu::run::{Checkpointable, Run, RunArgs};
+use relce_gpu::run::{Checkpointable, Run, RunRequest};
 
 use super::{TestRng, assert_exit, assert_runs_identical, bin, run_toy, scratch, toy_config};
 
@@ -92,9 +92,17 @@ impl Checkpointable for Bad {
 fn a_non_finite_parameter_is_never_checkpointed() {
     let root = scratch("ckpt-nan");
     let cfg = toy_config(&root, "");
-    let args = RunArgs { config: Some(cfg), ..RunArgs::default() };
-    let mut args = args;
-    args.overrides.run_dir = Some(root.join("run"));
+    let run_dir = root.join("run");
+    let args = RunRequest {
+        config: Some(cfg),
+        overrides: vec![relce_gpu::run::Override::string(
+            "run.run_dir",
+            &run_dir.to_string_lossy(),
+            "--run-dir".into(),
+        )],
+        run_dir: Some(run_dir),
+        ..RunRequest::default()
+    };
     let (mut run, ckpt) = Run::<relce_gpu::toy::ToyConfig>::open(&args, Default::default(), &[]).unwrap();
     assert!(ckpt.is_none());
     match run.checkpoint(5, &mut Bad) {

@@ -2,8 +2,9 @@
 //! `config check|print` and every shipped config.
 
 use relce_gpu::Error;
+use relce_gpu::cli::run::OverrideArgs;
+use relce_gpu::run::DeviceChoice;
 use relce_gpu::run::config::{ConfigSource, resolve};
-use relce_gpu::run::{DeviceChoice, OverrideArgs};
 use relce_gpu::toy::ToyConfig;
 
 use super::{assert_exit, bin, scratch, stderr};

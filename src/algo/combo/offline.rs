@@ -35,7 +35,7 @@ use crate::run::names::{
     ALPHA, EVAL_RETURN, LOSS_ACTOR, LOSS_CQL, LOSS_CRITIC, LOSS_DYNAMICS, LOSS_DYNAMICS_HOLDOUT, NORMALIZED_RETURN,
     Q_MEAN,
 };
-use crate::run::{Checkpointable, Run, RunArgs, RunConfig, RunSection, Snapshot, SystemInfo, Validator};
+use crate::run::{Checkpointable, Run, RunConfig, RunRequest, RunSection, Snapshot, SystemInfo, Validator};
 
 /// The offline job's config: `[run]`, `[dataset]`, `[dynamics]`, `[combo]`, `[train]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -476,7 +476,7 @@ fn write_dynamics_csv(path: &std::path::Path, report: &TrainReport) -> Result<()
 }
 
 /// Runs the offline job to completion (or until a signal or divergence stops it).
-pub fn run(args: &RunArgs) -> Result<()> {
+pub fn run(args: &RunRequest) -> Result<()> {
     let metrics = [
         LOSS_CRITIC,
         LOSS_CQL,

@@ -48,7 +48,7 @@ use crate::run::names::{
     LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER, LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, NORMALIZED_RETURN,
     Q_MEAN,
 };
-use crate::run::{Checkpoint, Checkpointable, Run, RunArgs, RunConfig, RunSection, Snapshot, SystemInfo, Validator};
+use crate::run::{Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Snapshot, SystemInfo, Validator};
 
 /// The ReLCE job's config: `[run]`, `[offline]`, `[encoder]`, `[residual]`, `[online]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -639,7 +639,7 @@ impl Policy {
 }
 
 /// Runs the ReLCE job to completion (or until a signal or divergence stops it).
-pub fn run(args: &RunArgs) -> Result<()> {
+pub fn run(args: &RunRequest) -> Result<()> {
     let metrics = [
         LOSS_ENCODER,
         LOSS_ENCODER_ONE_STEP,

@@ -6,10 +6,10 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
-use super::device::KernelTime;
-use super::rng::HostStream;
-use super::{Activation, AdamConfig, Device, Program};
 use crate::Result;
+use crate::compute::device::KernelTime;
+use crate::compute::rng::HostStream;
+use crate::compute::{Activation, AdamConfig, Device, Program};
 use crate::nn::{Conv1dStack, Init, Mlp, ParamGrads};
 
 /// One op at one shape.

@@ -1,0 +1,118 @@
+//! The flags every run command shares (`--config`, `--set`, `--seed`, `--device`, `--run-dir`,
+//! `--resume`) and `train`'s, turned into the library's [`RunRequest`] and [`TrainRequest`]; and
+//! `--device`'s values.
+
+use std::path::PathBuf;
+
+use clap::ValueEnum;
+use clap::builder::PossibleValue;
+
+use crate::compute::DeviceChoice;
+use crate::pipeline::{STAGES, TrainRequest};
+use crate::run::{Override, Resume, RunRequest};
+
+/// Config overrides from the command line, shared by every command that reads a run config.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct OverrideArgs {
+    /// Override a config value (repeatable). VALUE is TOML (`3`, `0.5`, `true`, `"text"`, `[1, 2]`); a bare word is a string.
+    #[arg(long = "set", value_name = "SECTION.KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Master seed (overrides `run.seed`).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Device (overrides `run.device`).
+    #[arg(long, value_enum)]
+    pub device: Option<DeviceChoice>,
+    /// Run directory, used exactly as given (overrides `run.run_dir`).
+    #[arg(long, value_name = "DIR")]
+    pub run_dir: Option<PathBuf>,
+}
+
+impl OverrideArgs {
+    /// The overrides in the order they apply: `--set` first, then `--seed`, `--device`, `--run-dir`.
+    pub fn overrides(&self) -> crate::Result<Vec<Override>> {
+        let mut out = self.set.iter().map(|s| Override::parse_set(s)).collect::<crate::Result<Vec<_>>>()?;
+        if let Some(seed) = self.seed {
+            out.push(Override { key: "run.seed".into(), value: seed.to_string(), origin: format!("--seed {seed}") });
+        }
+        if let Some(device) = self.device {
+            out.push(Override::string("run.device", device.as_str(), format!("--device {}", device.as_str())));
+        }
+        if let Some(dir) = &self.run_dir {
+            let d = dir.to_string_lossy();
+            out.push(Override::string("run.run_dir", &d, format!("--run-dir {d}")));
+        }
+        Ok(out)
+    }
+}
+
+/// The arguments of every run command (`collect`, `offline`, `relce`, ...).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct RunArgs {
+    /// The run's config file (TOML). With `--resume`, defaults to the run directory's `config.toml`.
+    #[arg(long, short = 'c', value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Config overrides.
+    #[command(flatten)]
+    pub overrides: OverrideArgs,
+    /// Continue a run: `auto` (the newest checkpoint of the run directory, or of the newest run of
+    /// this task/algo/seed; a fresh start if there is none) or the path of a run directory or checkpoint.
+    #[arg(long, value_name = "auto|PATH")]
+    pub resume: Option<String>,
+}
+
+impl RunArgs {
+    /// The library's request for these flags.
+    pub fn request(&self) -> crate::Result<RunRequest> {
+        Ok(RunRequest {
+            config: self.config.clone(),
+            overrides: self.overrides.overrides()?,
+            run_dir: self.overrides.run_dir.clone(),
+            resume: self.resume.as_deref().map(|r| match r {
+                "auto" => Resume::Auto,
+                path => Resume::Path(PathBuf::from(path)),
+            }),
+        })
+    }
+}
+
+/// The arguments of `relce-gpu train` (`--set`, `--seed`, `--device`, `--run-dir` apply to the pipeline file).
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainArgs {
+    /// The pipeline config; default: the quickstart (`configs/quickstart.toml`).
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+    /// Run only this stage (`dataset`, `offline` or `relce`); the stages before it must have finished.
+    #[arg(long, value_name = "STAGE", value_parser = clap::builder::PossibleValuesParser::new(STAGES))]
+    pub stage: Option<String>,
+    #[command(flatten)]
+    pub overrides: OverrideArgs,
+}
+
+impl TrainArgs {
+    /// The library's request for these flags.
+    pub fn request(&self) -> crate::Result<TrainRequest> {
+        Ok(TrainRequest {
+            config: self.config.clone(),
+            stage: self.stage.clone(),
+            overrides: self.overrides.overrides()?,
+        })
+    }
+}
+
+/// `--device`'s values, with the help each one shows.
+impl ValueEnum for DeviceChoice {
+    fn value_variants<'a>() -> &'a [Self] {
+        &DeviceChoice::ALL
+    }
+
+    fn to_possible_value(&self) -> Option<PossibleValue> {
+        let help = match self {
+            DeviceChoice::Auto => "A hardware GPU adapter if one exists, else the native CPU backend",
+            DeviceChoice::Gpu => "A hardware GPU adapter; an error when only a software adapter exists",
+            DeviceChoice::Software => "wgpu's fallback adapter (Vulkan lavapipe): for testing the shaders",
+            DeviceChoice::Cpu => "The native CPU backend",
+        };
+        Some(PossibleValue::new(self.as_str()).help(help))
+    }
+}

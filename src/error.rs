@@ -140,7 +140,7 @@ pub enum Error {
     /// A key of a dataset file has a shape other than the schema's or the task's.
     #[error(
         "dataset `{}`: key `{key}` has shape {}, expected {expected} (is this a D4RL v2 file of that task?)",
-        path.display(), crate::data::d4rl::fmt_shape(got)
+        path.display(), fmt_shape(got)
     )]
     DatasetShape {
         /// The HDF5 file.
@@ -172,3 +172,11 @@ impl Error {
 
 /// Result with the library's error type.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// `(1000, 11)`-style text of a shape.
+pub fn fmt_shape(shape: &[usize]) -> String {
+    match shape {
+        [n] => format!("({n},)"),
+        _ => format!("({})", shape.iter().map(usize::to_string).collect::<Vec<_>>().join(", ")),
+    }
+}

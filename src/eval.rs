@@ -48,6 +48,7 @@ impl Target<'_> {
     fn open(&self) -> Result<(RelceConfig, Relce, u64, String)> {
         let (config, job, step) = Relce::open_run(self.dir, self.device, self.checkpoint)?;
         eprintln!("{}: the checkpoint at step {step}", self.dir.display());
+        job.device.announce();
         let suffix = if self.checkpoint == Choice::Newest { String::new() } else { format!("_step{step}") };
         Ok((config, job, step, suffix))
     }

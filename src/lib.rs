@@ -4,6 +4,9 @@
 //!
 //! Data flows one way: `cli` → pipeline → algorithms → `nn` layers → `compute` ops → backends.
 //! Nothing below `compute` knows about layers, and nothing in `compute` knows about RL.
+//! `unsafe` is denied everywhere but in the MuJoCo FFI (`env::ffi`).
+
+#![deny(unsafe_code)]
 
 pub mod algo;
 pub mod bench;

@@ -7,6 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::compute::BackendInfo;
 use crate::error::Result;
 use crate::run::names::{TOY_LOSS, TOY_SCORE};
 use crate::run::{
@@ -225,8 +226,16 @@ impl Checkpointable for Toy {
 
 /// Runs the toy job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
-    let system = SystemInfo { backend: "host".into(), adapter: "none (toy job)".into(), ..SystemInfo::default() };
+    let host = BackendInfo {
+        backend: "host".into(),
+        adapter: "none (toy job)".into(),
+        api: String::new(),
+        driver: String::new(),
+        software: false,
+    };
+    let system = SystemInfo { backend: host.backend.clone(), adapter: host.adapter.clone(), ..SystemInfo::default() };
     let (mut run, ckpt) = Run::<ToyConfig>::open(args, system, &[TOY_LOSS, TOY_SCORE])?;
+    crate::compute::announce(&host, None);
     let config = run.config().clone();
     let mut toy = match &ckpt {
         Some(c) => Toy::restore(&config, c)?,

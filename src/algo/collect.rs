@@ -610,6 +610,7 @@ pub fn run(args: &RunRequest) -> Result<()> {
     let config = run.config().clone();
     let task = config.task();
     let device = Device::new(config.run.device)?;
+    device.announce();
     let info = device.info();
     run.set_system(crate::run::SystemInfo {
         backend: info.backend.clone(),

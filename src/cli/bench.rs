@@ -180,7 +180,7 @@ fn print_record(record: &UpdateRecord, json: bool, unit: &str) -> anyhow::Result
 /// Opens the device, starting its kernel profile when asked.
 fn open_device(choice: DeviceChoice, profile: bool) -> anyhow::Result<Device> {
     let mut device = Device::new(choice)?;
-    eprintln!("device: {}", device.info());
+    device.announce();
     if profile {
         device.start_profile()?;
     }
@@ -281,7 +281,7 @@ fn relce_step(args: RelceStepArgs) -> anyhow::Result<ExitCode> {
 fn kernels(args: KernelsArgs) -> anyhow::Result<ExitCode> {
     let budget = positive_seconds(args.seconds)?;
     let mut device = Device::new(args.device)?;
-    eprintln!("device: {}", device.info());
+    device.announce();
     let records = bench::run_all(&mut device, &args.filter, budget)?;
     if args.json {
         for r in &records {

@@ -8,9 +8,9 @@ use std::process::ExitCode;
 use clap::{Args, Subcommand};
 use serde::Serialize;
 
-use crate::data::d4rl::fmt_shape;
 use crate::data::{DEFAULT_DATA_DIR, EpisodeStats, KeyInfo, LoadNotes, Metadata, RawDataset, Summary, resolve_path};
 use crate::env::Task;
+use crate::error::fmt_shape;
 
 /// `relce-gpu data …`
 #[derive(Debug, Args)]

@@ -37,7 +37,7 @@ pub fn run(args: SacArgs) -> anyhow::Result<ExitCode> {
         return Err(crate::Error::Input("--steps and --eval-every must be positive".into()).into());
     }
     let mut device = Device::new(args.device)?;
-    eprintln!("device: {}", device.info());
+    device.announce();
     let mut config = OnlineConfig::new(task, args.seed, args.steps);
     config.warmup_steps = args.warmup;
     config.eval_every = args.eval_every;

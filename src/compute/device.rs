@@ -103,13 +103,24 @@ pub struct BackendInfo {
     pub software: bool,
 }
 
+/// `cpu (native f32, …)`, `software (llvmpipe …, Vulkan, driver …)` or `gpu (NVIDIA …, Vulkan, driver …)`.
 impl fmt::Display for BackendInfo {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        if self.backend == "cpu" {
-            write!(f, "cpu ({})", self.adapter)
+        if self.backend == "wgpu" {
+            let kind = if self.software { "software" } else { "gpu" };
+            write!(f, "{kind} ({}, {}, driver {})", self.adapter, self.api, self.driver)
         } else {
-            write!(f, "wgpu {} adapter `{}`, driver `{}`", self.api, self.adapter, self.driver)
+            write!(f, "{} ({})", self.backend, self.adapter)
         }
+    }
+}
+
+/// Prints the device line every job starts with, on stderr: `device: <info>`, then, when `--device
+/// auto` fell back to the cpu backend, `device: auto fell back to the cpu backend: <why>`.
+pub fn announce(info: &BackendInfo, fallback: Option<&str>) {
+    eprintln!("device: {info}");
+    if let Some(why) = fallback {
+        eprintln!("device: auto fell back to the cpu backend: {why}");
     }
 }
 
@@ -148,6 +159,8 @@ pub struct Device {
     backend: Box<dyn Backend>,
     tensors: Vec<TensorInfo>,
     device_id: usize,
+    /// Why `DeviceChoice::Auto` opened the cpu backend (no usable hardware GPU adapter).
+    fallback: Option<String>,
 }
 
 impl fmt::Debug for Device {
@@ -161,21 +174,33 @@ static NEXT_DEVICE_ID: std::sync::atomic::AtomicUsize = std::sync::atomic::Atomi
 impl Device {
     /// Opens the device the user chose (see `DeviceChoice`).
     pub fn new(choice: DeviceChoice) -> Result<Device> {
+        let mut fallback = None;
         let backend: Box<dyn Backend> = match choice {
             DeviceChoice::Cpu => Box::new(super::cpu::CpuBackend::new()),
             DeviceChoice::Software => Box::new(super::wgpu_backend::WgpuBackend::new(true)?),
             DeviceChoice::Gpu => Box::new(super::wgpu_backend::WgpuBackend::new(false)?),
             DeviceChoice::Auto => match super::wgpu_backend::WgpuBackend::new(false) {
                 Ok(gpu) => Box::new(gpu),
-                Err(_) => Box::new(super::cpu::CpuBackend::new()),
+                Err(e) => {
+                    fallback = Some(match e {
+                        Error::Device(why) => why,
+                        other => other.to_string(),
+                    });
+                    Box::new(super::cpu::CpuBackend::new())
+                }
             },
         };
         let device_id = NEXT_DEVICE_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        Ok(Device { backend, tensors: Vec::new(), device_id })
+        Ok(Device { backend, tensors: Vec::new(), device_id, fallback })
     }
 
     pub fn info(&self) -> BackendInfo {
         self.backend.info()
+    }
+
+    /// Prints this device's line (see [`announce`]).
+    pub fn announce(&self) {
+        announce(&self.info(), self.fallback.as_deref());
     }
 
     fn new_tensor(&mut self, label: &str, shape: &[usize], dtype: DType) -> Result<Tensor> {

@@ -72,7 +72,7 @@ pub mod schedule;
 pub mod shaders;
 pub mod wgpu_backend;
 
-pub use device::{BackendInfo, DType, Device, DeviceChoice, Program, Tensor, TensorInfo};
+pub use device::{BackendInfo, DType, Device, DeviceChoice, Program, Tensor, TensorInfo, announce};
 pub use kernel::{Accumulate, Activation, BinaryOp, Distribution, Kernel, ReduceOp, UnaryOp};
 pub use ops::optim::AdamConfig;
 pub use program::ProgramBuilder;

@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use super::{Dataset, LoadNotes, MetaValue, Metadata, Table, build_next_observations, meta, select, task_from_name};
 use crate::env::Task;
-use crate::error::{Error, Result};
+use crate::error::{Error, Result, fmt_shape};
 
 /// One HDF5 dataset of a file: its full key, shape and dtype (numpy's names: `float32`, `bool`, …).
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -255,14 +255,6 @@ fn key_order(key: &str) -> (usize, String) {
 
 fn first<T>(values: hdf5::Result<Vec<T>>) -> Option<T> {
     values.ok().and_then(|v| v.into_iter().next())
-}
-
-/// `(1000, 11)`-style text of a shape.
-pub fn fmt_shape(shape: &[usize]) -> String {
-    match shape {
-        [n] => format!("({n},)"),
-        _ => format!("({})", shape.iter().map(usize::to_string).collect::<Vec<_>>().join(", ")),
-    }
 }
 
 fn check_vector_shape(path: &Path, key: &str, shape: &[usize], n: usize) -> Result<()> {

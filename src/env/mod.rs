@@ -14,6 +14,7 @@
 //! takes one, else `$RELCE_MODELS_DIR`, else this crate's `models/`.
 
 pub mod environment;
+#[allow(unsafe_code)]
 mod ffi;
 pub mod perturb;
 pub mod task;

@@ -492,6 +492,7 @@ pub fn run(args: &RunRequest) -> Result<()> {
     let config = run.config().clone();
     let task = config.task();
     let mut device = Device::new(config.run.device)?;
+    device.announce();
     let info = device.info();
     run.set_system(SystemInfo {
         backend: info.backend.clone(),

@@ -659,6 +659,7 @@ pub fn run(args: &RunRequest) -> Result<()> {
     let (mut run, ckpt) = Run::<RelceConfig>::open(args, SystemInfo::default(), &metrics)?;
     let config = run.config().clone();
     let device = Device::new(config.run.device)?;
+    device.announce();
     let info = device.info();
     run.set_system(SystemInfo {
         backend: info.backend.clone(),

@@ -280,8 +280,7 @@ fn relce_step(args: RelceStepArgs) -> anyhow::Result<ExitCode> {
 
 fn kernels(args: KernelsArgs) -> anyhow::Result<ExitCode> {
     let budget = positive_seconds(args.seconds)?;
-    let mut device = Device::new(args.device)?;
-    device.announce();
+    let mut device = open_device(args.device, false)?;
     let records = bench::run_all(&mut device, &args.filter, budget)?;
     if args.json {
         for r in &records {

@@ -175,6 +175,14 @@ impl Logs {
         Ok(Self { columns: columns.to_vec(), progress, metrics, eval, events })
     }
 
+    /// Writes `text` (markdown) under `tag` to the TensorBoard events at step 0, when they are written.
+    pub fn text(&mut self, wall_time: f64, tag: &str, text: &str) -> Result<()> {
+        match &mut self.events {
+            Some(events) => events.text(0, wall_time, tag, text),
+            None => Ok(()),
+        }
+    }
+
     /// Reopens the logs in `dir`, cut back to a checkpoint's `offsets`.
     pub fn reopen(dir: &Path, columns: &[Metric], offsets: &LogOffsets) -> Result<Self> {
         let mut progress = LogFile::reopen(dir.join(PROGRESS_CSV), offsets.progress)?;
@@ -301,6 +309,25 @@ fn remove_event_files(dir: &Path) -> Result<()> {
         std::fs::remove_file(&path).map_err(|e| Error::io("removing", &path, e))?;
     }
     Ok(())
+}
+
+/// The resolved config (`config.toml`'s text) as a markdown table of `|section.key|value|` rows
+/// (values as TOML), for TensorBoard's text plugin, as CleanRL logs its hyper-parameters.
+pub fn hyperparameter_table(resolved: &str) -> Result<String> {
+    fn rows(prefix: &str, table: &toml::Table, out: &mut String) {
+        for (key, value) in table {
+            let name = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+            match value {
+                toml::Value::Table(t) => rows(&name, t, out),
+                v => out.push_str(&format!("|{name}|{}|\n", v.to_string().replace('|', "\\|"))),
+            }
+        }
+    }
+    let table: toml::Table =
+        toml::from_str(resolved).map_err(|e| Error::Input(format!("the resolved config does not parse: {e}")))?;
+    let mut out = String::from("|param|value|\n|-|-|\n");
+    rows("", &table, &mut out);
+    Ok(out)
 }
 
 /// A number for CSV: Rust's shortest round-trip form; `NaN`, `inf`, `-inf` as pandas reads them.

@@ -257,8 +257,9 @@ impl<C: RunConfig> Run<C> {
             None => {
                 std::fs::create_dir_all(&dir).map_err(|e| Error::io("creating directory", &dir, e))?;
                 dir::write_atomic(&dir.join(CONFIG_FILE), &resolved)?;
-                let logs =
+                let mut logs =
                     Logs::create(&dir, &columns, section.tensorboard.then(|| (clock.wall_time(0), host.as_str())))?;
+                logs.text(clock.wall_time(0), "hyperparameters", &log::hyperparameter_table(&resolved)?)?;
                 let meta = Meta {
                     relce_gpu_version: env!("CARGO_PKG_VERSION").to_string(),
                     git_commit: dir::GIT_COMMIT.to_string(),

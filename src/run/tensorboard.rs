@@ -1,11 +1,16 @@
-//! TensorBoard event files (`events.out.tfevents.*`) holding scalar summaries, written without
-//! TensorFlow or protobuf crates: TFRecord framing (length, masked CRC-32C of the length, data, masked
-//! CRC-32C of the data) around hand-encoded `Event`/`Summary` protobuf messages. Only what the run
-//! logger needs: the `file_version` header event and one event per log step with many scalars.
+//! TensorBoard event files (`events.out.tfevents.*`) holding scalar and text summaries, written
+//! without TensorFlow or protobuf crates: TFRecord framing (length, masked CRC-32C of the length, data,
+//! masked CRC-32C of the data) around hand-encoded `Event`/`Summary` protobuf messages. Only what the
+//! run logger needs: the `file_version` header event, one event per log step with many scalars, and
+//! text (the run's hyper-parameters as a markdown table, shown by TensorBoard's text plugin).
 //!
-//! Field numbers (tensorflow/core/util/event.proto, framework/summary.proto):
-//! `Event { double wall_time = 1; int64 step = 2; string file_version = 3; Summary summary = 5; }`,
-//! `Summary { repeated Value value = 1; }`, `Value { string tag = 1; float simple_value = 2; }`.
+//! Field numbers (tensorflow/core/util/event.proto, framework/summary.proto, tensor.proto,
+//! tensor_shape.proto): `Event { double wall_time = 1; int64 step = 2; string file_version = 3;
+//! Summary summary = 5; }`, `Summary { repeated Value value = 1; }`, `Value { string tag = 1; float
+//! simple_value = 2; TensorProto tensor = 8; SummaryMetadata metadata = 9; }`, `SummaryMetadata {
+//! PluginData plugin_data = 1; }`, `PluginData { string plugin_name = 1; }`, `TensorProto { DataType
+//! dtype = 1; TensorShapeProto tensor_shape = 2; repeated bytes string_val = 8; }` (`DT_STRING` = 7),
+//! `TensorShapeProto { repeated Dim dim = 2; }`, `Dim { int64 size = 1; }`.
 
 use std::fs::{File, OpenOptions};
 use std::io::Write;
@@ -68,6 +73,12 @@ impl EventWriter {
         self.write_event(&encode_event(wall_time, step, EventWhat::Scalars(values)))
     }
 
+    /// Writes one event holding `text` (markdown) under `tag`, as TensorBoard's text plugin reads it
+    /// (`tag` gets the plugin's `/text_summary` suffix, as PyTorch's `add_text` does).
+    pub fn text(&mut self, step: i64, wall_time: f64, tag: &str, text: &str) -> Result<()> {
+        self.write_event(&encode_event(wall_time, step, EventWhat::Text(tag, text)))
+    }
+
     /// Flushes file data to the disk.
     pub fn sync(&self) -> Result<()> {
         self.file.sync_data().map_err(|e| Error::io("syncing", &self.path, e))
@@ -84,6 +95,7 @@ impl EventWriter {
 enum EventWhat<'a> {
     FileVersion(&'a str),
     Scalars(&'a [(&'a str, f32)]),
+    Text(&'a str, &'a str),
 }
 
 fn encode_event(wall_time: f64, step: i64, what: EventWhat<'_>) -> Vec<u8> {
@@ -103,6 +115,27 @@ fn encode_event(wall_time: f64, step: i64, what: EventWhat<'_>) -> Vec<u8> {
                 v.extend_from_slice(&value.to_le_bytes());
                 bytes_field(&mut summary, 1, &v);
             }
+            bytes_field(&mut out, 5, &summary);
+        }
+        EventWhat::Text(tag, text) => {
+            let mut plugin = Vec::new();
+            bytes_field(&mut plugin, 1, b"text");
+            let mut metadata = Vec::new();
+            bytes_field(&mut metadata, 1, &plugin);
+            let mut dim = Vec::new();
+            dim.push(0x08); // Dim field 1 (size), varint
+            varint(&mut dim, 1);
+            let mut shape = Vec::new();
+            bytes_field(&mut shape, 2, &dim);
+            let mut tensor = vec![0x08, 7]; // field 1 (dtype), varint: DT_STRING
+            bytes_field(&mut tensor, 2, &shape);
+            bytes_field(&mut tensor, 8, text.as_bytes());
+            let mut v = Vec::new();
+            bytes_field(&mut v, 1, format!("{tag}/text_summary").as_bytes());
+            bytes_field(&mut v, 8, &tensor);
+            bytes_field(&mut v, 9, &metadata);
+            let mut summary = Vec::new();
+            bytes_field(&mut summary, 1, &v);
             bytes_field(&mut out, 5, &summary);
         }
     }

@@ -7,7 +7,7 @@ use std::process::Command;
 
 use relce_gpu::run::tensorboard::EventWriter;
 
-use super::{assert_exit, event_file, python_with_tensorboard, run_toy, scratch, toy_config};
+use super::{assert_exit, event_file, python_with_tensorboard, run_toy, scratch, stderr, toy_config};
 
 /// The schema users' scripts rely on; changing it is a breaking change.
 const PROGRESS_HEADER: &str = "step,epoch,wall_time,losses/toy,charts/toy_score,perf/steps_per_sec";
@@ -135,4 +135,55 @@ fn tensorboard_reads_back_a_run_with_the_csv_values() {
         assert_eq!(have, want, "tag {tag}");
     }
     assert_eq!(got.len(), header.len() - 3, "no other tags: {:?}", got.keys());
+}
+
+/// Reads the text summaries of the event files in `dir` with TensorBoard's EventAccumulator:
+/// tag → (plugin name, the texts in step order).
+fn read_texts_with_tensorboard(dir: &Path) -> BTreeMap<String, (String, Vec<String>)> {
+    let python = python_with_tensorboard();
+    let script = r#"
+import json, sys
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+ea = EventAccumulator(sys.argv[1], size_guidance={"tensors": 0})
+ea.Reload()
+print(json.dumps({t: [ea.SummaryMetadata(t).plugin_data.plugin_name,
+                      [v.decode() for e in ea.Tensors(t) for v in e.tensor_proto.string_val]]
+                  for t in ea.Tags()["tensors"]}))
+"#;
+    let out = Command::new(python).args(["-c", script]).arg(dir).output().unwrap();
+    assert!(out.status.success(), "EventAccumulator failed: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn tensorboard_reads_back_a_text_summary() {
+    let dir = scratch("tb-text");
+    let mut w = EventWriter::create(&dir, 1_700_000_000.0, "testhost").unwrap();
+    w.text(0, 1_700_000_000.5, "notes", "|a|b|\n|-|-|\n|x|ünï|\n").unwrap();
+    drop(w);
+    let got = read_texts_with_tensorboard(&dir);
+    assert_eq!(got.len(), 1, "{got:?}");
+    assert_eq!(got["notes/text_summary"], ("text".to_string(), vec!["|a|b|\n|-|-|\n|x|ünï|\n".to_string()]));
+}
+
+#[test]
+fn a_run_logs_its_resolved_hyperparameters_as_tensorboard_text() {
+    let root = scratch("tb-hparams");
+    let cfg = toy_config(&root, "");
+    let dir = root.join("run");
+    let out = run_toy(&cfg, &dir, &["--set", "toy.lr=0.125"]);
+    assert_exit(&out, 0);
+    let device: Vec<String> = stderr(&out).lines().filter(|l| l.starts_with("device: ")).map(str::to_string).collect();
+    assert_eq!(device, ["device: host (none (toy job))"], "the toy job's device line");
+    let got = read_texts_with_tensorboard(&dir);
+    let (plugin, texts) = &got["hyperparameters/text_summary"];
+    assert_eq!(plugin, "text");
+    assert_eq!(texts.len(), 1, "written once, at the start: {texts:?}");
+    let table = &texts[0];
+    assert!(table.starts_with("|param|value|\n|-|-|\n"), "{table}");
+    for row in ["|run.seed|7|", "|run.task|\"toy\"|", "|toy.lr|0.125|", "|toy.steps|120|"] {
+        assert!(table.lines().any(|l| l == row), "no row `{row}` in\n{table}");
+    }
+    let run_dir = format!("|run.run_dir|\"{}\"|", dir.display());
+    assert!(table.lines().any(|l| l == run_dir), "the resolved run directory: {table}");
 }

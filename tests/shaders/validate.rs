@@ -163,3 +163,49 @@ fn gpu_choice_without_hardware_is_a_clear_error() {
         Err(other) => panic!("expected Error::Device, got {other}"),
     }
 }
+
+/// `relce-gpu bench kernels` on one small case with `--device choice` (and `env`): its stderr.
+fn device_lines(choice: &str, env: &[(&str, &str)]) -> Vec<String> {
+    let out = crate::runs::bin()
+        .args(["bench", "kernels", "--filter", "dispatch", "--seconds", "0.01", "--device", choice])
+        .envs(env.iter().copied())
+        .output()
+        .expect("should start relce-gpu");
+    crate::runs::assert_exit(&out, 0);
+    crate::runs::stderr(&out).lines().filter(|l| l.starts_with("device: ")).map(str::to_string).collect()
+}
+
+#[test]
+fn jobs_print_the_device_they_run_on() {
+    let cpu = device_lines("cpu", &[]);
+    assert_eq!(cpu.len(), 1, "{cpu:?}");
+    assert!(cpu[0].starts_with("device: cpu (native f32, faer gemm on "), "{cpu:?}");
+    if super::open(DeviceChoice::Software).is_some() {
+        let sw = device_lines("software", &[]);
+        assert_eq!(sw.len(), 1, "{sw:?}");
+        assert!(sw[0].starts_with("device: software (llvmpipe"), "{sw:?}");
+        assert!(sw[0].contains(", Vulkan, driver "), "{sw:?}");
+    }
+}
+
+#[test]
+fn auto_says_why_it_fell_back_to_the_cpu_backend() {
+    // No Vulkan driver at all: the loader finds no ICD.
+    let none = device_lines(
+        "auto",
+        &[("VK_ICD_FILENAMES", "/nonexistent/icd.json"), ("VK_DRIVER_FILES", "/nonexistent/icd.json")],
+    );
+    assert_eq!(none.len(), 2, "{none:?}");
+    assert!(none[0].starts_with("device: cpu ("), "{none:?}");
+    assert!(none[1].starts_with("device: auto fell back to the cpu backend: no GPU adapter found"), "{none:?}");
+    // This machine: a hardware GPU, or the fallback naming the software adapter it found.
+    let here = device_lines("auto", &[]);
+    match here.as_slice() {
+        [gpu] => assert!(gpu.starts_with("device: gpu ("), "{here:?}"),
+        [cpu, why] => {
+            assert!(cpu.starts_with("device: cpu ("), "{here:?}");
+            assert!(why.starts_with("device: auto fell back to the cpu backend: no "), "{here:?}");
+        }
+        _ => panic!("expected one or two device lines: {here:?}"),
+    }
+}

@@ -7,10 +7,11 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::compute::BackendInfo;
 use crate::error::Result;
 use crate::run::names::{TOY_LOSS, TOY_SCORE};
 use crate::run::{
-    Checkpoint, Checkpointable, EvalEpisode, Run, RunArgs, RunConfig, RunSection, Snapshot, SystemInfo, Validator,
+    Checkpoint, Checkpointable, EvalEpisode, Run, RunConfig, RunRequest, RunSection, Snapshot, SystemInfo, Validator,
 };
 
 /// The toy job's config: `[run]` plus `[toy]`.
@@ -224,9 +225,17 @@ impl Checkpointable for Toy {
 }
 
 /// Runs the toy job to completion (or until a signal or divergence stops it).
-pub fn run(args: &RunArgs) -> Result<()> {
-    let system = SystemInfo { backend: "host".into(), adapter: "none (toy job)".into(), ..SystemInfo::default() };
+pub fn run(args: &RunRequest) -> Result<()> {
+    let host = BackendInfo {
+        backend: "host".into(),
+        adapter: "none (toy job)".into(),
+        api: String::new(),
+        driver: String::new(),
+        software: false,
+    };
+    let system = SystemInfo { backend: host.backend.clone(), adapter: host.adapter.clone(), ..SystemInfo::default() };
     let (mut run, ckpt) = Run::<ToyConfig>::open(args, system, &[TOY_LOSS, TOY_SCORE])?;
+    crate::compute::announce(&host, None);
     let config = run.config().clone();
     let mut toy = match &ckpt {
         Some(c) => Toy::restore(&config, c)?,

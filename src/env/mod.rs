@@ -14,6 +14,7 @@
 //! takes one, else `$RELCE_MODELS_DIR`, else this crate's `models/`.
 
 pub mod environment;
+#[allow(unsafe_code)]
 mod ffi;
 pub mod perturb;
 pub mod task;
@@ -23,7 +24,9 @@ pub mod vec_env;
 use std::path::{Path, PathBuf};
 
 pub use crate::compute::rng::HostStream;
-pub use environment::{ENV_STREAM_BASE, Env, EnvRngState, EpisodeSummary, Step, StepInfo, load_task_model};
+pub use environment::{
+    ENV_STREAM_BASE, Env, EnvRngState, EpisodeSummary, POLICY_STREAM, Step, StepInfo, load_task_model,
+};
 pub use ffi::{
     Integrator, MUJOCO_INCLUDE_DIR, MUJOCO_VERSION, Model, Simulation, StructLayout, c_layout, mujoco_version,
 };

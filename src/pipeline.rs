@@ -24,7 +24,7 @@ use crate::algo::relce::RelceConfig;
 use crate::error::{Error, Result};
 use crate::run::config::{self, ConfigSource, Override};
 use crate::run::dir::{CONFIG_FILE, write_atomic};
-use crate::run::{DeviceChoice, OverrideArgs, RunArgs, RunConfig};
+use crate::run::{DeviceChoice, OverrideArgs, RunArgs, RunConfig, RunSection};
 
 /// The stages, in order.
 pub const STAGES: [&str; 3] = ["dataset", "offline", "relce"];
@@ -41,30 +41,41 @@ pub struct TrainConfig {
     pub relce: Stage,
 }
 
-/// `[run]` of a pipeline: what every stage shares.
+/// `[run]` of a pipeline: what every stage shares. `task` and `algo` are required.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct PipelineRun {
     /// The task, e.g. `hopper-medium-replay` (the dataset the offline agent learns from).
     pub task: String,
     /// Must be `train`.
     pub algo: String,
     /// Master seed of every stage (unitless).
-    #[serde(default)]
     pub seed: u64,
     /// Device of every stage: `auto`, `gpu`, `software` or `cpu`.
-    #[serde(default)]
     pub device: DeviceChoice,
     /// Where existing datasets are looked for (path).
-    #[serde(default = "config::default_data_dir")]
     pub data_dir: PathBuf,
     /// Parent of the default pipeline directory (path).
-    #[serde(default = "config::default_runs_root")]
     pub runs_root: PathBuf,
     /// The pipeline directory (path); empty: `<runs_root>/<task>__train__s<seed>`, the same for every
     /// invocation so that finished stages are found again.
-    #[serde(default)]
     pub run_dir: PathBuf,
+}
+
+impl Default for PipelineRun {
+    /// The defaults of a job's `[run]`.
+    fn default() -> Self {
+        let run = RunSection::default();
+        PipelineRun {
+            task: run.task,
+            algo: run.algo,
+            seed: run.seed,
+            device: run.device,
+            data_dir: run.data_dir,
+            runs_root: run.runs_root,
+            run_dir: run.run_dir,
+        }
+    }
 }
 
 /// A stage: a base config file (relative to the pipeline config) and overrides on it.

@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 use crate::error::Result;
 use crate::run::names::{TOY_LOSS, TOY_SCORE};
 use crate::run::{
-    Checkpoint, Checkpointable, EvalEpisode, Run, RunArgs, RunConfig, RunSection, Snapshot, SystemInfo, Validator,
+    Checkpoint, Checkpointable, EvalEpisode, Run, RunArgs, RunConfig, RunSection, Section, Snapshot, SystemInfo,
+    Validate, Validator,
 };
 
 /// The toy job's config: `[run]` plus `[toy]`.
@@ -26,65 +27,50 @@ pub struct ToyConfig {
 
 /// `[toy]`: the toy job's settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct ToySection {
     /// Number of steps (steps, ≥ 1).
-    #[serde(default = "default_steps")]
     pub steps: u64,
     /// Length of the weight vector (elements, 1..=1048576).
-    #[serde(default = "default_dim")]
     pub dim: usize,
     /// Learning rate (unitless, in (0, 100]; above ~2 the job diverges, which tests use).
-    #[serde(default = "default_lr")]
     pub lr: f64,
     /// Scale of the uniform gradient noise (unitless, in [0, 10]).
-    #[serde(default = "default_noise")]
     pub noise: f64,
     /// Steps between evaluations (steps, ≥ 1).
-    #[serde(default = "default_eval_interval")]
     pub eval_interval: u64,
     /// Episodes per evaluation (count, 1..=1000).
-    #[serde(default = "default_eval_episodes")]
     pub eval_episodes: u64,
     /// Length of the large buffer checkpointed with `run.checkpoint_buffers` (f32 elements, ≤ 2^28).
-    #[serde(default)]
     pub buffer_len: usize,
     /// Sleep after each step, to give tests time to send signals (milliseconds).
-    #[serde(default)]
     pub step_sleep_ms: u64,
-}
-
-fn default_steps() -> u64 {
-    200
-}
-fn default_dim() -> usize {
-    8
-}
-fn default_lr() -> f64 {
-    0.1
-}
-fn default_noise() -> f64 {
-    0.1
-}
-fn default_eval_interval() -> u64 {
-    50
-}
-fn default_eval_episodes() -> u64 {
-    2
 }
 
 impl Default for ToySection {
     fn default() -> Self {
         Self {
-            steps: default_steps(),
-            dim: default_dim(),
-            lr: default_lr(),
-            noise: default_noise(),
-            eval_interval: default_eval_interval(),
-            eval_episodes: default_eval_episodes(),
+            steps: 200,
+            dim: 8,
+            lr: 0.1,
+            noise: 0.1,
+            eval_interval: 50,
+            eval_episodes: 2,
             buffer_len: 0,
             step_sleep_ms: 0,
         }
+    }
+}
+
+impl Validate for ToySection {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        v.rule("steps", self.steps >= 1, "expected ≥ 1 step");
+        v.in_range("dim", self.dim, 1, 1 << 20);
+        v.in_range_open_low("lr", self.lr, 0.0, 100.0);
+        v.in_range("noise", self.noise, 0.0, 10.0);
+        v.rule("eval_interval", self.eval_interval >= 1, "expected ≥ 1 step");
+        v.in_range("eval_episodes", self.eval_episodes, 1, 1000);
+        v.in_range("buffer_len", self.buffer_len, 0, 1 << 28);
     }
 }
 
@@ -96,14 +82,7 @@ impl RunConfig for ToyConfig {
         &mut self.run
     }
     fn validate(&self, v: &mut Validator<'_>) {
-        let t = &self.toy;
-        v.rule("toy.steps", t.steps >= 1, "expected ≥ 1 step");
-        v.in_range("toy.dim", t.dim, 1, 1 << 20);
-        v.in_range_open_low("toy.lr", t.lr, 0.0, 100.0);
-        v.in_range("toy.noise", t.noise, 0.0, 10.0);
-        v.rule("toy.eval_interval", t.eval_interval >= 1, "expected ≥ 1 step");
-        v.in_range("toy.eval_episodes", t.eval_episodes, 1, 1000);
-        v.in_range("toy.buffer_len", t.buffer_len, 0, 1 << 28);
+        v.section("toy", &self.toy);
     }
 }
 

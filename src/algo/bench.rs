@@ -119,7 +119,7 @@ pub fn relce_step(
     let (obs, act) = (task.obs_dim(), task.act_dim());
     let offline_config = SacConfig { hidden: offline_hidden, ..SacConfig::new(obs, act) };
     let offline = ResidualAgent::offline_actor(device, &offline_config)?;
-    let (batch, hidden) = (encoder.batch, residual.sac.hidden.clone());
+    let (batch, hidden) = (encoder.batch, residual.hidden.clone());
     let c = encoder.clone();
     let encoder = ContextEncoder::new(device, "bench.encoder", encoder, vec![0.0; obs], vec![1.0; obs], 0)?;
     let mut agent = ResidualAgent::new(device, residual, offline, encoder, 0)?;

@@ -19,6 +19,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+use crate::algo::Dims;
 use crate::algo::evaluation::eval_rows;
 use crate::algo::replay::Transitions;
 use crate::algo::sac::SacConfig;
@@ -32,7 +33,9 @@ use crate::error::{Error, Result};
 use crate::run::names::{
     ALPHA, EPISODE_LENGTH, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR, LOSS_CRITIC, NORMALIZED_RETURN, Q_MEAN,
 };
-use crate::run::{Checkpoint, Checkpointable, Run, RunArgs, RunConfig, RunSection, Snapshot, Validator};
+use crate::run::{
+    Checkpoint, Checkpointable, Run, RunArgs, RunConfig, RunSection, Section, Snapshot, Validate, Validator,
+};
 
 /// The collection job's config: `[run]`, `[collect]` and `[sac]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -46,7 +49,7 @@ pub struct CollectConfig {
     pub collect: CollectSection,
     /// The behaviour agent.
     #[serde(default)]
-    pub sac: SacSection,
+    pub sac: SacConfig,
 }
 
 /// The dataset kinds, in the order they are written.
@@ -54,180 +57,64 @@ pub const KINDS: [&str; 5] = ["random", "replay", "medium-replay", "medium", "ex
 
 /// `[collect]`: which datasets, how large, and the training budget of the behaviour agent.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct CollectSection {
     /// Datasets to write, from `random`, `medium`, `medium-replay`, `expert`, `replay`.
-    #[serde(default = "default_datasets")]
     pub datasets: Vec<String>,
     /// Dataset base name (files `<data_dir>/<name>-<kind>.hdf5`); empty: `run.task`.
-    #[serde(default)]
     pub name: String,
     /// Environment steps SAC trains for (steps, ≥ 1; not used when only `random` is collected).
-    #[serde(default = "default_train_steps")]
     pub train_steps: u64,
     /// Steps of uniform random actions before SAC acts and learns (steps).
-    #[serde(default = "default_warmup_steps")]
     pub warmup_steps: u64,
     /// Transitions of each rollout dataset: random, medium, expert (count, ≥ 1).
-    #[serde(default = "default_transitions")]
     pub transitions: u64,
     /// Environment steps between evaluations, each keeping a copy of the actor (steps, ≥ 1).
-    #[serde(default = "default_eval_interval")]
     pub eval_interval: u64,
     /// Deterministic episodes per evaluation (count, 1..=100).
-    #[serde(default = "default_eval_episodes")]
     pub eval_episodes: u64,
     /// The medium policy's target score as a fraction of the final policy's normalised score (in (0, 1)).
-    #[serde(default = "default_medium_fraction")]
     pub medium_fraction: f64,
     /// Environments stepped together in rollouts (count, 1..=256).
-    #[serde(default = "default_rollout_envs")]
     pub rollout_envs: usize,
     /// Replace dataset files that already exist (bool).
-    #[serde(default)]
     pub overwrite: bool,
-}
-
-fn default_datasets() -> Vec<String> {
-    ["random", "medium", "medium-replay", "expert"].map(String::from).to_vec()
-}
-fn default_train_steps() -> u64 {
-    1_000_000
-}
-fn default_warmup_steps() -> u64 {
-    5_000
-}
-fn default_transitions() -> u64 {
-    1_000_000
-}
-fn default_eval_interval() -> u64 {
-    10_000
-}
-fn default_eval_episodes() -> u64 {
-    10
-}
-fn default_medium_fraction() -> f64 {
-    1.0 / 3.0
-}
-fn default_rollout_envs() -> usize {
-    10
 }
 
 impl Default for CollectSection {
     fn default() -> Self {
         CollectSection {
-            datasets: default_datasets(),
+            datasets: ["random", "medium", "medium-replay", "expert"].map(String::from).to_vec(),
             name: String::new(),
-            train_steps: default_train_steps(),
-            warmup_steps: default_warmup_steps(),
-            transitions: default_transitions(),
-            eval_interval: default_eval_interval(),
-            eval_episodes: default_eval_episodes(),
-            medium_fraction: default_medium_fraction(),
-            rollout_envs: default_rollout_envs(),
+            train_steps: 1_000_000,
+            warmup_steps: 5_000,
+            transitions: 1_000_000,
+            eval_interval: 10_000,
+            eval_episodes: 10,
+            medium_fraction: 1.0 / 3.0,
+            rollout_envs: 10,
             overwrite: false,
         }
     }
 }
 
-/// `[sac]`: the SAC agent's hyper-parameters (SPEC defaults).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct SacSection {
-    /// Hidden widths of actor and critics (units).
-    #[serde(default = "default_hidden")]
-    pub hidden: Vec<usize>,
-    /// Minibatch rows per update (rows, 1..=65536).
-    #[serde(default = "default_batch")]
-    pub batch: usize,
-    /// Discount (in (0, 1]).
-    #[serde(default = "default_gamma")]
-    pub gamma: f32,
-    /// Polyak rate of the target critics (in (0, 1]).
-    #[serde(default = "default_tau")]
-    pub tau: f32,
-    /// Adam learning rates (> 0).
-    #[serde(default = "default_lr")]
-    pub actor_lr: f32,
-    #[serde(default = "default_lr")]
-    pub critic_lr: f32,
-    #[serde(default = "default_lr")]
-    pub alpha_lr: f32,
-    /// Gradient updates per environment step (count, 1..=100).
-    #[serde(default = "default_updates_per_step")]
-    pub updates_per_step: usize,
-    /// Replay buffer capacity (transitions, ≥ batch).
-    #[serde(default = "default_buffer_capacity")]
-    pub buffer_capacity: usize,
-}
-
-fn default_hidden() -> Vec<usize> {
-    vec![256, 256]
-}
-fn default_batch() -> usize {
-    256
-}
-fn default_gamma() -> f32 {
-    0.99
-}
-fn default_tau() -> f32 {
-    0.005
-}
-fn default_lr() -> f32 {
-    3e-4
-}
-fn default_updates_per_step() -> usize {
-    1
-}
-fn default_buffer_capacity() -> usize {
-    1_000_000
-}
-
-impl Default for SacSection {
-    fn default() -> Self {
-        SacSection {
-            hidden: default_hidden(),
-            batch: default_batch(),
-            gamma: default_gamma(),
-            tau: default_tau(),
-            actor_lr: default_lr(),
-            critic_lr: default_lr(),
-            alpha_lr: default_lr(),
-            updates_per_step: default_updates_per_step(),
-            buffer_capacity: default_buffer_capacity(),
-        }
-    }
-}
-
-impl SacSection {
-    /// The agent's config for `task`.
-    pub fn config(&self, task: Task) -> SacConfig {
-        let mut c = SacConfig::new(task.obs_dim(), task.act_dim());
-        c.hidden = self.hidden.clone();
-        c.batch = self.batch;
-        c.gamma = self.gamma;
-        c.tau = self.tau;
-        c.actor_lr = self.actor_lr;
-        c.critic_lr = self.critic_lr;
-        c.alpha_lr = self.alpha_lr;
-        c.buffer_capacity = self.buffer_capacity;
-        c
-    }
-
-    /// The rules of `[sac]`, shared by every config that has this section.
-    pub fn validate(&self, v: &mut Validator<'_>) {
-        let widths_ok = !self.hidden.is_empty() && self.hidden.iter().all(|&w| (1..=8192).contains(&w));
-        v.rule("sac.hidden", widths_ok, "expected a non-empty list of widths in 1..=8192");
-        v.in_range("sac.batch", self.batch, 1, 65536);
-        v.in_range_open_low("sac.gamma", f64::from(self.gamma), 0.0, 1.0);
-        v.in_range_open_low("sac.tau", f64::from(self.tau), 0.0, 1.0);
-        for (key, lr) in
-            [("sac.actor_lr", self.actor_lr), ("sac.critic_lr", self.critic_lr), ("sac.alpha_lr", self.alpha_lr)]
-        {
-            v.in_range_open_low(key, f64::from(lr), 0.0, 1.0);
-        }
-        v.in_range("sac.updates_per_step", self.updates_per_step, 1, 100);
-        v.rule("sac.buffer_capacity", self.buffer_capacity >= self.batch, "expected ≥ sac.batch transitions");
+impl Validate for CollectSection {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        let known = self.datasets.iter().all(|d| KINDS.contains(&d.as_str()));
+        v.rule(
+            "datasets",
+            known && !self.datasets.is_empty(),
+            "expected kinds from random, medium, medium-replay, expert, replay",
+        );
+        let name_ok = self.name.chars().all(|ch| ch.is_ascii_alphanumeric() || "._-".contains(ch));
+        v.rule("name", name_ok, "expected letters, digits, `.`, `_`, `-`");
+        v.rule("train_steps", self.train_steps >= 1, "expected ≥ 1 step");
+        v.rule("transitions", self.transitions >= 1, "expected ≥ 1 transition");
+        v.rule("eval_interval", self.eval_interval >= 1, "expected ≥ 1 step");
+        v.in_range("eval_episodes", self.eval_episodes, 1, 100);
+        let fraction_ok = self.medium_fraction > 0.0 && self.medium_fraction < 1.0;
+        v.rule("medium_fraction", fraction_ok, "expected a fraction in (0, 1)");
+        v.in_range("rollout_envs", self.rollout_envs, 1, 256);
     }
 }
 
@@ -239,30 +126,15 @@ impl RunConfig for CollectConfig {
         &mut self.run
     }
     fn validate(&self, v: &mut Validator<'_>) {
-        let c = &self.collect;
         let task = self.run.task.parse::<Task>();
         v.rule("run.task", task.is_ok(), "expected an environment: hopper, walker2d, halfcheetah or invertedpendulum");
-        let known = c.datasets.iter().all(|d| KINDS.contains(&d.as_str()));
-        v.rule(
-            "collect.datasets",
-            known && !c.datasets.is_empty(),
-            "expected kinds from random, medium, medium-replay, expert, replay",
-        );
-        let name_ok = c.name.chars().all(|ch| ch.is_ascii_alphanumeric() || "._-".contains(ch));
-        v.rule("collect.name", name_ok, "expected letters, digits, `.`, `_`, `-`");
-        v.rule("collect.train_steps", c.train_steps >= 1, "expected ≥ 1 step");
-        v.rule("collect.transitions", c.transitions >= 1, "expected ≥ 1 transition");
-        v.rule("collect.eval_interval", c.eval_interval >= 1, "expected ≥ 1 step");
-        v.in_range("collect.eval_episodes", c.eval_episodes, 1, 100);
-        let fraction_ok = c.medium_fraction > 0.0 && c.medium_fraction < 1.0;
-        v.rule("collect.medium_fraction", fraction_ok, "expected a fraction in (0, 1)");
-        v.in_range("collect.rollout_envs", c.rollout_envs, 1, 256);
+        v.section("collect", &self.collect);
         v.rule(
             "run.checkpoint_buffers",
             self.run.checkpoint_buffers,
             "collection resumes from its recorded transitions: keep checkpoint_buffers = true",
         );
-        self.sac.validate(v);
+        v.section("sac", &self.sac);
     }
 }
 
@@ -294,10 +166,9 @@ impl CollectConfig {
         let task = self.task();
         let mut c = OnlineConfig::new(task, self.run.seed, self.collect.train_steps as usize);
         c.warmup_steps = self.collect.warmup_steps as usize;
-        c.updates_per_step = self.sac.updates_per_step;
         c.eval_every = self.collect.eval_interval as usize;
         c.eval_episodes = self.collect.eval_episodes as usize;
-        c.sac = self.sac.config(task);
+        c.sac = self.sac.clone().with_dims(Dims::of(task));
         c
     }
 }

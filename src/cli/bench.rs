@@ -277,7 +277,7 @@ fn relce_step(args: RelceStepArgs) -> anyhow::Result<ExitCode> {
     let mut device = open_device(args.device, args.profile)?;
     let (o, a) = (task.obs_dim(), task.act_dim());
     let encoder = crate::algo::relce::encoder::EncoderConfig::new(o, a);
-    let residual = crate::algo::relce::residual::ResidualConfig::new(o, a, encoder.latent_dim);
+    let residual = crate::algo::relce::residual::ResidualConfig::default();
     let offline_hidden = crate::algo::combo::ComboConfig::new(o, a).hidden;
     let record = crate::algo::bench::relce_step(&mut device, task, (encoder, residual, offline_hidden), budget)?;
     print_record(&record, args.json, "step")?;

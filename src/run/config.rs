@@ -24,9 +24,10 @@ pub trait RunConfig: Serialize + DeserializeOwned {
     fn run(&self) -> &RunSection;
     /// The common `[run]` section, mutable (the run machinery fills in the chosen run directory).
     fn run_mut(&mut self) -> &mut RunSection;
-    /// Cross-field and range rules that serde's types cannot express, reported through `v`
-    /// (e.g. `v.rule("dynamics.n_elites", n_elites <= n_ensemble, "must be ≤ dynamics.n_ensemble")`).
-    /// The `[run]` section's own rules are checked before this is called.
+    /// Cross-field and range rules that serde's types cannot express, reported through `v`: each
+    /// section's own rules via [`Validator::section`] (its type implements [`Validate`]), rules that
+    /// span sections via [`Validator::rule`]. The `[run]` section's own rules are checked before
+    /// this is called.
     fn validate(&self, v: &mut Validator<'_>) {
         let _ = v;
     }
@@ -34,83 +35,95 @@ pub trait RunConfig: Serialize + DeserializeOwned {
 
 /// The `[run]` section every run has: what runs, where its files go, and how often it logs and
 /// checkpoints. Steps are the job's global step (gradient steps for offline training, environment
-/// steps for online training and collection).
+/// steps for online training and collection). `task` and `algo` are required (see [`resolve`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct RunSection {
     /// Task name, e.g. `hopper-medium-v2`; part of the run directory's name. Letters, digits, `.`, `_`, `-`.
     pub task: String,
     /// Algorithm, e.g. `combo`; selects which config type the rest of the file is read as.
     pub algo: String,
     /// Master seed (unitless); every RNG stream of the run is derived from it.
-    #[serde(default)]
     pub seed: u64,
     /// Device: `auto`, `gpu`, `software` or `cpu`.
-    #[serde(default)]
     pub device: DeviceChoice,
     /// Directory holding datasets (path, relative to the working directory).
-    #[serde(default = "default_data_dir")]
     pub data_dir: PathBuf,
     /// Parent directory of automatically named run directories (path).
-    #[serde(default = "default_runs_root")]
     pub runs_root: PathBuf,
     /// The exact run directory (path); empty: `<runs_root>/<task>__<algo>__s<seed>__<YYYYmmdd-HHMMSS>`.
-    #[serde(default)]
     pub run_dir: PathBuf,
     /// Steps between two rows of progress.csv / metrics.jsonl / TensorBoard (steps, ≥ 1).
-    #[serde(default = "default_log_interval")]
     pub log_interval: u64,
     /// Steps between two checkpoints (steps; 0: only at the end and on a signal).
-    #[serde(default = "default_checkpoint_interval")]
     pub checkpoint_interval: u64,
     /// How many of the newest checkpoints to keep, besides the best by evaluation score (count, ≥ 1).
-    #[serde(default = "default_keep_last")]
     pub keep_last: usize,
     /// Also checkpoint the large buffers (replay, trajectories), so a resume continues exactly (bool).
-    #[serde(default = "default_true")]
     pub checkpoint_buffers: bool,
     /// Write TensorBoard event files (bool).
-    #[serde(default = "default_true")]
     pub tensorboard: bool,
     /// Seconds between two plain progress lines when stderr is not a terminal (seconds, > 0).
-    #[serde(default = "default_console_interval_s")]
     pub console_interval_s: f64,
 }
 
-pub(crate) fn default_data_dir() -> PathBuf {
-    PathBuf::from("data")
-}
-pub(crate) fn default_runs_root() -> PathBuf {
-    PathBuf::from("runs")
-}
-fn default_log_interval() -> u64 {
-    1000
-}
-fn default_checkpoint_interval() -> u64 {
-    10_000
-}
-fn default_keep_last() -> usize {
-    3
-}
-fn default_true() -> bool {
-    true
-}
-fn default_console_interval_s() -> f64 {
-    30.0
+impl Default for RunSection {
+    fn default() -> Self {
+        RunSection {
+            task: String::new(),
+            algo: String::new(),
+            seed: 0,
+            device: DeviceChoice::default(),
+            data_dir: PathBuf::from("data"),
+            runs_root: PathBuf::from("runs"),
+            run_dir: PathBuf::new(),
+            log_interval: 1000,
+            checkpoint_interval: 10_000,
+            keep_last: 3,
+            checkpoint_buffers: true,
+            tensorboard: true,
+            console_interval_s: 30.0,
+        }
+    }
 }
 
-impl RunSection {
-    fn validate(&self, v: &mut Validator<'_>) {
+/// The keys of `[run]` that have no default: a file must name them.
+const RUN_REQUIRED: [&str; 2] = ["task", "algo"];
+
+impl Validate for RunSection {
+    fn rules(&self, v: &mut Section<'_, '_>) {
         let name_ok =
             !self.task.is_empty() && self.task.chars().all(|c| c.is_ascii_alphanumeric() || "._-".contains(c));
-        v.rule("run.task", name_ok, "expected a non-empty name of letters, digits, `.`, `_`, `-`");
-        v.rule("run.log_interval", self.log_interval >= 1, "expected ≥ 1 step");
-        v.rule("run.keep_last", self.keep_last >= 1, "expected ≥ 1 checkpoint");
+        v.rule("task", name_ok, "expected a non-empty name of letters, digits, `.`, `_`, `-`");
+        v.rule("log_interval", self.log_interval >= 1, "expected ≥ 1 step");
+        v.rule("keep_last", self.keep_last >= 1, "expected ≥ 1 checkpoint");
         v.rule(
-            "run.console_interval_s",
+            "console_interval_s",
             self.console_interval_s.is_finite() && self.console_interval_s > 0.0,
             "expected a number of seconds > 0",
         );
+    }
+}
+
+/// A config section's own range rules, stated once on the section's type and reported through a
+/// [`Section`] under the key prefix the config gives it (`sac`, `combo`, `dynamics`, …).
+pub trait Validate {
+    /// Records every broken rule of this section; keys are relative to the section.
+    fn rules(&self, v: &mut Section<'_, '_>);
+}
+
+/// Serde form of an optional count that TOML writes as a plain number, 0 meaning none
+/// (`dynamics.max_epochs = 0`: no bound). Use with `#[serde(with = "zero_is_none")]`.
+pub mod zero_is_none {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(value: &Option<usize>, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_u64(value.unwrap_or(0) as u64)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<usize>, D::Error> {
+        let n = usize::deserialize(d)?;
+        Ok((n > 0).then_some(n))
     }
 }
 
@@ -379,6 +392,11 @@ impl Validator<'_> {
         self.rule(key, ok, format_args!("expected a value in ({lo}, {hi}], got {value}"));
     }
 
+    /// Records the broken rules of `section`, its keys under `prefix` (`prefix.key`).
+    pub fn section(&mut self, prefix: &str, section: &impl Validate) {
+        section.rules(&mut Section { v: self, prefix });
+    }
+
     fn finish(mut self) -> Result<()> {
         let line = |e: &Error| match e {
             Error::Config { line, .. } => line.unwrap_or(usize::MAX),
@@ -405,24 +423,88 @@ impl Validator<'_> {
     }
 }
 
+/// A [`Validator`] scoped to one section: the same rules with keys relative to the section.
+pub struct Section<'v, 'a> {
+    v: &'v mut Validator<'a>,
+    prefix: &'v str,
+}
+
+impl Section<'_, '_> {
+    fn key(&self, key: &str) -> String {
+        format!("{}.{key}", self.prefix)
+    }
+
+    /// [`Validator::rule`] at `prefix.key`.
+    pub fn rule(&mut self, key: &str, ok: bool, expected: impl Display) {
+        let key = self.key(key);
+        self.v.rule(&key, ok, expected);
+    }
+
+    /// [`Validator::in_range`] at `prefix.key`.
+    pub fn in_range<T: PartialOrd + Display>(&mut self, key: &str, value: T, lo: T, hi: T) {
+        let key = self.key(key);
+        self.v.in_range(&key, value, lo, hi);
+    }
+
+    /// [`Validator::in_range_open_low`] at `prefix.key`.
+    pub fn in_range_open_low<T: PartialOrd + Display>(&mut self, key: &str, value: T, lo: T, hi: T) {
+        let key = self.key(key);
+        self.v.in_range_open_low(&key, value, lo, hi);
+    }
+
+    /// Records an error at `prefix.key` unless `widths` is a non-empty list of widths ≥ 1 (a width
+    /// of 0 would make an empty layer).
+    pub fn widths(&mut self, key: &str, widths: &[usize]) {
+        self.rule(key, !widths.is_empty(), "expected at least one hidden layer");
+        self.rule(key, widths.is_empty() || !widths.contains(&0), "expected widths ≥ 1");
+    }
+}
+
 /// Reads `src` as a config with no common `[run]` section (the pipeline's own file): overrides
-/// applied and typed parsing, with the same error messages.
+/// applied and typed parsing, with the same error messages (a `[run]` it has needs `task` and `algo`).
 pub fn resolve_plain<T: DeserializeOwned>(src: &ConfigSource) -> Result<T> {
     let merged = src.merged()?;
     let index = KeyIndex::build(src, &merged);
-    T::deserialize(toml::de::Deserializer::from(merged)).map_err(|e| serde_error(src, &index, &e))
+    let required = run_required(src, &merged);
+    let config = T::deserialize(toml::de::Deserializer::from(merged)).map_err(|e| serde_error(src, &index, &e))?;
+    required?;
+    Ok(config)
 }
 
 /// Reads `src` as config type `C`: overrides applied, typed parsing, then `[run]` and `C`'s rules.
 pub fn resolve<C: RunConfig>(src: &ConfigSource) -> Result<C> {
     let merged = src.merged()?;
     let index = KeyIndex::build(src, &merged);
+    let required = run_required(src, &merged);
     let config: C = C::deserialize(toml::de::Deserializer::from(merged)).map_err(|e| serde_error(src, &index, &e))?;
+    required?;
     let mut v = Validator { index: &index, errors: Vec::new() };
-    config.run().validate(&mut v);
+    v.section("run", config.run());
     config.validate(&mut v);
     v.finish()?;
     Ok(config)
+}
+
+/// The error serde gives for a missing field, for the `[run]` keys that have no default
+/// (`RUN_REQUIRED`); a file without `[run]` is left to serde (`missing field `run``).
+fn run_required(src: &ConfigSource, merged: &Spanned<DeTable<'_>>) -> Result<()> {
+    let Some(run) = merged.get_ref().iter().find(|(k, _)| k.get_ref() == "run").map(|(_, v)| v) else {
+        return Ok(());
+    };
+    let DeValue::Table(table) = run.get_ref() else {
+        return Ok(());
+    };
+    match RUN_REQUIRED.iter().find(|key| !table.iter().any(|(k, _)| k.get_ref() == **key)) {
+        Some(key) => {
+            let line = match src.origin_of(run.span().start) {
+                Origin::Line(l) => Some(l),
+                _ => None,
+            };
+            let detail = format!("missing field `{key}`");
+            Err(Error::Config { file: src.file.clone(), line, key: format!("run.{key}"), detail })
+        }
+        None => Ok(()),
+    }
 }
 
 /// The resolved config as TOML (defaults filled in), as written to a run's `config.toml`.

@@ -33,7 +33,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
 pub use checkpoint::{Checkpoint, Checkpointable, NamedTensor, Snapshot};
-pub use config::{DeviceChoice, Override, RunConfig, RunSection, Validator};
+pub use config::{DeviceChoice, Override, RunConfig, RunSection, Section, Validate, Validator};
 pub use dir::SystemInfo;
 pub use log::EvalEpisode;
 pub use names::Metric;

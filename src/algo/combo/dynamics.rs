@@ -10,36 +10,57 @@
 //! into ReLCE's `offline_policy/dynamics.py`).
 
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::algo::Dims;
 use crate::algo::combo::rollout::Imagination;
 use crate::compute::rng::HostStream;
 use crate::compute::{Accumulate, Activation, AdamConfig, BinaryOp, Device, Program, ProgramBuilder, ReduceOp};
 use crate::compute::{Tensor, UnaryOp};
 use crate::data::Dataset;
 use crate::nn::{Activations, Adam, Init, Mlp, Param, ParamGrads};
+use crate::run::config::zero_is_none;
+use crate::run::{Section, Validate};
 use crate::{Error, Result};
 
-/// Hyper-parameters of the ensemble (SPEC §5.2 / §5.6 defaults via `DynamicsConfig::new`).
+/// Hyper-parameters of the ensemble (SPEC §5.2, §5.6); also the offline config's `[dynamics]`
+/// section, where the task's dimensions are filled in. What no config file sets is in `spec`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DynamicsConfig {
+    #[serde(skip)]
+    pub obs_dim: usize,
+    #[serde(skip)]
+    pub act_dim: usize,
+    /// A trained ensemble for the offline job to reuse (path; empty: train one).
+    pub path: PathBuf,
+    /// Ensemble members (count, 1..=64; 7).
+    pub members: usize,
+    /// Members used for imagination, the lowest holdout losses (count, 1..=members; 5).
+    pub elites: usize,
+    /// Hidden widths, swish after each (units; [200; 4]).
+    pub hidden: Vec<usize>,
+    /// L2 weight decay per layer, hidden layers then output (len = hidden + 1;
+    /// [2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4]).
+    pub weight_decays: Vec<f32>,
+    /// Adam learning rate (in (0, 1]; 1e-3).
+    pub lr: f32,
+    /// Minibatch rows per member (rows, 1..=65536; 256).
+    pub batch: usize,
+    /// Upper bound on training epochs (epochs; 0 in TOML: none, until early stopping).
+    #[serde(with = "zero_is_none")]
+    pub max_epochs: Option<usize>,
+    /// The SPEC's fixed values (not a TOML key; kept in the saved artifact).
+    #[serde(skip)]
+    pub spec: DynamicsSpec,
+}
+
+/// The ensemble's SPEC values that no config file sets (tests change some).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct DynamicsConfig {
-    pub obs_dim: usize,
-    pub act_dim: usize,
-    /// Ensemble members (7).
-    pub members: usize,
-    /// Members used for imagination, the lowest holdout losses (5).
-    pub elites: usize,
-    /// Hidden widths ([200; 4]); swish after each.
-    pub hidden: Vec<usize>,
-    /// Weight decay per layer, hidden layers then output ([2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4]).
-    pub weight_decays: Vec<f32>,
-    /// Adam learning rate (1e-3).
-    pub lr: f32,
-    /// Minibatch rows per member (256).
-    pub batch: usize,
+pub struct DynamicsSpec {
     /// Holdout share of the data (0.2), capped at `max_holdout` (1000) rows.
     pub holdout_fraction: f64,
     pub max_holdout: usize,
@@ -52,25 +73,14 @@ pub struct DynamicsConfig {
     pub patience: usize,
     /// Relative holdout improvement (old − new)/old a member needs to count as improved (0.01).
     pub min_improvement: f64,
-    /// Upper bound on epochs (none in SPEC; tests and budgets set one).
-    pub max_epochs: Option<usize>,
     /// Rows per imagination program: a rollout step runs ⌈rows / chunk⌉ programs. Memory grows as
     /// members · chunk · widest hidden (10 000 → about 170 MB at the SPEC widths).
     pub rollout_chunk: usize,
 }
 
-impl DynamicsConfig {
-    /// SPEC defaults for a task of these dimensions.
-    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
-        DynamicsConfig {
-            obs_dim,
-            act_dim,
-            members: 7,
-            elites: 5,
-            hidden: vec![200; 4],
-            weight_decays: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
-            lr: 1e-3,
-            batch: 256,
+impl Default for DynamicsSpec {
+    fn default() -> Self {
+        DynamicsSpec {
             holdout_fraction: 0.2,
             max_holdout: 1000,
             max_logvar_init: 0.5,
@@ -78,9 +88,55 @@ impl DynamicsConfig {
             logvar_penalty: 0.01,
             patience: 5,
             min_improvement: 0.01,
-            max_epochs: None,
             rollout_chunk: 10_000,
         }
+    }
+}
+
+impl Default for DynamicsConfig {
+    /// SPEC defaults with no task dimensions yet.
+    fn default() -> Self {
+        DynamicsConfig {
+            obs_dim: 0,
+            act_dim: 0,
+            path: PathBuf::new(),
+            members: 7,
+            elites: 5,
+            hidden: vec![200; 4],
+            weight_decays: vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4],
+            lr: 1e-3,
+            batch: 256,
+            max_epochs: None,
+            spec: DynamicsSpec::default(),
+        }
+    }
+}
+
+impl Validate for DynamicsConfig {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        v.in_range("members", self.members, 1, 64);
+        v.in_range("elites", self.elites, 1, self.members.max(1));
+        v.widths("hidden", &self.hidden);
+        v.rule(
+            "weight_decays",
+            self.weight_decays.len() == self.hidden.len() + 1,
+            format_args!("expected {} values: one per hidden layer plus the output layer", self.hidden.len() + 1),
+        );
+        v.in_range_open_low("lr", f64::from(self.lr), 0.0, 1.0);
+        v.in_range("batch", self.batch, 1, 65536);
+    }
+}
+
+impl DynamicsConfig {
+    /// SPEC defaults for a task of these dimensions.
+    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+        DynamicsConfig { obs_dim, act_dim, ..DynamicsConfig::default() }
+    }
+
+    /// A fresh ensemble of this config for a task of `dims` (see [`EnsembleDynamics::new`]).
+    pub fn init(&self, device: &mut Device, dims: Dims, seed: u64) -> Result<EnsembleDynamics> {
+        let config = DynamicsConfig { obs_dim: dims.obs_dim, act_dim: dims.act_dim, ..self.clone() };
+        EnsembleDynamics::new(device, "dynamics", config, seed)
     }
 
     /// Inputs [s, a].
@@ -95,7 +151,7 @@ impl DynamicsConfig {
 
     fn validate(&self) -> Result<()> {
         let bad = |detail: String| Err(Error::Input(format!("dynamics config: {detail}")));
-        if self.obs_dim == 0 || self.act_dim == 0 || self.batch == 0 || self.rollout_chunk == 0 {
+        if self.obs_dim == 0 || self.act_dim == 0 || self.batch == 0 || self.spec.rollout_chunk == 0 {
             return bad("obs_dim, act_dim, batch and rollout_chunk must be positive".into());
         }
         if self.elites == 0 || self.elites > self.members {
@@ -333,7 +389,7 @@ impl LossBatch {
         let (config, mlp) = (net.config, net.mlp);
         let (e, d) = (config.members as f32, config.out_dim());
         let (max, min) = (net.max_logvar, net.min_logvar);
-        let c = config.logvar_penalty;
+        let c = config.spec.logvar_penalty;
         // Forward: head = [μ | raw logvar], logvar soft-clamped between the learned bounds.
         mlp.forward(b, &self.acts)?;
         let head = self.acts.output();
@@ -430,8 +486,10 @@ impl EnsembleDynamics {
         let sizes: Vec<usize> = std::iter::once(config.in_dim()).chain(config.hidden.clone()).chain([2 * d]).collect();
         let (swish, identity) = (Activation::Swish, Activation::Identity);
         let mlp = Mlp::new(device, name, e, &sizes, swish, identity, true, Init::TruncatedNormalFanIn, &mut init)?;
-        let max_logvar = Param::new(device, &format!("{name}.max_logvar"), &[d], &vec![config.max_logvar_init; d])?;
-        let min_logvar = Param::new(device, &format!("{name}.min_logvar"), &[d], &vec![config.min_logvar_init; d])?;
+        let max_logvar =
+            Param::new(device, &format!("{name}.max_logvar"), &[d], &vec![config.spec.max_logvar_init; d])?;
+        let min_logvar =
+            Param::new(device, &format!("{name}.min_logvar"), &[d], &vec![config.spec.min_logvar_init; d])?;
         let mut adam = Adam::new(device, &format!("{name}.adam"))?;
         adam.add(mlp.params(), AdamConfig::new(config.lr));
         adam.add([&max_logvar, &min_logvar], AdamConfig::new(config.lr));
@@ -530,7 +588,7 @@ impl EnsembleDynamics {
                 targets.len()
             )));
         }
-        let holdout_rows = ((self.config.holdout_fraction * n as f64) as usize).min(self.config.max_holdout);
+        let holdout_rows = ((self.config.spec.holdout_fraction * n as f64) as usize).min(self.config.spec.max_holdout);
         if holdout_rows == 0 || holdout_rows == n {
             return Err(Error::Input(format!("dynamics data: {n} transitions leave no holdout or no training rows")));
         }
@@ -575,7 +633,7 @@ impl EnsembleDynamics {
         let mut index: Vec<Vec<u32>> =
             (0..e).map(|_| (0..n_train).map(|_| bootstrap.choose_index(n_train) as u32).collect()).collect();
         let mut shuffler = HostStream::new(self.seed, &format!("{name}.shuffle"));
-        let mut stopping = EarlyStopping::new(e, self.config.min_improvement, self.config.patience);
+        let mut stopping = EarlyStopping::new(e, self.config.spec.min_improvement, self.config.spec.patience);
         let mut epochs = Vec::new();
         let mut step_index = Vec::with_capacity(e * batch);
         loop {
@@ -709,7 +767,10 @@ impl EnsembleDynamics {
         }
         let meta = ArtifactMeta {
             format: ARTIFACT_FORMAT.into(),
+            obs_dim: self.config.obs_dim,
+            act_dim: self.config.act_dim,
             config: self.config.clone(),
+            spec: self.config.spec.clone(),
             elites: self.elites.clone(),
             holdout_losses: self.holdout_losses.clone(),
         };
@@ -767,13 +828,13 @@ impl EnsembleDynamics {
         if meta.format != ARTIFACT_FORMAT {
             return Err(bad(format!("format `{}`, this relce-gpu reads `{ARTIFACT_FORMAT}`", meta.format)));
         }
-        if (meta.config.obs_dim, meta.config.act_dim) != (obs_dim, act_dim) {
+        if (meta.obs_dim, meta.act_dim) != (obs_dim, act_dim) {
             return Err(bad(format!(
                 "model of obs_dim {}, act_dim {}; the task needs obs_dim {obs_dim}, act_dim {act_dim}",
-                meta.config.obs_dim, meta.config.act_dim
+                meta.obs_dim, meta.act_dim
             )));
         }
-        let config = meta.config;
+        let config = DynamicsConfig { obs_dim, act_dim, spec: meta.spec, ..meta.config };
         let (members, elites, hidden) = (config.members, config.elites, config.hidden.clone());
         if meta.elites.len() != elites || meta.elites.iter().any(|&m| m >= members) {
             return Err(bad(format!("elites {:?} do not fit {members} members and {elites} elites", meta.elites)));
@@ -806,7 +867,7 @@ impl EnsembleDynamics {
 }
 
 /// `format` value of the artifact metadata; bumped on incompatible changes.
-const ARTIFACT_FORMAT: &str = "relce-gpu/dynamics/1";
+const ARTIFACT_FORMAT: &str = "relce-gpu/dynamics/2";
 /// The safetensors metadata key holding the JSON.
 const META_KEY: &str = "relce_gpu.dynamics";
 
@@ -814,7 +875,11 @@ const META_KEY: &str = "relce_gpu.dynamics";
 #[serde(deny_unknown_fields)]
 struct ArtifactMeta {
     format: String,
+    obs_dim: usize,
+    act_dim: usize,
+    /// The `[dynamics]` keys; the dimensions and `spec` are beside it (not TOML keys).
     config: DynamicsConfig,
+    spec: DynamicsSpec,
     elites: Vec<usize>,
     holdout_losses: Vec<f32>,
 }

@@ -17,65 +17,121 @@ pub mod termination;
 use serde::{Deserialize, Serialize};
 
 use crate::Result;
+use crate::algo::Dims;
 use crate::algo::replay::{Minibatch, ReplayBuffer};
 use crate::algo::sac::{Acting, Actor, CriticEval, PolicySample, PolicyStep, SacConfig, SacNets, TwinCritic};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
 use crate::compute::{Accumulate, BinaryOp, Device, Distribution, Program, ProgramBuilder, ReduceOp, Tensor};
 use crate::nn::{Activations, Param, ParamGrads, record_polyak};
-use crate::run::{Checkpoint, Snapshot};
+use crate::run::{Checkpoint, Section, Snapshot, Validate};
 
-/// Hyper-parameters of the COMBO policy optimisation (SPEC §5.6 defaults from `new`).
-#[derive(Clone, Debug, PartialEq)]
+/// Hyper-parameters of the COMBO policy optimisation (SPEC §5.4, §5.6); also the offline config's
+/// `[combo]` section, where the task's dimensions are filled in.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ComboConfig {
+    #[serde(skip)]
     pub obs_dim: usize,
+    #[serde(skip)]
     pub act_dim: usize,
-    /// Hidden widths of actor and critics.
+    /// Hidden widths of actor and critics (units; [256, 256, 256]).
     pub hidden: Vec<usize>,
-    /// Rows per gradient step, real and model together.
+    /// Rows per gradient step, real and model together (rows, 2..=65536; 256).
     pub batch: usize,
-    /// Fraction of the batch drawn from the real dataset (the rest from model rollouts).
+    /// Share of the batch drawn from the dataset, the rest from model rollouts (in (0, 1); 0.5).
     pub real_ratio: f32,
-    pub gamma: f32,
-    pub tau: f32,
+    /// Adam learning rates (> 0; 1e-4, 3e-4, 1e-4).
     pub actor_lr: f32,
     pub critic_lr: f32,
     pub alpha_lr: f32,
-    /// Entropy target; −act_dim by default.
-    pub target_entropy: f32,
-    pub init_log_alpha: f32,
-    pub log_std_min: f32,
-    pub log_std_max: f32,
-    /// β: the weight of the conservative term.
+    /// Discount (in (0, 1]; 0.99).
+    pub gamma: f32,
+    /// Polyak rate of the target critics (in (0, 1]; 0.005).
+    pub tau: f32,
+    /// β, the weight of the conservative term (≥ 0; 5).
     pub cql_weight: f32,
-    /// T of the temperature-scaled logsumexp, T·ln Σ exp(Q/T).
+    /// T of the temperature-scaled logsumexp, T·ln Σ exp(Q/T) (> 0; 1).
     pub cql_temperature: f32,
-    /// R: actions drawn per state from each of π(s), π(s′) and U(−1, 1).
+    /// R: actions drawn per state from each of π(s), π(s′) and U(−1, 1) (count, 1..=100; 10).
     pub num_repeat_actions: usize,
+    /// Initial ln α (0).
+    #[serde(skip)]
+    pub init_log_alpha: f32,
+    /// Bounds of the actor's log-std (−5 and 2).
+    #[serde(skip)]
+    pub log_std_min: f32,
+    #[serde(skip)]
+    pub log_std_max: f32,
+}
+
+impl Default for ComboConfig {
+    /// SPEC §5.6 with no task dimensions yet.
+    fn default() -> Self {
+        ComboConfig {
+            obs_dim: 0,
+            act_dim: 0,
+            hidden: vec![256, 256, 256],
+            batch: 256,
+            real_ratio: 0.5,
+            actor_lr: 1e-4,
+            critic_lr: 3e-4,
+            alpha_lr: 1e-4,
+            gamma: 0.99,
+            tau: 0.005,
+            cql_weight: 5.0,
+            cql_temperature: 1.0,
+            num_repeat_actions: 10,
+            init_log_alpha: 0.0,
+            log_std_min: -5.0,
+            log_std_max: 2.0,
+        }
+    }
+}
+
+impl Validate for ComboConfig {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        v.widths("hidden", &self.hidden);
+        v.in_range("batch", self.batch, 2, 65536);
+        let real_ok = self.real_ratio > 0.0 && self.real_ratio < 1.0 && self.real_rows() >= 1;
+        v.rule("real_ratio", real_ok, "expected a share in (0, 1) leaving real and model rows");
+        for (key, lr) in [("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr), ("alpha_lr", self.alpha_lr)] {
+            v.in_range_open_low(key, f64::from(lr), 0.0, 1.0);
+        }
+        v.in_range_open_low("gamma", f64::from(self.gamma), 0.0, 1.0);
+        v.in_range_open_low("tau", f64::from(self.tau), 0.0, 1.0);
+        v.rule("cql_weight", self.cql_weight >= 0.0, "expected ≥ 0");
+        v.rule("cql_temperature", self.cql_temperature > 0.0, "expected > 0");
+        v.in_range("num_repeat_actions", self.num_repeat_actions, 1, 100);
+    }
 }
 
 impl ComboConfig {
     /// SPEC §5.6 for a task of these dimensions: hidden [256, 256, 256], batch 256 at real ratio
     /// 0.5, actor lr 1e-4, critic lr 3e-4, α lr 1e-4, β 5, T 1, R 10.
     pub fn new(obs_dim: usize, act_dim: usize) -> Self {
-        ComboConfig {
-            obs_dim,
-            act_dim,
-            hidden: vec![256, 256, 256],
-            batch: 256,
-            real_ratio: 0.5,
-            gamma: 0.99,
-            tau: 0.005,
-            actor_lr: 1e-4,
-            critic_lr: 3e-4,
-            alpha_lr: 1e-4,
-            target_entropy: -(act_dim as f32),
-            init_log_alpha: 0.0,
-            log_std_min: -5.0,
-            log_std_max: 2.0,
-            cql_weight: 5.0,
-            cql_temperature: 1.0,
-            num_repeat_actions: 10,
-        }
+        ComboConfig::default().with_dims(Dims { obs_dim, act_dim })
+    }
+
+    /// This config for a task of `dims`.
+    pub fn with_dims(self, dims: Dims) -> Self {
+        ComboConfig { obs_dim: dims.obs_dim, act_dim: dims.act_dim, ..self }
+    }
+
+    /// The agent for a task of `dims` on the `real` and `model` buffers (see [`Combo::new`]).
+    pub fn init(
+        &self,
+        device: &mut Device,
+        dims: Dims,
+        real: &ReplayBuffer,
+        model: &ReplayBuffer,
+        seed: u64,
+    ) -> Result<Combo> {
+        Combo::new(device, "combo", self.clone().with_dims(dims), real, model, seed)
+    }
+
+    /// The entropy target, −act_dim.
+    pub fn target_entropy(&self) -> f32 {
+        -(self.act_dim as f32)
     }
 
     /// Real rows per batch, int(batch · real_ratio) as the reference computes it.
@@ -228,7 +284,7 @@ impl Combo {
         let model_batch = Minibatch::new(device, &format!("{u}.model"), m, o, a)?;
         let mix = Minibatch::new(device, &format!("{u}.mix"), n, o, a)?;
         let policy_step =
-            PolicyStep::new(device, &u, actor, critic, mix.obs, n, config.target_entropy, (seed, "combo.noise.pi"))?;
+            PolicyStep::new(device, &u, actor, critic, mix.obs, n, config.target_entropy(), (seed, "combo.noise.pi"))?;
         let next = actor.sample_tensors(device, &format!("{u}.next_pi"), mix.next_obs, n)?;
         let target_eval = critic.eval_tensors(device, &format!("{u}.q_target"), &critic.target, n, false)?;
         let q_eval = critic.eval_tensors(device, &format!("{u}.q"), &critic.online, n, false)?;

@@ -20,6 +20,7 @@ use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+use crate::algo::Dims;
 use crate::algo::combo::dynamics::{DynamicsConfig, EnsembleDynamics, TrainReport};
 use crate::algo::combo::rollout::{ActionSource, UniformActions};
 use crate::algo::combo::{Combo, ComboConfig, ComboCounters};
@@ -35,7 +36,9 @@ use crate::run::names::{
     ALPHA, EVAL_RETURN, LOSS_ACTOR, LOSS_CQL, LOSS_CRITIC, LOSS_DYNAMICS, LOSS_DYNAMICS_HOLDOUT, NORMALIZED_RETURN,
     Q_MEAN,
 };
-use crate::run::{Checkpointable, Run, RunArgs, RunConfig, RunSection, Snapshot, SystemInfo, Validator};
+use crate::run::{
+    Checkpointable, Run, RunArgs, RunConfig, RunSection, Section, Snapshot, SystemInfo, Validate, Validator,
+};
 
 /// The offline job's config: `[run]`, `[dataset]`, `[dynamics]`, `[combo]`, `[train]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -45,9 +48,9 @@ pub struct OfflineConfig {
     pub run: RunSection,
     pub dataset: DatasetSection,
     #[serde(default)]
-    pub dynamics: DynamicsSection,
+    pub dynamics: DynamicsConfig,
     #[serde(default)]
-    pub combo: ComboSection,
+    pub combo: ComboConfig,
     #[serde(default)]
     pub train: TrainSection,
 }
@@ -62,214 +65,52 @@ pub struct DatasetSection {
     pub files: Vec<PathBuf>,
 }
 
-/// `[dynamics]`: the ensemble (SPEC §5.2).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct DynamicsSection {
-    /// A trained ensemble to reuse (path; empty: train one).
-    #[serde(default)]
-    pub path: PathBuf,
-    /// Ensemble members (count, 1..=64).
-    #[serde(default = "default_members")]
-    pub members: usize,
-    /// Elite members used in rollouts (count, 1..=members).
-    #[serde(default = "default_elites")]
-    pub elites: usize,
-    /// Hidden widths (units).
-    #[serde(default = "default_dynamics_hidden")]
-    pub hidden: Vec<usize>,
-    /// L2 weight decay per layer, hidden layers then output (len = hidden + 1).
-    #[serde(default = "default_weight_decays")]
-    pub weight_decays: Vec<f32>,
-    /// Adam learning rate (> 0).
-    #[serde(default = "default_dynamics_lr")]
-    pub lr: f32,
-    /// Minibatch rows per member (rows).
-    #[serde(default = "default_batch")]
-    pub batch: usize,
-    /// Upper bound on training epochs (epochs; 0: until early stopping).
-    #[serde(default)]
-    pub max_epochs: usize,
-}
-
-fn default_members() -> usize {
-    7
-}
-fn default_elites() -> usize {
-    5
-}
-fn default_dynamics_hidden() -> Vec<usize> {
-    vec![200; 4]
-}
-fn default_weight_decays() -> Vec<f32> {
-    vec![2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4]
-}
-fn default_dynamics_lr() -> f32 {
-    1e-3
-}
-fn default_batch() -> usize {
-    256
-}
-
-impl Default for DynamicsSection {
-    fn default() -> Self {
-        DynamicsSection {
-            path: PathBuf::new(),
-            members: default_members(),
-            elites: default_elites(),
-            hidden: default_dynamics_hidden(),
-            weight_decays: default_weight_decays(),
-            lr: default_dynamics_lr(),
-            batch: default_batch(),
-            max_epochs: 0,
-        }
-    }
-}
-
-/// `[combo]`: conservative policy optimisation (SPEC §5.4, §5.6).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ComboSection {
-    /// Hidden widths of actor and critics (units).
-    #[serde(default = "default_combo_hidden")]
-    pub hidden: Vec<usize>,
-    /// Rows per gradient step, real and model together (rows).
-    #[serde(default = "default_batch")]
-    pub batch: usize,
-    /// Share of the batch from the dataset (in (0, 1)).
-    #[serde(default = "default_real_ratio")]
-    pub real_ratio: f32,
-    #[serde(default = "default_actor_lr")]
-    pub actor_lr: f32,
-    #[serde(default = "default_critic_lr")]
-    pub critic_lr: f32,
-    #[serde(default = "default_actor_lr")]
-    pub alpha_lr: f32,
-    #[serde(default = "default_gamma")]
-    pub gamma: f32,
-    #[serde(default = "default_tau")]
-    pub tau: f32,
-    /// β, the weight of the conservative term (≥ 0).
-    #[serde(default = "default_cql_weight")]
-    pub cql_weight: f32,
-    /// T of T·logsumexp(Q/T) (> 0).
-    #[serde(default = "default_cql_temperature")]
-    pub cql_temperature: f32,
-    /// R: actions per state from each of π(s), π(s′), U(−1, 1) (count, 1..=100).
-    #[serde(default = "default_repeats")]
-    pub num_repeat_actions: usize,
-}
-
-fn default_combo_hidden() -> Vec<usize> {
-    vec![256; 3]
-}
-fn default_real_ratio() -> f32 {
-    0.5
-}
-fn default_actor_lr() -> f32 {
-    1e-4
-}
-fn default_critic_lr() -> f32 {
-    3e-4
-}
-fn default_gamma() -> f32 {
-    0.99
-}
-fn default_tau() -> f32 {
-    0.005
-}
-fn default_cql_weight() -> f32 {
-    5.0
-}
-fn default_cql_temperature() -> f32 {
-    1.0
-}
-fn default_repeats() -> usize {
-    10
-}
-
-impl Default for ComboSection {
-    fn default() -> Self {
-        ComboSection {
-            hidden: default_combo_hidden(),
-            batch: default_batch(),
-            real_ratio: default_real_ratio(),
-            actor_lr: default_actor_lr(),
-            critic_lr: default_critic_lr(),
-            alpha_lr: default_actor_lr(),
-            gamma: default_gamma(),
-            tau: default_tau(),
-            cql_weight: default_cql_weight(),
-            cql_temperature: default_cql_temperature(),
-            num_repeat_actions: default_repeats(),
-        }
-    }
-}
-
 /// `[train]`: the schedule (SPEC §5.3, §5.5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(default, deny_unknown_fields)]
 pub struct TrainSection {
     /// Epochs (count, ≥ 1).
-    #[serde(default = "default_epochs")]
     pub epochs: u64,
     /// Gradient steps per epoch (steps, ≥ 1).
-    #[serde(default = "default_steps_per_epoch")]
     pub steps_per_epoch: u64,
     /// Deterministic evaluation episodes after each epoch (count, 1..=100).
-    #[serde(default = "default_eval_episodes")]
     pub eval_episodes: usize,
     /// Gradient steps between model rollouts (steps, ≥ 1).
-    #[serde(default = "default_steps_per_epoch")]
     pub rollout_freq: u64,
     /// Start states per rollout (rows, ≥ 1).
-    #[serde(default = "default_rollout_batch")]
     pub rollout_batch: usize,
     /// Model steps per rollout (steps, 1..=1000).
-    #[serde(default = "default_rollout_length")]
     pub rollout_length: usize,
     /// Rollouts the model buffer holds (count, ≥ 1): capacity = batch × length × this.
-    #[serde(default = "default_retain")]
     pub model_retain_epochs: usize,
     /// Roll out uniform random actions (ReLCE's choice) rather than policy samples (bool).
-    #[serde(default = "default_true")]
     pub uniform_rollout: bool,
-}
-
-fn default_epochs() -> u64 {
-    1000
-}
-fn default_steps_per_epoch() -> u64 {
-    1000
-}
-fn default_eval_episodes() -> usize {
-    10
-}
-fn default_rollout_batch() -> usize {
-    50_000
-}
-fn default_rollout_length() -> usize {
-    5
-}
-fn default_retain() -> usize {
-    5
-}
-fn default_true() -> bool {
-    true
 }
 
 impl Default for TrainSection {
     fn default() -> Self {
         TrainSection {
-            epochs: default_epochs(),
-            steps_per_epoch: default_steps_per_epoch(),
-            eval_episodes: default_eval_episodes(),
-            rollout_freq: default_steps_per_epoch(),
-            rollout_batch: default_rollout_batch(),
-            rollout_length: default_rollout_length(),
-            model_retain_epochs: default_retain(),
+            epochs: 1000,
+            steps_per_epoch: 1000,
+            eval_episodes: 10,
+            rollout_freq: 1000,
+            rollout_batch: 50_000,
+            rollout_length: 5,
+            model_retain_epochs: 5,
             uniform_rollout: true,
         }
+    }
+}
+
+impl Validate for TrainSection {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        v.rule("epochs", self.epochs >= 1, "expected ≥ 1 epoch");
+        v.rule("steps_per_epoch", self.steps_per_epoch >= 1, "expected ≥ 1 step");
+        v.in_range("eval_episodes", self.eval_episodes, 1, 100);
+        v.rule("rollout_freq", self.rollout_freq >= 1, "expected ≥ 1 step");
+        v.rule("rollout_batch", self.rollout_batch >= 1, "expected ≥ 1 start state");
+        v.in_range("rollout_length", self.rollout_length, 1, 1000);
+        v.rule("model_retain_epochs", self.model_retain_epochs >= 1, "expected ≥ 1 rollout");
     }
 }
 
@@ -284,40 +125,9 @@ impl RunConfig for OfflineConfig {
         let env_ok = self.dataset.env.parse::<Task>().is_ok();
         v.rule("dataset.env", env_ok, "expected hopper, walker2d, halfcheetah or invertedpendulum");
         v.rule("dataset.files", !self.dataset.files.is_empty(), "expected at least one file name");
-        let d = &self.dynamics;
-        v.in_range("dynamics.members", d.members, 1, 64);
-        v.in_range("dynamics.elites", d.elites, 1, d.members.max(1));
-        v.rule("dynamics.hidden", !d.hidden.is_empty(), "expected at least one hidden layer");
-        v.rule(
-            "dynamics.weight_decays",
-            d.weight_decays.len() == d.hidden.len() + 1,
-            format_args!("expected {} values: one per hidden layer plus the output layer", d.hidden.len() + 1),
-        );
-        v.in_range_open_low("dynamics.lr", f64::from(d.lr), 0.0, 1.0);
-        v.in_range("dynamics.batch", d.batch, 1, 65536);
-        let c = &self.combo;
-        v.rule("combo.hidden", !c.hidden.is_empty(), "expected at least one hidden layer");
-        v.in_range("combo.batch", c.batch, 2, 65536);
-        let real_ok = c.real_ratio > 0.0 && c.real_ratio < 1.0 && (c.batch as f32 * c.real_ratio) as usize >= 1;
-        v.rule("combo.real_ratio", real_ok, "expected a share in (0, 1) leaving real and model rows");
-        for (key, lr) in
-            [("combo.actor_lr", c.actor_lr), ("combo.critic_lr", c.critic_lr), ("combo.alpha_lr", c.alpha_lr)]
-        {
-            v.in_range_open_low(key, f64::from(lr), 0.0, 1.0);
-        }
-        v.in_range_open_low("combo.gamma", f64::from(c.gamma), 0.0, 1.0);
-        v.in_range_open_low("combo.tau", f64::from(c.tau), 0.0, 1.0);
-        v.rule("combo.cql_weight", c.cql_weight >= 0.0, "expected ≥ 0");
-        v.rule("combo.cql_temperature", c.cql_temperature > 0.0, "expected > 0");
-        v.in_range("combo.num_repeat_actions", c.num_repeat_actions, 1, 100);
-        let t = &self.train;
-        v.rule("train.epochs", t.epochs >= 1, "expected ≥ 1 epoch");
-        v.rule("train.steps_per_epoch", t.steps_per_epoch >= 1, "expected ≥ 1 step");
-        v.in_range("train.eval_episodes", t.eval_episodes, 1, 100);
-        v.rule("train.rollout_freq", t.rollout_freq >= 1, "expected ≥ 1 step");
-        v.rule("train.rollout_batch", t.rollout_batch >= 1, "expected ≥ 1 start state");
-        v.in_range("train.rollout_length", t.rollout_length, 1, 1000);
-        v.rule("train.model_retain_epochs", t.model_retain_epochs >= 1, "expected ≥ 1 rollout");
+        v.section("dynamics", &self.dynamics);
+        v.section("combo", &self.combo);
+        v.section("train", &self.train);
     }
 }
 
@@ -338,39 +148,6 @@ impl OfflineConfig {
                 self.dataset.env
             ))
         })
-    }
-
-    fn dynamics_config(&self) -> DynamicsConfig {
-        let task = self.task();
-        let d = &self.dynamics;
-        let mut c = DynamicsConfig::new(task.obs_dim(), task.act_dim());
-        c.members = d.members;
-        c.elites = d.elites;
-        c.hidden = d.hidden.clone();
-        c.weight_decays = d.weight_decays.clone();
-        c.lr = d.lr;
-        c.batch = d.batch;
-        c.max_epochs = (d.max_epochs > 0).then_some(d.max_epochs);
-        c
-    }
-
-    /// The COMBO agent this config trains.
-    pub fn combo_config(&self) -> ComboConfig {
-        let task = self.task();
-        let c = &self.combo;
-        let mut out = ComboConfig::new(task.obs_dim(), task.act_dim());
-        out.hidden = c.hidden.clone();
-        out.batch = c.batch;
-        out.real_ratio = c.real_ratio;
-        out.actor_lr = c.actor_lr;
-        out.critic_lr = c.critic_lr;
-        out.alpha_lr = c.alpha_lr;
-        out.gamma = c.gamma;
-        out.tau = c.tau;
-        out.cql_weight = c.cql_weight;
-        out.cql_temperature = c.cql_temperature;
-        out.num_repeat_actions = c.num_repeat_actions;
-        out
     }
 }
 
@@ -435,7 +212,7 @@ impl ActionSource for PolicyActions<'_> {
 impl Offline {
     /// Fills the model buffer with one rollout from random dataset states.
     fn rollout(&mut self, config: &TrainSection) -> Result<()> {
-        let piece = self.dynamics.config.rollout_chunk.min(config.rollout_batch);
+        let piece = self.dynamics.config.spec.rollout_chunk.min(config.rollout_batch);
         let mut policy = PolicyActions { combo: &mut self.combo, piece };
         let actions: &mut dyn ActionSource = if config.uniform_rollout { &mut self.actions } else { &mut policy };
         let (transitions, _) = self.dynamics.rollout(
@@ -529,7 +306,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
         }
         None => {
             run.println("training the dynamics ensemble");
-            let mut model = EnsembleDynamics::new(&mut device, "dynamics", config.dynamics_config(), seed)?;
+            let mut model = config.dynamics.init(&mut device, Dims::of(task), seed)?;
             let report = model.train(&mut device, &dataset)?;
             let last = report.epochs.last().expect("at least one epoch");
             run.println(&format!(
@@ -552,7 +329,7 @@ pub fn run(args: &RunArgs) -> Result<()> {
     let t = &config.train;
     let capacity = t.rollout_batch * t.rollout_length * t.model_retain_epochs;
     let mut model_buffer = ReplayBuffer::new(&mut device, MODEL_BUFFER, capacity, task.obs_dim(), task.act_dim())?;
-    let combo = Combo::new(&mut device, "combo", config.combo_config(), &real, &model_buffer, seed)?;
+    let combo = config.combo.init(&mut device, Dims::of(task), &real, &model_buffer, seed)?;
     let mut actions = UniformActions::new(seed, "combo.rollout_actions", task.act_dim());
     let mut dynamics = dynamics;
     if let Some(c) = &ckpt {

@@ -76,7 +76,7 @@ pub(super) struct Imagination {
 impl EnsembleDynamics {
     fn build_imagination(&self, device: &mut Device) -> Result<Imagination> {
         let (o, a, d) = (self.config.obs_dim, self.config.act_dim, self.config.out_dim());
-        let rows = self.config.rollout_chunk;
+        let rows = self.config.spec.rollout_chunk;
         let label = format!("{}.imagine", self.name);
         let mut t = |name: &str, shape: &[usize]| device.tensor(&format!("{label}.{name}"), shape);
         let (obs, action, x, centred, xn) = (

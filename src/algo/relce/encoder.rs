@@ -21,6 +21,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::algo::Dims;
 use crate::algo::relce::trajectory::TrajectoryBatch;
 use crate::compute::rng::HostStream;
 use crate::compute::{
@@ -28,10 +29,12 @@ use crate::compute::{
 };
 use crate::nn::param::init_weight;
 use crate::nn::{Activations, Adam, Conv1d, Conv1dStack, Init, Mlp, Param, ParamGrads};
+use crate::run::{Section, Validate};
 use crate::{Error, Result};
 
-/// Hyper-parameters of the encoder and its training (SPEC §7.7 and Decisions 2 via `new`); also the
-/// ReLCE config's `[encoder]` section, where the task's dimensions are filled in from the task.
+/// Hyper-parameters of the encoder and its training (SPEC §7.7 and Decisions 2); also the ReLCE
+/// config's `[encoder]` section, where the task's dimensions are filled in from the task.
+/// H = `context`, K = `horizon`, N = `windows`, B = `batch`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EncoderConfig {
@@ -39,43 +42,38 @@ pub struct EncoderConfig {
     pub obs_dim: usize,
     #[serde(skip)]
     pub act_dim: usize,
-    /// Context length H: states and actions per window fed to the encoder (10).
+    /// Context length H: states and actions per window fed to the encoder (steps, ≥ 1; 10).
     pub context: usize,
-    /// Open-loop rollout steps K after the context's last state (5).
+    /// Open-loop rollout steps K after the context's last state (steps, ≥ 1; 5).
     pub horizon: usize,
-    /// Windows per item N (4); at least 2 for the consistency loss.
+    /// Windows per item N (count, ≥ 2 for the consistency loss; 4).
     pub windows: usize,
-    /// Items per update B (64).
+    /// Items per update B (count, 1..=65536; 64); also the residual agent's SAC batch, whose
+    /// update runs on the same items.
     pub batch: usize,
-    /// Channels of the token embeddings and conv layers (16).
+    /// Channels of the token embeddings and conv layers (channels, ≥ 1; 16).
     pub token_width: usize,
-    /// Kernel sizes of the ReLU conv layers ([4, 2, 1]).
+    /// Kernel sizes of the ReLU conv layers (each ≥ 1, fitting 2H tokens; [4, 2, 1]).
     pub kernels: Vec<usize>,
-    /// Size of z (8).
+    /// Size of z (values, ≥ 1; 8).
     pub latent_dim: usize,
-    /// Hidden widths of the decoder ([256, 256]).
+    /// Hidden widths of the decoder (units; [256, 256]).
     pub decoder_hidden: Vec<usize>,
-    /// Adam learning rate over encoder and decoder (1e-4).
+    /// Adam learning rate over encoder and decoder (in (0, 1]; 1e-4).
     pub lr: f32,
-    /// ω, the weight of the consistency loss (0.1, the paper's value).
+    /// ω, the weight of the consistency loss (≥ 0; 0.1, the paper's value).
     pub consistency_weight: f32,
-    /// Rollout step k's loss is weighted γ^k (0.99, the paper's); 1 is the released code's plain sum.
+    /// Rollout step k's loss is weighted γ^k (in (0, 1]; 0.99, the paper's); 1 is the released
+    /// code's plain sum.
     pub rollout_discount: f32,
 }
 
 impl Default for EncoderConfig {
     /// SPEC defaults with no task dimensions yet (a config section before its task is known).
     fn default() -> Self {
-        EncoderConfig::new(0, 0)
-    }
-}
-
-impl EncoderConfig {
-    /// SPEC defaults for a task of these dimensions.
-    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
         EncoderConfig {
-            obs_dim,
-            act_dim,
+            obs_dim: 0,
+            act_dim: 0,
             context: 10,
             horizon: 5,
             windows: 4,
@@ -88,6 +86,46 @@ impl EncoderConfig {
             consistency_weight: 0.1,
             rollout_discount: 0.99,
         }
+    }
+}
+
+impl Validate for EncoderConfig {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        v.rule("context", self.context >= 1, "expected ≥ 1 step");
+        v.rule("horizon", self.horizon >= 1, "expected ≥ 1 step");
+        v.rule("windows", self.windows >= 2, "expected ≥ 2 windows (the consistency loss compares them)");
+        v.in_range("batch", self.batch, 1, 65536);
+        v.rule("token_width", self.token_width >= 1, "expected ≥ 1 channel");
+        v.rule(
+            "kernels",
+            self.conv_output_len().is_some(),
+            format_args!("expected kernels ≥ 1 that fit the 2·context = {} tokens", 2 * self.context),
+        );
+        v.rule("latent_dim", self.latent_dim >= 1, "expected ≥ 1");
+        v.widths("decoder_hidden", &self.decoder_hidden);
+        v.in_range_open_low("lr", f64::from(self.lr), 0.0, 1.0);
+        v.rule("consistency_weight", self.consistency_weight >= 0.0, "expected ≥ 0");
+        v.in_range_open_low("rollout_discount", f64::from(self.rollout_discount), 0.0, 1.0);
+    }
+}
+
+impl EncoderConfig {
+    /// SPEC defaults for a task of these dimensions.
+    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+        EncoderConfig { obs_dim, act_dim, ..EncoderConfig::default() }
+    }
+
+    /// A fresh encoder of this config for a task of `dims` (see [`ContextEncoder::new`]).
+    pub fn init(
+        &self,
+        device: &mut Device,
+        dims: Dims,
+        delta_mean: Vec<f32>,
+        delta_std: Vec<f32>,
+        seed: u64,
+    ) -> Result<ContextEncoder> {
+        let config = EncoderConfig { obs_dim: dims.obs_dim, act_dim: dims.act_dim, ..self.clone() };
+        ContextEncoder::new(device, "encoder", config, delta_mean, delta_std, seed)
     }
 
     /// Rows of a sampled window: the context and the rollout's targets (H + K).

@@ -30,10 +30,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::algo::Dims;
 use crate::algo::combo::ComboConfig;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::{eval_rows, run_episodes};
-use crate::algo::relce::encoder::{ContextEncoder, EncoderConfig};
+use crate::algo::relce::encoder::EncoderConfig;
 use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
 use crate::algo::relce::trajectory::{Episode, TrajectoryBuffer};
 use crate::algo::sac::Acting;
@@ -48,7 +49,9 @@ use crate::run::names::{
     LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER, LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, NORMALIZED_RETURN,
     Q_MEAN,
 };
-use crate::run::{Checkpoint, Checkpointable, Run, RunArgs, RunConfig, RunSection, Snapshot, SystemInfo, Validator};
+use crate::run::{
+    Checkpoint, Checkpointable, Run, RunArgs, RunConfig, RunSection, Section, Snapshot, SystemInfo, Validate, Validator,
+};
 
 /// The ReLCE job's config: `[run]`, `[offline]`, `[encoder]`, `[residual]`, `[online]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -57,12 +60,13 @@ pub struct RelceConfig {
     /// The common run section; `run.task` names the dataset the offline agent learnt from.
     pub run: RunSection,
     pub offline: OfflineSection,
-    /// `[encoder]`: the context encoder, decoder and their loss (SPEC §7.1–§7.3, §7.7); H = `context`,
-    /// K = `horizon`, N = `windows`, B = `batch` (also the residual agent's batch).
+    /// `[encoder]`: the context encoder, decoder and their loss (SPEC §7.1–§7.3, §7.7); its `batch`
+    /// is also the residual agent's.
     #[serde(default)]
     pub encoder: EncoderConfig,
+    /// `[residual]`: the residual SAC agent (SPEC §7.5, §7.7).
     #[serde(default)]
-    pub residual: ResidualSection,
+    pub residual: ResidualConfig,
     #[serde(default)]
     pub online: OnlineSection,
 }
@@ -76,46 +80,14 @@ pub struct OfflineSection {
     pub run_dir: PathBuf,
 }
 
-/// `[residual]`: the residual SAC agent (SPEC §7.5, §7.7).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ResidualSection {
-    /// Hidden widths of actor and critics (units).
-    pub hidden: Vec<usize>,
-    pub actor_lr: f32,
-    pub critic_lr: f32,
-    pub alpha_lr: f32,
-    pub gamma: f32,
-    pub tau: f32,
-    /// Upper clamp on α.
-    pub alpha_max: f32,
-    /// w: the executed action is w·a_off + (1 − w)·a_res (in [0, 1)).
-    pub offline_weight: f32,
-}
-
-impl Default for ResidualSection {
-    fn default() -> Self {
-        let c = ResidualConfig::new(1, 1, 1);
-        ResidualSection {
-            hidden: c.sac.hidden,
-            actor_lr: c.sac.actor_lr,
-            critic_lr: c.sac.critic_lr,
-            alpha_lr: c.sac.alpha_lr,
-            gamma: c.sac.gamma,
-            tau: c.sac.tau,
-            alpha_max: c.sac.alpha_max.expect("the residual agent clamps α"),
-            offline_weight: c.offline_weight,
-        }
-    }
-}
-
 /// `[online]`: the interaction schedule (SPEC §7.6, Decisions 2–4).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OnlineSection {
     /// Environment steps in all, warm-up included (steps, ≥ 1).
     pub total_steps: u64,
-    /// Episodes of the stochastic offline policy before learning (count).
+    /// Episodes of the stochastic offline policy before learning (count, ≥ 1: updates sample from
+    /// the stored episodes).
     pub warmup_episodes: u64,
     /// Episodes the trajectory buffer keeps (count, ≥ 1).
     pub buffer_episodes: usize,
@@ -149,40 +121,20 @@ impl RunConfig for RelceConfig {
         &mut self.run
     }
     fn validate(&self, v: &mut Validator<'_>) {
-        let e = &self.encoder;
         v.rule("offline.run_dir", !self.offline.run_dir.as_os_str().is_empty(), "expected the COMBO run's directory");
-        v.rule("encoder.context", e.context >= 1, "expected ≥ 1 step");
-        v.rule("encoder.horizon", e.horizon >= 1, "expected ≥ 1 step");
-        v.rule("encoder.windows", e.windows >= 2, "expected ≥ 2 windows (the consistency loss compares them)");
-        v.in_range("encoder.batch", e.batch, 1, 65536);
-        v.rule("encoder.token_width", e.token_width >= 1, "expected ≥ 1 channel");
-        let conv_fits = e.kernels.iter().try_fold(2 * e.context, |len, &k| (k >= 1 && len >= k).then(|| len + 1 - k));
-        v.rule(
-            "encoder.kernels",
-            conv_fits.is_some(),
-            format_args!("expected kernels ≥ 1 that fit the 2·context = {} tokens", 2 * e.context),
-        );
-        v.rule("encoder.latent_dim", e.latent_dim >= 1, "expected ≥ 1");
-        v.rule("encoder.decoder_hidden", !e.decoder_hidden.is_empty(), "expected at least one hidden layer");
-        v.in_range_open_low("encoder.lr", f64::from(e.lr), 0.0, 1.0);
-        v.rule("encoder.consistency_weight", e.consistency_weight >= 0.0, "expected ≥ 0");
-        v.in_range_open_low("encoder.rollout_discount", f64::from(e.rollout_discount), 0.0, 1.0);
-        let r = &self.residual;
-        v.rule("residual.hidden", !r.hidden.is_empty(), "expected at least one hidden layer");
-        for (key, lr) in
-            [("residual.actor_lr", r.actor_lr), ("residual.critic_lr", r.critic_lr), ("residual.alpha_lr", r.alpha_lr)]
-        {
-            v.in_range_open_low(key, f64::from(lr), 0.0, 1.0);
-        }
-        v.in_range_open_low("residual.gamma", f64::from(r.gamma), 0.0, 1.0);
-        v.in_range_open_low("residual.tau", f64::from(r.tau), 0.0, 1.0);
-        v.rule("residual.alpha_max", r.alpha_max > 0.0, "expected > 0");
-        v.rule("residual.offline_weight", (0.0..1.0).contains(&r.offline_weight), "expected a weight in [0, 1)");
-        let o = &self.online;
-        v.rule("online.total_steps", o.total_steps >= 1, "expected ≥ 1 step");
-        v.rule("online.buffer_episodes", o.buffer_episodes >= 1, "expected ≥ 1 episode");
-        v.rule("online.eval_every", o.eval_every >= 1, "expected ≥ 1 step");
-        v.in_range("online.eval_episodes", o.eval_episodes, 1, 100);
+        v.section("encoder", &self.encoder);
+        v.section("residual", &self.residual);
+        v.section("online", &self.online);
+    }
+}
+
+impl Validate for OnlineSection {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        v.rule("total_steps", self.total_steps >= 1, "expected ≥ 1 step");
+        v.rule("warmup_episodes", self.warmup_episodes >= 1, "expected ≥ 1 episode");
+        v.rule("buffer_episodes", self.buffer_episodes >= 1, "expected ≥ 1 episode");
+        v.rule("eval_every", self.eval_every >= 1, "expected ≥ 1 step");
+        v.in_range("eval_episodes", self.eval_episodes, 1, 100);
     }
 }
 
@@ -225,7 +177,7 @@ impl OfflineSource {
         let stats = crate::algo::combo::dynamics::Scaler::fit_unbiased(&deltas, task.obs_dim());
         Ok(OfflineSource {
             task,
-            combo: offline.combo_config(),
+            combo: offline.combo.clone().with_dims(Dims::of(task)),
             checkpoint,
             delta_mean: stats.mean,
             delta_std: stats.std,
@@ -234,25 +186,6 @@ impl OfflineSource {
 }
 
 impl RelceConfig {
-    fn encoder_config(&self, task: Task) -> EncoderConfig {
-        EncoderConfig { obs_dim: task.obs_dim(), act_dim: task.act_dim(), ..self.encoder.clone() }
-    }
-
-    fn residual_config(&self, task: Task) -> ResidualConfig {
-        let r = &self.residual;
-        let mut c = ResidualConfig::new(task.obs_dim(), task.act_dim(), self.encoder.latent_dim);
-        c.sac.hidden = r.hidden.clone();
-        c.sac.batch = self.encoder.batch;
-        c.sac.actor_lr = r.actor_lr;
-        c.sac.critic_lr = r.critic_lr;
-        c.sac.alpha_lr = r.alpha_lr;
-        c.sac.gamma = r.gamma;
-        c.sac.tau = r.tau;
-        c.sac.alpha_max = Some(r.alpha_max);
-        c.offline_weight = r.offline_weight;
-        c
-    }
-
     /// The environments' dynamics: training and evaluation episodes draw from the same spec.
     pub fn env_config(&self, task: Task) -> Result<EnvConfig> {
         let perturbation = PerturbationSpec::parse(&self.online.perturbation, task)
@@ -484,15 +417,8 @@ impl Relce {
         let offline = ResidualAgent::offline_actor(&mut device, &source.combo.sac_config())?;
         let offline_ckpt = Checkpoint::load(&source.checkpoint)?;
         load_params(&mut device, &offline_ckpt, offline.mlp.params())?;
-        let encoder = ContextEncoder::new(
-            &mut device,
-            "encoder",
-            config.encoder_config(task),
-            source.delta_mean,
-            source.delta_std,
-            seed,
-        )?;
-        let agent = ResidualAgent::new(&mut device, config.residual_config(task), offline, encoder, seed)?;
+        let encoder = config.encoder.init(&mut device, Dims::of(task), source.delta_mean, source.delta_std, seed)?;
+        let agent = ResidualAgent::new(&mut device, config.residual.clone(), offline, encoder, seed)?;
         let offline_acting = Acting::new(&mut device, "offline.act", seed, "relce.noise.warmup")?;
         let env_config = config.env_config(task)?;
         let h = config.encoder.context;

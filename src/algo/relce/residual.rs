@@ -10,30 +10,81 @@
 //! window's latent, the offline action, the residual action and their mix, with one readback of
 //! [a_off | a] per call.
 
-use crate::algo::relce::encoder::ContextEncoder;
+use serde::{Deserialize, Serialize};
+
+use crate::algo::relce::encoder::{ContextEncoder, EncoderConfig};
 use crate::algo::replay::{Minibatch, Transitions};
 use crate::algo::sac::{Actor, PolicySample, SacConfig, SacNets, SacStep, UpdateMetrics};
 use crate::compute::{Accumulate, BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor};
 use crate::nn::{Activations, Param};
+use crate::run::{Section, Validate};
 use crate::{Error, Result};
 
-/// The residual agent's hyper-parameters: its SAC (state obs + act + latent, action act) and w.
-#[derive(Clone, Debug, PartialEq)]
+/// The residual agent's hyper-parameters (SPEC §7.5, §7.7); also the ReLCE config's `[residual]`
+/// section. Its SAC's state (obs + act + latent), action and batch come from the encoder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ResidualConfig {
-    pub sac: SacConfig,
-    /// w, the weight of the offline action in the executed one (0.75).
+    /// Hidden widths of actor and critics (units; [256, 256]).
+    pub hidden: Vec<usize>,
+    /// Adam learning rates (> 0; 1e-4, 3e-4, 1e-4).
+    pub actor_lr: f32,
+    pub critic_lr: f32,
+    pub alpha_lr: f32,
+    /// Discount (in (0, 1]; 0.99).
+    pub gamma: f32,
+    /// Polyak rate of the target critics (in (0, 1]; 0.005).
+    pub tau: f32,
+    /// Upper clamp on α (> 0; 1).
+    pub alpha_max: f32,
+    /// w: the executed action is w·a_off + (1 − w)·a_res (in [0, 1); 0.75).
     pub offline_weight: f32,
 }
 
+impl Default for ResidualConfig {
+    fn default() -> Self {
+        ResidualConfig {
+            hidden: vec![256, 256],
+            actor_lr: 1e-4,
+            critic_lr: 3e-4,
+            alpha_lr: 1e-4,
+            gamma: 0.99,
+            tau: 0.005,
+            alpha_max: 1.0,
+            offline_weight: 0.75,
+        }
+    }
+}
+
+impl Validate for ResidualConfig {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        v.widths("hidden", &self.hidden);
+        for (key, lr) in [("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr), ("alpha_lr", self.alpha_lr)] {
+            v.in_range_open_low(key, f64::from(lr), 0.0, 1.0);
+        }
+        v.in_range_open_low("gamma", f64::from(self.gamma), 0.0, 1.0);
+        v.in_range_open_low("tau", f64::from(self.tau), 0.0, 1.0);
+        v.rule("alpha_max", self.alpha_max > 0.0, "expected > 0");
+        v.rule("offline_weight", (0.0..1.0).contains(&self.offline_weight), "expected a weight in [0, 1)");
+    }
+}
+
 impl ResidualConfig {
-    /// SPEC §7.7: hidden [256, 256], batch 64, actor lr 1e-4, critic lr 3e-4, α lr 1e-4, α ≤ 1.
-    pub fn new(obs_dim: usize, act_dim: usize, latent_dim: usize) -> Self {
-        let mut sac = SacConfig::new(obs_dim + act_dim + latent_dim, act_dim);
-        sac.batch = 64;
-        sac.actor_lr = 1e-4;
-        sac.alpha_lr = 1e-4;
-        sac.alpha_max = Some(1.0);
-        ResidualConfig { sac, offline_weight: 0.75 }
+    /// The residual SAC beside `encoder`: state [s, a_off, z], action a, and the encoder's batch B
+    /// (both updates run on the same items).
+    pub fn sac(&self, encoder: &EncoderConfig) -> SacConfig {
+        let (o, a, l) = (encoder.obs_dim, encoder.act_dim, encoder.latent_dim);
+        SacConfig {
+            hidden: self.hidden.clone(),
+            batch: encoder.batch,
+            gamma: self.gamma,
+            tau: self.tau,
+            actor_lr: self.actor_lr,
+            critic_lr: self.critic_lr,
+            alpha_lr: self.alpha_lr,
+            alpha_max: Some(self.alpha_max),
+            ..SacConfig::new(o + a + l, a)
+        }
     }
 }
 
@@ -112,12 +163,7 @@ impl ResidualAgent {
         let (o, a, l) = (encoder.config.obs_dim, encoder.config.act_dim, encoder.config.latent_dim);
         let rows = encoder.config.batch;
         let w = config.offline_weight;
-        if config.sac.obs_dim != o + a + l || config.sac.act_dim != a || config.sac.batch != rows {
-            return Err(Error::Input(format!(
-                "residual agent: state {} / action {} / batch {} do not fit the encoder's obs {o} + act {a} + latent {l}, batch {rows}",
-                config.sac.obs_dim, config.sac.act_dim, config.sac.batch
-            )));
-        }
+        let sac = config.sac(&encoder.config);
         if offline.mlp.d_in() != o || offline.act_dim != a {
             return Err(Error::Input(format!(
                 "residual agent: the offline actor maps {} → {} but the task has obs {o}, act {a}",
@@ -128,7 +174,7 @@ impl ResidualAgent {
         if !(0.0..1.0).contains(&w) {
             return Err(Error::Input(format!("residual agent: offline weight {w} is not in [0, 1)")));
         }
-        let nets = SacNets::new(device, "residual", &config.sac, seed)?;
+        let nets = SacNets::new(device, "residual", &sac, seed)?;
         let u = "residual.update";
         let mut t = |name: &str, shape: &[usize]| device.tensor(&format!("{u}.{name}"), shape);
         let raw = [t("s", &[rows, o])?, t("a", &[rows, a])?, t("next_s", &[rows, o])?];
@@ -136,8 +182,7 @@ impl ResidualAgent {
         let batch = Minibatch::new(device, &format!("{u}.batch"), rows, o + a + l, a)?;
         let off_now = OfflineAction::new(device, &format!("{u}.off"), &offline, raw[0], rows)?;
         let off_next = OfflineAction::new(device, &format!("{u}.off_next"), &offline, raw[2], rows)?;
-        let step =
-            SacStep::new(device, u, &nets, &config.sac, &batch, (seed, ["residual.noise.next", "residual.noise.pi"]))?;
+        let step = SacStep::new(device, u, &nets, &sac, &batch, (seed, ["residual.noise.next", "residual.noise.pi"]))?;
         let update = device.program(u, |b| {
             encoder.record_update(b)?;
             b.reduce(encoder.batch_latents(), 1, z_mean, ReduceOp::Mean, Accumulate::Overwrite)?;

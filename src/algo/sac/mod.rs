@@ -11,7 +11,10 @@
 
 pub mod online;
 
+use serde::{Deserialize, Serialize};
+
 use crate::Result;
+use crate::algo::Dims;
 use crate::algo::replay::{Minibatch, ReplayBuffer};
 use crate::compute::rng::HostStream;
 use crate::compute::{
@@ -19,38 +22,52 @@ use crate::compute::{
     UnaryOp,
 };
 use crate::nn::{Activations, Adam, Init, Mlp, Param, ParamGrads, record_polyak};
+use crate::run::{Section, Validate};
 
-/// Hyper-parameters of one SAC agent (SPEC: γ 0.99, τ 0.005, target entropy −|A|, log-std in [−5, 2]).
-#[derive(Clone, Debug, PartialEq)]
+/// Hyper-parameters of one SAC agent (SPEC: γ 0.99, τ 0.005, target entropy −|A|, log-std in [−5, 2]);
+/// also the `[sac]` section of a collection config, where the task's dimensions are filled in.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SacConfig {
+    #[serde(skip)]
     pub obs_dim: usize,
+    #[serde(skip)]
     pub act_dim: usize,
-    /// Hidden widths of actor and critics.
+    /// Hidden widths of actor and critics (units, each 1..=8192; [256, 256]).
     pub hidden: Vec<usize>,
-    /// Minibatch rows per update.
+    /// Minibatch rows per update (rows, 1..=65536; 256).
     pub batch: usize,
+    /// Discount (in (0, 1]; 0.99).
     pub gamma: f32,
+    /// Polyak rate of the target critics (in (0, 1]; 0.005).
     pub tau: f32,
+    /// Adam learning rates (> 0; 3e-4).
     pub actor_lr: f32,
     pub critic_lr: f32,
     pub alpha_lr: f32,
-    /// Entropy target; −act_dim by default.
-    pub target_entropy: f32,
+    /// Gradient updates per environment step of online training (count, 1..=100; 1).
+    pub updates_per_step: usize,
+    /// Transitions the replay buffer holds, FIFO beyond (transitions, ≥ batch; 1 000 000).
+    pub buffer_capacity: usize,
+    /// Initial ln α (0).
+    #[serde(skip)]
     pub init_log_alpha: f32,
     /// Upper clamp on α (the residual agent uses 1), or none.
+    #[serde(skip)]
     pub alpha_max: Option<f32>,
+    /// Bounds of the actor's log-std (−5 and 2).
+    #[serde(skip)]
     pub log_std_min: f32,
+    #[serde(skip)]
     pub log_std_max: f32,
-    /// Transitions the replay buffer holds (FIFO beyond).
-    pub buffer_capacity: usize,
 }
 
-impl SacConfig {
-    /// SPEC defaults for a task of these dimensions: hidden [256, 256], batch 256, lr 3e-4.
-    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+impl Default for SacConfig {
+    /// SPEC defaults with no task dimensions yet.
+    fn default() -> Self {
         SacConfig {
-            obs_dim,
-            act_dim,
+            obs_dim: 0,
+            act_dim: 0,
             hidden: vec![256, 256],
             batch: 256,
             gamma: 0.99,
@@ -58,13 +75,45 @@ impl SacConfig {
             actor_lr: 3e-4,
             critic_lr: 3e-4,
             alpha_lr: 3e-4,
-            target_entropy: -(act_dim as f32),
+            updates_per_step: 1,
+            buffer_capacity: 1_000_000,
             init_log_alpha: 0.0,
             alpha_max: None,
             log_std_min: -5.0,
             log_std_max: 2.0,
-            buffer_capacity: 1_000_000,
         }
+    }
+}
+
+impl SacConfig {
+    /// SPEC defaults for a task of these dimensions.
+    pub fn new(obs_dim: usize, act_dim: usize) -> Self {
+        SacConfig::default().with_dims(Dims { obs_dim, act_dim })
+    }
+
+    /// This config for a task of `dims`.
+    pub fn with_dims(self, dims: Dims) -> Self {
+        SacConfig { obs_dim: dims.obs_dim, act_dim: dims.act_dim, ..self }
+    }
+
+    /// The entropy target, −act_dim.
+    pub fn target_entropy(&self) -> f32 {
+        -(self.act_dim as f32)
+    }
+}
+
+impl Validate for SacConfig {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        let widths_ok = !self.hidden.is_empty() && self.hidden.iter().all(|&w| (1..=8192).contains(&w));
+        v.rule("hidden", widths_ok, "expected a non-empty list of widths in 1..=8192");
+        v.in_range("batch", self.batch, 1, 65536);
+        v.in_range_open_low("gamma", f64::from(self.gamma), 0.0, 1.0);
+        v.in_range_open_low("tau", f64::from(self.tau), 0.0, 1.0);
+        for (key, lr) in [("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr), ("alpha_lr", self.alpha_lr)] {
+            v.in_range_open_low(key, f64::from(lr), 0.0, 1.0);
+        }
+        v.in_range("updates_per_step", self.updates_per_step, 1, 100);
+        v.rule("buffer_capacity", self.buffer_capacity >= self.batch, "expected ≥ sac.batch transitions");
     }
 }
 
@@ -578,8 +627,16 @@ impl SacStep {
         let next = actor.sample_tensors(device, &format!("{label}.next_pi"), batch.next_obs, rows)?;
         let target_eval = critic.eval_tensors(device, &format!("{label}.q_target"), &critic.target, rows, false)?;
         let q_eval = critic.eval_tensors(device, &format!("{label}.q"), &critic.online, rows, false)?;
-        let policy_step =
-            PolicyStep::new(device, label, actor, critic, batch.obs, rows, config.target_entropy, (seed, streams[1]))?;
+        let policy_step = PolicyStep::new(
+            device,
+            label,
+            actor,
+            critic,
+            batch.obs,
+            rows,
+            config.target_entropy(),
+            (seed, streams[1]),
+        )?;
         let mut t = |name: &str, shape: &[usize]| device.tensor(&format!("{label}.{name}"), shape);
         let target_terms = [
             t("next_alpha_log_prob", &[rows, 1])?,

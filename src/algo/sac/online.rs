@@ -1,5 +1,5 @@
 //! Online SAC in a MuJoCo task: N vectorised environments, uniform random actions for the warm-up,
-//! then one stochastic action per environment step and `updates_per_step` updates per step
+//! then one stochastic action per environment step and `sac.updates_per_step` updates per step
 //! (CleanRL's `learning_starts`/`policy_frequency` loop, with SAC's usual update-to-data ratio 1).
 //! Truncated transitions bootstrap (their `terminated` is 0); terminated ones do not.
 //! Evaluation: deterministic episodes (tanh of the mean) in a separate environment set.
@@ -22,8 +22,6 @@ pub struct OnlineConfig {
     /// Steps of uniform random actions before the policy acts and updates start.
     pub warmup_steps: usize,
     pub n_envs: usize,
-    /// Gradient updates per vectorised step.
-    pub updates_per_step: usize,
     /// Evaluate every this many environment steps (0: never).
     pub eval_every: usize,
     pub eval_episodes: usize,
@@ -39,7 +37,6 @@ impl OnlineConfig {
             total_steps,
             warmup_steps: 5_000,
             n_envs: 1,
-            updates_per_step: 1,
             eval_every: 10_000,
             eval_episodes: 10,
             sac: SacConfig::new(task.obs_dim(), task.act_dim()),
@@ -82,7 +79,6 @@ pub struct OnlineSac {
     /// Environment steps taken (summed over environments).
     pub step: usize,
     warmup_steps: usize,
-    updates_per_step: usize,
     obs: Vec<f32>,
     chunk: Transitions,
     actions64: Vec<f64>,
@@ -100,7 +96,6 @@ impl OnlineSac {
             warmup: HostStream::new(config.seed, "sac.warmup_actions"),
             step: 0,
             warmup_steps: config.warmup_steps,
-            updates_per_step: config.updates_per_step,
             obs,
             chunk: Transitions::default(),
             actions64: Vec::with_capacity(n * config.task.act_dim()),
@@ -137,7 +132,7 @@ impl OnlineSac {
         self.sac.buffer.push(device, chunk)?;
         self.step += n;
         if self.step >= self.warmup_steps {
-            for _ in 0..self.updates_per_step {
+            for _ in 0..self.sac.config.updates_per_step {
                 self.sac.update(device)?;
             }
         }

@@ -22,7 +22,7 @@ fn tiny_config(obs: usize, act: usize) -> DynamicsConfig {
     c.hidden = vec![7, 9];
     c.weight_decays = vec![0.05, 0.1, 0.2];
     c.batch = 13;
-    c.rollout_chunk = 32;
+    c.spec.rollout_chunk = 32;
     c
 }
 
@@ -89,7 +89,7 @@ fn reference_loss(p: &Params, config: &DynamicsConfig, x: &[f64], y: &[f64], row
         .zip(&config.weight_decays)
         .map(|((w, ..), &wd)| f64::from(wd) * 0.5 * w.iter().map(|v| v * v).sum::<f64>())
         .sum();
-    let c = f64::from(config.logvar_penalty);
+    let c = f64::from(config.spec.logvar_penalty);
     nll / (rows * d) as f64 + decay + c * p.max.iter().sum::<f64>() - c * p.min.iter().sum::<f64>()
 }
 
@@ -98,8 +98,8 @@ fn ensemble_loss_and_gradients_match_f64_reference() {
     let mut dev = device(DeviceChoice::Cpu);
     let mut config = tiny_config(5, 2);
     // Bounds close to the outputs so both sides of the soft clamp carry gradient.
-    config.max_logvar_init = 0.3;
-    config.min_logvar_init = -0.4;
+    config.spec.max_logvar_init = 0.3;
+    config.spec.min_logvar_init = -0.4;
     let model = EnsembleDynamics::new(&mut dev, "dyn", config.clone(), 7).unwrap();
     let rows = 13;
     let mut s = HostStream::new(3, "data");
@@ -149,8 +149,8 @@ fn ensemble_loss_and_gradients_match_f64_reference() {
 fn far_bounds_pass_only_the_penalty_gradient_and_tight_bounds_cap_the_noise() {
     let mut dev = device(DeviceChoice::Cpu);
     let mut config = tiny_config(5, 2);
-    config.max_logvar_init = 40.0;
-    config.min_logvar_init = -40.0;
+    config.spec.max_logvar_init = 40.0;
+    config.spec.min_logvar_init = -40.0;
     let model = EnsembleDynamics::new(&mut dev, "dyn", config.clone(), 7).unwrap();
     let mut s = HostStream::new(3, "data");
     let (x, y) = (uniform(&mut s, 3 * 13 * 7, -1.0, 1.0), uniform(&mut s, 3 * 13 * 6, -1.0, 1.0));
@@ -172,8 +172,8 @@ fn far_bounds_pass_only_the_penalty_gradient_and_tight_bounds_cap_the_noise() {
     // differ. A pendulum-shaped model (obs 4, act 1), since a step applies a task's termination rule.
     let spread = |max: f32| {
         let mut c = tiny_config(4, 1);
-        c.max_logvar_init = max;
-        c.min_logvar_init = max - 10.0;
+        c.spec.max_logvar_init = max;
+        c.spec.min_logvar_init = max - 10.0;
         let mut dev = device(DeviceChoice::Cpu);
         let mut m = EnsembleDynamics::new(&mut dev, "dyn", c, 7).unwrap();
         m.elites = vec![1, 1]; // one member, so only the noise differs between draws
@@ -241,7 +241,7 @@ fn training_stops_early_restores_best_snapshots_and_learns_a_linear_system() {
     config.hidden = vec![32, 32];
     config.weight_decays = vec![2.5e-5, 5e-5, 1e-4];
     config.batch = 64;
-    config.patience = 3;
+    config.spec.patience = 3;
     config.max_epochs = Some(150);
     let (inputs, targets) = linear_system(1500, 11);
     let mut model = EnsembleDynamics::new(&mut dev, "dyn", config.clone(), 5).unwrap();
@@ -315,8 +315,8 @@ fn termination_rules_follow_the_real_environments() {
 /// the raw log-variance is 0 and soft-clamps to just below max_logvar −6.
 fn still_hopper(dev: &mut Device) -> EnsembleDynamics {
     let mut c = tiny_config(11, 3);
-    c.max_logvar_init = -6.0;
-    c.rollout_chunk = 64;
+    c.spec.max_logvar_init = -6.0;
+    c.spec.rollout_chunk = 64;
     let model = EnsembleDynamics::new(dev, "dyn", c, 9).unwrap();
     let out = model.mlp.layers.last().unwrap();
     dev.write(out.weight.value, &vec![0.0; out.weight.len()]).unwrap();
@@ -380,8 +380,8 @@ fn imagination_steps_use_only_the_elites_each_row_one_of_them() {
         let mut c = tiny_config(4, 1);
         c.members = 7;
         c.elites = 3;
-        c.max_logvar_init = -30.0;
-        c.min_logvar_init = -40.0;
+        c.spec.max_logvar_init = -30.0;
+        c.spec.min_logvar_init = -40.0;
         let mut model = EnsembleDynamics::new(&mut dev, "dyn", c, 4).unwrap();
         let out = model.mlp.layers.last().unwrap();
         let (d, bias) = (5, out.bias.as_ref().unwrap());

@@ -54,10 +54,7 @@ fn agent(dev: &mut Device, c: &EncoderConfig) -> ResidualAgent {
     let offline = ResidualAgent::offline_actor(dev, &offline_config).unwrap();
     let stats = |v: &[f32]| v.iter().cycle().take(o).copied().collect::<Vec<f32>>();
     let encoder = ContextEncoder::new(dev, "encoder", c.clone(), stats(&DELTA_MEAN), stats(&DELTA_STD), SEED).unwrap();
-    let mut config = ResidualConfig::new(o, a, c.latent_dim);
-    config.sac.hidden = vec![8, 8];
-    config.sac.batch = c.batch;
-    config.offline_weight = W;
+    let config = ResidualConfig { hidden: vec![8, 8], offline_weight: W, ..ResidualConfig::default() };
     ResidualAgent::new(dev, config, offline, encoder, SEED).unwrap()
 }
 

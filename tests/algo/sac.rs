@@ -318,7 +318,7 @@ fn check_step_against_the_reference(config: &SacConfig) {
     let mean_log_prob = (0..rows).map(|i| sample(&actor0, i).1).sum::<f64>() / rows as f64;
     let mean_q = (0..rows).map(|i| min_q(&critic1, &row(&obs, i, o), &sample(&actor0, i).0)).sum::<f64>() / rows as f64;
     assert_close("α, log π, Q", &f(&[m.alpha, m.log_prob, m.q]), &[alpha, mean_log_prob, mean_q], 1e-6, 1e-5);
-    let want_alpha_grad = -(mean_log_prob + f64::from(config.target_entropy));
+    let want_alpha_grad = -(mean_log_prob + f64::from(config.target_entropy()));
     assert_close("α loss gradient", &[alpha_grad], &[want_alpha_grad], 1e-6, 1e-5);
     let alpha_step = f64::from(config.alpha_lr) * want_alpha_grad.signum();
     assert_close("log α after its Adam step", &[log_alpha1], &[log_alpha0 - alpha_step], 1e-6, 1e-5);

@@ -2,8 +2,11 @@
 //! `config check|print` and every shipped config.
 
 use relce_gpu::Error;
+use relce_gpu::algo::collect::CollectConfig;
+use relce_gpu::algo::combo::offline::OfflineConfig;
+use relce_gpu::algo::relce::RelceConfig;
 use relce_gpu::run::config::{ConfigSource, resolve};
-use relce_gpu::run::{DeviceChoice, OverrideArgs};
+use relce_gpu::run::{DeviceChoice, OverrideArgs, RunConfig};
 use relce_gpu::toy::ToyConfig;
 
 use super::{assert_exit, bin, scratch, stderr};
@@ -211,4 +214,79 @@ fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
         if p.is_dir() { out.extend(walk(&p)) } else { out.push(p) }
     }
     out
+}
+
+const RELCE: &str = "[run]\ntask = \"hopper-medium\"\nalgo = \"relce\"\n\n[offline]\nrun_dir = \"runs/combo\"\n";
+const OFFLINE: &str = "[run]\ntask = \"hopper-medium\"\nalgo = \"combo\"\n\n[dataset]\nenv = \"hopper\"\nfiles = [\"hopper-medium.hdf5\"]\n";
+
+/// The (key, detail) of the config error `text` with `set` gives as config type `C`.
+fn refusal<C: RunConfig>(text: &str, set: &[&str]) -> (String, String) {
+    let mut src = ConfigSource::from_text("configs/x.toml", text);
+    let args = OverrideArgs { set: set.iter().map(|s| s.to_string()).collect(), ..OverrideArgs::default() };
+    src.overrides = args.overrides().unwrap();
+    match resolve::<C>(&src) {
+        Err(Error::Config { key, detail, .. }) => (key, detail),
+        Err(other) => panic!("{set:?}: expected a config error, got {other}"),
+        Ok(_) => panic!("{set:?}: expected a config error, the config resolved"),
+    }
+}
+
+#[test]
+fn relce_refuses_zero_warmup_episodes_and_exits_2() {
+    assert!(resolve::<RelceConfig>(&ConfigSource::from_text("configs/x.toml", RELCE)).is_ok());
+    let (key, detail) = refusal::<RelceConfig>(RELCE, &["online.warmup_episodes=0"]);
+    assert_eq!(key, "online.warmup_episodes");
+    assert!(detail.contains("expected ≥ 1 episode"), "{detail}");
+
+    let dir = scratch("config-warmup");
+    let path = dir.join("relce.toml");
+    std::fs::write(&path, format!("{RELCE}\n[online]\nwarmup_episodes = 0\n")).unwrap();
+    let out = bin().args(["config", "check"]).arg(&path).output().unwrap();
+    assert_exit(&out, 2);
+    let err = stderr(&out);
+    assert!(err.contains(&format!("{}:9: `online.warmup_episodes`", path.display())), "{err}");
+    assert!(err.contains("expected ≥ 1 episode") && !err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn zero_hidden_widths_are_refused() {
+    for set in ["dynamics.hidden=[200, 0, 200, 200]", "combo.hidden=[0]"] {
+        let (key, detail) = refusal::<OfflineConfig>(OFFLINE, &[set]);
+        assert_eq!(key, set.split('=').next().unwrap());
+        assert_eq!(detail, "expected widths ≥ 1 (from `--set ".to_string() + set + "`)");
+    }
+    for set in ["residual.hidden=[256, 0]", "encoder.decoder_hidden=[0, 256]"] {
+        let (key, detail) = refusal::<RelceConfig>(RELCE, &[set]);
+        assert_eq!(key, set.split('=').next().unwrap());
+        assert!(detail.starts_with("expected widths ≥ 1"), "{detail}");
+    }
+    let (key, detail) = refusal::<CollectConfig>("[run]\ntask = \"hopper\"\nalgo = \"collect\"\n", &["sac.hidden=[0]"]);
+    assert_eq!(key, "sac.hidden");
+    assert!(detail.starts_with("expected a non-empty list of widths in 1..=8192"), "{detail}");
+}
+
+#[test]
+fn zero_batches_are_refused() {
+    let (key, detail) = refusal::<OfflineConfig>(OFFLINE, &["combo.batch=0"]);
+    assert_eq!(key, "combo.batch");
+    assert!(detail.starts_with("expected a value in [2, 65536], got 0"), "{detail}");
+    let (key, detail) = refusal::<OfflineConfig>(OFFLINE, &["dynamics.batch=0"]);
+    assert_eq!(key, "dynamics.batch");
+    assert!(detail.starts_with("expected a value in [1, 65536], got 0"), "{detail}");
+    let (key, detail) = refusal::<RelceConfig>(RELCE, &["encoder.batch=0"]);
+    assert_eq!(key, "encoder.batch");
+    assert!(detail.starts_with("expected a value in [1, 65536], got 0"), "{detail}");
+}
+
+#[test]
+fn max_epochs_zero_means_no_bound_and_prints_as_zero() {
+    let src = ConfigSource::from_text("configs/x.toml", OFFLINE);
+    let c: OfflineConfig = resolve(&src).unwrap();
+    assert_eq!(c.dynamics.max_epochs, None);
+    assert!(relce_gpu::run::config::to_toml(&c).unwrap().contains("\nmax_epochs = 0\n"));
+    let mut src = ConfigSource::from_text("configs/x.toml", OFFLINE);
+    let args = OverrideArgs { set: vec!["dynamics.max_epochs=3".into()], ..OverrideArgs::default() };
+    src.overrides = args.overrides().unwrap();
+    let c: OfflineConfig = resolve(&src).unwrap();
+    assert_eq!(c.dynamics.max_epochs, Some(3));
 }

@@ -3,7 +3,9 @@
 //! section that every run has and the error messages (file, line, key, what was expected, "did you
 //! mean"). It knows no algorithm: an algorithm adds its sections by implementing [`RunConfig`] on a
 //! struct that holds a `run: RunSection` plus its own sections, and registers it with one
-//! [`AlgoEntry`] line in `cli/config.rs`.
+//! [`AlgoEntry`] line in `cli/config.rs`. A section's type states its own rules once by
+//! implementing [`Validate`]; the config's `validate` runs them under the section's key prefix
+//! ([`Validator::section`]).
 
 use std::fmt::Display;
 use std::ops::Range;

@@ -50,7 +50,7 @@ pub fn combo_update(device: &mut Device, shapes: Shapes, repeat: usize, budget: 
 pub fn relce_step(device: &mut Device, task: Task, budget: Duration) -> Result<UpdateRecord> {
     let (o, a) = (task.obs_dim(), task.act_dim());
     let encoder = EncoderConfig::new(o, a);
-    let residual = ResidualConfig::new(o, a, encoder.latent_dim);
+    let residual = ResidualConfig::default();
     let offline_hidden = ComboConfig::new(o, a).hidden;
     steps::relce_step(device, task, (encoder, residual, offline_hidden), budget)
 }

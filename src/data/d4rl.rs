@@ -2,12 +2,18 @@
 //! libhdf5. Reading takes every dtype D4RL and h5py use (f32 or f64 floats; flags as h5py's bool enum,
 //! any integer or float 0/1; rewards and flags as (N) or (N, 1)) and turns every problem into an
 //! [`Error::Dataset`] or [`Error::DatasetShape`] naming the file, the key, its shape and what was expected.
-//! Writing goes through a temporary file in the same directory, fsync and rename, so a reader never
-//! sees half a file. This file does no statistics and no task logic beyond dimension checks.
+//! Reading also counts each float array's NaN and ±inf values ([`KeyInfo::non_finite`]) and
+//! [`RawDataset::check_finite`] refuses them where training would read them.
+//! Writing goes through a temporary file in the same directory: every libhdf5 error fails the write
+//! (the file is flushed and closed explicitly, since libhdf5 keeps chunks cached until then), the file
+//! is read back and compared with what was written, then fsync and rename publish it; on any failure
+//! (a full disk) the temporary file is removed and nothing is published, so a reader never sees half
+//! a file. This file does no statistics and no task logic beyond dimension checks.
 
 use std::fs::File as StdFile;
 use std::path::{Path, PathBuf};
 
+use hdf5::file::FileCloseDegree;
 use hdf5::types::{FixedAscii, FixedUnicode, TypeDescriptor, VarLenAscii, VarLenUnicode};
 use serde::Serialize;
 
@@ -24,6 +30,9 @@ pub struct KeyInfo {
     pub shape: Vec<usize>,
     /// Element type.
     pub dtype: String,
+    /// How many values are NaN or ±inf, for the float arrays the reader reads (observations, actions,
+    /// rewards, next_observations, infos/qpos, infos/qvel, infos/action_log_probs); `None` for other keys.
+    pub non_finite: Option<usize>,
 }
 
 /// A file's arrays as stored (rewards and flags squeezed to (N)), before the task check and before
@@ -55,6 +64,9 @@ pub struct RawDataset {
     /// Scalar `metadata/*` entries.
     pub metadata: Metadata,
 }
+
+/// The arrays training reads: [`RawDataset::check_finite`] refuses NaN and ±inf in them.
+const TRAINED_ON: [&str; 4] = ["observations", "actions", "rewards", "next_observations"];
 
 /// Most elements one array may claim (2^33, 32 GiB of f32); more means a corrupt header.
 const MAX_ELEMENTS: usize = 1 << 33;
@@ -204,7 +216,8 @@ impl Reader<'_> {
             if let Ok(ds) = group.dataset(&name) {
                 let dtype = ds.dtype().and_then(|t| t.to_descriptor()).map(|d| d.to_string());
                 let key = ds.name().trim_start_matches('/').to_string();
-                out.push(KeyInfo { key, shape: ds.shape(), dtype: dtype.unwrap_or_else(|_| "unsupported".into()) });
+                let dtype = dtype.unwrap_or_else(|_| "unsupported".into());
+                out.push(KeyInfo { key, shape: ds.shape(), dtype, non_finite: None });
             } else if let Ok(sub) = group.group(&name) {
                 self.list(&sub, out)?;
             }
@@ -275,7 +288,12 @@ fn check_vector_shape(path: &Path, key: &str, shape: &[usize], n: usize) -> Resu
 impl RawDataset {
     /// Reads every array of a D4RL-schema file. Checks ranks, row counts and dtypes, not the task.
     pub fn read(path: &Path) -> Result<RawDataset> {
-        let size = std::fs::metadata(path).map_err(|e| Error::io("reading dataset", path, e))?.len();
+        let stat = std::fs::metadata(path).map_err(|e| Error::io("reading dataset", path, e))?;
+        if stat.is_dir() {
+            let what = "is a directory; expected an HDF5 file (a D4RL-schema dataset such as hopper-medium-v2.hdf5)";
+            return Err(dataset_err(path, "", what));
+        }
+        let size = stat.len();
         let file = without_file_locks().open(path).map_err(|e| {
             let msg = e.to_string();
             let what = if msg.contains("truncated") {
@@ -314,7 +332,7 @@ impl RawDataset {
         let action_log_probs =
             r.find("infos/action_log_probs")?.map(|f| r.vector("infos/action_log_probs", f, n)).transpose()?;
         let metadata = r.metadata(&keys);
-        Ok(RawDataset {
+        let mut raw = RawDataset {
             path: path.to_path_buf(),
             keys,
             observations,
@@ -327,7 +345,55 @@ impl RawDataset {
             qvel,
             action_log_probs,
             metadata,
-        })
+        };
+        let counts: Vec<(&str, usize)> = raw
+            .float_arrays()
+            .into_iter()
+            .map(|(key, _, data)| (key, data.iter().filter(|v| !v.is_finite()).count()))
+            .collect();
+        for info in &mut raw.keys {
+            info.non_finite = counts.iter().find(|(key, _)| *key == info.key).map(|&(_, count)| count);
+        }
+        Ok(raw)
+    }
+
+    /// The float arrays read, as (key, values per row, values): (N) vectors have 1 value per row.
+    fn float_arrays(&self) -> Vec<(&'static str, usize, &[f32])> {
+        let tables = [
+            ("observations", Some(&self.observations)),
+            ("actions", Some(&self.actions)),
+            ("next_observations", self.next_observations.as_ref()),
+            ("infos/qpos", self.qpos.as_ref()),
+            ("infos/qvel", self.qvel.as_ref()),
+        ];
+        let vectors = [("rewards", Some(&self.rewards)), ("infos/action_log_probs", self.action_log_probs.as_ref())];
+        let tables = tables.into_iter().filter_map(|(key, t)| t.map(|t| (key, t.cols, t.data.as_slice())));
+        tables.chain(vectors.into_iter().filter_map(|(key, v)| v.map(|v| (key, 1, v.as_slice())))).collect()
+    }
+
+    /// Refuses NaN and ±inf in the arrays training reads (observations, actions, rewards,
+    /// next_observations): the error names the first one's key, row and column (file rows, from 0),
+    /// that key's count and the other keys' counts.
+    pub fn check_finite(&self) -> Result<()> {
+        let bad: Vec<(&str, usize, &[f32], usize)> = self
+            .float_arrays()
+            .into_iter()
+            .filter(|(key, ..)| TRAINED_ON.contains(key))
+            .map(|(key, cols, data)| (key, cols, data, data.iter().filter(|v| !v.is_finite()).count()))
+            .filter(|&(.., count)| count > 0)
+            .collect();
+        let Some(&(key, cols, data, count)) = bad.first() else { return Ok(()) };
+        let i = data.iter().position(|v| !v.is_finite()).expect("should exist: counted above");
+        let at = if cols == 1 { format!("row {i}") } else { format!("row {}, column {}", i / cols, i % cols) };
+        let others: Vec<String> = bad[1..].iter().map(|(key, .., count)| format!("{key} {count}")).collect();
+        let also =
+            if others.is_empty() { String::new() } else { format!("; non-finite values in {} too", others.join(", ")) };
+        let detail = format!(
+            "holds {count} non-finite values (NaN or ±inf), the first ({}) at {at} (rows from 0){also}; training \
+             needs finite values (`data inspect` counts them per key)",
+            data[i]
+        );
+        Err(dataset_err(&self.path, key, detail))
     }
 
     /// Rows in the file.
@@ -448,11 +514,12 @@ pub(crate) fn write(ds: &Dataset, path: &Path) -> Result<()> {
     let name =
         path.file_name().ok_or_else(|| Error::Input(format!("dataset path `{}` has no file name", path.display())))?;
     let tmp = dir.join(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
-    let result = write_file(ds, &metadata, &tmp, path).and_then(|()| {
-        StdFile::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| Error::io("syncing", &tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::io("publishing dataset", path, e))?;
-        StdFile::open(&dir).and_then(|f| f.sync_all()).map_err(|e| Error::io("syncing directory", &dir, e))
-    });
+    let result =
+        write_file(ds, &metadata, &tmp, path).and_then(|()| verify(ds, &metadata, &tmp, path)).and_then(|()| {
+            StdFile::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| Error::io("syncing", &tmp, e))?;
+            std::fs::rename(&tmp, path).map_err(|e| Error::io("publishing dataset", path, e))?;
+            StdFile::open(&dir).and_then(|f| f.sync_all()).map_err(|e| Error::io("syncing directory", &dir, e))
+        });
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
@@ -475,7 +542,10 @@ fn write_file(ds: &Dataset, metadata: &Metadata, tmp: &Path, path: &Path) -> Res
         let key = key.to_string();
         move |e: hdf5::Error| dataset_err(path, &key, format!("writing (through `{}`) failed: {e}", tmp.display()))
     };
-    let file = without_file_locks().create(tmp).map_err(fail(""))?;
+    let mut builder = without_file_locks();
+    // Closing then closes every object still open and flushes it, and reports what fails.
+    builder.with_fapl(|fapl| fapl.fclose_degree(FileCloseDegree::Strong));
+    let file = builder.create(tmp).map_err(fail(""))?;
     let infos = if ds.qpos.is_some() || ds.qvel.is_some() || ds.action_log_probs.is_some() {
         Some(file.create_group("infos").map_err(fail("infos"))?)
     } else {
@@ -528,7 +598,57 @@ fn write_file(ds: &Dataset, metadata: &Metadata, tmp: &Path, path: &Path) -> Res
         }
         .map_err(fail(&full))?;
     }
+    // libhdf5 keeps chunks and metadata cached: most of the file is written here, where a full disk shows.
+    drop((infos, meta_group));
+    file.flush().map_err(fail(""))?;
     file.close().map_err(fail(""))
+}
+
+/// Reads the written temporary file back with our reader and compares every array, bit for bit, and
+/// the metadata with what was written: a file libhdf5 reported written but that does not read back
+/// whole is never published.
+fn verify(ds: &Dataset, metadata: &Metadata, tmp: &Path, path: &Path) -> Result<()> {
+    let unreadable =
+        |e: Error| dataset_err(path, "", format!("the written `{}` does not read back: {e}", tmp.display()));
+    let back = RawDataset::read(tmp).map_err(unreadable)?;
+    let written = RawDataset {
+        path: tmp.to_path_buf(),
+        keys: Vec::new(),
+        observations: ds.observations.clone(),
+        actions: ds.actions.clone(),
+        rewards: ds.rewards.clone(),
+        terminals: ds.terminals.clone(),
+        timeouts: ds.timeouts.clone(),
+        next_observations: Some(ds.next_observations.clone()),
+        qpos: ds.qpos.clone(),
+        qvel: ds.qvel.clone(),
+        action_log_probs: ds.action_log_probs.clone(),
+        metadata: metadata.clone(),
+    };
+    let differs = |key: &str| {
+        Err(dataset_err(path, key, format!("reads back from `{}` other than it was written", tmp.display())))
+    };
+    let bits = |a: &[f32]| a.iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
+    let (got, want) = (back.float_arrays(), written.float_arrays());
+    if got.len() != want.len() {
+        return differs("");
+    }
+    for ((key, cols, data), (_, want_cols, want_data)) in got.into_iter().zip(want) {
+        if cols != want_cols || bits(data) != bits(want_data) {
+            return differs(key);
+        }
+    }
+    if back.terminals != written.terminals {
+        return differs("terminals");
+    }
+    if back.timeouts != written.timeouts {
+        return differs("timeouts");
+    }
+    // Debug text, so that a NaN value compares equal to itself.
+    if format!("{:?}", back.metadata) != format!("{:?}", written.metadata) {
+        return differs("metadata");
+    }
+    Ok(())
 }
 
 /// Writes one array, chunked by [`CHUNK_ROWS`] rows, with shuffle + deflate (level 4) when libhdf5 has

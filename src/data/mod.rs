@@ -18,6 +18,10 @@
 //! before a dropped time-out, or before a dropped terminal last row, becomes its episode's last and
 //! is marked as a time-out (truncation: its next observation is real), which keeps episode boundaries
 //! where they were. [`LoadNotes`] counts what was dropped.
+//!
+//! **Loading for training** ([`Dataset::load`]) refuses NaN and ±inf in observations, actions, rewards
+//! and next_observations, and a file that leaves no transitions; `data inspect` reads the same files
+//! through [`RawDataset`] and reports both instead.
 
 pub mod d4rl;
 pub mod stats;
@@ -296,12 +300,27 @@ impl Dataset {
     /// Reads a D4RL-schema HDF5 file (D4RL's own or one relce-gpu wrote) and checks it against `task`;
     /// `None`: the task named by `metadata/task` or by the file name's prefix (`hopper-medium-v2.hdf5`),
     /// else dimensions from the file. See the module docs for files without `next_observations`.
+    /// Refuses what training cannot use: NaN or ±inf values ([`RawDataset::check_finite`]) and a file
+    /// whose rows leave no transition.
     pub fn load(path: &Path, task: Option<Task>) -> Result<Dataset> {
-        RawDataset::read(path)?.into_dataset(task)
+        let raw = RawDataset::read(path)?;
+        raw.check_finite()?;
+        let ds = raw.into_dataset(task)?;
+        if ds.is_empty() {
+            // Only a file without next_observations gets here: `RawDataset::read` refuses 0 rows.
+            let detail = format!(
+                "has no usable transitions: none of its {} rows has a next observation (no next_observations \
+                 key; time-outs and the last row are dropped, see `data inspect`)",
+                ds.notes.file_rows
+            );
+            return Err(Error::Dataset { path: path.to_path_buf(), key: String::new(), detail });
+        }
+        Ok(ds)
     }
 
-    /// Writes the dataset to `path` atomically (temporary file in the same directory, fsync, rename),
-    /// adding `metadata/relce_gpu_version`, `format_version`, `task` and `transitions`.
+    /// Writes the dataset to `path` atomically (temporary file in the same directory, flush and close
+    /// with every libhdf5 error checked, read back and compared, fsync, rename; on failure nothing is
+    /// published and the temporary file is removed), adding `metadata/relce_gpu_version`, `format_version`, `task` and `transitions`.
     pub fn write(&self, path: &Path) -> Result<()> {
         d4rl::write(self, path)
     }

@@ -1,6 +1,6 @@
 //! Offline datasets (issue 5): HDF5 round trip of every key, files written by h5py with D4RL's
 //! conventions, our files read back by h5py, errors on corrupt/truncated/wrong files, episode
-//! statistics, and `data inspect`. h5py comes from the repository's `.venv` (README install command);
+//! statistics, `data inspect`, and (`safety.rs`) what must never pass silently. h5py comes from the repository's `.venv` (README install command);
 //! the tests that need it fail, not skip, without it.
 
 use std::path::{Path, PathBuf};
@@ -13,6 +13,7 @@ use relce_gpu::env::Task;
 use crate::runs::{assert_exit, bin, python_with, scratch, stderr};
 
 mod collect;
+mod safety;
 
 /// Runs a Python script with h5py, `args` as `sys.argv[1:]`; returns its stdout, panicking with its stderr.
 fn h5py(script: &str, args: &[&Path]) -> String {

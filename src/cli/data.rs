@@ -115,7 +115,11 @@ fn render(r: &Report) -> String {
     let width = r.keys.iter().map(|k| k.key.len()).max().unwrap_or(0);
     let swidth = r.keys.iter().map(|k| fmt_shape(&k.shape).len()).max().unwrap_or(0);
     for k in &r.keys {
-        let _ = writeln!(s, "  {:width$}  {:swidth$}  {}", k.key, fmt_shape(&k.shape), k.dtype);
+        let bad = match k.non_finite {
+            Some(n) if n > 0 => format!("  warning: {n} NaN/inf values (training refuses this file)"),
+            _ => String::new(),
+        };
+        let _ = writeln!(s, "  {:width$}  {:swidth$}  {}{bad}", k.key, fmt_shape(&k.shape), k.dtype);
     }
     let st = &r.stats;
     let _ = writeln!(s, "transitions   {}", st.transitions);

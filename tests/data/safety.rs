@@ -109,6 +109,10 @@ fn non_finite_values_are_refused_for_training_and_counted_by_inspect() {
     assert_eq!(count("terminals"), serde_json::Value::Null, "flags are not counted");
     let out = bin().args(["data", "inspect"]).arg(&path).output().unwrap();
     assert_exit(&out, 0);
+    let text = String::from_utf8_lossy(&out.stdout);
+    let warned: Vec<&str> = text.lines().filter(|l| l.contains("warning: ")).collect();
+    assert_eq!(warned.len(), 3, "one warning per key with NaN/inf: {text}");
+    assert!(warned[0].contains("observations") && warned[0].contains("2 NaN/inf values"), "{text}");
 }
 
 /// No next_observations; every row a time-out (or the last): nothing is left to learn from.

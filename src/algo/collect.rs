@@ -480,16 +480,7 @@ pub fn run(args: &RunRequest) -> Result<()> {
     let (mut run, ckpt) = Run::<CollectConfig>::open(args, Default::default(), &metrics)?;
     let config = run.config().clone();
     let task = config.task();
-    let device = Device::new(config.run.device)?;
-    device.announce();
-    let info = device.info();
-    run.set_system(crate::run::SystemInfo {
-        backend: info.backend.clone(),
-        adapter: info.adapter.clone(),
-        driver: info.driver.clone(),
-        mujoco_version: Some(format!("{}", crate::env::mujoco_version())),
-        ..Default::default()
-    })?;
+    let device = crate::algo::open_device(&mut run)?;
     let mut job = match &ckpt {
         Some(c) => Collect::restore(&config, device, c)?,
         None => Collect::new(&config, device)?,

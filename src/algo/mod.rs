@@ -16,7 +16,26 @@ pub mod replay;
 pub mod sac;
 pub mod state;
 
+use crate::compute::Device;
 use crate::env::Task;
+use crate::error::Result;
+use crate::run::{Run, RunConfig, SystemInfo};
+
+/// Opens the device the run's config names, prints its line and records it, with MuJoCo's version,
+/// in `meta.json`: the first thing every MuJoCo job does after opening its run.
+pub fn open_device<C: RunConfig>(run: &mut Run<C>) -> Result<Device> {
+    let device = Device::new(run.config().run().device)?;
+    device.announce();
+    let info = device.info();
+    run.set_system(SystemInfo {
+        backend: info.backend.clone(),
+        adapter: info.adapter.clone(),
+        driver: info.driver.clone(),
+        mujoco_version: Some(crate::env::mujoco_version().to_string()),
+        ..SystemInfo::default()
+    })?;
+    Ok(device)
+}
 
 /// The task's dimensions: what a component's config does not read from its TOML section
 /// (`#[serde(skip)]`) but takes from the job's task when the component is built.

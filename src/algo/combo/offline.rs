@@ -268,16 +268,7 @@ pub fn run(args: &RunRequest) -> Result<()> {
     let (mut run, ckpt) = Run::<OfflineConfig>::open(args, SystemInfo::default(), &metrics)?;
     let config = run.config().clone();
     let task = config.task();
-    let mut device = Device::new(config.run.device)?;
-    device.announce();
-    let info = device.info();
-    run.set_system(SystemInfo {
-        backend: info.backend.clone(),
-        adapter: info.adapter.clone(),
-        driver: info.driver.clone(),
-        mujoco_version: Some(crate::env::mujoco_version().to_string()),
-        ..SystemInfo::default()
-    })?;
+    let mut device = crate::algo::open_device(&mut run)?;
     let seed = config.run.seed;
 
     // ---- dataset

@@ -585,16 +585,7 @@ pub fn run(args: &RunRequest) -> Result<()> {
     ];
     let (mut run, ckpt) = Run::<RelceConfig>::open(args, SystemInfo::default(), &metrics)?;
     let config = run.config().clone();
-    let device = Device::new(config.run.device)?;
-    device.announce();
-    let info = device.info();
-    run.set_system(SystemInfo {
-        backend: info.backend.clone(),
-        adapter: info.adapter.clone(),
-        driver: info.driver.clone(),
-        mujoco_version: Some(crate::env::mujoco_version().to_string()),
-        ..SystemInfo::default()
-    })?;
+    let device = crate::algo::open_device(&mut run)?;
     let mut job = Relce::new(&config, device, ckpt.as_ref())?;
     let task = job.task;
     let o = &config.online;

@@ -462,15 +462,44 @@ fn save_then_load_gives_identical_predictions_and_bad_files_name_file_and_tensor
     let key = meta.keys().next().unwrap().clone();
     let json = meta[&key].replace("\"hidden\":[7,9]", "\"hidden\":[7,10]");
     assert_ne!(json, meta[&key], "metadata layout changed; update the test");
-    meta.insert(key, json);
+    meta.insert(key.clone(), json);
     let views: Vec<(String, safetensors::tensor::TensorView<'_>)> = st.tensors();
     let tampered = dir.join("tampered.safetensors");
-    std::fs::write(&tampered, safetensors::serialize(views, Some(meta)).unwrap()).unwrap();
+    std::fs::write(&tampered, safetensors::serialize(views, Some(meta.clone())).unwrap()).unwrap();
     let err = EnsembleDynamics::load(&mut dev, "bad", &tampered, 4, 1, 21)
         .err()
         .expect("wrong shapes must not load")
         .to_string();
     assert!(err.contains("tampered.safetensors") && err.contains("`l1.weight`") && err.contains("[3, 7, 10]"), "{err}");
+
+    // A version-1 file (before the config types were split): one flat `config` object holding the
+    // dimensions, the [dynamics] keys and the spec's fields, `max_epochs` null for no bound.
+    let root: serde_json::Value = serde_json::from_str(&meta[&key].replace("[7,10]", "[7,9]")).unwrap();
+    let mut flat = root["config"].as_object().unwrap().clone();
+    flat.extend(root["spec"].as_object().unwrap().clone());
+    flat.insert("obs_dim".into(), root["obs_dim"].clone());
+    flat.insert("act_dim".into(), root["act_dim"].clone());
+    assert_eq!(flat["max_epochs"], 2, "the tiny model trains at most 2 epochs; update the test");
+    for (max_epochs, expected) in [(serde_json::json!(2), Some(2)), (serde_json::Value::Null, None)] {
+        flat.insert("max_epochs".into(), max_epochs);
+        let v1 = serde_json::json!({
+            "format": "relce-gpu/dynamics/1",
+            "config": flat,
+            "elites": root["elites"],
+            "holdout_losses": root["holdout_losses"],
+        });
+        meta.insert(key.clone(), v1.to_string());
+        let old = dir.join("v1.safetensors");
+        std::fs::write(&old, safetensors::serialize(st.tensors(), Some(meta.clone())).unwrap()).unwrap();
+        let mut from_v1 = EnsembleDynamics::load(&mut dev, "dyn", &old, 4, 1, 21).unwrap();
+        assert_eq!(from_v1.config, DynamicsConfig { max_epochs: expected, ..model.config.clone() });
+        assert_eq!((&from_v1.elites, &from_v1.scaler), (&model.elites, &model.scaler));
+        assert_eq!(
+            from_v1.step(&mut dev, Task::InvertedPendulum, &obs, &act).unwrap(),
+            a,
+            "a version-1 file predicts the same"
+        );
+    }
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

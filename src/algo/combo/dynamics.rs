@@ -823,8 +823,7 @@ impl EnsembleDynamics {
             .as_ref()
             .and_then(|m| m.get(META_KEY))
             .ok_or_else(|| bad(format!("no `{META_KEY}` metadata: not a relce-gpu dynamics artifact")))?;
-        let meta: ArtifactMeta =
-            serde_json::from_str(json).map_err(|e| bad(format!("`{META_KEY}` metadata does not parse: {e}")))?;
+        let meta = parse_meta(json).map_err(|e| bad(format!("`{META_KEY}` metadata does not parse: {e}")))?;
         if meta.format != ARTIFACT_FORMAT {
             return Err(bad(format!("format `{}`, this relce-gpu reads `{ARTIFACT_FORMAT}`", meta.format)));
         }
@@ -868,8 +867,36 @@ impl EnsembleDynamics {
 
 /// `format` value of the artifact metadata; bumped on incompatible changes.
 const ARTIFACT_FORMAT: &str = "relce-gpu/dynamics/2";
+/// The format before the config types were split: `config` held the dimensions, the `[dynamics]`
+/// keys and [`DynamicsSpec`]'s fields in one object (`max_epochs`: null for no bound).
+const ARTIFACT_FORMAT_V1: &str = "relce-gpu/dynamics/1";
 /// The safetensors metadata key holding the JSON.
 const META_KEY: &str = "relce_gpu.dynamics";
+
+/// Parses the artifact metadata, reading a version-1 file into today's layout.
+fn parse_meta(json: &str) -> std::result::Result<ArtifactMeta, serde_json::Error> {
+    use serde_json::{Map, Value};
+    let mut root: Value = serde_json::from_str(json)?;
+    if root["format"] == ARTIFACT_FORMAT_V1
+        && let Value::Object(flat) = root["config"].take()
+    {
+        let spec_keys = serde_json::to_value(DynamicsSpec::default())?;
+        let (mut config, mut spec) = (Map::new(), Map::new());
+        for (key, value) in flat {
+            if key == "obs_dim" || key == "act_dim" {
+                root[key.as_str()] = value;
+            } else if spec_keys.get(&key).is_some() {
+                spec.insert(key, value);
+            } else if key == "max_epochs" && value.is_null() {
+                config.insert(key, 0.into());
+            } else {
+                config.insert(key, value);
+            }
+        }
+        (root["config"], root["spec"], root["format"]) = (config.into(), spec.into(), ARTIFACT_FORMAT.into());
+    }
+    serde_json::from_value(root)
+}
 
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -12,7 +12,9 @@
 //! was interrupted is resumed; a changed config gets a new directory (old ones are never touched).
 //! Later stages name earlier stages' directories in their configs, so a change upstream changes
 //! every hash below it. `stages.json` in the pipeline directory lists the stages, their
-//! directories and artifacts; the last stage ends with the score table and the plots.
+//! directories and artifacts; the last stage ends with the score table and the plots. A `train`
+//! holds the pipeline directory's lock (`.lock`, see `run::dir::lock`) while it runs, so a second
+//! one on the same directory is refused (exit 2).
 
 use std::path::{Path, PathBuf};
 
@@ -318,7 +320,8 @@ pub fn run(args: &TrainRequest) -> Result<()> {
             ))),
         }
     };
-    std::fs::create_dir_all(root).map_err(|e| Error::io("creating directory", root, e))?;
+    // One `train` at a time in a pipeline directory (each stage's run also locks its own directory).
+    let _lock = crate::run::dir::lock(root)?;
     eprintln!("pipeline {} → {}", file.display(), root.display());
     let mut records: Vec<StageRecord> = Vec::new();
 

@@ -1,7 +1,8 @@
 //! Checkpoints on disk: `ckpt/step_<10 digits>/` holding `model.safetensors` (named f32 tensors:
 //! weights, targets, optimizer moments, dotted names like `actor.l0.weight`), `buffers.safetensors`
 //! (optional large buffers: replay, trajectories) and `state.json` (format version, step, evaluation
-//! score, log offsets, and the job's own serde state: counters, scalars, RNG stream states). Writes are
+//! score, log offsets, the run's resolved config, and the job's own serde state: counters, scalars, RNG
+//! stream states). Writes are
 //! atomic: everything goes into a hidden temporary directory, each file and the directory are fsynced,
 //! then one `rename` publishes it, so a crash at any moment leaves either the old set of checkpoints or
 //! the new one. Keeps the newest N plus the best by evaluation score; `best/` holds, in the same
@@ -89,6 +90,10 @@ struct StateFile {
     eval_score: Option<f64>,
     has_buffers: bool,
     logs: LogOffsets,
+    /// The run's resolved config (its `config.toml`) when the checkpoint was written; absent in
+    /// checkpoints of older versions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    config: Option<String>,
     state: serde_json::Value,
 }
 
@@ -103,6 +108,8 @@ pub struct Checkpoint {
     pub eval_score: Option<f64>,
     /// The log lengths at that step.
     pub logs: LogOffsets,
+    /// The run's resolved config it was written with (`None`: written by an older relce-gpu).
+    pub config: Option<String>,
     state: serde_json::Value,
     tensors: BTreeMap<String, NamedTensor>,
     buffers: Option<BTreeMap<String, NamedTensor>>,
@@ -123,6 +130,7 @@ impl Checkpoint {
             step: head.step,
             eval_score: head.eval_score,
             logs: head.logs,
+            config: head.config,
             state: head.state,
             tensors,
             buffers,
@@ -308,8 +316,8 @@ pub fn remove_stale_temporaries(root: &Path) -> Result<()> {
     Ok(())
 }
 
-/// Writes `snapshot` as the checkpoint of `step` under `root`, atomically. The caller has checked the
-/// tensors are finite. Returns the checkpoint's directory. An existing checkpoint of the same step is
+/// Writes `snapshot` as the checkpoint of `step` under `root`, atomically, with the run's resolved
+/// `config` (the TOML text resume compares with). The caller has checked the tensors are finite. Returns the checkpoint's directory. An existing checkpoint of the same step is
 /// kept as it is (it holds the same state).
 pub fn write(
     root: &Path,
@@ -318,6 +326,7 @@ pub fn write(
     logs: &LogOffsets,
     snapshot: &Snapshot,
     with_buffers: bool,
+    config: Option<&str>,
 ) -> Result<PathBuf> {
     let final_dir = root.join(dir_name(step));
     if final_dir.exists() {
@@ -342,6 +351,7 @@ pub fn write(
         eval_score,
         has_buffers,
         logs: logs.clone(),
+        config: config.map(str::to_string),
         state: snapshot.state.clone(),
     };
     let state_path = tmp.join(STATE_FILE);

@@ -1,9 +1,12 @@
 //! The run directory: its name (`<task>__<algo>__s<seed>__<YYYYmmdd-HHMMSS>`, UTC), finding the
 //! newest one of a task/algo/seed for `--resume auto`, and `meta.json` (relce-gpu version and git
 //! commit, backend/adapter/driver and MuJoCo version as the caller reports them, seeds, host, Slurm
-//! variables, and one entry per resume). Writes `config.toml` and `meta.json` atomically.
+//! variables, and one entry per resume). Writes `config.toml` and `meta.json` atomically. [`lock`]
+//! takes the directory's `.lock` (an exclusive `flock`, released by the kernel when the process
+//! ends, however it ends), so that two processes never write one run.
 
 use std::collections::BTreeMap;
+use std::fs::{File, OpenOptions, TryLockError};
 use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
 
@@ -19,6 +22,9 @@ pub const META_FILE: &str = "meta.json";
 pub const CKPT_DIR: &str = "ckpt";
 /// The state at the best evaluation, for a job that evaluates between its checkpoints (ReLCE).
 pub const BEST_DIR: &str = "best";
+
+/// Locked by the process that uses the directory; holds its pid and host.
+pub const LOCK_FILE: &str = ".lock";
 
 /// The git commit relce-gpu was built from (`unknown` outside a git checkout).
 pub const GIT_COMMIT: &str = env!("RELCE_GPU_GIT_COMMIT");
@@ -190,6 +196,40 @@ pub fn write_atomic(path: &Path, contents: impl AsRef<[u8]>) -> Result<()> {
         std::fs::rename(&tmp, path)
     };
     write().map_err(|e| Error::io("writing", path, e))
+}
+
+/// Takes the exclusive lock of `dir` (created, with its `.lock`, if missing) and writes this
+/// process's pid and host into the lock file; the lock lasts as long as the returned file is open.
+/// Refuses, naming the holder, a directory another process holds. Take it before anything else in
+/// the directory is read or written.
+pub fn lock(dir: &Path) -> Result<File> {
+    use std::io::Write;
+    std::fs::create_dir_all(dir).map_err(|e| Error::io("creating directory", dir, e))?;
+    let path = dir.join(LOCK_FILE);
+    let mut file = OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .map_err(|e| Error::io("opening", &path, e))?;
+    match file.try_lock() {
+        Ok(()) => {}
+        Err(TryLockError::WouldBlock) => {
+            let holder = std::fs::read_to_string(&path).unwrap_or_default().trim().to_string();
+            let holder = if holder.is_empty() { "a process that has not yet written its pid".into() } else { holder };
+            return Err(Error::RunDir {
+                path: dir.to_path_buf(),
+                detail: format!(
+                    "is in use by {holder} (another relce-gpu process); wait for it to finish or pick another --run-dir"
+                ),
+            });
+        }
+        Err(TryLockError::Error(e)) => return Err(Error::io("locking", &path, e)),
+    }
+    let holder = format!("pid {} on host {}\n", std::process::id(), host_name());
+    file.set_len(0).and_then(|()| file.write_all(holder.as_bytes())).map_err(|e| Error::io("writing", &path, e))?;
+    Ok(file)
 }
 
 /// Reads `meta.json` of a run directory.

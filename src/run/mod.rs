@@ -123,7 +123,11 @@ impl Clock {
 /// An open run: its directory, config, logs, checkpoints and stop signals.
 pub struct Run<C: RunConfig> {
     config: C,
+    /// `config` as TOML, as in `config.toml`; each checkpoint records it.
+    resolved: String,
     dir: PathBuf,
+    /// The run directory's lock ([`dir::lock`]), held while the run is open.
+    _lock: std::fs::File,
     ckpt_root: PathBuf,
     logs: Logs,
     signals: Signals,
@@ -170,14 +174,21 @@ impl<C: RunConfig> Run<C> {
         let mut config: C = config::resolve(&src)?;
 
         let section = config.run().clone();
-        let (dir, continuing) = match resume {
+        let dir = match resume {
+            _ if !section.run_dir.as_os_str().is_empty() => section.run_dir.clone(),
+            Some(Resume::Auto) => {
+                match dir::newest_auto_dir(&section.runs_root, &section.task, &section.algo, section.seed)? {
+                    Some(d) => d,
+                    None => dir::new_auto_dir(&section.runs_root, &section.task, &section.algo, section.seed),
+                }
+            }
+            _ => dir::new_auto_dir(&section.runs_root, &section.task, &section.algo, section.seed),
+        };
+        // Before anything in the directory is looked at: another process may be writing it.
+        let lock = dir::lock(&dir)?;
+        let continuing = match resume {
             None => {
-                let dir = if section.run_dir.as_os_str().is_empty() {
-                    dir::new_auto_dir(&section.runs_root, &section.task, &section.algo, section.seed)
-                } else {
-                    section.run_dir.clone()
-                };
-                if is_non_empty_dir(&dir) {
+                if holds_files(&dir) {
                     return Err(Error::RunDir {
                         path: dir,
                         detail:
@@ -185,27 +196,19 @@ impl<C: RunConfig> Run<C> {
                                 .into(),
                     });
                 }
-                (dir, false)
+                false
             }
             Some(Resume::Auto) => {
-                let dir = if section.run_dir.as_os_str().is_empty() {
-                    match dir::newest_auto_dir(&section.runs_root, &section.task, &section.algo, section.seed)? {
-                        Some(d) => d,
-                        None => dir::new_auto_dir(&section.runs_root, &section.task, &section.algo, section.seed),
-                    }
-                } else {
-                    section.run_dir.clone()
-                };
                 let continuing = dir.join(CONFIG_FILE).exists();
-                if !continuing && is_non_empty_dir(&dir) {
+                if !continuing && holds_files(&dir) {
                     return Err(Error::RunDir {
                         path: dir,
                         detail: "is not empty and holds no run (no config.toml); choose another --run-dir".into(),
                     });
                 }
-                (dir, continuing)
+                continuing
             }
-            Some(Resume::Path(_)) => (section.run_dir.clone(), true),
+            Some(Resume::Path(_)) => true,
         };
         config.run_mut().run_dir = dir.clone();
         let resolved = config::to_toml(&config)?;
@@ -230,6 +233,9 @@ impl<C: RunConfig> Run<C> {
             return Err(Error::RunDir { path: dir, detail: "holds no complete checkpoint to resume from".into() });
         }
         let ckpt = ckpt_dir.as_deref().map(Checkpoint::load).transpose()?;
+        if let Some(c) = &ckpt {
+            check_checkpoint_config(&dir, c, &resolved)?;
+        }
 
         let mut columns = metrics.to_vec();
         if !columns.contains(&names::STEPS_PER_SEC) {
@@ -277,7 +283,9 @@ impl<C: RunConfig> Run<C> {
         let last_good = ckpt.as_ref().map(|c| c.dir.clone());
         let run = Self {
             config,
+            resolved,
             dir,
+            _lock: lock,
             ckpt_root,
             logs,
             signals: Signals::install()?,
@@ -434,7 +442,15 @@ impl<C: RunConfig> Run<C> {
         let snapshot = self.finite_snapshot(step, job, with_buffers)?;
         self.logs.sync()?;
         let score = self.last_eval.filter(|(s, _)| *s == step).map(|(_, v)| v);
-        let dir = checkpoint::write(&self.ckpt_root, step, score, &self.logs.offsets(), &snapshot, with_buffers)?;
+        let dir = checkpoint::write(
+            &self.ckpt_root,
+            step,
+            score,
+            &self.logs.offsets(),
+            &snapshot,
+            with_buffers,
+            Some(&self.resolved),
+        )?;
         checkpoint::prune(&self.ckpt_root, self.config.run().keep_last)?;
         self.last_good = Some(dir.clone());
         self.last_checkpoint = step;
@@ -454,7 +470,7 @@ impl<C: RunConfig> Run<C> {
             return Ok(());
         }
         let snapshot = self.finite_snapshot(step, job, false)?;
-        checkpoint::write(&root, step, Some(score), &self.logs.offsets(), &snapshot, false)?;
+        checkpoint::write(&root, step, Some(score), &self.logs.offsets(), &snapshot, false, Some(&self.resolved))?;
         checkpoint::prune(&root, 0)?;
         Ok(())
     }
@@ -479,8 +495,9 @@ impl<C: RunConfig> Run<C> {
     }
 }
 
-fn is_non_empty_dir(dir: &Path) -> bool {
-    std::fs::read_dir(dir).map(|mut it| it.next().is_some()).unwrap_or(false)
+/// Whether `dir` holds anything besides its lock file.
+fn holds_files(dir: &Path) -> bool {
+    std::fs::read_dir(dir).map(|mut it| it.any(|e| e.is_ok_and(|e| e.file_name() != dir::LOCK_FILE))).unwrap_or(false)
 }
 
 /// For `--resume PATH`: (the run directory, the checkpoint directory if PATH names one).
@@ -507,28 +524,7 @@ const RESUMABLE_KEYS: [&str; 3] = ["run.device", "run.run_dir", "run.console_int
 fn check_same_config(dir: &Path, resolved: &str) -> Result<()> {
     let path = dir.join(CONFIG_FILE);
     let stored = std::fs::read_to_string(&path).map_err(|e| Error::io("reading", &path, e))?;
-    let flat = |text: &str| -> Result<Vec<(String, String)>> {
-        let table: toml::Table = toml::from_str(text).map_err(|e| Error::RunDir {
-            path: dir.to_path_buf(),
-            detail: format!("config.toml is not readable: {}", e.message()),
-        })?;
-        let mut out = Vec::new();
-        flatten("", &toml::Value::Table(table), &mut out);
-        Ok(out)
-    };
-    let (old, new) = (flat(&stored)?, flat(resolved)?);
-    let mut keys: Vec<&String> = old.iter().chain(&new).map(|(k, _)| k).collect();
-    keys.sort();
-    keys.dedup();
-    let get = |v: &[(String, String)], k: &str| {
-        v.iter().find(|(x, _)| x == k).map(|(_, v)| v.clone()).unwrap_or_else(|| "(unset)".into())
-    };
-    let diffs: Vec<String> = keys
-        .into_iter()
-        .filter(|k| !RESUMABLE_KEYS.contains(&k.as_str()))
-        .filter(|k| get(&old, k) != get(&new, k))
-        .map(|k| format!("`{k}` was {}, now {}", get(&old, k), get(&new, k)))
-        .collect();
+    let diffs = config_diffs(dir, &stored, resolved)?;
     if diffs.is_empty() {
         return Ok(());
     }
@@ -539,6 +535,54 @@ fn check_same_config(dir: &Path, resolved: &str) -> Result<()> {
             diffs.join(", ")
         ),
     })
+}
+
+/// Refuses to resume from a checkpoint written with another config (`config.toml` edited by hand);
+/// a checkpoint of an older relce-gpu, which records no config, is not checked.
+fn check_checkpoint_config(dir: &Path, ckpt: &Checkpoint, resolved: &str) -> Result<()> {
+    let Some(written_with) = &ckpt.config else {
+        return Ok(());
+    };
+    let diffs = config_diffs(dir, written_with, resolved)?;
+    if diffs.is_empty() {
+        return Ok(());
+    }
+    let name = ckpt.dir.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned());
+    Err(Error::RunDir {
+        path: dir.to_path_buf(),
+        detail: format!(
+            "config.toml differs from the one checkpoint {name} was written with: {}; restore config.toml, or start \
+             a new run",
+            diffs.join(", ")
+        ),
+    })
+}
+
+/// The keys (outside [`RESUMABLE_KEYS`]) whose values differ between two configs, as
+/// "`key` was OLD, now NEW".
+fn config_diffs(dir: &Path, old: &str, new: &str) -> Result<Vec<String>> {
+    let flat = |text: &str| -> Result<Vec<(String, String)>> {
+        let table: toml::Table = toml::from_str(text).map_err(|e| Error::RunDir {
+            path: dir.to_path_buf(),
+            detail: format!("config.toml is not readable: {}", e.message()),
+        })?;
+        let mut out = Vec::new();
+        flatten("", &toml::Value::Table(table), &mut out);
+        Ok(out)
+    };
+    let (old, new) = (flat(old)?, flat(new)?);
+    let mut keys: Vec<&String> = old.iter().chain(&new).map(|(k, _)| k).collect();
+    keys.sort();
+    keys.dedup();
+    let get = |v: &[(String, String)], k: &str| {
+        v.iter().find(|(x, _)| x == k).map(|(_, v)| v.clone()).unwrap_or_else(|| "(unset)".into())
+    };
+    Ok(keys
+        .into_iter()
+        .filter(|k| !RESUMABLE_KEYS.contains(&k.as_str()))
+        .filter(|k| get(&old, k) != get(&new, k))
+        .map(|k| format!("`{k}` was {}, now {}", get(&old, k), get(&new, k)))
+        .collect())
 }
 
 fn flatten(prefix: &str, value: &toml::Value, out: &mut Vec<(String, String)>) {

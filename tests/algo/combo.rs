@@ -245,7 +245,7 @@ fn restored_agent_continues_exactly() {
     snapshot.tensor(format!("{}.adam_m", stale.name), &stale.shape, &vec![0.0; stale.len()]);
     let root = std::env::temp_dir().join(format!("relce-combo-ckpt-{}", std::process::id()));
     let offsets = LogOffsets { progress: 0, metrics: 0, eval: 0, events: None };
-    let dir = checkpoint::write(&root, 3, None, &offsets, &snapshot, false).unwrap();
+    let dir = checkpoint::write(&root, 3, None, &offsets, &snapshot, false, None).unwrap();
     let loaded = checkpoint::Checkpoint::load(&dir).unwrap();
     // Trained parameters carry their Adam moments; the targets, which no optimiser updates, do not.
     let names: Vec<&str> = loaded.tensor_names().collect();

@@ -10,6 +10,8 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 use std::time::SystemTime;
 
+use relce_gpu::run::dir::LOCK_FILE;
+
 use crate::runs::{assert_exit, bin, scratch, stderr};
 
 /// The shipped base configs the tiny pipelines start from.
@@ -123,7 +125,7 @@ fn stage<'a>(records: &'a [Record], name: &str) -> &'a Record {
 }
 
 /// Every file under `dir` (recursively) with its modification time and bytes; every directory
-/// with `None`.
+/// with `None`. Lock files are left out: each `train` rewrites its holder's pid there.
 type Snapshot = BTreeMap<PathBuf, Option<(SystemTime, Vec<u8>)>>;
 
 fn snapshot(dir: &Path) -> Snapshot {
@@ -132,6 +134,9 @@ fn snapshot(dir: &Path) -> Snapshot {
     while let Some(d) = todo.pop() {
         for e in std::fs::read_dir(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display())).flatten() {
             let path = e.path();
+            if e.file_name() == LOCK_FILE {
+                continue;
+            }
             if path.is_dir() {
                 out.insert(path.clone(), None);
                 todo.push(path);
@@ -311,7 +316,8 @@ fn an_unchanged_pipeline_reuses_every_stage_and_a_changed_override_reruns_its_st
     for (r, snap) in first.iter().zip(&before) {
         assert_untouched(&r.dir, snap, &format!("stage {} after an offline change", r.stage));
     }
-    let dirs = entries(&root).into_iter().filter(|n| !n.ends_with(".toml") && !n.ends_with(".json")).count();
+    let dirs =
+        entries(&root).into_iter().filter(|n| !n.ends_with(".toml") && !n.ends_with(".json") && n != LOCK_FILE).count();
     assert_eq!(dirs, 1 + 2 + 3, "one dataset, two offline, three relce stage directories: {:?}", entries(&root));
 }
 
@@ -443,7 +449,7 @@ fn score_table_breaks_the_scores_down_by_mass_ratio() {
     // With the state of the 5k evaluation kept in best/, the table names it.
     let offsets = relce_gpu::run::log::LogOffsets { progress: 0, metrics: 0, eval: 0, events: None };
     let snapshot = relce_gpu::run::checkpoint::Snapshot::new(&()).unwrap();
-    relce_gpu::run::checkpoint::write(&dir.join("best"), 5000, Some(100.0), &offsets, &snapshot, false).unwrap();
+    relce_gpu::run::checkpoint::write(&dir.join("best"), 5000, Some(100.0), &offsets, &snapshot, false, None).unwrap();
     let table = relce_gpu::report::score_table(&dir, "random").unwrap();
     let lines: Vec<&str> = table.lines().map(str::trim).collect();
     let best = lines.iter().position(|l| l.starts_with("ReLCE, best evaluation")).unwrap_or_else(|| panic!("{table}"));

@@ -27,7 +27,7 @@ fn snapshot(x: f32) -> Snapshot {
 #[test]
 fn checkpoint_round_trips_tensors_buffers_and_state() {
     let root = scratch("ckpt-roundtrip").join("ckpt");
-    let dir = checkpoint::write(&root, 42, Some(7.5), &offsets(), &snapshot(0.25), true).unwrap();
+    let dir = checkpoint::write(&root, 42, Some(7.5), &offsets(), &snapshot(0.25), true, None).unwrap();
     assert_eq!(dir.file_name().unwrap(), "step_0000000042");
     let c = Checkpoint::load(&dir).unwrap();
     assert_eq!((c.step, c.eval_score, &c.logs), (42, Some(7.5), &offsets()));
@@ -40,7 +40,7 @@ fn checkpoint_round_trips_tensors_buffers_and_state() {
     assert!(matches!(c.tensor("critic.l0.weight", &[1]), Err(Error::Checkpoint { .. })));
 
     // Without buffers, none are written, and asking for one says why.
-    let dir = checkpoint::write(&root, 43, None, &offsets(), &snapshot(0.25), false).unwrap();
+    let dir = checkpoint::write(&root, 43, None, &offsets(), &snapshot(0.25), false, None).unwrap();
     let c = Checkpoint::load(&dir).unwrap();
     assert!(!dir.join("buffers.safetensors").exists());
     assert!(matches!(c.buffer("replay.obs", &[4]), Err(Error::Checkpoint { .. })));
@@ -49,7 +49,7 @@ fn checkpoint_round_trips_tensors_buffers_and_state() {
 #[test]
 fn checkpoint_of_another_format_version_is_refused() {
     let root = scratch("ckpt-version").join("ckpt");
-    let dir = checkpoint::write(&root, 1, None, &offsets(), &snapshot(0.0), true).unwrap();
+    let dir = checkpoint::write(&root, 1, None, &offsets(), &snapshot(0.0), true, None).unwrap();
     let state = dir.join("state.json");
     let original = std::fs::read_to_string(&state).unwrap();
     assert!(original.contains(&format!("\"format_version\": {FORMAT_VERSION}")), "{original}");
@@ -70,7 +70,7 @@ fn prune_keeps_the_last_n_and_the_best() {
     for (step, score) in
         [(10, Some(1.0)), (20, Some(5.0)), (30, Some(2.0)), (40, Some(5.0)), (50, None), (60, Some(3.0))]
     {
-        checkpoint::write(&root, step, score, &offsets(), &snapshot(0.0), false).unwrap();
+        checkpoint::write(&root, step, score, &offsets(), &snapshot(0.0), false, None).unwrap();
     }
     let best = checkpoint::prune(&root, 2).unwrap();
     let left: Vec<u64> = checkpoint::list(&root).unwrap().into_iter().map(|(s, _)| s).collect();

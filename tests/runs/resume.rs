@@ -113,3 +113,33 @@ fn an_existing_run_dir_needs_resume_and_the_same_config() {
     let out = bin().args(["toy", "--resume", "/nonexistent/dir"]).output().unwrap();
     assert_exit(&out, 2);
 }
+
+#[test]
+fn a_hand_edited_config_toml_is_refused_against_the_checkpoints_config() {
+    let root = scratch("resume-edited");
+    let cfg = toy_config(&root, "");
+    let dir = root.join("run");
+    assert_exit(&run_toy(&cfg, &dir, &[]), 0);
+    let config = dir.join("config.toml");
+    let original = std::fs::read_to_string(&config).unwrap();
+    assert!(original.contains("seed = 7\n"), "{original}");
+    let resume = || bin().arg("toy").arg("--resume").arg("auto").arg("--run-dir").arg(&dir).output().unwrap();
+
+    std::fs::write(&config, original.replace("seed = 7\n", "seed = 8\n")).unwrap();
+    let out = resume();
+    assert_exit(&out, 2);
+    let err = stderr(&out);
+    assert!(err.contains("config.toml differs from the one checkpoint step_0000000120 was written with"), "{err}");
+    assert!(err.contains("`run.seed` was 7, now 8"), "{err}");
+
+    std::fs::write(&config, &original).unwrap();
+    assert_exit(&resume(), 0);
+
+    // A checkpoint of an older relce-gpu records no config: it resumes without the check.
+    let state = dir.join("ckpt/step_0000000120/state.json");
+    let mut json: serde_json::Value = serde_json::from_slice(&std::fs::read(&state).unwrap()).unwrap();
+    assert!(json.as_object_mut().unwrap().remove("config").is_some(), "state.json records the config");
+    std::fs::write(&state, serde_json::to_string_pretty(&json).unwrap()).unwrap();
+    std::fs::write(&config, original.replace("seed = 7\n", "seed = 8\n")).unwrap();
+    assert_exit(&resume(), 0);
+}

@@ -456,3 +456,22 @@ fn score_table_breaks_the_scores_down_by_mass_ratio() {
     assert_eq!(lines[best].split_whitespace().collect::<Vec<_>>()[3..9], ["100.0", "±", "0.0", "(step", "5000,", "3"]);
     assert!(lines[best + 1].contains("--checkpoint best"), "{table}");
 }
+
+#[test]
+fn a_second_train_on_a_pipeline_dir_in_use_exits_2_naming_the_holder() {
+    let dir = scratch("pipeline-lock");
+    let root = dir.join("pipe");
+    let file = write_pipeline(&dir, &Tiny::default());
+    // Another `train` holds the pipeline directory (here: this test, with the same lock).
+    std::fs::create_dir_all(&root).unwrap();
+    let lock = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(root.join(LOCK_FILE)).unwrap();
+    lock.try_lock().unwrap();
+    std::fs::write(root.join(LOCK_FILE), "pid 4242 on host elsewhere\n").unwrap();
+    let listing = snapshot(&root);
+    let out = train(&file, &["--stage", "dataset"]);
+    assert_exit(&out, 2);
+    let err = stderr(&out);
+    assert!(err.contains("in use by pid 4242 on host elsewhere") && err.contains(&root.display().to_string()), "{err}");
+    assert_untouched(&root, &listing, "a refused train");
+    assert_eq!(std::fs::read_to_string(root.join(LOCK_FILE)).unwrap(), "pid 4242 on host elsewhere\n");
+}

@@ -10,7 +10,7 @@ use relce_gpu::run::checkpoint::{self, Checkpoint, FORMAT_VERSION, Snapshot};
 use relce_gpu::run::log::LogOffsets;
 use relce_gpu::run::{Checkpointable, Run, RunRequest};
 
-use super::{TestRng, assert_exit, assert_runs_identical, bin, run_toy, scratch, toy_config};
+use super::{TestRng, assert_exit, assert_runs_identical, bin, run_toy, scratch, toy_command, toy_config};
 
 fn offsets() -> LogOffsets {
     LogOffsets { progress: 10, metrics: 20, eval: 30, events: Some(40) }
@@ -134,13 +134,7 @@ fn sigkill_during_checkpoint_writes_leaves_the_previous_checkpoint_loadable() {
     let mut rng = TestRng(seed);
     let (mut kills, mut mid_write) = (0, 0);
     for round in 0..6 {
-        let mut child = bin()
-            .arg("toy")
-            .arg("--config")
-            .arg(&cfg)
-            .arg("--run-dir")
-            .arg(&dir)
-            .args(set)
+        let mut child = toy_command(&cfg, &dir, &set)
             .args(["--resume", "auto"])
             .stdout(Stdio::null())
             .stderr(Stdio::null())

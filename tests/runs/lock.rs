@@ -3,7 +3,7 @@
 
 use std::process::Stdio;
 
-use super::{assert_exit, bin, event_file, run_toy, scratch, stderr, toy_config, wait_for};
+use super::{assert_exit, event_file, run_toy, scratch, stderr, toy_command, toy_config, wait_for};
 
 #[test]
 fn a_second_process_on_a_running_run_dir_exits_2_naming_the_holder_and_touches_nothing() {
@@ -11,16 +11,7 @@ fn a_second_process_on_a_running_run_dir_exits_2_naming_the_holder_and_touches_n
     // 40 ms per step: about 5 s, long enough for two refused starts while it runs.
     let cfg = toy_config(&root, "step_sleep_ms = 40");
     let dir = root.join("run");
-    let mut first = bin()
-        .arg("toy")
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--run-dir")
-        .arg(&dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut first = toy_command(&cfg, &dir, &[]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     assert!(wait_for(&dir.join("ckpt/step_0000000020"), &mut first), "the run ended before its first checkpoint");
     let holder = format!("pid {} on host", first.id());
     for extra in [&[][..], &["--resume", "auto"][..]] {

@@ -41,17 +41,16 @@ pub fn toy_config(dir: &Path, extra_toy: &str) -> PathBuf {
     path
 }
 
-/// Runs the toy job to completion and asserts success.
+/// The command of the toy job with `config` in `run_dir`, then `extra` flags.
+pub fn toy_command(config: &Path, run_dir: &Path, extra: &[&str]) -> Command {
+    let mut cmd = bin();
+    cmd.arg("toy").arg("--config").arg(config).arg("--run-dir").arg(run_dir).args(extra);
+    cmd
+}
+
+/// Runs the toy job to the end and returns its output.
 pub fn run_toy(config: &Path, run_dir: &Path, extra: &[&str]) -> Output {
-    bin()
-        .arg("toy")
-        .arg("--config")
-        .arg(config)
-        .arg("--run-dir")
-        .arg(run_dir)
-        .args(extra)
-        .output()
-        .expect("should start relce-gpu")
+    toy_command(config, run_dir, extra).output().expect("should start relce-gpu")
 }
 
 /// The output's stderr as text.

@@ -7,7 +7,7 @@ use std::process::Stdio;
 
 use relce_gpu::run::checkpoint::{self, Checkpoint};
 
-use super::{assert_exit, assert_runs_identical, bin, run_toy, scratch, stderr, toy_config, wait_for};
+use super::{assert_exit, assert_runs_identical, bin, run_toy, scratch, stderr, toy_command, toy_config, wait_for};
 
 #[test]
 fn sigterm_checkpoints_exits_3_and_resume_is_bit_identical() {
@@ -19,16 +19,7 @@ fn sigterm_checkpoints_exits_3_and_resume_is_bit_identical() {
     let reference = root.join("reference");
     std::fs::rename(&dir, &reference).unwrap();
 
-    let mut child = bin()
-        .arg("toy")
-        .arg("--config")
-        .arg(&cfg)
-        .arg("--run-dir")
-        .arg(&dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = toy_command(&cfg, &dir, &[]).stdout(Stdio::null()).stderr(Stdio::piped()).spawn().unwrap();
     assert!(wait_for(&dir.join("ckpt/step_0000000020"), &mut child), "the run ended before its first checkpoint");
     let kill = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
     assert!(kill.success());

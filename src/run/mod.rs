@@ -16,9 +16,10 @@
 //! run.finish(total_steps, &agent)?;
 //! ```
 //!
-//! `agent` implements [`Checkpointable`]. What the run owns: the run directory and `config.toml`/
-//! `meta.json` ([`dir`]), the logs ([`log`], [`tensorboard`]), checkpoints and resume
-//! ([`checkpoint`]), signals ([`signal`]), the console ([`progress`]) and configs ([`config`]).
+//! `agent` implements [`Checkpointable`]. What the run owns: the run directory (locked while the run
+//! is open, so no second process writes it), `config.toml` and `meta.json` ([`dir`]), the logs
+//! ([`log`], [`tensorboard`]), checkpoints and resume ([`checkpoint`]), signals ([`signal`]), the
+//! console ([`progress`]) and configs ([`config`]).
 
 pub mod checkpoint;
 pub mod config;
@@ -143,8 +144,9 @@ pub struct Run<C: RunConfig> {
 }
 
 impl<C: RunConfig> Run<C> {
-    /// Resolves the config, prepares the run directory (new, or continued with `--resume`), opens
-    /// the logs and installs the signal handlers. `metrics` are the job's metrics in column order
+    /// Resolves the config, locks and prepares the run directory (new, or continued with `--resume`
+    /// with the config `config.toml` and the checkpoint were written with), opens the logs and
+    /// installs the signal handlers. `metrics` are the job's metrics in column order
     /// (`perf/steps_per_sec` is added by the run). Returns the checkpoint to continue from.
     pub fn open(args: &RunRequest, system: SystemInfo, metrics: &[Metric]) -> Result<(Self, Option<Checkpoint>)> {
         let resume = &args.resume;

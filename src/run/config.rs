@@ -467,6 +467,7 @@ impl Section<'_, '_> {
 pub fn resolve_plain<T: DeserializeOwned>(src: &ConfigSource) -> Result<T> {
     let merged = src.merged()?;
     let index = KeyIndex::build(src, &merged);
+    finite_numbers(&index, merged.get_ref(), "")?;
     let required = run_required(src, &merged);
     let config = T::deserialize(toml::de::Deserializer::from(merged)).map_err(|e| serde_error(src, &index, &e))?;
     required?;
@@ -477,6 +478,7 @@ pub fn resolve_plain<T: DeserializeOwned>(src: &ConfigSource) -> Result<T> {
 pub fn resolve<C: RunConfig>(src: &ConfigSource) -> Result<C> {
     let merged = src.merged()?;
     let index = KeyIndex::build(src, &merged);
+    finite_numbers(&index, merged.get_ref(), "")?;
     let required = run_required(src, &merged);
     let config: C = C::deserialize(toml::de::Deserializer::from(merged)).map_err(|e| serde_error(src, &index, &e))?;
     required?;
@@ -485,6 +487,31 @@ pub fn resolve<C: RunConfig>(src: &ConfigSource) -> Result<C> {
     config.validate(&mut v);
     v.finish()?;
     Ok(config)
+}
+
+/// Refuses a float that no config field can use: TOML's `inf` and `nan`, and values beyond f32's range
+/// (which an f32 field would read as infinite). Checked on the merged text, before typed parsing,
+/// so every section of every config gets it without a rule per field.
+fn finite_numbers(index: &KeyIndex<'_>, table: &DeTable<'_>, prefix: &str) -> Result<()> {
+    for (k, v) in table.iter() {
+        let key = if prefix.is_empty() { k.get_ref().to_string() } else { format!("{prefix}.{}", k.get_ref()) };
+        let mut values = vec![v.get_ref()];
+        while let Some(value) = values.pop() {
+            match value {
+                DeValue::Float(f) => {
+                    let x = f.as_str().replace('_', "").parse::<f64>().unwrap_or(f64::NAN);
+                    if !(x.is_finite() && x.abs() <= f64::from(f32::MAX)) {
+                        let detail = format!("expected a finite number (|x| ≤ 3.4e38), got `{}`", f.as_str());
+                        return Err(index.error(&key, detail));
+                    }
+                }
+                DeValue::Array(items) => values.extend(items.iter().map(|item| item.get_ref())),
+                DeValue::Table(inner) => finite_numbers(index, inner, &key)?,
+                _ => {}
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The error serde gives for a missing field, for the `[run]` keys that have no default

@@ -291,3 +291,23 @@ fn max_epochs_zero_means_no_bound_and_prints_as_zero() {
     let c: OfflineConfig = resolve(&src).unwrap();
     assert_eq!(c.dynamics.max_epochs, Some(3));
 }
+
+#[test]
+fn non_finite_and_out_of_f32_range_numbers_are_refused_in_every_section() {
+    // `inf` passed `combo.cql_weight ≥ 0` and diverged at step 5; 1e39 reads as inf in an f32 field.
+    for set in ["combo.cql_weight=inf", "combo.tau=nan", "dynamics.weight_decays=[1e-4, 1e-4, -inf, 1e-4, 1e-4]"] {
+        let (key, detail) = refusal::<OfflineConfig>(OFFLINE, &[set]);
+        assert_eq!(key, set.split('=').next().unwrap());
+        assert!(detail.starts_with("expected a finite number (|x| ≤ 3.4e38), got `"), "{detail}");
+    }
+    let (key, detail) = refusal::<RelceConfig>(RELCE, &["encoder.lr=1e39"]);
+    assert_eq!((key.as_str(), detail.contains("got `1e39`")), ("encoder.lr", true), "{detail}");
+    let (line, key, detail) =
+        config_error(resolve_text("[run]\ntask = \"toy\"\nalgo = \"toy\"\n[toy]\nlr = +inf\n", &[]));
+    assert_eq!((line, key.as_str()), (Some(5), "toy.lr"), "the file's line is named");
+    assert!(detail.contains("got `+inf`"), "{detail}");
+    assert!(
+        resolve::<OfflineConfig>(&ConfigSource::from_text("x.toml", OFFLINE)).is_ok(),
+        "finite values still resolve"
+    );
+}

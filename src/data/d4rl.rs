@@ -620,13 +620,15 @@ fn verify(ds: &Dataset, metadata: &Metadata, tmp: &Path, path: &Path) -> Result<
     let differs = |key: &str| {
         Err(dataset_err(path, key, format!("reads back from `{}` other than it was written", tmp.display())))
     };
-    let bits = |a: &[f32]| a.iter().map(|v| v.to_bits()).collect::<Vec<u32>>();
+    // Bit for bit, so that a NaN compares equal to itself; no copies of the arrays.
+    let same_bits =
+        |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
     let (got, want) = (back.float_arrays(), written.float_arrays());
     if got.len() != want.len() {
         return differs("");
     }
     for ((key, cols, data), (_, want_cols, want_data)) in got.into_iter().zip(want) {
-        if cols != want_cols || bits(data) != bits(want_data) {
+        if cols != want_cols || !same_bits(data, want_data) {
             return differs(key);
         }
     }

@@ -116,7 +116,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
 /// The exit code for an error that reached `main`.
 pub fn exit_code_for(err: &anyhow::Error) -> u8 {
     match err.downcast_ref::<Error>() {
-        Some(Error::Interrupted { .. }) => EXIT_INTERRUPTED,
+        Some(Error::Interrupted { .. } | Error::Stopped { .. }) => EXIT_INTERRUPTED,
         Some(Error::Diverged { .. }) => EXIT_DIVERGED,
         _ => EXIT_BAD_INPUT,
     }

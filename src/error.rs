@@ -87,6 +87,24 @@ pub enum Error {
         /// The checkpoint directory.
         checkpoint: PathBuf,
     },
+    /// A stop signal arrived in a phase that cannot checkpoint mid-way (a dataset rollout, dynamics
+    /// training, an evaluation, an unfinished episode): the job stops at once, writing nothing (exit
+    /// code 3), and a resume continues from the last checkpoint, redoing the phase.
+    #[error(
+        "interrupted by {signal} during {phase}, which cannot checkpoint mid-way; {}",
+        match last_checkpoint {
+            Some(p) => format!("`--resume auto` continues from the last checkpoint, `{}`", p.display()),
+            None => "no checkpoint was written yet: `--resume auto` starts the run over".to_string(),
+        }
+    )]
+    Stopped {
+        /// The signal's name, e.g. `SIGTERM`.
+        signal: String,
+        /// What the job was doing, e.g. `dynamics training (epoch 3)`.
+        phase: String,
+        /// The run's newest checkpoint (filled in by `Run::stopped`).
+        last_checkpoint: Option<PathBuf>,
+    },
     /// A loss or parameter became NaN or infinite (exit code 4); the last good checkpoint is kept.
     #[error(
         "`{metric}` is {value} at step {step}; stopped without checkpointing. Last good checkpoint: {}",

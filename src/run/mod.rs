@@ -437,6 +437,17 @@ impl<C: RunConfig> Run<C> {
         Ok(())
     }
 
+    /// Names the run's newest checkpoint in an [`Error::Stopped`] raised by [`signal::check`] inside a
+    /// phase that cannot checkpoint; other errors pass through. A job maps the error of its body with it.
+    pub fn stopped(&self, err: Error) -> Error {
+        match err {
+            Error::Stopped { signal, phase, last_checkpoint: None } => {
+                Error::Stopped { signal, phase, last_checkpoint: self.last_good.clone() }
+            }
+            other => other,
+        }
+    }
+
     /// Writes the checkpoint of `step` now (atomically), then drops old ones. Refuses, with
     /// [`Error::Diverged`], a snapshot whose tensors are not finite: the last good checkpoint stays.
     pub fn checkpoint(&mut self, step: u64, job: &mut impl Checkpointable) -> Result<PathBuf> {

@@ -1,6 +1,6 @@
 //! Graceful stop on SIGINT, SIGTERM and SIGUSR1 (Slurm's `--signal`): the handlers only record which
 //! signal arrived; the run loop sees it after the current step, writes a checkpoint and exits with the
-//! "interrupted" code. A second SIGINT while stopping ends the process at once (exit 130). Uses
+//! "interrupted" code. Phases that cannot checkpoint mid-way poll [`check`] and stop at once. A second SIGINT while stopping ends the process at once (exit 130). Uses
 //! signal-hook, so this crate itself needs no `unsafe`.
 
 use std::sync::Arc;
@@ -54,6 +54,16 @@ impl Signals {
             SIGUSR1 => "SIGUSR1",
             _ => "a stop signal",
         })
+    }
+}
+
+/// For a phase that cannot checkpoint mid-way: fails with [`Error::Stopped`] naming `phase` once a
+/// stop signal arrived. One atomic load, so a loop may call it every iteration; call it at least once
+/// per second of work (the stop latency users are promised). Installs the handlers on first use.
+pub fn check(phase: impl FnOnce() -> String) -> Result<()> {
+    match Signals::install()?.pending() {
+        Some(signal) => Err(Error::Stopped { signal: signal.to_string(), phase: phase(), last_checkpoint: None }),
+        None => Ok(()),
     }
 }
 

@@ -77,11 +77,25 @@ struct OfflineArgs {
 
 /// Parses the process arguments and runs the chosen command.
 pub fn run() -> anyhow::Result<ExitCode> {
-    let cli = Cli::parse();
+    dispatch(Cli::parse())
+}
+
+/// Parses `args` (the program name first, as `std::env::args_os`) and runs the chosen command in this
+/// process: what tests use to run many cheap commands (`config check`) without a process each. A
+/// parse error is returned (exit code 2 through [`exit_code_for`]) instead of ending the process.
+pub fn run_from<I, T>(args: I) -> anyhow::Result<ExitCode>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    dispatch(Cli::try_parse_from(args)?)
+}
+
+fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Bench(command) => bench::run(command),
         Command::Collect(args) => {
-            crate::algo::collect::run(&args.request()?)?;
+            crate::algo::collect::run(&args.request("collect")?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Offline(mut args) => {
@@ -89,7 +103,7 @@ pub fn run() -> anyhow::Result<ExitCode> {
                 let quoted = toml::Value::String(path.to_string_lossy().into_owned()).to_string();
                 args.run.overrides.set.push(format!("dynamics.path={quoted}"));
             }
-            crate::algo::combo::offline::run(&args.run.request()?)?;
+            crate::algo::combo::offline::run(&args.run.request("combo")?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Train(args) => {
@@ -98,12 +112,12 @@ pub fn run() -> anyhow::Result<ExitCode> {
         }
         Command::Eval(args) => eval::run(args),
         Command::Relce(args) => {
-            crate::algo::relce::run(&args.request()?)?;
+            crate::algo::relce::run(&args.request("relce")?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Config(cmd) => config::run(&cmd),
         Command::Toy(args) => {
-            crate::toy::run(&args.request()?)?;
+            crate::toy::run(&args.request("toy")?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Data(args) => data::run(args),

@@ -9,7 +9,24 @@ use clap::builder::PossibleValue;
 
 use crate::compute::DeviceChoice;
 use crate::pipeline::{STAGES, TrainRequest};
+use crate::run::config::ConfigSource;
+use crate::run::dir::CONFIG_FILE;
 use crate::run::{Override, Resume, RunRequest};
+
+/// The command that runs a config, by its `run.algo`.
+const COMMANDS: [(&str, &str); 5] =
+    [("toy", "toy"), ("collect", "collect"), ("combo", "offline"), ("relce", "relce"), ("train", "train")];
+
+fn command_for(algo: &str) -> Option<&'static str> {
+    COMMANDS.iter().find(|(a, _)| *a == algo).map(|(_, c)| *c)
+}
+
+/// Refuses `file` (with the overrides) unless its `run.algo` is `algo`, naming the command it is for.
+fn require_algo(file: &std::path::Path, overrides: Vec<Override>, algo: &str) -> crate::Result<()> {
+    let mut src = ConfigSource::read(file)?;
+    src.overrides = overrides;
+    src.require_algo(algo, command_for)
+}
 
 /// Config overrides from the command line, shared by every command that reads a run config.
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -62,11 +79,18 @@ pub struct RunArgs {
 }
 
 impl RunArgs {
-    /// The library's request for these flags.
-    pub fn request(&self) -> crate::Result<RunRequest> {
+    /// The library's request for these flags, for the job whose configs have `run.algo = algo`; a
+    /// config of another job is refused here, naming the command it is for. (With `--resume` and no
+    /// `--config`, the run directory's `config.toml` is checked when `--run-dir` names it.)
+    pub fn request(&self, algo: &str) -> crate::Result<RunRequest> {
+        let overrides = self.overrides.overrides()?;
+        let stored = self.overrides.run_dir.as_ref().map(|d| d.join(CONFIG_FILE)).filter(|f| f.is_file());
+        if let Some(file) = self.config.clone().or(stored.filter(|_| self.resume.is_some())) {
+            require_algo(&file, overrides.clone(), algo)?;
+        }
         Ok(RunRequest {
             config: self.config.clone(),
-            overrides: self.overrides.overrides()?,
+            overrides,
             run_dir: self.overrides.run_dir.clone(),
             resume: self.resume.as_deref().map(|r| match r {
                 "auto" => Resume::Auto,
@@ -92,11 +116,11 @@ pub struct TrainArgs {
 impl TrainArgs {
     /// The library's request for these flags.
     pub fn request(&self) -> crate::Result<TrainRequest> {
-        Ok(TrainRequest {
-            config: self.config.clone(),
-            stage: self.stage.clone(),
-            overrides: self.overrides.overrides()?,
-        })
+        let overrides = self.overrides.overrides()?;
+        if let Some(file) = &self.config {
+            require_algo(file, overrides.clone(), "train")?;
+        }
+        Ok(TrainRequest { config: self.config.clone(), stage: self.stage.clone(), overrides })
     }
 }
 

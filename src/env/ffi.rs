@@ -781,10 +781,13 @@ impl Model {
         let mut err = [0 as c_char; ERROR_LEN];
         // SAFETY: `name` is NUL-terminated, `err` has ERROR_LEN bytes, a null VFS means "disk only".
         let raw = unsafe { mj_loadXML(name.as_ptr(), std::ptr::null(), err.as_mut_ptr(), ERROR_LEN as c_int) };
-        NonNull::new(raw).map(|ptr| Model { ptr }).ok_or_else(|| Error::Model {
-            path: path.to_path_buf(),
-            detail: format!("MuJoCo could not load it: {}", error_text(&err)),
-        })
+        NonNull::new(raw)
+            .map(|ptr| Model { ptr })
+            .ok_or_else(|| Error::Model {
+                path: path.to_path_buf(),
+                detail: format!("MuJoCo could not load it: {}", error_text(&err)),
+            })?
+            .checked(path)
     }
 
     /// Compiles MJCF text held in memory (through MuJoCo's virtual file system). `path` names the model
@@ -816,7 +819,45 @@ impl Model {
         };
         NonNull::new(raw)
             .map(|ptr| Model { ptr })
-            .ok_or_else(|| model_err(format!("MuJoCo could not load it: {}", error_text(&err))))
+            .ok_or_else(|| model_err(format!("MuJoCo could not load it: {}", error_text(&err))))?
+            .checked(path)
+    }
+
+    /// Refuses values MuJoCo compiles without complaint but that no simulation survives: a timestep
+    /// that is 0, negative or NaN (steps would not advance time, or fill the state with NaN), and
+    /// non-finite physics options, masses, damping or frictions. Named by their MJCF attribute.
+    fn checked(self, path: &Path) -> Result<Model> {
+        let bad = |detail: String| Err(Error::Model { path: path.to_path_buf(), detail });
+        let opt = &self.raw().opt;
+        if !(opt.timestep.is_finite() && opt.timestep > 0.0) {
+            return bad(format!(
+                "<option timestep=\"{}\">: expected a finite number of seconds > 0 (the shipped models use 0.002 to 0.02)",
+                opt.timestep
+            ));
+        }
+        let vectors = [("gravity", &opt.gravity), ("wind", &opt.wind), ("magnetic", &opt.magnetic)];
+        if let Some((name, v)) = vectors.iter().find(|(_, v)| v.iter().any(|x| !x.is_finite())) {
+            return bad(format!("<option {name}=\"{} {} {}\">: expected finite numbers", v[0], v[1], v[2]));
+        }
+        let scalars = [("density", opt.density), ("viscosity", opt.viscosity), ("impratio", opt.impratio)];
+        if let Some((name, x)) = scalars.iter().find(|(_, x)| !(x.is_finite() && *x >= 0.0)) {
+            return bad(format!("<option {name}=\"{x}\">: expected a finite number ≥ 0"));
+        }
+        let finite = |values: &[f64], per: usize| values.iter().position(|x| !x.is_finite()).map(|i| i / per);
+        if let Some(i) = finite(self.body_mass(), 1) {
+            return bad(format!(
+                "body `{}`: mass {}: expected a finite number",
+                self.body_name(i),
+                self.body_mass()[i]
+            ));
+        }
+        if let Some(i) = finite(self.dof_damping(), 1) {
+            return bad(format!("dof {i}: damping {}: expected a finite number", self.dof_damping()[i]));
+        }
+        if let Some(i) = finite(self.geom_friction(), 3) {
+            return bad(format!("geom `{}`: friction: expected finite numbers", self.geom_name(i)));
+        }
+        Ok(self)
     }
 
     /// A deep copy (`mj_copyModel`).

@@ -99,11 +99,7 @@ impl Validate for RunSection {
         v.rule("task", name_ok, "expected a non-empty name of letters, digits, `.`, `_`, `-`");
         v.rule("log_interval", self.log_interval >= 1, "expected ≥ 1 step");
         v.rule("keep_last", self.keep_last >= 1, "expected ≥ 1 checkpoint");
-        v.rule(
-            "console_interval_s",
-            self.console_interval_s.is_finite() && self.console_interval_s > 0.0,
-            "expected a number of seconds > 0",
-        );
+        v.in_range_open_low("console_interval_s", self.console_interval_s, 0.0, 86_400.0);
     }
 }
 
@@ -203,6 +199,26 @@ impl ConfigSource {
         }
     }
 
+    /// Refuses a config whose `run.algo` is not `expected`: a job given another job's config, which
+    /// typed parsing would report as the other job's sections being unknown fields. `command` names
+    /// the command that runs configs of an algo (`combo` → `offline`), for the message.
+    pub fn require_algo(&self, expected: &str, command: impl Fn(&str) -> Option<&'static str>) -> Result<()> {
+        let algo = self.algo()?;
+        if algo == expected {
+            return Ok(());
+        }
+        let this = command(expected).unwrap_or(expected);
+        let detail = match command(&algo) {
+            Some(other) => format!(
+                "this is a config of `relce-gpu {other}` (algo `{algo}`), not of `relce-gpu {this}`: run `relce-gpu {other} --config {}`",
+                self.file.display()
+            ),
+            None => format!("unknown algorithm `{algo}`: `relce-gpu {this}` runs configs with `algo = \"{expected}\"`"),
+        };
+        let merged = self.merged()?;
+        Err(KeyIndex::build(self, &merged).error("run.algo", detail))
+    }
+
     fn origin_of(&self, pos: usize) -> Origin<'_> {
         let base = self.text.len() + 1;
         if pos >= base {
@@ -281,39 +297,74 @@ fn respan<'i>(value: DeValue<'i>, span: &Range<usize>) -> Spanned<DeValue<'i>> {
     Spanned::new(span.clone(), value)
 }
 
+/// Inserts `value` at the dotted `key` (creating sections on the way). An override changes a value,
+/// never the shape of the config: a section replaced by a value (`--set run=3`) or a value used as a
+/// section (`--set run.seed.x=1`) is refused here, naming what the key holds, since serde would later
+/// report only a missing or mistyped field somewhere else.
 fn insert_at<'i>(
     table: &mut DeTable<'i>,
     key: &str,
     value: Spanned<DeValue<'i>>,
     span: &Range<usize>,
 ) -> std::result::Result<(), String> {
-    let (head, rest) = match key.split_once('.') {
-        Some((h, r)) => (h, Some(r)),
-        None => (key, None),
-    };
-    let existing = table.iter_mut().find(|(k, _)| k.get_ref() == head).map(|(_, v)| v);
-    match (rest, existing) {
-        (None, Some(slot)) => {
-            *slot = value;
-            Ok(())
+    let mut table = table;
+    let mut parts = key.split('.').peekable();
+    let mut path = String::new();
+    while let Some(head) = parts.next() {
+        if !path.is_empty() {
+            path.push('.');
         }
-        (None, None) => {
+        path.push_str(head);
+        let last = parts.peek().is_none();
+        // Looked up twice: a failed `iter_mut` lookup would still borrow `table` for the insert.
+        if !table.iter().any(|(k, _)| k.get_ref() == head) {
+            let rest: Vec<&str> = parts.collect();
+            let mut value = value;
+            for k in rest.iter().rev() {
+                let mut sub = DeTable::new();
+                sub.insert(Spanned::new(span.clone(), k.to_string().into()), value);
+                value = Spanned::new(span.clone(), DeValue::Table(sub));
+            }
             table.insert(Spanned::new(span.clone(), head.to_string().into()), value);
-            Ok(())
+            return Ok(());
         }
-        (Some(rest), Some(slot)) => match slot.get_mut() {
-            DeValue::Table(sub) => insert_at(sub, rest, value, span),
-            other => Err(format!("`{head}` is a {}, not a section", other.type_str())),
-        },
-        (Some(rest), None) => {
-            let mut sub = DeTable::new();
-            insert_at(&mut sub, rest, value, span)?;
-            table.insert(
-                Spanned::new(span.clone(), head.to_string().into()),
-                Spanned::new(span.clone(), DeValue::Table(sub)),
-            );
-            Ok(())
+        let slot = table.iter_mut().find(|(k, _)| k.get_ref() == head).map(|(_, v)| v).expect("found just above");
+        if last {
+            let (is_table, new_is_table) =
+                (matches!(slot.get_ref(), DeValue::Table(_)), matches!(value.get_ref(), DeValue::Table(_)));
+            if is_table && !new_is_table {
+                return Err(format!(
+                    "a section; an override cannot replace it with {}: set one of its keys, `{path}.KEY=VALUE`",
+                    kind(value.get_ref())
+                ));
+            }
+            if !is_table && new_is_table {
+                return Err(format!(
+                    "`{path}` holds {}, not a section of keys: set `{path}=VALUE`",
+                    kind(slot.get_ref())
+                ));
+            }
+            *slot = value;
+            return Ok(());
         }
+        match slot.get_mut() {
+            DeValue::Table(sub) => table = sub,
+            other => return Err(format!("`{path}` holds {}, not a section of keys: set `{path}=VALUE`", kind(other))),
+        }
+    }
+    Ok(())
+}
+
+/// A TOML value's type with its article, for messages (`an integer`, `a section`).
+fn kind(value: &DeValue<'_>) -> &'static str {
+    match value {
+        DeValue::String(_) => "a string",
+        DeValue::Integer(_) => "an integer",
+        DeValue::Float(_) => "a float",
+        DeValue::Boolean(_) => "a boolean",
+        DeValue::Datetime(_) => "a date-time",
+        DeValue::Array(_) => "an array",
+        DeValue::Table(_) => "a section",
     }
 }
 

@@ -154,3 +154,23 @@ fn a_directory_is_not_read_as_a_dataset() {
     assert!(err.contains(&dir.display().to_string()) && err.contains("is a directory; expected an HDF5 file"), "{err}");
     assert!(!err.contains("H5F"), "no raw HDF5 error stack: {err}");
 }
+
+#[test]
+fn a_dataset_too_small_for_the_dynamics_split_says_how_many_transitions_it_needs() {
+    let dir = scratch("data-too-small");
+    hopper_dataset(3).write(&dir.join("hopper-tiny.hdf5")).unwrap();
+    let config = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/offline/hopper-medium.toml");
+    let out = bin()
+        .arg("offline")
+        .arg("--config")
+        .arg(&config)
+        .args(["--device", "cpu", "--set", "dataset.files=[\"hopper-tiny.hdf5\"]", "--set"])
+        .arg(format!("run.data_dir=\"{}\"", dir.display()))
+        .arg("--run-dir")
+        .arg(dir.join("run"))
+        .output()
+        .unwrap();
+    assert_exit(&out, 2);
+    let err = stderr(&out);
+    assert!(err.contains("3 transitions") && err.contains("needs at least 5 transitions"), "{err}");
+}

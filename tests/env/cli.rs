@@ -176,3 +176,63 @@ fn bench_env_prints_a_json_record() {
         assert!(r[key].as_f64().is_some_and(|v| v > 0.0), "{key}: {}", r[key]);
     }
 }
+
+/// A copy of the shipped models with `hopper.xml`'s `<option>` attribute `attr` set to `value`.
+fn models_with(attr: &str, value: &str) -> PathBuf {
+    let dir = temp(&format!("models-{attr}-{value}"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let xml = std::fs::read_to_string(relce_gpu::env::model_path(relce_gpu::env::Task::Hopper, None)).unwrap();
+    let option = "<option integrator=\"RK4\" timestep=\"0.002\"/>";
+    assert!(xml.contains(option), "hopper.xml's <option> changed; update this test");
+    let edited = match attr {
+        "timestep" => format!("<option integrator=\"RK4\" timestep=\"{value}\"/>"),
+        _ => format!("<option integrator=\"RK4\" timestep=\"0.002\" {attr}=\"{value}\"/>"),
+    };
+    std::fs::write(dir.join("hopper.xml"), xml.replace(option, &edited)).unwrap();
+    dir
+}
+
+#[test]
+fn a_model_with_a_broken_timestep_or_gravity_is_refused_naming_file_and_attribute() {
+    // MuJoCo compiles these; before the check `env info` printed them and rollouts returned NaN.
+    let out = temp("never.json");
+    let out = out.to_str().unwrap();
+    for (attr, value) in [("timestep", "0"), ("timestep", "nan"), ("timestep", "-0.002"), ("gravity", "0 0 nan")] {
+        let dir = models_with(attr, value);
+        let file = dir.join("hopper.xml").display().to_string();
+        let d = dir.to_str().unwrap();
+        let runs: Vec<(Vec<&str>, Option<&str>)> = vec![
+            (vec!["env", "info", "--task", "hopper", "--models-dir", d], None),
+            (vec!["rollout", "--task", "hopper", "--steps", "3", "--models-dir", d, "--out", out], None),
+            // the foot perturbation compiles an edited copy in memory
+            (
+                vec![
+                    "rollout",
+                    "--task",
+                    "hopper",
+                    "--steps",
+                    "3",
+                    "--perturb",
+                    "foot=1.2",
+                    "--models-dir",
+                    d,
+                    "--out",
+                    out,
+                ],
+                None,
+            ),
+            // jobs find models through $RELCE_MODELS_DIR
+            (vec!["rollout", "--task", "hopper", "--steps", "3", "--out", out], Some(d)),
+        ];
+        for (args, env_dir) in runs {
+            let mut cmd = Command::new(env!("CARGO_BIN_EXE_relce-gpu"));
+            if let Some(d) = env_dir {
+                cmd.env(relce_gpu::env::MODELS_DIR_VAR, d);
+            }
+            let o = cmd.args(&args).output().unwrap();
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert_eq!(o.status.code(), Some(2), "{attr}={value} {args:?}: {err}");
+            assert!(err.contains(&file) && err.contains(&format!("<option {attr}=")), "{attr}={value} {args:?}: {err}");
+        }
+    }
+}

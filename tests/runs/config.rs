@@ -311,3 +311,59 @@ fn non_finite_and_out_of_f32_range_numbers_are_refused_in_every_section() {
         "finite values still resolve"
     );
 }
+
+#[test]
+fn an_override_that_changes_a_sections_shape_names_it_and_the_type_held() {
+    // `--set run=3` used to drop the whole [run] section ("run.algo missing").
+    let (line, key, detail) = config_error(resolve_text(GOOD, &["run=3"]));
+    assert_eq!((line, key.as_str()), (None, "run"));
+    assert!(
+        detail.contains("a section") && detail.contains("an integer") && detail.contains("--set run=3"),
+        "{detail}"
+    );
+    assert!(detail.contains("`run.KEY=VALUE`"), "{detail}");
+    let (_, key, detail) = config_error(resolve_text(GOOD, &["run.seed.x=1"]));
+    assert_eq!(key, "run.seed.x");
+    assert!(
+        detail.contains("`run.seed` holds an integer, not a section") && detail.contains("--set run.seed.x=1"),
+        "{detail}"
+    );
+    let (_, _, detail) = config_error(resolve_text(GOOD, &["toy.lr={a = 1}"]));
+    assert!(detail.contains("`toy.lr` holds a float, not a section"), "{detail}");
+    // A section replaced by a whole inline table is a value of the same shape.
+    assert_eq!(resolve_text(GOOD, &["toy={steps = 3}"]).unwrap().toy.steps, 3);
+    let dir = scratch("set-shape");
+    let out =
+        bin().args(["config", "check"]).arg(super::toy_config(&dir, "")).args(["--set", "run=3"]).output().unwrap();
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("a section"), "{}", stderr(&out));
+}
+
+#[test]
+fn a_job_given_another_jobs_config_names_the_command_it_is_for() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    // One shipped config of each job kind, with the command that runs it.
+    let kinds = [
+        ("collect", root.join("collect/hopper.toml")),
+        ("offline", root.join("offline/hopper-medium.toml")),
+        ("train", root.join("hopper-medium.toml")),
+        ("toy", root.join("toy.toml")),
+    ];
+    let dir = scratch("wrong-kind");
+    for (command, _) in kinds.iter().chain([("relce", root.join("toy.toml"))].iter()) {
+        for (owner, file) in &kinds {
+            if owner == command {
+                continue;
+            }
+            let mut cmd = bin();
+            cmd.arg(command).arg("--config").arg(file).args(["--run-dir"]).arg(dir.join("never"));
+            let out = cmd.output().unwrap();
+            assert_exit(&out, 2);
+            let err = stderr(&out);
+            let want = format!("run `relce-gpu {owner} --config {}`", file.display());
+            assert!(err.contains("run.algo") && err.contains(&want), "{command} with {owner}'s config: {err}");
+            assert!(!err.contains("unknown field"), "{err}");
+        }
+    }
+    assert!(!dir.join("never").exists(), "a refused job must not create its run directory");
+}

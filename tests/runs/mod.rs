@@ -3,6 +3,7 @@
 
 mod checkpoint;
 mod config;
+mod fuzz;
 mod lock;
 mod logs;
 mod resume;

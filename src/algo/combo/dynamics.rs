@@ -122,6 +122,11 @@ impl Validate for DynamicsConfig {
             self.weight_decays.len() == self.hidden.len() + 1,
             format_args!("expected {} values: one per hidden layer plus the output layer", self.hidden.len() + 1),
         );
+        v.rule(
+            "weight_decays",
+            self.weight_decays.iter().all(|w| (0.0..=1.0).contains(w)),
+            "expected values in [0, 1]",
+        );
         v.in_range_open_low("lr", f64::from(self.lr), 0.0, 1.0);
         v.in_range("batch", self.batch, 1, 65536);
     }
@@ -590,7 +595,10 @@ impl EnsembleDynamics {
         }
         let holdout_rows = ((self.config.spec.holdout_fraction * n as f64) as usize).min(self.config.spec.max_holdout);
         if holdout_rows == 0 || holdout_rows == n {
-            return Err(Error::Input(format!("dynamics data: {n} transitions leave no holdout or no training rows")));
+            let needed = (1.0 / self.config.spec.holdout_fraction).ceil();
+            return Err(Error::Input(format!(
+                "dynamics data: {n} transitions leave no holdout or no training rows: the dataset needs at least {needed} transitions"
+            )));
         }
         let name = self.name.clone();
 

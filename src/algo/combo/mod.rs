@@ -99,7 +99,7 @@ impl Validate for ComboConfig {
         }
         v.in_range_open_low("gamma", f64::from(self.gamma), 0.0, 1.0);
         v.in_range_open_low("tau", f64::from(self.tau), 0.0, 1.0);
-        v.rule("cql_weight", self.cql_weight >= 0.0, "expected ≥ 0");
+        v.in_range("cql_weight", f64::from(self.cql_weight), 0.0, 1e4);
         v.rule("cql_temperature", self.cql_temperature > 0.0, "expected > 0");
         v.in_range("num_repeat_actions", self.num_repeat_actions, 1, 100);
     }

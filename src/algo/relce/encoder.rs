@@ -104,7 +104,7 @@ impl Validate for EncoderConfig {
         v.rule("latent_dim", self.latent_dim >= 1, "expected ≥ 1");
         v.widths("decoder_hidden", &self.decoder_hidden);
         v.in_range_open_low("lr", f64::from(self.lr), 0.0, 1.0);
-        v.rule("consistency_weight", self.consistency_weight >= 0.0, "expected ≥ 0");
+        v.in_range("consistency_weight", f64::from(self.consistency_weight), 0.0, 1e4);
         v.in_range_open_low("rollout_discount", f64::from(self.rollout_discount), 0.0, 1.0);
     }
 }

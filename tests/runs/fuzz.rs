@@ -113,7 +113,7 @@ fn shipped_configs(dir: &Path) -> Vec<PathBuf> {
     files
 }
 
-/// The resolved config (shipped file plus the tiny overrides) as JSON, and its `dataset.env`.
+/// The resolved config (shipped file plus the tiny overrides) as JSON.
 fn resolved(file: &Path, algo: &str, set: &[String]) -> Value {
     let mut src = ConfigSource::read(file).unwrap();
     let args = relce_gpu::cli::run::OverrideArgs { set: set.to_vec(), ..Default::default() };

@@ -14,7 +14,8 @@
 //! every hash below it. `stages.json` in the pipeline directory lists the stages, their
 //! directories and artifacts; the last stage ends with the score table and the plots. A `train`
 //! holds the pipeline directory's lock (`.lock`, see `run::dir::lock`) while it runs, so a second
-//! one on the same directory is refused (exit 2).
+//! one on the same directory is refused (exit 2). A stop signal ends the stage running (exit 3, as
+//! the stage's job does); the same `train` command then continues it.
 
 use std::path::{Path, PathBuf};
 
@@ -322,6 +323,8 @@ pub fn run(args: &TrainRequest) -> Result<()> {
     };
     // One `train` at a time in a pipeline directory (each stage's run also locks its own directory).
     let _lock = crate::run::dir::lock(root)?;
+    // From here a signal stops the pipeline with exit 3 (between stages, or inside a stage's job).
+    crate::run::signal::Signals::install()?;
     eprintln!("pipeline {} → {}", file.display(), root.display());
     let mut records: Vec<StageRecord> = Vec::new();
 
@@ -403,10 +406,19 @@ fn run_stage<C: RunConfig>(
     }
     let file = root.join(format!("{name}-{}.toml", stage.hash));
     write_atomic(&file, &config::to_toml(&stage.config)?)?;
+    // A signal that came while the previous stage finished stops here, before this one starts.
+    crate::run::signal::check(|| format!("the pipeline, before stage {name}"))?;
     let resuming = stage.dir.join(CONFIG_FILE).is_file();
     eprintln!("stage {name}: {} in {}", if resuming { "resuming" } else { "running" }, stage.dir.display());
     let args = RunRequest { config: Some(file), resume: Some(Resume::Auto), ..RunRequest::default() };
-    job(&args)?;
+    job(&args).inspect_err(|e| {
+        if matches!(e, Error::Interrupted { .. } | Error::Stopped { .. }) {
+            eprintln!(
+                "stage {name} stopped: run the same `relce-gpu train` command again to continue (finished stages \
+                 are reused, this one resumes with `--resume auto`)"
+            );
+        }
+    })?;
     let marker = serde_json::json!({ "stage": name, "hash": stage.hash, "finished": crate::run::dir::utc_iso(crate::run::dir::unix_now()) });
     write_atomic(&done, serde_json::to_string_pretty(&marker).expect("json"))?;
     Ok("ran")

@@ -1,16 +1,20 @@
 //! Evaluation episodes shared by every algorithm: N environments (nominal or perturbed) run one
-//! episode each under a policy given as a closure, and the episodes become `eval.csv` rows.
+//! episode each under a policy given as a closure, and the episodes become `eval.csv` rows. An
+//! evaluation cannot checkpoint mid-way: a stop signal ends it at the next environment step with
+//! [`crate::Error::Stopped`], and a resume redoes it from the last checkpoint.
 
 use crate::Result;
 use crate::compute::Device;
 use crate::env::{EnvConfig, EpisodeSummary, Task, VecEnv};
 use crate::run::EvalEpisode;
+use crate::run::signal;
 
 /// Runs one episode in each of `episodes` environments of `task` (seeded with `seed`, dynamics as
 /// `env_config` draws them), acting with `act(device, observations, episode steps) → actions` on all
 /// unfinished and finished environments at once (a finished one starts a new episode that is not
 /// counted). Episode steps are each environment's steps taken in its current episode (0 after a reset),
-/// for policies that keep a per-episode context.
+/// for policies that keep a per-episode context. Fails with [`crate::Error::Stopped`] at the step after
+/// a stop signal.
 pub fn run_episodes(
     device: &mut Device,
     task: Task,
@@ -23,6 +27,7 @@ pub fn run_episodes(
     let mut summaries: Vec<Option<EpisodeSummary>> = vec![None; episodes];
     let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
     while summaries.iter().any(Option::is_none) {
+        signal::check(|| format!("an evaluation ({episodes} episodes of {})", task.name()))?;
         let steps: Vec<u32> = envs.envs().iter().map(|e| e.episode_step()).collect();
         let actions: Vec<f64> = act(device, &obs, &steps)?.iter().map(|&a| f64::from(a)).collect();
         let result = envs.step(&actions)?;
@@ -51,4 +56,10 @@ pub fn eval_rows(episodes: &[EpisodeSummary], seed: u64) -> Vec<EvalEpisode> {
             seed: Some(seed),
         })
         .collect()
+}
+
+/// Loads the MuJoCo model the evaluations of `task` under `env_config` will use, so that a missing or
+/// broken model fails a job before it trains rather than at its first evaluation.
+pub fn check_env(task: Task, env_config: &EnvConfig) -> Result<()> {
+    VecEnv::new(task, env_config, 0, 1, 1).map(drop)
 }

@@ -1,6 +1,6 @@
 //! Algorithms: SAC's replay buffer and update program on both backends; the dynamics ensemble;
 //! COMBO's gradient step; the ReLCE trajectory buffer, context encoder, residual agent and online job;
-//! the `train` pipeline of all three jobs.
+//! the `train` pipeline of all three jobs; stop signals in every phase of the jobs.
 
 mod combo;
 mod dynamics;
@@ -9,6 +9,7 @@ mod offline;
 mod pipeline;
 mod relce;
 mod sac;
+mod stops;
 mod trajectory;
 
 use relce_gpu::compute::Device;

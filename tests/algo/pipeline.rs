@@ -475,3 +475,23 @@ fn a_second_train_on_a_pipeline_dir_in_use_exits_2_naming_the_holder() {
     assert_untouched(&root, &listing, "a refused train");
     assert_eq!(std::fs::read_to_string(root.join(LOCK_FILE)).unwrap(), "pid 4242 on host elsewhere\n");
 }
+
+#[test]
+fn a_signal_in_a_stage_exits_3_and_the_same_train_command_continues_it() {
+    let dir = scratch("pipeline-stop");
+    super::offline::dataset(&dir);
+    let files = vec!["invertedpendulum-random.hdf5".to_string()];
+    let file = write_pipeline(&dir, &Tiny { files, ..Tiny::default() });
+    let mut cmd = bin();
+    cmd.arg("train").arg("--config").arg(&file).args(["--stage", "offline"]);
+    // The offline job's first phase that checks for signals: its dataset load, else dynamics training.
+    let stop = super::stops::Job::spawn(cmd).term_on("stage offline: running");
+    assert_eq!(stop.code, Some(3), "{}", stop.stderr);
+    assert!(stop.latency < std::time::Duration::from_secs(5), "stopped after {:?}", stop.latency);
+    assert!(stop.stderr.contains("stage offline stopped: run the same `relce-gpu train` command"), "{}", stop.stderr);
+    eprintln!("stop latency in train's offline stage: {:.0} ms", stop.latency.as_secs_f64() * 1e3);
+    let out = train(&file, &["--stage", "offline"]);
+    assert_exit(&out, 0);
+    assert!(stderr(&out).contains("stage offline: resuming"), "{}", stderr(&out));
+    assert_eq!(statuses(&stages(&dir.join("pipe")))[1], ("offline", "ran"));
+}

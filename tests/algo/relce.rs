@@ -446,7 +446,7 @@ const TOTAL_STEPS: u64 = 2500;
 /// would leave the residual idle), B 16, hidden widths 16, 2500 steps, one warm-up episode,
 /// evaluations of two episodes every 1000 steps, a checkpoint at the first episode end after every
 /// 300 steps, all kept.
-fn relce_config(dir: &Path, offline_run: &Path) -> PathBuf {
+pub(super) fn relce_config(dir: &Path, offline_run: &Path) -> PathBuf {
     let text = format!(
         "[run]\ntask = \"invertedpendulum-random\"\nalgo = \"relce\"\nseed = 5\ndevice = \"cpu\"\n\
          log_interval = 100\ncheckpoint_interval = 300\nkeep_last = 100\n\n\

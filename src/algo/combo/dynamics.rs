@@ -6,6 +6,8 @@
 //!
 //! It does not own the model buffer or the policy: `rollout` returns `Transitions` for the caller to
 //! push, and takes its actions from an `ActionSource` the caller provides.
+//! Training cannot checkpoint mid-way: a stop signal ends it at the next minibatch, and a resume
+//! trains the ensemble again from its first epoch.
 //! Reference implementation: OfflineRL-Kit `offlinerlkit/dynamics/ensemble_dynamics.py` (as copied
 //! into ReLCE's `offline_policy/dynamics.py`).
 
@@ -22,7 +24,7 @@ use crate::compute::{Tensor, UnaryOp};
 use crate::data::Dataset;
 use crate::nn::{Activations, Adam, Init, Mlp, Param, ParamGrads};
 use crate::run::config::zero_is_none;
-use crate::run::{Section, Validate};
+use crate::run::{Section, Validate, signal};
 use crate::{Error, Result};
 
 /// Hyper-parameters of the ensemble (SPEC §5.2, §5.6); also the offline config's `[dynamics]`
@@ -577,7 +579,8 @@ impl EnsembleDynamics {
 
     /// Trains on `inputs` [s, a] and `targets` [s' − s, r] (row-major): holdout split, scaler fit on
     /// the training split, bootstrap minibatches, per-epoch holdout MSE, snapshots, early stopping,
-    /// elites, and the best snapshot of every member restored at the end.
+    /// elites, and the best snapshot of every member restored at the end. A stop signal ends it at
+    /// the next minibatch with [`Error::Stopped`].
     pub fn train_on(&mut self, device: &mut Device, inputs: &[f32], targets: &[f32]) -> Result<TrainReport> {
         let (e, in_dim, d) = (self.config.members, self.config.in_dim(), self.config.out_dim());
         let n = inputs.len() / in_dim;
@@ -640,6 +643,14 @@ impl EnsembleDynamics {
             device.write(epoch_loss, &[0.0])?;
             let batches = n_train.div_ceil(batch);
             for k in 0..batches {
+                // Training holds no checkpointable state between its start and its end: a signal
+                // stops it here, and a resume trains the ensemble again from its first epoch.
+                signal::check(|| {
+                    format!(
+                        "dynamics training (epoch {}; a resume trains the ensemble again from the start)",
+                        epochs.len() + 1
+                    )
+                })?;
                 let (lo, hi) = (k * batch, ((k + 1) * batch).min(n_train));
                 let step = &steps[usize::from(hi - lo != batch)];
                 step_index.clear();

@@ -24,7 +24,7 @@ use crate::algo::Dims;
 use crate::algo::combo::dynamics::{DynamicsConfig, EnsembleDynamics, TrainReport};
 use crate::algo::combo::rollout::{ActionSource, UniformActions};
 use crate::algo::combo::{Combo, ComboConfig, ComboCounters};
-use crate::algo::evaluation::{eval_rows, run_episodes};
+use crate::algo::evaluation::{check_env, eval_rows, run_episodes};
 use crate::algo::replay::{ReplayBuffer, Transitions};
 use crate::algo::state::{read_counters, write_counters};
 use crate::compute::Device;
@@ -36,8 +36,10 @@ use crate::run::names::{
     ALPHA, EVAL_RETURN, LOSS_ACTOR, LOSS_CQL, LOSS_CRITIC, LOSS_DYNAMICS, LOSS_DYNAMICS_HOLDOUT, NORMALIZED_RETURN,
     Q_MEAN,
 };
+use crate::run::signal;
 use crate::run::{
-    Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate, Validator,
+    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate,
+    Validator,
 };
 
 /// The offline job's config: `[run]`, `[dataset]`, `[dynamics]`, `[combo]`, `[train]`.
@@ -266,14 +268,27 @@ pub fn run(args: &RunRequest) -> Result<()> {
         NORMALIZED_RETURN,
     ];
     let (mut run, ckpt) = Run::<OfflineConfig>::open(args, SystemInfo::default(), &metrics)?;
+    let (total, mut job) = body(&mut run, ckpt).map_err(|e| run.stopped(e))?;
+    run.finish(total, &mut job)?;
+    Ok(())
+}
+
+/// The job in an open run, from the checkpoint `ckpt` if there is one. Everything it needs (device,
+/// the evaluations' MuJoCo model, dataset, a reused ensemble) is opened before the dynamics are
+/// trained, so bad input fails at once. Phases that cannot checkpoint mid-way (dataset load,
+/// dynamics training, model rollouts, evaluations) stop with `Error::Stopped` on a signal. Returns the
+/// last step and the job, for the final checkpoint.
+fn body(run: &mut Run<OfflineConfig>, ckpt: Option<Checkpoint>) -> Result<(u64, Offline)> {
     let config = run.config().clone();
     let task = config.task();
-    let mut device = crate::algo::open_device(&mut run)?;
+    let mut device = crate::algo::open_device(run)?;
     let seed = config.run.seed;
+    check_env(task, &EnvConfig::default())?;
 
     // ---- dataset
     let path = config.dataset_path()?;
     let dataset = Dataset::load(&path, Some(task))?;
+    signal::check(|| format!("loading the dataset `{}`", path.display()))?;
     run.println(&format!("dataset {}: {} transitions", path.display(), dataset.len()));
     let mut real = ReplayBuffer::new(&mut device, "real", dataset.len(), task.obs_dim(), task.act_dim())?;
     real.push(&mut device, &dataset_transitions(&dataset))?;
@@ -287,6 +302,7 @@ pub fn run(args: &RunRequest) -> Result<()> {
     } else {
         None
     };
+    let trained = reuse.is_none();
     let dynamics = match reuse {
         Some(p) => {
             let model = EnsembleDynamics::load(&mut device, "dynamics", &p, task.obs_dim(), task.act_dim(), seed)?;
@@ -342,6 +358,11 @@ pub fn run(args: &RunRequest) -> Result<()> {
         actions,
     };
     drop(dataset);
+    if trained {
+        // Dynamics training is the long phase a signal cannot checkpoint: keep its result at once,
+        // so that a stop from here on resumes without training the ensemble again.
+        run.checkpoint(0, &mut job)?;
+    }
 
     // ---- conservative policy optimisation
     let total = t.epochs * t.steps_per_epoch;
@@ -378,6 +399,5 @@ pub fn run(args: &RunRequest) -> Result<()> {
         }
         run.end_step(step, &mut job)?;
     }
-    run.finish(total, &mut job)?;
-    Ok(())
+    Ok((total, job))
 }

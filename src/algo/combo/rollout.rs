@@ -12,6 +12,7 @@ use crate::algo::replay::Transitions;
 use crate::compute::rng::HostStream;
 use crate::compute::{Accumulate, BinaryOp, Device, Distribution, Program, Tensor, UnaryOp};
 use crate::env::Task;
+use crate::run::signal;
 use crate::{Error, Result};
 
 /// Where rollout actions come from: uniform noise (ReLCE's default) or a policy the caller wraps.
@@ -162,6 +163,8 @@ impl EnsembleDynamics {
             StepOutput { next_obs: Vec::with_capacity(rows * o), reward: Vec::new(), terminated: Vec::new() };
         let mut pick = vec![0u32; im.rows];
         for lo in (0..rows).step_by(im.rows) {
+            // A rollout half done cannot be checkpointed (its streams have moved): a signal stops it.
+            signal::check(|| format!("a model rollout ({rows} rows)"))?;
             let n = (rows - lo).min(im.rows);
             device.write_at(im.obs, 0, &obs[lo * o..(lo + n) * o])?;
             device.write_at(im.action, 0, &action[lo * a..(lo + n) * a])?;

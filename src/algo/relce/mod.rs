@@ -19,7 +19,9 @@
 //! The job's state is restorable at episode ends, so checkpoints happen there: the networks, Adam
 //! moments and counters, the random streams, the environment's streams before its next reset, and the
 //! trajectory buffer. A resumed run continues exactly (the final checkpoint, taken wherever the budget
-//! ran out, only ends the run).
+//! ran out, only ends the run). A stop signal at an episode end checkpoints; one mid-episode or in an
+//! evaluation stops at the next environment step without one (`Error::Stopped`, naming the last).
+//! `progress.csv` has one row per logged step: the losses, evaluation and finished episode of a step.
 
 pub mod encoder;
 pub mod residual;
@@ -49,9 +51,10 @@ use crate::run::names::{
     LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER, LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, NORMALIZED_RETURN,
     Q_MEAN,
 };
+use crate::run::signal;
 use crate::run::{
-    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate,
-    Validator,
+    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo,
+    Validate, Validator,
 };
 
 /// The ReLCE job's config: `[run]`, `[offline]`, `[encoder]`, `[residual]`, `[online]`.
@@ -584,9 +587,21 @@ pub fn run(args: &RunRequest) -> Result<()> {
         NORMALIZED_RETURN,
     ];
     let (mut run, ckpt) = Run::<RelceConfig>::open(args, SystemInfo::default(), &metrics)?;
+    let (step, mut job) = body(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
+    run.finish(step, &mut job)?;
+    Ok(())
+}
+
+/// The job in an open run, from the checkpoint `ckpt` if there is one; returns the last step and the
+/// job, for the final checkpoint. Device, offline run (config, checkpoint, dataset) and the MuJoCo
+/// model are all opened by [`Relce::new`], before the first step. Checkpoints happen at episode ends
+/// ([`Run::end_step`]); a signal in a phase between them (the step-0 evaluation, an episode's steps,
+/// an evaluation) stops at the next environment step with `Error::Stopped`, and a resume continues
+/// from the last checkpoint. Every step's values (losses, evaluation, episode) share one log row.
+fn body(run: &mut Run<RelceConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, Relce)> {
     let config = run.config().clone();
-    let device = crate::algo::open_device(&mut run)?;
-    let mut job = Relce::new(&config, device, ckpt.as_ref())?;
+    let device = crate::algo::open_device(run)?;
+    let mut job = Relce::new(&config, device, ckpt)?;
     let task = job.task;
     let o = &config.online;
     let c = job.agent.encoder.config.clone();
@@ -596,24 +611,30 @@ pub fn run(args: &RunRequest) -> Result<()> {
     run.begin(o.total_steps);
     let mut step = run.start_step();
     let eval_seed = job.eval_seed();
-    let evaluate = |run: &mut Run<RelceConfig>, step: u64, episodes: &[EpisodeSummary]| -> Result<()> {
-        let summary = run.log_eval(step, &eval_rows(episodes, eval_seed))?;
-        run.log(step, &[(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
-    };
+    let evaluation =
+        |run: &mut Run<RelceConfig>, step: u64, episodes: &[EpisodeSummary]| -> Result<[(Metric, f64); 2]> {
+            let summary = run.log_eval(step, &eval_rows(episodes, eval_seed))?;
+            Ok([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
+        };
     if step == 0 {
         let episodes = job.evaluate_offline(o.eval_episodes)?;
-        evaluate(&mut run, 0, &episodes)?;
+        let values = evaluation(run, 0, &episodes)?;
+        run.log(0, &values)?;
         let score =
             task.normalized_score(episodes.iter().map(|e| e.episode_return).sum::<f64>() / episodes.len() as f64);
         run.println(&format!("offline policy alone under `{}`: normalised score {score:.1}", o.perturbation));
     }
+    let mut values = Vec::new();
     while step < o.total_steps {
         // ---- one episode
         job.interaction.reset();
         let warmup = job.episodes < o.warmup_episodes;
         let ended = loop {
+            // Mid-episode the job cannot checkpoint (its state is restorable at episode ends only).
+            signal::check(|| format!("training episode {} (step {})", job.episodes + 1, step + 1))?;
             let info = job.interaction.step(&mut job.device, &mut job.agent, &mut job.offline_acting, warmup)?;
             step += 1;
+            values.clear();
             let items = if warmup { None } else { job.trajectories.sample(&mut job.items, c.batch, c.windows, window) };
             if !warmup && items.is_none() && !said_updates_wait {
                 run.println(&format!(
@@ -627,28 +648,43 @@ pub fn run(args: &RunRequest) -> Result<()> {
                 if run.is_log_step(step) {
                     let e = job.agent.encoder.metrics(&mut job.device)?;
                     let m = job.agent.metrics(&mut job.device)?;
-                    run.log(
-                        step,
-                        &[
-                            (LOSS_ENCODER, f64::from(e.total)),
-                            (LOSS_ENCODER_ONE_STEP, f64::from(e.one_step)),
-                            (LOSS_ENCODER_ROLLOUT, f64::from(e.rollout)),
-                            (LOSS_CONSISTENCY, f64::from(e.consistency)),
-                            (LOSS_CRITIC, f64::from(m.critic_loss)),
-                            (LOSS_ACTOR, f64::from(m.actor_loss)),
-                            (ALPHA, f64::from(m.alpha)),
-                            (Q_MEAN, f64::from(m.q)),
-                        ],
-                    )?;
+                    values.extend([
+                        (LOSS_ENCODER, f64::from(e.total)),
+                        (LOSS_ENCODER_ONE_STEP, f64::from(e.one_step)),
+                        (LOSS_ENCODER_ROLLOUT, f64::from(e.rollout)),
+                        (LOSS_CONSISTENCY, f64::from(e.consistency)),
+                        (LOSS_CRITIC, f64::from(m.critic_loss)),
+                        (LOSS_ACTOR, f64::from(m.actor_loss)),
+                        (ALPHA, f64::from(m.alpha)),
+                        (Q_MEAN, f64::from(m.q)),
+                    ]);
                 }
             }
-            if step.is_multiple_of(o.eval_every) || step == o.total_steps {
+            let evaluates = step.is_multiple_of(o.eval_every) || step == o.total_steps;
+            if evaluates {
                 let episodes = job.evaluate(o.eval_episodes)?;
-                evaluate(&mut run, step, &episodes)?;
+                values.extend(evaluation(run, step, &episodes)?);
+            }
+            let episode_ends = info.terminated || info.truncated;
+            if episode_ends {
+                let summary = job.interaction.env.episode_summary();
+                values.extend([
+                    (EPISODIC_RETURN, summary.episode_return),
+                    (EPISODE_LENGTH, f64::from(summary.length)),
+                    (EPISODE_MASS_RATIO, summary.perturbation.mass),
+                    (EPISODE_DAMPING_RATIO, summary.perturbation.damping),
+                ]);
+            }
+            if !values.is_empty() {
+                run.log(step, &values)?;
+            }
+            // After the step's row, so that `best/` records the logs up to it; before the episode is
+            // stored, so that it holds the state of this step.
+            if evaluates {
                 run.keep_best(step, &mut job)?;
             }
             run.advance(step);
-            if info.terminated || info.truncated {
+            if episode_ends {
                 break true;
             }
             if step >= o.total_steps {
@@ -658,20 +694,9 @@ pub fn run(args: &RunRequest) -> Result<()> {
         if !ended {
             break;
         }
-        let summary = job.interaction.env.episode_summary();
         job.trajectories.push(job.interaction.finish())?;
         job.episodes += 1;
-        run.log(
-            step,
-            &[
-                (EPISODIC_RETURN, summary.episode_return),
-                (EPISODE_LENGTH, f64::from(summary.length)),
-                (EPISODE_MASS_RATIO, summary.perturbation.mass),
-                (EPISODE_DAMPING_RATIO, summary.perturbation.damping),
-            ],
-        )?;
         run.end_step(step, &mut job)?;
     }
-    run.finish(step, &mut job)?;
-    Ok(())
+    Ok((step, job))
 }

@@ -2,7 +2,8 @@
 //! then one stochastic action per environment step and `sac.updates_per_step` updates per step
 //! (CleanRL's `learning_starts`/`policy_frequency` loop, with SAC's usual update-to-data ratio 1).
 //! Truncated transitions bootstrap (their `terminated` is 0); terminated ones do not.
-//! Evaluation: deterministic episodes (tanh of the mean) in a separate environment set.
+//! Evaluation: deterministic episodes (tanh of the mean) in a separate environment set. Nothing here
+//! checkpoints: a stop signal ends training or an evaluation at its next step with `Error::Stopped`.
 
 use crate::Result;
 use crate::algo::evaluation::run_episodes;
@@ -11,6 +12,7 @@ use crate::algo::sac::{Sac, SacConfig, UpdateMetrics};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
 use crate::env::{EnvConfig, EpisodeSummary, Task, VecEnv};
+use crate::run::signal;
 
 /// The schedule of one online SAC run.
 #[derive(Clone, Debug)]
@@ -155,12 +157,15 @@ pub struct StepRecord<'a> {
     pub episodes: &'a [(usize, EpisodeSummary)],
 }
 
-/// Runs online SAC; `on_eval` sees each evaluation as it happens (for progress lines).
+/// Runs online SAC; `on_eval` sees each evaluation as it happens (for progress lines). A stop signal
+/// ends it at the next step (or evaluation step) with [`crate::Error::Stopped`].
 pub fn train(device: &mut Device, config: &OnlineConfig, mut on_eval: impl FnMut(&Evaluation)) -> Result<OnlineResult> {
     let mut online = OnlineSac::new(device, config)?;
     let (mut train_returns, mut evaluations) = (Vec::new(), Vec::new());
     let mut reported = 0;
     while online.step < config.total_steps {
+        // No checkpoints: a signal ends the run at the next step.
+        signal::check(|| format!("online SAC training (step {})", online.step))?;
         let record = online.step(device)?;
         train_returns.extend(record.episodes.iter().map(|(_, e)| e.episode_return));
         let step = online.step;
@@ -178,7 +183,8 @@ pub fn train(device: &mut Device, config: &OnlineConfig, mut on_eval: impl FnMut
 }
 
 /// Mean return of `config.eval_episodes` deterministic episodes in fresh environments seeded apart
-/// from training (the evaluation stream is `seed + 1_000_003`).
+/// from training (the evaluation stream is `seed + 1_000_003`). A stop signal ends it with
+/// [`crate::Error::Stopped`] (see `run_episodes`).
 pub fn evaluate(device: &mut Device, sac: &mut Sac, config: &OnlineConfig, step: usize) -> Result<Evaluation> {
     let task = config.task;
     let episodes = config.eval_episodes.max(1);

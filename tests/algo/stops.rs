@@ -21,11 +21,11 @@ use crate::runs::{assert_exit, assert_same_bytes, bin, scratch, stderr};
 /// Within this a stopped job must have exited.
 const STOP_LIMIT: Duration = Duration::from_secs(5);
 
-/// A job in a child process whose stderr is read line by line.
+/// A job in a child process whose stdout and stderr are read line by line.
 pub(super) struct Job {
     child: std::process::Child,
     lines: Receiver<String>,
-    reader: JoinHandle<()>,
+    readers: [JoinHandle<()>; 2],
     seen: String,
 }
 
@@ -34,25 +34,29 @@ pub(super) struct Stop {
     pub code: Option<i32>,
     /// From the signal to the exit.
     pub latency: Duration,
+    /// Its stdout and stderr lines, interleaved as they came.
     pub stderr: String,
 }
 
 impl Job {
     pub(super) fn spawn(mut cmd: Command) -> Job {
-        let mut child = cmd.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("should start relce-gpu");
+        let mut child = cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().expect("should start relce-gpu");
         let (tx, lines) = channel();
-        let pipe = child.stderr.take().expect("piped stderr");
-        let reader = std::thread::spawn(move || {
-            for line in BufReader::new(pipe).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
+        let read = |pipe: Box<dyn std::io::Read + Send>, tx: std::sync::mpsc::Sender<String>| {
+            std::thread::spawn(move || {
+                for line in BufReader::new(pipe).lines().map_while(Result::ok) {
+                    if tx.send(line).is_err() {
+                        break;
+                    }
                 }
-            }
-        });
-        Job { child, lines, reader, seen: String::new() }
+            })
+        };
+        let out = read(Box::new(child.stdout.take().expect("piped stdout")), tx.clone());
+        let err = read(Box::new(child.stderr.take().expect("piped stderr")), tx);
+        Job { child, lines, readers: [out, err], seen: String::new() }
     }
 
-    /// Waits for a stderr line containing `needle`, then sends SIGTERM and waits for the exit.
+    /// Waits for an output line containing `needle`, then sends SIGTERM and waits for the exit.
     pub(super) fn term_on(mut self, needle: &str) -> Stop {
         loop {
             let line = self.lines.recv().unwrap_or_else(|_| {
@@ -75,7 +79,9 @@ impl Job {
         assert!(kill.success(), "kill failed");
         let status = self.child.wait().unwrap();
         let latency = sent.elapsed();
-        self.reader.join().unwrap();
+        for reader in self.readers {
+            reader.join().unwrap();
+        }
         let mut stderr = self.seen;
         for line in self.lines.try_iter() {
             stderr.push_str(&line);
@@ -240,6 +246,8 @@ fn a_broken_model_fails_before_anything_is_trained(dir: &Path, cfg: &Path, offli
 #[test]
 fn sac_stops_within_5_s_with_exit_3() {
     let mut cmd = bin();
-    cmd.args(["sac", "--task", "invertedpendulum", "--steps", "1000000", "--device", "cpu", "--warmup", "100"]);
-    Job::spawn(cmd).term_on("device: ").assert_stopped("online SAC training (step ", None);
+    cmd.args(["sac", "--task", "invertedpendulum", "--steps", "1000000", "--device", "cpu"]);
+    cmd.args(["--warmup", "100", "--eval-every", "200"]);
+    // After its first evaluation's line (stdout), the job is training.
+    Job::spawn(cmd).term_on("step      200").assert_stopped("online SAC training (step ", None);
 }

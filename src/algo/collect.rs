@@ -13,7 +13,13 @@
 //!
 //! Each file is written atomically and never overwrites an existing one unless `collect.overwrite`.
 //! Resumable: training checkpoints only at episode ends (so the environment's state is the reset state,
-//! which the checkpoint restores exactly); a written file is checkpointed at once and skipped on resume.
+//! which the checkpoint restores exactly). Before a dataset is made, a checkpoint records its kind as
+//! pending; once its file is written, the next checkpoint records it as written, and a resume skips it.
+//! A file of the pending kind found on resume is this run's own, published just before the process
+//! died (between the file's rename and the checkpoint): it is made again (the same bytes: every
+//! dataset is determined by the seed and the checkpoint) rather than refused as someone else's.
+//! A stop signal ends training at the next episode end with a checkpoint; mid-episode, mid-rollout and
+//! mid-evaluation it ends the job at once (`Error::Stopped`), and a resume redoes that part.
 
 use std::path::PathBuf;
 
@@ -34,7 +40,7 @@ use crate::run::names::{
     ALPHA, EPISODE_LENGTH, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR, LOSS_CRITIC, NORMALIZED_RETURN, Q_MEAN,
 };
 use crate::run::{
-    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, Validate, Validator,
+    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, Validate, Validator, signal,
 };
 
 /// The collection job's config: `[run]`, `[collect]` and `[sac]`.
@@ -186,6 +192,14 @@ struct EvalPoint {
 struct CollectState {
     /// Dataset kinds already written.
     written: Vec<String>,
+    /// The dataset kind being made after this checkpoint, whose file may exist without being in
+    /// `written` (absent in checkpoints of older versions).
+    #[serde(default)]
+    pending: Option<String>,
+    /// The newest finished training episode's return and length, which every log row repeats (absent
+    /// in checkpoints of older versions).
+    #[serde(default)]
+    last_episode: Option<(f64, u32)>,
     evals: Vec<EvalPoint>,
     /// u32 counters of the agent (see `Sac::counters`).
     counters: Vec<u32>,
@@ -206,6 +220,10 @@ struct Collect {
     actors: Vec<Vec<Vec<f32>>>,
     evals: Vec<EvalPoint>,
     written: Vec<String>,
+    /// See [`CollectState::pending`].
+    pending: Option<String>,
+    /// See [`CollectState::last_episode`].
+    last_episode: Option<(f64, u32)>,
 }
 
 const RECORD: &str = "record";
@@ -216,6 +234,8 @@ impl Checkpointable for Collect {
         let env = &self.online.envs.envs()[0];
         let state = CollectState {
             written: self.written.clone(),
+            pending: self.pending.clone(),
+            last_episode: self.last_episode,
             evals: self.evals.clone(),
             counters: read_counters(&mut self.device, &counters)?,
             warmup: self.online.warmup.clone(),
@@ -269,6 +289,8 @@ impl Collect {
             actors: Vec::new(),
             evals: Vec::new(),
             written: Vec::new(),
+            pending: None,
+            last_episode: None,
         })
     }
 
@@ -325,6 +347,8 @@ impl Collect {
         job.online.step = rows;
         job.evals = state.evals;
         job.written = state.written;
+        job.pending = state.pending;
+        job.last_episode = state.last_episode;
         Ok(job)
     }
 
@@ -332,8 +356,27 @@ impl Collect {
         self.written.iter().any(|w| w == kind)
     }
 
-    /// Writes `ds` as dataset `kind` (atomically), then checkpoints so a resume skips it.
-    fn publish(&mut self, run: &mut Run<CollectConfig>, kind: &str, mut ds: Dataset, algorithm: &str) -> Result<()> {
+    /// Records `kind` as the dataset being made, in a checkpoint (unless the newest one says so), so
+    /// that a resume knows its file, if one exists, is this run's.
+    fn begin(&mut self, run: &mut Run<CollectConfig>, kind: &str) -> Result<()> {
+        if self.pending.as_deref() != Some(kind) {
+            self.pending = Some(kind.to_string());
+            run.checkpoint(self.online.step as u64, self)?;
+        }
+        Ok(())
+    }
+
+    /// Writes `ds` as dataset `kind` (atomically), then checkpoints it as written, with `next` (the
+    /// dataset made next, if it follows at once) as pending.
+    fn publish(
+        &mut self,
+        run: &mut Run<CollectConfig>,
+        kind: &str,
+        mut ds: Dataset,
+        algorithm: &str,
+        next: Option<&str>,
+    ) -> Result<()> {
+        signal::check(|| format!("the {kind} dataset"))?;
         let config = run.config().clone();
         let task = config.task();
         let stats = ds.episode_stats();
@@ -360,6 +403,7 @@ impl Collect {
             task.normalized_score(behaviour)
         ));
         self.written.push(kind.to_string());
+        self.pending = next.map(str::to_string);
         let step = self.online.step as u64;
         run.checkpoint(step, self)?;
         Ok(())
@@ -387,12 +431,13 @@ impl Collect {
     }
 }
 
-/// Rollouts of `transitions` steps in `n_envs` nominal environments: uniform actions when `policy` is
-/// `None`, else the stochastic policy of `policy`'s actor. Episodes are stored whole and contiguously;
-/// the last one is cut where the budget ends.
+/// Rollouts of `transitions` steps in `n_envs` nominal environments for the dataset `kind`: uniform
+/// actions when `policy` is `None`, else the stochastic policy of `policy`'s actor. Episodes are stored
+/// whole and contiguously; the last one is cut where the budget ends. A stop signal ends them at once.
 fn rollouts(
     device: &mut Device,
     mut policy: Option<&mut crate::algo::sac::Sac>,
+    kind: &str,
     task: Task,
     seed: u64,
     n_envs: usize,
@@ -415,6 +460,7 @@ fn rollouts(
     // MuJoCo state of each environment before the step, reused every step.
     let mut states: Vec<(Vec<f32>, Vec<f32>)> = vec![(Vec::new(), Vec::new()); n_envs];
     while out.len() < transitions {
+        signal::check(|| format!("the {kind} rollouts ({} of {transitions} transitions)", out.len()))?;
         let actions: Vec<f32> = match policy.as_deref_mut() {
             Some(sac) => sac.act(device, &obs, false)?,
             None => (0..n_envs * act_dim).map(|_| uniform.uniform(-1.0, 1.0)).collect(),
@@ -473,29 +519,55 @@ fn prefix(ds: &Dataset, rows: usize) -> Result<Dataset> {
     Ok(out)
 }
 
-/// Runs the collection job to completion (or until a signal stops it at an episode end).
+/// Runs the collection job to completion (or until a signal stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
     let metrics =
         [EPISODIC_RETURN, EPISODE_LENGTH, EVAL_RETURN, NORMALIZED_RETURN, LOSS_CRITIC, LOSS_ACTOR, ALPHA, Q_MEAN];
     let (mut run, ckpt) = Run::<CollectConfig>::open(args, Default::default(), &metrics)?;
+    match collect(&mut run, ckpt.as_ref()) {
+        Ok(mut job) => {
+            let step = job.online.step as u64;
+            run.finish(step, &mut job)?;
+            Ok(())
+        }
+        // A stop in a phase that cannot checkpoint names the checkpoint a resume continues from.
+        Err(e) => Err(run.stopped(e)),
+    }
+}
+
+/// The job's work from `ckpt` (or from the start) up to its final checkpoint, which the caller writes.
+fn collect(run: &mut Run<CollectConfig>, ckpt: Option<&Checkpoint>) -> Result<Collect> {
     let config = run.config().clone();
     let task = config.task();
-    let device = crate::algo::open_device(&mut run)?;
-    let mut job = match &ckpt {
+    let device = crate::algo::open_device(run)?;
+    let mut job = match ckpt {
         Some(c) => Collect::restore(&config, device, c)?,
         None => Collect::new(&config, device)?,
     };
-    // Nothing already on disk is replaced unless asked (files this run wrote are skipped).
+    // Nothing already on disk is replaced unless asked; the files this run wrote are skipped, and the
+    // pending kind's file is this run's own (see the module doc).
     for kind in config.collect.datasets.iter().filter(|k| !job.is_written(k)) {
         let path = config.path(kind);
-        if path.exists() && !config.collect.overwrite {
-            return Err(Error::Input(format!(
-                "dataset `{}` exists; move it away, or set `collect.overwrite = true` to replace it",
-                path.display()
-            )));
+        if !path.exists() || config.collect.overwrite {
+            continue;
         }
+        if job.pending.as_deref() == Some(kind.as_str()) {
+            run.println(&format!(
+                "`{}` was written by this run just before it stopped, before its checkpoint: making it again",
+                path.display()
+            ));
+            continue;
+        }
+        return Err(Error::Input(format!(
+            "dataset `{}` exists; move it away, or set `collect.overwrite = true` to replace it",
+            path.display()
+        )));
+    }
+    if config.collect.datasets.iter().all(|k| job.is_written(k)) {
+        run.println("every dataset of this collection is written: nothing to do");
     }
     let transitions = config.collect.transitions as usize;
+    let envs = config.collect.rollout_envs;
     // Rollout environments are seeded apart from training (seed) and evaluation (seed + 1_000_003).
     let rollout_seed = |kind: &str| {
         let offset = match kind {
@@ -507,25 +579,24 @@ pub fn run(args: &RunRequest) -> Result<()> {
     };
 
     if config.wants("random") && !job.is_written("random") {
+        job.begin(run, "random")?;
         run.println(&format!("collecting {transitions} transitions of uniform random actions"));
-        let ds =
-            rollouts(&mut job.device, None, task, rollout_seed("random"), config.collect.rollout_envs, transitions)?;
-        job.publish(&mut run, "random", ds, "uniform-random")?;
+        let ds = rollouts(&mut job.device, None, "random", task, rollout_seed("random"), envs, transitions)?;
+        job.publish(run, "random", ds, "uniform-random", None)?;
     }
     if !config.trains() {
-        return finish(run, job);
+        return Ok(job);
     }
 
     // ---- train the behaviour agent, recording every transition
     let total = config.collect.train_steps;
     let online = config.online();
     run.begin(total);
-    let mut last_episode = None;
     while (job.online.step as u64) < total {
         let ended = job.train_step()?;
         let step = job.online.step as u64;
         if ended.is_some() {
-            last_episode = ended;
+            job.last_episode = ended;
         }
         let mut values = Vec::new();
         if step.is_multiple_of(config.collect.eval_interval) || step == total {
@@ -544,17 +615,19 @@ pub fn run(args: &RunRequest) -> Result<()> {
                 (ALPHA, f64::from(m.alpha)),
                 (Q_MEAN, f64::from(m.q)),
             ]);
-            if let Some((ret, len)) = last_episode {
+            if let Some((ret, len)) = job.last_episode {
                 values.extend([(EPISODIC_RETURN, ret), (EPISODE_LENGTH, f64::from(len))]);
             }
         }
         if !values.is_empty() {
             run.log(step, &values)?;
         }
-        // The environment's state is restorable exactly only at an episode's start.
+        // The environment's state is restorable exactly only at an episode's start: a signal mid-episode
+        // (which may last longer than the second a stop may take) stops without a checkpoint.
         if ended.is_some() || step == total {
             run.end_step(step, &mut job)?;
         } else {
+            signal::check(|| format!("training step {step} (mid-episode: checkpoints fall on episode ends)"))?;
             run.advance(step);
         }
     }
@@ -573,28 +646,36 @@ pub fn run(args: &RunRequest) -> Result<()> {
         "final policy: normalised {:.1} (return {:.1}); medium policy: step {} normalised {:.1} (target {target:.1})",
         expert.score, expert.mean_return, medium.step, medium.score
     ));
-    if config.wants("replay") && !job.is_written("replay") {
-        let ds = job.record.clone();
-        job.publish(&mut run, "replay", with_policy_steps(ds, total), "sac-replay")?;
-    }
-    if config.wants("medium-replay") && !job.is_written("medium-replay") {
-        let ds = prefix(&job.record, medium.step as usize)?;
-        job.publish(&mut run, "medium-replay", with_policy_steps(ds, medium.step), "sac-replay")?;
-    }
-    for (kind, index, eval) in [("medium", medium_index, &medium), ("expert", job.evals.len() - 1, &expert)] {
-        if !config.wants(kind) || job.is_written(kind) {
-            continue;
-        }
-        run.println(&format!("collecting {transitions} transitions of the {kind} policy (step {})", eval.step));
-        set_actor(&mut job, index)?;
-        let (seed, envs) = (rollout_seed(kind), config.collect.rollout_envs);
-        let ds = rollouts(&mut job.device, Some(&mut job.online.sac), task, seed, envs, transitions)?;
-        job.publish(&mut run, kind, with_policy_steps(ds, eval.step), "sac")?;
+    let expert_index = job.evals.len() - 1;
+    let left: Vec<&str> = KINDS[1..].iter().copied().filter(|k| config.wants(k) && !job.is_written(k)).collect();
+    for (i, &kind) in left.iter().enumerate() {
+        job.begin(run, kind)?;
+        let (ds, algorithm) = match kind {
+            "replay" => (with_policy_steps(job.record.clone(), total), "sac-replay"),
+            "medium-replay" => {
+                (with_policy_steps(prefix(&job.record, medium.step as usize)?, medium.step), "sac-replay")
+            }
+            _ => {
+                let (index, eval) = if kind == "medium" { (medium_index, &medium) } else { (expert_index, &expert) };
+                run.println(&format!("collecting {transitions} transitions of the {kind} policy (step {})", eval.step));
+                set_actor(&mut job, index)?;
+                let ds = rollouts(
+                    &mut job.device,
+                    Some(&mut job.online.sac),
+                    kind,
+                    task,
+                    rollout_seed(kind),
+                    envs,
+                    transitions,
+                )?;
+                (with_policy_steps(ds, eval.step), "sac")
+            }
+        };
+        job.publish(run, kind, ds, algorithm, left.get(i + 1).copied())?;
     }
     // The last checkpoint holds the final actor.
-    let last = job.evals.len() - 1;
-    set_actor(&mut job, last)?;
-    finish(run, job)
+    set_actor(&mut job, expert_index)?;
+    Ok(job)
 }
 
 fn with_policy_steps(mut ds: Dataset, steps: u64) -> Dataset {
@@ -608,11 +689,5 @@ fn set_actor(job: &mut Collect, index: usize) -> Result<()> {
     for (t, v) in tensors.into_iter().zip(&job.actors[index]) {
         job.device.write(t, v)?;
     }
-    Ok(())
-}
-
-fn finish(run: Run<CollectConfig>, mut job: Collect) -> Result<()> {
-    let step = job.online.step as u64;
-    run.finish(step, &mut job)?;
     Ok(())
 }

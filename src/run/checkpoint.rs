@@ -5,7 +5,11 @@
 //! stream states). Writes are
 //! atomic: everything goes into a hidden temporary directory, each file and the directory are fsynced,
 //! then one `rename` publishes it, so a crash at any moment leaves either the old set of checkpoints or
-//! the new one. Keeps the newest N plus the best by evaluation score; `best/` holds, in the same
+//! the new one. A checkpoint of a step that already has one replaces it (a job may checkpoint twice at
+//! one step with different state: collection after each dataset it writes): the old one is first
+//! renamed aside, and [`remove_stale_temporaries`] puts it back if the writer died before the new one
+//! was in place; files whose bytes did not change are hard-linked from it rather than written again.
+//! Keeps the newest N plus the best by evaluation score; `best/` holds, in the same
 //! layout, the state of a job that evaluates between its checkpoints at its best evaluation. Knows
 //! nothing of what the tensors or the state mean.
 
@@ -223,7 +227,9 @@ fn read_tensors(path: &Path) -> Result<BTreeMap<String, NamedTensor>> {
     Ok(out)
 }
 
-fn write_tensors(path: &Path, tensors: &[NamedTensor]) -> Result<()> {
+/// Writes `tensors` as a safetensors file at `path`, or hard-links `unchanged` there when that file
+/// holds the same bytes (a replaced checkpoint's file: large buffers are then not written again).
+fn write_tensors(path: &Path, tensors: &[NamedTensor], unchanged: Option<&Path>) -> Result<()> {
     let mut bytes: Vec<(String, Vec<u8>, &NamedTensor)> = Vec::with_capacity(tensors.len());
     for t in tensors {
         if t.shape.iter().product::<usize>() != t.data.len() {
@@ -249,15 +255,41 @@ fn write_tensors(path: &Path, tensors: &[NamedTensor]) -> Result<()> {
     }
     // A single metadata entry keeps the header's bytes deterministic (safetensors keeps it in a HashMap).
     let meta = HashMap::from([("format".to_string(), format!("relce-gpu/{FORMAT_VERSION}"))]);
-    safetensors::serialize_to_file(views, Some(meta), path)
-        .map_err(|e| Error::Checkpoint { path: path.to_path_buf(), detail: format!("writing: {e}") })?;
-    // safetensors writes through a private temporary file (mode 0600); make it readable like the rest.
+    let file = safetensors::serialize(views, Some(meta))
+        .map_err(|e| Error::Checkpoint { path: path.to_path_buf(), detail: format!("serialising: {e}") })?;
+    drop(bytes);
+    // The old file was fsynced when it was written; a failed link (a filesystem without them) writes.
+    if let Some(old) = unchanged
+        && same_bytes(old, &file)
+        && std::fs::hard_link(old, path).is_ok()
     {
-        use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))
-            .map_err(|e| Error::io("setting permissions of", path, e))?;
+        return Ok(());
     }
+    std::fs::write(path, &file).map_err(|e| Error::io("writing", path, e))?;
     fsync_file(path)
+}
+
+/// Whether the file at `path` holds exactly `bytes` (false when it cannot be read); reads in chunks,
+/// so a large buffers file is not held in memory twice.
+fn same_bytes(path: &Path, bytes: &[u8]) -> bool {
+    use std::io::Read;
+    let Ok(mut f) = File::open(path) else { return false };
+    if f.metadata().map_or(true, |m| m.len() != bytes.len() as u64) {
+        return false;
+    }
+    let mut chunk = vec![0u8; 1 << 20];
+    let mut at = 0;
+    while at < bytes.len() {
+        let n = match f.read(&mut chunk) {
+            Ok(0) | Err(_) => return false,
+            Ok(n) => n.min(bytes.len() - at),
+        };
+        if chunk[..n] != bytes[at..at + n] {
+            return false;
+        }
+        at += n;
+    }
+    true
 }
 
 fn fsync_file(path: &Path) -> Result<()> {
@@ -303,22 +335,45 @@ pub fn latest(root: &Path) -> Result<Option<PathBuf>> {
     Ok(list(root)?.pop().map(|(_, p)| p))
 }
 
-/// Removes temporary directories left by a writer that died.
+/// Prefix of a temporary directory: a checkpoint being written or being deleted.
+const TMP_PREFIX: &str = ".tmp-";
+/// Prefix of a checkpoint moved aside while a new one of its step replaces it (see [`write`]).
+const REPLACED_PREFIX: &str = ".replaced-";
+
+/// Cleans up after a writer that died: removes temporary directories, and puts back a checkpoint that
+/// was moved aside to be replaced when its replacement never got into place (else removes it).
 pub fn remove_stale_temporaries(root: &Path) -> Result<()> {
     if !root.exists() {
         return Ok(());
     }
-    for entry in std::fs::read_dir(root).map_err(|e| Error::io("listing", root, e))?.flatten() {
-        if entry.file_name().to_string_lossy().starts_with(".tmp-") {
-            std::fs::remove_dir_all(entry.path()).map_err(|e| Error::io("removing", entry.path(), e))?;
+    let mut entries: Vec<(String, PathBuf)> = std::fs::read_dir(root)
+        .map_err(|e| Error::io("listing", root, e))?
+        .flatten()
+        .map(|e| (e.file_name().to_string_lossy().into_owned(), e.path()))
+        .collect();
+    entries.sort();
+    for (name, path) in entries {
+        if name.starts_with(TMP_PREFIX) {
+            std::fs::remove_dir_all(&path).map_err(|e| Error::io("removing", &path, e))?;
+        } else if let Some(rest) = name.strip_prefix(REPLACED_PREFIX) {
+            // `.replaced-step_<10 digits>-<pid>`.
+            let original = root.join(rest.rsplit_once('-').map_or(rest, |(step, _)| step));
+            if step_of(&original).is_some() && !original.exists() {
+                std::fs::rename(&path, &original).map_err(|e| Error::io("restoring checkpoint", &original, e))?;
+                fsync_dir(root)?;
+            } else {
+                std::fs::remove_dir_all(&path).map_err(|e| Error::io("removing", &path, e))?;
+            }
         }
     }
     Ok(())
 }
 
 /// Writes `snapshot` as the checkpoint of `step` under `root`, atomically, with the run's resolved
-/// `config` (the TOML text resume compares with). The caller has checked the tensors are finite. Returns the checkpoint's directory. An existing checkpoint of the same step is
-/// kept as it is (it holds the same state).
+/// `config` (the TOML text resume compares with). The caller has checked the tensors are finite.
+/// Returns the checkpoint's directory. An existing checkpoint of the same step is replaced: at every
+/// moment `step_N` is either the old checkpoint, the new one, or (between two renames) the old one
+/// under a `.replaced-` name that [`remove_stale_temporaries`] renames back.
 pub fn write(
     root: &Path,
     step: u64,
@@ -329,20 +384,19 @@ pub fn write(
     config: Option<&str>,
 ) -> Result<PathBuf> {
     let final_dir = root.join(dir_name(step));
-    if final_dir.exists() {
-        return Ok(final_dir);
-    }
     std::fs::create_dir_all(root).map_err(|e| Error::io("creating directory", root, e))?;
-    let tmp = root.join(format!(".tmp-{}-{}", dir_name(step), std::process::id()));
+    let tmp = root.join(format!("{TMP_PREFIX}{}-{}", dir_name(step), std::process::id()));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| Error::io("removing", &tmp, e))?;
     }
     std::fs::create_dir(&tmp).map_err(|e| Error::io("creating directory", &tmp, e))?;
 
-    write_tensors(&tmp.join(MODEL_FILE), &snapshot.tensors)?;
+    let replacing = final_dir.is_dir();
+    let unchanged = |file: &str| replacing.then(|| final_dir.join(file));
+    write_tensors(&tmp.join(MODEL_FILE), &snapshot.tensors, unchanged(MODEL_FILE).as_deref())?;
     let has_buffers = with_buffers && !snapshot.buffers.is_empty();
     if has_buffers {
-        write_tensors(&tmp.join(BUFFERS_FILE), &snapshot.buffers)?;
+        write_tensors(&tmp.join(BUFFERS_FILE), &snapshot.buffers, unchanged(BUFFERS_FILE).as_deref())?;
     }
     let head = StateFile {
         format_version: FORMAT_VERSION,
@@ -360,8 +414,16 @@ pub fn write(
     fsync_file(&state_path)?;
     fsync_dir(&tmp)?;
 
+    let replaced = root.join(format!("{REPLACED_PREFIX}{}-{}", dir_name(step), std::process::id()));
+    if replacing {
+        std::fs::rename(&final_dir, &replaced).map_err(|e| Error::io("moving aside checkpoint", &final_dir, e))?;
+        fsync_dir(root)?;
+    }
     std::fs::rename(&tmp, &final_dir).map_err(|e| Error::io("publishing checkpoint", &final_dir, e))?;
     fsync_dir(root)?;
+    if replacing {
+        std::fs::remove_dir_all(&replaced).map_err(|e| Error::io("removing", &replaced, e))?;
+    }
     Ok(final_dir)
 }
 
@@ -369,7 +431,7 @@ pub fn write(
 /// one `rename` first turns it into a temporary (which `remove_stale_temporaries` also cleans up).
 fn discard(root: &Path, dir: &Path) -> Result<()> {
     let name = dir.file_name().map_or_else(String::new, |n| n.to_string_lossy().into_owned());
-    let doomed = root.join(format!(".tmp-discard-{name}-{}", std::process::id()));
+    let doomed = root.join(format!("{TMP_PREFIX}discard-{name}-{}", std::process::id()));
     std::fs::rename(dir, &doomed).map_err(|e| Error::io("retiring checkpoint", dir, e))?;
     fsync_dir(root)?;
     std::fs::remove_dir_all(&doomed).map_err(|e| Error::io("removing", &doomed, e))

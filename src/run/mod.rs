@@ -295,7 +295,8 @@ impl<C: RunConfig> Run<C> {
             clock,
             start_step,
             last_log: (start_step, Instant::now()),
-            last_eval: None,
+            // A checkpoint written again at the resumed step keeps that step's evaluation score.
+            last_eval: ckpt.as_ref().and_then(|c| c.eval_score.map(|score| (c.step, score))),
             epoch: None,
             last_good,
             last_checkpoint: start_step,

@@ -1,6 +1,7 @@
-//! Checkpoints: round trip, keep-last-N plus best, refusal of non-finite tensors, and a child process
-//! killed with SIGKILL at random moments while it writes checkpoints, which must leave the previous
-//! checkpoint loadable and, resumed, end bit-identical to an uninterrupted run.
+//! Checkpoints: round trip, keep-last-N plus best, refusal of non-finite tensors, replacing a
+//! checkpoint of the same step (and recovering when the writer died mid-replacement), and a child
+//! process killed with SIGKILL at random moments while it writes checkpoints, which must leave the
+//! previous checkpoint loadable and, resumed, end bit-identical to an uninterrupted run.
 
 use std::path::Path;
 use std::process::Stdio;
@@ -76,6 +77,53 @@ fn prune_keeps_the_last_n_and_the_best() {
     let left: Vec<u64> = checkpoint::list(&root).unwrap().into_iter().map(|(s, _)| s).collect();
     assert_eq!(left, [20, 50, 60], "last 2 plus the best (the earliest of tied scores)");
     assert_eq!(best.unwrap().file_name().unwrap(), "step_0000000020");
+}
+
+/// A checkpoint of a step that has one replaces it (collection checkpoints once per dataset at its
+/// last step), hard-linking the files whose bytes did not change; a writer that died between moving
+/// the old one aside and putting the new one in place leaves the old one, which the next open puts back.
+#[test]
+fn a_checkpoint_of_the_same_step_replaces_the_old_one() {
+    use std::os::unix::fs::MetadataExt;
+    let root = scratch("ckpt-replace").join("ckpt");
+    let first = checkpoint::write(&root, 7, None, &offsets(), &snapshot(1.0), true, None).unwrap();
+    let buffers_inode = std::fs::metadata(first.join("buffers.safetensors")).unwrap().ino();
+    let mut changed = snapshot(2.0);
+    changed.state = serde_json::json!({ "written": ["random", "replay"] });
+    let second = checkpoint::write(&root, 7, Some(4.0), &offsets(), &changed, true, None).unwrap();
+    assert_eq!(first, second);
+    let c = Checkpoint::load(&second).unwrap();
+    assert_eq!(c.tensor("actor.l0.weight", &[2, 3]).unwrap()[0], 2.0, "the new weights");
+    assert_eq!(c.eval_score, Some(4.0));
+    assert_eq!(c.state::<serde_json::Value>().unwrap()["written"][1], "replay", "the new state");
+    let buffers = std::fs::metadata(second.join("buffers.safetensors")).unwrap();
+    assert_eq!(
+        (buffers.ino(), buffers.nlink()),
+        (buffers_inode, 1),
+        "the unchanged buffers were linked, not rewritten"
+    );
+    assert_eq!(entries(&root), ["step_0000000007"], "nothing left aside");
+
+    // Died after moving the old one aside (`step_7` missing): the next open puts it back.
+    let aside = root.join("step_0000000007");
+    let replaced = root.join(".replaced-step_0000000007-4242");
+    std::fs::rename(&aside, &replaced).unwrap();
+    std::fs::create_dir(root.join(".tmp-step_0000000007-4242")).unwrap();
+    checkpoint::remove_stale_temporaries(&root).unwrap();
+    assert_eq!(entries(&root), ["step_0000000007"]);
+    assert_eq!(Checkpoint::load(&aside).unwrap().eval_score, Some(4.0), "the old one, whole");
+
+    // Died after the new one was in place: the one left aside is removed.
+    checkpoint::write(&root, 8, None, &offsets(), &snapshot(3.0), true, None).unwrap();
+    let stale = root.join(".replaced-step_0000000008-4242");
+    std::fs::create_dir(&stale).unwrap();
+    std::fs::write(stale.join("state.json"), "{}").unwrap();
+    checkpoint::remove_stale_temporaries(&root).unwrap();
+    assert_eq!(entries(&root), ["step_0000000007", "step_0000000008"]);
+    assert_eq!(
+        Checkpoint::load(&root.join("step_0000000008")).unwrap().tensor("actor.l0.weight", &[2, 3]).unwrap()[0],
+        3.0
+    );
 }
 
 struct Bad;

@@ -3,16 +3,18 @@
 //! JSON object, `null` when not set or not finite), `eval.csv` (one row per evaluation episode) and the
 //! TensorBoard event file. Rows are written whole with one `write` each; a checkpoint records every
 //! file's length, and a resume cuts the files back to those lengths, so a resumed run's logs are the
-//! bytes an uninterrupted run writes. Knows nothing of what the metrics mean.
+//! bytes an uninterrupted run writes. The lengths are checked before any file is cut: each must end
+//! a whole row (record) past the header, or the resume is refused. Knows nothing of what the metrics
+//! mean.
 
 use std::fs::{File, OpenOptions};
-use std::io::{Read, Write};
+use std::io::{BufRead, BufReader, Read, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
 use super::names::Metric;
-use super::tensorboard::EventWriter;
+use super::tensorboard::{self, EventWriter};
 use crate::error::{Error, Result};
 
 /// File names inside the run directory.
@@ -119,26 +121,11 @@ impl LogFile {
         Ok(f)
     }
 
+    /// Opens the file at `path` cut back to `len` bytes (checked by [`Logs::check_reopen`]).
     fn reopen(path: PathBuf, len: u64) -> Result<Self> {
-        let file =
-            OpenOptions::new().read(true).append(true).open(&path).map_err(|e| Error::io("opening", &path, e))?;
-        let actual = file.metadata().map_err(|e| Error::io("reading", &path, e))?.len();
-        if actual < len {
-            return Err(Error::RunDir {
-                path: path.clone(),
-                detail: format!("log file has {actual} bytes, the checkpoint expects at least {len}; it was changed"),
-            });
-        }
+        let file = OpenOptions::new().append(true).open(&path).map_err(|e| Error::io("opening", &path, e))?;
         file.set_len(len).map_err(|e| Error::io("truncating", &path, e))?;
         Ok(Self { file, path, len })
-    }
-
-    fn first_line(&mut self) -> Result<String> {
-        let mut s = String::new();
-        File::open(&self.path)
-            .and_then(|f| f.take(64 * 1024).read_to_string(&mut s))
-            .map_err(|e| Error::io("reading", &self.path, e))?;
-        Ok(s.lines().next().unwrap_or("").to_string())
     }
 
     fn write(&mut self, text: &str) -> Result<()> {
@@ -183,19 +170,50 @@ impl Logs {
         }
     }
 
-    /// Reopens the logs in `dir`, cut back to a checkpoint's `offsets`.
-    pub fn reopen(dir: &Path, columns: &[Metric], offsets: &LogOffsets) -> Result<Self> {
-        let mut progress = LogFile::reopen(dir.join(PROGRESS_CSV), offsets.progress)?;
+    /// Checks, reading only, that [`Logs::reopen`] can continue the logs in `dir` with `columns` from
+    /// `checkpoint`, whose log lengths are `offsets`: `progress.csv` has these columns, and each length
+    /// is within its file, past its header, at the end of a row (of a TensorBoard record). Refuses
+    /// otherwise, naming the file, the length and what to do.
+    pub fn check_reopen(dir: &Path, columns: &[Metric], offsets: &LogOffsets, checkpoint: &Path) -> Result<()> {
+        let progress = dir.join(PROGRESS_CSV);
         let header = progress_header(columns);
-        let found = progress.first_line()?;
-        if found != header {
+        let found = first_line(&progress)?;
+        if found.trim_end() != header {
             return Err(Error::RunDir {
                 path: dir.to_path_buf(),
                 detail: format!(
-                    "progress.csv has columns `{found}`, this job logs `{header}`; resume with the same job"
+                    "progress.csv has columns `{}`, this job logs `{header}`; resume with the same job",
+                    found.trim_end()
                 ),
             });
         }
+        let mut files = vec![
+            (progress, offsets.progress, row_problem(&dir.join(PROGRESS_CSV), offsets.progress, true)?),
+            (dir.join(METRICS_JSONL), offsets.metrics, row_problem(&dir.join(METRICS_JSONL), offsets.metrics, false)?),
+            (dir.join(EVAL_CSV), offsets.eval, row_problem(&dir.join(EVAL_CSV), offsets.eval, true)?),
+        ];
+        if let Some(len) = offsets.events {
+            let events = the_event_file(dir)?;
+            let problem = tensorboard::record_problem(&events, len)?;
+            files.push((events, len, problem));
+        }
+        match files.into_iter().find_map(|(file, offset, problem)| problem.map(|p| (file, offset, p))) {
+            None => Ok(()),
+            Some((file, offset, problem)) => Err(Error::Checkpoint {
+                path: checkpoint.to_path_buf(),
+                detail: format!(
+                    "records `{}` at byte {offset}, which is {problem}: the log was changed after the checkpoint \
+                     was written. Resume from an older checkpoint (`--resume {}/ckpt/step_…`), or start a new run",
+                    file.display(),
+                    dir.display()
+                ),
+            }),
+        }
+    }
+
+    /// Reopens the logs in `dir`, cut back to a checkpoint's `offsets` (checked by [`Logs::check_reopen`]).
+    pub fn reopen(dir: &Path, columns: &[Metric], offsets: &LogOffsets) -> Result<Self> {
+        let progress = LogFile::reopen(dir.join(PROGRESS_CSV), offsets.progress)?;
         let metrics = LogFile::reopen(dir.join(METRICS_JSONL), offsets.metrics)?;
         let eval = LogFile::reopen(dir.join(EVAL_CSV), offsets.eval)?;
         let events = match offsets.events {
@@ -203,11 +221,6 @@ impl Logs {
             None => None,
         };
         Ok(Self { columns: columns.to_vec(), progress, metrics, eval, events })
-    }
-
-    /// The declared metrics, in column order.
-    pub fn columns(&self) -> &[Metric] {
-        &self.columns
     }
 
     /// Writes one log row; `values[i]` belongs to `columns()[i]`.
@@ -279,6 +292,53 @@ impl Logs {
             events: self.events.as_ref().map(EventWriter::len),
         }
     }
+}
+
+/// Whether the logs in `dir` hold a row (a run that got to a step); missing files hold none.
+pub fn has_rows(dir: &Path) -> Result<bool> {
+    for (name, header) in [(PROGRESS_CSV, true), (METRICS_JSONL, false), (EVAL_CSV, true)] {
+        let path = dir.join(name);
+        if !path.exists() {
+            continue;
+        }
+        let len = std::fs::metadata(&path).map_err(|e| Error::io("reading", &path, e))?.len();
+        let header_len = if header { first_line(&path)?.len() as u64 } else { 0 };
+        if len > header_len {
+            return Ok(true);
+        }
+    }
+    Ok(false)
+}
+
+/// The first line of `path`, with its newline if it has one.
+fn first_line(path: &Path) -> Result<String> {
+    let mut line = String::new();
+    let file = File::open(path).map_err(|e| Error::io("opening", path, e))?;
+    BufReader::new(file.take(1 << 20)).read_line(&mut line).map_err(|e| Error::io("reading", path, e))?;
+    Ok(line)
+}
+
+/// What is wrong with cutting the rows (lines) of `path` back to `offset` bytes, if anything: past the
+/// end, inside the header line (when the file has one), or in the middle of a line.
+fn row_problem(path: &Path, offset: u64, header: bool) -> Result<Option<String>> {
+    let mut file = File::open(path).map_err(|e| Error::io("opening", path, e))?;
+    let len = file.metadata().map_err(|e| Error::io("reading", path, e))?.len();
+    if offset > len {
+        return Ok(Some(format!("past its end ({len} bytes)")));
+    }
+    let header_len = if header { first_line(path)?.len() as u64 } else { 0 };
+    if offset < header_len {
+        return Ok(Some(format!("inside its header (bytes 0 to {header_len})")));
+    }
+    if offset == 0 {
+        return Ok(None);
+    }
+    let mut before = [0u8];
+    file.seek(SeekFrom::Start(offset - 1))
+        .and_then(|_| file.read_exact(&mut before))
+        .map_err(|e| Error::io("reading", path, e))?;
+    Ok((before[0] != b'\n')
+        .then(|| format!("in the middle of a line ({len} bytes; byte {} is no newline)", offset - 1)))
 }
 
 fn event_files(dir: &Path) -> Result<Vec<PathBuf>> {

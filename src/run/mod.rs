@@ -20,6 +20,13 @@
 //! is open, so no second process writes it), `config.toml` and `meta.json` ([`dir`]), the logs
 //! ([`log`], [`tensorboard`]), checkpoints and resume ([`checkpoint`]), signals ([`signal`]), the
 //! console ([`progress`]) and configs ([`config`]).
+//!
+//! [`Run::open`] only reads and checks (the config, the directory, the checkpoint and its log
+//! offsets); it writes nothing in the run directory. The run starts with the first log row,
+//! evaluation or checkpoint the job writes through it: then a fresh run writes its `config.toml`,
+//! `meta.json` and logs, and a resumed one cuts its logs back and drops newer checkpoints. A job builds
+//! or restores its state in between, so a start or resume that fails there (a missing dataset, a
+//! checkpoint that does not fit) changes nothing, and a plain retry or `--resume auto` just works.
 
 pub mod checkpoint;
 pub mod config;
@@ -42,7 +49,7 @@ pub use names::Metric;
 use crate::error::{Error, Result};
 use config::ConfigSource;
 use dir::{BEST_DIR, CKPT_DIR, CONFIG_FILE, Meta, Session};
-use log::Logs;
+use log::{LogOffsets, Logs};
 use progress::Progress;
 use signal::Signals;
 
@@ -129,8 +136,17 @@ pub struct Run<C: RunConfig> {
     dir: PathBuf,
     /// The run directory's lock ([`dir::lock`]), held while the run is open.
     _lock: std::fs::File,
+    /// Whether [`Run::open`] created the directory: a run that never starts removes it again.
+    created: bool,
     ckpt_root: PathBuf,
-    logs: Logs,
+    /// The job's metrics and `perf/steps_per_sec`, in column order.
+    columns: Vec<Metric>,
+    /// The open log files; `None` until the run starts (see `Run::start`).
+    logs: Option<Logs>,
+    /// The log lengths of the checkpoint resumed from, to cut the logs back to when the run starts.
+    resumed: Option<LogOffsets>,
+    /// `meta.json` as written when the run starts, and rewritten by [`Run::set_system`].
+    meta: Meta,
     signals: Signals,
     progress: Option<Progress>,
     clock: Clock,
@@ -144,171 +160,118 @@ pub struct Run<C: RunConfig> {
 }
 
 impl<C: RunConfig> Run<C> {
-    /// Resolves the config, locks and prepares the run directory (new, or continued with `--resume`
-    /// with the config `config.toml` and the checkpoint were written with), opens the logs and
-    /// installs the signal handlers. `metrics` are the job's metrics in column order
-    /// (`perf/steps_per_sec` is added by the run). Returns the checkpoint to continue from.
+    /// Resolves the config, locks the run directory (new, or continued with `--resume` with the config
+    /// `config.toml` and the checkpoint were written with), checks that the checkpoint's log offsets
+    /// fall on record boundaries, and installs the signal handlers. `metrics` are the job's metrics in
+    /// column order (`perf/steps_per_sec` is added by the run). Returns the checkpoint to continue from.
+    ///
+    /// Nothing in the directory is written yet: the job builds (or restores) its state next, and the
+    /// run starts with the first thing the job writes through it, so a start or resume that fails
+    /// before that leaves the directory as it was.
     pub fn open(args: &RunRequest, system: SystemInfo, metrics: &[Metric]) -> Result<(Self, Option<Checkpoint>)> {
-        let resume = &args.resume;
-        let path_target = match resume {
+        let named = match &args.resume {
             Some(Resume::Path(p)) => Some(resume_target(p)?),
             _ => None,
         };
-        let hinted_dir = match &path_target {
-            Some((dir, _)) => Some(dir.clone()),
-            None => args.run_dir.clone(),
-        };
-        let file = match (&args.config, &hinted_dir, resume) {
-            (Some(f), _, _) => f.clone(),
-            (None, Some(d), Some(_)) => d.join(CONFIG_FILE),
-            _ => {
-                return Err(Error::Input(
-                    "--config FILE is required (or --resume with --run-dir DIR or a checkpoint path)".into(),
-                ));
-            }
-        };
-        let mut src = ConfigSource::read(&file)?;
-        src.overrides = args.overrides.clone();
-        if let Some((dir, _)) = &path_target {
-            let d = dir.to_string_lossy();
-            src.overrides.push(Override::string("run.run_dir", &d, format!("--resume {d}")));
-        }
-        let mut config: C = config::resolve(&src)?;
-
-        let section = config.run().clone();
-        let dir = match resume {
-            _ if !section.run_dir.as_os_str().is_empty() => section.run_dir.clone(),
-            Some(Resume::Auto) => {
-                match dir::newest_auto_dir(&section.runs_root, &section.task, &section.algo, section.seed)? {
-                    Some(d) => d,
-                    None => dir::new_auto_dir(&section.runs_root, &section.task, &section.algo, section.seed),
-                }
-            }
-            _ => dir::new_auto_dir(&section.runs_root, &section.task, &section.algo, section.seed),
-        };
+        let mut config: C = resolve_config(args, named.as_ref())?;
+        let dir = choose_dir(config.run(), args.resume.as_ref())?;
+        let created = !dir.exists();
         // Before anything in the directory is looked at: another process may be writing it.
         let lock = dir::lock(&dir)?;
-        let continuing = match resume {
-            None => {
-                if holds_files(&dir) {
-                    return Err(Error::RunDir {
-                        path: dir,
-                        detail:
-                            "exists and is not empty; pass `--resume auto` to continue it, or choose another --run-dir"
-                                .into(),
-                    });
-                }
-                false
-            }
-            Some(Resume::Auto) => {
-                let continuing = dir.join(CONFIG_FILE).exists();
-                if !continuing && holds_files(&dir) {
-                    return Err(Error::RunDir {
-                        path: dir,
-                        detail: "is not empty and holds no run (no config.toml); choose another --run-dir".into(),
-                    });
-                }
-                continuing
-            }
-            Some(Resume::Path(_)) => true,
-        };
         config.run_mut().run_dir = dir.clone();
         let resolved = config::to_toml(&config)?;
-        if continuing {
-            check_same_config(&dir, &resolved)?;
-        }
-
-        let ckpt_root = dir.join(CKPT_DIR);
-        std::fs::create_dir_all(&ckpt_root).map_err(|e| Error::io("creating directory", &ckpt_root, e))?;
-        // `best/` (see `keep_best`) is cleaned and cut back on resume as `ckpt/` is.
-        let roots = [ckpt_root.clone(), dir.join(BEST_DIR)];
-        for root in &roots {
-            checkpoint::remove_stale_temporaries(root)?;
-        }
-
-        let ckpt_dir = match (&path_target, continuing) {
-            (Some((_, Some(c))), _) => Some(c.clone()),
-            (_, true) => checkpoint::latest(&ckpt_root)?,
-            (_, false) => None,
+        let ckpt = match choose_checkpoint(&dir, args.resume.as_ref(), named.and_then(|(_, c)| c))? {
+            Some(path) => Some(load_checkpoint(&dir, &path, &resolved)?),
+            None => None,
         };
-        if path_target.as_ref().is_some_and(|t| t.1.is_none()) && ckpt_dir.is_none() {
-            return Err(Error::RunDir { path: dir, detail: "holds no complete checkpoint to resume from".into() });
-        }
-        let ckpt = ckpt_dir.as_deref().map(Checkpoint::load).transpose()?;
-        if let Some(c) = &ckpt {
-            check_checkpoint_config(&dir, c, &resolved)?;
-        }
-
         let mut columns = metrics.to_vec();
         if !columns.contains(&names::STEPS_PER_SEC) {
             columns.push(names::STEPS_PER_SEC);
         }
-        let clock = Clock::from_env();
-        let host = dir::host_name();
+        if let Some(c) = &ckpt {
+            Logs::check_reopen(&dir, &columns, &c.logs, &c.dir)?;
+        }
         let start_step = ckpt.as_ref().map_or(0, |c| c.step);
-        let mut session = Session::now(start_step);
-        session.argv = std::env::args().collect();
-        let logs = match &ckpt {
-            Some(c) => {
-                for root in &roots {
-                    for removed in checkpoint::remove_newer_than(root, c.step)? {
-                        eprintln!("removed checkpoint `{}`: newer than the one resumed from", removed.display());
-                    }
-                }
-                let logs = Logs::reopen(&dir, &columns, &c.logs)?;
-                let mut meta = dir::read_meta(&dir)?;
-                meta.resumes.push(session);
-                meta.system = system;
-                dir::write_meta(&dir, &meta)?;
-                logs
-            }
-            None => {
-                std::fs::create_dir_all(&dir).map_err(|e| Error::io("creating directory", &dir, e))?;
-                dir::write_atomic(&dir.join(CONFIG_FILE), &resolved)?;
-                let mut logs =
-                    Logs::create(&dir, &columns, section.tensorboard.then(|| (clock.wall_time(0), host.as_str())))?;
-                logs.text(clock.wall_time(0), "hyperparameters", &log::hyperparameter_table(&resolved)?)?;
-                let meta = Meta {
-                    relce_gpu_version: env!("CARGO_PKG_VERSION").to_string(),
-                    git_commit: dir::GIT_COMMIT.to_string(),
-                    task: section.task.clone(),
-                    algo: section.algo.clone(),
-                    seed: section.seed,
-                    system,
-                    started: session,
-                    resumes: Vec::new(),
-                };
-                dir::write_meta(&dir, &meta)?;
-                logs
-            }
-        };
-        let last_good = ckpt.as_ref().map(|c| c.dir.clone());
+        let meta = meta_for(&dir, config.run(), start_step, ckpt.is_some(), system)?;
         let run = Self {
-            config,
             resolved,
-            dir,
             _lock: lock,
-            ckpt_root,
-            logs,
+            created,
+            ckpt_root: dir.join(CKPT_DIR),
+            dir,
+            columns,
+            logs: None,
+            resumed: ckpt.as_ref().map(|c| c.logs.clone()),
+            meta,
             signals: Signals::install()?,
             progress: None,
-            clock,
+            clock: Clock::from_env(),
             start_step,
             last_log: (start_step, Instant::now()),
             last_eval: None,
             epoch: None,
-            last_good,
+            last_good: ckpt.as_ref().map(|c| c.dir.clone()),
             last_checkpoint: start_step,
+            config,
         };
         Ok((run, ckpt))
+    }
+
+    /// Starts the run, once, before the first thing the job writes through it (a log row, an
+    /// evaluation, a checkpoint): a fresh run writes `config.toml`, `meta.json` and new logs (replacing
+    /// those of a start that failed before its first step); a resumed one removes the checkpoints newer
+    /// than the one it continues from, cuts the logs back to it and records the resume in `meta.json`.
+    /// Returns the logs.
+    fn start(&mut self) -> Result<&mut Logs> {
+        let logs = match self.logs.take() {
+            Some(logs) => logs,
+            None => {
+                std::fs::create_dir_all(&self.ckpt_root)
+                    .map_err(|e| Error::io("creating directory", &self.ckpt_root, e))?;
+                // `best/` (see `keep_best`) is cleaned and cut back as `ckpt/` is.
+                for root in [&self.ckpt_root, &self.dir.join(BEST_DIR)] {
+                    checkpoint::remove_stale_temporaries(root)?;
+                }
+                let logs = match &self.resumed {
+                    Some(offsets) => self.cut_back(offsets)?,
+                    None => self.write_fresh()?,
+                };
+                dir::write_meta(&self.dir, &self.meta)?;
+                logs
+            }
+        };
+        Ok(self.logs.insert(logs))
+    }
+
+    /// A resumed run's files, back to the checkpoint of [`Run::start_step`] with `offsets`.
+    fn cut_back(&self, offsets: &LogOffsets) -> Result<Logs> {
+        for root in [&self.ckpt_root, &self.dir.join(BEST_DIR)] {
+            for removed in checkpoint::remove_newer_than(root, self.start_step)? {
+                eprintln!("removed checkpoint `{}`: newer than the one resumed from", removed.display());
+            }
+        }
+        Logs::reopen(&self.dir, &self.columns, offsets)
+    }
+
+    /// A fresh run's `config.toml` and logs.
+    fn write_fresh(&self) -> Result<Logs> {
+        dir::write_atomic(&self.dir.join(CONFIG_FILE), &self.resolved)?;
+        let wall_time = self.clock.wall_time(0);
+        let host = dir::host_name();
+        let tensorboard = self.config.run().tensorboard.then_some((wall_time, host.as_str()));
+        let mut logs = Logs::create(&self.dir, &self.columns, tensorboard)?;
+        logs.text(wall_time, "hyperparameters", &log::hyperparameter_table(&self.resolved)?)?;
+        Ok(logs)
     }
 
     /// Records the system the run computes on in `meta.json` (for jobs that choose their device
     /// from the resolved config, after [`Run::open`]).
     pub fn set_system(&mut self, system: SystemInfo) -> Result<()> {
-        let mut meta = dir::read_meta(&self.dir)?;
-        meta.system = system;
-        dir::write_meta(&self.dir, &meta)
+        self.meta.system = system;
+        match self.logs {
+            Some(_) => dir::write_meta(&self.dir, &self.meta),
+            None => Ok(()),
+        }
     }
 
     /// The resolved config (`run.run_dir` is the directory in use).
@@ -316,7 +279,8 @@ impl<C: RunConfig> Run<C> {
         &self.config
     }
 
-    /// The run directory.
+    /// The run directory. Files a job writes there itself belong to a started run: write them after
+    /// the first log row or checkpoint, so that a start failing before it leaves none behind.
     pub fn dir(&self) -> &Path {
         &self.dir
     }
@@ -360,7 +324,7 @@ impl<C: RunConfig> Run<C> {
     /// Writes one log row at `step` (every declared metric not in `values` stays empty), then fails
     /// with [`Error::Diverged`] if any value is NaN or infinite.
     pub fn log(&mut self, step: u64, values: &[(Metric, f64)]) -> Result<()> {
-        let columns = self.logs.columns().to_vec();
+        let columns = self.columns.clone();
         let mut row = vec![None; columns.len()];
         for (metric, value) in values {
             let i = columns.iter().position(|c| c == metric).ok_or_else(|| {
@@ -374,7 +338,8 @@ impl<C: RunConfig> Run<C> {
             row[i] = Some(self.clock.rate(step.saturating_sub(self.last_log.0), self.last_log.1));
         }
         self.last_log = (step, Instant::now());
-        self.logs.row(step, self.epoch, self.clock.wall_time(step), &row)?;
+        let (epoch, wall_time) = (self.epoch, self.clock.wall_time(step));
+        self.start()?.row(step, epoch, wall_time, &row)?;
         if let Some(p) = &mut self.progress {
             let summary: Vec<String> =
                 columns.iter().zip(&row).filter_map(|(c, v)| v.map(|v| format!("{}={v:.4}", c.name))).collect();
@@ -389,7 +354,7 @@ impl<C: RunConfig> Run<C> {
     /// Writes one `eval.csv` row per episode and returns the means; a checkpoint written at this
     /// step carries the summary's score for the best-checkpoint choice.
     pub fn log_eval(&mut self, step: u64, episodes: &[EvalEpisode]) -> Result<EvalSummary> {
-        self.logs.eval(step, episodes)?;
+        self.start()?.eval(step, episodes)?;
         let n = episodes.len().max(1) as f64;
         let mean_return = episodes.iter().map(|e| e.ret).sum::<f64>() / n;
         let mean_normalized = episodes.iter().map(|e| e.normalized).sum::<Option<f64>>().map(|s| s / n);
@@ -453,17 +418,12 @@ impl<C: RunConfig> Run<C> {
     pub fn checkpoint(&mut self, step: u64, job: &mut impl Checkpointable) -> Result<PathBuf> {
         let with_buffers = self.config.run().checkpoint_buffers;
         let snapshot = self.finite_snapshot(step, job, with_buffers)?;
-        self.logs.sync()?;
+        let logs = self.start()?;
+        logs.sync()?;
+        let offsets = logs.offsets();
         let score = self.last_eval.filter(|(s, _)| *s == step).map(|(_, v)| v);
-        let dir = checkpoint::write(
-            &self.ckpt_root,
-            step,
-            score,
-            &self.logs.offsets(),
-            &snapshot,
-            with_buffers,
-            Some(&self.resolved),
-        )?;
+        let dir =
+            checkpoint::write(&self.ckpt_root, step, score, &offsets, &snapshot, with_buffers, Some(&self.resolved))?;
         checkpoint::prune(&self.ckpt_root, self.config.run().keep_last)?;
         self.last_good = Some(dir.clone());
         self.last_checkpoint = step;
@@ -483,7 +443,8 @@ impl<C: RunConfig> Run<C> {
             return Ok(());
         }
         let snapshot = self.finite_snapshot(step, job, false)?;
-        checkpoint::write(&root, step, Some(score), &self.logs.offsets(), &snapshot, false, Some(&self.resolved))?;
+        let offsets = self.start()?.offsets();
+        checkpoint::write(&root, step, Some(score), &offsets, &snapshot, false, Some(&self.resolved))?;
         checkpoint::prune(&root, 0)?;
         Ok(())
     }
@@ -506,6 +467,105 @@ impl<C: RunConfig> Run<C> {
         eprintln!("run finished at step {step}: {}", self.dir.display());
         Ok(dir)
     }
+}
+
+impl<C: RunConfig> Drop for Run<C> {
+    /// A run that never started leaves no directory behind that `open` created for it (its lock file
+    /// is all it holds); there is nothing to report if that fails, the directory is merely left.
+    fn drop(&mut self) {
+        if self.logs.is_none() && self.created {
+            let _ = std::fs::remove_file(self.dir.join(dir::LOCK_FILE));
+            let _ = std::fs::remove_dir(&self.dir);
+        }
+    }
+}
+
+/// The config a run request names (`--resume PATH` sets `run.run_dir` to the run directory of `named`,
+/// see [`resume_target`]).
+fn resolve_config<C: RunConfig>(args: &RunRequest, named: Option<&(PathBuf, Option<PathBuf>)>) -> Result<C> {
+    let run_dir = named.map(|(dir, _)| dir).or(args.run_dir.as_ref());
+    let file = match (&args.config, run_dir) {
+        (Some(f), _) => f.clone(),
+        (None, Some(d)) if args.resume.is_some() => d.join(CONFIG_FILE),
+        _ => {
+            return Err(Error::Input(
+                "--config FILE is required (or --resume with --run-dir DIR or a checkpoint path)".into(),
+            ));
+        }
+    };
+    let mut src = ConfigSource::read(&file)?;
+    src.overrides = args.overrides.clone();
+    if let Some((dir, _)) = named {
+        let d = dir.to_string_lossy();
+        src.overrides.push(Override::string("run.run_dir", &d, format!("--resume {d}")));
+    }
+    config::resolve(&src)
+}
+
+/// The run directory: `run.run_dir`, else for `--resume auto` the newest of this task/algo/seed, else
+/// a new one.
+fn choose_dir(section: &RunSection, resume: Option<&Resume>) -> Result<PathBuf> {
+    let (root, task, algo, seed) = (&section.runs_root, &section.task, &section.algo, section.seed);
+    if !section.run_dir.as_os_str().is_empty() {
+        return Ok(section.run_dir.clone());
+    }
+    let newest = match resume {
+        Some(Resume::Auto) => dir::newest_auto_dir(root, task, algo, seed)?,
+        _ => None,
+    };
+    Ok(newest.unwrap_or_else(|| dir::new_auto_dir(root, task, algo, seed)))
+}
+
+/// The checkpoint the run continues from (`None`: a fresh start): `named` (from `--resume
+/// CHECKPOINT`), else with `--resume` the newest in `dir`. Refuses a directory that holds something
+/// this request must not replace: files of no run, or (without `--resume`) a run that got to a step.
+fn choose_checkpoint(dir: &Path, resume: Option<&Resume>, named: Option<PathBuf>) -> Result<Option<PathBuf>> {
+    let latest = checkpoint::latest(&dir.join(CKPT_DIR))?;
+    let refuse = |detail: &str| Err(Error::RunDir { path: dir.to_path_buf(), detail: detail.into() });
+    match resume {
+        Some(Resume::Path(_)) => match named.or(latest) {
+            Some(c) => Ok(Some(c)),
+            None => refuse("holds no complete checkpoint to resume from"),
+        },
+        _ if !dir.join(CONFIG_FILE).exists() && holds_files(dir) => {
+            refuse("is not empty and holds no run (no config.toml); choose another --run-dir")
+        }
+        None if latest.is_some() || log::has_rows(dir)? => {
+            refuse("exists and is not empty; pass `--resume auto` to continue it, or choose another --run-dir")
+        }
+        // A run that failed before its first step or checkpoint has nothing to continue: it starts over.
+        None => Ok(None),
+        Some(Resume::Auto) => Ok(latest),
+    }
+}
+
+/// Loads the checkpoint at `path` of the run in `dir`, refusing one written with another config than
+/// `resolved`, or whose run's `config.toml` differs from `resolved`.
+fn load_checkpoint(dir: &Path, path: &Path, resolved: &str) -> Result<Checkpoint> {
+    check_same_config(dir, resolved)?;
+    let ckpt = Checkpoint::load(path)?;
+    check_checkpoint_config(dir, &ckpt, resolved)?;
+    Ok(ckpt)
+}
+
+/// `meta.json` for a run starting at `step`: a new one, or the resumed run's with this session added.
+fn meta_for(dir: &Path, section: &RunSection, step: u64, resumed: bool, system: SystemInfo) -> Result<Meta> {
+    let session = Session::now(step);
+    if resumed {
+        let mut meta = dir::read_meta(dir)?;
+        meta.resumes.push(session);
+        return Ok(Meta { system, ..meta });
+    }
+    Ok(Meta {
+        relce_gpu_version: env!("CARGO_PKG_VERSION").to_string(),
+        git_commit: dir::GIT_COMMIT.to_string(),
+        task: section.task.clone(),
+        algo: section.algo.clone(),
+        seed: section.seed,
+        system,
+        started: session,
+        resumes: Vec::new(),
+    })
 }
 
 /// Whether `dir` holds anything besides its lock file.

@@ -13,7 +13,7 @@
 //! `TensorShapeProto { repeated Dim dim = 2; }`, `Dim { int64 size = 1; }`.
 
 use std::fs::{File, OpenOptions};
-use std::io::Write;
+use std::io::{BufReader, Read, Write};
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
@@ -39,16 +39,10 @@ impl EventWriter {
         Ok(w)
     }
 
-    /// Reopens an existing event file, cut back to `len` bytes (a checkpoint's log offset).
+    /// Reopens an existing event file, cut back to `len` bytes (a checkpoint's log offset, checked
+    /// by [`record_problem`]).
     pub fn reopen(path: &Path, len: u64) -> Result<Self> {
         let file = OpenOptions::new().append(true).open(path).map_err(|e| Error::io("opening", path, e))?;
-        let actual = file.metadata().map_err(|e| Error::io("reading", path, e))?.len();
-        if actual < len {
-            return Err(Error::RunDir {
-                path: path.to_path_buf(),
-                detail: format!("event file has {actual} bytes, the checkpoint expects at least {len}"),
-            });
-        }
         file.set_len(len).map_err(|e| Error::io("truncating", path, e))?;
         Ok(Self { file, path: path.to_path_buf(), len })
     }
@@ -154,6 +148,43 @@ fn varint(out: &mut Vec<u8>, mut v: u64) {
         v >>= 7;
     }
     out.push(v as u8);
+}
+
+/// What is wrong with cutting the event file at `path` back to `offset` bytes, if anything: past the
+/// end, or not at the end of a record after the header (`file_version`) record. Walks the records'
+/// framing from the start (each length's checksum checked), reading only their heads.
+pub fn record_problem(path: &Path, offset: u64) -> Result<Option<String>> {
+    let file = File::open(path).map_err(|e| Error::io("opening", path, e))?;
+    let len = file.metadata().map_err(|e| Error::io("reading", path, e))?.len();
+    if offset > len {
+        return Ok(Some(format!("past its end ({len} bytes)")));
+    }
+    let mut reader = BufReader::new(file);
+    let mut start = 0u64;
+    loop {
+        let (mut data_len, mut crc) = ([0u8; 8], [0u8; 4]);
+        match reader.read_exact(&mut data_len).and_then(|()| reader.read_exact(&mut crc)) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => {
+                return Ok(Some(format!("past a record cut short at byte {start} ({len} bytes)")));
+            }
+            Err(e) => return Err(Error::io("reading", path, e)),
+        }
+        if masked_crc32c(&data_len).to_le_bytes() != crc {
+            return Ok(Some(format!("past byte {start}, where no record starts (its length's checksum is wrong)")));
+        }
+        let data_len = u64::from_le_bytes(data_len);
+        let end = start.saturating_add(12).saturating_add(data_len).saturating_add(4);
+        if end == offset {
+            return Ok(None);
+        }
+        if end > offset {
+            let which = if start == 0 { "inside its header record" } else { "in the middle of a record" };
+            return Ok(Some(format!("{which} (bytes {start} to {end} of {len})")));
+        }
+        reader.seek_relative((end - start - 12) as i64).map_err(|e| Error::io("reading", path, e))?;
+        start = end;
+    }
 }
 
 /// TFRecord framing of one record.

@@ -3,6 +3,8 @@
 
 mod checkpoint;
 mod config;
+mod failed_resume;
+mod failed_start;
 mod lock;
 mod logs;
 mod resume;
@@ -127,6 +129,39 @@ pub fn assert_runs_identical(reference: &Path, run: &Path, final_step: u64) {
             assert_same_bytes(&reference.join(&ck).join(&f), &run.join(&ck).join(&f));
         }
     }
+}
+
+/// Every file and directory under `dir` (paths relative to it) with its bytes (`None` for a directory),
+/// except the lock file, whose text names the last process that took it.
+pub fn dir_contents(dir: &Path) -> std::collections::BTreeMap<PathBuf, Option<Vec<u8>>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut todo = vec![dir.to_path_buf()];
+    while let Some(d) = todo.pop() {
+        for entry in std::fs::read_dir(&d).unwrap_or_else(|e| panic!("{}: {e}", d.display())).flatten() {
+            let path = entry.path();
+            let rel = path.strip_prefix(dir).unwrap().to_path_buf();
+            if path.is_dir() {
+                out.insert(rel, None);
+                todo.push(path);
+            } else if rel != Path::new(".lock") {
+                out.insert(rel, Some(std::fs::read(&path).unwrap()));
+            }
+        }
+    }
+    out
+}
+
+/// Asserts `dir` holds exactly `before` (see [`dir_contents`]), naming the first paths that differ.
+#[track_caller]
+pub fn assert_unchanged(dir: &Path, before: &std::collections::BTreeMap<PathBuf, Option<Vec<u8>>>, what: &str) {
+    let after = dir_contents(dir);
+    let changed: std::collections::BTreeSet<String> = before
+        .keys()
+        .chain(after.keys())
+        .filter(|k| before.get(*k) != after.get(*k))
+        .map(|k| k.display().to_string())
+        .collect();
+    assert!(changed.is_empty(), "{what}: the run directory changed: {changed:?}");
 }
 
 /// Waits until `path` exists or the child exits; returns whether it exists.

@@ -223,7 +223,7 @@ impl Logs {
         Ok(Self { columns: columns.to_vec(), progress, metrics, eval, events })
     }
 
-    /// Writes one log row; `values[i]` belongs to `columns()[i]`.
+    /// Writes one log row; `values[i]` belongs to the `i`-th of the columns the logs were opened with.
     pub fn row(&mut self, step: u64, epoch: Option<u64>, wall_time: f64, values: &[Option<f64>]) -> Result<()> {
         debug_assert_eq!(values.len(), self.columns.len());
         let epoch_csv = epoch.map(|e| e.to_string()).unwrap_or_default();

@@ -1,6 +1,7 @@
 //! Tests of the run machinery (issue 4). Most drive the real binary's hidden `toy` job in a child
 //! process, so signals, SIGKILL and exit codes are the ones users see.
 
+mod chaos;
 mod checkpoint;
 mod config;
 mod lock;

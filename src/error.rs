@@ -94,7 +94,7 @@ pub enum Error {
         "interrupted by {signal} during {phase}, which cannot checkpoint mid-way; {}",
         match last_checkpoint {
             Some(p) => format!("`--resume auto` continues from the last checkpoint, `{}`", p.display()),
-            None => "no checkpoint was written yet: `--resume auto` starts the run over".to_string(),
+            None => "no checkpoint was written yet, so a resume starts over".to_string(),
         }
     )]
     Stopped {

@@ -21,9 +21,9 @@ use crate::algo::relce::{Context, Policy, Relce, RelceConfig, chosen_actions};
 use crate::compute::DeviceChoice;
 use crate::env::{Env, EnvConfig, Perturbation, PerturbationSpec, Task};
 use crate::error::{Error, Result};
+use crate::files::write_atomic;
 use crate::plot::{BoxGroup, BoxPlot, LineChart, Panels, Series, box_plot, panels};
 use crate::run::checkpoint::Choice;
-use crate::run::dir::write_atomic;
 
 /// The sweepable factors.
 pub const FACTORS: [&str; 4] = ["mass", "damping", "friction", "foot"];

@@ -25,8 +25,9 @@ use crate::algo::collect::CollectConfig;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::relce::RelceConfig;
 use crate::error::{Error, Result};
+use crate::files::write_atomic;
 use crate::run::config::{self, ConfigSource, Override};
-use crate::run::dir::{CONFIG_FILE, write_atomic};
+use crate::run::dir::CONFIG_FILE;
 use crate::run::{DeviceChoice, Resume, RunConfig, RunRequest, RunSection};
 
 /// The stages, in order.

@@ -6,7 +6,7 @@
 //!
 //! One drawing routine per figure runs on plotters' SVG backend and on its RGB bitmap backend; the
 //! bitmap is encoded in memory with `png`, and both files are written atomically
-//! ([`crate::run::dir::write_atomic`]) only after both renderings succeeded. Text in the bitmap is drawn
+//! ([`crate::files::write_atomic`]) only after both renderings succeeded. Text in the bitmap is drawn
 //! with the bundled DejaVu Sans (`assets/fonts/`, licence beside it) through ab_glyph, so neither
 //! system fonts nor fontconfig are needed; the SVG names the family `sans-serif` and leaves the glyphs
 //! to the viewer.
@@ -779,8 +779,8 @@ fn write_figure(stem: &Path, (w, h): (u32, u32), figure: &impl Figure) -> Result
     if let Some(dir) = stem.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| Error::io("creating directory", dir, e))?;
     }
-    crate::run::dir::write_atomic(&svg_path, svg)?;
-    crate::run::dir::write_atomic(&png_path, png)?;
+    crate::files::write_atomic(&svg_path, svg)?;
+    crate::files::write_atomic(&png_path, png)?;
     Ok([svg_path, png_path])
 }
 

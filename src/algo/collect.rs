@@ -393,6 +393,10 @@ impl Collect {
         let path = config.path(kind);
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent).map_err(|e| Error::io("creating directory", parent, e))?;
+            // A write of this file that a kill cut short (this run is the file's only writer: an
+            // existing file of a kind it has not made is refused at the start).
+            let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+            crate::files::remove_temporaries(parent, name.as_deref())?;
         }
         ds.write(&path)?;
         run.println(&format!(

@@ -36,6 +36,8 @@ pub fn run(args: SacArgs) -> anyhow::Result<ExitCode> {
     if args.steps == 0 || args.eval_every == 0 {
         return Err(crate::Error::Input("--steps and --eval-every must be positive".into()).into());
     }
+    // Before the device is opened (which can take seconds): from here a signal stops with exit 3.
+    crate::run::signal::Signals::install()?;
     let mut device = Device::new(args.device)?;
     device.announce();
     let mut config = OnlineConfig::new(task, args.seed, args.steps);

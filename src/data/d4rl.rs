@@ -503,9 +503,10 @@ pub(crate) fn write(ds: &Dataset, path: &Path) -> Result<()> {
         Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
         _ => PathBuf::from("."),
     };
-    let name =
-        path.file_name().ok_or_else(|| Error::Input(format!("dataset path `{}` has no file name", path.display())))?;
-    let tmp = dir.join(format!(".{}.tmp-{}", name.to_string_lossy(), std::process::id()));
+    if path.file_name().is_none() {
+        return Err(Error::Input(format!("dataset path `{}` has no file name", path.display())));
+    }
+    let tmp = crate::files::temporary(path);
     let result =
         write_file(ds, &metadata, &tmp, path).and_then(|()| verify(ds, &metadata, &tmp, path)).and_then(|()| {
             StdFile::open(&tmp).and_then(|f| f.sync_all()).map_err(|e| Error::io("syncing", &tmp, e))?;

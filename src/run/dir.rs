@@ -185,18 +185,7 @@ pub fn newest_auto_dir(root: &Path, task: &str, algo: &str, seed: u64) -> Result
     Ok(found.pop())
 }
 
-/// Writes `contents` (text or bytes) to `path` through a temporary file, fsync and rename.
-pub fn write_atomic(path: &Path, contents: impl AsRef<[u8]>) -> Result<()> {
-    let tmp = path.with_extension(format!("tmp-{}", std::process::id()));
-    let write = || -> std::io::Result<()> {
-        use std::io::Write;
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(contents.as_ref())?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    };
-    write().map_err(|e| Error::io("writing", path, e))
-}
+use crate::files::write_atomic;
 
 /// Takes the exclusive lock of `dir` (created, with its `.lock`, if missing) and writes this
 /// process's pid and host into the lock file; the lock lasts as long as the returned file is open.

@@ -178,6 +178,14 @@ impl<C: RunConfig> Run<C> {
         let created = !dir.exists();
         // Before anything in the directory is looked at: another process may be writing it.
         let lock = dir::lock(&dir)?;
+        // Left by a process killed while writing `config.toml` or `meta.json`: they would make the
+        // directory look like files of no run.
+        crate::files::remove_temporaries(&dir, None)?;
+        // Before the newest checkpoint is chosen: this also puts back one that a killed rewrite of its
+        // step had moved aside. `best/` (see `keep_best`) is kept as `ckpt/` is.
+        for root in [dir.join(CKPT_DIR), dir.join(BEST_DIR)] {
+            checkpoint::remove_stale_temporaries(&root)?;
+        }
         config.run_mut().run_dir = dir.clone();
         let resolved = config::to_toml(&config)?;
         let ckpt = match choose_checkpoint(&dir, args.resume.as_ref(), named.and_then(|(_, c)| c))? {
@@ -227,16 +235,14 @@ impl<C: RunConfig> Run<C> {
         let logs = match self.logs.take() {
             Some(logs) => logs,
             None => {
-                std::fs::create_dir_all(&self.ckpt_root)
-                    .map_err(|e| Error::io("creating directory", &self.ckpt_root, e))?;
-                // `best/` (see `keep_best`) is cleaned and cut back as `ckpt/` is.
-                for root in [&self.ckpt_root, &self.dir.join(BEST_DIR)] {
-                    checkpoint::remove_stale_temporaries(root)?;
-                }
+                // A fresh run's `config.toml` comes first: a directory holding anything else of a run
+                // without it would be refused as files of no run.
                 let logs = match &self.resumed {
                     Some(offsets) => self.cut_back(offsets)?,
                     None => self.write_fresh()?,
                 };
+                std::fs::create_dir_all(&self.ckpt_root)
+                    .map_err(|e| Error::io("creating directory", &self.ckpt_root, e))?;
                 dir::write_meta(&self.dir, &self.meta)?;
                 logs
             }
@@ -256,7 +262,7 @@ impl<C: RunConfig> Run<C> {
 
     /// A fresh run's `config.toml` and logs.
     fn write_fresh(&self) -> Result<Logs> {
-        dir::write_atomic(&self.dir.join(CONFIG_FILE), &self.resolved)?;
+        crate::files::write_atomic(&self.dir.join(CONFIG_FILE), &self.resolved)?;
         let wall_time = self.clock.wall_time(0);
         let host = dir::host_name();
         let tensorboard = self.config.run().tensorboard.then_some((wall_time, host.as_str()));

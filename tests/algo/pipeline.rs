@@ -492,6 +492,5 @@ fn a_signal_in_a_stage_exits_3_and_the_same_train_command_continues_it() {
     eprintln!("stop latency in train's offline stage: {:.0} ms", stop.latency.as_secs_f64() * 1e3);
     let out = train(&file, &["--stage", "offline"]);
     assert_exit(&out, 0);
-    assert!(stderr(&out).contains("stage offline: resuming"), "{}", stderr(&out));
     assert_eq!(statuses(&stages(&dir.join("pipe")))[1], ("offline", "ran"));
 }

@@ -240,7 +240,8 @@ fn a_broken_model_fails_before_anything_is_trained(dir: &Path, cfg: &Path, offli
     let out = relce_command(&cfg, &run, &[]).env(relce_gpu::env::MODELS_DIR_VAR, &models).output().unwrap();
     assert_exit(&out, 2);
     assert!(stderr(&out).contains("inverted_pendulum.xml"), "{}", stderr(&out));
-    assert_eq!(std::fs::read_to_string(run.join("eval.csv")).unwrap().lines().count(), 1, "relce evaluated");
+    // A start that fails before its first step leaves nothing behind (and so evaluated nothing).
+    assert!(!run.join("eval.csv").exists(), "relce evaluated");
 }
 
 #[test]

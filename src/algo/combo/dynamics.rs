@@ -806,20 +806,7 @@ impl EnsembleDynamics {
         }
         let file = safetensors::serialize(views, Some(HashMap::from([(META_KEY.to_string(), json)])))
             .map_err(|e| bad(format!("serialising: {e}")))?;
-        let file_name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        let tmp = path.with_file_name(format!(".tmp-{file_name}-{}", std::process::id()));
-        let write = || -> std::io::Result<()> {
-            use std::io::Write;
-            let mut f = std::fs::File::create(&tmp)?;
-            f.write_all(&file)?;
-            f.sync_all()
-        };
-        write().map_err(|e| Error::io("writing", &tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| Error::io("publishing", path, e))?;
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            std::fs::File::open(dir).and_then(|f| f.sync_all()).map_err(|e| Error::io("syncing directory", dir, e))?;
-        }
-        Ok(())
+        crate::files::write_atomic(path, file)
     }
 
     /// Loads an ensemble saved by `save` for a task with these dimensions; weights, scaler, elites

@@ -251,7 +251,7 @@ fn write_dynamics_csv(path: &std::path::Path, report: &TrainReport) -> Result<()
         writeln!(text, "{},{},{},{}", e.epoch, e.train_loss, e.holdout_elites, holdout.join(","))
             .expect("writing to memory");
     }
-    crate::run::dir::write_atomic(path, text)
+    crate::files::write_atomic(path, text)
 }
 
 /// Runs the offline job to completion (or until a signal or divergence stops it).
@@ -302,14 +302,12 @@ fn body(run: &mut Run<OfflineConfig>, ckpt: Option<Checkpoint>) -> Result<(u64, 
     } else {
         None
     };
-    let trained = reuse.is_none();
+    // A given artifact is copied into the run directory once the run has started (below).
+    let copy_from = reuse.clone().filter(|p| *p != saved);
     let dynamics = match reuse {
         Some(p) => {
             let model = EnsembleDynamics::load(&mut device, "dynamics", &p, task.obs_dim(), task.act_dim(), seed)?;
             run.println(&format!("dynamics from {} (elites {:?})", p.display(), model.elites));
-            if p != saved {
-                std::fs::copy(&p, &saved).map_err(|e| Error::io("copying the dynamics artifact to", &saved, e))?;
-            }
             model
         }
         None => {
@@ -358,10 +356,14 @@ fn body(run: &mut Run<OfflineConfig>, ckpt: Option<Checkpoint>) -> Result<(u64, 
         actions,
     };
     drop(dataset);
-    if trained {
+    if ckpt.is_none() {
         // Dynamics training is the long phase a signal cannot checkpoint: keep its result at once,
-        // so that a stop from here on resumes without training the ensemble again.
+        // so that a stop from here on resumes without training the ensemble again. This starts a run
+        // that reused an artifact, so its copy in the run directory follows.
         run.checkpoint(0, &mut job)?;
+    }
+    if let Some(p) = copy_from {
+        std::fs::copy(&p, &saved).map_err(|e| Error::io("copying the dynamics artifact to", &saved, e))?;
     }
 
     // ---- conservative policy optimisation

@@ -316,3 +316,33 @@ fn an_existing_dataset_is_not_replaced() {
     assert_eq!(std::fs::read(&existing).unwrap(), b"keep me");
     assert!(!dir.join("data/invertedpendulum-random.hdf5").exists(), "nothing is collected before the check");
 }
+
+/// What a writer killed mid-write leaves (`.NAME.tmp-PID`, see `relce_gpu::files`) is removed by the
+/// next process: in the run directory under its lock, and the temporary of a dataset before it is
+/// written. A temporary `config.toml` alone must not make the directory look like files of no run.
+#[test]
+fn temporaries_left_by_a_killed_writer_are_removed_and_do_not_block_the_run() {
+    let dir = scratch("collect-temporaries");
+    let cfg = config(&dir, "datasets = [\"random\"]");
+    let (run, data) = (dir.join("run"), dir.join("data"));
+    std::fs::create_dir_all(&run).unwrap();
+    std::fs::create_dir_all(&data).unwrap();
+    let left = [
+        run.join(".config.toml.tmp-4000001"),
+        run.join(".meta.json.tmp-4000001"),
+        data.join(".invertedpendulum-random.hdf5.tmp-4000002"),
+    ];
+    for file in &left {
+        std::fs::write(file, b"half a file").unwrap();
+    }
+    // Another dataset's temporary in the shared data directory is not this run's to remove.
+    let other = data.join(".hopper-random.hdf5.tmp-4000003");
+    std::fs::write(&other, b"another writer").unwrap();
+    let out = collect(&cfg, &run, &[]);
+    assert_exit(&out, 0);
+    for file in &left {
+        assert!(!file.exists(), "`{}` was left", file.display());
+    }
+    assert!(other.exists(), "another dataset's temporary was removed");
+    assert!(data.join("invertedpendulum-random.hdf5").is_file());
+}

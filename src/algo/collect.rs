@@ -528,15 +528,11 @@ pub fn run(args: &RunRequest) -> Result<()> {
     let metrics =
         [EPISODIC_RETURN, EPISODE_LENGTH, EVAL_RETURN, NORMALIZED_RETURN, LOSS_CRITIC, LOSS_ACTOR, ALPHA, Q_MEAN];
     let (mut run, ckpt) = Run::<CollectConfig>::open(args, Default::default(), &metrics)?;
-    match collect(&mut run, ckpt.as_ref()) {
-        Ok(mut job) => {
-            let step = job.online.step as u64;
-            run.finish(step, &mut job)?;
-            Ok(())
-        }
-        // A stop in a phase that cannot checkpoint names the checkpoint a resume continues from.
-        Err(e) => Err(run.stopped(e)),
-    }
+    // A stop in a phase that cannot checkpoint names the checkpoint a resume continues from.
+    let mut job = collect(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
+    let step = job.online.step as u64;
+    run.finish(step, &mut job)?;
+    Ok(())
 }
 
 /// The job's work from `ckpt` (or from the start) up to its final checkpoint, which the caller writes.

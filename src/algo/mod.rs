@@ -1,7 +1,7 @@
 //! Algorithms built on `nn` and `compute`: one folder per method, its update and its job readable top
 //! to bottom there (`sac/`, `combo/`, `relce/`), and beside them what the methods share: replay
-//! buffers (`replay`), evaluation episodes (`evaluation`), device-state checkpointing (`state`) and
-//! dataset collection (`collect`).
+//! buffers (`replay`), evaluation episodes (`evaluation`), the online protocol of the offline-to-online
+//! methods (`online`), device-state checkpointing (`state`) and dataset collection (`collect`).
 //!
 //! Each component's config type (`SacConfig`, `ComboConfig`, `DynamicsConfig`, `EncoderConfig`,
 //! `ResidualConfig`) is also its TOML section: it holds the defaults (`Default`) and the section's
@@ -11,6 +11,7 @@
 pub mod collect;
 pub mod combo;
 pub mod evaluation;
+pub mod online;
 pub mod relce;
 pub mod replay;
 pub mod sac;

@@ -35,7 +35,8 @@ use serde::{Deserialize, Serialize};
 use crate::algo::Dims;
 use crate::algo::combo::ComboConfig;
 use crate::algo::combo::offline::OfflineConfig;
-use crate::algo::evaluation::{eval_rows, run_episodes};
+use crate::algo::evaluation::run_episodes;
+use crate::algo::online::{OfflineRun, Protocol, log_evaluation};
 use crate::algo::relce::encoder::EncoderConfig;
 use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
 use crate::algo::relce::trajectory::{Episode, TrajectoryBuffer};
@@ -44,8 +45,8 @@ use crate::algo::state::{load_params, read_counters, save_params, write_counters
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
 use crate::data::Dataset;
-use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, PerturbationSpec, Task};
-use crate::error::{Error, Result};
+use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
+use crate::error::Result;
 use crate::run::names::{
     ALPHA, EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR,
     LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER, LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, NORMALIZED_RETURN,
@@ -53,8 +54,8 @@ use crate::run::names::{
 };
 use crate::run::signal;
 use crate::run::{
-    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo,
-    Validate, Validator,
+    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate,
+    Validator,
 };
 
 /// The ReLCE job's config: `[run]`, `[offline]`, `[encoder]`, `[residual]`, `[online]`.
@@ -105,14 +106,16 @@ pub struct OnlineSection {
 }
 
 impl Default for OnlineSection {
+    /// The shared protocol's schedule ([`Protocol`]), 20 warm-up episodes, 1000 stored episodes.
     fn default() -> Self {
+        let Protocol { total_steps, eval_every, eval_episodes, perturbation } = Protocol::default();
         OnlineSection {
-            total_steps: 250_000,
+            total_steps,
             warmup_episodes: 20,
             buffer_episodes: TrajectoryBuffer::DEFAULT_CAPACITY,
-            eval_every: 10_000,
-            eval_episodes: 10,
-            perturbation: "random".into(),
+            eval_every,
+            eval_episodes,
+            perturbation,
         }
     }
 }
@@ -159,21 +162,7 @@ pub struct OfflineSource {
 impl OfflineSource {
     /// Reads `<dir>/config.toml`, finds the newest checkpoint and computes the dataset's Δs statistics.
     pub fn open(dir: &Path) -> Result<OfflineSource> {
-        let config_path = dir.join(crate::run::dir::CONFIG_FILE);
-        if !config_path.is_file() {
-            return Err(Error::Input(format!(
-                "offline.run_dir `{}`: no config.toml there; point it at a finished `relce-gpu offline` run",
-                dir.display()
-            )));
-        }
-        let src = crate::run::config::ConfigSource::read(&config_path)?;
-        let offline: OfflineConfig = crate::run::config::resolve(&src)?;
-        let checkpoint = crate::run::checkpoint::latest(&dir.join(crate::run::dir::CKPT_DIR))?.ok_or_else(|| {
-            Error::Input(format!(
-                "offline.run_dir `{}`: holds no checkpoint; finish the offline run first",
-                dir.display()
-            ))
-        })?;
+        let OfflineRun { config: offline, checkpoint } = OfflineRun::<OfflineConfig>::open(dir, "offline")?;
         let task = offline.task();
         let dataset = Dataset::load(&offline.dataset_path()?, Some(task))?;
         let deltas: Vec<f32> =
@@ -192,9 +181,7 @@ impl OfflineSource {
 impl RelceConfig {
     /// The environments' dynamics: training and evaluation episodes draw from the same spec.
     pub fn env_config(&self, task: Task) -> Result<EnvConfig> {
-        let perturbation = PerturbationSpec::parse(&self.online.perturbation, task)
-            .map_err(|e| Error::Input(format!("online.perturbation: {e}")))?;
-        Ok(EnvConfig { perturbation, ..EnvConfig::default() })
+        crate::algo::online::env_config(&self.online.perturbation, task)
     }
 }
 
@@ -436,7 +423,7 @@ impl Relce {
             items: HostStream::new(seed, "relce.items"),
             interaction,
             episodes: 0,
-            eval_seed: seed.wrapping_add(1_000_003),
+            eval_seed: crate::algo::online::eval_seed(seed),
             env_config,
         };
         if let Some(c) = ckpt {
@@ -611,14 +598,9 @@ fn body(run: &mut Run<RelceConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, R
     run.begin(o.total_steps);
     let mut step = run.start_step();
     let eval_seed = job.eval_seed();
-    let evaluation =
-        |run: &mut Run<RelceConfig>, step: u64, episodes: &[EpisodeSummary]| -> Result<[(Metric, f64); 2]> {
-            let summary = run.log_eval(step, &eval_rows(episodes, eval_seed))?;
-            Ok([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
-        };
     if step == 0 {
         let episodes = job.evaluate_offline(o.eval_episodes)?;
-        let values = evaluation(run, 0, &episodes)?;
+        let values = log_evaluation(run, 0, &episodes, eval_seed)?;
         run.log(0, &values)?;
         let score =
             task.normalized_score(episodes.iter().map(|e| e.episode_return).sum::<f64>() / episodes.len() as f64);
@@ -663,7 +645,7 @@ fn body(run: &mut Run<RelceConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, R
             let evaluates = step.is_multiple_of(o.eval_every) || step == o.total_steps;
             if evaluates {
                 let episodes = job.evaluate(o.eval_episodes)?;
-                values.extend(evaluation(run, step, &episodes)?);
+                values.extend(log_evaluation(run, step, &episodes, eval_seed)?);
             }
             let episode_ends = info.terminated || info.truncated;
             if episode_ends {

@@ -1,0 +1,180 @@
+//! The online protocol every offline-to-online method runs (ReLCE, Adaptive BC, PEX; SPEC §7.6 with
+//! Decisions 3–4), so that their scores compare: the same per-episode dynamics draws of the training
+//! environment (`Env::new(task, config, seed, 0)`), the same evaluation environments (seeded with
+//! [`eval_seed`]) and schedule, the offline policy evaluated at step 0.
+//!
+//! What is here: the `[online]` keys every method shares ([`Protocol`]), the offline run a method
+//! starts from ([`OfflineRun`]), one training environment stepped with its episode in progress
+//! ([`Stepper`]) and an evaluation's log values ([`log_evaluation`]). Each method's job writes its
+//! own loop with them (its update schedule differs); checkpoints happen at episode ends, where the
+//! environment's state is its random streams before the next reset.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::algo::replay::Transitions;
+use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, PerturbationSpec, StepInfo, Task};
+use crate::error::{Error, Result};
+use crate::run::names::{EVAL_RETURN, NORMALIZED_RETURN};
+use crate::run::{Metric, Run, RunConfig, Section, Validate};
+
+/// `[online]` of the baselines' online jobs (ReLCE's section has these keys and its own): the
+/// interaction schedule and the dynamics.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Protocol {
+    /// Environment steps in all (steps, ≥ 1; 250 000, the paper's budget).
+    pub total_steps: u64,
+    /// Steps between evaluations (steps, ≥ 1; 10 000).
+    pub eval_every: u64,
+    /// Deterministic episodes per evaluation (count, 1..=100; 10).
+    pub eval_episodes: usize,
+    /// Dynamics of training and evaluation episodes: `random` (the task's training distribution),
+    /// `nominal`, or fixed ratios such as `mass=1.5,damping=0.8`.
+    pub perturbation: String,
+}
+
+impl Default for Protocol {
+    fn default() -> Self {
+        Protocol { total_steps: 250_000, eval_every: 10_000, eval_episodes: 10, perturbation: "random".into() }
+    }
+}
+
+impl Validate for Protocol {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        v.rule("total_steps", self.total_steps >= 1, "expected ≥ 1 step");
+        v.rule("eval_every", self.eval_every >= 1, "expected ≥ 1 step");
+        v.in_range("eval_episodes", self.eval_episodes, 1, 100);
+    }
+}
+
+impl Protocol {
+    /// The environments' dynamics: training and evaluation episodes draw from the same spec.
+    pub fn env_config(&self, task: Task) -> Result<EnvConfig> {
+        env_config(&self.perturbation, task)
+    }
+
+    /// Whether `step` (counted from 1) ends with an evaluation: every `eval_every` steps and at the last.
+    pub fn evaluates(&self, step: u64) -> bool {
+        step.is_multiple_of(self.eval_every) || step == self.total_steps
+    }
+}
+
+/// The environment config of `online.perturbation` = `text` for `task`.
+pub fn env_config(text: &str, task: Task) -> Result<EnvConfig> {
+    let perturbation =
+        PerturbationSpec::parse(text, task).map_err(|e| Error::Input(format!("online.perturbation: {e}")))?;
+    Ok(EnvConfig { perturbation, ..EnvConfig::default() })
+}
+
+/// The environment seed of every online method's evaluations, apart from training's (`seed`).
+pub fn eval_seed(seed: u64) -> u64 {
+    seed.wrapping_add(1_000_003)
+}
+
+/// A finished offline run an online job starts from: its config (of type `C`, e.g. COMBO's, TD3+BC's
+/// or IQL's) and its newest checkpoint.
+pub struct OfflineRun<C> {
+    pub config: C,
+    pub checkpoint: PathBuf,
+}
+
+impl<C: RunConfig> OfflineRun<C> {
+    /// Reads `<dir>/config.toml` as a `C` and finds the newest checkpoint; `command` names the job
+    /// that makes such runs (for the error messages).
+    pub fn open(dir: &Path, command: &str) -> Result<OfflineRun<C>> {
+        let config_path = dir.join(crate::run::dir::CONFIG_FILE);
+        if !config_path.is_file() {
+            return Err(Error::Input(format!(
+                "offline.run_dir `{}`: no config.toml there; point it at a finished `relce-gpu {command}` run",
+                dir.display()
+            )));
+        }
+        let src = crate::run::config::ConfigSource::read(&config_path)?;
+        let config: C = crate::run::config::resolve(&src)?;
+        let checkpoint = crate::run::checkpoint::latest(&dir.join(crate::run::dir::CKPT_DIR))?.ok_or_else(|| {
+            Error::Input(format!(
+                "offline.run_dir `{}`: holds no checkpoint; finish the {command} run first",
+                dir.display()
+            ))
+        })?;
+        Ok(OfflineRun { config, checkpoint })
+    }
+}
+
+/// The training environment and its episode in progress: observation in f32, the streams to restore
+/// before the next reset, and the episode's transitions so far.
+pub struct Stepper {
+    pub env: Env,
+    /// The environment's streams before the next reset (checkpointed at episode ends).
+    pub env_rng: EnvRngState,
+    obs: Vec<f32>,
+    obs64: Vec<f64>,
+    action64: Vec<f64>,
+    /// This episode's transitions, in order (`terminated` 1 only where the task ended it).
+    pub episode: Transitions,
+}
+
+impl Stepper {
+    /// `env` before its first reset.
+    pub fn new(env: Env) -> Self {
+        let o = env.task().obs_dim();
+        Stepper {
+            env_rng: env.rng_state().clone(),
+            env,
+            obs: vec![0.0; o],
+            obs64: vec![0.0; o],
+            action64: Vec::new(),
+            episode: Transitions::default(),
+        }
+    }
+
+    /// Starts an episode from the saved streams (a new perturbation and initial state).
+    pub fn reset(&mut self) {
+        self.env.set_rng_state(self.env_rng.clone());
+        let first = self.env.reset();
+        self.obs.clear();
+        self.obs.extend(first.iter().map(|&v| v as f32));
+        self.episode.clear();
+    }
+
+    /// The current observation.
+    pub fn obs(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// One environment step with `action` (in [−1, 1]); the transition joins `episode`.
+    pub fn step(&mut self, action: &[f32]) -> Result<StepInfo> {
+        self.action64.clear();
+        self.action64.extend(action.iter().map(|&a| f64::from(a)));
+        let info = self.env.step_into(&self.action64, &mut self.obs64)?;
+        let e = &mut self.episode;
+        e.obs.extend_from_slice(&self.obs);
+        e.action.extend_from_slice(action);
+        e.reward.push(info.reward as f32);
+        self.obs.clear();
+        self.obs.extend(self.obs64.iter().map(|&v| v as f32));
+        e.next_obs.extend_from_slice(&self.obs);
+        e.terminated.push(f32::from(u8::from(info.terminated)));
+        Ok(info)
+    }
+
+    /// The episode that just ended: its summary and transitions; the streams are kept for the next reset.
+    pub fn finish(&mut self) -> (EpisodeSummary, Transitions) {
+        self.env_rng = self.env.rng_state().clone();
+        (self.env.episode_summary(), std::mem::take(&mut self.episode))
+    }
+}
+
+/// Logs an evaluation's episodes (run with `seed`) as `eval.csv` rows at `step` and returns the log
+/// row's values: the mean return and the normalised score.
+pub fn log_evaluation<C: RunConfig>(
+    run: &mut Run<C>,
+    step: u64,
+    episodes: &[EpisodeSummary],
+    seed: u64,
+) -> Result<[(Metric, f64); 2]> {
+    let summary = run.log_eval(step, &crate::algo::evaluation::eval_rows(episodes, seed))?;
+    Ok([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
+}

@@ -178,3 +178,12 @@ pub fn log_evaluation<C: RunConfig>(
     let summary = run.log_eval(step, &crate::algo::evaluation::eval_rows(episodes, seed))?;
     Ok([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
 }
+
+/// Which policy acts in an evaluation of an online method's run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Policy {
+    /// The frozen offline policy alone (the method's starting point).
+    Offline,
+    /// The method's online policy, deterministic.
+    Online,
+}

@@ -1,12 +1,14 @@
-//! `relce-gpu eval`: what a trained ReLCE run does beyond its training distribution.
+//! `relce-gpu eval`: what a trained online method's run (ReLCE, Adaptive BC, PEX) does beyond its
+//! training distribution. The method's online policy is named by its job (`relce`, `adaptive-bc`,
+//! `pex`) in the files written.
 //!
 //! - Sweeps (SPEC decision 5): one factor (mass, damping, sliding friction, foot length) set to each
 //!   value of a grid (or of the user's list) while the others stay nominal; N deterministic episodes
-//!   per value for ReLCE and for the offline policy alone; `ood_<factor>.csv` and one box plot per
-//!   policy with the training range shaded.
+//!   per value for the method and for the offline policy alone; `ood_<factor>.csv` and one box plot
+//!   per policy with the training range shaded.
 //! - Under the run's own perturbations: N deterministic episodes of each policy, by mass and damping
 //!   ratio (`perturbed.csv` and a table).
-//! - Predictions: one perturbed episode of ReLCE; from step H on, every 10 steps, the decoder rolls
+//! - Predictions (ReLCE only): one perturbed episode of ReLCE; from step H on, every 10 steps, the decoder rolls
 //!   10 steps open loop (fewer where the episode ends) from the true state with the executed actions
 //!   and the latent of the preceding window; `predictions.csv` and one panel per state dimension.
 //!
@@ -17,12 +19,14 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::algo::relce::{Context, Policy, Relce, RelceConfig, chosen_actions};
+use crate::algo::online::{Evaluable, Policy};
+use crate::algo::relce::{Context, Relce, RelceConfig, chosen_actions};
 use crate::compute::DeviceChoice;
 use crate::env::{Env, EnvConfig, Perturbation, PerturbationSpec, Task};
 use crate::error::{Error, Result};
 use crate::files::write_atomic;
 use crate::plot::{BoxGroup, BoxPlot, LineChart, Panels, Series, box_plot, panels};
+use crate::report::Labels;
 use crate::run::checkpoint::Choice;
 
 /// The sweepable factors.
@@ -42,16 +46,75 @@ pub struct Target<'a> {
     pub checkpoint: Choice,
 }
 
+/// An online method's run as a checkpoint left it, for evaluations.
+struct Loaded {
+    job: Box<dyn Evaluable>,
+    /// The run's job (`relce`, …): the online policy's name in the files written.
+    algo: String,
+    labels: Labels,
+    /// `online.perturbation` and the evaluation seed of the run.
+    perturbation: String,
+    eval_seed: u64,
+    /// The checkpoint's step, and the suffix of the files written from it: none for the newest
+    /// checkpoint, `_step<N>` for a named one (the best one too).
+    step: u64,
+    suffix: String,
+}
+
 impl Target<'_> {
-    /// The run as the checkpoint left it, the checkpoint's step, and the suffix of the files written
-    /// from it: none for the newest checkpoint, `_step<N>` for a named one (the best one too).
-    fn open(&self) -> Result<(RelceConfig, Relce, u64, String)> {
+    /// The run as the checkpoint left it, whichever method it is.
+    fn open(&self) -> Result<Loaded> {
+        let algo = crate::run::config::ConfigSource::read(&self.dir.join(crate::run::dir::CONFIG_FILE))?.algo()?;
+        let labels = Labels::of(&algo).ok_or_else(|| not_online(self.dir, &algo))?;
+        let (job, perturbation, seed, step): (Box<dyn Evaluable>, String, u64, u64) = match algo.as_str() {
+            "relce" => {
+                let (config, job, step) = Relce::open_run(self.dir, self.device, self.checkpoint)?;
+                (Box::new(job), config.online.perturbation, config.run.seed, step)
+            }
+            _ => return Err(not_online(self.dir, &algo)),
+        };
+        eprintln!("{}: the checkpoint at step {step}", self.dir.display());
+        job.device().announce();
+        let suffix = if self.checkpoint == Choice::Newest { String::new() } else { format!("_step{step}") };
+        Ok(Loaded { job, algo, labels, perturbation, eval_seed: crate::algo::online::eval_seed(seed), step, suffix })
+    }
+
+    /// The ReLCE run as the checkpoint left it (for what only ReLCE has: the decoder).
+    fn open_relce(&self) -> Result<(RelceConfig, Relce, u64, String)> {
         let (config, job, step) = Relce::open_run(self.dir, self.device, self.checkpoint)?;
         eprintln!("{}: the checkpoint at step {step}", self.dir.display());
         job.device.announce();
         let suffix = if self.checkpoint == Choice::Newest { String::new() } else { format!("_step{step}") };
         Ok((config, job, step, suffix))
     }
+}
+
+impl Loaded {
+    /// The name of `policy` in the files written.
+    fn name(&self, policy: Policy) -> &str {
+        match policy {
+            Policy::Offline => "offline",
+            Policy::Online => &self.algo,
+        }
+    }
+}
+
+/// The score table of the online run at `dir`, from its `eval.csv` (see `report::score_table`).
+pub fn score_table(dir: &Path) -> Result<String> {
+    let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
+    let algo = src.algo()?;
+    let labels = Labels::of(&algo).ok_or_else(|| not_online(dir, &algo))?;
+    // Every online job's `[online]` has the key, `random` by default.
+    let merged: toml::Value = crate::run::config::resolve_plain(&src)?;
+    let perturbation = merged.get("online").and_then(|o| o.get("perturbation")).and_then(|p| p.as_str());
+    crate::report::score_table(dir, perturbation.unwrap_or("random"), labels)
+}
+
+fn not_online(dir: &Path, algo: &str) -> Error {
+    Error::Input(format!(
+        "{}: a run of `{algo}`; `relce-gpu eval` evaluates runs of the online methods (relce, adaptive-bc, pex)",
+        dir.display()
+    ))
 }
 
 /// The factor's grid: 0.5 … 1.5 by 0.1, foot length 0.75 … 1.25 by 0.05.
@@ -98,12 +161,12 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
     if let Some(v) = values.and_then(|v| v.iter().find(|v| !(v.is_finite() && **v > 0.0))) {
         return Err(Error::Input(format!("--values: {v} is not a finite positive scale")));
     }
-    let (config, mut job, step, suffix) = target.open()?;
-    let (dir, task) = (target.dir, job.task);
+    let mut run = target.open()?;
+    let (dir, task, step) = (target.dir, run.job.task(), run.step);
     if factor == "foot" && task.foot_geoms().is_empty() {
         return Err(Error::Input(format!("--sweep foot: {} has no foot to lengthen", task.name())));
     }
-    let (lo, hi) = training_range(factor, &config.env_config(task)?.perturbation);
+    let (lo, hi) = training_range(factor, &crate::algo::online::env_config(&run.perturbation, task)?.perturbation);
     // Ascending and distinct, so that the shaded training range is one run of boxes.
     let mut values = values.map_or_else(|| grid(factor), <[f64]>::to_vec);
     values.sort_by(f64::total_cmp);
@@ -116,16 +179,17 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
             hi * 2.0
         );
     }
-    let seed = config.run.seed.wrapping_add(2_000_003);
+    // Apart from the training (seed) and evaluation (seed + 1 000 003) environments.
+    let seed = run.eval_seed.wrapping_add(1_000_000);
     let mut csv = String::from("factor,value,policy,episode,return,normalized,length\n");
     let mut scores = [Vec::new(), Vec::new()];
     for &value in &values {
         let env =
             EnvConfig { perturbation: PerturbationSpec::fixed(perturbation(factor, value)), ..EnvConfig::default() };
-        for (i, policy) in [Policy::Relce, Policy::Offline].into_iter().enumerate() {
-            let summaries = job.evaluate_in(policy, &env, seed, episodes)?;
+        for (i, policy) in [Policy::Online, Policy::Offline].into_iter().enumerate() {
+            let summaries = run.job.evaluate_in(policy, &env, seed, episodes)?;
             for (e, s) in summaries.iter().enumerate() {
-                let name = policy.name();
+                let name = run.name(policy);
                 let (ret, score, len) = (s.episode_return, s.normalized_score, s.length);
                 writeln!(csv, "{factor},{value},{name},{e},{ret},{score},{len}").expect("writing to a string");
             }
@@ -133,13 +197,14 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
         }
         let mean = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
         eprintln!(
-            "{factor} {}: ReLCE {:.1}, offline {:.1} (mean normalised score, {episodes} episodes)",
+            "{factor} {}: {} {:.1}, offline {:.1} (mean normalised score, {episodes} episodes)",
             value_label(value),
+            run.labels.online,
             mean(scores[0].last().expect("pushed")),
             mean(scores[1].last().expect("pushed"))
         );
     }
-    let csv_path = dir.join(format!("ood_{factor}{suffix}.csv"));
+    let csv_path = dir.join(format!("ood_{factor}{}.csv", run.suffix));
     write_atomic(&csv_path, &csv)?;
     let marked_first = values.iter().position(|&v| v >= lo - 1e-9);
     let marked_end = values.iter().rposition(|&v| v <= hi + 1e-9).map(|i| i + 1);
@@ -148,10 +213,11 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
         _ => None,
     };
     let mut written = vec![csv_path];
-    // The step goes into ReLCE's legend entry (a longer title would not fit a narrow figure); the
-    // offline policy is the same at every checkpoint.
+    // The step goes into the method's legend entry (a longer title would not fit a narrow figure);
+    // the offline policy is the same at every checkpoint.
+    let online = run.labels.online;
     let policies = [
-        ("relce", "ReLCE", format!("ReLCE at step {step}")),
+        (run.name(Policy::Online), online, format!("{online} at step {step}")),
         ("offline", "offline policy alone", "offline policy alone".to_string()),
     ];
     for (i, (policy, label, legend)) in policies.into_iter().enumerate() {
@@ -167,7 +233,7 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
             series_label: legend,
             marked: marked.clone(),
         };
-        written.extend(box_plot(&dir.join(format!("ood_{factor}_{policy}{suffix}")), &plot)?);
+        written.extend(box_plot(&dir.join(format!("ood_{factor}_{policy}{}", run.suffix)), &plot)?);
     }
     Ok(written)
 }
@@ -176,20 +242,20 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
 /// run's training perturbations (the evaluation seed of the run); writes `perturbed.csv` and returns a
 /// table of mean normalised scores, overall and by (mass, damping) ratio.
 pub fn perturbed(target: Target, episodes: usize) -> Result<(PathBuf, String)> {
-    let (config, mut job, step, suffix) = target.open()?;
-    let env = config.env_config(job.task)?;
-    let seed = job.eval_seed();
+    let mut run = target.open()?;
+    let env = crate::algo::online::env_config(&run.perturbation, run.job.task())?;
+    let seed = run.eval_seed;
     let mut csv = String::from("policy,episode,mass_ratio,damping_ratio,return,normalized,length\n");
     let mut rows: Vec<(Policy, f64, f64, f64)> = Vec::new();
-    for policy in [Policy::Offline, Policy::Relce] {
-        for (e, s) in job.evaluate_in(policy, &env, seed, episodes)?.iter().enumerate() {
+    for policy in [Policy::Offline, Policy::Online] {
+        for (e, s) in run.job.evaluate_in(policy, &env, seed, episodes)?.iter().enumerate() {
             let (m, d) = (s.perturbation.mass, s.perturbation.damping);
-            let (name, ret, score, len) = (policy.name(), s.episode_return, s.normalized_score, s.length);
+            let (name, ret, score, len) = (run.name(policy), s.episode_return, s.normalized_score, s.length);
             writeln!(csv, "{name},{e},{m},{d},{ret},{score},{len}").expect("writing to a string");
             rows.push((policy, m, d, score));
         }
     }
-    let path = target.dir.join(format!("perturbed{suffix}.csv"));
+    let path = target.dir.join(format!("perturbed{}.csv", run.suffix));
     write_atomic(&path, &csv)?;
     let mut keys: Vec<(f64, f64)> = rows.iter().map(|r| (r.1, r.2)).collect();
     keys.sort_by(|a, b| a.partial_cmp(b).expect("finite ratios"));
@@ -200,14 +266,14 @@ pub fn perturbed(target: Target, episodes: usize) -> Result<(PathBuf, String)> {
         (v.iter().sum::<f64>() / v.len().max(1) as f64, v.len())
     };
     let mut table = format!(
-        "normalised score under `{}` ({episodes} episodes per policy, ReLCE at step {step}):\n",
-        config.online.perturbation
+        "normalised score under `{}` ({episodes} episodes per policy, {} at step {}):\n",
+        run.perturbation, run.labels.online, run.step
     );
-    writeln!(table, "  {:<22} {:>8} {:>8} {:>9}", "mass × damping", "offline", "ReLCE", "episodes")
+    writeln!(table, "  {:<22} {:>8} {:>8} {:>9}", "mass × damping", "offline", run.labels.online, "episodes")
         .expect("writing to a string");
     for key in keys.iter().copied().map(Some).chain([None]) {
         let label = key.map_or("all".to_string(), |(m, d)| format!("{m} × {d}"));
-        let ((off, n), (relce, _)) = (mean(Policy::Offline, key), mean(Policy::Relce, key));
+        let ((off, n), (relce, _)) = (mean(Policy::Offline, key), mean(Policy::Online, key));
         writeln!(table, "  {label:<22} {off:>8.1} {relce:>8.1} {n:>9}").expect("writing to a string");
     }
     Ok((path, table))
@@ -215,7 +281,7 @@ pub fn perturbed(target: Target, episodes: usize) -> Result<(PathBuf, String)> {
 
 /// Runs the prediction check on one perturbed evaluation episode; returns the files written.
 pub fn predict(target: Target) -> Result<Vec<PathBuf>> {
-    let (config, mut job, step, suffix) = target.open()?;
+    let (config, mut job, step, suffix) = target.open_relce()?;
     let task = job.task;
     let (o, a, h) = (task.obs_dim(), task.act_dim(), job.agent.encoder.config.context);
     let env_config = config.env_config(task)?;

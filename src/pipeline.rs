@@ -1,21 +1,23 @@
-//! `relce-gpu train`: the whole method as one command. Three stages run in order, each a run of
+//! `relce-gpu train --method M`: a method as one command. Three stages run in order, each a run of
 //! its own job in a directory of the pipeline's run directory:
 //!
 //! 1. `dataset`: a dataset file already in `run.data_dir` (D4RL's, or one generated before) is used
-//!    as it is; otherwise `relce-gpu collect` generates it;
-//! 2. `offline`: COMBO on that dataset (`relce-gpu offline`);
-//! 3. `relce`: online adaptation from the COMBO policy (`relce-gpu relce`).
+//!    as it is; otherwise `relce-gpu collect` generates it; every method of the task shares it;
+//! 2. `offline`: the method's offline job on that dataset (COMBO for ReLCE, TD3+BC for Adaptive BC,
+//!    IQL for PEX);
+//! 3. `online`: the method's online job from that offline run ([`METHODS`]).
 //!
 //! A stage's config is its base file plus the pipeline's `set` overrides and the pipeline's seed and
-//! device, resolved and written as TOML; its directory is named by a hash of that text
-//! (`<stage>-<hash>`). A stage whose directory holds `stage.json` finished and is reused; one that
-//! was interrupted is resumed; a changed config gets a new directory (old ones are never touched).
-//! Later stages name earlier stages' directories in their configs, so a change upstream changes
-//! every hash below it. `stages.json` in the pipeline directory lists the stages, their
-//! directories and artifacts; the last stage ends with the score table and the plots. A `train`
-//! holds the pipeline directory's lock (`.lock`, see `run::dir::lock`) while it runs, so a second
-//! one on the same directory is refused (exit 2). A stop signal ends the stage running (exit 3, as
-//! the stage's job does); the same `train` command then continues it.
+//! device, resolved and written as TOML; its directory is named by its job and a hash of that text
+//! (`<job>-<hash>`, e.g. `combo-…`, `pex-…`). A stage whose directory holds `stage.json` finished and
+//! is reused; one that was interrupted is resumed; a changed config gets a new directory (old ones are
+//! never touched). Later stages name earlier stages' directories in their configs, so a change
+//! upstream changes every hash below it. `stages.json` in the pipeline directory lists the stages of
+//! every method run there (their job, method, directories and artifacts); the last stage ends with
+//! the score table and the plots. A `train` holds the pipeline directory's lock (`.lock`, see
+//! `run::dir::lock`) while it runs, so a second one on the same directory is refused (exit 2). A stop
+//! signal ends the stage running (exit 3, as the stage's job does); the same `train` command then
+//! continues it.
 
 use std::path::{Path, PathBuf};
 
@@ -31,18 +33,82 @@ use crate::run::dir::CONFIG_FILE;
 use crate::run::{DeviceChoice, Resume, RunConfig, RunRequest, RunSection};
 
 /// The stages, in order.
-pub const STAGES: [&str; 3] = ["dataset", "offline", "relce"];
+pub const STAGES: [&str; 3] = ["dataset", "offline", "online"];
+
+/// A job a stage runs: its `run.algo` (also its directory's prefix and its section in the pipeline
+/// file), how a config of it resolves, its entry point, and the files of its run directory that
+/// later stages and users read.
+pub struct StageJob {
+    pub algo: &'static str,
+    /// What the score table calls its policy.
+    pub label: &'static str,
+    resolve: fn(&ConfigSource, &Path, &str) -> Result<Resolved>,
+    run: fn(&RunRequest) -> Result<()>,
+    artifacts: &'static [&'static str],
+}
+
+impl StageJob {
+    const fn of<C: RunConfig>(
+        algo: &'static str,
+        label: &'static str,
+        run: fn(&RunRequest) -> Result<()>,
+        artifacts: &'static [&'static str],
+    ) -> Self {
+        StageJob { algo, label, resolve: resolve_as::<C>, run, artifacts }
+    }
+}
+
+/// A method of `train --method`: its offline and its online job.
+pub struct Method {
+    pub name: &'static str,
+    pub offline: StageJob,
+    pub online: StageJob,
+}
+
+/// Every method, by name; the first is the default.
+pub const METHODS: &[Method] = &[Method {
+    name: "relce",
+    offline: StageJob::of::<OfflineConfig>(
+        "combo",
+        "COMBO",
+        crate::algo::combo::offline::run,
+        &["ckpt", crate::algo::combo::offline::DYNAMICS_FILE],
+    ),
+    online: StageJob::of::<RelceConfig>("relce", "ReLCE", crate::algo::relce::run, &["eval.csv", "ckpt"]),
+}];
+
+/// The method named `name`, or an error listing them.
+pub fn method(name: &str) -> Result<&'static Method> {
+    METHODS.iter().find(|m| m.name == name).ok_or_else(|| {
+        let names: Vec<&str> = METHODS.iter().map(|m| m.name).collect();
+        Error::Input(format!("method `{name}`: expected one of {}", names.join(", ")))
+    })
+}
 
 /// The pipeline config (`run.algo = "train"`): where it runs, and each stage's base config and
-/// overrides.
+/// overrides, one section per job (`[combo]`, `[relce]`, …: the sections of the methods not run are
+/// read and checked but unused).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TrainConfig {
     pub run: PipelineRun,
     pub dataset: DatasetStage,
-    pub offline: Stage,
+    /// COMBO, ReLCE's offline stage (`[offline]` is read as this too, its earlier name).
+    #[serde(default, alias = "offline")]
+    pub combo: Stage,
     #[serde(default)]
     pub relce: Stage,
+}
+
+impl TrainConfig {
+    /// The pipeline file's section of the stage job `algo`.
+    fn section(&self, algo: &str) -> &Stage {
+        match algo {
+            "combo" => &self.combo,
+            "relce" => &self.relce,
+            _ => unreachable!("every job of METHODS has a section"),
+        }
+    }
 }
 
 /// `[run]` of a pipeline: what every stage shares. `task` and `algo` are required.
@@ -53,6 +119,8 @@ pub struct PipelineRun {
     pub task: String,
     /// Must be `train`.
     pub algo: String,
+    /// The method whose stages run: `relce`, `adaptive-bc` or `pex` (`--method` overrides it).
+    pub method: String,
     /// Master seed of every stage (unitless).
     pub seed: u64,
     /// Device of every stage: `auto`, `gpu`, `software` or `cpu`.
@@ -62,17 +130,18 @@ pub struct PipelineRun {
     /// Parent of the default pipeline directory (path).
     pub runs_root: PathBuf,
     /// The pipeline directory (path); empty: `<runs_root>/<task>__train__s<seed>`, the same for every
-    /// invocation so that finished stages are found again.
+    /// invocation and method, so that finished stages (the shared dataset among them) are found again.
     pub run_dir: PathBuf,
 }
 
 impl Default for PipelineRun {
-    /// The defaults of a job's `[run]`.
+    /// The defaults of a job's `[run]`, and the first method.
     fn default() -> Self {
         let run = RunSection::default();
         PipelineRun {
             task: run.task,
             algo: run.algo,
+            method: METHODS[0].name.to_string(),
             seed: run.seed,
             device: run.device,
             data_dir: run.data_dir,
@@ -117,14 +186,19 @@ pub struct TrainRequest {
     pub config: Option<PathBuf>,
     /// Run only this stage (one of [`STAGES`]); the stages before it must have finished.
     pub stage: Option<String>,
-    /// Overrides of the pipeline file, later ones winning.
+    /// Overrides of the pipeline file, later ones winning (`--method` is one, of `run.method`).
     pub overrides: Vec<Override>,
 }
 
 /// What `stages.json` says about one stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StageRecord {
+    /// `dataset`, `offline` or `online`.
     pub stage: String,
+    /// The method of the `train` that ran or reused it (the dataset is every method's).
+    pub method: String,
+    /// The stage's job (`collect`, `combo`, `relce`, …; empty for a dataset found in place).
+    pub algo: String,
     /// The stage's run directory (or, for a dataset found in place, the file's directory).
     pub dir: PathBuf,
     /// Hash of the resolved stage config (empty for a dataset found in place).
@@ -150,25 +224,46 @@ fn config_hash(text: &str) -> String {
     format!("{h:016x}")
 }
 
-/// One stage's resolved config: the job's type, its TOML text without the run directory (hashed)
-/// and the directory it runs in.
-struct Resolved<C> {
-    config: C,
+/// One stage's resolved config: its TOML text as its run reads it, the hash of that text without
+/// the run directory, and the directory it runs in.
+struct Resolved {
+    text: String,
     hash: String,
     dir: PathBuf,
 }
 
-/// Resolves `base` (file text, or `default_text` when the stage names no file) with the stage's
-/// overrides, then the pipeline's seed and device and `extra` (values the pipeline decides, as TOML).
-fn resolve_stage<C: RunConfig>(
-    pipeline: &Path,
+/// Resolves `src` as a `C` and places it in `<root>/<name>-<hash>`.
+fn resolve_as<C: RunConfig>(src: &ConfigSource, root: &Path, name: &str) -> Result<Resolved> {
+    resolve_placed::<C>(src, root, name, |_, _| ())
+}
+
+/// [`resolve_as`], with `place` adjusting the config to its directory after the hash is taken.
+fn resolve_placed<C: RunConfig>(
+    src: &ConfigSource,
     root: &Path,
+    name: &str,
+    place: impl FnOnce(&mut C, &Path),
+) -> Result<Resolved> {
+    let mut config: C = config::resolve(src)?;
+    config.run_mut().run_dir = PathBuf::new();
+    let hash = config_hash(&config::to_toml(&config)?);
+    let dir = root.join(format!("{name}-{hash}"));
+    config.run_mut().run_dir = dir.clone();
+    place(&mut config, &dir);
+    Ok(Resolved { text: config::to_toml(&config)?, hash, dir })
+}
+
+/// The source of one stage: `base` (file text, or `default_text` when the stage names no file) with
+/// the stage's overrides, then the pipeline's seed and device and `extra` (values the pipeline
+/// decides, as TOML).
+fn stage_source(
+    pipeline: &Path,
     name: &str,
     stage: &Stage,
     default_text: &str,
     extra: &[(&str, String)],
     run: &PipelineRun,
-) -> Result<Resolved<C>> {
+) -> Result<ConfigSource> {
     let mut src = if stage.config.as_os_str().is_empty() {
         ConfigSource::from_text(pipeline, default_text)
     } else {
@@ -195,12 +290,7 @@ fn resolve_stage<C: RunConfig>(
     for (key, value) in extra {
         src.overrides.push(Override { key: key.to_string(), value: value.clone(), origin: origin(key) });
     }
-    let mut config: C = config::resolve(&src)?;
-    config.run_mut().run_dir = PathBuf::new();
-    let hash = config_hash(&config::to_toml(&config)?);
-    let dir = root.join(format!("{name}-{hash}"));
-    config.run_mut().run_dir = dir.clone();
-    Ok(Resolved { config, hash, dir })
+    Ok(src)
 }
 
 /// Reads and checks the pipeline file, with command-line overrides.
@@ -208,14 +298,12 @@ fn read_pipeline(file: &Path, overrides: &[Override]) -> Result<TrainConfig> {
     let mut src = ConfigSource::read(file)?;
     src.overrides = overrides.to_vec();
     let merged: TrainConfig = config::resolve_plain(&src)?;
+    let refuse =
+        |key: &str, detail: String| Error::Config { file: file.to_path_buf(), line: None, key: key.into(), detail };
     if merged.run.algo != "train" {
-        return Err(Error::Config {
-            file: file.to_path_buf(),
-            line: None,
-            key: "run.algo".into(),
-            detail: format!("`{}`: a pipeline config has algo = \"train\"", merged.run.algo),
-        });
+        return Err(refuse("run.algo", format!("`{}`: a pipeline config has algo = \"train\"", merged.run.algo)));
     }
+    method(&merged.run.method).map_err(|e| refuse("run.method", e.to_string()))?;
     Ok(merged)
 }
 
@@ -224,7 +312,7 @@ enum DatasetPlan {
     /// A file that exists in `run.data_dir`.
     Found(PathBuf),
     /// Generated by the collect stage into its directory, as this file.
-    Generate(Box<Resolved<CollectConfig>>, PathBuf),
+    Generate(Resolved, PathBuf),
 }
 
 /// Every stage of a pipeline resolved, before anything runs or is written: a bad stage config is
@@ -232,15 +320,17 @@ enum DatasetPlan {
 pub struct Plan {
     file: PathBuf,
     root: PathBuf,
+    method: &'static Method,
     dataset: DatasetPlan,
-    offline: Resolved<OfflineConfig>,
-    relce: Resolved<RelceConfig>,
+    offline: Resolved,
+    online: Resolved,
 }
 
 /// Resolves the pipeline in `file` (with command-line overrides) and every stage's config.
 pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
     let pipeline = read_pipeline(file, overrides)?;
     let run = &pipeline.run;
+    let method = method(&run.method)?;
     let root = if run.run_dir.as_os_str().is_empty() {
         run.runs_root.join(format!("{}__train__s{}", run.task, run.seed))
     } else {
@@ -257,11 +347,10 @@ pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
                 ("run.task", quoted(&data.env)),
             ];
             let default = format!("[run]\ntask = {}\nalgo = \"collect\"\n", quoted(&data.env));
-            let mut stage: Resolved<CollectConfig> =
-                resolve_stage(file, &root, "dataset", &data.generate, &default, &extra, run)?;
-            stage.config.run.data_dir = stage.dir.clone();
+            let src = stage_source(file, "dataset", &data.generate, &default, &extra, run)?;
+            let stage = resolve_placed::<CollectConfig>(&src, &root, "dataset", |c, dir| c.run.data_dir = dir.into())?;
             let path = stage.dir.join(format!("{}-{}.hdf5", data.env, data.kind));
-            DatasetPlan::Generate(Box::new(stage), path)
+            DatasetPlan::Generate(stage, path)
         }
     };
     let dataset_path = match &dataset {
@@ -270,37 +359,40 @@ pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
     let absolute = std::path::absolute(dataset_path).map_err(|e| Error::io("resolving", dataset_path, e))?;
     let files = toml::Value::Array(vec![toml::Value::String(absolute.to_string_lossy().into_owned())]).to_string();
     let extra = [("dataset.files", files), ("dataset.env", quoted(&data.env)), ("run.task", quoted(&run.task))];
+    let job = &method.offline;
     let default = format!(
-        "[run]\ntask = {}\nalgo = \"combo\"\n[dataset]\nenv = {}\nfiles = []\n",
+        "[run]\ntask = {}\nalgo = {}\n[dataset]\nenv = {}\nfiles = []\n",
         quoted(&run.task),
+        quoted(job.algo),
         quoted(&data.env)
     );
-    let offline: Resolved<OfflineConfig> =
-        resolve_stage(file, &root, "offline", &pipeline.offline, &default, &extra, run)?;
+    let src = stage_source(file, job.algo, pipeline.section(job.algo), &default, &extra, run)?;
+    let offline = (job.resolve)(&src, &root, job.algo)?;
     let absolute = std::path::absolute(&offline.dir).map_err(|e| Error::io("resolving", &offline.dir, e))?;
     let extra = [("offline.run_dir", quoted(&absolute.to_string_lossy())), ("run.task", quoted(&run.task))];
-    let default = format!("[run]\ntask = {}\nalgo = \"relce\"\n[offline]\nrun_dir = \"\"\n", quoted(&run.task));
-    let relce: Resolved<RelceConfig> = resolve_stage(file, &root, "relce", &pipeline.relce, &default, &extra, run)?;
-    Ok(Plan { file: file.to_path_buf(), root, dataset, offline, relce })
+    let job = &method.online;
+    let default =
+        format!("[run]\ntask = {}\nalgo = {}\n[offline]\nrun_dir = \"\"\n", quoted(&run.task), quoted(job.algo));
+    let src = stage_source(file, job.algo, pipeline.section(job.algo), &default, &extra, run)?;
+    let online = (job.resolve)(&src, &root, job.algo)?;
+    Ok(Plan { file: file.to_path_buf(), root, method, dataset, offline, online })
 }
 
 impl Plan {
     /// Each stage's resolved config as TOML under a `# stage <name>: <dir>` line (`config print`).
     pub fn describe(&self) -> Result<String> {
-        let mut text = format!("# pipeline {} → {}\n", self.file.display(), self.root.display());
+        let mut text =
+            format!("# pipeline {} → {} (method {})\n", self.file.display(), self.root.display(), self.method.name);
         match &self.dataset {
             DatasetPlan::Found(path) => text.push_str(&format!("\n# stage dataset: {} (found)\n", path.display())),
             DatasetPlan::Generate(stage, _) => {
-                text.push_str(&format!(
-                    "\n# stage dataset: {}\n{}",
-                    stage.dir.display(),
-                    config::to_toml(&stage.config)?
-                ));
+                text.push_str(&format!("\n# stage dataset: {}\n{}", stage.dir.display(), stage.text));
             }
         }
-        let (o, r) = (&self.offline, &self.relce);
-        text.push_str(&format!("\n# stage offline: {}\n{}", o.dir.display(), config::to_toml(&o.config)?));
-        text.push_str(&format!("\n# stage relce: {}\n{}", r.dir.display(), config::to_toml(&r.config)?));
+        let (o, r) = (&self.offline, &self.online);
+        let (offline, online) = (self.method.offline.algo, self.method.online.algo);
+        text.push_str(&format!("\n# stage offline ({offline}): {}\n{}", o.dir.display(), o.text));
+        text.push_str(&format!("\n# stage online ({online}): {}\n{}", r.dir.display(), r.text));
         Ok(text)
     }
 }
@@ -309,7 +401,7 @@ impl Plan {
 pub fn run(args: &TrainRequest) -> Result<()> {
     let file = args.config.clone().unwrap_or_else(quickstart_config);
     let plan = plan(&file, &args.overrides)?;
-    let root = &plan.root;
+    let (root, method) = (&plan.root, plan.method);
     let only = args.stage.as_deref();
     let wanted = |stage: &str| only.is_none_or(|s| s == stage);
     let needs = |stage: &str, records: &[StageRecord]| -> Result<()> {
@@ -326,91 +418,114 @@ pub fn run(args: &TrainRequest) -> Result<()> {
     let _lock = crate::run::dir::lock(root)?;
     // From here a signal stops the pipeline with exit 3 (between stages, or inside a stage's job).
     crate::run::signal::Signals::install()?;
-    eprintln!("pipeline {} → {}", file.display(), root.display());
+    eprintln!("pipeline {} → {} (method {})", file.display(), root.display(), method.name);
     let mut records: Vec<StageRecord> = Vec::new();
+    let record = |stage: &str, algo: &str, dir: PathBuf, hash: &str, status: &str, artifacts: Vec<PathBuf>| {
+        let (stage, method, algo, hash, status) = (stage.into(), method.name.into(), algo.into(), hash.into(), status);
+        StageRecord { stage, method, algo, dir, hash, status: status.into(), artifacts }
+    };
 
     match &plan.dataset {
         DatasetPlan::Found(path) => {
             eprintln!("stage dataset: using {}", path.display());
             let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
-            records.push(record("dataset", dir, "", "found", vec![path.clone()]));
+            records.push(record("dataset", "", dir, "", "found", vec![path.clone()]));
         }
         DatasetPlan::Generate(stage, path) => {
-            let status = run_stage(root, "dataset", stage, wanted("dataset"), crate::algo::collect::run)?;
-            records.push(record("dataset", stage.dir.clone(), &stage.hash, status, vec![path.clone()]));
+            let status = run_stage("dataset", "collect", stage, wanted("dataset"), crate::algo::collect::run)?;
+            records.push(record("dataset", "collect", stage.dir.clone(), &stage.hash, status, vec![path.clone()]));
         }
     }
 
-    let offline = &plan.offline;
+    let (offline, job) = (&plan.offline, &method.offline);
     if wanted("offline") {
         needs("dataset", &records)?;
     }
-    let status = run_stage(root, "offline", offline, wanted("offline"), crate::algo::combo::offline::run)?;
-    let offline_artifacts =
-        vec![offline.dir.join("ckpt"), offline.dir.join(crate::algo::combo::offline::DYNAMICS_FILE)];
-    records.push(record("offline", offline.dir.clone(), &offline.hash, status, offline_artifacts));
+    let status = run_stage("offline", job.algo, offline, wanted("offline"), job.run)?;
+    let artifacts = job.artifacts.iter().map(|a| offline.dir.join(a)).collect();
+    records.push(record("offline", job.algo, offline.dir.clone(), &offline.hash, status, artifacts));
 
-    let relce = &plan.relce;
-    if wanted("relce") {
+    let (online, job) = (&plan.online, &method.online);
+    if wanted("online") {
         needs("offline", &records)?;
     }
-    let status = run_stage(root, "relce", relce, wanted("relce"), crate::algo::relce::run)?;
-    let mut artifacts = vec![relce.dir.join("eval.csv"), relce.dir.join("ckpt")];
-    let best = relce.dir.join(crate::run::dir::BEST_DIR);
+    let status = run_stage("online", job.algo, online, wanted("online"), job.run)?;
+    let mut artifacts: Vec<PathBuf> = job.artifacts.iter().map(|a| online.dir.join(a)).collect();
+    let best = online.dir.join(crate::run::dir::BEST_DIR);
     if best.is_dir() {
         artifacts.push(best);
     }
+    let labels = crate::report::Labels { offline: method.offline.label, online: job.label };
     if status != "pending" {
         // A reused stage's plots are left as they are (its directory is never written to again),
         // unless they are missing.
-        let plots = ["svg", "png"].map(|ext| relce.dir.join(crate::report::LEARNING_CURVE).with_extension(ext));
+        let plots = ["svg", "png"].map(|ext| online.dir.join(crate::report::LEARNING_CURVE).with_extension(ext));
         if status == "ran" || !plots.iter().all(|p| p.is_file()) {
-            artifacts.extend(crate::report::learning_curve(&relce.dir)?);
+            artifacts.extend(crate::report::learning_curve(&online.dir, labels)?);
         } else {
             artifacts.extend(plots);
         }
     }
-    records.push(record("relce", relce.dir.clone(), &relce.hash, status, artifacts));
-    let listing = serde_json::to_string_pretty(&records).expect("records serialise");
-    write_atomic(&root.join("stages.json"), &listing)?;
+    records.push(record("online", job.algo, online.dir.clone(), &online.hash, status, artifacts));
+    write_listing(root, method, records)?;
     if status != "pending" {
-        eprint!("{}", crate::report::score_table(&relce.dir, &relce.config.online.perturbation)?);
+        let perturbation = online_perturbation(&online.text)?;
+        eprint!("{}", crate::report::score_table(&online.dir, &perturbation, labels)?);
         eprintln!("stages and artifacts: {}", root.join("stages.json").display());
     }
     Ok(())
+}
+
+/// Writes `stages.json`: the stages of `method` just run and, from the listing there before, those
+/// of every other method (the dataset stage, shared, as this run saw it).
+fn write_listing(root: &Path, method: &Method, records: Vec<StageRecord>) -> Result<()> {
+    let path = root.join("stages.json");
+    let earlier = read_listing(&path).unwrap_or_default();
+    let others = earlier.into_iter().filter(|r| r.stage != "dataset" && r.method != method.name);
+    let (dataset, own): (Vec<StageRecord>, Vec<StageRecord>) = records.into_iter().partition(|r| r.stage == "dataset");
+    let listing: Vec<StageRecord> = dataset.into_iter().chain(others).chain(own).collect();
+    write_atomic(&path, serde_json::to_string_pretty(&listing).expect("records serialise"))
+}
+
+/// The records of a pipeline directory's `stages.json`.
+pub fn read_listing(path: &Path) -> Result<Vec<StageRecord>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io("reading", path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::Input(format!("{}: not a stage listing ({e})", path.display())))
+}
+
+/// `online.perturbation` of a resolved online config (every online job has the key).
+fn online_perturbation(text: &str) -> Result<String> {
+    let value: toml::Value = toml::from_str(text).map_err(|e| Error::Input(format!("a resolved stage config: {e}")))?;
+    Ok(value.get("online").and_then(|o| o.get("perturbation")).and_then(|p| p.as_str()).unwrap_or("nominal").into())
 }
 
 fn quoted(text: &str) -> String {
     toml::Value::String(text.to_string()).to_string()
 }
 
-fn record(stage: &str, dir: PathBuf, hash: &str, status: &str, artifacts: Vec<PathBuf>) -> StageRecord {
-    StageRecord { stage: stage.into(), dir, hash: hash.into(), status: status.into(), artifacts }
-}
-
 /// Runs one stage unless it finished before: writes its resolved config next to its directory, runs
 /// (or resumes) the job there, then marks it finished with `stage.json`. Returns the status.
-fn run_stage<C: RunConfig>(
-    root: &Path,
+fn run_stage(
     name: &str,
-    stage: &Resolved<C>,
+    algo: &str,
+    stage: &Resolved,
     wanted: bool,
     job: fn(&RunRequest) -> Result<()>,
 ) -> Result<&'static str> {
     let done = stage.dir.join("stage.json");
     if done.is_file() {
-        eprintln!("stage {name}: config unchanged, reusing {}", stage.dir.display());
+        eprintln!("stage {name} ({algo}): config unchanged, reusing {}", stage.dir.display());
         return Ok("reused");
     }
     if !wanted {
         return Ok("pending");
     }
-    let file = root.join(format!("{name}-{}.toml", stage.hash));
-    write_atomic(&file, &config::to_toml(&stage.config)?)?;
+    let file = stage.dir.with_extension("toml");
+    write_atomic(&file, &stage.text)?;
     // A signal that came while the previous stage finished stops here, before this one starts.
     crate::run::signal::check(|| format!("the pipeline, before stage {name}"))?;
     let resuming = stage.dir.join(CONFIG_FILE).is_file();
-    eprintln!("stage {name}: {} in {}", if resuming { "resuming" } else { "running" }, stage.dir.display());
+    eprintln!("stage {name} ({algo}): {} in {}", if resuming { "resuming" } else { "running" }, stage.dir.display());
     let args = RunRequest { config: Some(file), resume: Some(Resume::Auto), ..RunRequest::default() };
     job(&args).inspect_err(|e| {
         if matches!(e, Error::Interrupted { .. } | Error::Stopped { .. }) {
@@ -420,7 +535,7 @@ fn run_stage<C: RunConfig>(
             );
         }
     })?;
-    let marker = serde_json::json!({ "stage": name, "hash": stage.hash, "finished": crate::run::dir::utc_iso(crate::run::dir::unix_now()) });
+    let marker = serde_json::json!({ "stage": name, "algo": algo, "hash": stage.hash, "finished": crate::run::dir::utc_iso(crate::run::dir::unix_now()) });
     write_atomic(&done, serde_json::to_string_pretty(&marker).expect("json"))?;
     Ok("ran")
 }

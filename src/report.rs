@@ -1,8 +1,8 @@
-//! What a ReLCE run reports, read back from its `eval.csv`: the score table (the offline policy
-//! alone at step 0 against ReLCE at its last evaluation, both under the run's perturbations, by
-//! mass and damping ratio where those vary, ReLCE's best evaluation where the run ended below it, and
-//! its score at every evaluation, so that a dip before the end shows) and the learning curve with the
-//! offline score as a reference line.
+//! What an online method's run (ReLCE, Adaptive BC, PEX) reports, read back from its `eval.csv`: the
+//! score table (the offline policy alone at step 0 against the method at its last evaluation, both
+//! under the run's perturbations, by mass and damping ratio where those vary, the method's best
+//! evaluation where the run ended below it, and its score at every evaluation, so that a dip before
+//! the end shows) and the learning curve with the offline score as a reference line.
 
 use std::path::{Path, PathBuf};
 
@@ -42,8 +42,24 @@ fn scores(rows: &[(u64, EvalEpisode)]) -> Vec<Score> {
         .collect()
 }
 
+/// What the table and plot call the two policies of a run: the offline one (`COMBO`) and the online
+/// method (`ReLCE`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Labels {
+    pub offline: &'static str,
+    pub online: &'static str,
+}
+
+impl Labels {
+    /// The labels of runs of the online job `algo` (`relce`, `adaptive-bc`, `pex`), if it is one.
+    pub fn of(algo: &str) -> Option<Labels> {
+        let method = crate::pipeline::METHODS.iter().find(|m| m.online.algo == algo)?;
+        Some(Labels { offline: method.offline.label, online: method.online.label })
+    }
+}
+
 /// The table printed at the end of `relce-gpu train`.
-pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
+pub fn score_table(dir: &Path, perturbation: &str, labels: Labels) -> Result<String> {
     let rows = read_eval_csv(&dir.join(EVAL_CSV))?;
     let scores = scores(&rows);
     let line = |label: &str, s: Option<&Score>| match s {
@@ -55,14 +71,14 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
     let offline = scores.iter().find(|s| s.step == 0);
     let last = scores.last().filter(|s| s.step > 0);
     let mut text = format!("\nnormalised score under perturbation `{perturbation}`:\n");
-    text.push_str(&line("offline policy (COMBO)", offline));
-    text.push_str(&line("ReLCE", last));
+    text.push_str(&line(&format!("offline policy ({})", labels.offline), offline));
+    text.push_str(&line(labels.online, last));
     // The best evaluation's state is kept (`best/`); worth a line when the run ended below it.
     let best_step = crate::run::checkpoint::best(&dir.join(crate::run::dir::BEST_DIR))?.map(|(step, _, _)| step);
     if let Some(best) = scores.iter().find(|s| Some(s.step) == best_step)
         && last.is_some_and(|l| best.mean > l.mean)
     {
-        text.push_str(&line("ReLCE, best evaluation", Some(best)));
+        text.push_str(&line(&format!("{}, best evaluation", labels.online), Some(best)));
         text.push_str(&format!(
             "    kept in {}: `relce-gpu eval --run {} --checkpoint best --episodes 10` evaluates it\n",
             dir.join(crate::run::dir::BEST_DIR).display(),
@@ -74,13 +90,13 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
         let (first, final_rows) = (at(0), at(last.step));
         let ratios: [(&str, Ratio); 2] = [("mass", |e| e.mass_ratio), ("damping", |e| e.damping_ratio)];
         for (factor, ratio) in ratios {
-            text.push_str(&by_ratio(factor, ratio, &first, &final_rows));
+            text.push_str(&by_ratio(factor, ratio, &first, &final_rows, labels.online));
         }
     }
     let curve: Vec<String> =
         scores.iter().filter(|s| s.step > 0).map(|s| format!("{} {:.1}", steps(s.step), s.mean)).collect();
     if !curve.is_empty() {
-        text.push_str("  ReLCE at each evaluation (step score):\n");
+        text.push_str(&format!("  {} at each evaluation (step score):\n", labels.online));
         for row in curve.chunks(10) {
             text.push_str(&format!("    {}\n", row.join(", ")));
         }
@@ -93,10 +109,10 @@ pub fn score_table(dir: &Path, perturbation: &str) -> Result<String> {
 /// One perturbation ratio of an evaluation episode.
 type Ratio = fn(&EvalEpisode) -> Option<f64>;
 
-/// The mean score of the offline policy (step 0) and of ReLCE (its last evaluation) at each value
-/// of one perturbation ratio, with ReLCE's episode count; empty when the ratio takes one value or
-/// none at the last evaluation.
-fn by_ratio(factor: &str, ratio: Ratio, offline: &[&EvalEpisode], relce: &[&EvalEpisode]) -> String {
+/// The mean score of the offline policy (step 0) and of the online method (`label`, its last
+/// evaluation) at each value of one perturbation ratio, with the method's episode count; empty when
+/// the ratio takes one value or none at the last evaluation.
+fn by_ratio(factor: &str, ratio: Ratio, offline: &[&EvalEpisode], relce: &[&EvalEpisode], label: &str) -> String {
     let mut values: Vec<f64> = relce.iter().filter_map(|e| ratio(e)).collect();
     values.sort_by(f64::total_cmp);
     values.dedup();
@@ -107,8 +123,7 @@ fn by_ratio(factor: &str, ratio: Ratio, offline: &[&EvalEpisode], relce: &[&Eval
         let scores: Vec<f64> = episodes.iter().filter(|e| ratio(e) == Some(value)).map(|e| score(e)).collect();
         (!scores.is_empty()).then(|| (scores.iter().sum::<f64>() / scores.len() as f64, scores.len()))
     };
-    let mut text =
-        format!("  {:<23} {:>8} {:>8} {:>9}\n", format!("by {factor} ratio"), "offline", "ReLCE", "episodes");
+    let mut text = format!("  {:<23} {:>8} {:>8} {:>9}\n", format!("by {factor} ratio"), "offline", label, "episodes");
     for value in values {
         let offline = mean(offline, value).map_or("–".to_string(), |(m, _)| format!("{m:.1}"));
         let (relce, n) = mean(relce, value).expect("a value of these episodes");
@@ -125,9 +140,9 @@ fn steps(step: u64) -> String {
 /// Stem of the learning-curve plot in the run directory.
 pub const LEARNING_CURVE: &str = "learning_curve";
 
-/// Writes `learning_curve.svg` and `.png`: ReLCE's evaluations after step 0, and the offline
+/// Writes `learning_curve.svg` and `.png`: the method's evaluations after step 0, and the offline
 /// policy's step-0 score as a dashed line.
-pub fn learning_curve(dir: &Path) -> Result<Vec<PathBuf>> {
+pub fn learning_curve(dir: &Path, labels: Labels) -> Result<Vec<PathBuf>> {
     let scores = evaluations(dir)?;
     let points: Vec<(f64, f64)> = scores.iter().filter(|s| s.step > 0).map(|s| (s.step as f64, s.mean)).collect();
     let hlines = scores
@@ -137,10 +152,10 @@ pub fn learning_curve(dir: &Path) -> Result<Vec<PathBuf>> {
         .into_iter()
         .collect();
     let chart = LineChart {
-        title: "ReLCE under perturbed dynamics: evaluation score".into(),
+        title: format!("{} under perturbed dynamics: evaluation score", labels.online),
         x_label: "environment steps".into(),
         y_label: "normalised score (mean of evaluation episodes)".into(),
-        series: vec![Series { label: "ReLCE".into(), points }],
+        series: vec![Series { label: labels.online.into(), points }],
         hlines,
     };
     Ok(line_chart(&dir.join(LEARNING_CURVE), &chart)?.to_vec())

@@ -5,7 +5,8 @@
 //!
 //! What is here: the `[online]` keys every method shares ([`Protocol`]), the offline run a method
 //! starts from ([`OfflineRun`]), one training environment stepped with its episode in progress
-//! ([`Stepper`]) and an evaluation's log values ([`log_evaluation`]). Each method's job writes its
+//! ([`Stepper`]), an evaluation's log values ([`log_evaluation`]) and what `relce-gpu eval` needs of
+//! every method's job ([`Evaluable`], [`Policy`]). Each method's job writes its
 //! own loop with them (its update schedule differs); checkpoints happen at episode ends, where the
 //! environment's state is its random streams before the next reset.
 
@@ -14,6 +15,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::algo::replay::Transitions;
+use crate::compute::Device;
 use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, PerturbationSpec, StepInfo, Task};
 use crate::error::{Error, Result};
 use crate::run::names::{EVAL_RETURN, NORMALIZED_RETURN};
@@ -177,6 +179,22 @@ pub fn log_evaluation<C: RunConfig>(
 ) -> Result<[(Metric, f64); 2]> {
     let summary = run.log_eval(step, &crate::algo::evaluation::eval_rows(episodes, seed))?;
     Ok([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
+}
+
+/// An online method's job as `relce-gpu eval` uses it: the task, the device, and deterministic
+/// episodes of either policy in environments of a given config (every method implements it).
+pub trait Evaluable {
+    fn task(&self) -> Task;
+    fn device(&self) -> &Device;
+    /// `episodes` deterministic episodes of `policy`, one per environment of `env_config` seeded with
+    /// `seed`.
+    fn evaluate_in(
+        &mut self,
+        policy: Policy,
+        env_config: &EnvConfig,
+        seed: u64,
+        episodes: usize,
+    ) -> Result<Vec<EpisodeSummary>>;
 }
 
 /// Which policy acts in an evaluation of an online method's run.

@@ -14,9 +14,13 @@ use crate::run::checkpoint::Choice;
 
 #[derive(Debug, Args)]
 pub struct EvalArgs {
-    /// A ReLCE run directory, or a `relce-gpu train` pipeline directory (its relce stage is used).
+    /// An online method's run directory (ReLCE, Adaptive BC, PEX), or a `relce-gpu train` pipeline
+    /// directory (its online stage is used; `--method` picks one where several methods ran).
     #[arg(long, value_name = "DIR")]
     run: PathBuf,
+    /// With a pipeline directory: the method whose online stage to evaluate.
+    #[arg(long, value_name = "METHOD")]
+    method: Option<String>,
     /// Sweep one factor out of the training distribution: mass, damping, friction or foot.
     #[arg(long, value_name = "FACTOR", value_parser = clap::builder::PossibleValuesParser::new(crate::eval::FACTORS))]
     sweep: Option<String>,
@@ -41,22 +45,42 @@ pub struct EvalArgs {
     device: Option<DeviceChoice>,
 }
 
-/// The ReLCE run behind `dir`: itself, or the relce stage listed in a pipeline's `stages.json`.
-fn relce_dir(dir: &Path) -> Result<PathBuf> {
+/// The online run behind `dir`: itself, or the online stage a pipeline's `stages.json` lists (of
+/// `method`, needed where several methods ran there).
+fn online_dir(dir: &Path, method: Option<&str>) -> Result<PathBuf> {
     let listing = dir.join("stages.json");
     if !listing.is_file() {
         return Ok(dir.to_path_buf());
     }
-    let text = std::fs::read_to_string(&listing).map_err(|e| Error::io("reading", &listing, e))?;
-    let records: Vec<crate::pipeline::StageRecord> = serde_json::from_str(&text)
-        .map_err(|e| Error::Input(format!("{}: not a stage listing ({e})", listing.display())))?;
-    records.into_iter().find(|r| r.stage == "relce" && r.status != "pending").map(|r| r.dir).ok_or_else(|| {
-        Error::Input(format!("{}: the relce stage has not finished; run `relce-gpu train` first", listing.display()))
+    let finished: Vec<crate::pipeline::StageRecord> = crate::pipeline::read_listing(&listing)?
+        .into_iter()
+        .filter(|r| r.stage == "online" && r.status != "pending")
+        .collect();
+    let methods: Vec<&str> = finished.iter().map(|r| r.method.as_str()).collect();
+    let chosen = match method {
+        Some(m) => finished.iter().find(|r| r.method == m),
+        None if finished.len() == 1 => finished.first(),
+        None if finished.is_empty() => None,
+        None => {
+            return Err(Error::Input(format!(
+                "{}: the online stages of several methods finished here ({}): pick one with --method",
+                listing.display(),
+                methods.join(", ")
+            )));
+        }
+    };
+    chosen.map(|r| r.dir.clone()).ok_or_else(|| {
+        let which = method.map_or(String::new(), |m| format!(" of method `{m}`"));
+        let done = if methods.is_empty() { "none".to_string() } else { methods.join(", ") };
+        Error::Input(format!(
+            "{}: no online stage{which} has finished (finished: {done}); run `relce-gpu train` first",
+            listing.display()
+        ))
     })
 }
 
 pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
-    let dir = relce_dir(&args.run)?;
+    let dir = online_dir(&args.run, args.method.as_deref())?;
     if args.episodes == Some(0) {
         return Err(Error::Input("--episodes must be at least 1".into()).into());
     }
@@ -87,9 +111,7 @@ pub fn run(args: EvalArgs) -> anyhow::Result<ExitCode> {
                 written.push(path);
             }
             None => {
-                let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
-                let config: crate::algo::relce::RelceConfig = crate::run::config::resolve(&src)?;
-                eprint!("{}", crate::report::score_table(&dir, &config.online.perturbation)?);
+                eprint!("{}", crate::eval::score_table(&dir)?);
             }
         }
     }

@@ -106,7 +106,11 @@ pub struct TrainArgs {
     /// The pipeline config; default: the quickstart (`configs/quickstart.toml`).
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
-    /// Run only this stage (`dataset`, `offline` or `relce`); the stages before it must have finished.
+    /// The method whose stages run (overrides `run.method`; default `relce`): ReLCE (COMBO → ReLCE),
+    /// Adaptive BC (TD3+BC → Adaptive BC) or PEX (IQL → PEX).
+    #[arg(long, value_name = "METHOD")]
+    pub method: Option<String>,
+    /// Run only this stage (`dataset`, `offline` or `online`); the stages before it must have finished.
     #[arg(long, value_name = "STAGE", value_parser = clap::builder::PossibleValuesParser::new(STAGES))]
     pub stage: Option<String>,
     #[command(flatten)]
@@ -116,7 +120,11 @@ pub struct TrainArgs {
 impl TrainArgs {
     /// The library's request for these flags.
     pub fn request(&self) -> crate::Result<TrainRequest> {
-        let overrides = self.overrides.overrides()?;
+        let mut overrides = self.overrides.overrides()?;
+        if let Some(method) = &self.method {
+            crate::pipeline::method(method)?;
+            overrides.push(Override::string("run.method", method, format!("--method {method}")));
+        }
         if let Some(file) = &self.config {
             require_algo(file, overrides.clone(), "train")?;
         }

@@ -51,7 +51,7 @@ fn write_pipeline(dir: &Path, t: &Tiny) -> PathBuf {
          \"collect.train_steps=600\", \"collect.warmup_steps=300\", \"collect.eval_interval=300\",\n\
          \"collect.eval_episodes=1\", \"collect.rollout_envs=2\", \"sac.hidden=[16, 16]\", \"sac.batch=32\",\n\
          \"run.checkpoint_interval=300\", \"run.log_interval=100\",\n]\n\n\
-         [offline]\nconfig = {offline:?}\nset = [\n\
+         [combo]\nconfig = {offline:?}\nset = [\n\
          \"dynamics.hidden=[16, 16]\", \"dynamics.weight_decays=[2.5e-5, 5e-5, 1e-4]\", \"dynamics.max_epochs=2\",\n\
          \"combo.hidden=[16, 16]\", \"combo.num_repeat_actions=2\", \"train.epochs=1\",\n\
          \"train.steps_per_epoch={offline_steps}\", \"train.rollout_freq=50\", \"train.rollout_batch=200\",\n\
@@ -84,6 +84,7 @@ fn train(pipeline: &Path, extra: &[&str]) -> Output {
 #[derive(Debug, Clone, PartialEq)]
 struct Record {
     stage: String,
+    algo: String,
     dir: PathBuf,
     hash: String,
     status: String,
@@ -102,6 +103,7 @@ fn stages(root: &Path) -> Vec<Record> {
         .iter()
         .map(|v| Record {
             stage: str_of(v, "stage"),
+            algo: str_of(v, "algo"),
             dir: PathBuf::from(str_of(v, "dir")),
             hash: str_of(v, "hash"),
             status: str_of(v, "status"),
@@ -170,11 +172,12 @@ fn entries(dir: &Path) -> Vec<String> {
     names
 }
 
-/// A stage directory is `<pipeline dir>/<stage>-<16 hex digits of its hash>`.
+/// A stage directory is `<pipeline dir>/<job>-<16 hex digits of its hash>` (the dataset's: `dataset-…`).
 fn assert_stage_dir(root: &Path, r: &Record) {
     assert_eq!(r.hash.len(), 16, "{r:?}");
     assert!(r.hash.chars().all(|c| c.is_ascii_hexdigit()), "{r:?}");
-    assert_eq!(r.dir, root.join(format!("{}-{}", r.stage, r.hash)), "{r:?}");
+    let prefix = if r.stage == "dataset" { "dataset" } else { &r.algo };
+    assert_eq!(r.dir, root.join(format!("{prefix}-{}", r.hash)), "{r:?}");
 }
 
 #[test]
@@ -186,7 +189,7 @@ fn the_tiny_quickstart_runs_every_stage_on_the_software_adapter_and_writes_every
     let err = stderr(&out);
     let root = dir.join("pipe");
     let records = stages(&root);
-    assert_eq!(statuses(&records), [("dataset", "ran"), ("offline", "ran"), ("relce", "ran")], "{err}");
+    assert_eq!(statuses(&records), [("dataset", "ran"), ("offline", "ran"), ("online", "ran")], "{err}");
     for r in &records {
         assert_stage_dir(&root, r);
         for f in ["config.toml", "stage.json", "eval.csv"] {
@@ -201,7 +204,7 @@ fn the_tiny_quickstart_runs_every_stage_on_the_software_adapter_and_writes_every
             serde_json::from_str(&std::fs::read_to_string(r.dir.join("meta.json")).unwrap()).unwrap();
         assert_eq!(meta["system"]["backend"], "wgpu", "stage {}: ran on {}", r.stage, meta["system"]);
     }
-    let (dataset, offline, relce) = (stage(&records, "dataset"), stage(&records, "offline"), stage(&records, "relce"));
+    let (dataset, offline, relce) = (stage(&records, "dataset"), stage(&records, "offline"), stage(&records, "online"));
     let hdf5 = dataset.dir.join("invertedpendulum-replay.hdf5");
     assert!(hdf5.is_file(), "the dataset stage's file: it holds {:?}", entries(&dataset.dir));
     assert_eq!(dataset.artifacts, std::slice::from_ref(&hdf5));
@@ -259,8 +262,8 @@ fn an_unchanged_pipeline_reuses_every_stage_and_a_changed_override_reruns_its_st
     let file = write_pipeline(&dir, &Tiny::default());
     assert_exit(&train(&file, &[]), 0);
     let first = stages(&root);
-    assert_eq!(statuses(&first), [("dataset", "ran"), ("offline", "ran"), ("relce", "ran")]);
-    let relce = stage(&first, "relce").dir.clone();
+    assert_eq!(statuses(&first), [("dataset", "ran"), ("offline", "ran"), ("online", "ran")]);
+    let relce = stage(&first, "online").dir.clone();
     let ckpts = entries(&relce.join("ckpt"));
     assert!(!ckpts.is_empty(), "the relce stage has checkpoints");
     let before: Vec<_> = first.iter().map(|r| snapshot(&r.dir)).collect();
@@ -270,13 +273,13 @@ fn an_unchanged_pipeline_reuses_every_stage_and_a_changed_override_reruns_its_st
     assert_exit(&out, 0);
     let err = stderr(&out);
     for r in &first {
-        let line = format!("stage {}: config unchanged, reusing {}", r.stage, r.dir.display());
+        let line = format!("stage {} ({}): config unchanged, reusing {}", r.stage, r.algo, r.dir.display());
         assert!(err.contains(&line), "no `{line}` in:\n{err}");
     }
     assert!(!err.contains(": running in") && !err.contains(": resuming in"), "{err}");
     assert!(err.contains("offline policy (COMBO)"), "the score table, also on reuse:\n{err}");
     let second = stages(&root);
-    assert_eq!(statuses(&second), [("dataset", "reused"), ("offline", "reused"), ("relce", "reused")]);
+    assert_eq!(statuses(&second), [("dataset", "reused"), ("offline", "reused"), ("online", "reused")]);
     for (a, b) in first.iter().zip(&second) {
         assert_eq!((&a.dir, &a.hash, &a.artifacts), (&b.dir, &b.hash, &b.artifacts), "stage {}", a.stage);
     }
@@ -289,11 +292,11 @@ fn an_unchanged_pipeline_reuses_every_stage_and_a_changed_override_reruns_its_st
     let file = write_pipeline(&dir, &Tiny { relce_steps: 200, ..Tiny::default() });
     assert_exit(&train(&file, &[]), 0);
     let third = stages(&root);
-    assert_eq!(statuses(&third), [("dataset", "reused"), ("offline", "reused"), ("relce", "ran")]);
+    assert_eq!(statuses(&third), [("dataset", "reused"), ("offline", "reused"), ("online", "ran")]);
     assert_eq!(stage(&third, "offline").dir, stage(&first, "offline").dir);
-    let new_relce = stage(&third, "relce");
+    let new_relce = stage(&third, "online");
     assert_stage_dir(&root, new_relce);
-    assert_ne!(new_relce.hash, stage(&first, "relce").hash);
+    assert_ne!(new_relce.hash, stage(&first, "online").hash);
     assert!(new_relce.dir.join("stage.json").is_file());
     let config = std::fs::read_to_string(new_relce.dir.join("config.toml")).unwrap();
     assert!(config.contains("total_steps = 200"), "{config}");
@@ -305,12 +308,12 @@ fn an_unchanged_pipeline_reuses_every_stage_and_a_changed_override_reruns_its_st
     let file = write_pipeline(&dir, &Tiny { relce_steps: 200, offline_steps: 40, ..Tiny::default() });
     assert_exit(&train(&file, &[]), 0);
     let fourth = stages(&root);
-    assert_eq!(statuses(&fourth), [("dataset", "reused"), ("offline", "ran"), ("relce", "ran")]);
+    assert_eq!(statuses(&fourth), [("dataset", "reused"), ("offline", "ran"), ("online", "ran")]);
     assert_eq!(stage(&fourth, "dataset").dir, stage(&first, "dataset").dir);
-    let (offline, relce) = (stage(&fourth, "offline"), stage(&fourth, "relce"));
+    let (offline, relce) = (stage(&fourth, "offline"), stage(&fourth, "online"));
     assert_ne!(offline.hash, stage(&first, "offline").hash);
     // Same ReLCE overrides as the third run, but a new offline run under it: a new hash.
-    assert!(![&first, &third].iter().any(|rs| stage(rs, "relce").hash == relce.hash), "{relce:?}");
+    assert!(![&first, &third].iter().any(|rs| stage(rs, "online").hash == relce.hash), "{relce:?}");
     let config = std::fs::read_to_string(relce.dir.join("config.toml")).unwrap();
     assert!(config.contains(&format!("{:?}", offline.dir.display().to_string())), "{config}");
     for (r, snap) in first.iter().zip(&before) {
@@ -329,19 +332,19 @@ fn stage_runs_one_stage_and_refuses_one_whose_input_stage_has_not_finished() {
     let out = train(&file, &["--stage", "dataset"]);
     assert_exit(&out, 0);
     let records = stages(&root);
-    assert_eq!(statuses(&records), [("dataset", "ran"), ("offline", "pending"), ("relce", "pending")]);
+    assert_eq!(statuses(&records), [("dataset", "ran"), ("offline", "pending"), ("online", "pending")]);
     assert!(stage(&records, "dataset").dir.join("stage.json").is_file());
-    for name in ["offline", "relce"] {
+    for name in ["offline", "online"] {
         assert!(!stage(&records, name).dir.exists(), "stage {name} should not have started");
     }
     assert!(!stderr(&out).contains("offline policy (COMBO)"), "no score table without ReLCE:\n{}", stderr(&out));
 
     let listing = snapshot(&root);
-    let out = train(&file, &["--stage", "relce"]);
+    let out = train(&file, &["--stage", "online"]);
     assert_exit(&out, 2);
     let err = stderr(&out);
     assert!(err.contains("stage `offline` has not finished") && err.contains("--stage offline"), "{err}");
-    assert_untouched(&root, &listing, "a refused --stage relce");
+    assert_untouched(&root, &listing, "a refused --stage online");
 }
 
 #[test]
@@ -358,7 +361,7 @@ fn a_dataset_file_in_the_data_dir_is_used_and_nothing_is_collected() {
     assert!(err.contains(&format!("stage dataset: using {}", found.display())), "{err}");
     let root = dir.join("pipe");
     let records = stages(&root);
-    assert_eq!(statuses(&records), [("dataset", "found"), ("offline", "ran"), ("relce", "pending")]);
+    assert_eq!(statuses(&records), [("dataset", "found"), ("offline", "ran"), ("online", "pending")]);
     assert_eq!(stage(&records, "dataset").artifacts, std::slice::from_ref(&found));
     assert!(!entries(&root).iter().any(|n| n.starts_with("dataset-")), "collect ran: {:?}", entries(&root));
     let config = std::fs::read_to_string(stage(&records, "offline").dir.join("config.toml")).unwrap();
@@ -376,12 +379,17 @@ fn bad_pipeline_files_exit_2_naming_the_file_and_key_before_any_stage_runs() {
     // A relative stage config is looked for beside the pipeline file.
     let missing = dir.join("no-such-offline.toml").display().to_string();
 
-    let cases: [(&str, String, &[&str]); 6] = [
+    let cases: [(&str, String, &[&str]); 7] = [
         ("algo", text.replace("algo = \"train\"", "algo = \"combo\""), &["run.algo", "combo"]),
+        (
+            "method",
+            text.replace("algo = \"train\"", "algo = \"train\"\nmethod = \"dreamer\""),
+            &["run.method", "dreamer", "relce"],
+        ),
         (
             "missing-config",
             text.replace(&format!("{:?}", shipped("offline/invertedpendulum-replay.toml")), "\"no-such-offline.toml\""),
-            &["offline.config", &missing],
+            &["combo.config", &missing],
         ),
         (
             "malformed-set",
@@ -415,6 +423,9 @@ fn bad_pipeline_files_exit_2_naming_the_file_and_key_before_any_stage_runs() {
     }
 }
 
+/// ReLCE's labels in the score table.
+const RELCE: relce_gpu::report::Labels = relce_gpu::report::Labels { offline: "COMBO", online: "ReLCE" };
+
 /// The score table of a hand-written `eval.csv`: the offline policy at step 0 and ReLCE at its last
 /// evaluation, by mass ratio (two values); no damping block (one value); every evaluation listed.
 #[test]
@@ -433,7 +444,7 @@ fn score_table_breaks_the_scores_down_by_mass_ratio() {
     ];
     let header = "step,episode,return,length,normalized,mass_ratio,damping_ratio,seed";
     std::fs::write(dir.join("eval.csv"), format!("{header}\n{}\n", rows.join("\n"))).unwrap();
-    let table = relce_gpu::report::score_table(&dir, "random").unwrap();
+    let table = relce_gpu::report::score_table(&dir, "random", RELCE).unwrap();
     let lines: Vec<&str> = table.lines().map(str::trim).collect();
     let after = |label: &str| lines.iter().position(|l| l.starts_with(label)).unwrap_or_else(|| panic!("{table}"));
     let words = |i: usize| lines[i].split_whitespace().collect::<Vec<_>>();
@@ -450,7 +461,7 @@ fn score_table_breaks_the_scores_down_by_mass_ratio() {
     let offsets = relce_gpu::run::log::LogOffsets { progress: 0, metrics: 0, eval: 0, events: None };
     let snapshot = relce_gpu::run::checkpoint::Snapshot::new(&()).unwrap();
     relce_gpu::run::checkpoint::write(&dir.join("best"), 5000, Some(100.0), &offsets, &snapshot, false, None).unwrap();
-    let table = relce_gpu::report::score_table(&dir, "random").unwrap();
+    let table = relce_gpu::report::score_table(&dir, "random", RELCE).unwrap();
     let lines: Vec<&str> = table.lines().map(str::trim).collect();
     let best = lines.iter().position(|l| l.starts_with("ReLCE, best evaluation")).unwrap_or_else(|| panic!("{table}"));
     assert_eq!(lines[best].split_whitespace().collect::<Vec<_>>()[3..9], ["100.0", "±", "0.0", "(step", "5000,", "3"]);
@@ -485,7 +496,7 @@ fn a_signal_in_a_stage_exits_3_and_the_same_train_command_continues_it() {
     let mut cmd = bin();
     cmd.arg("train").arg("--config").arg(&file).args(["--stage", "offline"]);
     // The offline job's first phase that checks for signals: its dataset load, else dynamics training.
-    let stop = super::stops::Job::spawn(cmd).term_on("stage offline: running");
+    let stop = super::stops::Job::spawn(cmd).term_on("stage offline (combo): running");
     assert_eq!(stop.code, Some(3), "{}", stop.stderr);
     assert!(stop.latency < std::time::Duration::from_secs(5), "stopped after {:?}", stop.latency);
     assert!(stop.stderr.contains("stage offline stopped: run the same `relce-gpu train` command"), "{}", stop.stderr);

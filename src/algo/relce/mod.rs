@@ -36,7 +36,7 @@ use crate::algo::Dims;
 use crate::algo::combo::ComboConfig;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
-use crate::algo::online::{OfflineRun, Protocol, log_evaluation};
+use crate::algo::online::{Evaluable, OfflineRun, Policy, Protocol, log_evaluation};
 use crate::algo::relce::encoder::EncoderConfig;
 use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
 use crate::algo::relce::trajectory::{Episode, TrajectoryBuffer};
@@ -475,12 +475,42 @@ impl Relce {
     /// `episodes` deterministic ReLCE episodes in the perturbed evaluation environments.
     pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
         let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
-        self.evaluate_in(Policy::Relce, &env_config, seed, episodes)
+        self.evaluate_in(Policy::Online, &env_config, seed, episodes)
     }
 
-    /// `episodes` deterministic episodes of `policy`, one per environment of `env_config` seeded
-    /// with `seed`.
-    pub fn evaluate_in(
+    /// The run in `dir` as the checkpoint `choice` names left it: its config, the agent and its
+    /// buffers on `device` (`None`: the run's own), and the checkpoint's step.
+    pub fn open_run(
+        dir: &Path,
+        device: Option<crate::compute::DeviceChoice>,
+        choice: crate::run::checkpoint::Choice,
+    ) -> Result<(RelceConfig, Relce, u64)> {
+        let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
+        let config: RelceConfig = crate::run::config::resolve(&src)?;
+        let (step, ckpt_dir) = crate::run::checkpoint::choose(dir, choice)?;
+        let device = Device::new(device.unwrap_or(config.run.device))?;
+        let job = Relce::new(&config, device, Some(&Checkpoint::load(&ckpt_dir)?))?;
+        Ok((config, job, step))
+    }
+
+    /// The environment seed of evaluations, apart from training's.
+    pub fn eval_seed(&self) -> u64 {
+        self.eval_seed
+    }
+}
+
+impl Evaluable for Relce {
+    fn task(&self) -> Task {
+        self.task
+    }
+
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// `Policy::Online` is ReLCE: the offline action for H steps, then the mix with the residual's
+    /// deterministic action.
+    fn evaluate_in(
         &mut self,
         policy: Policy,
         env_config: &EnvConfig,
@@ -514,44 +544,6 @@ impl Relce {
             }
             Ok(chosen)
         })
-    }
-
-    /// The run in `dir` as the checkpoint `choice` names left it: its config, the agent and its
-    /// buffers on `device` (`None`: the run's own), and the checkpoint's step.
-    pub fn open_run(
-        dir: &Path,
-        device: Option<crate::compute::DeviceChoice>,
-        choice: crate::run::checkpoint::Choice,
-    ) -> Result<(RelceConfig, Relce, u64)> {
-        let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
-        let config: RelceConfig = crate::run::config::resolve(&src)?;
-        let (step, ckpt_dir) = crate::run::checkpoint::choose(dir, choice)?;
-        let device = Device::new(device.unwrap_or(config.run.device))?;
-        let job = Relce::new(&config, device, Some(&Checkpoint::load(&ckpt_dir)?))?;
-        Ok((config, job, step))
-    }
-
-    /// The environment seed of evaluations, apart from training's.
-    pub fn eval_seed(&self) -> u64 {
-        self.eval_seed
-    }
-}
-
-/// Which policy acts in an evaluation.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Policy {
-    /// The frozen offline (COMBO) policy alone.
-    Offline,
-    /// ReLCE: the offline action for H steps, then the mix with the residual's deterministic action.
-    Relce,
-}
-
-impl Policy {
-    pub fn name(self) -> &'static str {
-        match self {
-            Policy::Offline => "offline",
-            Policy::Relce => "relce",
-        }
     }
 }
 

@@ -98,6 +98,16 @@ pub struct TrainConfig {
     pub combo: Stage,
     #[serde(default)]
     pub relce: Stage,
+    /// TD3+BC, Adaptive BC's offline stage.
+    #[serde(default)]
+    pub td3bc: Stage,
+    #[serde(default, rename = "adaptive-bc")]
+    pub adaptive_bc: Stage,
+    /// IQL, PEX's offline stage.
+    #[serde(default)]
+    pub iql: Stage,
+    #[serde(default)]
+    pub pex: Stage,
 }
 
 impl TrainConfig {
@@ -106,6 +116,10 @@ impl TrainConfig {
         match algo {
             "combo" => &self.combo,
             "relce" => &self.relce,
+            "td3bc" => &self.td3bc,
+            "adaptive-bc" => &self.adaptive_bc,
+            "iql" => &self.iql,
+            "pex" => &self.pex,
             _ => unreachable!("every job of METHODS has a section"),
         }
     }

@@ -48,6 +48,10 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Fine-tune online with ReLCE (context encoder + residual SAC) from a trained COMBO run.
     Relce(run::RunArgs),
+    /// Pre-train TD3+BC (REDQ critic ensemble) on an offline dataset.
+    Td3bc(run::RunArgs),
+    /// Fine-tune a TD3+BC run online with Adaptive BC (α set by a PD rule per episode).
+    AdaptiveBc(run::RunArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -113,6 +117,14 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Eval(args) => eval::run(args),
         Command::Relce(args) => {
             crate::algo::relce::run(&args.request("relce")?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Td3bc(args) => {
+            crate::algo::adaptive_bc::offline::run(&args.request("td3bc")?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::AdaptiveBc(args) => {
+            crate::algo::adaptive_bc::online::run(&args.request("adaptive-bc")?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Config(cmd) => config::run(&cmd),

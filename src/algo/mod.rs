@@ -1,5 +1,5 @@
 //! Algorithms built on `nn` and `compute`: one folder per method, its update and its job readable top
-//! to bottom there (`sac/`, `combo/`, `relce/`), and beside them what the methods share: replay
+//! to bottom there (`sac/`, `combo/`, `relce/`, `adaptive_bc/`: TD3+BC and Adaptive BC), and beside them what the methods share: replay
 //! buffers (`replay`), evaluation episodes (`evaluation`), the online protocol of the offline-to-online
 //! methods (`online`), device-state checkpointing (`state`) and dataset collection (`collect`).
 //!
@@ -8,6 +8,7 @@
 //! rules (`run::Validate`) once, and leaves the task's [`Dims`] to the job, which fills them in
 //! when it builds the component.
 
+pub mod adaptive_bc;
 pub mod collect;
 pub mod combo;
 pub mod evaluation;

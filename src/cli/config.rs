@@ -17,6 +17,8 @@ pub const ALGO_CONFIGS: &[AlgoEntry] = &[
     AlgoEntry::of::<crate::algo::collect::CollectConfig>("collect"),
     AlgoEntry::of::<crate::algo::combo::offline::OfflineConfig>("combo"),
     AlgoEntry::of::<crate::algo::relce::RelceConfig>("relce"),
+    AlgoEntry::of::<crate::algo::adaptive_bc::offline::Td3BcRunConfig>("td3bc"),
+    AlgoEntry::of::<crate::algo::adaptive_bc::online::AdaptiveBcConfig>("adaptive-bc"),
 ];
 
 #[derive(Debug, Subcommand)]

@@ -65,3 +65,7 @@ pub const Q_MEAN: Metric = m("values/q_mean", "mean Q value over the batch");
 pub const TOY_LOSS: Metric = m("losses/toy", "toy job: squared distance of the weights to the target");
 /// Score of the toy job's evaluation.
 pub const TOY_SCORE: Metric = m("charts/toy_score", "toy job: evaluation score");
+/// TD3+BC / Adaptive BC: the behaviour-cloning term of the actor loss, mean (π(s) − a)².
+pub const BC_MSE: Metric = m("losses/bc", "behaviour-cloning MSE between policy and dataset actions");
+/// Adaptive BC: the behaviour-cloning weight α after the latest training episode.
+pub const BC_ALPHA: Metric = m("values/bc_alpha", "behaviour-cloning weight α of TD3+BC / Adaptive BC");

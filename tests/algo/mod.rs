@@ -2,6 +2,7 @@
 //! COMBO's gradient step; the ReLCE trajectory buffer, context encoder, residual agent and online job;
 //! the `train` pipeline of all three jobs; stop signals in every phase of the jobs.
 
+mod adaptive_bc;
 mod combo;
 mod dynamics;
 mod encoder;

@@ -124,9 +124,7 @@ impl RunConfig for OfflineConfig {
         &mut self.run
     }
     fn validate(&self, v: &mut Validator<'_>) {
-        let env_ok = self.dataset.env.parse::<Task>().is_ok();
-        v.rule("dataset.env", env_ok, "expected hopper, walker2d, halfcheetah or invertedpendulum");
-        v.rule("dataset.files", !self.dataset.files.is_empty(), "expected at least one file name");
+        self.dataset.validate(v);
         v.section("dynamics", &self.dynamics);
         v.section("combo", &self.combo);
         v.section("train", &self.train);
@@ -136,18 +134,37 @@ impl RunConfig for OfflineConfig {
 impl OfflineConfig {
     /// The environment of the dataset.
     pub fn task(&self) -> Task {
-        self.dataset.env.parse().expect("validated")
+        self.dataset.task()
     }
 
     /// The dataset file: the first candidate that exists.
     pub fn dataset_path(&self) -> Result<PathBuf> {
-        let candidates: Vec<PathBuf> = self.dataset.files.iter().map(|f| self.run.data_dir.join(f)).collect();
+        self.dataset.path(&self.run.data_dir)
+    }
+}
+
+impl DatasetSection {
+    /// The environment (validated by [`DatasetSection::validate`]).
+    pub fn task(&self) -> Task {
+        self.env.parse().expect("validated")
+    }
+
+    /// The rules of `[dataset]`, for every offline job's config.
+    pub fn validate(&self, v: &mut Validator<'_>) {
+        let env_ok = self.env.parse::<Task>().is_ok();
+        v.rule("dataset.env", env_ok, "expected hopper, walker2d, halfcheetah or invertedpendulum");
+        v.rule("dataset.files", !self.files.is_empty(), "expected at least one file name");
+    }
+
+    /// The dataset file: the first candidate under `data_dir` that exists.
+    pub fn path(&self, data_dir: &std::path::Path) -> Result<PathBuf> {
+        let candidates: Vec<PathBuf> = self.files.iter().map(|f| data_dir.join(f)).collect();
         candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| {
             let list: Vec<String> = candidates.iter().map(|p| format!("`{}`", p.display())).collect();
             Error::Input(format!(
                 "dataset.files: none of {} exists; generate ours with `relce-gpu collect --config configs/collect/{}.toml`, or put D4RL's file there",
                 list.join(", "),
-                self.dataset.env
+                self.env
             ))
         })
     }
@@ -230,7 +247,7 @@ impl Offline {
 }
 
 /// The dataset's transitions in replay-buffer form; time-outs bootstrap (only `terminals` end).
-fn dataset_transitions(ds: &Dataset) -> Transitions {
+pub fn dataset_transitions(ds: &Dataset) -> Transitions {
     Transitions {
         obs: ds.observations.data.clone(),
         action: ds.actions.data.clone(),

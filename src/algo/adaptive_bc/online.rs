@@ -1,0 +1,424 @@
+//! The Adaptive BC online job (`relce-gpu adaptive-bc --config …`, SPEC §8.1): a TD3+BC run's agent
+//! fine-tuned in the shared online protocol (`algo::online`) with α set by the PD rule per episode.
+//!
+//! 1. From the offline run's newest checkpoint: actor, critics, both targets, their Adam moments and
+//!    steps, the update counter and pick stream (the official code keeps training the same agent
+//!    object, optimisers included). A frozen copy of the actor is the `Policy::Offline` of evaluations.
+//! 2. The online ring buffer (`adaptive_bc.buffer_capacity`) starts with max(`seed_fraction` of the
+//!    dataset, `seed_min`) transitions drawn uniformly with replacement from the offline dataset.
+//! 3. Step 0: `eval_episodes` deterministic episodes of the pre-trained policy in the perturbed
+//!    evaluation environments; its first episode's normalised score / 100 initialises R̄ of the PD
+//!    rule, α starts at `adaptive_bc.initial_alpha`.
+//! 4. Every environment step: a = clip(π(s) + N(0, σ²), ±1) (host stream `adaptive_bc.explore`), the
+//!    transition pushed into the ring (terminated only where the task ended), then `utd` updates of
+//!    the agent (actor every `policy_freq`-th as offline). After each training episode the PD rule
+//!    sets α (logged as `values/bc_alpha`).
+//! 5. Evaluations every `eval_every` steps and at the last; `best/` kept; checkpoints at episode ends
+//!    (networks, moments, counters, streams, the PD state, the ring); a resume continues exactly.
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use super::offline::Td3BcRunConfig;
+use super::{PdAlpha, Td3Bc, Td3BcState, act_with};
+use crate::algo::combo::offline::dataset_transitions;
+use crate::algo::evaluation::run_episodes;
+use crate::algo::online::{OfflineRun, Policy, Protocol, Stepper, eval_seed, log_evaluation};
+use crate::algo::relce::OfflineSection;
+use crate::algo::replay::{ReplayBuffer, Transitions};
+use crate::compute::rng::HostStream;
+use crate::compute::{Device, Program, Tensor};
+use crate::data::Dataset;
+use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
+use crate::error::Result;
+use crate::nn::{Activations, Mlp};
+use crate::run::names::{
+    BC_ALPHA, BC_MSE, EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN,
+    LOSS_ACTOR, LOSS_CRITIC, NORMALIZED_RETURN, Q_MEAN,
+};
+use crate::run::signal;
+use crate::run::{
+    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate,
+    Validator,
+};
+
+/// The job's config: `[run]`, `[offline]`, `[online]`, `[adaptive_bc]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AdaptiveBcConfig {
+    pub run: RunSection,
+    /// The TD3+BC run (`relce-gpu td3bc`) whose agent is fine-tuned.
+    pub offline: OfflineSection,
+    #[serde(default)]
+    pub online: Protocol,
+    #[serde(default)]
+    pub adaptive_bc: AdaptiveBcSection,
+}
+
+/// `[adaptive_bc]`: the method's own keys (SPEC §8.1; Zhao et al. 2022's code).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdaptiveBcSection {
+    /// Agent updates per environment step (count, 1..=100; 10).
+    pub utd: usize,
+    /// σ of the Gaussian exploration noise on π(s) (≥ 0; 0.1).
+    pub exploration_noise: f32,
+    /// Transitions the online ring holds (transitions, ≥ 1; 250 000).
+    pub buffer_capacity: usize,
+    /// Share of the dataset seeding the ring (in [0, 1]; 0.05).
+    pub seed_fraction: f64,
+    /// Fewest seeding transitions (transitions, ≥ 0; 50 000).
+    pub seed_min: usize,
+    /// PD gains Kp, Kd (≥ 0; 3e-5, 1e-4) and the target normalised return R* (a fraction; 1.05).
+    pub kp: f64,
+    pub kd: f64,
+    pub target_return: f64,
+    /// α at the start (in [0, alpha_max]; 0.4) and its upper clip (≥ 0; 0.4).
+    pub initial_alpha: f64,
+    pub alpha_max: f64,
+}
+
+impl Default for AdaptiveBcSection {
+    fn default() -> Self {
+        AdaptiveBcSection {
+            utd: 10,
+            exploration_noise: 0.1,
+            buffer_capacity: 250_000,
+            seed_fraction: 0.05,
+            seed_min: 50_000,
+            kp: 3e-5,
+            kd: 1e-4,
+            target_return: 1.05,
+            initial_alpha: 0.4,
+            alpha_max: 0.4,
+        }
+    }
+}
+
+impl Validate for AdaptiveBcSection {
+    fn rules(&self, v: &mut Section<'_, '_>) {
+        v.in_range("utd", self.utd, 1, 100);
+        let noise_ok = self.exploration_noise.is_finite() && self.exploration_noise >= 0.0;
+        v.rule("exploration_noise", noise_ok, "expected a finite value ≥ 0");
+        v.rule("buffer_capacity", self.buffer_capacity >= 1, "expected ≥ 1 transition");
+        v.in_range("seed_fraction", self.seed_fraction, 0.0, 1.0);
+        for (key, x) in [("kp", self.kp), ("kd", self.kd), ("alpha_max", self.alpha_max)] {
+            v.rule(key, x.is_finite() && x >= 0.0, "expected a finite value ≥ 0");
+        }
+        v.rule("target_return", self.target_return.is_finite(), "expected a finite fraction of the expert score");
+        let alpha_ok = (0.0..=self.alpha_max).contains(&self.initial_alpha);
+        v.rule("initial_alpha", alpha_ok, "expected a value in [0, adaptive_bc.alpha_max]");
+    }
+}
+
+impl AdaptiveBcSection {
+    /// Seeding transitions for a dataset of `len`: max(⌈fraction·len⌉, seed_min).
+    pub fn seed_count(&self, len: usize) -> usize {
+        ((self.seed_fraction * len as f64).ceil() as usize).max(self.seed_min)
+    }
+}
+
+impl RunConfig for AdaptiveBcConfig {
+    fn run(&self) -> &RunSection {
+        &self.run
+    }
+    fn run_mut(&mut self) -> &mut RunSection {
+        &mut self.run
+    }
+    fn validate(&self, v: &mut Validator<'_>) {
+        v.rule("offline.run_dir", !self.offline.run_dir.as_os_str().is_empty(), "expected the TD3+BC run's directory");
+        v.section("online", &self.online);
+        v.section("adaptive_bc", &self.adaptive_bc);
+    }
+}
+
+/// `count` transitions drawn uniformly with replacement from `data` (stream `stream`).
+pub fn draw_with_replacement(data: &Transitions, count: usize, stream: &mut HostStream) -> Transitions {
+    let (o, a) = (data.obs.len() / data.len(), data.action.len() / data.len());
+    let mut out = Transitions::default();
+    for _ in 0..count {
+        let i = stream.choose_index(data.len());
+        out.obs.extend_from_slice(&data.obs[i * o..(i + 1) * o]);
+        out.action.extend_from_slice(&data.action[i * a..(i + 1) * a]);
+        out.reward.push(data.reward[i]);
+        out.next_obs.extend_from_slice(&data.next_obs[i * o..(i + 1) * o]);
+        out.terminated.push(data.terminated[i]);
+    }
+    out
+}
+
+/// The job: agent, ring buffer, PD state, training environment and streams.
+pub struct AdaptiveBc {
+    pub device: Device,
+    pub task: Task,
+    pub agent: Td3Bc,
+    pub buffer: ReplayBuffer,
+    /// The pre-trained actor, frozen (evaluations of `Policy::Offline`).
+    pub offline_actor: Mlp,
+    offline_acting: Vec<(usize, Tensor, Activations, Program)>,
+    pub pd: PdAlpha,
+    pub explore: HostStream,
+    pub stepper: Stepper,
+    episodes: u64,
+    noise: f32,
+    env_config: EnvConfig,
+    eval_seed: u64,
+}
+
+/// The JSON part of a checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct AdaptiveBcState {
+    agent: Td3BcState,
+    pd: PdAlpha,
+    explore: HostStream,
+    env_rng: EnvRngState,
+    episodes: u64,
+    ring: (usize, usize),
+}
+
+const RING: &str = "online_buffer";
+
+impl Checkpointable for AdaptiveBc {
+    fn snapshot(&mut self, with_buffers: bool) -> Result<Snapshot> {
+        let state = AdaptiveBcState {
+            agent: self.agent.state(&mut self.device)?,
+            pd: self.pd.clone(),
+            explore: self.explore.clone(),
+            env_rng: self.stepper.env_rng.clone(),
+            episodes: self.episodes,
+            ring: self.buffer.ring(),
+        };
+        let mut s = Snapshot::new(&state)?;
+        self.agent.save(&mut self.device, &mut s)?;
+        if with_buffers {
+            self.buffer.save(&mut self.device, &mut s, RING)?;
+        }
+        Ok(s)
+    }
+}
+
+impl AdaptiveBc {
+    /// The agent as the offline run left it with a freshly seeded ring, or as `ckpt` left them.
+    pub fn new(config: &AdaptiveBcConfig, mut device: Device, ckpt: Option<&Checkpoint>) -> Result<AdaptiveBc> {
+        let seed = config.run.seed;
+        let ab = &config.adaptive_bc;
+        let OfflineRun { config: offline, checkpoint } =
+            OfflineRun::<Td3BcRunConfig>::open(&config.offline.run_dir, "td3bc")?;
+        let task = offline.task();
+        let env_config = config.online.env_config(task)?;
+        let stepper = Stepper::new(Env::new(task, &env_config, seed, 0)?);
+        let mut buffer = ReplayBuffer::new(&mut device, RING, ab.buffer_capacity, task.obs_dim(), task.act_dim())?;
+        let mut agent = Td3Bc::new(&mut device, offline.agent_config(), &buffer, seed)?;
+        let offline_ckpt = Checkpoint::load(&checkpoint)?;
+        agent.restore(&mut device, &offline_ckpt, &offline_ckpt.state()?)?;
+        let offline_actor = agent.nets.actor.frozen_copy(&mut device, "offline_actor")?;
+        let pd = PdAlpha {
+            alpha: ab.initial_alpha,
+            last_return: 0.0,
+            kp: ab.kp,
+            kd: ab.kd,
+            target_return: ab.target_return,
+            alpha_max: ab.alpha_max,
+        };
+        let (mut explore, mut env_rng, mut episodes, mut pd) =
+            (HostStream::new(seed, "adaptive_bc.explore"), stepper.env_rng.clone(), 0, pd);
+        match ckpt {
+            Some(c) => {
+                let state: AdaptiveBcState = c.state()?;
+                agent.restore(&mut device, c, &state.agent)?;
+                if c.has_buffers() {
+                    buffer.restore(&mut device, c, RING, state.ring)?;
+                }
+                (pd, explore, env_rng, episodes) = (state.pd, state.explore, state.env_rng, state.episodes);
+            }
+            None => {
+                let dataset = Dataset::load(&offline.dataset_path()?, Some(task))?;
+                let data = dataset_transitions(&dataset);
+                let mut draws = HostStream::new(seed, "adaptive_bc.seed_rows");
+                buffer.push(&mut device, &draw_with_replacement(&data, ab.seed_count(data.len()), &mut draws))?;
+            }
+        }
+        agent.set_alpha(&mut device, pd.alpha as f32)?;
+        let mut stepper = stepper;
+        stepper.env_rng = env_rng;
+        Ok(AdaptiveBc {
+            device,
+            task,
+            agent,
+            buffer,
+            offline_actor,
+            offline_acting: Vec::new(),
+            pd,
+            explore,
+            stepper,
+            episodes,
+            noise: ab.exploration_noise,
+            env_config,
+            eval_seed: eval_seed(seed),
+        })
+    }
+
+    /// `episodes` deterministic episodes of `policy`, one per environment of `env_config` seeded `seed`.
+    pub fn evaluate_in(
+        &mut self,
+        policy: Policy,
+        env_config: &EnvConfig,
+        seed: u64,
+        episodes: usize,
+    ) -> Result<Vec<EpisodeSummary>> {
+        let task = self.task;
+        match policy {
+            Policy::Offline => {
+                let (actor, programs) = (&self.offline_actor, &mut self.offline_acting);
+                run_episodes(&mut self.device, task, env_config, seed, episodes, |d, o, _| {
+                    act_with(d, actor, programs, o)
+                })
+            }
+            Policy::Online => {
+                let agent = &mut self.agent;
+                run_episodes(&mut self.device, task, env_config, seed, episodes, |d, o, _| agent.act(d, o))
+            }
+        }
+    }
+
+    /// The run in `dir` as the checkpoint `choice` names left it, on `device` (`None`: the run's own).
+    pub fn open_run(
+        dir: &Path,
+        device: Option<crate::compute::DeviceChoice>,
+        choice: crate::run::checkpoint::Choice,
+    ) -> Result<(AdaptiveBcConfig, AdaptiveBc, u64)> {
+        let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
+        let config: AdaptiveBcConfig = crate::run::config::resolve(&src)?;
+        let (step, ckpt_dir) = crate::run::checkpoint::choose(dir, choice)?;
+        let device = Device::new(device.unwrap_or(config.run.device))?;
+        let job = AdaptiveBc::new(&config, device, Some(&Checkpoint::load(&ckpt_dir)?))?;
+        Ok((config, job, step))
+    }
+
+    /// One training step: explore, store the transition, `utd` updates.
+    fn step(&mut self, utd: usize) -> Result<crate::env::StepInfo> {
+        let mut action = self.agent.act(&mut self.device, self.stepper.obs())?;
+        for a in &mut action {
+            *a = (*a + self.noise * self.explore.normal()).clamp(-1.0, 1.0);
+        }
+        let info = self.stepper.step(&action)?;
+        let e = &self.stepper.episode;
+        let (o, a, last) = (self.task.obs_dim(), self.task.act_dim(), e.len() - 1);
+        let transition = Transitions {
+            obs: e.obs[last * o..].to_vec(),
+            action: e.action[last * a..].to_vec(),
+            reward: vec![e.reward[last]],
+            next_obs: e.next_obs[last * o..].to_vec(),
+            terminated: vec![e.terminated[last]],
+        };
+        self.buffer.push(&mut self.device, &transition)?;
+        for _ in 0..utd {
+            self.agent.update(&mut self.device)?;
+        }
+        Ok(info)
+    }
+}
+
+/// Runs the Adaptive BC job to completion (or until a signal or divergence stops it).
+pub fn run(args: &RunRequest) -> Result<()> {
+    let metrics = [
+        LOSS_CRITIC,
+        LOSS_ACTOR,
+        BC_MSE,
+        Q_MEAN,
+        BC_ALPHA,
+        EPISODIC_RETURN,
+        EPISODE_LENGTH,
+        EPISODE_MASS_RATIO,
+        EPISODE_DAMPING_RATIO,
+        EVAL_RETURN,
+        NORMALIZED_RETURN,
+    ];
+    let (mut run, ckpt) = Run::<AdaptiveBcConfig>::open(args, SystemInfo::default(), &metrics)?;
+    let (step, mut job) = body(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
+    run.finish(step, &mut job)?;
+    Ok(())
+}
+
+/// The job in an open run (as `relce::body`): checkpoints at episode ends, a signal mid-episode or in
+/// an evaluation stops at the next environment step with `Error::Stopped`.
+fn body(run: &mut Run<AdaptiveBcConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, AdaptiveBc)> {
+    let config = run.config().clone();
+    let device = crate::algo::open_device(run)?;
+    let mut job = AdaptiveBc::new(&config, device, ckpt)?;
+    let task = job.task;
+    let o = &config.online;
+    let utd = config.adaptive_bc.utd;
+    let (env_config, eval_seed) = (job.env_config.clone(), job.eval_seed);
+    run.begin(o.total_steps);
+    let mut step = run.start_step();
+    if step == 0 {
+        let episodes = job.evaluate_in(Policy::Offline, &env_config, eval_seed, o.eval_episodes)?;
+        let values = log_evaluation(run, 0, &episodes, eval_seed)?;
+        job.pd.last_return = episodes[0].normalized_score / 100.0;
+        run.log(0, &[values[0], values[1], (BC_ALPHA, job.pd.alpha)])?;
+        run.println(&format!(
+            "pre-trained policy under `{}`: normalised score {:.1}; R̄ starts at {:.3}",
+            o.perturbation, values[1].1, job.pd.last_return
+        ));
+    }
+    let mut values = Vec::new();
+    while step < o.total_steps {
+        job.stepper.reset();
+        let ended = loop {
+            signal::check(|| format!("training episode {} (step {})", job.episodes + 1, step + 1))?;
+            let info = job.step(utd)?;
+            step += 1;
+            values.clear();
+            if run.is_log_step(step) {
+                let m = job.agent.metrics(&mut job.device)?;
+                values.extend([
+                    (LOSS_CRITIC, f64::from(m.critic_loss)),
+                    (LOSS_ACTOR, f64::from(m.actor_loss)),
+                    (BC_MSE, f64::from(m.bc_mse)),
+                    (Q_MEAN, f64::from(m.q)),
+                ]);
+            }
+            let evaluates = o.evaluates(step);
+            if evaluates {
+                let episodes = job.evaluate_in(Policy::Online, &env_config, eval_seed, o.eval_episodes)?;
+                values.extend(log_evaluation(run, step, &episodes, eval_seed)?);
+            }
+            let episode_ends = info.terminated || info.truncated;
+            if episode_ends {
+                let summary = job.stepper.env.episode_summary();
+                let alpha =
+                    job.pd.episode(u64::from(summary.length), task.normalized_score(summary.episode_return) / 100.0);
+                job.agent.set_alpha(&mut job.device, alpha as f32)?;
+                values.extend([
+                    (EPISODIC_RETURN, summary.episode_return),
+                    (EPISODE_LENGTH, f64::from(summary.length)),
+                    (EPISODE_MASS_RATIO, summary.perturbation.mass),
+                    (EPISODE_DAMPING_RATIO, summary.perturbation.damping),
+                    (BC_ALPHA, alpha),
+                ]);
+            }
+            if !values.is_empty() {
+                run.log(step, &values)?;
+            }
+            if evaluates {
+                run.keep_best(step, &mut job)?;
+            }
+            run.advance(step);
+            if episode_ends {
+                break true;
+            }
+            if step >= o.total_steps {
+                break false;
+            }
+        };
+        if !ended {
+            break;
+        }
+        job.stepper.finish();
+        job.episodes += 1;
+        run.end_step(step, &mut job)?;
+    }
+    Ok((step, job))
+}

@@ -265,3 +265,96 @@ pub fn dynamics_rollout(
     let seconds = start.elapsed().as_secs_f64();
     Ok(dynamics_record(device, "dynamics-rollout", &config, rows, stats.rows_per_step.len(), seconds))
 }
+
+/// One measured `bench adaptive-bc-step`.
+#[derive(Clone, Debug, Serialize)]
+pub struct AdaptiveBcStepRecord {
+    pub bench: String,
+    pub backend: String,
+    pub adapter: String,
+    pub task: String,
+    pub batch: usize,
+    pub ensemble: usize,
+    pub hidden: Vec<usize>,
+    /// Agent updates per environment step (Adaptive BC: 10), every `policy_freq`-th with the actor.
+    pub utd: usize,
+    pub env_steps: usize,
+    pub env_steps_per_s: f64,
+    pub updates_per_s: f64,
+    /// Matrix-product GFLOP of one environment step (2 per multiply-add; forward, backward, acting).
+    pub gflop_per_env_step: f64,
+    /// What the products achieved: GFLOP per step × steps/s.
+    pub product_gflops: f64,
+}
+
+/// 2·rows·members·Σ in·out over `sizes`' layers from layer `from` on: one pass of products.
+fn mlp_flops(rows: usize, members: usize, sizes: &[usize], from: usize) -> f64 {
+    let macs: usize = sizes.windows(2).skip(from).map(|w| w[0] * w[1]).sum();
+    2.0 * (rows * members * macs) as f64
+}
+
+/// Matrix-product FLOP of one Adaptive BC environment step at `config`'s shapes with `utd` updates.
+pub fn adaptive_bc_flops(config: &crate::algo::adaptive_bc::Td3BcConfig, utd: usize) -> f64 {
+    let (b, e, o, a) = (config.batch, config.ensemble, config.obs_dim, config.act_dim);
+    let hidden = config.hidden.iter().copied();
+    let actor: Vec<usize> = std::iter::once(o).chain(hidden.clone()).chain([a]).collect();
+    let critic: Vec<usize> = std::iter::once(o + a).chain(hidden).chain([1]).collect();
+    // Target actor, the pair, the ensemble forward, its weight and input (from layer 1) gradients.
+    let critic_update = mlp_flops(b, 1, &actor, 0)
+        + mlp_flops(b, 2, &critic, 0)
+        + 2.0 * mlp_flops(b, e, &critic, 0)
+        + mlp_flops(b, e, &critic, 1);
+    // Actor forward, the ensemble at π(s) with its input gradient, the actor's weight and input gradients.
+    let actor_step = 2.0 * mlp_flops(b, 1, &actor, 0) + 2.0 * mlp_flops(b, e, &critic, 0) + mlp_flops(b, 1, &actor, 1);
+    let actor_steps = (utd as u64 / config.policy_freq) as f64;
+    utd as f64 * critic_update + actor_steps * actor_step + mlp_flops(1, 1, &actor, 0)
+}
+
+/// Adaptive BC environment steps per second in `task` (training perturbations): the acting program
+/// (π(s), one readback) with host exploration noise, one environment step, the transition pushed into
+/// a 250k ring seeded with 50k random transitions, then `utd` REDQ updates (each one program).
+pub fn adaptive_bc_step(
+    device: &mut Device,
+    task: Task,
+    config: crate::algo::adaptive_bc::Td3BcConfig,
+    utd: usize,
+    budget: Duration,
+) -> Result<AdaptiveBcStepRecord> {
+    use crate::algo::adaptive_bc::{Td3Bc, online::explore_step};
+    let (obs, act) = (task.obs_dim(), task.act_dim());
+    let config = config.with_dims(crate::algo::Dims::of(task));
+    let mut buffer = ReplayBuffer::new(device, "bench.ring", 250_000, obs, act)?;
+    let mut stream = HostStream::new(0, "bench.transitions");
+    buffer.push(device, &random_transitions(&mut stream, 50_000, (obs, act), 1000))?;
+    let mut agent = Td3Bc::new(device, config.clone(), &buffer, 0)?;
+    let env_config = EnvConfig { perturbation: PerturbationSpec::training(task), ..EnvConfig::default() };
+    let mut stepper = crate::algo::online::Stepper::new(Env::new(task, &env_config, 0, 0)?);
+    stepper.reset();
+    let mut explore = HostStream::new(0, "bench.explore");
+    let (steps, seconds) = time_steps(device, budget, |device| {
+        let info = explore_step(device, &mut agent, &mut buffer, &mut stepper, (&mut explore, 0.1), utd)?;
+        if info.terminated || info.truncated {
+            stepper.finish();
+            stepper.reset();
+        }
+        Ok(())
+    })?;
+    let info = device.info();
+    let gflop = adaptive_bc_flops(&config, utd) / 1e9;
+    let env_steps_per_s = steps as f64 / seconds;
+    Ok(AdaptiveBcStepRecord {
+        bench: "adaptive-bc-step".into(),
+        backend: info.backend,
+        adapter: info.adapter,
+        task: task.name().into(),
+        batch: config.batch,
+        ensemble: config.ensemble,
+        hidden: config.hidden.clone(),
+        utd,
+        env_steps: steps,
+        env_steps_per_s,
+        updates_per_s: env_steps_per_s * utd as f64,
+        gflop_per_env_step: gflop,
+        product_gflops: gflop * env_steps_per_s,
+    })
+}

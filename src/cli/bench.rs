@@ -23,6 +23,9 @@ pub enum BenchCommand {
     /// Whole ReLCE online steps per second: the acting program, one environment step, one encoder
     /// update and one residual SAC update (one program), at the task's shapes and SPEC's sizes.
     RelceStep(RelceStepArgs),
+    /// Whole Adaptive BC online steps per second: acting, one environment step, 10 REDQ critic
+    /// updates (5 with the delayed actor step), hopper shapes by default.
+    AdaptiveBcStep(AdaptiveBcStepArgs),
     /// Environment steps/s, single and vectorised, next to a bare `mj_step` loop.
     Env(super::env::BenchEnvArgs),
 }
@@ -58,6 +61,26 @@ pub struct SacUpdateArgs {
 
 #[derive(Debug, Args)]
 pub struct RelceStepArgs {
+    /// Where the updates run.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    device: DeviceChoice,
+    /// The environment: hopper, walker2d, halfcheetah or invertedpendulum.
+    #[arg(long, default_value = "hopper")]
+    task: String,
+    /// Also time every kernel (cpu: the clock; wgpu: timestamp queries) and print where the time
+    /// goes, largest first.
+    #[arg(long)]
+    profile: bool,
+    /// Print one JSON record instead of a line of text.
+    #[arg(long)]
+    json: bool,
+    /// Seconds of timed steps.
+    #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+}
+
+#[derive(Debug, Args)]
+pub struct AdaptiveBcStepArgs {
     /// Where the updates run.
     #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
     device: DeviceChoice,
@@ -139,6 +162,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::SacUpdate(args) => sac_update(args),
         BenchCommand::ComboUpdate(args) => combo_update(args),
         BenchCommand::RelceStep(args) => relce_step(args),
+        BenchCommand::AdaptiveBcStep(args) => adaptive_bc_step(args),
         BenchCommand::Env(args) => super::env::run_bench(args),
     }
 }
@@ -272,6 +296,36 @@ fn relce_step(args: RelceStepArgs) -> anyhow::Result<ExitCode> {
     let mut device = open_device(args.device, args.profile)?;
     let record = crate::bench::relce_step(&mut device, task, budget)?;
     print_record(&record, args.json, "step")?;
+    if args.profile {
+        print_profile(&device, args.json)?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn adaptive_bc_step(args: AdaptiveBcStepArgs) -> anyhow::Result<ExitCode> {
+    let budget = positive_seconds(args.seconds)?;
+    let task: crate::env::Task = args.task.parse()?;
+    let mut device = open_device(args.device, args.profile)?;
+    let config = crate::algo::adaptive_bc::Td3BcConfig::default();
+    let r = crate::bench::steps::adaptive_bc_step(&mut device, task, config, 10, budget)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        println!(
+            "{} {} batch {} E {} hidden {:?} UTD {}: {:.2} env steps/s, {:.1} updates/s, {:.3} GFLOP/env step, products at {:.1} GFLOP/s ({} steps)",
+            r.bench,
+            r.task,
+            r.batch,
+            r.ensemble,
+            r.hidden,
+            r.utd,
+            r.env_steps_per_s,
+            r.updates_per_s,
+            r.gflop_per_env_step,
+            r.product_gflops,
+            r.env_steps
+        );
+    }
     if args.profile {
         print_profile(&device, args.json)?;
     }

@@ -298,26 +298,40 @@ impl AdaptiveBc {
 
     /// One training step: explore, store the transition, `utd` updates.
     fn step(&mut self, utd: usize) -> Result<crate::env::StepInfo> {
-        let mut action = self.agent.act(&mut self.device, self.stepper.obs())?;
-        for a in &mut action {
-            *a = (*a + self.noise * self.explore.normal()).clamp(-1.0, 1.0);
-        }
-        let info = self.stepper.step(&action)?;
-        let e = &self.stepper.episode;
-        let (o, a, last) = (self.task.obs_dim(), self.task.act_dim(), e.len() - 1);
-        let transition = Transitions {
-            obs: e.obs[last * o..].to_vec(),
-            action: e.action[last * a..].to_vec(),
-            reward: vec![e.reward[last]],
-            next_obs: e.next_obs[last * o..].to_vec(),
-            terminated: vec![e.terminated[last]],
-        };
-        self.buffer.push(&mut self.device, &transition)?;
-        for _ in 0..utd {
-            self.agent.update(&mut self.device)?;
-        }
-        Ok(info)
+        let exploration = (&mut self.explore, self.noise);
+        explore_step(&mut self.device, &mut self.agent, &mut self.buffer, &mut self.stepper, exploration, utd)
     }
+}
+
+/// One environment step of Adaptive BC (shared with `bench adaptive-bc-step`): a = clip(π(s) + σ·ε,
+/// ±1) with ε from `explore`, the transition pushed into `buffer`, then `utd` updates of `agent`.
+pub fn explore_step(
+    device: &mut Device,
+    agent: &mut Td3Bc,
+    buffer: &mut ReplayBuffer,
+    stepper: &mut Stepper,
+    (explore, sigma): (&mut HostStream, f32),
+    utd: usize,
+) -> Result<crate::env::StepInfo> {
+    let mut action = agent.act(device, stepper.obs())?;
+    for a in &mut action {
+        *a = (*a + sigma * explore.normal()).clamp(-1.0, 1.0);
+    }
+    let info = stepper.step(&action)?;
+    let e = &stepper.episode;
+    let (o, a, last) = (e.obs.len() / e.len(), action.len(), e.len() - 1);
+    let transition = Transitions {
+        obs: e.obs[last * o..].to_vec(),
+        action: e.action[last * a..].to_vec(),
+        reward: vec![e.reward[last]],
+        next_obs: e.next_obs[last * o..].to_vec(),
+        terminated: vec![e.terminated[last]],
+    };
+    buffer.push(device, &transition)?;
+    for _ in 0..utd {
+        agent.update(device)?;
+    }
+    Ok(info)
 }
 
 /// Runs the Adaptive BC job to completion (or until a signal or divergence stops it).

@@ -53,13 +53,13 @@ pub struct Td3BcConfig {
     /// Adam learning rates (in (0, 1]; 3e-4).
     pub actor_lr: f32,
     pub critic_lr: f32,
-    /// σ of the target policy smoothing noise (≥ 0; 0.2).
+    /// σ of the target policy smoothing noise (in [0, 10]; 0.2).
     pub policy_noise: f32,
-    /// The noise's clip c (≥ 0; 0.5).
+    /// The noise's clip c (in [0, 10]; 0.5).
     pub noise_clip: f32,
     /// Updates per actor step (count, 1..=100; 2).
     pub policy_freq: u64,
-    /// The behaviour-cloning weight α of pre-training (≥ 0; 0.4, Adaptive BC's offline value).
+    /// The behaviour-cloning weight α of pre-training (in [0, 1000]; 0.4, Adaptive BC's offline value).
     pub alpha: f32,
 }
 
@@ -100,9 +100,10 @@ impl Validate for Td3BcConfig {
         v.in_range_open_low("tau", f64::from(self.tau), 0.0, 1.0);
         v.in_range_open_low("actor_lr", f64::from(self.actor_lr), 0.0, 1.0);
         v.in_range_open_low("critic_lr", f64::from(self.critic_lr), 0.0, 1.0);
-        for (key, x) in [("policy_noise", self.policy_noise), ("noise_clip", self.noise_clip), ("alpha", self.alpha)] {
-            v.rule(key, x.is_finite() && x >= 0.0, "expected a finite value ≥ 0");
-        }
+        // Bounded so that no accepted value overflows f32 in the losses or Adam's moments.
+        v.in_range("policy_noise", self.policy_noise, 0.0, 10.0);
+        v.in_range("noise_clip", self.noise_clip, 0.0, 10.0);
+        v.in_range("alpha", self.alpha, 0.0, 1000.0);
         v.in_range("policy_freq", self.policy_freq, 1, 100);
     }
 }

@@ -62,7 +62,7 @@ pub struct AdaptiveBcConfig {
 pub struct AdaptiveBcSection {
     /// Agent updates per environment step (count, 1..=100; 10).
     pub utd: usize,
-    /// σ of the Gaussian exploration noise on π(s) (≥ 0; 0.1).
+    /// σ of the Gaussian exploration noise on π(s) (in [0, 10]; 0.1).
     pub exploration_noise: f32,
     /// Transitions the online ring holds (transitions, ≥ 1; 250 000).
     pub buffer_capacity: usize,
@@ -70,11 +70,12 @@ pub struct AdaptiveBcSection {
     pub seed_fraction: f64,
     /// Fewest seeding transitions (transitions, ≥ 0; 50 000).
     pub seed_min: usize,
-    /// PD gains Kp, Kd (≥ 0; 3e-5, 1e-4) and the target normalised return R* (a fraction; 1.05).
+    /// PD gains Kp, Kd (in [0, 1]; 3e-5, 1e-4) and the target normalised return R* (a fraction in
+    /// [−10, 10]; 1.05).
     pub kp: f64,
     pub kd: f64,
     pub target_return: f64,
-    /// α at the start (in [0, alpha_max]; 0.4) and its upper clip (≥ 0; 0.4).
+    /// α at the start (in [0, alpha_max]; 0.4) and its upper clip (in [0, 1000]; 0.4).
     pub initial_alpha: f64,
     pub alpha_max: f64,
 }
@@ -99,14 +100,14 @@ impl Default for AdaptiveBcSection {
 impl Validate for AdaptiveBcSection {
     fn rules(&self, v: &mut Section<'_, '_>) {
         v.in_range("utd", self.utd, 1, 100);
-        let noise_ok = self.exploration_noise.is_finite() && self.exploration_noise >= 0.0;
-        v.rule("exploration_noise", noise_ok, "expected a finite value ≥ 0");
+        v.in_range("exploration_noise", self.exploration_noise, 0.0, 10.0);
         v.rule("buffer_capacity", self.buffer_capacity >= 1, "expected ≥ 1 transition");
         v.in_range("seed_fraction", self.seed_fraction, 0.0, 1.0);
-        for (key, x) in [("kp", self.kp), ("kd", self.kd), ("alpha_max", self.alpha_max)] {
-            v.rule(key, x.is_finite() && x >= 0.0, "expected a finite value ≥ 0");
-        }
-        v.rule("target_return", self.target_return.is_finite(), "expected a finite fraction of the expert score");
+        // Bounded so that α stays a sane weight whatever the episode lengths.
+        v.in_range("kp", self.kp, 0.0, 1.0);
+        v.in_range("kd", self.kd, 0.0, 1.0);
+        v.in_range("alpha_max", self.alpha_max, 0.0, 1000.0);
+        v.in_range("target_return", self.target_return, -10.0, 10.0);
         let alpha_ok = (0.0..=self.alpha_max).contains(&self.initial_alpha);
         v.rule("initial_alpha", alpha_ok, "expected a value in [0, adaptive_bc.alpha_max]");
     }

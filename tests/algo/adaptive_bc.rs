@@ -374,6 +374,30 @@ fn column(path: &Path, name: &str) -> Vec<String> {
     lines.map(|l| l.split(',').nth(k).unwrap_or("").to_string()).collect()
 }
 
+/// The online job's agent holds the offline run's final networks, Adam moments and counters; its
+/// ring holds max(5 % of 3000, 100) = 150 seeding transitions.
+fn check_the_online_agent_starts_from_the_offline_checkpoint(cfg: &Path, offline_run: &Path) {
+    use relce_gpu::algo::adaptive_bc::online::{AdaptiveBc, AdaptiveBcConfig};
+    use relce_gpu::run::Checkpoint;
+    let src = relce_gpu::run::config::ConfigSource::read(cfg).unwrap();
+    let config: AdaptiveBcConfig = relce_gpu::run::config::resolve(&src).unwrap();
+    let mut job = AdaptiveBc::new(&config, Device::new(DeviceChoice::Cpu).unwrap(), None).unwrap();
+    let ckpt = Checkpoint::load(&offline_run.join(format!("ckpt/step_{OFFLINE_STEPS:010}"))).unwrap();
+    let params: Vec<_> = job.agent.nets.params().cloned().collect();
+    assert_eq!(params.len(), 4 * 3 * 2, "actor, critics and both targets, 3 layers each");
+    for p in &params {
+        assert_eq!(job.device.read(p.value).unwrap(), ckpt.tensor(&p.name, &p.shape).unwrap(), "{}", p.name);
+        if let Some(slots) = p.slots {
+            let m = ckpt.tensor(&format!("{}.adam_m", p.name), &p.shape).unwrap();
+            assert_eq!(job.device.read(slots.m).unwrap(), m, "{} Adam m", p.name);
+        }
+    }
+    let state: relce_gpu::algo::adaptive_bc::Td3BcState = ckpt.state().unwrap();
+    assert_eq!(job.agent.state(&mut job.device).unwrap(), state, "counters, pick stream, updates");
+    assert_eq!(state.updates, OFFLINE_STEPS);
+    assert_eq!(job.buffer.len(), 150, "max(5 % of 3000, seed_min 100)");
+}
+
 #[test]
 fn td3bc_and_adaptive_bc_run_end_to_end_and_resume_exactly() {
     let dir = scratch("adaptive-bc");
@@ -389,6 +413,7 @@ fn td3bc_and_adaptive_bc_run_end_to_end_and_resume_exactly() {
     assert_resume_identical("td3bc", &offline_run, 100, OFFLINE_STEPS);
 
     let cfg = adaptive_config(&dir, &offline_run);
+    check_the_online_agent_starts_from_the_offline_checkpoint(&cfg, &offline_run);
     let run = dir.join("abc");
     let out = job("adaptive-bc", &cfg, &run, &[]);
     assert_exit(&out, 0);

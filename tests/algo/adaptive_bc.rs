@@ -451,3 +451,28 @@ fn td3bc_and_adaptive_bc_run_end_to_end_and_resume_exactly() {
         assert!(stderr(&out).contains(key), "{set}: {}", stderr(&out));
     }
 }
+
+#[test]
+fn bench_adaptive_bc_step_prints_a_json_record_with_the_products_counted() {
+    let out = bin()
+        .args(["bench", "adaptive-bc-step", "--device", "cpu", "--task", "invertedpendulum"])
+        .args(["--seconds", "0.01", "--json"])
+        .output()
+        .unwrap();
+    assert_exit(&out, 0);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (r["bench"].as_str(), r["batch"].as_u64(), r["ensemble"].as_u64(), r["utd"].as_u64()),
+        (Some("adaptive-bc-step"), Some(256), Some(10), Some(10))
+    );
+    // Pendulum (obs 4, act 1), B 256, E 10, [256, 256]; 2·B·members·Σ in·out per pass. A critic
+    // update: target actor 34 209 792 + pair 68 681 728 + ensemble forward and weight gradients
+    // 2 × 343 408 640 + input gradients from layer 1 336 855 040 = 1 126 563 840. An actor step: actor
+    // forward and weight gradients 2 × 34 209 792 + ensemble forward and input gradients 2 × 343 408 640
+    // + actor input gradients from layer 1 33 685 504 = 788 922 368. 10 updates, 5 actor steps, acting
+    // 133 632: 15 210 383 872.
+    let gflop = r["gflop_per_env_step"].as_f64().unwrap();
+    assert!((gflop - 15.210383872).abs() < 1e-9, "{r}");
+    let (steps, rate) = (r["env_steps"].as_u64().unwrap(), r["env_steps_per_s"].as_f64().unwrap());
+    assert!(steps >= 5 && rate > 0.0 && (r["updates_per_s"].as_f64().unwrap() - 10.0 * rate).abs() < 1e-9, "{r}");
+}

@@ -418,7 +418,7 @@ pub struct Td3Bc {
     pub updates: u64,
     critic_only: Program,
     with_actor: Program,
-    acting: Vec<(usize, Tensor, Activations, Program)>,
+    acting: PolicyActing,
 }
 
 impl Td3Bc {
@@ -437,7 +437,7 @@ impl Td3Bc {
             updates: 0,
             critic_only,
             with_actor,
-            acting: Vec::new(),
+            acting: PolicyActing::default(),
         })
     }
 
@@ -465,7 +465,7 @@ impl Td3Bc {
 
     /// The deterministic actions π(s) for `obs` (rows × obs_dim): one upload, one program, one readback.
     pub fn act(&mut self, device: &mut Device, obs: &[f32]) -> Result<Vec<f32>> {
-        act_with(device, &self.nets.actor, &mut self.acting, obs)
+        self.acting.act(device, &self.nets.actor, obs)
     }
 
     /// Reads the latest updates' scalars (a readback: call it only when logging).
@@ -503,25 +503,29 @@ impl Td3Bc {
     }
 }
 
-/// Deterministic acting with `actor` at any row count, one program per row count built on first use.
-pub fn act_with(
-    device: &mut Device,
-    actor: &Mlp,
-    programs: &mut Vec<(usize, Tensor, Activations, Program)>,
-    obs: &[f32],
-) -> Result<Vec<f32>> {
-    let rows = obs.len() / actor.d_in();
-    if !programs.iter().any(|p| p.0 == rows) {
-        let label = format!("{}.act{rows}", actor.name);
-        let input = device.tensor(&format!("{label}.obs"), &[rows, actor.d_in()])?;
-        let acts = actor.inference_activations(device, &label, input, rows)?;
-        let program = device.program(&label, |b| actor.forward(b, &acts))?;
-        programs.push((rows, input, acts, program));
+/// Deterministic acting π(s) with an actor at any row count: one program per row count, built on
+/// first use; one upload, one run, one readback per call.
+#[derive(Default)]
+pub struct PolicyActing {
+    by_rows: Vec<(usize, Tensor, Activations, Program)>,
+}
+
+impl PolicyActing {
+    /// π(s) of `actor` for `obs` (rows × obs_dim).
+    pub fn act(&mut self, device: &mut Device, actor: &Mlp, obs: &[f32]) -> Result<Vec<f32>> {
+        let rows = obs.len() / actor.d_in();
+        if !self.by_rows.iter().any(|p| p.0 == rows) {
+            let label = format!("{}.act{rows}", actor.name);
+            let input = device.tensor(&format!("{label}.obs"), &[rows, actor.d_in()])?;
+            let acts = actor.inference_activations(device, &label, input, rows)?;
+            let program = device.program(&label, |b| actor.forward(b, &acts))?;
+            self.by_rows.push((rows, input, acts, program));
+        }
+        let (_, input, acts, program) = self.by_rows.iter().find(|p| p.0 == rows).expect("built above");
+        device.write(*input, obs)?;
+        device.run(program)?;
+        device.read(acts.output())
     }
-    let (_, input, acts, program) = programs.iter().find(|p| p.0 == rows).expect("built above");
-    device.write(*input, obs)?;
-    device.run(program)?;
-    device.read(acts.output())
 }
 
 /// Adaptive BC's PD rule for α (Zhao et al. 2022, Algorithm 1), applied once per finished training

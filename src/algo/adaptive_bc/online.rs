@@ -21,18 +21,18 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use super::offline::Td3BcRunConfig;
-use super::{PdAlpha, Td3Bc, Td3BcState, act_with};
+use super::{PdAlpha, PolicyActing, Td3Bc, Td3BcState};
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{OfflineRun, Policy, Protocol, Stepper, eval_seed, log_evaluation};
 use crate::algo::relce::OfflineSection;
 use crate::algo::replay::{ReplayBuffer, Transitions};
+use crate::compute::Device;
 use crate::compute::rng::HostStream;
-use crate::compute::{Device, Program, Tensor};
 use crate::data::Dataset;
 use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
 use crate::error::Result;
-use crate::nn::{Activations, Mlp};
+use crate::nn::Mlp;
 use crate::run::names::{
     BC_ALPHA, BC_MSE, EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN,
     LOSS_ACTOR, LOSS_CRITIC, NORMALIZED_RETURN, Q_MEAN,
@@ -157,7 +157,7 @@ pub struct AdaptiveBc {
     pub buffer: ReplayBuffer,
     /// The pre-trained actor, frozen (evaluations of `Policy::Offline`).
     pub offline_actor: Mlp,
-    offline_acting: Vec<(usize, Tensor, Activations, Program)>,
+    offline_acting: PolicyActing,
     pub pd: PdAlpha,
     pub explore: HostStream,
     pub stepper: Stepper,
@@ -249,7 +249,7 @@ impl AdaptiveBc {
             agent,
             buffer,
             offline_actor,
-            offline_acting: Vec::new(),
+            offline_acting: PolicyActing::default(),
             pd,
             explore,
             stepper,
@@ -271,10 +271,8 @@ impl AdaptiveBc {
         let task = self.task;
         match policy {
             Policy::Offline => {
-                let (actor, programs) = (&self.offline_actor, &mut self.offline_acting);
-                run_episodes(&mut self.device, task, env_config, seed, episodes, |d, o, _| {
-                    act_with(d, actor, programs, o)
-                })
+                let (actor, acting) = (&self.offline_actor, &mut self.offline_acting);
+                run_episodes(&mut self.device, task, env_config, seed, episodes, |d, o, _| acting.act(d, actor, o))
             }
             Policy::Online => {
                 let agent = &mut self.agent;

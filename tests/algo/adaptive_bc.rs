@@ -476,3 +476,41 @@ fn bench_adaptive_bc_step_prints_a_json_record_with_the_products_counted() {
     let (steps, rate) = (r["env_steps"].as_u64().unwrap(), r["env_steps_per_s"].as_f64().unwrap());
     assert!(steps >= 5 && rate > 0.0 && (r["updates_per_s"].as_f64().unwrap() - 10.0 * rate).abs() < 1e-9, "{r}");
 }
+
+#[test]
+fn adaptive_bc_stopped_by_sigterm_after_a_checkpoint_resumes_to_the_uninterrupted_bytes() {
+    let dir = scratch("adaptive-bc-stop");
+    super::offline::dataset(&dir);
+    let offline_run = dir.join("td3bc");
+    assert_exit(&job("td3bc", &td3bc_config(&dir), &offline_run, &["--set", "train.steps=100"]), 0);
+    let cfg = adaptive_config(&dir, &offline_run);
+    let longer = ["--set", "online.total_steps=1500"];
+    let run = dir.join("abc");
+    assert_exit(&job("adaptive-bc", &cfg, &run, &longer), 0);
+    let reference = dir.join("abc-reference");
+    std::fs::rename(&run, &reference).unwrap();
+
+    let mut child = bin()
+        .arg("adaptive-bc")
+        .arg("--config")
+        .arg(&cfg)
+        .arg("--run-dir")
+        .arg(&run)
+        .args(longer)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let written = |d: std::fs::ReadDir| d.flatten().any(|e| e.file_name().to_string_lossy().starts_with("step_"));
+    while !std::fs::read_dir(run.join("ckpt")).is_ok_and(written) {
+        assert!(child.try_wait().unwrap().is_none(), "the job ended before its first checkpoint");
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    let kill = std::process::Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    let out = child.wait_with_output().unwrap();
+    assert_exit(&out, 3);
+    let resume = [longer[0], longer[1], "--resume", "auto"];
+    assert_exit(&job("adaptive-bc", &cfg, &run, &resume), 0);
+    assert_runs_identical(&reference, &run, 1500);
+}

@@ -1,5 +1,6 @@
 // losses: the policy head and loss kernels (ops/losses.rs `TanhGaussian`, `TanhGaussianBackward`,
-// `SoftClamp`, `SoftClampBackward`, `GaussianNll`, `GaussianNllBackward`). R = rows, C = cols.
+// `SoftClamp`, `SoftClampBackward`, `GaussianNll`, `GaussianNllBackward`, `GaussianLogProb`,
+// `GaussianLogProbBackward`). R = rows, C = cols.
 //   tanh_gaussian:          head (R, 2C) = [mean | raw log-std], noise ε (R, C); ls = clamp(raw, ls_min, ls_max),
 //                           action = tanh(mean + e^ls·ε) (R, C), log_prob (R) = Σ_j [−ε²/2 − ls − ln(2π)/2
 //                           − ln(1 − action² + 1e-6)], j increasing, with 1 − action² computed as
@@ -11,6 +12,10 @@
 //   soft_clamp_backward:    dx (R, C), dlo/dhi (C) summed over rows in increasing order; one per column.
 //   gaussian_nll:           loss[i] = (mean[i] − target[i % Tl])²·e^{−logvar[i]} + logvar[i]; one per element.
 //   gaussian_nll_backward:  d_mean, d_logvar given d_loss[i % Dl]; one per element.
+//   gaussian_log_prob:      mean (R, C), log_std (C), action (R, C); ls = clamp(log_std, ls_min, ls_max),
+//                           log_prob (R) = Σ_j [−((a − μ)e^{−ls})²/2 − ls − ln(2π)/2], j increasing; one per row.
+//   gaussian_log_prob_backward: d_mean (R, C) = g·z·e^{−ls} with z = (a − μ)e^{−ls}, one per element; then
+//                           d_log_std (C) = Σ_r g_r·(z² − 1), r increasing, 0 outside (ls_min, ls_max), one per column.
 // Dispatch as in elementwise.wgsl: 2-D grid of WG-wide groups over the invocation count.
 
 override WG: u32 = 64u;
@@ -247,4 +252,74 @@ fn gaussian_nll_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_wor
     }
     nllb_d_mean[i] = dm;
     nllb_d_logvar[i] = dlv;
+}
+
+// ---------------------------------------------------------------------------------------------
+// gaussian_log_prob, gaussian_log_prob_backward (params: TanhGaussianParams)
+// ---------------------------------------------------------------------------------------------
+
+@group(0) @binding(0) var<uniform> glp_p: TanhGaussianParams;
+@group(0) @binding(1) var<storage, read> glp_mean: array<f32>;
+@group(0) @binding(2) var<storage, read> glp_log_std: array<f32>;
+@group(0) @binding(3) var<storage, read> glp_action: array<f32>;
+@group(0) @binding(4) var<storage, read_write> glp_log_prob: array<f32>;
+
+@compute @workgroup_size(WG)
+fn gaussian_log_prob(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                     @builtin(local_invocation_id) lid: vec3<u32>) {
+    let r = flat_index(wid, nwg, lid);
+    if r >= glp_p.rows {
+        return;
+    }
+    let c = glp_p.cols;
+    var sum = 0.0;
+    for (var j = 0u; j < c; j++) {
+        let l = clamp(glp_log_std[j], glp_p.ls_min, glp_p.ls_max);
+        let z = (glp_action[r * c + j] - glp_mean[r * c + j]) * exp(-l);
+        sum += -0.5 * z * z - l - HALF_LN_TAU;
+    }
+    glp_log_prob[r] = sum;
+}
+
+@group(0) @binding(0) var<uniform> glpb_p: TanhGaussianParams;
+@group(0) @binding(1) var<storage, read> glpb_mean: array<f32>;
+@group(0) @binding(2) var<storage, read> glpb_log_std: array<f32>;
+@group(0) @binding(3) var<storage, read> glpb_action: array<f32>;
+@group(0) @binding(4) var<storage, read> glpb_d_log_prob: array<f32>;
+@group(0) @binding(5) var<storage, read_write> glpb_d_mean: array<f32>;
+@group(0) @binding(6) var<storage, read_write> glpb_d_log_std: array<f32>;
+
+@compute @workgroup_size(WG)
+fn gaussian_log_prob_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+                              @builtin(local_invocation_id) lid: vec3<u32>) {
+    let i = flat_index(wid, nwg, lid);
+    let c = glpb_p.cols;
+    let n = glpb_p.rows * c;
+    if i < n {
+        let j = i % c;
+        let inv_std = exp(-clamp(glpb_log_std[j], glpb_p.ls_min, glpb_p.ls_max));
+        let z = (glpb_action[i] - glpb_mean[i]) * inv_std;
+        var dm = glpb_d_log_prob[i / c] * z * inv_std;
+        if glpb_p.accumulate != 0u {
+            dm += glpb_d_mean[i];
+        }
+        glpb_d_mean[i] = dm;
+        return;
+    }
+    if i >= n + c {
+        return;
+    }
+    let j = i - n;
+    let raw = glpb_log_std[j];
+    let inv_std = exp(-clamp(raw, glpb_p.ls_min, glpb_p.ls_max));
+    var sum = 0.0;
+    for (var r = 0u; r < glpb_p.rows; r++) {
+        let z = (glpb_action[r * c + j] - glpb_mean[r * c + j]) * inv_std;
+        sum += glpb_d_log_prob[r] * (z * z - 1.0);
+    }
+    var dls = select(0.0, sum, raw > glpb_p.ls_min && raw < glpb_p.ls_max);
+    if glpb_p.accumulate != 0u {
+        dls += glpb_d_log_std[j];
+    }
+    glpb_d_log_std[j] = dls;
 }

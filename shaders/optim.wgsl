@@ -1,11 +1,14 @@
 // optim: in-place parameter updates (ops/optim.rs `Adam`, `Polyak`); one invocation per element i < len.
 //   adam:   t = step[0] (u32, ≥ 1); m = β1·m + (1−β1)·grad; v = β2·v + (1−β2)·grad²;
 //           param −= lr·(m / (1 − β1ᵗ)) / (√(v / (1 − β2ᵗ)) + ε). βᵗ by repeated squaring, the same
-//           as Rust's f32::powi (compiler-rt __powisf2), so both backends agree.
+//           as Rust's f32::powi (compiler-rt __powisf2), so both backends agree. With cosine_steps T > 0
+//           the rate is lr·(1 + cos(π·(t − 1)/T))/2 (torch CosineAnnealingLR, η_min 0).
 //   polyak: target = (1 − τ)·target + τ·source.
 // Dispatch as in elementwise.wgsl: 2-D grid of WG-wide groups over the invocation count.
 
 override WG: u32 = 64u;
+
+const PI: f32 = 3.14159265358979;
 
 fn flat_index(wid: vec3<u32>, nwg: vec3<u32>, lid: vec3<u32>) -> u32 {
     return (wid.y * nwg.x + wid.x) * WG + lid.x;
@@ -35,7 +38,7 @@ struct AdamParams {
     beta1: f32,
     beta2: f32,
     eps: f32,
-    _pad0: u32,
+    cosine_steps: u32,
     _pad1: u32,
     _pad2: u32,
 }
@@ -59,12 +62,17 @@ fn adam(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     let b2 = adam_p.beta2;
     let bc1 = 1.0 - powi(b1, t);
     let bc2 = 1.0 - powi(b2, t);
+    var lr = adam_p.lr;
+    if adam_p.cosine_steps > 0u {
+        let phase = PI * f32(max(t, 1u) - 1u) / f32(adam_p.cosine_steps);
+        lr = adam_p.lr * 0.5 * (1.0 + cos(phase));
+    }
     let g = adam_grad[i];
     let m = b1 * adam_m[i] + (1.0 - b1) * g;
     let v = b2 * adam_v[i] + (1.0 - b2) * g * g;
     adam_m[i] = m;
     adam_v[i] = v;
-    adam_param[i] = adam_param[i] - adam_p.lr * (m / bc1) / (sqrt(v / bc2) + adam_p.eps);
+    adam_param[i] = adam_param[i] - lr * (m / bc1) / (sqrt(v / bc2) + adam_p.eps);
 }
 
 struct PolyakParams {

@@ -20,7 +20,8 @@ pub use super::ops::conv1d::{Conv1d, Conv1dBackwardInput, Conv1dBackwardWeight};
 pub use super::ops::copy::{CopyColumns, GatherRows};
 pub use super::ops::elementwise::{ActivationBackward, Binary, BinaryOp, Broadcast, Fill, Unary, UnaryOp};
 pub use super::ops::losses::{
-    GaussianNll, GaussianNllBackward, SoftClamp, SoftClampBackward, TanhGaussian, TanhGaussianBackward,
+    GaussianLogProb, GaussianLogProbBackward, GaussianNll, GaussianNllBackward, SoftClamp, SoftClampBackward,
+    TanhGaussian, TanhGaussianBackward,
 };
 pub use super::ops::matmul::Matmul;
 pub use super::ops::optim::{Adam, Polyak};
@@ -111,6 +112,8 @@ pub enum Kernel {
     SoftClampBackward(SoftClampBackward),
     GaussianNll(GaussianNll),
     GaussianNllBackward(GaussianNllBackward),
+    GaussianLogProb(GaussianLogProb),
+    GaussianLogProbBackward(GaussianLogProbBackward),
     // copy.rs
     CopyColumns(CopyColumns),
     GatherRows(GatherRows),
@@ -146,6 +149,8 @@ impl Kernel {
             Kernel::SoftClampBackward(k) => k,
             Kernel::GaussianNll(k) => k,
             Kernel::GaussianNllBackward(k) => k,
+            Kernel::GaussianLogProb(k) => k,
+            Kernel::GaussianLogProbBackward(k) => k,
             Kernel::CopyColumns(k) => k,
             Kernel::GatherRows(k) => k,
             Kernel::Random(k) => k,

@@ -74,5 +74,5 @@ pub mod wgpu_backend;
 
 pub use device::{BackendInfo, DType, Device, DeviceChoice, Program, Tensor, TensorInfo, announce};
 pub use kernel::{Accumulate, Activation, BinaryOp, Distribution, Kernel, ReduceOp, UnaryOp};
-pub use ops::optim::AdamConfig;
+pub use ops::optim::{AdamConfig, cosine_lr};
 pub use program::ProgramBuilder;

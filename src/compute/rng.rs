@@ -154,6 +154,12 @@ pub fn uniform_fan_in(stream: &mut HostStream, len: usize, fan_in: usize) -> Vec
     (0..len).map(|_| stream.uniform(-bound, bound)).collect()
 }
 
+/// torch `xavier_uniform_(gain = 1)`: U(±√(6/(fan_in + fan_out))).
+pub fn xavier_uniform(stream: &mut HostStream, len: usize, fan_in: usize, fan_out: usize) -> Vec<f32> {
+    let bound = (6.0 / (fan_in + fan_out) as f32).sqrt();
+    (0..len).map(|_| stream.uniform(-bound, bound)).collect()
+}
+
 /// The dynamics-ensemble init: normal with std 1/(2√fan_in), redrawing values beyond two std.
 pub fn truncated_normal_fan_in(stream: &mut HostStream, len: usize, fan_in: usize) -> Vec<f32> {
     let std = 1.0 / (2.0 * (fan_in as f32).sqrt());

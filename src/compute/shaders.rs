@@ -106,6 +106,8 @@ pub enum Entry {
     SoftClampBackward,
     GaussianNll,
     GaussianNllBackward,
+    GaussianLogProb,
+    GaussianLogProbBackward,
     CopyColumns,
     GatherRows,
     Random,
@@ -127,7 +129,7 @@ macro_rules! spec {
 }
 
 impl Entry {
-    pub const ALL: [Entry; 26] = [
+    pub const ALL: [Entry; 28] = [
         Entry::Matmul,
         Entry::Unary,
         Entry::Binary,
@@ -148,6 +150,8 @@ impl Entry {
         Entry::SoftClampBackward,
         Entry::GaussianNll,
         Entry::GaussianNllBackward,
+        Entry::GaussianLogProb,
+        Entry::GaussianLogProbBackward,
         Entry::CopyColumns,
         Entry::GatherRows,
         Entry::Random,
@@ -193,6 +197,10 @@ impl Entry {
             Entry::SoftClampBackward => spec!(LOSSES, "soft_clamp_backward", SoftClampParams, [R, R, R, R, W, W, W]),
             Entry::GaussianNll => spec!(LOSSES, "gaussian_nll", NllParams, [R, R, R, W]),
             Entry::GaussianNllBackward => spec!(LOSSES, "gaussian_nll_backward", NllParams, [R, R, R, R, W, W]),
+            Entry::GaussianLogProb => spec!(LOSSES, "gaussian_log_prob", TanhGaussianParams, [R, R, R, W]),
+            Entry::GaussianLogProbBackward => {
+                spec!(LOSSES, "gaussian_log_prob_backward", TanhGaussianParams, [R, R, R, R, W, W])
+            }
             Entry::CopyColumns => spec!(COPY, "copy_columns", CopyColumnsParams, [R, W]),
             Entry::GatherRows => spec!(COPY, "gather_rows", GatherRowsParams, [R, R, W]),
             Entry::Random => spec!(RANDOM, "random", RandomParams, [R, R, W]),

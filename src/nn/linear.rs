@@ -33,7 +33,8 @@ impl Linear {
         init: Init,
         stream: &mut HostStream,
     ) -> Result<Linear> {
-        let w = init_weight(init, stream, members * d_in * d_out, d_in);
+        // Member by member (the same draws in the same order as one call for all members).
+        let w: Vec<f32> = (0..members).flat_map(|_| init_weight(init, stream, d_in * d_out, d_in)).collect();
         let weight = Param::new(device, &format!("{name}.weight"), &[members, d_in, d_out], &w)?;
         let bias = if bias {
             let b = init_bias(init, stream, members * d_out, d_in);

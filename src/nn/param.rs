@@ -13,6 +13,9 @@ pub enum Init {
     UniformFanIn,
     /// The dynamics ensemble's: weights truncated normal with std 1/(2√fan_in), biases 0.
     TruncatedNormalFanIn,
+    /// `xavier_uniform_(gain = 1)` weights U(±√(6/(fan_in + fan_out))), biases 0 (IQL's and PEX's
+    /// policies).
+    XavierUniform,
 }
 
 /// One parameter tensor: its value and, when it is trained, its gradient and Adam moments.
@@ -72,11 +75,13 @@ impl Param {
     }
 }
 
-/// Initial values for a weight of `len` elements with fan-in `fan_in`.
+/// Initial values for one weight matrix of `len` elements with fan-in `fan_in` (its fan-out, which
+/// Xavier's bound needs, is `len / fan_in`: one member of a linear layer).
 pub fn init_weight(init: Init, stream: &mut HostStream, len: usize, fan_in: usize) -> Vec<f32> {
     match init {
         Init::UniformFanIn => rng::uniform_fan_in(stream, len, fan_in),
         Init::TruncatedNormalFanIn => rng::truncated_normal_fan_in(stream, len, fan_in),
+        Init::XavierUniform => rng::xavier_uniform(stream, len, fan_in, len / fan_in.max(1)),
     }
 }
 
@@ -84,6 +89,6 @@ pub fn init_weight(init: Init, stream: &mut HostStream, len: usize, fan_in: usiz
 pub fn init_bias(init: Init, stream: &mut HostStream, len: usize, fan_in: usize) -> Vec<f32> {
     match init {
         Init::UniformFanIn => rng::uniform_fan_in(stream, len, fan_in),
-        Init::TruncatedNormalFanIn => vec![0.0; len],
+        Init::TruncatedNormalFanIn | Init::XavierUniform => vec![0.0; len],
     }
 }

@@ -469,6 +469,96 @@ fn gaussian_nll_forward_and_gradients(choice: DeviceChoice) {
     assert_close("nll dlogvar", &read(&mut dev, dl), &finite_difference(|v| f(&mean, v), &logvar), Tolerance::GRADIENT);
 }
 
+fn gaussian_log_prob_forward_and_gradients(choice: DeviceChoice) {
+    let (rows, cols) = (37, 5);
+    let bounds = (-5.0f32, 2.0f32);
+    let mut s = stream("gaussian_log_prob");
+    let mean = random(&mut s, rows * cols, -1.0, 1.0);
+    // Two log-stds beyond the clamp (their gradient vanishes), the others inside.
+    let mut log_std = random(&mut s, cols, -1.5, 1.0);
+    log_std[1] = -6.0;
+    log_std[3] = 2.5;
+    let action = random(&mut s, rows * cols, -2.0, 2.0);
+    let g = random(&mut s, rows, -1.0, 1.0);
+    let mut dev = device(choice);
+    let (mt, lt, at, gt) = (
+        upload(&mut dev, "mean", &[rows, cols], &mean),
+        upload(&mut dev, "log_std", &[cols], &log_std),
+        upload(&mut dev, "action", &[rows, cols], &action),
+        upload(&mut dev, "g", &[rows, 1], &g),
+    );
+    let lp = dev.tensor("log_prob", &[rows, 1]).unwrap();
+    let dm = dev.tensor("d_mean", &[rows, cols]).unwrap();
+    let dl = dev.tensor("d_log_std", &[cols]).unwrap();
+    let program = dev
+        .program("gaussian_log_prob", |p| {
+            p.gaussian_log_prob(mt, lt, at, lp, bounds)?;
+            p.gaussian_log_prob_backward(mt, lt, at, gt, dm, dl, bounds, Accumulate::Overwrite)
+        })
+        .unwrap();
+    dev.run(&program).unwrap();
+    let b64 = (f64::from(bounds.0), f64::from(bounds.1));
+    let want = refr::gaussian_log_prob(&mean, &log_std, &action, cols, b64);
+    assert_close("gaussian_log_prob", &read(&mut dev, lp), &want, Tolerance::TRANSCENDENTAL);
+    let f = |m: &[f64], l: &[f64]| dot(&g, &refr::gaussian_log_prob(m, l, &action, cols, b64));
+    let fd_mean = finite_difference(|v| f(v, &log_std), &mean);
+    assert_close("gaussian_log_prob d_mean", &read(&mut dev, dm), &fd_mean, Tolerance::GRADIENT);
+    let fd_ls = finite_difference(|v| f(&mean, v), &log_std);
+    assert_eq!((fd_ls[1], fd_ls[3]), (0.0, 0.0), "the reference is flat outside the clamp");
+    assert_close("gaussian_log_prob d_log_std", &read(&mut dev, dl), &fd_ls, Tolerance::GRADIENT);
+    // Accumulation adds to what is there.
+    let program = dev
+        .program("gaussian_log_prob_add", |p| {
+            p.gaussian_log_prob_backward(mt, lt, at, gt, dm, dl, bounds, Accumulate::Add)
+        })
+        .unwrap();
+    dev.run(&program).unwrap();
+    let twice: Vec<f64> = fd_ls.iter().map(|v| 2.0 * v).collect();
+    assert_close("gaussian_log_prob d_log_std accumulated", &read(&mut dev, dl), &twice, Tolerance::GRADIENT);
+}
+
+fn adam_cosine_schedule(choice: DeviceChoice) {
+    // 7 steps of a schedule over T = 5: the rate falls to 0 at t = 6 and rises again after
+    // (torch's closed form is periodic), so every branch of the phase is covered.
+    let (n, total, lr) = (1001, 5u32, 1e-2);
+    let mut s = stream("adam_cosine");
+    let p0 = random(&mut s, n, -1.0, 1.0);
+    let grads: Vec<Vec<f64>> = (0..7).map(|_| random(&mut s, n, -1.0, 1.0)).collect();
+    let mut dev = device(choice);
+    let p = upload(&mut dev, "p", &[n], &p0);
+    let g = dev.tensor("g", &[n]).unwrap();
+    let (m, v) = (dev.tensor("m", &[n]).unwrap(), dev.tensor("v", &[n]).unwrap());
+    let step = dev.tensor_u32("step", &[1]).unwrap();
+    let config = relce_gpu::compute::AdamConfig::new(lr as f32).cosine(total);
+    let program = dev
+        .program("adam_cosine", |b| {
+            b.increment(step)?;
+            b.adam(p, g, m, v, step, config)
+        })
+        .unwrap();
+    let (mut pr, mut mr, mut vr) = (p0.clone(), vec![0.0; n], vec![0.0; n]);
+    for (t, grad) in grads.iter().enumerate() {
+        let g32: Vec<f32> = grad.iter().map(|&x| x as f32).collect();
+        dev.write(g, &g32).unwrap();
+        dev.run(&program).unwrap();
+        let rate = lr * (1.0 + (std::f64::consts::PI * t as f64 / f64::from(total)).cos()) / 2.0;
+        let t = (t + 1) as i32;
+        for i in 0..n {
+            mr[i] = 0.9 * mr[i] + 0.1 * grad[i];
+            vr[i] = 0.999 * vr[i] + 0.001 * grad[i] * grad[i];
+            let (mh, vh) = (mr[i] / (1.0 - 0.9f64.powi(t)), vr[i] / (1.0 - 0.999f64.powi(t)));
+            pr[i] -= rate * mh / (vh.sqrt() + 1e-8);
+        }
+        assert_close(&format!("cosine adam param after step {t}"), &read(&mut dev, p), &pr, Tolerance::FORWARD);
+    }
+    // The host twin of the rate matches the f64 formula, 0 at t = T + 1.
+    for t in 1..=7u32 {
+        let want = lr * (1.0 + (std::f64::consts::PI * f64::from(t - 1) / f64::from(total)).cos()) / 2.0;
+        let got = f64::from(relce_gpu::compute::cosine_lr(lr as f32, t, total));
+        assert!((got - want).abs() < 1e-8, "cosine_lr at t = {t}: {got}, expected {want}");
+    }
+}
+
 fn mse_from_elementwise_ops(choice: DeviceChoice) {
     // MSE = mean((a − b)²); its gradient 2(a − b)/n via Sub scaled by 2/n.
     let n = 37 * 3;
@@ -728,6 +818,8 @@ on_every_backend!(
     tanh_gaussian_forward_and_gradients,
     soft_clamp_forward_and_gradients,
     gaussian_nll_forward_and_gradients,
+    gaussian_log_prob_forward_and_gradients,
+    adam_cosine_schedule,
     mse_from_elementwise_ops,
     logsumexp_forward_and_gradients,
     l2_normalize_and_cosine,

@@ -162,3 +162,25 @@ pub fn l2_normalize(x: &[f64], rows: usize, cols: usize) -> Vec<f64> {
     }
     y
 }
+
+/// Σ_j [−(a − μ)²/(2σ²) − ln σ − ln(2π)/2] per row, σ = e^clamp(log_std) shared by every row.
+pub fn gaussian_log_prob(
+    mean: &[f64],
+    log_std: &[f64],
+    action: &[f64],
+    cols: usize,
+    (ls_min, ls_max): (f64, f64),
+) -> Vec<f64> {
+    mean.chunks(cols)
+        .zip(action.chunks(cols))
+        .map(|(m, a)| {
+            (0..cols)
+                .map(|j| {
+                    let l = log_std[j].clamp(ls_min, ls_max);
+                    let sigma = l.exp();
+                    -(a[j] - m[j]).powi(2) / (2.0 * sigma * sigma) - l - 0.5 * (2.0 * std::f64::consts::PI).ln()
+                })
+                .sum()
+        })
+        .collect()
+}

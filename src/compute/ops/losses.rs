@@ -1,5 +1,6 @@
 //! The policy head and loss kernels (`shaders/losses.wgsl`): the tanh-Gaussian sample with its
 //! log-probability, the soft clamp between learned bounds, the Gaussian negative log-likelihood,
+//! the log-likelihood of a Gaussian with a state-independent log-std (IQL's and PEX's policies),
 //! and their gradients.
 
 use serde::Serialize;
@@ -98,6 +99,40 @@ pub struct GaussianNllBackward {
     pub len: u32,
     pub target_len: u32,
     pub d_loss_len: u32,
+    pub accumulate: Accumulate,
+}
+
+/// mean (rows, cols), log_std (cols), action (rows, cols). With ls = clamp(log_std, ls_min, ls_max)
+/// and σ = e^ls, `log_prob (rows) = Σ_j [−(a − μ)²/(2σ²) − ls − ln(2π)/2]`, j increasing: the
+/// log-density of unsquashed samples of a diagonal Gaussian whose std is one parameter per action
+/// dimension (not a head output).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct GaussianLogProb {
+    pub mean: BufferId,
+    pub log_std: BufferId,
+    pub action: BufferId,
+    pub log_prob: BufferId,
+    pub rows: u32,
+    pub cols: u32,
+    pub ls_min: f32,
+    pub ls_max: f32,
+}
+
+/// Gradients of `GaussianLogProb` given d_log_prob (rows): d_mean (rows, cols) = g·(a − μ)/σ²,
+/// d_log_std (cols) = Σ_r g_r·((a − μ)²/σ² − 1), rows summed in increasing order, zero where the
+/// clamp is active (log_std outside (ls_min, ls_max)).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct GaussianLogProbBackward {
+    pub mean: BufferId,
+    pub log_std: BufferId,
+    pub action: BufferId,
+    pub d_log_prob: BufferId,
+    pub d_mean: BufferId,
+    pub d_log_std: BufferId,
+    pub rows: u32,
+    pub cols: u32,
+    pub ls_min: f32,
+    pub ls_max: f32,
     pub accumulate: Accumulate,
 }
 
@@ -330,6 +365,172 @@ impl ProgramBuilder<'_> {
             accumulate,
         }));
         Ok(())
+    }
+}
+
+impl ProgramBuilder<'_> {
+    fn log_prob_dims(
+        &self,
+        op: &str,
+        mean: Tensor,
+        log_std: Tensor,
+        action: Tensor,
+        log_prob: Tensor,
+    ) -> Result<(u32, u32)> {
+        let (rows, cols) = self.rows_cols(mean);
+        if self.len(log_std) != cols || self.rows_cols(action) != (rows, cols) || self.len(log_prob) != rows {
+            return Err(self.err(
+                op,
+                format!(
+                    "mean {}, log_std {}, action {}, log_prob {}: expected mean and action (R, A), log_std (A), log_prob (R)",
+                    self.describe(mean),
+                    self.describe(log_std),
+                    self.describe(action),
+                    self.describe(log_prob)
+                ),
+            ));
+        }
+        Ok((rows as u32, cols as u32))
+    }
+
+    /// Log-density of `action` under N(mean, e^{2·clamp(log_std)}) per row, log_std shared by all rows.
+    pub fn gaussian_log_prob(
+        &mut self,
+        mean: Tensor,
+        log_std: Tensor,
+        action: Tensor,
+        log_prob: Tensor,
+        (ls_min, ls_max): (f32, f32),
+    ) -> Result<()> {
+        const OP: &str = "gaussian_log_prob";
+        self.check(OP, &[mean, log_std, action], &[log_prob], DType::F32)?;
+        let (rows, cols) = self.log_prob_dims(OP, mean, log_std, action, log_prob)?;
+        self.push(Kernel::GaussianLogProb(GaussianLogProb {
+            mean: mean.id(),
+            log_std: log_std.id(),
+            action: action.id(),
+            log_prob: log_prob.id(),
+            rows,
+            cols,
+            ls_min,
+            ls_max,
+        }));
+        Ok(())
+    }
+
+    /// Gradients of `gaussian_log_prob` w.r.t. mean and log_std (the action gets none).
+    #[allow(clippy::too_many_arguments)]
+    pub fn gaussian_log_prob_backward(
+        &mut self,
+        mean: Tensor,
+        log_std: Tensor,
+        action: Tensor,
+        d_log_prob: Tensor,
+        d_mean: Tensor,
+        d_log_std: Tensor,
+        (ls_min, ls_max): (f32, f32),
+        accumulate: Accumulate,
+    ) -> Result<()> {
+        const OP: &str = "gaussian_log_prob_backward";
+        self.check(OP, &[mean, log_std, action, d_log_prob], &[d_mean, d_log_std], DType::F32)?;
+        let (rows, cols) = self.log_prob_dims(OP, mean, log_std, action, d_log_prob)?;
+        self.same_len(OP, mean, d_mean)?;
+        self.same_len(OP, log_std, d_log_std)?;
+        self.push(Kernel::GaussianLogProbBackward(GaussianLogProbBackward {
+            mean: mean.id(),
+            log_std: log_std.id(),
+            action: action.id(),
+            d_log_prob: d_log_prob.id(),
+            d_mean: d_mean.id(),
+            d_log_std: d_log_std.id(),
+            rows,
+            cols,
+            ls_min,
+            ls_max,
+            accumulate,
+        }));
+        Ok(())
+    }
+}
+
+impl KernelOp for GaussianLogProb {
+    fn execute(&self, worker: &mut Worker) {
+        let GaussianLogProb { mean, log_std, action, log_prob, rows, cols, ls_min, ls_max } = *self;
+        worker.with_outputs([log_prob], |w, [lp]| {
+            let (m, ls, a, c) = (w.floats(mean), w.floats(log_std), w.floats(action), cols as usize);
+            for r in 0..rows as usize {
+                let mut sum = 0.0f32;
+                for j in 0..c {
+                    let l = ls[j].clamp(ls_min, ls_max);
+                    let z = (a[r * c + j] - m[r * c + j]) * (-l).exp();
+                    sum += -0.5 * z * z - l - HALF_LN_TAU;
+                }
+                lp[r] = sum;
+            }
+        });
+    }
+
+    fn lower(&self, tuning: &Tuning) -> Launch {
+        let GaussianLogProb { mean, log_std, action, log_prob, rows, cols, ls_min, ls_max } = *self;
+        let params = TanhGaussianParams { rows, cols, ls_min, ls_max, flags: 0, accumulate: 0, _pad: [0; 2] };
+        flat(
+            Entry::GaussianLogProb,
+            params,
+            vec![slot(mean), slot(log_std), slot(action), slot(log_prob)],
+            rows,
+            tuning,
+        )
+    }
+}
+
+impl KernelOp for GaussianLogProbBackward {
+    fn execute(&self, worker: &mut Worker) {
+        let GaussianLogProbBackward {
+            mean,
+            log_std,
+            action,
+            d_log_prob,
+            d_mean,
+            d_log_std,
+            rows,
+            cols,
+            ls_min,
+            ls_max,
+            accumulate,
+        } = *self;
+        worker.with_outputs([d_mean, d_log_std], |w, [dm, dls]| {
+            let (m, ls, a, g) = (w.floats(mean), w.floats(log_std), w.floats(action), w.floats(d_log_prob));
+            let c = cols as usize;
+            for j in 0..c {
+                let l = ls[j].clamp(ls_min, ls_max);
+                let inv_std = (-l).exp();
+                let mut sum = 0.0f32;
+                for r in 0..rows as usize {
+                    let z = (a[r * c + j] - m[r * c + j]) * inv_std;
+                    store(&mut dm[r * c + j], g[r] * z * inv_std, accumulate);
+                    sum += g[r] * (z * z - 1.0);
+                }
+                let inside = ls[j] > ls_min && ls[j] < ls_max;
+                store(&mut dls[j], if inside { sum } else { 0.0 }, accumulate);
+            }
+        });
+    }
+
+    fn lower(&self, tuning: &Tuning) -> Launch {
+        let k = self;
+        let params = TanhGaussianParams {
+            rows: k.rows,
+            cols: k.cols,
+            ls_min: k.ls_min,
+            ls_max: k.ls_max,
+            flags: 0,
+            accumulate: k.accumulate.into(),
+            _pad: [0; 2],
+        };
+        let slots =
+            vec![slot(k.mean), slot(k.log_std), slot(k.action), slot(k.d_log_prob), slot(k.d_mean), slot(k.d_log_std)];
+        // One invocation per element of d_mean, then one per column for d_log_std.
+        flat(Entry::GaussianLogProbBackward, params, slots, k.rows * k.cols + k.cols, tuning)
     }
 }
 

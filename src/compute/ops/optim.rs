@@ -17,18 +17,34 @@ pub struct AdamConfig {
     pub beta1: f32,
     pub beta2: f32,
     pub eps: f32,
+    /// Cosine annealing of the rate over this many steps (torch `CosineAnnealingLR(T_max)`, η_min 0,
+    /// stepped after each update): step t uses lr·(1 + cos(π·(t − 1)/T))/2. `None`: constant.
+    pub cosine_steps: Option<u32>,
 }
 
 impl AdamConfig {
     /// PyTorch's defaults (β 0.9/0.999, ε 1e-8) at learning rate `lr`.
     pub fn new(lr: f32) -> Self {
-        AdamConfig { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+        AdamConfig { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, cosine_steps: None }
     }
+
+    /// This config with its rate cosine-annealed to 0 over `steps` steps (≥ 1).
+    pub fn cosine(self, steps: u32) -> Self {
+        AdamConfig { cosine_steps: Some(steps.max(1)), ..self }
+    }
+}
+
+/// The rate of Adam step t (≥ 1) under a cosine schedule of T steps: lr·(1 + cos(π·(t − 1)/T))/2,
+/// in f32 as the shader computes it.
+pub fn cosine_lr(lr: f32, t: u32, steps: u32) -> f32 {
+    let phase = std::f32::consts::PI * (t.saturating_sub(1) as f32) / steps as f32;
+    lr * 0.5 * (1.0 + phase.cos())
 }
 
 /// In place on param, m, v (len each), with t = step[0] (u32, already incremented, ≥ 1):
 /// m = β1·m + (1−β1)·grad; v = β2·v + (1−β2)·grad²;
-/// param −= lr · (m / (1 − β1ᵗ)) / (√(v / (1 − β2ᵗ)) + ε).
+/// param −= lr_t · (m / (1 − β1ᵗ)) / (√(v / (1 − β2ᵗ)) + ε), with lr_t = lr, or [`cosine_lr`] when
+/// `cosine_steps` T > 0 (the rate follows the device step counter: no host write per step).
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Adam {
     pub param: BufferId,
@@ -41,6 +57,7 @@ pub struct Adam {
     pub beta1: f32,
     pub beta2: f32,
     pub eps: f32,
+    pub cosine_steps: u32,
 }
 
 /// In place: `target = (1 − τ)·target + τ·source`.
@@ -85,6 +102,7 @@ impl ProgramBuilder<'_> {
             beta1: config.beta1,
             beta2: config.beta2,
             eps: config.eps,
+            cosine_steps: config.cosine_steps.unwrap_or(0),
         }));
         Ok(())
     }
@@ -101,9 +119,10 @@ impl ProgramBuilder<'_> {
 
 impl KernelOp for Adam {
     fn execute(&self, worker: &mut Worker) {
-        let Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps } = *self;
-        let t = worker.words(step)[0] as i32;
-        let (bc1, bc2) = (1.0 - beta1.powi(t), 1.0 - beta2.powi(t));
+        let Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps, cosine_steps } = *self;
+        let t = worker.words(step)[0];
+        let lr = if cosine_steps > 0 { cosine_lr(lr, t, cosine_steps) } else { lr };
+        let (bc1, bc2) = (1.0 - beta1.powi(t as i32), 1.0 - beta2.powi(t as i32));
         worker.with_outputs([param, m, v], |w, [ps, ms, vs]| {
             let g = w.floats(grad);
             let len = len as usize;
@@ -127,8 +146,8 @@ impl KernelOp for Adam {
     }
 
     fn lower(&self, tuning: &Tuning) -> Launch {
-        let Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps } = *self;
-        let params = AdamParams { len, lr, beta1, beta2, eps, _pad: [0; 3] };
+        let Adam { param, grad, m, v, step, len, lr, beta1, beta2, eps, cosine_steps } = *self;
+        let params = AdamParams { len, lr, beta1, beta2, eps, cosine_steps, _pad: [0; 2] };
         flat(Entry::Adam, params, vec![slot(grad), slot(step), slot(param), slot(m), slot(v)], len, tuning)
     }
 }
@@ -160,7 +179,8 @@ pub(crate) struct AdamParams {
     beta1: f32,
     beta2: f32,
     eps: f32,
-    _pad: [u32; 3],
+    cosine_steps: u32,
+    _pad: [u32; 2],
 }
 
 #[repr(C)]

@@ -48,6 +48,10 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Fine-tune online with ReLCE (context encoder + residual SAC) from a trained COMBO run.
     Relce(run::RunArgs),
+    /// Train IQL on an offline dataset (PEX's offline phase).
+    Iql(run::RunArgs),
+    /// Fine-tune online with PEX (policy expansion) from a trained IQL run.
+    Pex(run::RunArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -113,6 +117,14 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Eval(args) => eval::run(args),
         Command::Relce(args) => {
             crate::algo::relce::run(&args.request("relce")?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Iql(args) => {
+            crate::algo::pex::offline::run(&args.request("iql")?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Pex(args) => {
+            crate::algo::pex::online::run(&args.request("pex")?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Config(cmd) => config::run(&cmd),

@@ -17,6 +17,8 @@ pub const ALGO_CONFIGS: &[AlgoEntry] = &[
     AlgoEntry::of::<crate::algo::collect::CollectConfig>("collect"),
     AlgoEntry::of::<crate::algo::combo::offline::OfflineConfig>("combo"),
     AlgoEntry::of::<crate::algo::relce::RelceConfig>("relce"),
+    AlgoEntry::of::<crate::algo::pex::offline::IqlOfflineConfig>("iql"),
+    AlgoEntry::of::<crate::algo::pex::online::PexConfig>("pex"),
 ];
 
 #[derive(Debug, Subcommand)]

@@ -14,8 +14,15 @@ use crate::run::dir::CONFIG_FILE;
 use crate::run::{Override, Resume, RunRequest};
 
 /// The command that runs a config, by its `run.algo`.
-const COMMANDS: [(&str, &str); 5] =
-    [("toy", "toy"), ("collect", "collect"), ("combo", "offline"), ("relce", "relce"), ("train", "train")];
+const COMMANDS: [(&str, &str); 7] = [
+    ("toy", "toy"),
+    ("collect", "collect"),
+    ("combo", "offline"),
+    ("relce", "relce"),
+    ("train", "train"),
+    ("iql", "iql"),
+    ("pex", "pex"),
+];
 
 fn command_for(algo: &str) -> Option<&'static str> {
     COMMANDS.iter().find(|(a, _)| *a == algo).map(|(_, c)| *c)

@@ -65,3 +65,5 @@ pub const Q_MEAN: Metric = m("values/q_mean", "mean Q value over the batch");
 pub const TOY_LOSS: Metric = m("losses/toy", "toy job: squared distance of the weights to the target");
 /// Score of the toy job's evaluation.
 pub const TOY_SCORE: Metric = m("charts/toy_score", "toy job: evaluation score");
+/// IQL's value loss (IQL, PEX): mean expectile loss of min Q'(s, a) − V(s).
+pub const LOSS_VALUE: Metric = m("losses/value", "value expectile loss, mean over the batch");

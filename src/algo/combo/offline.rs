@@ -67,6 +67,26 @@ pub struct DatasetSection {
     pub files: Vec<PathBuf>,
 }
 
+impl DatasetSection {
+    /// The dataset file: the first candidate (relative to `data_dir`) that exists.
+    pub fn path(&self, data_dir: &std::path::Path) -> Result<PathBuf> {
+        let candidates: Vec<PathBuf> = self.files.iter().map(|f| data_dir.join(f)).collect();
+        candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| {
+            let list: Vec<String> = candidates.iter().map(|p| format!("`{}`", p.display())).collect();
+            Error::Input(format!(
+                "dataset.files: none of {} exists; generate ours with `relce-gpu collect --config configs/collect/{}.toml`, or put D4RL's file there",
+                list.join(", "),
+                self.env
+            ))
+        })
+    }
+
+    /// The environment (validated by the job's config: one of the four tasks).
+    pub fn task(&self) -> Task {
+        self.env.parse().expect("validated")
+    }
+}
+
 /// `[train]`: the schedule (SPEC §5.3, §5.5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -141,15 +161,7 @@ impl OfflineConfig {
 
     /// The dataset file: the first candidate that exists.
     pub fn dataset_path(&self) -> Result<PathBuf> {
-        let candidates: Vec<PathBuf> = self.dataset.files.iter().map(|f| self.run.data_dir.join(f)).collect();
-        candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| {
-            let list: Vec<String> = candidates.iter().map(|p| format!("`{}`", p.display())).collect();
-            Error::Input(format!(
-                "dataset.files: none of {} exists; generate ours with `relce-gpu collect --config configs/collect/{}.toml`, or put D4RL's file there",
-                list.join(", "),
-                self.dataset.env
-            ))
-        })
+        self.dataset.path(&self.run.data_dir)
     }
 }
 
@@ -230,7 +242,7 @@ impl Offline {
 }
 
 /// The dataset's transitions in replay-buffer form; time-outs bootstrap (only `terminals` end).
-fn dataset_transitions(ds: &Dataset) -> Transitions {
+pub fn dataset_transitions(ds: &Dataset) -> Transitions {
     Transitions {
         obs: ds.observations.data.clone(),
         action: ds.actions.data.clone(),

@@ -1,11 +1,12 @@
 //! Algorithms: SAC's replay buffer and update program on both backends; the dynamics ensemble;
 //! COMBO's gradient step; the ReLCE trajectory buffer, context encoder, residual agent and online job;
-//! the `train` pipeline of all three jobs; stop signals in every phase of the jobs.
+//! PEX (IQL offline, policy expansion online); the `train` pipeline of all three jobs; stop signals in every phase of the jobs.
 
 mod combo;
 mod dynamics;
 mod encoder;
 mod offline;
+mod pex;
 mod pipeline;
 mod relce;
 mod sac;

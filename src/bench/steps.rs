@@ -265,3 +265,59 @@ pub fn dynamics_rollout(
     let seconds = start.elapsed().as_secs_f64();
     Ok(dynamics_record(device, "dynamics-rollout", &config, rows, stats.rows_per_step.len(), seconds))
 }
+
+/// One measured `bench pex-step`: the timing and the products' work per update.
+#[derive(Clone, Debug, Serialize)]
+pub struct PexStepRecord {
+    #[serde(flatten)]
+    pub timing: UpdateRecord,
+    /// Multiply-adds × 2 of the update program's products (GFLOP per update; acting's one-row
+    /// products add under 0.1 %).
+    pub gflop_per_update: f64,
+    /// Those GFLOP per second of whole steps (acting and update).
+    pub gflops: f64,
+}
+
+/// PEX online steps per second at `config`'s shapes (obs, act, hidden, batch): the composed
+/// training action at one state (one acting program, one readback) and one PEX update (half the
+/// batch from each of two buffers of 10k random transitions; V, Q, Polyak, π1's AWR step at
+/// composed actions: one program). No environment step: `bench env` times those.
+pub fn pex_step(device: &mut Device, config: crate::algo::pex::IqlConfig, budget: Duration) -> Result<PexStepRecord> {
+    use crate::algo::pex::online::PexUpdate;
+    use crate::algo::pex::{GaussianPolicy, IqlNets, PexActing, PexNets};
+    let (obs, act) = (config.obs_dim, config.act_dim);
+    let nets = PexNets {
+        iql: IqlNets::new(device, &config, 0, "pex.policy", None)?,
+        offline: GaussianPolicy::new(device, "iql.policy", &config, &mut HostStream::new(0, "bench.pi0"))?,
+    };
+    let mut stream = HostStream::new(0, "bench.transitions");
+    let mut buffer = |device: &mut Device, name: &str| -> Result<ReplayBuffer> {
+        let mut buffer = ReplayBuffer::new(device, name, 10_000, obs, act)?;
+        buffer.push(device, &random_transitions(&mut stream, 10_000, (obs, act), 50))?;
+        Ok(buffer)
+    };
+    let (dataset, online) = (buffer(device, "bench.dataset")?, buffer(device, "bench.online")?);
+    let parts = PexUpdate::new(device, &nets, &config, (0, 10.0))?;
+    let mut builder = device.builder("bench.pex.update");
+    parts.record(&mut builder, &nets, (&dataset, &online))?;
+    let kernels = builder.finish();
+    let flops: f64 = kernels
+        .iter()
+        .map(|k| match k {
+            crate::compute::Kernel::Matmul(m) => {
+                2.0 * f64::from(m.batch) * f64::from(m.rows) * f64::from(m.cols) * f64::from(m.depth)
+            }
+            _ => 0.0,
+        })
+        .sum();
+    let update = device.compile("bench.pex.update", kernels)?;
+    let mut acting = PexActing::new(device, 0, 10.0, 0.1)?;
+    let state = vec![0.1; obs];
+    let (steps, seconds) = time_steps(device, budget, |device| {
+        acting.act(device, &nets, &state, false)?;
+        device.run(&update)
+    })?;
+    let timing = record(device, "pex-step", config.batch, obs, act, config.hidden, steps, seconds);
+    let gflop_per_update = flops / 1e9;
+    Ok(PexStepRecord { gflops: gflop_per_update * timing.updates_per_s, gflop_per_update, timing })
+}

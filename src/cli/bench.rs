@@ -23,6 +23,9 @@ pub enum BenchCommand {
     /// Whole ReLCE online steps per second: the acting program, one environment step, one encoder
     /// update and one residual SAC update (one program), at the task's shapes and SPEC's sizes.
     RelceStep(RelceStepArgs),
+    /// Whole PEX online steps per second: the composed action (one acting program) and one PEX
+    /// update (128 online + 128 offline rows; V, Q, π1's AWR at composed actions: one program).
+    PexStep(PexStepArgs),
     /// Environment steps/s, single and vectorised, next to a bare `mj_step` loop.
     Env(super::env::BenchEnvArgs),
 }
@@ -73,6 +76,35 @@ pub struct RelceStepArgs {
     json: bool,
     /// Seconds of timed steps.
     #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+}
+
+#[derive(Debug, Args)]
+pub struct PexStepArgs {
+    /// Where the steps run.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    device: DeviceChoice,
+    /// Rows per update, online and offline together (half each).
+    #[arg(long, default_value_t = 256)]
+    batch: usize,
+    /// Observation dimension (hopper: 11).
+    #[arg(long, default_value_t = 11)]
+    obs: usize,
+    /// Action dimension (hopper: 3).
+    #[arg(long, default_value_t = 3)]
+    act: usize,
+    /// Hidden widths, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    hidden: Vec<usize>,
+    /// Also time every kernel (cpu: the clock; wgpu: timestamp queries) and print where the time
+    /// goes, largest first.
+    #[arg(long)]
+    profile: bool,
+    /// Print one JSON record instead of a line of text.
+    #[arg(long)]
+    json: bool,
+    /// Seconds of timed steps.
+    #[arg(long, default_value_t = 3.0)]
     seconds: f64,
 }
 
@@ -139,6 +171,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::SacUpdate(args) => sac_update(args),
         BenchCommand::ComboUpdate(args) => combo_update(args),
         BenchCommand::RelceStep(args) => relce_step(args),
+        BenchCommand::PexStep(args) => pex_step(args),
         BenchCommand::Env(args) => super::env::run_bench(args),
     }
 }
@@ -272,6 +305,33 @@ fn relce_step(args: RelceStepArgs) -> anyhow::Result<ExitCode> {
     let mut device = open_device(args.device, args.profile)?;
     let record = crate::bench::relce_step(&mut device, task, budget)?;
     print_record(&record, args.json, "step")?;
+    if args.profile {
+        print_profile(&device, args.json)?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn pex_step(args: PexStepArgs) -> anyhow::Result<ExitCode> {
+    let budget = positive_seconds(args.seconds)?;
+    check_shapes(args.batch, args.obs, args.act, &args.hidden)?;
+    if args.batch < 2 {
+        return Err(crate::Error::Input("--batch: expected ≥ 2 rows (half online, half offline)".into()).into());
+    }
+    let mut device = open_device(args.device, args.profile)?;
+    let config = crate::algo::pex::IqlConfig {
+        obs_dim: args.obs,
+        act_dim: args.act,
+        hidden: args.hidden,
+        batch: args.batch,
+        ..crate::algo::pex::IqlConfig::default()
+    };
+    let r = crate::bench::steps::pex_step(&mut device, config, budget)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        print_record(&r.timing, false, "step")?;
+        println!("{:.4} GFLOP per update in products: {:.1} GFLOP/s", r.gflop_per_update, r.gflops);
+    }
     if args.profile {
         print_profile(&device, args.json)?;
     }

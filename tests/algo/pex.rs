@@ -580,3 +580,32 @@ fn bad_values_exit_2_naming_the_key() {
     assert_exit(&out, 2);
     assert!(stderr(&out).contains("offline.run_dir"), "{}", stderr(&out));
 }
+
+#[test]
+fn bench_pex_step_reports_steps_and_gflop_per_update() {
+    let out = bin()
+        .args(["bench", "pex-step", "--device", "cpu", "--batch", "10", "--obs", "3", "--act", "2"])
+        .args(["--hidden", "8,4", "--seconds", "0.05", "--json"])
+        .output()
+        .unwrap();
+    assert_exit(&out, 0);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((r["bench"].as_str(), r["batch"].as_u64()), (Some("pex-step"), Some(10)));
+    assert!(r["updates_per_s"].as_f64().is_some_and(|v| v > 0.0) && r["updates"].as_u64() >= Some(5), "{r}");
+    // The products of one update, counted by hand: forward layers (rows·in·out each) of V at s and s',
+    // twin Q and target Q at (s, a), π1 at s, then the composition (π0, two Q evaluations), the
+    // target Q and V at a_c; backward passes of V, Q and π1 (two products per layer, the first
+    // layer's input gradient skipped).
+    let (b, o, a) = (10.0, 3.0, 2.0);
+    let mlp = |sizes: &[f64]| sizes.windows(2).map(|w| b * w[0] * w[1]).sum::<f64>();
+    let (v, q, pi) = (mlp(&[o, 8.0, 4.0, 1.0]), 2.0 * mlp(&[o + a, 8.0, 4.0, 1.0]), mlp(&[o, 8.0, 4.0, a]));
+    let backward = |sizes: &[f64], e: f64| e * (2.0 * mlp(sizes) - b * sizes[0] * sizes[1]);
+    let forward = 2.0 * v + 2.0 * q + pi + pi + 2.0 * q + q + v;
+    let back =
+        backward(&[o, 8.0, 4.0, 1.0], 1.0) + backward(&[o + a, 8.0, 4.0, 1.0], 2.0) + backward(&[o, 8.0, 4.0, a], 1.0);
+    let want = 2.0 * (forward + back) / 1e9;
+    let got = r["gflop_per_update"].as_f64().unwrap();
+    assert!((got - want).abs() < 1e-12, "GFLOP per update {got}, expected {want}");
+    let out = bin().args(["bench", "pex-step", "--device", "cpu", "--batch", "1"]).output().unwrap();
+    assert_exit(&out, 2);
+}

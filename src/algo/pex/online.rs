@@ -30,7 +30,7 @@ use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{OfflineRun, Policy, Protocol, Stepper, eval_seed, log_evaluation};
 use crate::algo::replay::{Minibatch, ReplayBuffer, Transitions};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
-use crate::compute::{Device, Program, ProgramBuilder};
+use crate::compute::{Accumulate, Device, Program, ProgramBuilder};
 use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
 use crate::error::Result;
 use crate::nn::Param;
@@ -168,26 +168,58 @@ fn load_values(device: &mut Device, ckpt: &Checkpoint, params: &[Param]) -> Resu
     Ok(())
 }
 
-/// Records the 256-row batch: `offline_half` from the dataset, then `online_half` from the online
-/// buffer (PEX's `get_batch_from_dataset_and_buffer` order), each with its own index stream.
-fn record_batches(
-    b: &mut ProgramBuilder<'_>,
-    (dataset, online): (&ReplayBuffer, &ReplayBuffer),
-    (offline_half, online_half, batch): (&Minibatch, &Minibatch, &Minibatch),
-    counter: crate::compute::Tensor,
+/// The update program's pieces (shared with `bench pex-step`): the two half minibatches, the
+/// whole batch they fill and the PEX step on it.
+pub struct PexUpdate {
+    offline_half: Minibatch,
+    online_half: Minibatch,
+    pub batch: Minibatch,
+    pub step: PexStep,
     seed: u64,
-) -> Result<()> {
-    offline_half.record_sample(b, dataset, counter, seed, "pex.minibatch.offline")?;
-    online_half.record_sample(b, online, counter, seed, "pex.minibatch.online")?;
-    let fields = |m: &Minibatch| [m.obs, m.action, m.reward, m.next_obs, m.terminated];
-    let whole = fields(batch);
-    for (offset, half) in [(0, offline_half), (1, online_half)] {
-        for (src, dst) in fields(half).into_iter().zip(whole) {
-            let len = b.shape_of(src).iter().product::<usize>();
-            b.copy_strided(src, (0, len), dst, (offset * len, len), 1, len, crate::compute::Accumulate::Overwrite)?;
-        }
+}
+
+impl PexUpdate {
+    /// Online rows: half the batch (PEX `half_batch_size`), the dataset the rest.
+    pub fn new(
+        device: &mut Device,
+        nets: &PexNets,
+        iql: &IqlConfig,
+        (seed, inv_temperature): (u64, f32),
+    ) -> Result<Self> {
+        let (o, a) = (iql.obs_dim, iql.act_dim);
+        let online_rows = iql.batch / 2;
+        let offline_half = Minibatch::new(device, "pex.batch.offline", iql.batch - online_rows, o, a)?;
+        let online_half = Minibatch::new(device, "pex.batch.online", online_rows, o, a)?;
+        let batch = Minibatch::new(device, "pex.batch", iql.batch, o, a)?;
+        let step = PexStep::new(device, "pex.update", nets, iql, &batch, (seed, inv_temperature))?;
+        Ok(PexUpdate { offline_half, online_half, batch, step, seed })
     }
-    Ok(())
+
+    /// Records the batch, the dataset's rows first and the online buffer's after them (PEX's
+    /// `get_batch_from_dataset_and_buffer` order), each half with its own index stream, then the step.
+    pub fn record(
+        &self,
+        b: &mut ProgramBuilder<'_>,
+        nets: &PexNets,
+        (dataset, online): (&ReplayBuffer, &ReplayBuffer),
+    ) -> Result<()> {
+        let (counter, seed) = (nets.iql.update_counter, self.seed);
+        self.offline_half.record_sample(b, dataset, counter, seed, "pex.minibatch.offline")?;
+        self.online_half.record_sample(b, online, counter, seed, "pex.minibatch.online")?;
+        let fields = |m: &Minibatch| [m.obs, m.action, m.reward, m.next_obs, m.terminated];
+        let whole = fields(&self.batch);
+        let mut offset = 0;
+        for half in [&self.offline_half, &self.online_half] {
+            let rows = b.shape_of(half.reward)[0];
+            for (src, dst) in fields(half).into_iter().zip(whole) {
+                let cols = *b.shape_of(src).last().expect("rank 2");
+                let len = rows * cols;
+                b.copy_strided(src, (0, len), dst, (offset * cols, len), 1, len, Accumulate::Overwrite)?;
+            }
+            offset += rows;
+        }
+        self.step.record(b, nets, &self.batch)
+    }
 }
 
 impl Pex {
@@ -210,16 +242,9 @@ impl Pex {
             iql: IqlNets::new(&mut device, &iql, seed, "pex.policy", None)?,
             offline: GaussianPolicy::frozen(&mut device, "iql.policy", &iql)?,
         };
-        let online_rows = iql.batch / 2;
-        let offline_half = Minibatch::new(&mut device, "pex.batch.offline", iql.batch - online_rows, o, a)?;
-        let online_half = Minibatch::new(&mut device, "pex.batch.online", online_rows, o, a)?;
-        let batch = Minibatch::new(&mut device, "pex.batch", iql.batch, o, a)?;
-        let step = PexStep::new(&mut device, "pex.update", &nets, &iql, &batch, (seed, p.inv_temperature))?;
-        let update = device.program("pex.update", |b| {
-            let halves = (&offline_half, &online_half, &batch);
-            record_batches(b, (&dataset_buffer, &online), halves, nets.iql.update_counter, seed)?;
-            step.record(b, &nets, &batch)
-        })?;
+        let parts = PexUpdate::new(&mut device, &nets, &iql, (seed, p.inv_temperature))?;
+        let update = device.program("pex.update", |b| parts.record(b, &nets, (&dataset_buffer, &online)))?;
+        let step = parts.step;
         let acting = PexActing::new(&mut device, seed, p.inv_temperature, p.epsilon)?;
         let stepper = Stepper::new(Env::new(task, &env_config, seed, 0)?);
         let mut job = Pex {

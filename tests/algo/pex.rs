@@ -439,12 +439,12 @@ fn iql_and_pex_updates_agree_on_cpu_and_software() {
 const IQL_STEPS: u64 = 300;
 const PEX_STEPS: u64 = 1200;
 
-/// IQL on the 3000-transition random pendulum dataset: hidden [16, 16], batch 32, 300 steps,
-/// evaluations of two episodes every 150 steps.
+/// IQL on the 3000-transition random pendulum dataset: hidden [16, 16], batch 32, 300 steps, a
+/// checkpoint every 100 steps (all kept), evaluations of two episodes every 150 steps.
 fn iql_config(dir: &Path, device: &str) -> PathBuf {
     let text = format!(
         "[run]\ntask = \"invertedpendulum-random\"\nalgo = \"iql\"\nseed = 3\ndevice = \"{device}\"\n\
-         data_dir = \"{}\"\nlog_interval = 50\ncheckpoint_interval = 100\n\n\
+         data_dir = \"{}\"\nlog_interval = 50\ncheckpoint_interval = 100\nkeep_last = 10\n\n\
          [dataset]\nenv = \"invertedpendulum\"\nfiles = [\"invertedpendulum-random.hdf5\"]\n\n\
          [iql]\nhidden = [16, 16]\nbatch = 32\n\n\
          [train]\nsteps = {IQL_STEPS}\neval_every = 150\neval_episodes = 2\n",
@@ -514,6 +514,14 @@ fn iql_then_pex_run_end_to_end_keep_pi0_and_resume_bit_identically() {
     assert_eq!(eval_steps(&iql_run), [150, 150, 300, 300], "IQL evaluations");
     let progress = std::fs::read_to_string(iql_run.join("progress.csv")).unwrap();
     assert!(progress.lines().next().unwrap().contains("losses/value"), "{progress}");
+    // IQL resumed from its step-100 checkpoint (the cosine rate follows the restored Adam step)
+    // rewrites the same future as an uninterrupted run.
+    let iql_reference = dir.join("iql-reference");
+    std::fs::rename(&iql_run, &iql_reference).unwrap();
+    assert_exit(&job("iql", &iql_config(&dir, "cpu"), &iql_run, &[]), 0);
+    let out = bin().arg("iql").arg("--resume").arg(iql_run.join("ckpt/step_0000000100")).output().unwrap();
+    assert_exit(&out, 0);
+    assert_runs_identical(&iql_reference, &iql_run, IQL_STEPS);
 
     let cfg = pex_config(&dir, &iql_run, "cpu");
     let run = dir.join("run");

@@ -414,11 +414,6 @@ impl Awr {
         })
     }
 
-    /// The weights min(exp(β·adv), 100) of `adv` (rows, 1).
-    pub fn weight(&self) -> Tensor {
-        self.weight_terms[2]
-    }
-
     /// Records the step of `policy` towards `action` with the weights of `adv`.
     pub fn record(
         &self,
@@ -547,7 +542,6 @@ pub struct Compose {
     delta: Tensor,
     /// The composed action, (rows, act).
     pub action: Tensor,
-    mode: ComposeMode,
     inv_temperature: f32,
     prefix: String,
 }
@@ -597,7 +591,6 @@ impl Compose {
             eval,
             delta: device.tensor(&format!("{prefix}.delta"), &[rows, a])?,
             action: device.tensor(&format!("{prefix}.action"), &[rows, a])?,
-            mode,
             inv_temperature,
             prefix: prefix.to_string(),
         })
@@ -657,10 +650,6 @@ impl Compose {
         b.binary(self.a2, self.a1(), self.delta, BinaryOp::Sub, 1.0, Accumulate::Overwrite)?;
         b.binary(self.delta, self.choice, self.action, BinaryOp::Mul, 1.0, Accumulate::Overwrite)?;
         b.add_scaled(self.a1(), 1.0, self.action)
-    }
-
-    pub fn mode(&self) -> ComposeMode {
-        self.mode
     }
 }
 

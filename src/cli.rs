@@ -52,6 +52,10 @@ enum Command {
     Td3bc(run::RunArgs),
     /// Fine-tune a TD3+BC run online with Adaptive BC (α set by a PD rule per episode).
     AdaptiveBc(run::RunArgs),
+    /// Train IQL on an offline dataset (PEX's offline phase).
+    Iql(run::RunArgs),
+    /// Fine-tune online with PEX (policy expansion) from a trained IQL run.
+    Pex(run::RunArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -125,6 +129,12 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::AdaptiveBc(args) => {
             crate::algo::adaptive_bc::online::run(&args.request("adaptive-bc")?)?;
+        Command::Iql(args) => {
+            crate::algo::pex::offline::run(&args.request("iql")?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Pex(args) => {
+            crate::algo::pex::online::run(&args.request("pex")?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Config(cmd) => config::run(&cmd),

@@ -19,6 +19,8 @@ pub const ALGO_CONFIGS: &[AlgoEntry] = &[
     AlgoEntry::of::<crate::algo::relce::RelceConfig>("relce"),
     AlgoEntry::of::<crate::algo::adaptive_bc::offline::Td3BcRunConfig>("td3bc"),
     AlgoEntry::of::<crate::algo::adaptive_bc::online::AdaptiveBcConfig>("adaptive-bc"),
+    AlgoEntry::of::<crate::algo::pex::offline::IqlOfflineConfig>("iql"),
+    AlgoEntry::of::<crate::algo::pex::online::PexConfig>("pex"),
 ];
 
 #[derive(Debug, Subcommand)]

@@ -22,6 +22,8 @@ const COMMANDS: [(&str, &str); 7] = [
     ("train", "train"),
     ("td3bc", "td3bc"),
     ("adaptive-bc", "adaptive-bc"),
+    ("iql", "iql"),
+    ("pex", "pex"),
 ];
 
 fn command_for(algo: &str) -> Option<&'static str> {

@@ -69,3 +69,5 @@ pub const TOY_SCORE: Metric = m("charts/toy_score", "toy job: evaluation score")
 pub const BC_MSE: Metric = m("losses/bc", "behaviour-cloning MSE between policy and dataset actions");
 /// Adaptive BC: the behaviour-cloning weight α after the latest training episode.
 pub const BC_ALPHA: Metric = m("values/bc_alpha", "behaviour-cloning weight α of TD3+BC / Adaptive BC");
+/// IQL's value loss (IQL, PEX): mean expectile loss of min Q'(s, a) − V(s).
+pub const LOSS_VALUE: Metric = m("losses/value", "value expectile loss, mean over the batch");

@@ -67,6 +67,33 @@ pub struct DatasetSection {
     pub files: Vec<PathBuf>,
 }
 
+impl DatasetSection {
+    /// The dataset file: the first candidate (relative to `data_dir`) that exists.
+    pub fn path(&self, data_dir: &std::path::Path) -> Result<PathBuf> {
+        let candidates: Vec<PathBuf> = self.files.iter().map(|f| data_dir.join(f)).collect();
+        candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| {
+            let list: Vec<String> = candidates.iter().map(|p| format!("`{}`", p.display())).collect();
+            Error::Input(format!(
+                "dataset.files: none of {} exists; generate ours with `relce-gpu collect --config configs/collect/{}.toml`, or put D4RL's file there",
+                list.join(", "),
+                self.env
+            ))
+        })
+    }
+
+    /// The environment (validated by [`DatasetSection::validate`]).
+    pub fn task(&self) -> Task {
+        self.env.parse().expect("validated")
+    }
+
+    /// The rules of `[dataset]`, for every offline job's config.
+    pub fn validate(&self, v: &mut Validator<'_>) {
+        let env_ok = self.env.parse::<Task>().is_ok();
+        v.rule("dataset.env", env_ok, "expected hopper, walker2d, halfcheetah or invertedpendulum");
+        v.rule("dataset.files", !self.files.is_empty(), "expected at least one file name");
+    }
+}
+
 /// `[train]`: the schedule (SPEC §5.3, §5.5).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -140,33 +167,6 @@ impl OfflineConfig {
     /// The dataset file: the first candidate that exists.
     pub fn dataset_path(&self) -> Result<PathBuf> {
         self.dataset.path(&self.run.data_dir)
-    }
-}
-
-impl DatasetSection {
-    /// The environment (validated by [`DatasetSection::validate`]).
-    pub fn task(&self) -> Task {
-        self.env.parse().expect("validated")
-    }
-
-    /// The rules of `[dataset]`, for every offline job's config.
-    pub fn validate(&self, v: &mut Validator<'_>) {
-        let env_ok = self.env.parse::<Task>().is_ok();
-        v.rule("dataset.env", env_ok, "expected hopper, walker2d, halfcheetah or invertedpendulum");
-        v.rule("dataset.files", !self.files.is_empty(), "expected at least one file name");
-    }
-
-    /// The dataset file: the first candidate under `data_dir` that exists.
-    pub fn path(&self, data_dir: &std::path::Path) -> Result<PathBuf> {
-        let candidates: Vec<PathBuf> = self.files.iter().map(|f| data_dir.join(f)).collect();
-        candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| {
-            let list: Vec<String> = candidates.iter().map(|p| format!("`{}`", p.display())).collect();
-            Error::Input(format!(
-                "dataset.files: none of {} exists; generate ours with `relce-gpu collect --config configs/collect/{}.toml`, or put D4RL's file there",
-                list.join(", "),
-                self.env
-            ))
-        })
     }
 }
 

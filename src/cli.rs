@@ -129,6 +129,8 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::AdaptiveBc(args) => {
             crate::algo::adaptive_bc::online::run(&args.request("adaptive-bc")?)?;
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Iql(args) => {
             crate::algo::pex::offline::run(&args.request("iql")?)?;
             Ok(ExitCode::SUCCESS)

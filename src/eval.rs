@@ -19,7 +19,9 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::algo::online::{Evaluable, Policy};
+use crate::algo::adaptive_bc::online::{AdaptiveBc, AdaptiveBcConfig};
+use crate::algo::online::{Evaluable, Policy, open_run};
+use crate::algo::pex::online::{Pex, PexConfig};
 use crate::algo::relce::{Context, Relce, RelceConfig, chosen_actions};
 use crate::compute::DeviceChoice;
 use crate::env::{Env, EnvConfig, Perturbation, PerturbationSpec, Task};
@@ -68,7 +70,18 @@ impl Target<'_> {
         let labels = Labels::of(&algo).ok_or_else(|| not_online(self.dir, &algo))?;
         let (job, perturbation, seed, step): (Box<dyn Evaluable>, String, u64, u64) = match algo.as_str() {
             "relce" => {
-                let (config, job, step) = Relce::open_run(self.dir, self.device, self.checkpoint)?;
+                let (config, job, step) = open_run(self.dir, self.device, self.checkpoint, Relce::new)?;
+                let config: RelceConfig = config;
+                (Box::new(job), config.online.perturbation, config.run.seed, step)
+            }
+            "adaptive-bc" => {
+                let (config, job, step) = open_run(self.dir, self.device, self.checkpoint, AdaptiveBc::new)?;
+                let config: AdaptiveBcConfig = config;
+                (Box::new(job), config.online.perturbation, config.run.seed, step)
+            }
+            "pex" => {
+                let (config, job, step) = open_run(self.dir, self.device, self.checkpoint, Pex::new)?;
+                let config: PexConfig = config;
                 (Box::new(job), config.online.perturbation, config.run.seed, step)
             }
             _ => return Err(not_online(self.dir, &algo)),
@@ -81,7 +94,7 @@ impl Target<'_> {
 
     /// The ReLCE run as the checkpoint left it (for what only ReLCE has: the decoder).
     fn open_relce(&self) -> Result<(RelceConfig, Relce, u64, String)> {
-        let (config, job, step) = Relce::open_run(self.dir, self.device, self.checkpoint)?;
+        let (config, job, step) = open_run(self.dir, self.device, self.checkpoint, Relce::new)?;
         eprintln!("{}: the checkpoint at step {step}", self.dir.display());
         job.device.announce();
         let suffix = if self.checkpoint == Choice::Newest { String::new() } else { format!("_step{step}") };

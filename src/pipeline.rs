@@ -23,8 +23,12 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::algo::adaptive_bc::offline::Td3BcRunConfig;
+use crate::algo::adaptive_bc::online::AdaptiveBcConfig;
 use crate::algo::collect::CollectConfig;
 use crate::algo::combo::offline::OfflineConfig;
+use crate::algo::pex::offline::IqlOfflineConfig;
+use crate::algo::pex::online::PexConfig;
 use crate::algo::relce::RelceConfig;
 use crate::error::{Error, Result};
 use crate::files::write_atomic;
@@ -66,16 +70,33 @@ pub struct Method {
 }
 
 /// Every method, by name; the first is the default.
-pub const METHODS: &[Method] = &[Method {
-    name: "relce",
-    offline: StageJob::of::<OfflineConfig>(
-        "combo",
-        "COMBO",
-        crate::algo::combo::offline::run,
-        &["ckpt", crate::algo::combo::offline::DYNAMICS_FILE],
-    ),
-    online: StageJob::of::<RelceConfig>("relce", "ReLCE", crate::algo::relce::run, &["eval.csv", "ckpt"]),
-}];
+pub const METHODS: &[Method] = &[
+    Method {
+        name: "relce",
+        offline: StageJob::of::<OfflineConfig>(
+            "combo",
+            "COMBO",
+            crate::algo::combo::offline::run,
+            &["ckpt", crate::algo::combo::offline::DYNAMICS_FILE],
+        ),
+        online: StageJob::of::<RelceConfig>("relce", "ReLCE", crate::algo::relce::run, &["eval.csv", "ckpt"]),
+    },
+    Method {
+        name: "adaptive-bc",
+        offline: StageJob::of::<Td3BcRunConfig>("td3bc", "TD3+BC", crate::algo::adaptive_bc::offline::run, &["ckpt"]),
+        online: StageJob::of::<AdaptiveBcConfig>(
+            "adaptive-bc",
+            "Adaptive BC",
+            crate::algo::adaptive_bc::online::run,
+            &["eval.csv", "ckpt"],
+        ),
+    },
+    Method {
+        name: "pex",
+        offline: StageJob::of::<IqlOfflineConfig>("iql", "IQL", crate::algo::pex::offline::run, &["ckpt"]),
+        online: StageJob::of::<PexConfig>("pex", "PEX", crate::algo::pex::online::run, &["eval.csv", "ckpt"]),
+    },
+];
 
 /// The method named `name`, or an error listing them.
 pub fn method(name: &str) -> Result<&'static Method> {

@@ -15,11 +15,12 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::algo::replay::Transitions;
-use crate::compute::Device;
+use crate::compute::{Device, DeviceChoice};
 use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, PerturbationSpec, StepInfo, Task};
 use crate::error::{Error, Result};
+use crate::run::checkpoint::Choice;
 use crate::run::names::{EVAL_RETURN, NORMALIZED_RETURN};
-use crate::run::{Metric, Run, RunConfig, Section, Validate};
+use crate::run::{Checkpoint, Metric, Run, RunConfig, Section, Validate};
 
 /// `[online]` of the baselines' online jobs (ReLCE's section has these keys and its own): the
 /// interaction schedule and the dynamics.
@@ -73,6 +74,31 @@ pub fn env_config(text: &str, task: Task) -> Result<EnvConfig> {
 /// The environment seed of every online method's evaluations, apart from training's (`seed`).
 pub fn eval_seed(seed: u64) -> u64 {
     seed.wrapping_add(1_000_003)
+}
+
+/// `[offline]` of every online job: the finished offline run it starts from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OfflineSection {
+    /// The offline run's directory (path): its `config.toml` names the task and dataset, its newest
+    /// checkpoint holds the networks the online job starts from.
+    pub run_dir: PathBuf,
+}
+
+/// An online job's run in `dir` as the checkpoint `choice` names left it: its config, the job built
+/// by `new` on `device` (`None`: the run's own), and the checkpoint's step.
+pub fn open_run<C: RunConfig, J>(
+    dir: &Path,
+    device: Option<DeviceChoice>,
+    choice: Choice,
+    new: impl FnOnce(&C, Device, Option<&Checkpoint>) -> Result<J>,
+) -> Result<(C, J, u64)> {
+    let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
+    let config: C = crate::run::config::resolve(&src)?;
+    let (step, ckpt_dir) = crate::run::checkpoint::choose(dir, choice)?;
+    let device = Device::new(device.unwrap_or(config.run().device))?;
+    let job = new(&config, device, Some(&Checkpoint::load(&ckpt_dir)?))?;
+    Ok((config, job, step))
 }
 
 /// A finished offline run an online job starts from: its config (of type `C`, e.g. COMBO's, TD3+BC's

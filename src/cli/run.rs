@@ -14,7 +14,7 @@ use crate::run::dir::CONFIG_FILE;
 use crate::run::{Override, Resume, RunRequest};
 
 /// The command that runs a config, by its `run.algo`.
-const COMMANDS: [(&str, &str); 7] = [
+const COMMANDS: [(&str, &str); 9] = [
     ("toy", "toy"),
     ("collect", "collect"),
     ("combo", "offline"),

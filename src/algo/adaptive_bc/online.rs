@@ -16,16 +16,15 @@
 //! 5. Evaluations every `eval_every` steps and at the last; `best/` kept; checkpoints at episode ends
 //!    (networks, moments, counters, streams, the PD state, the ring); a resume continues exactly.
 
-use std::path::Path;
-
 use serde::{Deserialize, Serialize};
 
 use super::offline::Td3BcRunConfig;
 use super::{PdAlpha, PolicyActing, Td3Bc, Td3BcState};
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
-use crate::algo::online::{OfflineRun, Policy, Protocol, Stepper, eval_seed, log_evaluation};
-use crate::algo::relce::OfflineSection;
+use crate::algo::online::{
+    Evaluable, OfflineRun, OfflineSection, Policy, Protocol, Stepper, eval_seed, log_evaluation,
+};
 use crate::algo::replay::{ReplayBuffer, Transitions};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
@@ -260,8 +259,24 @@ impl AdaptiveBc {
         })
     }
 
+    /// One training step: explore, store the transition, `utd` updates.
+    fn step(&mut self, utd: usize) -> Result<crate::env::StepInfo> {
+        let exploration = (&mut self.explore, self.noise);
+        explore_step(&mut self.device, &mut self.agent, &mut self.buffer, &mut self.stepper, exploration, utd)
+    }
+}
+
+impl Evaluable for AdaptiveBc {
+    fn task(&self) -> Task {
+        self.task
+    }
+
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
     /// `episodes` deterministic episodes of `policy`, one per environment of `env_config` seeded `seed`.
-    pub fn evaluate_in(
+    fn evaluate_in(
         &mut self,
         policy: Policy,
         env_config: &EnvConfig,
@@ -279,26 +294,6 @@ impl AdaptiveBc {
                 run_episodes(&mut self.device, task, env_config, seed, episodes, |d, o, _| agent.act(d, o))
             }
         }
-    }
-
-    /// The run in `dir` as the checkpoint `choice` names left it, on `device` (`None`: the run's own).
-    pub fn open_run(
-        dir: &Path,
-        device: Option<crate::compute::DeviceChoice>,
-        choice: crate::run::checkpoint::Choice,
-    ) -> Result<(AdaptiveBcConfig, AdaptiveBc, u64)> {
-        let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
-        let config: AdaptiveBcConfig = crate::run::config::resolve(&src)?;
-        let (step, ckpt_dir) = crate::run::checkpoint::choose(dir, choice)?;
-        let device = Device::new(device.unwrap_or(config.run.device))?;
-        let job = AdaptiveBc::new(&config, device, Some(&Checkpoint::load(&ckpt_dir)?))?;
-        Ok((config, job, step))
-    }
-
-    /// One training step: explore, store the transition, `utd` updates.
-    fn step(&mut self, utd: usize) -> Result<crate::env::StepInfo> {
-        let exploration = (&mut self.explore, self.noise);
-        explore_step(&mut self.device, &mut self.agent, &mut self.buffer, &mut self.stepper, exploration, utd)
     }
 }
 

@@ -19,15 +19,15 @@
 //! the counters, the environment's streams before its next reset and the online buffer; the dataset
 //! is reloaded from its file. A resumed run continues exactly.
 
-use std::path::{Path, PathBuf};
-
 use serde::{Deserialize, Serialize};
 
 use super::offline::{IqlOfflineConfig, load_dataset};
 use super::{GaussianPolicy, IqlConfig, IqlNets, MeanActing, PexActing, PexNets, PexStep};
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
-use crate::algo::online::{OfflineRun, Policy, Protocol, Stepper, eval_seed, log_evaluation};
+use crate::algo::online::{
+    Evaluable, OfflineRun, OfflineSection, Policy, Protocol, Stepper, eval_seed, log_evaluation,
+};
 use crate::algo::replay::{Minibatch, ReplayBuffer, Transitions};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
 use crate::compute::{Accumulate, Device, Program, ProgramBuilder};
@@ -55,14 +55,6 @@ pub struct PexConfig {
     pub online: Protocol,
     #[serde(default)]
     pub pex: PexSection,
-}
-
-/// `[offline]`: the trained IQL run (its `[iql]` section shapes the networks and the update).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct OfflineSection {
-    /// The IQL run's directory (path).
-    pub run_dir: PathBuf,
 }
 
 /// `[pex]`: the policy set and the online schedule (SPEC §8.2, `main_online.py` defaults).
@@ -321,9 +313,25 @@ impl Pex {
         Ok(info)
     }
 
+    /// An evaluation in the run's own (perturbed) evaluation environments.
+    pub fn evaluate(&mut self, policy: Policy, episodes: usize) -> Result<Vec<EpisodeSummary>> {
+        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
+        self.evaluate_in(policy, &env_config, seed, episodes)
+    }
+}
+
+impl Evaluable for Pex {
+    fn task(&self) -> Task {
+        self.task
+    }
+
+    fn device(&self) -> &Device {
+        &self.device
+    }
+
     /// `episodes` deterministic episodes of `policy` (π0's mean, or the ε-greedy composition with
     /// its draws from 0) under `env_config`, seeded with `seed`.
-    pub fn evaluate_in(
+    fn evaluate_in(
         &mut self,
         policy: Policy,
         env_config: &EnvConfig,
@@ -342,27 +350,6 @@ impl Pex {
                 run_episodes(device, task, env_config, seed, episodes, |d, obs, _| acting.act(d, nets, obs, true))
             }
         }
-    }
-
-    /// An evaluation in the run's own (perturbed) evaluation environments.
-    pub fn evaluate(&mut self, policy: Policy, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
-        self.evaluate_in(policy, &env_config, seed, episodes)
-    }
-
-    /// The run in `dir` as the checkpoint `choice` names left it: its config, the agent and its
-    /// buffers on `device` (`None`: the run's own), and the checkpoint's step.
-    pub fn open_run(
-        dir: &Path,
-        device: Option<crate::compute::DeviceChoice>,
-        choice: crate::run::checkpoint::Choice,
-    ) -> Result<(PexConfig, Pex, u64)> {
-        let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
-        let config: PexConfig = crate::run::config::resolve(&src)?;
-        let (step, ckpt_dir) = crate::run::checkpoint::choose(dir, choice)?;
-        let device = Device::new(device.unwrap_or(config.run.device))?;
-        let job = Pex::new(&config, device, Some(&Checkpoint::load(&ckpt_dir)?))?;
-        Ok((config, job, step))
     }
 }
 

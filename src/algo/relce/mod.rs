@@ -36,7 +36,7 @@ use crate::algo::Dims;
 use crate::algo::combo::ComboConfig;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
-use crate::algo::online::{Evaluable, OfflineRun, Policy, Protocol, log_evaluation};
+use crate::algo::online::{Evaluable, OfflineRun, OfflineSection, Policy, Protocol, log_evaluation};
 use crate::algo::relce::encoder::EncoderConfig;
 use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
 use crate::algo::relce::trajectory::{Episode, TrajectoryBuffer};
@@ -64,6 +64,8 @@ use crate::run::{
 pub struct RelceConfig {
     /// The common run section; `run.task` names the dataset the offline agent learnt from.
     pub run: RunSection,
+    /// `[offline]`: the COMBO run whose policy is corrected (the dataset's Δs statistics normalise
+    /// the decoder).
     pub offline: OfflineSection,
     /// `[encoder]`: the context encoder, decoder and their loss (SPEC §7.1–§7.3, §7.7); its `batch`
     /// is also the residual agent's.
@@ -74,15 +76,6 @@ pub struct RelceConfig {
     pub residual: ResidualConfig,
     #[serde(default)]
     pub online: OnlineSection,
-}
-
-/// `[offline]`: the trained COMBO run whose policy is corrected.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct OfflineSection {
-    /// The offline run's directory (path): its `config.toml` names the task and dataset (whose Δs
-    /// statistics normalise the decoder), its newest checkpoint holds the actor.
-    pub run_dir: PathBuf,
 }
 
 /// `[online]`: the interaction schedule (SPEC §7.6, Decisions 2–4).
@@ -476,21 +469,6 @@ impl Relce {
     pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
         let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
         self.evaluate_in(Policy::Online, &env_config, seed, episodes)
-    }
-
-    /// The run in `dir` as the checkpoint `choice` names left it: its config, the agent and its
-    /// buffers on `device` (`None`: the run's own), and the checkpoint's step.
-    pub fn open_run(
-        dir: &Path,
-        device: Option<crate::compute::DeviceChoice>,
-        choice: crate::run::checkpoint::Choice,
-    ) -> Result<(RelceConfig, Relce, u64)> {
-        let src = crate::run::config::ConfigSource::read(&dir.join(crate::run::dir::CONFIG_FILE))?;
-        let config: RelceConfig = crate::run::config::resolve(&src)?;
-        let (step, ckpt_dir) = crate::run::checkpoint::choose(dir, choice)?;
-        let device = Device::new(device.unwrap_or(config.run.device))?;
-        let job = Relce::new(&config, device, Some(&Checkpoint::load(&ckpt_dir)?))?;
-        Ok((config, job, step))
     }
 
     /// The environment seed of evaluations, apart from training's.

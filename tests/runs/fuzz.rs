@@ -8,8 +8,12 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use relce_gpu::algo::adaptive_bc::offline::Td3BcRunConfig;
+use relce_gpu::algo::adaptive_bc::online::AdaptiveBcConfig;
 use relce_gpu::algo::collect::CollectConfig;
 use relce_gpu::algo::combo::offline::OfflineConfig;
+use relce_gpu::algo::pex::offline::IqlOfflineConfig;
+use relce_gpu::algo::pex::online::PexConfig;
 use relce_gpu::algo::relce::RelceConfig;
 use relce_gpu::run::config::{ConfigSource, resolve};
 use relce_gpu::toy::ToyConfig;
@@ -68,6 +72,40 @@ fn tiny(algo: &str) -> Vec<String> {
             "online.eval_episodes=1",
             "online.buffer_episodes=10",
         ],
+        "td3bc" => &[
+            "run.data_dir=\"{data}\"",
+            "td3bc.hidden=[8]",
+            "td3bc.ensemble=2",
+            "td3bc.batch=16",
+            "train.steps=5",
+            "train.eval_every=5",
+            "train.eval_episodes=1",
+        ],
+        "iql" => &[
+            "run.data_dir=\"{data}\"",
+            "iql.hidden=[8]",
+            "iql.batch=16",
+            "train.steps=5",
+            "train.eval_every=5",
+            "train.eval_episodes=1",
+        ],
+        "adaptive-bc" => &[
+            "offline.run_dir=\"{td3bc}\"",
+            "online.total_steps=60",
+            "online.eval_every=60",
+            "online.eval_episodes=1",
+            "adaptive_bc.utd=1",
+            "adaptive_bc.seed_min=100",
+            "adaptive_bc.buffer_capacity=1000",
+        ],
+        "pex" => &[
+            "offline.run_dir=\"{iql}\"",
+            "online.total_steps=60",
+            "online.eval_every=60",
+            "online.eval_episodes=1",
+            "pex.initial_steps=20",
+            "pex.buffer_capacity=1000",
+        ],
         _ => &[],
     };
     list.iter().map(|s| s.to_string()).collect()
@@ -87,10 +125,12 @@ impl Case {
     }
 }
 
-/// The relce stage's config as the pipeline builds it when its `[relce]` names no file: the job's
-/// defaults (no relce config is shipped as a file).
-const RELCE_DEFAULTS: &str =
-    "[run]\ntask = \"hopper-medium\"\nalgo = \"relce\"\n\n[offline]\nrun_dir = \"runs/combo\"\n";
+/// The configs of the online stages the pipeline builds from the job's defaults when their section
+/// names no file (no relce or adaptive-bc config is shipped as a file).
+const DEFAULTS: [(&str, &str); 2] = [
+    ("relce", "[run]\ntask = \"hopper-medium\"\nalgo = \"relce\"\n\n[offline]\nrun_dir = \"runs/combo\"\n"),
+    ("adaptive-bc", "[run]\ntask = \"hopper-medium\"\nalgo = \"adaptive-bc\"\n\n[offline]\nrun_dir = \"runs/td3bc\"\n"),
+];
 
 fn shipped_configs(dir: &Path) -> Vec<PathBuf> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
@@ -107,9 +147,11 @@ fn shipped_configs(dir: &Path) -> Vec<PathBuf> {
         }
     }
     files.sort();
-    let relce = dir.join("relce-defaults.toml");
-    std::fs::write(&relce, RELCE_DEFAULTS).unwrap();
-    files.push(relce);
+    for (algo, text) in DEFAULTS {
+        let file = dir.join(format!("{algo}-defaults.toml"));
+        std::fs::write(&file, text).unwrap();
+        files.push(file);
+    }
     files
 }
 
@@ -124,6 +166,10 @@ fn resolved(file: &Path, algo: &str, set: &[String]) -> Value {
         "collect" => json(serde_json::to_value(resolve::<CollectConfig>(&src).unwrap())),
         "combo" => json(serde_json::to_value(resolve::<OfflineConfig>(&src).unwrap())),
         "relce" => json(serde_json::to_value(resolve::<RelceConfig>(&src).unwrap())),
+        "td3bc" => json(serde_json::to_value(resolve::<Td3BcRunConfig>(&src).unwrap())),
+        "adaptive-bc" => json(serde_json::to_value(resolve::<AdaptiveBcConfig>(&src).unwrap())),
+        "iql" => json(serde_json::to_value(resolve::<IqlOfflineConfig>(&src).unwrap())),
+        "pex" => json(serde_json::to_value(resolve::<PexConfig>(&src).unwrap())),
         // The pipeline file: its own numbers, as written.
         _ => serde_json::to_value(toml::from_str::<toml::Table>(&src.text).unwrap()).unwrap(),
     }
@@ -171,6 +217,10 @@ fn command(algo: &str) -> &'static str {
         "combo" => "offline",
         "collect" => "collect",
         "relce" => "relce",
+        "td3bc" => "td3bc",
+        "adaptive-bc" => "adaptive-bc",
+        "iql" => "iql",
+        "pex" => "pex",
         _ => "toy",
     }
 }
@@ -180,8 +230,11 @@ fn every_numeric_field_of_every_shipped_config_gives_exit_0_or_2_from_check_and_
     let dir = scratch("fuzz");
     let data = dir.join("data");
     let offline = dir.join("offline");
-    let fill =
-        |s: &str| s.replace("{data}", &data.display().to_string()).replace("{offline}", &offline.display().to_string());
+    let (td3bc, iql) = (dir.join("td3bc"), dir.join("iql"));
+    let fill = |s: &str| {
+        let s = s.replace("{data}", &data.display().to_string()).replace("{offline}", &offline.display().to_string());
+        s.replace("{td3bc}", &td3bc.display().to_string()).replace("{iql}", &iql.display().to_string())
+    };
 
     let mut cases = Vec::new();
     for file in shipped_configs(&dir) {
@@ -191,7 +244,7 @@ fn every_numeric_field_of_every_shipped_config_gives_exit_0_or_2_from_check_and_
         let env =
             table.get("dataset").and_then(|d| d.get("env")).and_then(|e| e.as_str()).unwrap_or("hopper").to_string();
         let mut set: Vec<String> = tiny(&algo).iter().map(|s| fill(s)).collect();
-        if algo == "combo" {
+        if ["combo", "td3bc", "iql"].contains(&algo.as_str()) {
             set.push(format!("dataset.files=[\"{env}-random.hdf5\"]"));
         }
         let mut fields = Vec::new();
@@ -223,7 +276,9 @@ fn every_numeric_field_of_every_shipped_config_gives_exit_0_or_2_from_check_and_
     let checked = started.elapsed();
 
     // What the offline and relce starts read: one small random dataset per environment, one offline run.
-    let mut envs: Vec<&str> = chosen.iter().filter(|c| c.algo == "combo").map(|c| c.env.as_str()).collect();
+    let offline_jobs = ["combo", "td3bc", "iql"];
+    let mut envs: Vec<&str> =
+        chosen.iter().filter(|c| offline_jobs.contains(&c.algo.as_str())).map(|c| c.env.as_str()).collect();
     envs.push("hopper");
     envs.sort();
     envs.dedup();
@@ -242,13 +297,20 @@ fn every_numeric_field_of_every_shipped_config_gives_exit_0_or_2_from_check_and_
             .unwrap();
         super::assert_exit(&out, 0);
     }
-    let hopper = configs.join("offline/hopper-medium.toml");
-    let mut cmd = bin();
-    cmd.arg("offline").arg("--config").arg(&hopper).args(["--device", "cpu", "--run-dir"]).arg(&offline);
-    for s in tiny("combo").iter().map(|s| fill(s)).chain(["dataset.files=[\"hopper-random.hdf5\"]".to_string()]) {
-        cmd.arg("--set").arg(s);
+    // One tiny hopper run of each offline job, for the online jobs' starts.
+    for (algo, config, run_dir) in [
+        ("combo", "offline/hopper-medium.toml", &offline),
+        ("td3bc", "td3bc/hopper-medium.toml", &td3bc),
+        ("iql", "iql/hopper-medium.toml", &iql),
+    ] {
+        let mut cmd = bin();
+        cmd.arg(command(algo)).arg("--config").arg(configs.join(config)).args(["--device", "cpu", "--run-dir"]);
+        cmd.arg(run_dir);
+        for s in tiny(algo).iter().map(|s| fill(s)).chain(["dataset.files=[\"hopper-random.hdf5\"]".to_string()]) {
+            cmd.arg("--set").arg(s);
+        }
+        super::assert_exit(&cmd.output().unwrap(), 0);
     }
-    super::assert_exit(&cmd.output().unwrap(), 0);
 
     for (i, case) in chosen.iter().enumerate() {
         let mut cmd = bin();

@@ -9,6 +9,7 @@ use clap::builder::PossibleValue;
 use clap::{Args, Subcommand, ValueEnum};
 
 use super::run::OverrideArgs;
+use crate::run::Override;
 use crate::run::config::{self, AlgoEntry, ConfigSource, Format};
 
 /// Every config type, by the `run.algo` value that selects it.
@@ -60,8 +61,14 @@ fn is_pipeline(args: &ConfigArgs) -> crate::Result<bool> {
 pub fn run(cmd: &ConfigCommand) -> anyhow::Result<ExitCode> {
     match cmd {
         ConfigCommand::Check(args) if is_pipeline(args)? => {
-            crate::pipeline::plan(&args.file, &args.overrides.overrides()?)?;
-            println!("{}: ok (algo `train`: every stage resolves)", args.file.display());
+            // Every method's stages, not only those `run.method` picks: a baseline's section is
+            // checked before a sweep reaches it.
+            for method in crate::pipeline::METHODS {
+                let mut overrides = args.overrides.overrides()?;
+                overrides.insert(0, Override::string("run.method", method.name, "config check".into()));
+                crate::pipeline::plan(&args.file, &overrides)?;
+            }
+            println!("{}: ok (algo `train`: every stage of every method resolves)", args.file.display());
         }
         ConfigCommand::Print { args, .. } if is_pipeline(args)? => {
             print!("{}", crate::pipeline::plan(&args.file, &args.overrides.overrides()?)?.describe()?);

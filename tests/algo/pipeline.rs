@@ -84,6 +84,7 @@ fn train(pipeline: &Path, extra: &[&str]) -> Output {
 #[derive(Debug, Clone, PartialEq)]
 struct Record {
     stage: String,
+    method: String,
     algo: String,
     dir: PathBuf,
     hash: String,
@@ -103,6 +104,7 @@ fn stages(root: &Path) -> Vec<Record> {
         .iter()
         .map(|v| Record {
             stage: str_of(v, "stage"),
+            method: str_of(v, "method"),
             algo: str_of(v, "algo"),
             dir: PathBuf::from(str_of(v, "dir")),
             hash: str_of(v, "hash"),
@@ -504,4 +506,82 @@ fn a_signal_in_a_stage_exits_3_and_the_same_train_command_continues_it() {
     let out = train(&file, &["--stage", "offline"]);
     assert_exit(&out, 0);
     assert_eq!(statuses(&stages(&dir.join("pipe")))[1], ("offline", "ran"));
+}
+
+/// The baselines' stages at tiny budgets, appended to the tiny pipeline.
+const TINY_BASELINES: &str = "\
+[td3bc]\nset = [\"td3bc.hidden=[16, 16]\", \"td3bc.ensemble=2\", \"td3bc.batch=32\", \"train.steps=20\", \"train.eval_every=20\",
+\"train.eval_episodes=1\", \"run.checkpoint_interval=20\"]\n\n\
+[adaptive-bc]\nset = [\"online.total_steps=150\", \"online.eval_every=150\", \"online.eval_episodes=1\", \"adaptive_bc.utd=2\",
+\"adaptive_bc.seed_min=100\", \"adaptive_bc.buffer_capacity=1000\", \"run.checkpoint_interval=150\"]\n\n\
+[iql]\nset = [\"iql.hidden=[16, 16]\", \"iql.batch=32\", \"train.steps=20\", \"train.eval_every=20\", \"train.eval_episodes=1\",
+\"run.checkpoint_interval=20\"]\n\n\
+[pex]\nset = [\"online.total_steps=150\", \"online.eval_every=150\", \"online.eval_episodes=1\", \"pex.initial_steps=50\",
+\"pex.buffer_capacity=1000\", \"run.checkpoint_interval=150\"]\n";
+
+/// `train --method` runs Adaptive BC and PEX (on the software adapter) in one pipeline directory: the
+/// dataset stage is shared, `stages.json` lists both methods' stages, and `eval` finds each method's run.
+#[test]
+fn the_baselines_run_on_the_software_adapter_sharing_the_dataset_stage_and_eval_finds_each() {
+    let dir = scratch("pipeline-methods");
+    let root = dir.join("pipe");
+    let file = write_pipeline(&dir, &Tiny { device: "software", extra: TINY_BASELINES.into(), ..Tiny::default() });
+    let out = train(&file, &["--method", "adaptive-bc"]);
+    assert_exit(&out, 0);
+    let err = stderr(&out);
+    assert!(err.contains("offline policy (TD3+BC)") && err.contains("Adaptive BC"), "the score table:\n{err}");
+    let dataset = stage(&stages(&root), "dataset").dir.clone();
+
+    let out = train(&file, &["--method", "pex"]);
+    assert_exit(&out, 0);
+    let err = stderr(&out);
+    let reused = format!("stage dataset (collect): config unchanged, reusing {}", dataset.display());
+    assert!(err.contains(&reused), "the dataset stage is shared:\n{err}");
+    assert!(err.contains("offline policy (IQL)") && err.contains("PEX"), "the score table:\n{err}");
+    let records = stages(&root);
+    let listed: Vec<(&str, &str, &str)> =
+        records.iter().map(|r| (r.stage.as_str(), r.method.as_str(), r.algo.as_str())).collect();
+    assert_eq!(
+        listed,
+        [
+            ("dataset", "pex", "collect"),
+            ("offline", "adaptive-bc", "td3bc"),
+            ("online", "adaptive-bc", "adaptive-bc"),
+            ("offline", "pex", "iql"),
+            ("online", "pex", "pex"),
+        ]
+    );
+    for r in &records {
+        assert_stage_dir(&root, r);
+        assert!(r.dir.join("stage.json").is_file(), "{r:?}");
+        let meta: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(r.dir.join("meta.json")).unwrap()).unwrap();
+        assert_eq!(meta["system"]["backend"], "wgpu", "stage {}: ran on {}", r.stage, meta["system"]);
+    }
+
+    // Two methods finished here: eval asks which, and evaluates either.
+    let out = bin().arg("eval").arg("--run").arg(&root).output().unwrap();
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("--method") && stderr(&out).contains("adaptive-bc, pex"), "{}", stderr(&out));
+    let out = bin().arg("eval").arg("--run").arg(&root).args(["--method", "pex"]).output().unwrap();
+    assert_exit(&out, 0);
+    assert!(stderr(&out).contains("offline policy (IQL)"), "{}", stderr(&out));
+    let online = records.iter().find(|r| r.method == "adaptive-bc" && r.stage == "online").unwrap();
+    let out = bin()
+        .arg("eval")
+        .arg("--run")
+        .arg(&root)
+        .args(["--method", "adaptive-bc", "--episodes", "1"])
+        .output()
+        .unwrap();
+    assert_exit(&out, 0);
+    let csv = std::fs::read_to_string(online.dir.join("perturbed.csv")).unwrap();
+    assert!(
+        csv.lines().any(|l| l.starts_with("adaptive-bc,")) && csv.lines().any(|l| l.starts_with("offline,")),
+        "{csv}"
+    );
+
+    let out = train(&file, &["--method", "dreamer"]);
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("dreamer") && stderr(&out).contains("relce, adaptive-bc, pex"), "{}", stderr(&out));
 }

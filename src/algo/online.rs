@@ -19,8 +19,10 @@ use crate::compute::{Device, DeviceChoice};
 use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, PerturbationSpec, StepInfo, Task};
 use crate::error::{Error, Result};
 use crate::run::checkpoint::Choice;
-use crate::run::names::{EVAL_RETURN, NORMALIZED_RETURN};
-use crate::run::{Checkpoint, Metric, Run, RunConfig, Section, Validate};
+use crate::run::names::{
+    EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN, NORMALIZED_RETURN,
+};
+use crate::run::{Checkpoint, Checkpointable, Metric, Run, RunConfig, Section, Validate};
 
 /// `[online]` of the baselines' online jobs (ReLCE's section has these keys and its own): the
 /// interaction schedule and the dynamics.
@@ -205,6 +207,36 @@ pub fn log_evaluation<C: RunConfig>(
 ) -> Result<[(Metric, f64); 2]> {
     let summary = run.log_eval(step, &crate::algo::evaluation::eval_rows(episodes, seed))?;
     Ok([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
+}
+
+/// The log values of a finished training episode: its return, length and dynamics.
+pub fn episode_values(summary: &EpisodeSummary) -> [(Metric, f64); 4] {
+    [
+        (EPISODIC_RETURN, summary.episode_return),
+        (EPISODE_LENGTH, f64::from(summary.length)),
+        (EPISODE_MASS_RATIO, summary.perturbation.mass),
+        (EPISODE_DAMPING_RATIO, summary.perturbation.damping),
+    ]
+}
+
+/// The end of one environment step of an online job: the step's log row (when it has values), then,
+/// after an evaluation, `best/` (after the row, so that `best/` records the logs up to it; before an
+/// episode that ended is stored, so that it holds the state of this step), then the progress line.
+pub fn end_env_step<C: RunConfig>(
+    run: &mut Run<C>,
+    step: u64,
+    values: &[(Metric, f64)],
+    evaluated: bool,
+    job: &mut impl Checkpointable,
+) -> Result<()> {
+    if !values.is_empty() {
+        run.log(step, values)?;
+    }
+    if evaluated {
+        run.keep_best(step, job)?;
+    }
+    run.advance(step);
+    Ok(())
 }
 
 /// An online method's job as `relce-gpu eval` uses it: the task, the device, and deterministic

@@ -23,7 +23,8 @@ use super::{PdAlpha, PolicyActing, Td3Bc, Td3BcState};
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, Policy, Protocol, Stepper, eval_seed, log_evaluation,
+    Evaluable, OfflineRun, OfflineSection, Policy, Protocol, Stepper, end_env_step, episode_values, eval_seed,
+    log_evaluation,
 };
 use crate::algo::replay::{ReplayBuffer, Transitions};
 use crate::compute::Device;
@@ -399,21 +400,10 @@ fn body(run: &mut Run<AdaptiveBcConfig>, ckpt: Option<&Checkpoint>) -> Result<(u
                 let alpha =
                     job.pd.episode(u64::from(summary.length), task.normalized_score(summary.episode_return) / 100.0);
                 job.agent.set_alpha(&mut job.device, alpha as f32)?;
-                values.extend([
-                    (EPISODIC_RETURN, summary.episode_return),
-                    (EPISODE_LENGTH, f64::from(summary.length)),
-                    (EPISODE_MASS_RATIO, summary.perturbation.mass),
-                    (EPISODE_DAMPING_RATIO, summary.perturbation.damping),
-                    (BC_ALPHA, alpha),
-                ]);
+                values.extend(episode_values(&summary));
+                values.push((BC_ALPHA, alpha));
             }
-            if !values.is_empty() {
-                run.log(step, &values)?;
-            }
-            if evaluates {
-                run.keep_best(step, &mut job)?;
-            }
-            run.advance(step);
+            end_env_step(run, step, &values, evaluates, &mut job)?;
             if episode_ends {
                 break true;
             }

@@ -26,7 +26,8 @@ use super::{GaussianPolicy, IqlConfig, IqlNets, MeanActing, PexActing, PexNets, 
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, Policy, Protocol, Stepper, eval_seed, log_evaluation,
+    Evaluable, OfflineRun, OfflineSection, Policy, Protocol, Stepper, end_env_step, episode_values, eval_seed,
+    log_evaluation,
 };
 use crate::algo::replay::{Minibatch, ReplayBuffer, Transitions};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
@@ -428,20 +429,9 @@ fn body(run: &mut Run<PexConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, Pex
             let episode_ends = info.terminated || info.truncated;
             if episode_ends {
                 let summary = job.stepper.env.episode_summary();
-                values.extend([
-                    (EPISODIC_RETURN, summary.episode_return),
-                    (EPISODE_LENGTH, f64::from(summary.length)),
-                    (EPISODE_MASS_RATIO, summary.perturbation.mass),
-                    (EPISODE_DAMPING_RATIO, summary.perturbation.damping),
-                ]);
+                values.extend(episode_values(&summary));
             }
-            if !values.is_empty() {
-                run.log(step, &values)?;
-            }
-            if evaluates {
-                run.keep_best(step, &mut job)?;
-            }
-            run.advance(step);
+            end_env_step(run, step, &values, evaluates, &mut job)?;
             if episode_ends {
                 break true;
             }

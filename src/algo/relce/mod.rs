@@ -36,7 +36,9 @@ use crate::algo::Dims;
 use crate::algo::combo::ComboConfig;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
-use crate::algo::online::{Evaluable, OfflineRun, OfflineSection, Policy, Protocol, log_evaluation};
+use crate::algo::online::{
+    Evaluable, OfflineRun, OfflineSection, Policy, Protocol, end_env_step, episode_values, log_evaluation,
+};
 use crate::algo::relce::encoder::EncoderConfig;
 use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
 use crate::algo::relce::trajectory::{Episode, TrajectoryBuffer};
@@ -620,22 +622,9 @@ fn body(run: &mut Run<RelceConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, R
             let episode_ends = info.terminated || info.truncated;
             if episode_ends {
                 let summary = job.interaction.env.episode_summary();
-                values.extend([
-                    (EPISODIC_RETURN, summary.episode_return),
-                    (EPISODE_LENGTH, f64::from(summary.length)),
-                    (EPISODE_MASS_RATIO, summary.perturbation.mass),
-                    (EPISODE_DAMPING_RATIO, summary.perturbation.damping),
-                ]);
+                values.extend(episode_values(&summary));
             }
-            if !values.is_empty() {
-                run.log(step, &values)?;
-            }
-            // After the step's row, so that `best/` records the logs up to it; before the episode is
-            // stored, so that it holds the state of this step.
-            if evaluates {
-                run.keep_best(step, &mut job)?;
-            }
-            run.advance(step);
+            end_env_step(run, step, &values, evaluates, &mut job)?;
             if episode_ends {
                 break true;
             }

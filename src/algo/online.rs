@@ -209,6 +209,11 @@ pub fn log_evaluation<C: RunConfig>(
     Ok([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
 }
 
+/// The metrics every online job logs after its own: a training episode's (see [`episode_values`])
+/// and an evaluation's (see [`log_evaluation`]).
+pub const PROTOCOL_METRICS: [Metric; 6] =
+    [EPISODIC_RETURN, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODE_DAMPING_RATIO, EVAL_RETURN, NORMALIZED_RETURN];
+
 /// The log values of a finished training episode: its return, length and dynamics.
 pub fn episode_values(summary: &EpisodeSummary) -> [(Metric, f64); 4] {
     [

@@ -23,8 +23,8 @@ use super::{PdAlpha, PolicyActing, Td3Bc, Td3BcState};
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, Policy, Protocol, Stepper, end_env_step, episode_values, eval_seed,
-    log_evaluation,
+    Evaluable, OfflineRun, OfflineSection, PROTOCOL_METRICS, Policy, Protocol, Stepper, end_env_step, episode_values,
+    eval_seed, log_evaluation,
 };
 use crate::algo::replay::{ReplayBuffer, Transitions};
 use crate::compute::Device;
@@ -33,10 +33,7 @@ use crate::data::Dataset;
 use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
 use crate::error::Result;
 use crate::nn::Mlp;
-use crate::run::names::{
-    BC_ALPHA, BC_MSE, EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN,
-    LOSS_ACTOR, LOSS_CRITIC, NORMALIZED_RETURN, Q_MEAN,
-};
+use crate::run::names::{BC_ALPHA, BC_MSE, LOSS_ACTOR, LOSS_CRITIC, Q_MEAN};
 use crate::run::signal;
 use crate::run::{
     Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate,
@@ -331,19 +328,8 @@ pub fn explore_step(
 
 /// Runs the Adaptive BC job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
-    let metrics = [
-        LOSS_CRITIC,
-        LOSS_ACTOR,
-        BC_MSE,
-        Q_MEAN,
-        BC_ALPHA,
-        EPISODIC_RETURN,
-        EPISODE_LENGTH,
-        EPISODE_MASS_RATIO,
-        EPISODE_DAMPING_RATIO,
-        EVAL_RETURN,
-        NORMALIZED_RETURN,
-    ];
+    let metrics: Vec<_> =
+        [LOSS_CRITIC, LOSS_ACTOR, BC_MSE, Q_MEAN, BC_ALPHA].into_iter().chain(PROTOCOL_METRICS).collect();
     let (mut run, ckpt) = Run::<AdaptiveBcConfig>::open(args, SystemInfo::default(), &metrics)?;
     let (step, mut job) = body(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
     run.finish(step, &mut job)?;

@@ -26,8 +26,8 @@ use super::{GaussianPolicy, IqlConfig, IqlNets, MeanActing, PexActing, PexNets, 
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, Policy, Protocol, Stepper, end_env_step, episode_values, eval_seed,
-    log_evaluation,
+    Evaluable, OfflineRun, OfflineSection, PROTOCOL_METRICS, Policy, Protocol, Stepper, end_env_step, episode_values,
+    eval_seed, log_evaluation,
 };
 use crate::algo::replay::{Minibatch, ReplayBuffer, Transitions};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
@@ -35,10 +35,7 @@ use crate::compute::{Accumulate, Device, Program, ProgramBuilder};
 use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
 use crate::error::Result;
 use crate::nn::Param;
-use crate::run::names::{
-    EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR, LOSS_CRITIC,
-    LOSS_VALUE, NORMALIZED_RETURN, Q_MEAN,
-};
+use crate::run::names::{LOSS_ACTOR, LOSS_CRITIC, LOSS_VALUE, Q_MEAN};
 use crate::run::signal;
 use crate::run::{
     Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate,
@@ -369,18 +366,7 @@ fn last_transition(e: &Transitions) -> Transitions {
 
 /// Runs the PEX job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
-    let metrics = [
-        LOSS_VALUE,
-        LOSS_CRITIC,
-        LOSS_ACTOR,
-        Q_MEAN,
-        EPISODIC_RETURN,
-        EPISODE_LENGTH,
-        EPISODE_MASS_RATIO,
-        EPISODE_DAMPING_RATIO,
-        EVAL_RETURN,
-        NORMALIZED_RETURN,
-    ];
+    let metrics: Vec<_> = [LOSS_VALUE, LOSS_CRITIC, LOSS_ACTOR, Q_MEAN].into_iter().chain(PROTOCOL_METRICS).collect();
     let (mut run, ckpt) = Run::<PexConfig>::open(args, SystemInfo::default(), &metrics)?;
     let (step, mut job) = body(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
     run.finish(step, &mut job)?;

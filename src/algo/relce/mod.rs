@@ -37,7 +37,8 @@ use crate::algo::combo::ComboConfig;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, Policy, Protocol, end_env_step, episode_values, log_evaluation,
+    Evaluable, OfflineRun, OfflineSection, PROTOCOL_METRICS, Policy, Protocol, end_env_step, episode_values,
+    log_evaluation,
 };
 use crate::algo::relce::encoder::EncoderConfig;
 use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
@@ -50,9 +51,7 @@ use crate::data::Dataset;
 use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
 use crate::error::Result;
 use crate::run::names::{
-    ALPHA, EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN, LOSS_ACTOR,
-    LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER, LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, NORMALIZED_RETURN,
-    Q_MEAN,
+    ALPHA, LOSS_ACTOR, LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER, LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, Q_MEAN,
 };
 use crate::run::signal;
 use crate::run::{
@@ -529,7 +528,7 @@ impl Evaluable for Relce {
 
 /// Runs the ReLCE job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
-    let metrics = [
+    let metrics: Vec<_> = [
         LOSS_ENCODER,
         LOSS_ENCODER_ONE_STEP,
         LOSS_ENCODER_ROLLOUT,
@@ -538,13 +537,10 @@ pub fn run(args: &RunRequest) -> Result<()> {
         LOSS_ACTOR,
         ALPHA,
         Q_MEAN,
-        EPISODIC_RETURN,
-        EPISODE_LENGTH,
-        EPISODE_MASS_RATIO,
-        EPISODE_DAMPING_RATIO,
-        EVAL_RETURN,
-        NORMALIZED_RETURN,
-    ];
+    ]
+    .into_iter()
+    .chain(PROTOCOL_METRICS)
+    .collect();
     let (mut run, ckpt) = Run::<RelceConfig>::open(args, SystemInfo::default(), &metrics)?;
     let (step, mut job) = body(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
     run.finish(step, &mut job)?;

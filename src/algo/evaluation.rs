@@ -10,10 +10,11 @@ use crate::run::EvalEpisode;
 use crate::run::signal;
 
 /// Runs one episode in each of `episodes` environments of `task` (seeded with `seed`, dynamics as
-/// `env_config` draws them), acting with `act(device, observations, episode steps) → actions` on all
-/// unfinished and finished environments at once (a finished one starts a new episode that is not
-/// counted). Episode steps are each environment's steps taken in its current episode (0 after a reset),
-/// for policies that keep a per-episode context. Fails with [`crate::Error::Stopped`] at the step after
+/// `env_config` draws them), acting with `act(device, observations, episode steps, rewards) → actions`
+/// on all unfinished and finished environments at once (a finished one starts a new episode that is
+/// not counted). Episode steps are each environment's steps taken in its current episode (0 after a
+/// reset) and rewards the reward of its last step (0 after a reset), for policies that keep a
+/// per-episode context. Fails with [`crate::Error::Stopped`] at the step after
 /// a stop signal.
 pub fn run_episodes(
     device: &mut Device,
@@ -21,21 +22,28 @@ pub fn run_episodes(
     env_config: &EnvConfig,
     seed: u64,
     episodes: usize,
-    mut act: impl FnMut(&mut Device, &[f32], &[u32]) -> Result<Vec<f32>>,
+    mut act: impl FnMut(&mut Device, &[f32], &[u32], &[f32]) -> Result<Vec<f32>>,
 ) -> Result<Vec<EpisodeSummary>> {
     let mut envs = VecEnv::new(task, env_config, seed, episodes, episodes.min(2))?;
     let mut summaries: Vec<Option<EpisodeSummary>> = vec![None; episodes];
     let mut obs: Vec<f32> = envs.obs().iter().map(|&v| v as f32).collect();
+    let mut rewards = vec![0.0_f32; episodes];
     while summaries.iter().any(Option::is_none) {
         signal::check(|| format!("an evaluation ({episodes} episodes of {})", task.name()))?;
         let steps: Vec<u32> = envs.envs().iter().map(|e| e.episode_step()).collect();
-        let actions: Vec<f64> = act(device, &obs, &steps)?.iter().map(|&a| f64::from(a)).collect();
+        let actions: Vec<f64> = act(device, &obs, &steps, &rewards)?.iter().map(|&a| f64::from(a)).collect();
         let result = envs.step(&actions)?;
         for (env, summary) in result.episodes {
             summaries[*env].get_or_insert_with(|| summary.clone());
         }
         obs.clear();
         obs.extend(result.obs.iter().map(|&v| v as f32));
+        for (reward, &r) in rewards.iter_mut().zip(result.reward) {
+            *reward = r as f32;
+        }
+        for (env, _) in result.episodes {
+            rewards[*env] = 0.0;
+        }
     }
     Ok(summaries.into_iter().map(|s| s.expect("every episode ended")).collect())
 }

@@ -152,10 +152,14 @@ fn body(run: &mut Run<Td3BcRunConfig>, ckpt: Option<Checkpoint>) -> Result<(u64,
         }
         if step.is_multiple_of(t.eval_every) || step == t.steps {
             let agent = &mut job.agent;
-            let episodes =
-                run_episodes(&mut job.device, task, &EnvConfig::default(), eval_seed, t.eval_episodes, |d, o, _| {
-                    agent.act(d, o)
-                })?;
+            let episodes = run_episodes(
+                &mut job.device,
+                task,
+                &EnvConfig::default(),
+                eval_seed,
+                t.eval_episodes,
+                |d, o, _, _| agent.act(d, o),
+            )?;
             values.extend(log_evaluation(run, step, &episodes, eval_seed)?);
         }
         if !values.is_empty() {

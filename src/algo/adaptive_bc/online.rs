@@ -285,11 +285,11 @@ impl Evaluable for AdaptiveBc {
         match policy {
             Policy::Offline => {
                 let (actor, acting) = (&self.offline_actor, &mut self.offline_acting);
-                run_episodes(&mut self.device, task, env_config, seed, episodes, |d, o, _| acting.act(d, actor, o))
+                run_episodes(&mut self.device, task, env_config, seed, episodes, |d, o, _, _| acting.act(d, actor, o))
             }
             Policy::Online => {
                 let agent = &mut self.agent;
-                run_episodes(&mut self.device, task, env_config, seed, episodes, |d, o, _| agent.act(d, o))
+                run_episodes(&mut self.device, task, env_config, seed, episodes, |d, o, _, _| agent.act(d, o))
             }
         }
     }

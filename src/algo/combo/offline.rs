@@ -406,10 +406,14 @@ fn body(run: &mut Run<OfflineConfig>, ckpt: Option<Checkpoint>) -> Result<(u64, 
             ]);
         }
         if step.is_multiple_of(t.steps_per_epoch) {
-            let episodes =
-                run_episodes(&mut job.device, task, &EnvConfig::default(), eval_seed, t.eval_episodes, |d, o, _| {
-                    job.combo.act(d, o, true)
-                })?;
+            let episodes = run_episodes(
+                &mut job.device,
+                task,
+                &EnvConfig::default(),
+                eval_seed,
+                t.eval_episodes,
+                |d, o, _, _| job.combo.act(d, o, true),
+            )?;
             let summary = run.log_eval(step, &eval_rows(&episodes, eval_seed))?;
             values.extend([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())]);
         }

@@ -161,7 +161,7 @@ impl Iql {
     /// `episodes` deterministic episodes (the policy's mean) under `env_config`, seeded with `seed`.
     pub fn evaluate(&mut self, env_config: &EnvConfig, seed: u64, episodes: usize) -> Result<Vec<EpisodeSummary>> {
         let (acting, policy) = (&mut self.acting, &self.nets.policy);
-        run_episodes(&mut self.device, self.task, env_config, seed, episodes, |d, obs, _| acting.act(d, policy, obs))
+        run_episodes(&mut self.device, self.task, env_config, seed, episodes, |d, obs, _, _| acting.act(d, policy, obs))
     }
 }
 

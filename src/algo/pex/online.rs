@@ -340,12 +340,12 @@ impl Evaluable for Pex {
         match policy {
             Policy::Offline => {
                 let (acting, pi0) = (&mut self.offline_acting, &self.nets.offline);
-                run_episodes(device, task, env_config, seed, episodes, |d, obs, _| acting.act(d, pi0, obs))
+                run_episodes(device, task, env_config, seed, episodes, |d, obs, _, _| acting.act(d, pi0, obs))
             }
             Policy::Online => {
                 device.write_u32(self.acting.eval_counter, &[0])?;
                 let (acting, nets) = (&mut self.acting, &self.nets);
-                run_episodes(device, task, env_config, seed, episodes, |d, obs, _| acting.act(d, nets, obs, true))
+                run_episodes(device, task, env_config, seed, episodes, |d, obs, _, _| acting.act(d, nets, obs, true))
             }
         }
     }

@@ -498,7 +498,7 @@ impl Evaluable for Relce {
     ) -> Result<Vec<EpisodeSummary>> {
         if policy == Policy::Offline {
             let (acting, actor) = (&mut self.offline_acting, &self.agent.offline);
-            return run_episodes(&mut self.device, self.task, env_config, seed, episodes, |d, obs, _| {
+            return run_episodes(&mut self.device, self.task, env_config, seed, episodes, |d, obs, _, _| {
                 acting.act(d, actor, obs, true)
             });
         }
@@ -506,7 +506,7 @@ impl Evaluable for Relce {
         let mut contexts = vec![Context::new(h); episodes];
         let agent = &mut self.agent;
         let (mut states, mut actions) = (Vec::new(), Vec::new());
-        run_episodes(&mut self.device, self.task, env_config, seed, episodes, |d, obs, steps| {
+        run_episodes(&mut self.device, self.task, env_config, seed, episodes, |d, obs, steps, _| {
             states.clear();
             actions.clear();
             for (c, &t) in contexts.iter_mut().zip(steps) {

@@ -189,8 +189,9 @@ pub fn evaluate(device: &mut Device, sac: &mut Sac, config: &OnlineConfig, step:
     let task = config.task;
     let episodes = config.eval_episodes.max(1);
     let seed = config.seed.wrapping_add(1_000_003);
-    let summaries =
-        run_episodes(device, task, &EnvConfig::default(), seed, episodes, |device, obs, _| sac.act(device, obs, true))?;
+    let summaries = run_episodes(device, task, &EnvConfig::default(), seed, episodes, |device, obs, _, _| {
+        sac.act(device, obs, true)
+    })?;
     let mean_return = summaries.iter().map(|s| s.episode_return).sum::<f64>() / episodes as f64;
     Ok(Evaluation {
         step,

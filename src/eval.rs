@@ -103,6 +103,21 @@ impl Target<'_> {
 }
 
 impl Loaded {
+    /// The policies the run has: the method's, then the offline one it started from (none for a
+    /// method trained from scratch online).
+    fn policies(&self) -> Vec<Policy> {
+        let offline = self.job.has_offline_policy().then_some(Policy::Offline);
+        std::iter::once(Policy::Online).chain(offline).collect()
+    }
+
+    /// What the plots and tables call `policy`.
+    fn label(&self, policy: Policy) -> &str {
+        match policy {
+            Policy::Offline => "offline policy alone",
+            Policy::Online => self.labels.online,
+        }
+    }
+
     /// The name of `policy` in the files written.
     fn name(&self, policy: Policy) -> &str {
         match policy {
@@ -120,7 +135,7 @@ pub fn score_table(dir: &Path) -> Result<String> {
     // Every online job's `[online]` has the key, `random` by default.
     let merged: toml::Value = crate::run::config::resolve_plain(&src)?;
     let perturbation = merged.get("online").and_then(|o| o.get("perturbation")).and_then(|p| p.as_str());
-    crate::report::score_table(dir, perturbation.unwrap_or("random"), labels)
+    crate::report::score_table(dir, perturbation.unwrap_or("random"), &labels)
 }
 
 fn not_online(dir: &Path, algo: &str) -> Error {
@@ -195,27 +210,25 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
     // Apart from the training (seed) and evaluation (seed + 1 000 003) environments.
     let seed = run.eval_seed.wrapping_add(1_000_000);
     let mut csv = String::from("factor,value,policy,episode,return,normalized,length\n");
-    let mut scores = [Vec::new(), Vec::new()];
+    let policies = run.policies();
+    // Per policy, per value: the episodes' normalised scores.
+    let mut scores: Vec<Vec<Vec<f64>>> = vec![Vec::new(); policies.len()];
     for &value in &values {
         let env =
             EnvConfig { perturbation: PerturbationSpec::fixed(perturbation(factor, value)), ..EnvConfig::default() };
-        for (i, policy) in [Policy::Online, Policy::Offline].into_iter().enumerate() {
+        let mut means = Vec::new();
+        for (i, &policy) in policies.iter().enumerate() {
             let summaries = run.job.evaluate_in(policy, &env, seed, episodes)?;
             for (e, s) in summaries.iter().enumerate() {
                 let name = run.name(policy);
                 let (ret, score, len) = (s.episode_return, s.normalized_score, s.length);
                 writeln!(csv, "{factor},{value},{name},{e},{ret},{score},{len}").expect("writing to a string");
             }
-            scores[i].push(summaries.iter().map(|s| s.normalized_score).collect::<Vec<f64>>());
+            let values: Vec<f64> = summaries.iter().map(|s| s.normalized_score).collect();
+            means.push(format!("{} {:.1}", run.name(policy), values.iter().sum::<f64>() / values.len().max(1) as f64));
+            scores[i].push(values);
         }
-        let mean = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
-        eprintln!(
-            "{factor} {}: {} {:.1}, offline {:.1} (mean normalised score, {episodes} episodes)",
-            value_label(value),
-            run.labels.online,
-            mean(scores[0].last().expect("pushed")),
-            mean(scores[1].last().expect("pushed"))
-        );
+        eprintln!("{factor} {}: {} (mean normalised score, {episodes} episodes)", value_label(value), means.join(", "));
     }
     let csv_path = dir.join(format!("ood_{factor}{}.csv", run.suffix));
     write_atomic(&csv_path, &csv)?;
@@ -228,12 +241,9 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
     let mut written = vec![csv_path];
     // The step goes into the method's legend entry (a longer title would not fit a narrow figure);
     // the offline policy is the same at every checkpoint.
-    let online = run.labels.online;
-    let policies = [
-        (run.name(Policy::Online), online, format!("{online} at step {step}")),
-        ("offline", "offline policy alone", "offline policy alone".to_string()),
-    ];
-    for (i, (policy, label, legend)) in policies.into_iter().enumerate() {
+    for (i, &policy) in policies.iter().enumerate() {
+        let label = run.label(policy);
+        let legend = if policy == Policy::Online { format!("{label} at step {step}") } else { label.to_string() };
         let plot = BoxPlot {
             title: format!("{}: {label}, {factor} scaled (others nominal), {episodes} episodes each", task.name()),
             x_label: format!("{factor} scale"),
@@ -246,7 +256,7 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
             series_label: legend,
             marked: marked.clone(),
         };
-        written.extend(box_plot(&dir.join(format!("ood_{factor}_{policy}{}", run.suffix)), &plot)?);
+        written.extend(box_plot(&dir.join(format!("ood_{factor}_{}{}", run.name(policy), run.suffix)), &plot)?);
     }
     Ok(written)
 }
@@ -260,7 +270,9 @@ pub fn perturbed(target: Target, episodes: usize) -> Result<(PathBuf, String)> {
     let seed = run.eval_seed;
     let mut csv = String::from("policy,episode,mass_ratio,damping_ratio,return,normalized,length\n");
     let mut rows: Vec<(Policy, f64, f64, f64)> = Vec::new();
-    for policy in [Policy::Offline, Policy::Online] {
+    let mut policies = run.policies();
+    policies.reverse();
+    for &policy in &policies {
         for (e, s) in run.job.evaluate_in(policy, &env, seed, episodes)?.iter().enumerate() {
             let (m, d) = (s.perturbation.mass, s.perturbation.damping);
             let (name, ret, score, len) = (run.name(policy), s.episode_return, s.normalized_score, s.length);
@@ -282,12 +294,18 @@ pub fn perturbed(target: Target, episodes: usize) -> Result<(PathBuf, String)> {
         "normalised score under `{}` ({episodes} episodes per policy, {} at step {}):\n",
         run.perturbation, run.labels.online, run.step
     );
-    writeln!(table, "  {:<22} {:>8} {:>8} {:>9}", "mass × damping", "offline", run.labels.online, "episodes")
-        .expect("writing to a string");
+    write!(table, "  {:<22}", "mass × damping").expect("writing to a string");
+    for &policy in &policies {
+        let column = if policy == Policy::Online { run.labels.online } else { "offline" };
+        write!(table, " {column:>8}").expect("writing to a string");
+    }
+    writeln!(table, " {:>9}", "episodes").expect("writing to a string");
     for key in keys.iter().copied().map(Some).chain([None]) {
-        let label = key.map_or("all".to_string(), |(m, d)| format!("{m} × {d}"));
-        let ((off, n), (relce, _)) = (mean(Policy::Offline, key), mean(Policy::Online, key));
-        writeln!(table, "  {label:<22} {off:>8.1} {relce:>8.1} {n:>9}").expect("writing to a string");
+        write!(table, "  {:<22}", key.map_or("all".to_string(), |(m, d)| format!("{m} × {d}"))).expect("writing");
+        for &policy in &policies {
+            write!(table, " {:>8.1}", mean(policy, key).0).expect("writing to a string");
+        }
+        writeln!(table, " {:>9}", mean(Policy::Online, key).1).expect("writing to a string");
     }
     Ok((path, table))
 }

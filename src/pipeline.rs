@@ -3,9 +3,11 @@
 //!
 //! 1. `dataset`: a dataset file already in `run.data_dir` (D4RL's, or one generated before) is used
 //!    as it is; otherwise `relce-gpu collect` generates it; every method of the task shares it;
-//! 2. `offline`: the method's offline job on that dataset (COMBO for ReLCE, TD3+BC for Adaptive BC,
-//!    IQL for PEX);
+//! 2. `offline`: the method's offline job on that dataset (COMBO for ReLCE and Residual RNN SAC,
+//!    TD3+BC for Adaptive BC, IQL for PEX);
 //! 3. `online`: the method's online job from that offline run ([`METHODS`]).
+//!
+//! The methods trained from scratch online (RNN SAC, PEARL) have the online stage only.
 //!
 //! A stage's config is its base file plus the pipeline's `set` overrides and the pipeline's seed and
 //! device, resolved and written as TOML; its directory is named by its job and a hash of that text
@@ -62,28 +64,44 @@ impl StageJob {
     }
 }
 
-/// A method of `train --method`: its offline and its online job.
+/// A method of `train --method`: its offline job (none for a method trained from scratch online)
+/// and its online job.
 pub struct Method {
     pub name: &'static str,
-    pub offline: StageJob,
+    pub offline: Option<StageJob>,
     pub online: StageJob,
+}
+
+impl Method {
+    /// What the score table calls the policy evaluated at step 0.
+    pub fn start_label(&self) -> String {
+        match &self.offline {
+            Some(job) => format!("offline policy ({})", job.label),
+            None => "untrained policy (step 0)".into(),
+        }
+    }
 }
 
 /// Every method, by name; the first is the default.
 pub const METHODS: &[Method] = &[
     Method {
         name: "relce",
-        offline: StageJob::of::<OfflineConfig>(
+        offline: Some(StageJob::of::<OfflineConfig>(
             "combo",
             "COMBO",
             crate::algo::combo::offline::run,
             &["ckpt", crate::algo::combo::offline::DYNAMICS_FILE],
-        ),
+        )),
         online: StageJob::of::<RelceConfig>("relce", "ReLCE", crate::algo::relce::run, &["eval.csv", "ckpt"]),
     },
     Method {
         name: "adaptive-bc",
-        offline: StageJob::of::<Td3BcRunConfig>("td3bc", "TD3+BC", crate::algo::adaptive_bc::offline::run, &["ckpt"]),
+        offline: Some(StageJob::of::<Td3BcRunConfig>(
+            "td3bc",
+            "TD3+BC",
+            crate::algo::adaptive_bc::offline::run,
+            &["ckpt"],
+        )),
         online: StageJob::of::<AdaptiveBcConfig>(
             "adaptive-bc",
             "Adaptive BC",
@@ -93,7 +111,7 @@ pub const METHODS: &[Method] = &[
     },
     Method {
         name: "pex",
-        offline: StageJob::of::<IqlOfflineConfig>("iql", "IQL", crate::algo::pex::offline::run, &["ckpt"]),
+        offline: Some(StageJob::of::<IqlOfflineConfig>("iql", "IQL", crate::algo::pex::offline::run, &["ckpt"])),
         online: StageJob::of::<PexConfig>("pex", "PEX", crate::algo::pex::online::run, &["eval.csv", "ckpt"]),
     },
 ];
@@ -356,8 +374,8 @@ pub struct Plan {
     file: PathBuf,
     root: PathBuf,
     method: &'static Method,
-    dataset: DatasetPlan,
-    offline: Resolved,
+    /// The dataset and offline stages: none for a method trained from scratch online.
+    offline: Option<(DatasetPlan, Resolved)>,
     online: Resolved,
 }
 
@@ -371,6 +389,34 @@ pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
     } else {
         run.run_dir.clone()
     };
+    let offline = match &method.offline {
+        Some(job) => Some(plan_offline(file, &pipeline, &root, job)?),
+        None => None,
+    };
+    let job = &method.online;
+    let (default, extra) = match &offline {
+        Some((_, stage)) => {
+            let absolute = std::path::absolute(&stage.dir).map_err(|e| Error::io("resolving", &stage.dir, e))?;
+            let default = format!(
+                "[run]\ntask = {}\nalgo = {}\n[offline]\nrun_dir = \"\"\n",
+                quoted(&run.task),
+                quoted(job.algo)
+            );
+            (default, vec![("offline.run_dir", quoted(&absolute.to_string_lossy())), ("run.task", quoted(&run.task))])
+        }
+        None => {
+            let default = format!("[run]\ntask = {}\nalgo = {}\n", quoted(&run.task), quoted(job.algo));
+            (default, vec![("run.task", quoted(&run.task))])
+        }
+    };
+    let src = stage_source(file, job.algo, pipeline.section(job.algo), &default, &extra, run)?;
+    let online = (job.resolve)(&src, &root, job.algo)?;
+    Ok(Plan { file: file.to_path_buf(), root, method, offline, online })
+}
+
+/// The dataset stage and the offline stage of `job` on that dataset.
+fn plan_offline(file: &Path, pipeline: &TrainConfig, root: &Path, job: &StageJob) -> Result<(DatasetPlan, Resolved)> {
+    let run = &pipeline.run;
     let data = &pipeline.dataset;
     let found = data.files.iter().map(|f| run.data_dir.join(f)).find(|p| p.is_file());
     let dataset = match found {
@@ -383,7 +429,7 @@ pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
             ];
             let default = format!("[run]\ntask = {}\nalgo = \"collect\"\n", quoted(&data.env));
             let src = stage_source(file, "dataset", &data.generate, &default, &extra, run)?;
-            let stage = resolve_placed::<CollectConfig>(&src, &root, "dataset", |c, dir| c.run.data_dir = dir.into())?;
+            let stage = resolve_placed::<CollectConfig>(&src, root, "dataset", |c, dir| c.run.data_dir = dir.into())?;
             let path = stage.dir.join(format!("{}-{}.hdf5", data.env, data.kind));
             DatasetPlan::Generate(stage, path)
         }
@@ -394,7 +440,6 @@ pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
     let absolute = std::path::absolute(dataset_path).map_err(|e| Error::io("resolving", dataset_path, e))?;
     let files = toml::Value::Array(vec![toml::Value::String(absolute.to_string_lossy().into_owned())]).to_string();
     let extra = [("dataset.files", files), ("dataset.env", quoted(&data.env)), ("run.task", quoted(&run.task))];
-    let job = &method.offline;
     let default = format!(
         "[run]\ntask = {}\nalgo = {}\n[dataset]\nenv = {}\nfiles = []\n",
         quoted(&run.task),
@@ -402,15 +447,8 @@ pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
         quoted(&data.env)
     );
     let src = stage_source(file, job.algo, pipeline.section(job.algo), &default, &extra, run)?;
-    let offline = (job.resolve)(&src, &root, job.algo)?;
-    let absolute = std::path::absolute(&offline.dir).map_err(|e| Error::io("resolving", &offline.dir, e))?;
-    let extra = [("offline.run_dir", quoted(&absolute.to_string_lossy())), ("run.task", quoted(&run.task))];
-    let job = &method.online;
-    let default =
-        format!("[run]\ntask = {}\nalgo = {}\n[offline]\nrun_dir = \"\"\n", quoted(&run.task), quoted(job.algo));
-    let src = stage_source(file, job.algo, pipeline.section(job.algo), &default, &extra, run)?;
-    let online = (job.resolve)(&src, &root, job.algo)?;
-    Ok(Plan { file: file.to_path_buf(), root, method, dataset, offline, online })
+    let offline = (job.resolve)(&src, root, job.algo)?;
+    Ok((dataset, offline))
 }
 
 impl Plan {
@@ -418,15 +456,16 @@ impl Plan {
     pub fn describe(&self) -> Result<String> {
         let mut text =
             format!("# pipeline {} → {} (method {})\n", self.file.display(), self.root.display(), self.method.name);
-        match &self.dataset {
-            DatasetPlan::Found(path) => text.push_str(&format!("\n# stage dataset: {} (found)\n", path.display())),
-            DatasetPlan::Generate(stage, _) => {
-                text.push_str(&format!("\n# stage dataset: {}\n{}", stage.dir.display(), stage.text));
+        if let (Some((dataset, o)), Some(job)) = (&self.offline, &self.method.offline) {
+            match dataset {
+                DatasetPlan::Found(path) => text.push_str(&format!("\n# stage dataset: {} (found)\n", path.display())),
+                DatasetPlan::Generate(stage, _) => {
+                    text.push_str(&format!("\n# stage dataset: {}\n{}", stage.dir.display(), stage.text));
+                }
             }
+            text.push_str(&format!("\n# stage offline ({}): {}\n{}", job.algo, o.dir.display(), o.text));
         }
-        let (o, r) = (&self.offline, &self.online);
-        let (offline, online) = (self.method.offline.algo, self.method.online.algo);
-        text.push_str(&format!("\n# stage offline ({offline}): {}\n{}", o.dir.display(), o.text));
+        let (r, online) = (&self.online, self.method.online.algo);
         text.push_str(&format!("\n# stage online ({online}): {}\n{}", r.dir.display(), r.text));
         Ok(text)
     }
@@ -460,43 +499,60 @@ pub fn run(args: &TrainRequest) -> Result<()> {
         StageRecord { stage, method, algo, dir, hash, status: status.into(), artifacts }
     };
 
-    match &plan.dataset {
-        DatasetPlan::Found(path) => {
-            eprintln!("stage dataset: using {}", path.display());
-            let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
-            records.push(record("dataset", "", dir, "", "found", vec![path.clone()]));
+    match (&plan.offline, &method.offline) {
+        (Some((dataset, offline)), Some(job)) => {
+            match dataset {
+                DatasetPlan::Found(path) => {
+                    eprintln!("stage dataset: using {}", path.display());
+                    let dir = path.parent().unwrap_or(Path::new(".")).to_path_buf();
+                    records.push(record("dataset", "", dir, "", "found", vec![path.clone()]));
+                }
+                DatasetPlan::Generate(stage, path) => {
+                    let status = run_stage("dataset", "collect", stage, wanted("dataset"), crate::algo::collect::run)?;
+                    records.push(record(
+                        "dataset",
+                        "collect",
+                        stage.dir.clone(),
+                        &stage.hash,
+                        status,
+                        vec![path.clone()],
+                    ));
+                }
+            }
+            if wanted("offline") {
+                needs("dataset", &records)?;
+            }
+            let status = run_stage("offline", job.algo, offline, wanted("offline"), job.run)?;
+            let artifacts = job.artifacts.iter().map(|a| offline.dir.join(a)).collect();
+            records.push(record("offline", job.algo, offline.dir.clone(), &offline.hash, status, artifacts));
+            if wanted("online") {
+                needs("offline", &records)?;
+            }
         }
-        DatasetPlan::Generate(stage, path) => {
-            let status = run_stage("dataset", "collect", stage, wanted("dataset"), crate::algo::collect::run)?;
-            records.push(record("dataset", "collect", stage.dir.clone(), &stage.hash, status, vec![path.clone()]));
+        _ => {
+            if let Some(stage) = only.filter(|&s| s != "online") {
+                return Err(Error::Input(format!(
+                    "--stage {stage}: method `{}` trains from scratch online; its only stage is `online`",
+                    method.name
+                )));
+            }
         }
     }
-
-    let (offline, job) = (&plan.offline, &method.offline);
-    if wanted("offline") {
-        needs("dataset", &records)?;
-    }
-    let status = run_stage("offline", job.algo, offline, wanted("offline"), job.run)?;
-    let artifacts = job.artifacts.iter().map(|a| offline.dir.join(a)).collect();
-    records.push(record("offline", job.algo, offline.dir.clone(), &offline.hash, status, artifacts));
 
     let (online, job) = (&plan.online, &method.online);
-    if wanted("online") {
-        needs("offline", &records)?;
-    }
     let status = run_stage("online", job.algo, online, wanted("online"), job.run)?;
     let mut artifacts: Vec<PathBuf> = job.artifacts.iter().map(|a| online.dir.join(a)).collect();
     let best = online.dir.join(crate::run::dir::BEST_DIR);
     if best.is_dir() {
         artifacts.push(best);
     }
-    let labels = crate::report::Labels { offline: method.offline.label, online: job.label };
+    let labels = crate::report::Labels { start: method.start_label(), online: job.label };
     if status != "pending" {
         // A reused stage's plots are left as they are (its directory is never written to again),
         // unless they are missing.
         let plots = ["svg", "png"].map(|ext| online.dir.join(crate::report::LEARNING_CURVE).with_extension(ext));
         if status == "ran" || !plots.iter().all(|p| p.is_file()) {
-            artifacts.extend(crate::report::learning_curve(&online.dir, labels)?);
+            artifacts.extend(crate::report::learning_curve(&online.dir, &labels)?);
         } else {
             artifacts.extend(plots);
         }
@@ -505,7 +561,7 @@ pub fn run(args: &TrainRequest) -> Result<()> {
     write_listing(root, method, records)?;
     if status != "pending" {
         let perturbation = online_perturbation(&online.text)?;
-        eprint!("{}", crate::report::score_table(&online.dir, &perturbation, labels)?);
+        eprint!("{}", crate::report::score_table(&online.dir, &perturbation, &labels)?);
         eprintln!("stages and artifacts: {}", root.join("stages.json").display());
     }
     Ok(())

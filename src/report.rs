@@ -42,11 +42,12 @@ fn scores(rows: &[(u64, EvalEpisode)]) -> Vec<Score> {
         .collect()
 }
 
-/// What the table and plot call the two policies of a run: the offline one (`COMBO`) and the online
+/// What the table and plot call the two policies of a run: the one at step 0 (the offline one, `COMBO`) and the online
 /// method (`ReLCE`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Debug, PartialEq, Eq)]
 pub struct Labels {
-    pub offline: &'static str,
+    /// The policy evaluated at step 0: `offline policy (COMBO)`, or the untrained one.
+    pub start: String,
     pub online: &'static str,
 }
 
@@ -54,12 +55,12 @@ impl Labels {
     /// The labels of runs of the online job `algo` (`relce`, `adaptive-bc`, `pex`), if it is one.
     pub fn of(algo: &str) -> Option<Labels> {
         let method = crate::pipeline::METHODS.iter().find(|m| m.online.algo == algo)?;
-        Some(Labels { offline: method.offline.label, online: method.online.label })
+        Some(Labels { start: method.start_label(), online: method.online.label })
     }
 }
 
 /// The table printed at the end of `relce-gpu train`.
-pub fn score_table(dir: &Path, perturbation: &str, labels: Labels) -> Result<String> {
+pub fn score_table(dir: &Path, perturbation: &str, labels: &Labels) -> Result<String> {
     let rows = read_eval_csv(&dir.join(EVAL_CSV))?;
     let scores = scores(&rows);
     let line = |label: &str, s: Option<&Score>| match s {
@@ -71,7 +72,7 @@ pub fn score_table(dir: &Path, perturbation: &str, labels: Labels) -> Result<Str
     let offline = scores.iter().find(|s| s.step == 0);
     let last = scores.last().filter(|s| s.step > 0);
     let mut text = format!("\nnormalised score under perturbation `{perturbation}`:\n");
-    text.push_str(&line(&format!("offline policy ({})", labels.offline), offline));
+    text.push_str(&line(&labels.start, offline));
     text.push_str(&line(labels.online, last));
     // The best evaluation's state is kept (`best/`); worth a line when the run ended below it.
     let best_step = crate::run::checkpoint::best(&dir.join(crate::run::dir::BEST_DIR))?.map(|(step, _, _)| step);
@@ -142,7 +143,7 @@ pub const LEARNING_CURVE: &str = "learning_curve";
 
 /// Writes `learning_curve.svg` and `.png`: the method's evaluations after step 0, and the offline
 /// policy's step-0 score as a dashed line.
-pub fn learning_curve(dir: &Path, labels: Labels) -> Result<Vec<PathBuf>> {
+pub fn learning_curve(dir: &Path, labels: &Labels) -> Result<Vec<PathBuf>> {
     let scores = evaluations(dir)?;
     let points: Vec<(f64, f64)> = scores.iter().filter(|s| s.step > 0).map(|s| (s.step as f64, s.mean)).collect();
     let hlines = scores

@@ -249,6 +249,11 @@ pub fn end_env_step<C: RunConfig>(
 pub trait Evaluable {
     fn task(&self) -> Task;
     fn device(&self) -> &Device;
+    /// Whether the method starts from an offline policy (`Policy::Offline`); a method trained from
+    /// scratch online has none.
+    fn has_offline_policy(&self) -> bool {
+        true
+    }
     /// `episodes` deterministic episodes of `policy`, one per environment of `env_config` seeded with
     /// `seed`.
     fn evaluate_in(

@@ -426,7 +426,9 @@ fn bad_pipeline_files_exit_2_naming_the_file_and_key_before_any_stage_runs() {
 }
 
 /// ReLCE's labels in the score table.
-const RELCE: relce_gpu::report::Labels = relce_gpu::report::Labels { offline: "COMBO", online: "ReLCE" };
+fn relce_labels() -> relce_gpu::report::Labels {
+    relce_gpu::report::Labels::of("relce").expect("relce is an online job")
+}
 
 /// The score table of a hand-written `eval.csv`: the offline policy at step 0 and ReLCE at its last
 /// evaluation, by mass ratio (two values); no damping block (one value); every evaluation listed.
@@ -446,7 +448,7 @@ fn score_table_breaks_the_scores_down_by_mass_ratio() {
     ];
     let header = "step,episode,return,length,normalized,mass_ratio,damping_ratio,seed";
     std::fs::write(dir.join("eval.csv"), format!("{header}\n{}\n", rows.join("\n"))).unwrap();
-    let table = relce_gpu::report::score_table(&dir, "random", RELCE).unwrap();
+    let table = relce_gpu::report::score_table(&dir, "random", &relce_labels()).unwrap();
     let lines: Vec<&str> = table.lines().map(str::trim).collect();
     let after = |label: &str| lines.iter().position(|l| l.starts_with(label)).unwrap_or_else(|| panic!("{table}"));
     let words = |i: usize| lines[i].split_whitespace().collect::<Vec<_>>();
@@ -463,7 +465,7 @@ fn score_table_breaks_the_scores_down_by_mass_ratio() {
     let offsets = relce_gpu::run::log::LogOffsets { progress: 0, metrics: 0, eval: 0, events: None };
     let snapshot = relce_gpu::run::checkpoint::Snapshot::new(&()).unwrap();
     relce_gpu::run::checkpoint::write(&dir.join("best"), 5000, Some(100.0), &offsets, &snapshot, false, None).unwrap();
-    let table = relce_gpu::report::score_table(&dir, "random", RELCE).unwrap();
+    let table = relce_gpu::report::score_table(&dir, "random", &relce_labels()).unwrap();
     let lines: Vec<&str> = table.lines().map(str::trim).collect();
     let best = lines.iter().position(|l| l.starts_with("ReLCE, best evaluation")).unwrap_or_else(|| panic!("{table}"));
     assert_eq!(lines[best].split_whitespace().collect::<Vec<_>>()[3..9], ["100.0", "±", "0.0", "(step", "5000,", "3"]);

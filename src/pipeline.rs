@@ -568,12 +568,20 @@ pub fn run(args: &TrainRequest) -> Result<()> {
 }
 
 /// Writes `stages.json`: the stages of `method` just run and, from the listing there before, those
-/// of every other method (the dataset stage, shared, as this run saw it).
+/// of every other method (the dataset stage, shared, as this run saw it, or as the last run that
+/// had one saw it).
 fn write_listing(root: &Path, method: &Method, records: Vec<StageRecord>) -> Result<()> {
     let path = root.join("stages.json");
     let earlier = read_listing(&path).unwrap_or_default();
-    let others = earlier.into_iter().filter(|r| r.stage != "dataset" && r.method != method.name);
-    let (dataset, own): (Vec<StageRecord>, Vec<StageRecord>) = records.into_iter().partition(|r| r.stage == "dataset");
+    let (mut dataset, own): (Vec<StageRecord>, Vec<StageRecord>) =
+        records.into_iter().partition(|r| r.stage == "dataset");
+    let (earlier_dataset, others): (Vec<StageRecord>, Vec<StageRecord>) = earlier
+        .into_iter()
+        .filter(|r| r.method != method.name || r.stage == "dataset")
+        .partition(|r| r.stage == "dataset");
+    if dataset.is_empty() {
+        dataset = earlier_dataset;
+    }
     let listing: Vec<StageRecord> = dataset.into_iter().chain(others).chain(own).collect();
     write_atomic(&path, serde_json::to_string_pretty(&listing).expect("records serialise"))
 }

@@ -56,6 +56,10 @@ enum Command {
     Iql(run::RunArgs),
     /// Fine-tune online with PEX (policy expansion) from a trained IQL run.
     Pex(run::RunArgs),
+    /// Train recurrent SAC (GRU actor and critic) online from scratch.
+    RnnSac(run::RunArgs),
+    /// Train recurrent SAC online as the residual on a trained COMBO run's actor.
+    ResidualRnnSac(run::RunArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -137,6 +141,14 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Pex(args) => {
             crate::algo::pex::online::run(&args.request("pex")?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::RnnSac(args) => {
+            crate::algo::rnn_sac::online::run(&args.request("rnn-sac")?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::ResidualRnnSac(args) => {
+            crate::algo::rnn_sac::online::run_residual(&args.request("residual-rnn-sac")?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Config(cmd) => config::run(&cmd),

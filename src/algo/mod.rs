@@ -1,5 +1,5 @@
 //! Algorithms built on `nn` and `compute`: one folder per method, its update and its job readable top
-//! to bottom there (`sac/`, `combo/`, `relce/`, `adaptive_bc/`: TD3+BC and Adaptive BC, `pex/`: IQL and PEX), and
+//! to bottom there (`sac/`, `combo/`, `relce/`, `adaptive_bc/`: TD3+BC and Adaptive BC, `pex/`: IQL and PEX, `rnn_sac/`: RNN SAC and Residual RNN SAC), and
 //! beside them what the methods share: replay
 //! buffers (`replay`), evaluation episodes (`evaluation`), the online protocol of the offline-to-online
 //! methods (`online`), device-state checkpointing (`state`) and dataset collection (`collect`).
@@ -17,6 +17,7 @@ pub mod online;
 pub mod pex;
 pub mod relce;
 pub mod replay;
+pub mod rnn_sac;
 pub mod sac;
 pub mod state;
 

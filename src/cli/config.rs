@@ -22,6 +22,8 @@ pub const ALGO_CONFIGS: &[AlgoEntry] = &[
     AlgoEntry::of::<crate::algo::adaptive_bc::online::AdaptiveBcConfig>("adaptive-bc"),
     AlgoEntry::of::<crate::algo::pex::offline::IqlOfflineConfig>("iql"),
     AlgoEntry::of::<crate::algo::pex::online::PexConfig>("pex"),
+    AlgoEntry::of::<crate::algo::rnn_sac::online::RnnSacJobConfig>("rnn-sac"),
+    AlgoEntry::of::<crate::algo::rnn_sac::online::ResidualRnnSacConfig>("residual-rnn-sac"),
 ];
 
 #[derive(Debug, Subcommand)]

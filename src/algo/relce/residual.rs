@@ -150,6 +150,25 @@ fn record_state(b: &mut ProgramBuilder<'_>, (obs, a_off, z): (Tensor, Tensor, Te
     b.copy_columns(z, 0, state, o + a, l, Accumulate::Overwrite)
 }
 
+/// Records the residual action a_res = (a − w·a_off)/(1 − w) that mixed with a_off into the
+/// executed a = w·a_off + (1 − w)·a_res (`scaled` holds w·a_off): how a residual agent recovers its
+/// training action from the executed one (ReLCE, Residual RNN SAC).
+pub fn record_residual_action(
+    b: &mut ProgramBuilder<'_>,
+    (executed, a_off): (Tensor, Tensor),
+    w: f32,
+    scaled: Tensor,
+    a_res: Tensor,
+) -> Result<()> {
+    b.scale(a_off, w, scaled)?;
+    b.binary(executed, scaled, a_res, BinaryOp::Sub, 1.0 / (1.0 - w), Accumulate::Overwrite)
+}
+
+/// The executed action w·a_off + (1 − w)·a_res on the host (what [`record_residual_action`] inverts).
+pub fn mix_actions(a_off: &[f32], a_res: &[f32], w: f32) -> Vec<f32> {
+    a_off.iter().zip(a_res).map(|(&off, &res)| w * off + (1.0 - w) * res).collect()
+}
+
 impl ResidualAgent {
     /// The agent around a trained offline actor and a fresh encoder; the residual networks are
     /// initialised from `seed`'s `residual.init` stream.
@@ -190,9 +209,7 @@ impl ResidualAgent {
             off_next.record(b, &offline)?;
             record_state(b, (raw[0], off_now.action, z_mean), batch.obs)?;
             record_state(b, (raw[2], off_next.action, z_mean), batch.next_obs)?;
-            // a_res = (a − w·a_off)/(1 − w)
-            b.scale(off_now.action, w, scaled_off)?;
-            b.binary(raw[1], scaled_off, batch.action, BinaryOp::Sub, 1.0 / (1.0 - w), Accumulate::Overwrite)?;
+            record_residual_action(b, (raw[1], off_now.action), w, scaled_off, batch.action)?;
             step.record(b, &nets, &batch)
         })?;
         let act_counter = device.tensor_u32("residual.act.counter", &[1])?;

@@ -173,9 +173,22 @@ impl Actor {
 
     /// Tensors for sampling actions at the `rows` observations in `obs`.
     pub fn sample_tensors(&self, device: &mut Device, label: &str, obs: Tensor, rows: usize) -> Result<PolicySample> {
+        self.sample_tensors_with(device, label, obs, rows, false)
+    }
+
+    /// [`Actor::sample_tensors`], with the gradient w.r.t. the input when `input_grad` (for a
+    /// network that feeds the actor, such as a recurrent history encoder).
+    pub fn sample_tensors_with(
+        &self,
+        device: &mut Device,
+        label: &str,
+        obs: Tensor,
+        rows: usize,
+        input_grad: bool,
+    ) -> Result<PolicySample> {
         let a = self.act_dim;
         Ok(PolicySample {
-            acts: self.mlp.activations(device, label, obs, rows, false)?,
+            acts: self.mlp.activations(device, label, obs, rows, input_grad)?,
             noise: device.tensor(&format!("{label}.noise"), &[rows, a])?,
             action: device.tensor(&format!("{label}.action"), &[rows, a])?,
             log_prob: device.tensor(&format!("{label}.log_prob"), &[rows, 1])?,

@@ -414,3 +414,68 @@ pub fn pex_step(device: &mut Device, config: crate::algo::pex::IqlConfig, budget
     let gflop_per_update = flops / 1e9;
     Ok(PexStepRecord { gflops: gflop_per_update * timing.updates_per_s, gflop_per_update, timing })
 }
+
+/// One measured `bench rnn-sac-update`: the timing and the update's work.
+#[derive(Clone, Debug, Serialize)]
+pub struct RnnSacUpdateRecord {
+    #[serde(flatten)]
+    pub timing: UpdateRecord,
+    /// Sub-sequence length T (the GRU runs T + 1 steps).
+    pub seq_len: usize,
+    pub gru_hidden: usize,
+    /// Multiply-adds × 2 of the update program's products and GRU recurrences (GFLOP per update).
+    pub gflop_per_update: f64,
+    /// Of which the GRU recurrences (the `gru_sequence` kernels' state products, forward and backward).
+    pub gru_gflop_per_update: f64,
+    /// GFLOP per update × updates/s.
+    pub gflops: f64,
+}
+
+/// Recurrent SAC updates per second at `config`'s shapes (`batch` sequences of `seq_len`) for
+/// observations `obs` and actions `act`: a buffer of 100 random 1000-step episodes, then each update
+/// draws its sub-sequences on the host, uploads the tables and runs the update program.
+pub fn rnn_sac_update(
+    device: &mut Device,
+    config: crate::algo::rnn_sac::RnnSacConfig,
+    (obs, act): (usize, usize),
+    budget: Duration,
+) -> Result<RnnSacUpdateRecord> {
+    use crate::algo::rnn_sac::RnnSac;
+    use crate::algo::rnn_sac::sequence::Episode;
+    let dims = crate::algo::Dims { obs_dim: obs, act_dim: act };
+    let mut agent = RnnSac::new(device, config.clone(), dims, None, 0)?;
+    let mut stream = HostStream::new(0, "bench.transitions");
+    for _ in 0..100 {
+        let t = random_transitions(&mut stream, 1000, (obs, act), 1000);
+        let episode =
+            Episode { obs: t.obs, action: t.action, reward: t.reward, next_obs: t.next_obs, terminated: t.terminated };
+        agent.buffer.push(device, &episode)?;
+    }
+    let mut builder = device.builder("bench.rnn_sac.update");
+    agent.step.record(&mut builder, &agent.nets, &agent.buffer)?;
+    let (mut flops, mut gru_flops) = (0.0, 0.0);
+    for k in builder.finish() {
+        match k {
+            crate::compute::Kernel::Matmul(m) => {
+                flops += 2.0 * f64::from(m.batch) * f64::from(m.rows) * f64::from(m.cols) * f64::from(m.depth);
+            }
+            k => gru_flops += gru_kernel_flops(&k),
+        }
+    }
+    let (steps, seconds) = time_steps(device, budget, |device| agent.update(device))?;
+    let timing = record(device, "rnn-sac-update", config.batch, obs, act, config.hidden.clone(), steps, seconds);
+    let gflop_per_update = (flops + gru_flops) / 1e9;
+    Ok(RnnSacUpdateRecord {
+        seq_len: config.seq_len,
+        gru_hidden: config.gru_hidden,
+        gflop_per_update,
+        gru_gflop_per_update: gru_flops / 1e9,
+        gflops: gflop_per_update * timing.updates_per_s,
+        timing,
+    })
+}
+
+/// FLOP of a GRU kernel's recurrent products (filled in with the GRU op).
+fn gru_kernel_flops(_kernel: &crate::compute::Kernel) -> f64 {
+    0.0
+}

@@ -29,6 +29,9 @@ pub enum BenchCommand {
     /// Whole PEX online steps per second: the composed action (one acting program) and one PEX
     /// update (128 online + 128 offline rows; V, Q, π1's AWR at composed actions: one program).
     PexStep(PexStepArgs),
+    /// Whole recurrent SAC updates per second (sub-sequence draw and upload, GRU actor, target and
+    /// online critics over B × (T + 1) steps, critic, actor, α, Polyak: one program), hopper shapes.
+    RnnSacUpdate(RnnSacUpdateArgs),
     /// Environment steps/s, single and vectorised, next to a bare `mj_step` loop.
     Env(super::env::BenchEnvArgs),
 }
@@ -196,6 +199,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::RelceStep(args) => relce_step(args),
         BenchCommand::AdaptiveBcStep(args) => adaptive_bc_step(args),
         BenchCommand::PexStep(args) => pex_step(args),
+        BenchCommand::RnnSacUpdate(args) => rnn_sac_update(args),
         BenchCommand::Env(args) => super::env::run_bench(args),
     }
 }
@@ -385,6 +389,72 @@ fn pex_step(args: PexStepArgs) -> anyhow::Result<ExitCode> {
     } else {
         print_record(&r.timing, false, "step")?;
         println!("{:.4} GFLOP per update in products: {:.1} GFLOP/s", r.gflop_per_update, r.gflops);
+    }
+    if args.profile {
+        print_profile(&device, args.json)?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+#[derive(Debug, Args)]
+pub struct RnnSacUpdateArgs {
+    /// Where the updates run.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    device: DeviceChoice,
+    /// Sub-sequences per update (B).
+    #[arg(long, default_value_t = 64)]
+    batch: usize,
+    /// Transitions per sub-sequence (T; the GRU runs T + 1 steps).
+    #[arg(long, default_value_t = 64)]
+    seq_len: usize,
+    /// GRU hidden width.
+    #[arg(long, default_value_t = 128)]
+    gru_hidden: usize,
+    /// Observation dimension (hopper: 11).
+    #[arg(long, default_value_t = 11)]
+    obs: usize,
+    /// Action dimension (hopper: 3).
+    #[arg(long, default_value_t = 3)]
+    act: usize,
+    /// Hidden widths of the actor and Q heads, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "256,256")]
+    hidden: Vec<usize>,
+    /// Also time every kernel (cpu: the clock; wgpu: timestamp queries) and print where the time
+    /// goes, largest first.
+    #[arg(long)]
+    profile: bool,
+    /// Print one JSON record instead of a line of text.
+    #[arg(long)]
+    json: bool,
+    /// Seconds of timed updates.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+}
+
+fn rnn_sac_update(args: RnnSacUpdateArgs) -> anyhow::Result<ExitCode> {
+    let budget = positive_seconds(args.seconds)?;
+    check_shapes(args.batch, args.obs, args.act, &args.hidden)?;
+    let config = crate::algo::rnn_sac::RnnSacConfig {
+        batch: args.batch,
+        seq_len: args.seq_len,
+        gru_hidden: args.gru_hidden,
+        hidden: args.hidden,
+        ..crate::algo::rnn_sac::RnnSacConfig::default()
+    };
+    if !(1..=1000).contains(&args.seq_len) || !(1..=256).contains(&config.gru_hidden) || config.batch > 1024 {
+        let detail = "--seq-len must be in 1..=1000, --gru-hidden in 1..=256 and --batch at most 1024";
+        return Err(crate::Error::Input(detail.into()).into());
+    }
+    let mut device = open_device(args.device, args.profile)?;
+    let r = crate::bench::steps::rnn_sac_update(&mut device, config, (args.obs, args.act), budget)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        print_record(&r.timing, false, "update")?;
+        println!(
+            "B {} × T {} (+1), GRU {}: {:.3} GFLOP per update ({:.3} in GRU recurrences): {:.1} GFLOP/s",
+            r.timing.batch, r.seq_len, r.gru_hidden, r.gflop_per_update, r.gru_gflop_per_update, r.gflops
+        );
     }
     if args.profile {
         print_profile(&device, args.json)?;

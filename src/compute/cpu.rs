@@ -34,9 +34,10 @@ use super::backend::Backend;
 use super::device::{BackendInfo, DType, KernelTime, TensorInfo};
 use super::kernel::{
     Accumulate, Activation, ActivationBackward, Adam, Binary, BufferId, Conv1d, Conv1dBackwardInput,
-    Conv1dBackwardWeight, Kernel, Polyak, Reduce, Unary,
+    Conv1dBackwardWeight, GruSequence, GruSequenceBackward, Kernel, Polyak, Reduce, Unary,
 };
 use super::ops::conv1d::ConvDims;
+use super::ops::gru::step_macs;
 use super::ops::matmul::member_macs;
 use super::schedule::{Fork, plan_fork};
 use crate::Result;
@@ -60,7 +61,7 @@ pub(crate) struct CpuBackend {
     profile: Option<Vec<(u64, Vec<Duration>)>>,
 }
 
-/// A table of buffers (32-bit words; f32 tensors are viewed through bytemuck) and the conv
+/// A table of buffers (32-bit words; f32 tensors are viewed through bytemuck) and the conv and GRU
 /// kernels' scratch: what one thread needs to execute kernels.
 #[derive(Default)]
 pub(crate) struct Worker {
@@ -69,6 +70,9 @@ pub(crate) struct Worker {
     /// nothing once the largest conv has run.
     pub(crate) conv_cols: Vec<f32>,
     pub(crate) conv_rows: Vec<f32>,
+    /// The GRU kernels' per-step scratch: the batch's states (or state gradients) and gh.
+    pub(crate) gru_state: Vec<f32>,
+    pub(crate) gru_gates: Vec<f32>,
 }
 
 impl CpuBackend {
@@ -441,6 +445,8 @@ fn splits(kernel: &Kernel) -> bool {
 fn largest_product(kernel: &Kernel) -> usize {
     match kernel {
         Kernel::Matmul(m) => member_macs(m),
+        Kernel::GruSequence(GruSequence { batch, hidden, .. })
+        | Kernel::GruSequenceBackward(GruSequenceBackward { batch, hidden, .. }) => step_macs(*batch, *hidden),
         _ => conv_dims(kernel).map_or(0, |d| d.product_macs()),
     }
 }

@@ -19,6 +19,7 @@ use super::ops::KernelOp;
 pub use super::ops::conv1d::{Conv1d, Conv1dBackwardInput, Conv1dBackwardWeight};
 pub use super::ops::copy::{CopyColumns, GatherRows};
 pub use super::ops::elementwise::{ActivationBackward, Binary, BinaryOp, Broadcast, Fill, Unary, UnaryOp};
+pub use super::ops::gru::{GRU_MAX_HIDDEN, GruSequence, GruSequenceBackward};
 pub use super::ops::losses::{
     GaussianLogProb, GaussianLogProbBackward, GaussianNll, GaussianNllBackward, SoftClamp, SoftClampBackward,
     TanhGaussian, TanhGaussianBackward,
@@ -105,6 +106,9 @@ pub enum Kernel {
     Conv1d(Conv1d),
     Conv1dBackwardInput(Conv1dBackwardInput),
     Conv1dBackwardWeight(Conv1dBackwardWeight),
+    // gru.rs
+    GruSequence(GruSequence),
+    GruSequenceBackward(GruSequenceBackward),
     // losses.rs
     TanhGaussian(TanhGaussian),
     TanhGaussianBackward(TanhGaussianBackward),
@@ -143,6 +147,8 @@ impl Kernel {
             Kernel::Conv1d(k) => k,
             Kernel::Conv1dBackwardInput(k) => k,
             Kernel::Conv1dBackwardWeight(k) => k,
+            Kernel::GruSequence(k) => k,
+            Kernel::GruSequenceBackward(k) => k,
             Kernel::TanhGaussian(k) => k,
             Kernel::TanhGaussianBackward(k) => k,
             Kernel::SoftClamp(k) => k,
@@ -169,7 +175,7 @@ impl Kernel {
             return format!("Matmul {ensemble}({}·{}→{}) {:?}{accumulate}", m.rows, m.depth, m.cols, m.act);
         }
         // Every other kernel: its variant name, then its size fields and op codes in field order.
-        const SHOWN: [&str; 16] = [
+        const SHOWN: [&str; 18] = [
             "op",
             "act",
             "dist",
@@ -182,6 +188,8 @@ impl Kernel {
             "c_out",
             "len_in",
             "kernel",
+            "steps",
+            "hidden",
             "outer",
             "n",
             "inner",

@@ -175,6 +175,36 @@ pub fn truncated_normal_fan_in(stream: &mut HostStream, len: usize, fan_in: usiz
         .collect()
 }
 
+/// torch `orthogonal_(gain = 1)` of a (rows, cols) weight, row-major as PyTorch holds it: a
+/// standard normal matrix (f32 draws, row-major), transposed when wide, QR-factorised and
+/// sign-corrected by diag(R), transposed back. The QR is modified Gram–Schmidt in f64, whose R has
+/// a positive diagonal already: it is the factorisation PyTorch's sign correction arrives at. The
+/// result has orthonormal columns when rows ≥ cols, else orthonormal rows.
+pub fn orthogonal(stream: &mut HostStream, rows: usize, cols: usize) -> Vec<f32> {
+    let draws: Vec<f64> = (0..rows * cols).map(|_| f64::from(stream.normal())).collect();
+    // A (tall, thin) column by column: column j of A is column j of the draws, or row j when wide.
+    let (tall, thin) = (rows.max(cols), rows.min(cols));
+    let at = |r: usize, c: usize| if rows >= cols { draws[r * cols + c] } else { draws[c * cols + r] };
+    let mut q: Vec<Vec<f64>> = (0..thin).map(|c| (0..tall).map(|r| at(r, c)).collect()).collect();
+    for j in 0..thin {
+        for i in 0..j {
+            let dot: f64 = q[i].iter().zip(&q[j]).map(|(a, b)| a * b).sum();
+            let (done, rest) = q.split_at_mut(j);
+            rest[0].iter_mut().zip(&done[i]).for_each(|(v, u)| *v -= dot * u);
+        }
+        let norm = q[j].iter().map(|v| v * v).sum::<f64>().sqrt();
+        q[j].iter_mut().for_each(|v| *v /= norm);
+    }
+    let mut out = vec![0.0f32; rows * cols];
+    for (c, column) in q.iter().enumerate() {
+        for (r, &v) in column.iter().enumerate() {
+            let (row, col) = if rows >= cols { (r, c) } else { (c, r) };
+            out[row * cols + col] = v as f32;
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

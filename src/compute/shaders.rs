@@ -15,6 +15,7 @@ use super::kernel::{BufferId, Kernel};
 use super::ops::conv1d::ConvParams;
 use super::ops::copy::{CopyColumnsParams, GatherRowsParams};
 use super::ops::elementwise::{ActivationBackwardParams, BinaryParams, FillParams, UnaryParams};
+use super::ops::gru::GruParams;
 use super::ops::losses::{NllParams, SoftClampParams, TanhGaussianParams};
 use super::ops::matmul::MatmulParams;
 use super::ops::optim::{AdamParams, PolyakParams};
@@ -41,7 +42,7 @@ macro_rules! shader_file {
 }
 
 /// Every kernel file, by name. Entries refer to them by index.
-pub static FILES: [ShaderFile; 8] = [
+pub static FILES: [ShaderFile; 9] = [
     shader_file!("matmul.wgsl"),
     shader_file!("elementwise.wgsl"),
     shader_file!("reduce.wgsl"),
@@ -50,6 +51,7 @@ pub static FILES: [ShaderFile; 8] = [
     shader_file!("copy.wgsl"),
     shader_file!("random.wgsl"),
     shader_file!("optim.wgsl"),
+    shader_file!("gru.wgsl"),
 ];
 
 const MATMUL: usize = 0;
@@ -60,6 +62,7 @@ const LOSSES: usize = 4;
 const COPY: usize = 5;
 const RANDOM: usize = 6;
 const OPTIM: usize = 7;
+const GRU: usize = 8;
 
 /// How a storage binding after the params uniform is accessed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -100,6 +103,8 @@ pub enum Entry {
     Conv1d,
     Conv1dBackwardInput,
     Conv1dBackwardWeight,
+    GruSequence,
+    GruSequenceBackward,
     TanhGaussian,
     TanhGaussianBackward,
     SoftClamp,
@@ -129,7 +134,7 @@ macro_rules! spec {
 }
 
 impl Entry {
-    pub const ALL: [Entry; 28] = [
+    pub const ALL: [Entry; 30] = [
         Entry::Matmul,
         Entry::Unary,
         Entry::Binary,
@@ -144,6 +149,8 @@ impl Entry {
         Entry::Conv1d,
         Entry::Conv1dBackwardInput,
         Entry::Conv1dBackwardWeight,
+        Entry::GruSequence,
+        Entry::GruSequenceBackward,
         Entry::TanhGaussian,
         Entry::TanhGaussianBackward,
         Entry::SoftClamp,
@@ -187,6 +194,8 @@ impl Entry {
             Entry::Conv1dBackwardWeight => {
                 spec!(CONV1D, "conv1d_backward_weight", ConvParams, [R, R, W, W])
             }
+            Entry::GruSequence => spec!(GRU, "gru_sequence", GruParams, [R, R, R, R, R, W, W, W]),
+            Entry::GruSequenceBackward => spec!(GRU, "gru_sequence_backward", GruParams, [R, R, R, R, R, W, W]),
             Entry::TanhGaussian => {
                 spec!(LOSSES, "tanh_gaussian", TanhGaussianParams, [R, R, W, W])
             }

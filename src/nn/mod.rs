@@ -1,5 +1,6 @@
 //! Layers built from compute ops: parameters with their gradients and Adam moments, linear layers
-//! and MLPs over an ensemble dimension, Conv1d stacks, and the optimiser and target-network steps.
+//! and MLPs over an ensemble dimension, Conv1d stacks, a GRU over sequences, and the optimiser and
+//! target-network steps.
 //!
 //! Backward passes are explicit, per layer, in the style of llm.c, not a tape: every model here is
 //! a fixed stack known when the program is recorded, so an explicit backward records exactly the
@@ -10,12 +11,14 @@
 
 pub mod activations;
 pub mod conv;
+pub mod gru;
 pub mod linear;
 pub mod optim;
 pub mod param;
 
 pub use activations::{Activations, ParamGrads};
 pub use conv::{Conv1d, Conv1dStack};
+pub use gru::{Gru, GruActivations};
 pub use linear::{Linear, Mlp};
 pub use optim::{Adam, record_polyak};
 pub use param::{Init, Param};

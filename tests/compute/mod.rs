@@ -2,6 +2,7 @@
 //! determinism, and error paths.
 
 mod errors;
+mod gru;
 mod layers;
 mod ops;
 mod reference;

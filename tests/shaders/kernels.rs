@@ -541,3 +541,37 @@ fn dependent_chain_in_one_pass_should_match_cpu() {
         Ok(vec![h1, acc, s])
     });
 }
+
+/// The GRU forward (saving the gates) and backward on awkward shapes: H below, above and not a
+/// multiple of the workgroup size (5, 70, 130), T = 1, one sequence, masks with a middle step and a
+/// padded tail, with and without h0.
+#[test]
+fn gru_sequence_should_match_cpu() {
+    for (batch, steps, h) in [(3, 7, 5), (2, 4, 70), (5, 1, 130), (1, 9, 64)] {
+        for (with_h0, with_mask) in [(false, false), (true, true), (false, true)] {
+            let case = format!("gru B={batch} T={steps} H={h} h0={with_h0} mask={with_mask}");
+            cpu_vs_software(&case, Tolerance::loose(1e-5, 2e-4), |d| {
+                let rows = batch * steps;
+                let xi = input(d, "xi", &[rows, 3 * h], -1.5, 1.5);
+                let w = input(d, "w_hh", &[h, 3 * h], -0.3, 0.3);
+                let bias = input(d, "b_hh", &[3 * h], -0.5, 0.5);
+                let h0 = with_h0.then(|| input(d, "h0", &[batch, h], -0.8, 0.8));
+                let mask: Vec<f32> =
+                    (0..rows).map(|i| if i % steps == steps / 2 || i % 7 == 6 { 0.0 } else { 1.0 }).collect();
+                let mask = with_mask.then(|| d.tensor_from("mask", &[rows], &mask)).transpose()?;
+                let dy = input(d, "dy", &[rows, h], -1.0, 1.0);
+                let [y, h_prev] = ["y", "h_prev"].map(|n| d.tensor(n, &[rows, h]));
+                let (y, h_prev) = (y?, h_prev?);
+                let gates = d.tensor("gates", &[rows, 4 * h])?;
+                let d_xi = input(d, "d_xi", &[rows, 3 * h], -1.0, 1.0);
+                let d_gh = input(d, "d_gh", &[rows, 3 * h], -1.0, 1.0);
+                let p = d.program("t", |r| {
+                    r.gru_sequence(xi, w, bias, h0, mask, y, Some((gates, h_prev)), steps)?;
+                    r.gru_sequence_backward(dy, w, (gates, h_prev), mask, d_xi, d_gh, steps)
+                })?;
+                d.run(&p)?;
+                Ok(vec![y, gates, h_prev, d_xi, d_gh])
+            });
+        }
+    }
+}

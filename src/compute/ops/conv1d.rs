@@ -179,7 +179,7 @@ impl KernelOp for Conv1d {
         let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
         // One product over every output position: W times the im2col matrix (columns
         // (b, t)), then (o, b, t) → (b, o, t).
-        let Worker { buffers, conv_cols, conv_rows } = worker;
+        let Worker { buffers, conv_cols, conv_rows, .. } = worker;
         let f = |id: BufferId| -> &[f32] { bytemuck::cast_slice(&buffers[id as usize]) };
         if conv.direct() {
             conv.forward().run(f(w), f(x), ys);
@@ -221,7 +221,7 @@ impl KernelOp for Conv1dBackwardInput {
         let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
         let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
         // d(im2col) = Wᵀ times dy as (o, (b, t)), scattered back onto dx.
-        let Worker { buffers, conv_cols, conv_rows } = worker;
+        let Worker { buffers, conv_cols, conv_rows, .. } = worker;
         let f = |id: BufferId| -> &[f32] { bytemuck::cast_slice(&buffers[id as usize]) };
         if conv.direct() {
             conv.backward_input(accumulate).run(f(w), f(dy), d);
@@ -252,7 +252,7 @@ impl KernelOp for Conv1dBackwardWeight {
         let d: &mut [f32] = bytemuck::cast_slice_mut(&mut out);
         let conv = ConvDims::new(batch, c_in, c_out, len_in, kernel);
         // dW (+)= dy as (o, (b, t)) times im2col(x)ᵀ.
-        let Worker { buffers, conv_cols, conv_rows } = worker;
+        let Worker { buffers, conv_cols, conv_rows, .. } = worker;
         let f = |id: BufferId| -> &[f32] { bytemuck::cast_slice(&buffers[id as usize]) };
         let (rows, cols) = if conv.direct() {
             (f(dy), f(x))

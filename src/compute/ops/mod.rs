@@ -6,6 +6,7 @@
 pub mod conv1d;
 pub mod copy;
 pub mod elementwise;
+pub mod gru;
 pub mod losses;
 pub mod matmul;
 pub mod optim;

@@ -22,11 +22,8 @@
 pub mod online;
 pub mod sequence;
 
-mod gru_stub;
-
 use serde::{Deserialize, Serialize};
 
-use self::gru_stub::{Gru, GruActivations};
 use self::sequence::{SequenceBatch, SequenceBuffer};
 use crate::Result;
 use crate::algo::Dims;
@@ -34,7 +31,7 @@ use crate::algo::relce::residual::record_residual_action;
 use crate::algo::sac::{Actor, CriticEval, PolicySample, SacConfig, Temperature, TwinCritic, UpdateMetrics};
 use crate::compute::rng::HostStream;
 use crate::compute::{Accumulate, Activation, AdamConfig, BinaryOp, Device, Program, ProgramBuilder, ReduceOp, Tensor};
-use crate::nn::{Activations, Adam, Init, Mlp, Param, ParamGrads, record_polyak};
+use crate::nn::{Activations, Adam, Gru, GruActivations, Init, Mlp, Param, ParamGrads, record_polyak};
 use crate::run::{Section, Validate};
 
 /// `[rnn_sac]`: the recurrent agent and its schedule (SPEC §8.4 defaults, pomdp-baselines' rmdp

@@ -478,7 +478,8 @@ pub fn rnn_sac_update(
 /// 2 × multiply-adds of a GRU kernel's recurrent product: per step, s·W_hh forward (B·H·3H) or
 /// d_gh·W_hhᵀ backward (B·3H·H); the gate math is not counted.
 fn gru_kernel_flops(kernel: &crate::compute::Kernel) -> f64 {
-    let product = |batch: u32, steps: u32, hidden: u32| 2.0 * f64::from(batch * steps) * 3.0 * f64::from(hidden).powi(2);
+    let product =
+        |batch: u32, steps: u32, hidden: u32| 2.0 * f64::from(batch * steps) * 3.0 * f64::from(hidden).powi(2);
     match kernel {
         crate::compute::Kernel::GruSequence(g) => product(g.batch, g.steps, g.hidden),
         crate::compute::Kernel::GruSequenceBackward(g) => product(g.batch, g.steps, g.hidden),

@@ -56,6 +56,8 @@ enum Command {
     Iql(run::RunArgs),
     /// Fine-tune online with PEX (policy expansion) from a trained IQL run.
     Pex(run::RunArgs),
+    /// Train PEARL online from scratch (probabilistic context encoder + SAC with a V network).
+    Pearl(run::RunArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -137,6 +139,10 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Pex(args) => {
             crate::algo::pex::online::run(&args.request("pex")?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Pearl(args) => {
+            crate::algo::pearl::online::run(&args.request("pearl")?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Config(cmd) => config::run(&cmd),

@@ -1,5 +1,5 @@
 //! Algorithms built on `nn` and `compute`: one folder per method, its update and its job readable top
-//! to bottom there (`sac/`, `combo/`, `relce/`, `adaptive_bc/`: TD3+BC and Adaptive BC, `pex/`: IQL and PEX), and
+//! to bottom there (`sac/`, `combo/`, `relce/`, `adaptive_bc/`: TD3+BC and Adaptive BC, `pex/`: IQL and PEX, `pearl/`: PEARL), and
 //! beside them what the methods share: replay
 //! buffers (`replay`), evaluation episodes (`evaluation`), the online protocol of the offline-to-online
 //! methods (`online`), device-state checkpointing (`state`) and dataset collection (`collect`).
@@ -14,6 +14,7 @@ pub mod collect;
 pub mod combo;
 pub mod evaluation;
 pub mod online;
+pub mod pearl;
 pub mod pex;
 pub mod relce;
 pub mod replay;

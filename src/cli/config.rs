@@ -22,6 +22,7 @@ pub const ALGO_CONFIGS: &[AlgoEntry] = &[
     AlgoEntry::of::<crate::algo::adaptive_bc::online::AdaptiveBcConfig>("adaptive-bc"),
     AlgoEntry::of::<crate::algo::pex::offline::IqlOfflineConfig>("iql"),
     AlgoEntry::of::<crate::algo::pex::online::PexConfig>("pex"),
+    AlgoEntry::of::<crate::algo::pearl::online::PearlConfig>("pearl"),
 ];
 
 #[derive(Debug, Subcommand)]

@@ -14,7 +14,7 @@ use crate::run::dir::CONFIG_FILE;
 use crate::run::{Override, Resume, RunRequest};
 
 /// The command that runs a config, by its `run.algo`.
-const COMMANDS: [(&str, &str); 9] = [
+const COMMANDS: [(&str, &str); 10] = [
     ("toy", "toy"),
     ("collect", "collect"),
     ("combo", "offline"),
@@ -24,6 +24,7 @@ const COMMANDS: [(&str, &str); 9] = [
     ("adaptive-bc", "adaptive-bc"),
     ("iql", "iql"),
     ("pex", "pex"),
+    ("pearl", "pearl"),
 ];
 
 fn command_for(algo: &str) -> Option<&'static str> {

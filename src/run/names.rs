@@ -71,3 +71,5 @@ pub const BC_MSE: Metric = m("losses/bc", "behaviour-cloning MSE between policy 
 pub const BC_ALPHA: Metric = m("values/bc_alpha", "behaviour-cloning weight α of TD3+BC / Adaptive BC");
 /// IQL's value loss (IQL, PEX): mean expectile loss of min Q'(s, a) − V(s).
 pub const LOSS_VALUE: Metric = m("losses/value", "value expectile loss, mean over the batch");
+/// PEARL: the encoder's information bottleneck, kl_lambda·Σ_tasks KL(q(z|c) ‖ N(0, I)).
+pub const LOSS_KL: Metric = m("losses/kl", "PEARL: KL of the task posteriors to the prior, times kl_lambda");

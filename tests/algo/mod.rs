@@ -7,6 +7,7 @@ mod combo;
 mod dynamics;
 mod encoder;
 mod offline;
+mod pearl;
 mod pex;
 mod pipeline;
 mod relce;

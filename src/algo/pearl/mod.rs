@@ -219,7 +219,8 @@ impl PearlNets {
             std::iter::once(d_in).chain(hidden.iter().copied()).chain([d_out]).collect()
         };
         let c = PearlSection::context_dim(o, a);
-        let encoder = flatten_mlp(device, "pearl.encoder", 1, &sizes(c, &config.encoder_hidden, 2 * l), 3e-3, &mut init)?;
+        let encoder =
+            flatten_mlp(device, "pearl.encoder", 1, &sizes(c, &config.encoder_hidden, 2 * l), 3e-3, &mut init)?;
         let policy = flatten_mlp(device, "pearl.policy", 1, &sizes(o + l, &config.hidden, 2 * a), 1e-3, &mut init)?;
         let (log_std_min, log_std_max) = LOG_STD_BOUNDS;
         let actor = Actor { mlp: policy, act_dim: a, log_std_min, log_std_max };
@@ -554,8 +555,10 @@ impl PearlStep {
     ) -> Result<Self> {
         let (o, a, l, t) = (nets.obs_dim, nets.act_dim, nets.latent, config.meta_batch);
         let (n, c) = (t * config.batch, t * config.context_batch);
-        let encoder_acts = nets.encoder.activations(device, &format!("{label}.encoder"), batch.context_input, c, false)?;
-        let posterior = Posterior::new(device, &format!("{label}.posterior"), (t, config.context_batch, l), config.kl_lambda)?;
+        let encoder_acts =
+            nets.encoder.activations(device, &format!("{label}.encoder"), batch.context_input, c, false)?;
+        let posterior =
+            Posterior::new(device, &format!("{label}.posterior"), (t, config.context_batch, l), config.kl_lambda)?;
         let mut tensor = |name: &str, shape: &[usize]| device.tensor(&format!("{label}.{name}"), shape);
         let z_rows = tensor("z_rows", &[n, l])?;
         let d_z_rows = tensor("d_z_rows", &[t, config.batch, l])?;
@@ -624,13 +627,23 @@ impl PearlStep {
 
     /// The encoder's share: forward, posterior, z per row, target V, the Q loss, and the backward
     /// pass of Q loss + KL into the encoder's and Q's gradients (no optimiser step).
-    pub fn record_q_and_encoder(&self, b: &mut ProgramBuilder<'_>, nets: &PearlNets, batch: &UpdateBatch) -> Result<()> {
+    pub fn record_q_and_encoder(
+        &self,
+        b: &mut ProgramBuilder<'_>,
+        nets: &PearlNets,
+        batch: &UpdateBatch,
+    ) -> Result<()> {
         let rl = &batch.rl;
         let [scaled_reward, not_done, y] = self.target_terms;
         let (o, a, l) = (nets.obs_dim, nets.act_dim, nets.latent);
         let inv_rows = 1.0 / b.shape_of(y)[0] as f32;
         nets.encoder.forward(b, &self.encoder_acts)?;
-        self.posterior.record_forward(b, self.encoder_acts.output(), nets.update_counter, (self.seed, "pearl.noise.z"))?;
+        self.posterior.record_forward(
+            b,
+            self.encoder_acts.output(),
+            nets.update_counter,
+            (self.seed, "pearl.noise.z"),
+        )?;
         b.gather_rows(self.posterior.z, batch.task_of_row, self.z_rows)?;
         concat(b, &[rl.next_obs, self.z_rows], self.next_input)?;
         concat(b, &[rl.obs, self.z_rows], self.state_input)?;
@@ -689,7 +702,15 @@ impl PearlStep {
         b.reduce_all(q_pi.q_min, self.q_pi_mean, ReduceOp::Mean, Accumulate::Overwrite)?;
         b.fill(self.d_q_min, -inv_rows)?;
         let d_out = q_pi.acts.d_output();
-        b.reduce_backward(q_pi.acts.output(), 0, q_pi.q_min, self.d_q_min, d_out, ReduceOp::Min, Accumulate::Overwrite)?;
+        b.reduce_backward(
+            q_pi.acts.output(),
+            0,
+            q_pi.q_min,
+            self.d_q_min,
+            d_out,
+            ReduceOp::Min,
+            Accumulate::Overwrite,
+        )?;
         nets.q.backward(b, &q_pi.acts, ParamGrads::Skip)?;
         let d_input = q_pi.acts.d_input.expect("allocated with input_grad");
         b.copy_columns(d_input, o, pi.d_action, 0, a, Accumulate::Overwrite)?;

@@ -32,9 +32,7 @@ use crate::error::{Error, Result};
 use crate::nn::Param;
 use crate::run::names::{LOSS_ACTOR, LOSS_CRITIC, LOSS_KL, LOSS_VALUE, Q_MEAN};
 use crate::run::signal;
-use crate::run::{
-    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Snapshot, SystemInfo, Validator,
-};
+use crate::run::{Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Snapshot, SystemInfo, Validator};
 
 /// The PEARL job's config: `[run]`, `[online]`, `[pearl]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -76,7 +74,11 @@ impl RunConfig for PearlConfig {
     }
     fn validate(&self, v: &mut Validator<'_>) {
         let task = parse_task(&self.run.task);
-        v.rule("run.task", task.is_ok(), "expected hopper, walker2d, halfcheetah or invertedpendulum (or a dataset task such as hopper-medium)");
+        v.rule(
+            "run.task",
+            task.is_ok(),
+            "expected hopper, walker2d, halfcheetah or invertedpendulum (or a dataset task such as hopper-medium)",
+        );
         v.section("online", &self.online);
         v.section("pearl", &self.pearl);
         if let Ok(task) = task {
@@ -154,7 +156,8 @@ impl Pearl {
         let p = &config.pearl;
         let (o, a) = (task.obs_dim(), task.act_dim());
         let nets = PearlNets::new(&mut device, p, o, a, seed)?;
-        let buffers = TaskBuffers::new(&mut device, &env_config.perturbation, config.online.total_steps as usize, o, a)?;
+        let buffers =
+            TaskBuffers::new(&mut device, &env_config.perturbation, config.online.total_steps as usize, o, a)?;
         let batch = UpdateBatch::new(&mut device, "pearl.update", &nets, p)?;
         let step = PearlStep::new(&mut device, "pearl.update", &nets, p, &batch, seed)?;
         let update = device.program("pearl.update", |b| {

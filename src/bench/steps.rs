@@ -414,3 +414,82 @@ pub fn pex_step(device: &mut Device, config: crate::algo::pex::IqlConfig, budget
     let gflop_per_update = flops / 1e9;
     Ok(PexStepRecord { gflops: gflop_per_update * timing.updates_per_s, gflop_per_update, timing })
 }
+
+/// One measured `bench pearl-update`: the timing, the products' work per update and the encoder's
+/// share of it.
+#[derive(Clone, Debug, Serialize)]
+pub struct PearlUpdateRecord {
+    #[serde(flatten)]
+    pub timing: UpdateRecord,
+    pub meta_batch: usize,
+    pub context_batch: usize,
+    pub latent: usize,
+    /// Multiply-adds × 2 of the update program's products (GFLOP per update).
+    pub gflop_per_update: f64,
+    /// The share of those in the encoder's products (forward and backward).
+    pub encoder_share: f64,
+    /// Those GFLOP per second of whole updates.
+    pub gflops: f64,
+}
+
+/// PEARL updates per second at `config`'s shapes: per update the host draws the index tables
+/// (tasks uniform over 25, rows uniform over each task's 400 of 10k random transitions) and
+/// uploads them, then one program (gathers, encoder and posterior, Q, V, policy, Polyak).
+pub fn pearl_update(
+    device: &mut Device,
+    config: crate::algo::pearl::PearlSection,
+    (obs, act): (usize, usize),
+    budget: Duration,
+) -> Result<PearlUpdateRecord> {
+    use crate::algo::pearl::{PearlNets, PearlStep, UpdateBatch};
+    use crate::compute::Kernel;
+    let nets = PearlNets::new(device, &config, obs, act, 0)?;
+    let mut buffer = ReplayBuffer::new(device, "bench.pearl.transitions", 10_000, obs, act)?;
+    buffer.push(device, &random_transitions(&mut HostStream::new(0, "bench.transitions"), 10_000, (obs, act), 50))?;
+    let batch = UpdateBatch::new(device, "bench.pearl.update", &nets, &config)?;
+    let step = PearlStep::new(device, "bench.pearl.update", &nets, &config, &batch, 0)?;
+    let mut builder = device.builder("bench.pearl.update");
+    batch.record(&mut builder, &buffer)?;
+    step.record(&mut builder, &nets, &batch)?;
+    let kernels = builder.finish();
+    let encoder: Vec<_> =
+        nets.encoder.params().flat_map(|p| [Some(p.value.id()), p.grad().ok().map(|g| g.id())]).flatten().collect();
+    let (mut flops, mut encoder_flops) = (0.0, 0.0);
+    for k in &kernels {
+        if let Kernel::Matmul(m) = k {
+            let f = 2.0 * f64::from(m.batch) * f64::from(m.rows) * f64::from(m.cols) * f64::from(m.depth);
+            flops += f;
+            if [m.a, m.b, m.c].iter().any(|id| encoder.contains(id)) {
+                encoder_flops += f;
+            }
+        }
+    }
+    let update = device.compile("bench.pearl.update", kernels)?;
+    let mut draws = HostStream::new(0, "bench.pearl.draws");
+    let (t, b, c) = (config.meta_batch, config.batch, config.context_batch);
+    let rows = |n: usize, draws: &mut HostStream| -> Vec<u32> {
+        let task = draws.index(25);
+        (0..n).map(|_| task * 400 + draws.index(400)).collect()
+    };
+    let (steps, seconds) = time_steps(device, budget, |device| {
+        let (mut rl, mut context) = (Vec::with_capacity(t * b), Vec::with_capacity(t * c));
+        for _ in 0..t {
+            rl.extend(rows(b, &mut draws));
+            context.extend(rows(c, &mut draws));
+        }
+        device.write_u32(batch.rl.index, &rl)?;
+        device.write_u32(batch.context.index, &context)?;
+        device.run(&update)
+    })?;
+    let timing = record(device, "pearl-update", t * b, obs, act, config.hidden.clone(), steps, seconds);
+    let gflop_per_update = flops / 1e9;
+    Ok(PearlUpdateRecord {
+        gflops: gflop_per_update * timing.updates_per_s,
+        gflop_per_update,
+        encoder_share: encoder_flops / flops,
+        meta_batch: t,
+        context_batch: c,
+        latent: config.latent,
+        timing,
+    })
+}

@@ -29,6 +29,9 @@ pub enum BenchCommand {
     /// Whole PEX online steps per second: the composed action (one acting program) and one PEX
     /// update (128 online + 128 offline rows; V, Q, π1's AWR at composed actions: one program).
     PexStep(PexStepArgs),
+    /// PEARL updates per second: index tables drawn and uploaded, then one program (encoder and
+    /// posterior of 10 tasks × 100 context rows, Q, V, policy on 10 × 256 rows).
+    PearlUpdate(PearlUpdateArgs),
     /// Environment steps/s, single and vectorised, next to a bare `mj_step` loop.
     Env(super::env::BenchEnvArgs),
 }
@@ -99,6 +102,44 @@ pub struct AdaptiveBcStepArgs {
     json: bool,
     /// Seconds of timed steps.
     #[arg(long, default_value_t = 5.0)]
+    seconds: f64,
+}
+
+#[derive(Debug, Args)]
+pub struct PearlUpdateArgs {
+    /// Where the updates run.
+    #[arg(long, value_enum, default_value_t = DeviceChoice::Auto)]
+    device: DeviceChoice,
+    /// Tasks per update.
+    #[arg(long, default_value_t = 10)]
+    meta_batch: usize,
+    /// RL rows per task.
+    #[arg(long, default_value_t = 256)]
+    batch: usize,
+    /// Context rows per task.
+    #[arg(long, default_value_t = 100)]
+    context_batch: usize,
+    /// Observation dimension (hopper: 11).
+    #[arg(long, default_value_t = 11)]
+    obs: usize,
+    /// Action dimension (hopper: 3).
+    #[arg(long, default_value_t = 3)]
+    act: usize,
+    /// Hidden widths of policy, Q and V, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "300,300,300")]
+    hidden: Vec<usize>,
+    /// Hidden widths of the encoder, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "200,200,200")]
+    encoder_hidden: Vec<usize>,
+    /// Also time every kernel (cpu: the clock; wgpu: timestamp queries) and print where the time
+    /// goes, largest first.
+    #[arg(long)]
+    profile: bool,
+    /// Print one JSON record instead of a line of text.
+    #[arg(long)]
+    json: bool,
+    /// Seconds of timed updates.
+    #[arg(long, default_value_t = 3.0)]
     seconds: f64,
 }
 
@@ -196,6 +237,7 @@ pub fn run(command: BenchCommand) -> anyhow::Result<ExitCode> {
         BenchCommand::RelceStep(args) => relce_step(args),
         BenchCommand::AdaptiveBcStep(args) => adaptive_bc_step(args),
         BenchCommand::PexStep(args) => pex_step(args),
+        BenchCommand::PearlUpdate(args) => pearl_update(args),
         BenchCommand::Env(args) => super::env::run_bench(args),
     }
 }
@@ -385,6 +427,43 @@ fn pex_step(args: PexStepArgs) -> anyhow::Result<ExitCode> {
     } else {
         print_record(&r.timing, false, "step")?;
         println!("{:.4} GFLOP per update in products: {:.1} GFLOP/s", r.gflop_per_update, r.gflops);
+    }
+    if args.profile {
+        print_profile(&device, args.json)?;
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn pearl_update(args: PearlUpdateArgs) -> anyhow::Result<ExitCode> {
+    let budget = positive_seconds(args.seconds)?;
+    check_shapes(args.batch, args.obs, args.act, &args.hidden)?;
+    if args.context_batch == 0 || args.encoder_hidden.is_empty() || args.encoder_hidden.contains(&0) {
+        let detail = "--context-batch and every --encoder-hidden width must be positive";
+        return Err(crate::Error::Input(detail.into()).into());
+    }
+    let config = crate::algo::pearl::PearlSection {
+        meta_batch: args.meta_batch,
+        batch: args.batch,
+        context_batch: args.context_batch,
+        hidden: args.hidden,
+        encoder_hidden: args.encoder_hidden,
+        ..crate::algo::pearl::PearlSection::default()
+    };
+    if !(1..=256).contains(&config.meta_batch) {
+        return Err(crate::Error::Input("--meta-batch: expected 1..=256 tasks".into()).into());
+    }
+    let mut device = open_device(args.device, args.profile)?;
+    let r = crate::bench::steps::pearl_update(&mut device, config, (args.obs, args.act), budget)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&r)?);
+    } else {
+        print_record(&r.timing, false, "update")?;
+        println!(
+            "{:.4} GFLOP per update in products ({:.0} % in the encoder): {:.1} GFLOP/s",
+            r.gflop_per_update,
+            100.0 * r.encoder_share,
+            r.gflops
+        );
     }
     if args.profile {
         print_profile(&device, args.json)?;

@@ -481,3 +481,26 @@ fn bad_values_exit_2_naming_the_key() {
         assert!(stderr(&out).contains(key), "{key}: {}", stderr(&out));
     }
 }
+
+#[test]
+fn bench_pearl_update_counts_the_encoder_share_of_the_products() {
+    let out = bin()
+        .args(["bench", "pearl-update", "--device", "cpu", "--meta-batch", "3", "--batch", "10"])
+        .args(["--context-batch", "5", "--hidden", "8,4", "--encoder-hidden", "6", "--seconds", "0.05", "--json"])
+        .output()
+        .unwrap();
+    assert_exit(&out, 0);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(r["bench"], "pearl-update");
+    assert!(r["updates_per_s"].as_f64().unwrap() > 0.0);
+    // Encoder on 3·5 rows, [2·11 + 3 + 1 = 26] → 6 → 2·5: forward and weight gradients of both
+    // layers, the input gradient of the second only.
+    let encoder = 2.0 * 15.0 * (2.0 * (26.0 * 6.0 + 6.0 * 10.0) + 6.0 * 10.0);
+    let total = r["gflop_per_update"].as_f64().unwrap() * 1e9;
+    let share = r["encoder_share"].as_f64().unwrap();
+    assert!((share * total - encoder).abs() < 1e-6 * encoder, "encoder {} of {total}, want {encoder}", share * total);
+    assert!(share < 0.5, "the SAC networks on 30 rows do more than the encoder on 15: {share}");
+    let bad = bin().args(["bench", "pearl-update", "--device", "cpu", "--context-batch", "0"]).output().unwrap();
+    assert_exit(&bad, 2);
+    assert!(stderr(&bad).contains("--context-batch"), "{}", stderr(&bad));
+}

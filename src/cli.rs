@@ -60,6 +60,8 @@ enum Command {
     RnnSac(run::RunArgs),
     /// Train recurrent SAC online as the residual on a trained COMBO run's actor.
     ResidualRnnSac(run::RunArgs),
+    /// Train PEARL online from scratch (probabilistic context encoder + SAC with a V network).
+    Pearl(run::RunArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -149,6 +151,10 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::ResidualRnnSac(args) => {
             crate::algo::rnn_sac::online::run_residual(&args.request("residual-rnn-sac")?)?;
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Pearl(args) => {
+            crate::algo::pearl::online::run(&args.request("pearl")?)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Config(cmd) => config::run(&cmd),

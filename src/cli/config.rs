@@ -24,6 +24,7 @@ pub const ALGO_CONFIGS: &[AlgoEntry] = &[
     AlgoEntry::of::<crate::algo::pex::online::PexConfig>("pex"),
     AlgoEntry::of::<crate::algo::rnn_sac::online::RnnSacJobConfig>("rnn-sac"),
     AlgoEntry::of::<crate::algo::rnn_sac::online::ResidualRnnSacConfig>("residual-rnn-sac"),
+    AlgoEntry::of::<crate::algo::pearl::online::PearlConfig>("pearl"),
 ];
 
 #[derive(Debug, Subcommand)]

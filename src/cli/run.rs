@@ -14,7 +14,7 @@ use crate::run::dir::CONFIG_FILE;
 use crate::run::{Override, Resume, RunRequest};
 
 /// The command that runs a config, by its `run.algo`.
-const COMMANDS: [(&str, &str); 11] = [
+const COMMANDS: [(&str, &str); 12] = [
     ("toy", "toy"),
     ("collect", "collect"),
     ("combo", "offline"),
@@ -26,6 +26,7 @@ const COMMANDS: [(&str, &str); 11] = [
     ("pex", "pex"),
     ("rnn-sac", "rnn-sac"),
     ("residual-rnn-sac", "residual-rnn-sac"),
+    ("pearl", "pearl"),
 ];
 
 fn command_for(algo: &str) -> Option<&'static str> {

@@ -1,6 +1,7 @@
-//! `relce-gpu eval`: what a trained online method's run (ReLCE, Adaptive BC, PEX) does beyond its
-//! training distribution. The method's online policy is named by its job (`relce`, `adaptive-bc`,
-//! `pex`) in the files written.
+//! `relce-gpu eval`: what a trained online method's run (ReLCE or a baseline of
+//! `pipeline::METHODS`) does beyond its training distribution. The method's online policy is named by
+//! its job (`relce`, `adaptive-bc`, `pex`, `rnn-sac`, `residual-rnn-sac`, `pearl`) in the files
+//! written; the offline policy alone is evaluated beside it where the method starts from one.
 //!
 //! - Sweeps (SPEC decision 5): one factor (mass, damping, sliding friction, foot length) set to each
 //!   value of a grid (or of the user's list) while the others stay nominal; N deterministic episodes
@@ -21,8 +22,10 @@ use std::path::{Path, PathBuf};
 
 use crate::algo::adaptive_bc::online::{AdaptiveBc, AdaptiveBcConfig};
 use crate::algo::online::{Evaluable, Policy, open_run};
+use crate::algo::pearl::online::{Pearl, PearlConfig};
 use crate::algo::pex::online::{Pex, PexConfig};
 use crate::algo::relce::{Context, Relce, RelceConfig, chosen_actions};
+use crate::algo::rnn_sac::online::{ResidualRnnSacConfig, RnnSacJob, RnnSacJobConfig};
 use crate::compute::DeviceChoice;
 use crate::env::{Env, EnvConfig, Perturbation, PerturbationSpec, Task};
 use crate::error::{Error, Result};
@@ -84,6 +87,21 @@ impl Target<'_> {
                 let config: PexConfig = config;
                 (Box::new(job), config.online.perturbation, config.run.seed, step)
             }
+            "rnn-sac" => {
+                let (config, job, step) = open_run(self.dir, self.device, self.checkpoint, RnnSacJob::new)?;
+                let config: RnnSacJobConfig = config;
+                (Box::new(job), config.online.perturbation, config.run.seed, step)
+            }
+            "residual-rnn-sac" => {
+                let (config, job, step) = open_run(self.dir, self.device, self.checkpoint, RnnSacJob::new_residual)?;
+                let config: ResidualRnnSacConfig = config;
+                (Box::new(job), config.online.perturbation, config.run.seed, step)
+            }
+            "pearl" => {
+                let (config, job, step) = open_run(self.dir, self.device, self.checkpoint, Pearl::new)?;
+                let config: PearlConfig = config;
+                (Box::new(job), config.online.perturbation, config.run.seed, step)
+            }
             _ => return Err(not_online(self.dir, &algo)),
         };
         eprintln!("{}: the checkpoint at step {step}", self.dir.display());
@@ -139,9 +157,11 @@ pub fn score_table(dir: &Path) -> Result<String> {
 }
 
 fn not_online(dir: &Path, algo: &str) -> Error {
+    let jobs: Vec<&str> = crate::pipeline::METHODS.iter().map(|m| m.online.algo).collect();
     Error::Input(format!(
-        "{}: a run of `{algo}`; `relce-gpu eval` evaluates runs of the online methods (relce, adaptive-bc, pex)",
-        dir.display()
+        "{}: a run of `{algo}`; `relce-gpu eval` evaluates runs of the online methods ({})",
+        dir.display(),
+        jobs.join(", ")
     ))
 }
 

@@ -29,9 +29,11 @@ use crate::algo::adaptive_bc::offline::Td3BcRunConfig;
 use crate::algo::adaptive_bc::online::AdaptiveBcConfig;
 use crate::algo::collect::CollectConfig;
 use crate::algo::combo::offline::OfflineConfig;
+use crate::algo::pearl::online::PearlConfig;
 use crate::algo::pex::offline::IqlOfflineConfig;
 use crate::algo::pex::online::PexConfig;
 use crate::algo::relce::RelceConfig;
+use crate::algo::rnn_sac::online::{ResidualRnnSacConfig, RnnSacJobConfig};
 use crate::error::{Error, Result};
 use crate::files::write_atomic;
 use crate::run::config::{self, ConfigSource, Override};
@@ -82,16 +84,19 @@ impl Method {
     }
 }
 
+/// COMBO: the offline stage of ReLCE and of Residual RNN SAC (one run serves both).
+const COMBO: StageJob = StageJob::of::<OfflineConfig>(
+    "combo",
+    "COMBO",
+    crate::algo::combo::offline::run,
+    &["ckpt", crate::algo::combo::offline::DYNAMICS_FILE],
+);
+
 /// Every method, by name; the first is the default.
 pub const METHODS: &[Method] = &[
     Method {
         name: "relce",
-        offline: Some(StageJob::of::<OfflineConfig>(
-            "combo",
-            "COMBO",
-            crate::algo::combo::offline::run,
-            &["ckpt", crate::algo::combo::offline::DYNAMICS_FILE],
-        )),
+        offline: Some(COMBO),
         online: StageJob::of::<RelceConfig>("relce", "ReLCE", crate::algo::relce::run, &["eval.csv", "ckpt"]),
     },
     Method {
@@ -114,6 +119,31 @@ pub const METHODS: &[Method] = &[
         offline: Some(StageJob::of::<IqlOfflineConfig>("iql", "IQL", crate::algo::pex::offline::run, &["ckpt"])),
         online: StageJob::of::<PexConfig>("pex", "PEX", crate::algo::pex::online::run, &["eval.csv", "ckpt"]),
     },
+    Method {
+        name: "rnn-sac",
+        offline: None,
+        online: StageJob::of::<RnnSacJobConfig>(
+            "rnn-sac",
+            "RNN SAC",
+            crate::algo::rnn_sac::online::run,
+            &["eval.csv", "ckpt"],
+        ),
+    },
+    Method {
+        name: "residual-rnn-sac",
+        offline: Some(COMBO),
+        online: StageJob::of::<ResidualRnnSacConfig>(
+            "residual-rnn-sac",
+            "Residual RNN SAC",
+            crate::algo::rnn_sac::online::run_residual,
+            &["eval.csv", "ckpt"],
+        ),
+    },
+    Method {
+        name: "pearl",
+        offline: None,
+        online: StageJob::of::<PearlConfig>("pearl", "PEARL", crate::algo::pearl::online::run, &["eval.csv", "ckpt"]),
+    },
 ];
 
 /// The method named `name`, or an error listing them.
@@ -132,7 +162,8 @@ pub fn method(name: &str) -> Result<&'static Method> {
 pub struct TrainConfig {
     pub run: PipelineRun,
     pub dataset: DatasetStage,
-    /// COMBO, ReLCE's offline stage (`[offline]` is read as this too, its earlier name).
+    /// COMBO, the offline stage of ReLCE and Residual RNN SAC (`[offline]` is read as this too, its
+    /// earlier name).
     #[serde(default, alias = "offline")]
     pub combo: Stage,
     #[serde(default)]
@@ -147,6 +178,13 @@ pub struct TrainConfig {
     pub iql: Stage,
     #[serde(default)]
     pub pex: Stage,
+    #[serde(default, rename = "rnn-sac")]
+    pub rnn_sac: Stage,
+    /// Residual RNN SAC, on the COMBO stage.
+    #[serde(default, rename = "residual-rnn-sac")]
+    pub residual_rnn_sac: Stage,
+    #[serde(default)]
+    pub pearl: Stage,
 }
 
 impl TrainConfig {
@@ -159,6 +197,9 @@ impl TrainConfig {
             "adaptive-bc" => &self.adaptive_bc,
             "iql" => &self.iql,
             "pex" => &self.pex,
+            "rnn-sac" => &self.rnn_sac,
+            "residual-rnn-sac" => &self.residual_rnn_sac,
+            "pearl" => &self.pearl,
             _ => unreachable!("every job of METHODS has a section"),
         }
     }
@@ -172,7 +213,8 @@ pub struct PipelineRun {
     pub task: String,
     /// Must be `train`.
     pub algo: String,
-    /// The method whose stages run: `relce`, `adaptive-bc` or `pex` (`--method` overrides it).
+    /// The method whose stages run: `relce`, `adaptive-bc`, `pex`, `rnn-sac`, `residual-rnn-sac` or
+    /// `pearl` (`--method` overrides it).
     pub method: String,
     /// Master seed of every stage (unitless).
     pub seed: u64,

@@ -587,3 +587,72 @@ fn the_baselines_run_on_the_software_adapter_sharing_the_dataset_stage_and_eval_
     assert_exit(&out, 2);
     assert!(stderr(&out).contains("dreamer") && stderr(&out).contains("relce, adaptive-bc, pex"), "{}", stderr(&out));
 }
+
+/// Tiny recurrent and meta-RL stages: RNN SAC and PEARL from scratch, Residual RNN SAC on COMBO's run.
+const TINY_RECURRENT: &str = "\n\
+[rnn-sac]\nset = [\"online.total_steps=120\", \"online.eval_every=120\", \"online.eval_episodes=1\", \"rnn_sac.gru_hidden=8\",\n\
+\"rnn_sac.hidden=[16, 16]\", \"rnn_sac.seq_len=8\", \"rnn_sac.batch=4\", \"rnn_sac.initial_episodes=1\", \"run.checkpoint_interval=120\"]\n\n\
+[residual-rnn-sac]\nset = [\"online.total_steps=120\", \"online.eval_every=120\", \"online.eval_episodes=1\", \"rnn_sac.gru_hidden=8\",\n\
+\"rnn_sac.hidden=[16, 16]\", \"rnn_sac.seq_len=8\", \"rnn_sac.batch=4\", \"rnn_sac.initial_episodes=1\", \"run.checkpoint_interval=120\"]\n\n\
+[pearl]\nset = [\"online.total_steps=120\", \"online.eval_every=120\", \"online.eval_episodes=1\", \"pearl.hidden=[16, 16]\",\n\
+\"pearl.encoder_hidden=[16]\", \"pearl.batch=8\", \"pearl.context_batch=4\", \"pearl.meta_batch=2\", \"pearl.initial_steps=40\",\n\
+\"run.checkpoint_interval=120\"]\n";
+
+/// `train --method` runs the methods trained from scratch online (RNN SAC, PEARL) as their online stage
+/// alone (no dataset or offline stage, refused as `--stage`), and Residual RNN SAC on the COMBO stage
+/// ReLCE's method ran; `eval` evaluates a from-scratch method's policy alone.
+#[test]
+fn rnn_sac_and_pearl_run_online_alone_and_residual_rnn_sac_reuses_relces_combo_stage() {
+    let dir = scratch("pipeline-recurrent");
+    let root = dir.join("pipe");
+    let file = write_pipeline(&dir, &Tiny { extra: TINY_RECURRENT.into(), relce_steps: 150, ..Tiny::default() });
+    let out = train(&file, &["--method", "rnn-sac", "--stage", "offline"]);
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("only stage is `online`"), "{}", stderr(&out));
+    assert!(!root.join("stages.json").exists(), "a refused train writes nothing");
+
+    for method in ["rnn-sac", "pearl"] {
+        let out = train(&file, &["--method", method]);
+        assert_exit(&out, 0);
+        let err = stderr(&out);
+        assert!(err.contains("untrained policy (step 0)"), "the score table:\n{err}");
+        assert!(
+            !err.contains("stage dataset") && !err.contains("stage offline"),
+            "{method} has no such stages:\n{err}"
+        );
+    }
+    let out = train(&file, &["--method", "relce"]);
+    assert_exit(&out, 0);
+    let combo = stage(&stages(&root), "offline").dir.clone();
+    let out = train(&file, &["--method", "residual-rnn-sac"]);
+    assert_exit(&out, 0);
+    let err = stderr(&out);
+    let reused = format!("stage offline (combo): config unchanged, reusing {}", combo.display());
+    assert!(err.contains(&reused), "Residual RNN SAC starts from ReLCE's COMBO run:\n{err}");
+    assert!(err.contains("offline policy (COMBO)") && err.contains("Residual RNN SAC"), "the score table:\n{err}");
+    let records = stages(&root);
+    let listed: Vec<(&str, &str, &str)> =
+        records.iter().map(|r| (r.stage.as_str(), r.method.as_str(), r.algo.as_str())).collect();
+    assert_eq!(
+        listed,
+        [
+            ("dataset", "residual-rnn-sac", "collect"),
+            ("online", "rnn-sac", "rnn-sac"),
+            ("online", "pearl", "pearl"),
+            ("offline", "relce", "combo"),
+            ("online", "relce", "relce"),
+            ("offline", "residual-rnn-sac", "combo"),
+            ("online", "residual-rnn-sac", "residual-rnn-sac"),
+        ]
+    );
+    for r in &records {
+        assert_stage_dir(&root, r);
+    }
+
+    // A from-scratch method's run has no offline policy: eval evaluates the method's alone.
+    let pearl = records.iter().find(|r| r.method == "pearl").unwrap();
+    let out = bin().arg("eval").arg("--run").arg(&pearl.dir).args(["--episodes", "1"]).output().unwrap();
+    assert_exit(&out, 0);
+    let csv = std::fs::read_to_string(pearl.dir.join("perturbed.csv")).unwrap();
+    assert!(csv.lines().skip(1).all(|l| l.starts_with("pearl,")), "{csv}");
+}

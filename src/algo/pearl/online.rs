@@ -291,6 +291,10 @@ impl Evaluable for Pearl {
         &self.device
     }
 
+    fn has_offline_policy(&self) -> bool {
+        false
+    }
+
     /// `episodes` deterministic episodes (posterior means, each environment's posterior restarted
     /// at its episode's first step) under `env_config`, seeded with `seed`. PEARL has no offline
     /// policy: `Policy::Offline` is an error.

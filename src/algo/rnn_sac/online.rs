@@ -390,6 +390,10 @@ impl Evaluable for RnnSacJob {
         &self.device
     }
 
+    fn has_offline_policy(&self) -> bool {
+        self.offline.is_some()
+    }
+
     /// `Policy::Offline`: COMBO alone (residual job; RNN SAC has none). `Policy::Online`: the
     /// recurrent policy's tanh(mean), mixed with a_off for the residual job.
     fn evaluate_in(

@@ -10,12 +10,13 @@ use crate::Result;
 use crate::compute::device::KernelTime;
 use crate::compute::rng::HostStream;
 use crate::compute::{Activation, AdamConfig, Device, Program};
-use crate::nn::{Conv1dStack, Init, Mlp, ParamGrads};
+use crate::nn::{Conv1dStack, Gru, Init, Mlp, ParamGrads};
 
 /// One op at one shape.
 #[derive(Clone, Debug)]
 pub struct Case {
-    /// `linear_fwd`, `linear_fwd_bwd`, `conv1d_encoder_fwd_bwd`, `adam`, `dispatch`.
+    /// `linear_fwd`, `linear_fwd_bwd`, `conv1d_encoder_fwd_bwd`, `gru_fwd`, `gru_fwd_bwd`, `adam`,
+    /// `dispatch`.
     pub op: &'static str,
     /// Human-readable shape, e.g. `7x(256x200->200)`.
     pub shape: String,
@@ -33,6 +34,14 @@ enum CaseKind {
     },
     ConvEncoder {
         batch: usize,
+    },
+    /// `nn::Gru` over `batch` sequences of `steps` steps (no input gradient).
+    Gru {
+        batch: usize,
+        steps: usize,
+        d_in: usize,
+        hidden: usize,
+        backward: bool,
     },
     Adam {
         params: usize,
@@ -66,8 +75,9 @@ fn linear(op: &'static str, members: usize, batch: usize, d_in: usize, d_out: us
 }
 
 /// The benchmark table: linear layers at the SAC/COMBO/ReLCE shapes (batch 256 and 64), the
-/// 7-member dynamics ensemble, 1024², the context encoder's conv stack, Adam over 100k
-/// parameters and the per-dispatch overhead.
+/// 7-member dynamics ensemble, 1024², the context encoder's conv stack, the GRU at RNN SAC's shapes
+/// (64 sequences of 64 steps, 48 inputs, 128 hidden units), Adam over 100k parameters and the
+/// per-dispatch overhead.
 pub fn cases() -> Vec<Case> {
     let mut cases = Vec::new();
     for backward in [false, true] {
@@ -85,6 +95,11 @@ pub fn cases() -> Vec<Case> {
         shape: "256x16x20,k4-2-1".into(),
         kind: CaseKind::ConvEncoder { batch: 256 },
     });
+    for (op, backward) in [("gru_fwd", false), ("gru_fwd_bwd", true)] {
+        let (batch, steps, d_in, hidden) = (64, 64, 48, 128);
+        let shape = format!("{batch}x{steps}x{d_in}->{hidden}");
+        cases.push(Case { op, shape, kind: CaseKind::Gru { batch, steps, d_in, hidden, backward } });
+    }
     cases.push(Case { op: "adam", shape: "100000".into(), kind: CaseKind::Adam { params: 100_000 } });
     cases.push(Case { op: "dispatch", shape: "1 kernel".into(), kind: CaseKind::Dispatch { kernels: 1 } });
     cases.push(Case { op: "dispatch", shape: "101 kernels".into(), kind: CaseKind::Dispatch { kernels: 101 } });
@@ -150,6 +165,26 @@ pub fn prepare(device: &mut Device, case: &Case) -> Result<Prepared> {
             let per_layer = |l_out: usize, k: usize| 2.0 * (batch * 16 * l_out * 16 * k) as f64;
             let flops = 3.0 * (per_layer(17, 4) + per_layer(16, 2) + per_layer(16, 1));
             Ok(Prepared { program, flops })
+        }
+        CaseKind::Gru { batch, steps, d_in, hidden, backward } => {
+            let gru = Gru::new(device, "bench.gru", d_in, hidden, &mut init)?;
+            let rows = batch * steps;
+            let x = device.tensor_from("bench.seq", &[rows, d_in], &init_data(&mut init, rows * d_in))?;
+            let acts = gru.activations(device, "bench.gru.acts", x, steps, None, None, backward, false)?;
+            device.write(acts.d_output, &init_data(&mut init, rows * hidden))?;
+            let program = device.program(&format!("bench/{}/{}", case.op, case.shape), |p| {
+                gru.forward(p, &acts)?;
+                if backward {
+                    gru.backward(p, &acts, ParamGrads::Overwrite)?;
+                }
+                Ok(())
+            })?;
+            // 2 flops per multiply-add over the products (the gate math is not counted). Forward:
+            // x·W_ih (B·T × d_in × 3H) and per step s·W_hh (B·T × H × 3H) in all. Backward:
+            // d_gh·W_hhᵀ, h_prevᵀ·d_gh and xᵀ·d_xi, 2·B·T·3H·(2H + d_in).
+            let forward = 2.0 * (rows * 3 * hidden * (d_in + hidden)) as f64;
+            let backward_flops = 2.0 * (rows * 3 * hidden * (2 * hidden + d_in)) as f64;
+            Ok(Prepared { program, flops: if backward { forward + backward_flops } else { forward } })
         }
         CaseKind::Adam { params } => {
             let p = crate::nn::Param::new(device, "bench.param", &[params], &init_data(&mut init, params))?;

@@ -379,6 +379,22 @@ fn exp(x: f32) -> f32 {
     }
 }
 
+/// tanh as `shaders/common.wgsl`'s `tanh_f` computes it (Cephes' tanhf: a polynomial below 0.625,
+/// 1 − 2/(e^{2|x|} + 1) above, saturating past 15) on the inline `exp`, so that loops over it
+/// vectorise (glibc's `tanhf` was a sixth of the GRU forward's time).
+#[inline(always)]
+pub(crate) fn tanh(x: f32) -> f32 {
+    let z = x.abs();
+    if z >= 0.625 {
+        let s = exp(2.0 * z.min(15.0));
+        (1.0 - 2.0 / (s + 1.0)).copysign(x)
+    } else {
+        let s = x * x;
+        ((((-5.704_988_7e-3 * s + 2.063_909e-2) * s - 5.373_971_6e-2) * s + 1.333_144_2e-1) * s - 3.333_328e-1) * s * x
+            + x
+    }
+}
+
 pub(crate) fn softplus(x: f32) -> f32 {
     x.max(0.0) + (-x.abs()).exp().ln_1p()
 }
@@ -698,5 +714,21 @@ mod tests {
         assert_eq!(exp(-88.0), 0.0);
         assert_eq!(exp(f32::NEG_INFINITY), 0.0);
         assert!(exp(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn tanh_is_within_two_ulp_of_f64() {
+        let mut worst = 0.0f64;
+        let mut x = -20.0f32;
+        while x < 20.0 {
+            let (got, want) = (tanh(x) as f64, (x as f64).tanh());
+            let ulp = ((want as f32).abs().next_up() - (want as f32).abs()) as f64;
+            worst = worst.max((got - want).abs() / ulp);
+            x += 3.7e-4;
+        }
+        assert!(worst <= 2.0, "tanh is {worst} ulp off");
+        assert_eq!(tanh(0.0), 0.0);
+        assert_eq!(tanh(30.0), 1.0);
+        assert_eq!(tanh(-30.0), -1.0);
     }
 }

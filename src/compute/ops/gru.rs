@@ -11,7 +11,7 @@ use serde::Serialize;
 
 use super::KernelOp;
 use crate::Result;
-use crate::compute::cpu::{Gemm, Worker, sigmoid};
+use crate::compute::cpu::{Gemm, Worker, sigmoid, tanh, wide};
 use crate::compute::device::{DType, Tensor};
 use crate::compute::kernel::{Accumulate, BufferId, Kernel};
 use crate::compute::program::ProgramBuilder;
@@ -221,6 +221,33 @@ impl ProgramBuilder<'_> {
     }
 }
 
+/// One valid step of one sequence (H units): from its xi row (3H), gh = s·W_hh (3H) and b_hh, the
+/// new state into `s` and `y`, and with `SAVE` [r, z, n, gh_n] into `g` (4H). Every slice is cut
+/// to H first, so the loop has no bounds checks and vectorises (σ and tanh are inline).
+#[inline(always)]
+fn step_row<const SAVE: bool>(x: &[f32], gh: &[f32], bias: &[f32], s: &mut [f32], y: &mut [f32], g: &mut [f32]) {
+    let h = s.len();
+    let (xr, xz, xn) = (&x[..h], &x[h..2 * h], &x[2 * h..3 * h]);
+    let (gr, gz, gn) = (&gh[..h], &gh[h..2 * h], &gh[2 * h..3 * h]);
+    let (br, bz, bn) = (&bias[..h], &bias[h..2 * h], &bias[2 * h..3 * h]);
+    let y = &mut y[..h];
+    let (g_r, rest) = g.split_at_mut(if SAVE { h } else { 0 });
+    let (g_z, rest) = rest.split_at_mut(if SAVE { h } else { 0 });
+    let (g_n, g_gh) = rest.split_at_mut(if SAVE { h } else { 0 });
+    for j in 0..h {
+        let r = sigmoid(xr[j] + (gr[j] + br[j]));
+        let z = sigmoid(xz[j] + (gz[j] + bz[j]));
+        let gh_n = gn[j] + bn[j];
+        let n = tanh(xn[j] + r * gh_n);
+        let new = (1.0 - z) * n + z * s[j];
+        y[j] = new;
+        s[j] = new;
+        if SAVE {
+            [g_r[j], g_z[j], g_n[j], g_gh[j]] = [r, z, n, gh_n];
+        }
+    }
+}
+
 /// Whether row `i` is a valid step.
 fn valid(mask: Option<&[f32]>, i: usize) -> bool {
     mask.is_none_or(|m| m[i] != 0.0)
@@ -272,17 +299,9 @@ impl KernelOp for GruSequence {
                 }
                 let x_row = &xs[i * 3 * h..(i + 1) * 3 * h];
                 let gh = &gru_gates[b * 3 * h..(b + 1) * 3 * h];
-                for j in 0..h {
-                    let r = sigmoid(x_row[j] + gh[j] + bias[j]);
-                    let z = sigmoid(x_row[h + j] + gh[h + j] + bias[h + j]);
-                    let gh_n = gh[2 * h + j] + bias[2 * h + j];
-                    let n = (x_row[2 * h + j] + r * gh_n).tanh();
-                    let new = (1.0 - z) * n + z * s[j];
-                    y_row[j] = new;
-                    s[j] = new;
-                    if let Some(g) = saved_rows.as_mut() {
-                        [g[j], g[h + j], g[2 * h + j], g[3 * h + j]] = [r, z, n, gh_n];
-                    }
+                match saved_rows {
+                    Some(g) => wide(|| step_row::<true>(x_row, gh, bias, s, y_row, g)),
+                    None => wide(|| step_row::<false>(x_row, gh, bias, s, y_row, &mut [])),
                 }
             }
         }

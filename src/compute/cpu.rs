@@ -202,7 +202,7 @@ impl Backend for CpuBackend {
 
     fn compile(&mut self, label: &str, kernels: &[Kernel], tensors: &[TensorInfo]) -> Result<usize> {
         // A fork wakes the other thread, worth it only for as much work as a split product.
-        let fork = plan_fork(kernels, |id| tensors[id as usize].len(), largest_product, SPLIT_MACS as f64);
+        let fork = plan_fork(kernels, |id| tensors[id as usize].len(), all_products, SPLIT_MACS as f64);
         let splits = kernels.iter().any(splits);
         self.programs.push(CpuProgram { label: label.to_string(), kernels: kernels.to_vec(), splits, fork });
         Ok(self.programs.len() - 1)
@@ -464,6 +464,16 @@ fn largest_product(kernel: &Kernel) -> usize {
         Kernel::GruSequence(GruSequence { batch, hidden, .. })
         | Kernel::GruSequenceBackward(GruSequenceBackward { batch, hidden, .. }) => step_macs(*batch, *hidden),
         _ => conv_dims(kernel).map_or(0, |d| d.product_macs()),
+    }
+}
+
+/// Multiply-adds of all of a kernel's products (a fork's balance): its largest product, or for the
+/// GRU kernels, which run one product per step, all their steps'.
+fn all_products(kernel: &Kernel) -> usize {
+    match kernel {
+        Kernel::GruSequence(GruSequence { steps, .. })
+        | Kernel::GruSequenceBackward(GruSequenceBackward { steps, .. }) => *steps as usize * largest_product(kernel),
+        _ => largest_product(kernel),
     }
 }
 

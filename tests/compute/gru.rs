@@ -5,6 +5,7 @@
 
 use relce_gpu::Error;
 use relce_gpu::compute::rng::{HostStream, orthogonal};
+use relce_gpu::compute::schedule::plan_fork;
 use relce_gpu::compute::{Device, DeviceChoice, Tensor};
 use relce_gpu::nn::{Gru, GruActivations, ParamGrads};
 
@@ -327,4 +328,52 @@ fn gru_shape_errors_name_the_op_and_tensors() {
     let gru = Gru::frozen(&mut dev, "gru", 5, h).unwrap();
     let err = gru.activations(&mut dev, "gru.b3", x3, steps, None, None, true, true).unwrap_err();
     assert!(err.to_string().contains("`obs_seq` [3, 7, 5]") && err.to_string().contains("(B·T, d_in)"), "{err}");
+}
+
+/// Two GRUs trained side by side in one program (an actor's and a critic's) at sizes whose per-step
+/// products split across the cpu's two threads: the program forks into the two layers, and two
+/// threads, one thread and program order (a profiled run) give the same bits.
+#[test]
+fn two_grus_fork_and_split_with_the_bits_of_program_order() {
+    let c = Case { b: 32, t: 4, d_in: 8, h: 64 };
+    let run = |serial: bool| {
+        let mut dev = device(DeviceChoice::Cpu);
+        let mut s = stream("two grus");
+        let mut layers = Vec::new();
+        let mut kernels = Vec::new();
+        for name in ["actor.gru", "critic.gru"] {
+            let gru = gru(&mut dev, c, name);
+            let x = upload(&mut dev, "x", &[c.b * c.t, c.d_in], &random(&mut s, c.b * c.t * c.d_in, -1.0, 1.0));
+            let acts = gru.activations(&mut dev, name, x, c.t, None, None, true, false).unwrap();
+            let g: Vec<f32> = random(&mut s, c.b * c.t * c.h, -1.0, 1.0).iter().map(|&v| v as f32).collect();
+            dev.write(acts.d_output, &g).unwrap();
+            let mut b = dev.builder(name);
+            gru.forward(&mut b, &acts).unwrap();
+            gru.backward(&mut b, &acts, ParamGrads::Overwrite).unwrap();
+            kernels.extend(b.finish());
+            layers.push((gru, acts));
+        }
+        let fork = plan_fork(&kernels, |_| 1, |_| 0, 0.0).expect("two independent layers fork");
+        assert_eq!(fork.start, 0, "nothing is shared");
+        let program = dev.compile("two grus", kernels).unwrap();
+        if serial {
+            dev.start_profile().unwrap();
+        }
+        dev.run(&program).unwrap();
+        let mut out = Vec::new();
+        for (gru, acts) in &layers {
+            out.push(read(&mut dev, acts.output));
+            out.extend(gru.params().map(|p| read(&mut dev, p.grad().unwrap())));
+        }
+        out
+    };
+    let in_order = run(true);
+    let two = rayon::ThreadPoolBuilder::new().num_threads(2).build().unwrap().install(|| run(false));
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap().install(|| run(false));
+    for (name, got) in [("two threads", &two), ("one thread", &one)] {
+        for (k, (a, b)) in got.iter().zip(&in_order).enumerate() {
+            assert!(a.iter().zip(b).all(|(p, q)| p.to_bits() == q.to_bits()), "tensor {k} on {name} differs");
+        }
+    }
+    assert!(in_order[2].iter().any(|&v| v != 0.0), "the gradients are not trivial");
 }

@@ -43,7 +43,7 @@ struct GruParams {
 @group(0) @binding(8) var<storage, read_write> fwd_h_prev: array<f32>;
 
 // Step t reads the state from half t % 2 and writes the other half.
-var<workgroup> fwd_s: array<f32, 1024>;
+var<workgroup> fwd_s: array<f32, 2u * MAX_H>;
 
 @compute @workgroup_size(WG)
 fn gru_sequence(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -134,7 +134,7 @@ fn gru_sequence(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
 
 // ds[j] is only ever touched by the invocation that owns unit j; d_gh of the step is shared.
 var<workgroup> bwd_ds: array<f32, MAX_H>;
-var<workgroup> bwd_dgh: array<f32, 1536>;
+var<workgroup> bwd_dgh: array<f32, 3u * MAX_H>;
 
 @compute @workgroup_size(WG)
 fn gru_sequence_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,

@@ -1,7 +1,7 @@
 //! Every kernel on the software adapter against the cpu backend (the executable definition), on
 //! awkward shapes (37×17×5, E = 7, lengths not a multiple of the workgroup size).
 
-use relce_gpu::compute::kernel::Matmul;
+use relce_gpu::compute::kernel::{GRU_MAX_HIDDEN, Matmul};
 use relce_gpu::compute::{Accumulate, Activation, AdamConfig, BinaryOp, Distribution, Kernel, ReduceOp, UnaryOp};
 
 use super::{Tolerance, cpu_vs_software, input};
@@ -543,11 +543,11 @@ fn dependent_chain_in_one_pass_should_match_cpu() {
 }
 
 /// The GRU forward (saving the gates) and backward on awkward shapes: H below, above and not a
-/// multiple of the workgroup size (5, 70, 130), T = 1, one sequence, masks with a middle step and a
-/// padded tail, with and without h0.
+/// multiple of the workgroup size (5, 70, 130), T = 1, one sequence, the widest H the workgroup
+/// memory holds, masks with a middle step and a padded tail, with and without h0.
 #[test]
 fn gru_sequence_should_match_cpu() {
-    for (batch, steps, h) in [(3, 7, 5), (2, 4, 70), (5, 1, 130), (1, 9, 64)] {
+    for (batch, steps, h) in [(3, 7, 5), (2, 4, 70), (5, 1, 130), (1, 9, 64), (1, 2, GRU_MAX_HIDDEN)] {
         for (with_h0, with_mask) in [(false, false), (true, true), (false, true)] {
             let case = format!("gru B={batch} T={steps} H={h} h0={with_h0} mask={with_mask}");
             cpu_vs_software(&case, Tolerance::loose(1e-5, 2e-4), |d| {

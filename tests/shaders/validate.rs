@@ -209,3 +209,11 @@ fn auto_says_why_it_fell_back_to_the_cpu_backend() {
         _ => panic!("expected one or two device lines: {here:?}"),
     }
 }
+
+/// The GRU kernels' workgroup arrays are sized by `MAX_H`, which the builder's limit must equal.
+#[test]
+fn gru_max_hidden_matches_the_shader() {
+    let source = std::fs::read_to_string(shader_dir().join("gru.wgsl")).unwrap();
+    let line = format!("const MAX_H: u32 = {}u;", relce_gpu::compute::kernel::GRU_MAX_HIDDEN);
+    assert!(source.contains(&line), "shaders/gru.wgsl should declare `{line}`");
+}

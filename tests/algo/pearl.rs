@@ -8,13 +8,14 @@
 
 use std::path::{Path, PathBuf};
 
-use relce_gpu::algo::online::Stepper;
+use relce_gpu::algo::online::{Evaluable, Policy, Stepper, open_run};
 use relce_gpu::algo::pearl::buffers::TaskBuffers;
 use relce_gpu::algo::pearl::{PearlActing, PearlNets, PearlSection, PearlStep, Posterior, UpdateBatch};
 use relce_gpu::algo::replay::{ReplayBuffer, Transitions};
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Device, DeviceChoice, Tensor};
 use relce_gpu::env::{Env, EnvConfig, PerturbationSpec, Task};
+use relce_gpu::run::checkpoint::Choice;
 
 use super::{HostMlp, assert_close, device_normals};
 use crate::compute::util::finite_difference;
@@ -441,6 +442,20 @@ fn pearl_runs_end_to_end_and_resumes_bit_identically() {
     let k = header.iter().position(|h| *h == "losses/kl").expect("a KL column");
     let kls: Vec<f64> = progress.lines().skip(1).filter_map(|l| l.split(',').nth(k)?.parse().ok()).collect();
     assert!(kls.len() >= 5 && kls.iter().all(|v| v.is_finite() && *v > 0.0), "KL terms {kls:?}");
+
+    // `relce-gpu eval`'s view of the run: the online policy evaluates deterministically (twice the
+    // same episodes), and there is no offline policy.
+    let (_, mut pearl, step) =
+        open_run(&run, Some(DeviceChoice::Cpu), Choice::Newest, relce_gpu::algo::pearl::online::Pearl::new).unwrap();
+    assert_eq!(step, STEPS);
+    let env_config =
+        EnvConfig { perturbation: PerturbationSpec::training(Task::InvertedPendulum), ..EnvConfig::default() };
+    let returns = |p: &mut relce_gpu::algo::pearl::online::Pearl| -> Vec<f64> {
+        p.evaluate_in(Policy::Online, &env_config, 77, 3).unwrap().iter().map(|e| e.episode_return).collect()
+    };
+    assert_eq!(returns(&mut pearl), returns(&mut pearl));
+    let err = pearl.evaluate_in(Policy::Offline, &env_config, 77, 1).err().expect("no offline policy").to_string();
+    assert!(err.contains("no offline policy"), "{err}");
 
     let reference = dir.join("reference");
     std::fs::rename(&run, &reference).unwrap();

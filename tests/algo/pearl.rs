@@ -454,7 +454,7 @@ fn pearl_runs_end_to_end_and_resumes_bit_identically() {
         p.evaluate_in(Policy::Online, &env_config, 77, 3).unwrap().iter().map(|e| e.episode_return).collect()
     };
     assert_eq!(returns(&mut pearl), returns(&mut pearl));
-    let err = pearl.evaluate_in(Policy::Offline, &env_config, 77, 1).err().expect("no offline policy").to_string();
+    let err = pearl.evaluate_in(Policy::Offline, &env_config, 77, 1).expect_err("no offline policy").to_string();
     assert!(err.contains("no offline policy"), "{err}");
 
     let reference = dir.join("reference");

@@ -484,8 +484,9 @@ impl UpdateBatch {
             b.gather_rows(buffer.action, m.index, m.action)?;
             b.gather_rows(buffer.reward, m.index, m.reward)?;
             b.gather_rows(buffer.next_obs, m.index, m.next_obs)?;
-            b.gather_rows(buffer.terminated, m.index, m.terminated)?;
         }
+        // Only the RL rows bootstrap: the context has no use for `terminated`.
+        b.gather_rows(buffer.terminated, self.rl.index, self.rl.terminated)?;
         let c = &self.context;
         concat(b, &[c.obs, c.action, c.reward, c.next_obs], self.context_input)
     }

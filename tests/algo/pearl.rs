@@ -490,6 +490,7 @@ fn bad_values_exit_2_naming_the_key() {
         ("pearl.hidden", "[]"),
         ("online.eval_episodes", "0"),
         ("run.task", "\"ant\""),
+        ("online.total_steps", "20000000"),
     ] {
         let out = job(&cfg, &dir.join("run"), &["--set", &format!("{key}={value}")]);
         assert_exit(&out, 2);

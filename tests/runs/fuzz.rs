@@ -12,6 +12,7 @@ use relce_gpu::algo::adaptive_bc::offline::Td3BcRunConfig;
 use relce_gpu::algo::adaptive_bc::online::AdaptiveBcConfig;
 use relce_gpu::algo::collect::CollectConfig;
 use relce_gpu::algo::combo::offline::OfflineConfig;
+use relce_gpu::algo::pearl::online::PearlConfig;
 use relce_gpu::algo::pex::offline::IqlOfflineConfig;
 use relce_gpu::algo::pex::online::PexConfig;
 use relce_gpu::algo::relce::RelceConfig;
@@ -106,6 +107,17 @@ fn tiny(algo: &str) -> Vec<String> {
             "pex.initial_steps=20",
             "pex.buffer_capacity=1000",
         ],
+        "pearl" => &[
+            "online.total_steps=60",
+            "online.eval_every=60",
+            "online.eval_episodes=1",
+            "pearl.initial_steps=20",
+            "pearl.hidden=[8]",
+            "pearl.encoder_hidden=[8]",
+            "pearl.meta_batch=2",
+            "pearl.batch=8",
+            "pearl.context_batch=4",
+        ],
         _ => &[],
     };
     list.iter().map(|s| s.to_string()).collect()
@@ -170,6 +182,7 @@ fn resolved(file: &Path, algo: &str, set: &[String]) -> Value {
         "adaptive-bc" => json(serde_json::to_value(resolve::<AdaptiveBcConfig>(&src).unwrap())),
         "iql" => json(serde_json::to_value(resolve::<IqlOfflineConfig>(&src).unwrap())),
         "pex" => json(serde_json::to_value(resolve::<PexConfig>(&src).unwrap())),
+        "pearl" => json(serde_json::to_value(resolve::<PearlConfig>(&src).unwrap())),
         // The pipeline file: its own numbers, as written.
         _ => serde_json::to_value(toml::from_str::<toml::Table>(&src.text).unwrap()).unwrap(),
     }
@@ -221,6 +234,7 @@ fn command(algo: &str) -> &'static str {
         "adaptive-bc" => "adaptive-bc",
         "iql" => "iql",
         "pex" => "pex",
+        "pearl" => "pearl",
         _ => "toy",
     }
 }

@@ -80,6 +80,8 @@ impl RunConfig for PearlConfig {
             "expected hopper, walker2d, halfcheetah or invertedpendulum (or a dataset task such as hopper-medium)",
         );
         v.section("online", &self.online);
+        let fits = self.online.total_steps <= MAX_STEPS;
+        v.rule("online.total_steps", fits, "PEARL keeps every transition on the device: expected ≤ 10 000 000 steps");
         v.section("pearl", &self.pearl);
         if let Ok(task) = task {
             let ok = self.online.env_config(task).is_ok();
@@ -87,6 +89,9 @@ impl RunConfig for PearlConfig {
         }
     }
 }
+
+/// The most environment steps a run may take: its buffer holds them all.
+const MAX_STEPS: u64 = 10_000_000;
 
 /// The JSON part of a checkpoint.
 #[derive(Debug, Clone, Serialize, Deserialize)]

@@ -8,13 +8,14 @@
 
 use std::path::{Path, PathBuf};
 
-use relce_gpu::algo::online::Stepper;
+use relce_gpu::algo::online::{Evaluable, Policy, Stepper, open_run};
 use relce_gpu::algo::pearl::buffers::TaskBuffers;
 use relce_gpu::algo::pearl::{PearlActing, PearlNets, PearlSection, PearlStep, Posterior, UpdateBatch};
 use relce_gpu::algo::replay::{ReplayBuffer, Transitions};
 use relce_gpu::compute::rng::HostStream;
 use relce_gpu::compute::{Device, DeviceChoice, Tensor};
 use relce_gpu::env::{Env, EnvConfig, PerturbationSpec, Task};
+use relce_gpu::run::checkpoint::Choice;
 
 use super::{HostMlp, assert_close, device_normals};
 use crate::compute::util::finite_difference;
@@ -442,6 +443,20 @@ fn pearl_runs_end_to_end_and_resumes_bit_identically() {
     let kls: Vec<f64> = progress.lines().skip(1).filter_map(|l| l.split(',').nth(k)?.parse().ok()).collect();
     assert!(kls.len() >= 5 && kls.iter().all(|v| v.is_finite() && *v > 0.0), "KL terms {kls:?}");
 
+    // `relce-gpu eval`'s view of the run: the online policy evaluates deterministically (twice the
+    // same episodes), and there is no offline policy.
+    let (_, mut pearl, step) =
+        open_run(&run, Some(DeviceChoice::Cpu), Choice::Newest, relce_gpu::algo::pearl::online::Pearl::new).unwrap();
+    assert_eq!(step, STEPS);
+    let env_config =
+        EnvConfig { perturbation: PerturbationSpec::training(Task::InvertedPendulum), ..EnvConfig::default() };
+    let returns = |p: &mut relce_gpu::algo::pearl::online::Pearl| -> Vec<f64> {
+        p.evaluate_in(Policy::Online, &env_config, 77, 3).unwrap().iter().map(|e| e.episode_return).collect()
+    };
+    assert_eq!(returns(&mut pearl), returns(&mut pearl));
+    let err = pearl.evaluate_in(Policy::Offline, &env_config, 77, 1).expect_err("no offline policy").to_string();
+    assert!(err.contains("no offline policy"), "{err}");
+
     let reference = dir.join("reference");
     std::fs::rename(&run, &reference).unwrap();
     assert_exit(&job(&cfg, &run, &[]), 0);
@@ -475,6 +490,7 @@ fn bad_values_exit_2_naming_the_key() {
         ("pearl.hidden", "[]"),
         ("online.eval_episodes", "0"),
         ("run.task", "\"ant\""),
+        ("online.total_steps", "20000000"),
     ] {
         let out = job(&cfg, &dir.join("run"), &["--set", &format!("{key}={value}")]);
         assert_exit(&out, 2);

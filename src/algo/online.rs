@@ -5,10 +5,10 @@
 //!
 //! What is here: the `[online]` keys every method shares ([`Protocol`]), the offline run a method
 //! starts from ([`OfflineRun`]), one training environment stepped with its episode in progress
-//! ([`Stepper`]), an evaluation's log values ([`log_evaluation`]) and what `relce-gpu eval` needs of
-//! every method's job ([`Evaluable`], [`Policy`]). Each method's job writes its
-//! own loop with them (its update schedule differs); checkpoints happen at episode ends, where the
-//! environment's state is its random streams before the next reset.
+//! ([`Stepper`]), an evaluation's log values ([`log_evaluation`]), the episode loop every method's
+//! job runs ([`train`], driving an [`OnlineJob`]: the method's own action and update schedule) and
+//! what `relce-gpu eval` needs of every method's job ([`Evaluable`], [`Policy`]). Checkpoints happen
+//! at episode ends, where the environment's state is its random streams before the next reset.
 
 use std::path::{Path, PathBuf};
 
@@ -22,6 +22,7 @@ use crate::run::checkpoint::Choice;
 use crate::run::names::{
     EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN, NORMALIZED_RETURN,
 };
+use crate::run::signal;
 use crate::run::{Checkpoint, Checkpointable, Metric, Run, RunConfig, Section, Validate};
 
 /// `[online]` of the baselines' online jobs (ReLCE's section has these keys and its own): the
@@ -242,6 +243,85 @@ pub fn end_env_step<C: RunConfig>(
     }
     run.advance(step);
     Ok(())
+}
+
+/// A method's online job as [`train`] drives it: its training episodes, step by step, and the
+/// evaluations of its online policy.
+pub trait OnlineJob: Checkpointable {
+    /// Training episodes finished so far.
+    fn episodes(&self) -> u64;
+    /// Starts a training episode (the environment reset from its saved streams).
+    fn begin_episode(&mut self) -> Result<()>;
+    /// Training step `step + 1`: the action, the environment step and the method's updates, in the
+    /// method's order; when `log` is set and an update has run, its metrics join `values`.
+    fn train_step(&mut self, step: u64, log: bool, values: &mut Vec<(Metric, f64)>) -> Result<StepInfo>;
+    /// A line for the run's output after a step, once, when the method has something to say (e.g.
+    /// why its updates wait).
+    fn take_note(&mut self) -> Option<String> {
+        None
+    }
+    /// `episodes` deterministic episodes of the online policy in the run's evaluation environments.
+    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>>;
+    /// The log values of the training episode whose last step this was (into `values`): its
+    /// summary's ([`episode_values`]) and whatever the method does at an episode's end.
+    fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()>;
+    /// After that step's (the `step`th's) log row: the episode joins the method's buffers and is
+    /// counted, and the method runs what it runs at episode ends (its updates, for some), with the
+    /// values of a second log row at `step` into `values`.
+    fn store_episode(&mut self, step: u64, values: &mut Vec<(Metric, f64)>) -> Result<()>;
+}
+
+/// Runs `job`'s training episodes from the run's start step to `protocol.total_steps`: each step's
+/// values (update metrics, an evaluation every `eval_every` steps and at the last, the episode's
+/// values at its end) in one log row, a checkpoint after every episode. A signal stops it at the
+/// next environment step ([`crate::Error::Stopped`]). Returns the last step.
+pub fn train<C: RunConfig>(
+    run: &mut Run<C>,
+    job: &mut impl OnlineJob,
+    protocol: &Protocol,
+    eval_seed: u64,
+) -> Result<u64> {
+    let mut step = run.start_step();
+    let mut values = Vec::new();
+    while step < protocol.total_steps {
+        job.begin_episode()?;
+        let ended = loop {
+            // Mid-episode the job cannot checkpoint (its state is restorable at episode ends only).
+            signal::check(|| format!("training episode {} (step {})", job.episodes() + 1, step + 1))?;
+            values.clear();
+            let info = job.train_step(step, run.is_log_step(step + 1), &mut values)?;
+            step += 1;
+            if let Some(note) = job.take_note() {
+                run.println(&note);
+            }
+            let evaluates = protocol.evaluates(step);
+            if evaluates {
+                let episodes = job.evaluate_online(protocol.eval_episodes)?;
+                values.extend(log_evaluation(run, step, &episodes, eval_seed)?);
+            }
+            let episode_ends = info.terminated || info.truncated;
+            if episode_ends {
+                job.end_episode_values(&mut values)?;
+            }
+            end_env_step(run, step, &values, evaluates, job)?;
+            if episode_ends {
+                break true;
+            }
+            if step >= protocol.total_steps {
+                break false;
+            }
+        };
+        if !ended {
+            break;
+        }
+        values.clear();
+        job.store_episode(step, &mut values)?;
+        if !values.is_empty() {
+            run.log(step, &values)?;
+        }
+        run.end_step(step, job)?;
+    }
+    Ok(step)
 }
 
 /// An online method's job as `relce-gpu eval` uses it: the task, the device, and deterministic

@@ -23,21 +23,20 @@ use super::{PdAlpha, PolicyActing, Td3Bc, Td3BcState};
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, PROTOCOL_METRICS, Policy, Protocol, Stepper, end_env_step, episode_values,
-    eval_seed, log_evaluation,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, PROTOCOL_METRICS, Policy, Protocol, Stepper, episode_values,
+    eval_seed, log_evaluation, train,
 };
 use crate::algo::replay::{ReplayBuffer, Transitions};
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
 use crate::data::Dataset;
-use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
+use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, StepInfo, Task};
 use crate::error::Result;
 use crate::nn::Mlp;
 use crate::run::names::{BC_ALPHA, BC_MSE, LOSS_ACTOR, LOSS_CRITIC, Q_MEAN};
-use crate::run::signal;
 use crate::run::{
-    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate,
-    Validator,
+    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo,
+    Validate, Validator,
 };
 
 /// The job's config: `[run]`, `[offline]`, `[online]`, `[adaptive_bc]`.
@@ -160,6 +159,8 @@ pub struct AdaptiveBc {
     pub stepper: Stepper,
     episodes: u64,
     noise: f32,
+    /// Updates per environment step.
+    utd: usize,
     env_config: EnvConfig,
     eval_seed: u64,
 }
@@ -252,15 +253,16 @@ impl AdaptiveBc {
             stepper,
             episodes,
             noise: ab.exploration_noise,
+            utd: ab.utd,
             env_config,
             eval_seed: eval_seed(seed),
         })
     }
 
     /// One training step: explore, store the transition, `utd` updates.
-    fn step(&mut self, utd: usize) -> Result<crate::env::StepInfo> {
+    fn step(&mut self) -> Result<StepInfo> {
         let exploration = (&mut self.explore, self.noise);
-        explore_step(&mut self.device, &mut self.agent, &mut self.buffer, &mut self.stepper, exploration, utd)
+        explore_step(&mut self.device, &mut self.agent, &mut self.buffer, &mut self.stepper, exploration, self.utd)
     }
 }
 
@@ -326,6 +328,53 @@ pub fn explore_step(
     Ok(info)
 }
 
+impl OnlineJob for AdaptiveBc {
+    fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    fn begin_episode(&mut self) -> Result<()> {
+        self.stepper.reset();
+        Ok(())
+    }
+
+    fn train_step(&mut self, _step: u64, log: bool, values: &mut Vec<(Metric, f64)>) -> Result<StepInfo> {
+        let info = self.step()?;
+        if log {
+            let m = self.agent.metrics(&mut self.device)?;
+            values.extend([
+                (LOSS_CRITIC, f64::from(m.critic_loss)),
+                (LOSS_ACTOR, f64::from(m.actor_loss)),
+                (BC_MSE, f64::from(m.bc_mse)),
+                (Q_MEAN, f64::from(m.q)),
+            ]);
+        }
+        Ok(info)
+    }
+
+    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
+        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
+        self.evaluate_in(Policy::Online, &env_config, seed, episodes)
+    }
+
+    /// The episode's values and the PD rule's new α, which the actor uses from the next update on.
+    fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()> {
+        let summary = self.stepper.env.episode_summary();
+        let score = self.task.normalized_score(summary.episode_return) / 100.0;
+        let alpha = self.pd.episode(u64::from(summary.length), score);
+        self.agent.set_alpha(&mut self.device, alpha as f32)?;
+        values.extend(episode_values(&summary));
+        values.push((BC_ALPHA, alpha));
+        Ok(())
+    }
+
+    fn store_episode(&mut self, _step: u64, _values: &mut Vec<(Metric, f64)>) -> Result<()> {
+        self.stepper.finish();
+        self.episodes += 1;
+        Ok(())
+    }
+}
+
 /// Runs the Adaptive BC job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
     let metrics: Vec<_> =
@@ -342,13 +391,10 @@ fn body(run: &mut Run<AdaptiveBcConfig>, ckpt: Option<&Checkpoint>) -> Result<(u
     let config = run.config().clone();
     let device = crate::algo::open_device(run)?;
     let mut job = AdaptiveBc::new(&config, device, ckpt)?;
-    let task = job.task;
     let o = &config.online;
-    let utd = config.adaptive_bc.utd;
     let (env_config, eval_seed) = (job.env_config.clone(), job.eval_seed);
     run.begin(o.total_steps);
-    let mut step = run.start_step();
-    if step == 0 {
+    if run.start_step() == 0 {
         let episodes = job.evaluate_in(Policy::Offline, &env_config, eval_seed, o.eval_episodes)?;
         let values = log_evaluation(run, 0, &episodes, eval_seed)?;
         job.pd.last_return = episodes[0].normalized_score / 100.0;
@@ -358,51 +404,6 @@ fn body(run: &mut Run<AdaptiveBcConfig>, ckpt: Option<&Checkpoint>) -> Result<(u
             o.perturbation, values[1].1, job.pd.last_return
         ));
     }
-    let mut values = Vec::new();
-    while step < o.total_steps {
-        job.stepper.reset();
-        let ended = loop {
-            signal::check(|| format!("training episode {} (step {})", job.episodes + 1, step + 1))?;
-            let info = job.step(utd)?;
-            step += 1;
-            values.clear();
-            if run.is_log_step(step) {
-                let m = job.agent.metrics(&mut job.device)?;
-                values.extend([
-                    (LOSS_CRITIC, f64::from(m.critic_loss)),
-                    (LOSS_ACTOR, f64::from(m.actor_loss)),
-                    (BC_MSE, f64::from(m.bc_mse)),
-                    (Q_MEAN, f64::from(m.q)),
-                ]);
-            }
-            let evaluates = o.evaluates(step);
-            if evaluates {
-                let episodes = job.evaluate_in(Policy::Online, &env_config, eval_seed, o.eval_episodes)?;
-                values.extend(log_evaluation(run, step, &episodes, eval_seed)?);
-            }
-            let episode_ends = info.terminated || info.truncated;
-            if episode_ends {
-                let summary = job.stepper.env.episode_summary();
-                let alpha =
-                    job.pd.episode(u64::from(summary.length), task.normalized_score(summary.episode_return) / 100.0);
-                job.agent.set_alpha(&mut job.device, alpha as f32)?;
-                values.extend(episode_values(&summary));
-                values.push((BC_ALPHA, alpha));
-            }
-            end_env_step(run, step, &values, evaluates, &mut job)?;
-            if episode_ends {
-                break true;
-            }
-            if step >= o.total_steps {
-                break false;
-            }
-        };
-        if !ended {
-            break;
-        }
-        job.stepper.finish();
-        job.episodes += 1;
-        run.end_step(step, &mut job)?;
-    }
+    let step = train(run, &mut job, o, eval_seed)?;
     Ok((step, job))
 }

@@ -22,17 +22,18 @@ use super::buffers::TaskBuffers;
 use super::{PearlActing, PearlNets, PearlSection, PearlStep, UpdateBatch};
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, PROTOCOL_METRICS, Policy, Protocol, Stepper, end_env_step, episode_values, eval_seed, log_evaluation,
+    Evaluable, OnlineJob, PROTOCOL_METRICS, Policy, Protocol, Stepper, episode_values, eval_seed, log_evaluation, train,
 };
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
 use crate::compute::rng::HostStream;
 use crate::compute::{Device, Program, Tensor};
-use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
+use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, StepInfo, Task};
 use crate::error::{Error, Result};
 use crate::nn::Param;
 use crate::run::names::{LOSS_ACTOR, LOSS_CRITIC, LOSS_KL, LOSS_VALUE, Q_MEAN};
-use crate::run::signal;
-use crate::run::{Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Snapshot, SystemInfo, Validator};
+use crate::run::{
+    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Snapshot, SystemInfo, Validator,
+};
 
 /// The PEARL job's config: `[run]`, `[online]`, `[pearl]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -341,6 +342,45 @@ impl Evaluable for Pearl {
     }
 }
 
+impl OnlineJob for Pearl {
+    fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    fn begin_episode(&mut self) -> Result<()> {
+        Pearl::begin_episode(self)
+    }
+
+    fn train_step(&mut self, step: u64, _log: bool, _values: &mut Vec<(Metric, f64)>) -> Result<StepInfo> {
+        self.env_step(step)
+    }
+
+    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
+        self.evaluate(episodes)
+    }
+
+    fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()> {
+        values.extend(episode_values(&self.stepper.env.episode_summary()));
+        Ok(())
+    }
+
+    /// The episode's transitions join their MDP's rows, then the updates due (their losses: a
+    /// second log row at the episode's last step).
+    fn store_episode(&mut self, step: u64, values: &mut Vec<(Metric, f64)>) -> Result<()> {
+        if self.end_episode(step)? {
+            let m = self.step.metrics(&mut self.device)?;
+            values.extend([
+                (LOSS_CRITIC, f64::from(m.q_loss)),
+                (LOSS_VALUE, f64::from(m.v_loss)),
+                (LOSS_ACTOR, f64::from(m.policy_loss)),
+                (LOSS_KL, f64::from(m.kl)),
+                (Q_MEAN, f64::from(m.q)),
+            ]);
+        }
+        Ok(())
+    }
+}
+
 /// Runs the PEARL job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
     let metrics: Vec<_> =
@@ -359,57 +399,13 @@ fn body(run: &mut Run<PearlConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, P
     let mut job = Pearl::new(&config, device, ckpt)?;
     let o = &config.online;
     run.begin(o.total_steps);
-    let mut step = run.start_step();
     let seed = job.eval_seed;
-    if step == 0 {
+    if run.start_step() == 0 {
         let episodes = job.evaluate(o.eval_episodes)?;
         let values = log_evaluation(run, 0, &episodes, seed)?;
         run.log(0, &values)?;
         run.println(&format!("untrained policy under `{}`: normalised score {:.1}", o.perturbation, values[1].1));
     }
-    let mut values = Vec::new();
-    while step < o.total_steps {
-        job.begin_episode()?;
-        let ended = loop {
-            signal::check(|| format!("training episode {} (step {})", job.episodes + 1, step + 1))?;
-            let info = job.env_step(step)?;
-            step += 1;
-            values.clear();
-            let evaluates = o.evaluates(step);
-            if evaluates {
-                let episodes = job.evaluate(o.eval_episodes)?;
-                values.extend(log_evaluation(run, step, &episodes, seed)?);
-            }
-            let episode_ends = info.terminated || info.truncated;
-            if episode_ends {
-                let summary = job.stepper.env.episode_summary();
-                values.extend(episode_values(&summary));
-            }
-            end_env_step(run, step, &values, evaluates, &mut job)?;
-            if episode_ends {
-                break true;
-            }
-            if step >= o.total_steps {
-                break false;
-            }
-        };
-        if !ended {
-            break;
-        }
-        if job.end_episode(step)? {
-            let m = job.step.metrics(&mut job.device)?;
-            run.log(
-                step,
-                &[
-                    (LOSS_CRITIC, f64::from(m.q_loss)),
-                    (LOSS_VALUE, f64::from(m.v_loss)),
-                    (LOSS_ACTOR, f64::from(m.policy_loss)),
-                    (LOSS_KL, f64::from(m.kl)),
-                    (Q_MEAN, f64::from(m.q)),
-                ],
-            )?;
-        }
-        run.end_step(step, &mut job)?;
-    }
+    let step = train(run, &mut job, o, seed)?;
     Ok((step, job))
 }

@@ -26,20 +26,19 @@ use super::{GaussianPolicy, IqlConfig, IqlNets, MeanActing, PexActing, PexNets, 
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, PROTOCOL_METRICS, Policy, Protocol, Stepper, end_env_step, episode_values,
-    eval_seed, log_evaluation,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, PROTOCOL_METRICS, Policy, Protocol, Stepper, episode_values,
+    eval_seed, log_evaluation, train,
 };
 use crate::algo::replay::{Minibatch, ReplayBuffer, Transitions};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
 use crate::compute::{Accumulate, Device, Program, ProgramBuilder};
-use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
+use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, StepInfo, Task};
 use crate::error::Result;
 use crate::nn::Param;
 use crate::run::names::{LOSS_ACTOR, LOSS_CRITIC, LOSS_VALUE, Q_MEAN};
-use crate::run::signal;
 use crate::run::{
-    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate,
-    Validator,
+    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo,
+    Validate, Validator,
 };
 
 /// The PEX job's config: `[run]`, `[offline]`, `[online]`, `[pex]`.
@@ -364,6 +363,47 @@ fn last_transition(e: &Transitions) -> Transitions {
     }
 }
 
+impl OnlineJob for Pex {
+    fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    fn begin_episode(&mut self) -> Result<()> {
+        self.stepper.reset();
+        Ok(())
+    }
+
+    fn train_step(&mut self, _step: u64, log: bool, values: &mut Vec<(Metric, f64)>) -> Result<StepInfo> {
+        let updated = self.updates();
+        let info = self.env_step()?;
+        if updated && log {
+            let m = self.step.metrics(&mut self.device)?;
+            values.extend([
+                (LOSS_VALUE, f64::from(m.value_loss)),
+                (LOSS_CRITIC, f64::from(m.critic_loss)),
+                (LOSS_ACTOR, f64::from(m.policy_loss)),
+                (Q_MEAN, f64::from(m.q)),
+            ]);
+        }
+        Ok(info)
+    }
+
+    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
+        self.evaluate(Policy::Online, episodes)
+    }
+
+    fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()> {
+        values.extend(episode_values(&self.stepper.env.episode_summary()));
+        Ok(())
+    }
+
+    fn store_episode(&mut self, _step: u64, _values: &mut Vec<(Metric, f64)>) -> Result<()> {
+        self.stepper.finish();
+        self.episodes += 1;
+        Ok(())
+    }
+}
+
 /// Runs the PEX job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
     let metrics: Vec<_> = [LOSS_VALUE, LOSS_CRITIC, LOSS_ACTOR, Q_MEAN].into_iter().chain(PROTOCOL_METRICS).collect();
@@ -381,56 +421,13 @@ fn body(run: &mut Run<PexConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, Pex
     let mut job = Pex::new(&config, device, ckpt)?;
     let o = &config.online;
     run.begin(o.total_steps);
-    let mut step = run.start_step();
     let seed = job.eval_seed;
-    if step == 0 {
+    if run.start_step() == 0 {
         let episodes = job.evaluate(Policy::Offline, o.eval_episodes)?;
         let values = log_evaluation(run, 0, &episodes, seed)?;
         run.log(0, &values)?;
         run.println(&format!("offline policy alone under `{}`: normalised score {:.1}", o.perturbation, values[1].1));
     }
-    let mut values = Vec::new();
-    while step < o.total_steps {
-        job.stepper.reset();
-        let ended = loop {
-            signal::check(|| format!("training episode {} (step {})", job.episodes + 1, step + 1))?;
-            let updated = job.updates();
-            let info = job.env_step()?;
-            step += 1;
-            values.clear();
-            if updated && run.is_log_step(step) {
-                let m = job.step.metrics(&mut job.device)?;
-                values.extend([
-                    (LOSS_VALUE, f64::from(m.value_loss)),
-                    (LOSS_CRITIC, f64::from(m.critic_loss)),
-                    (LOSS_ACTOR, f64::from(m.policy_loss)),
-                    (Q_MEAN, f64::from(m.q)),
-                ]);
-            }
-            let evaluates = o.evaluates(step);
-            if evaluates {
-                let episodes = job.evaluate(Policy::Online, o.eval_episodes)?;
-                values.extend(log_evaluation(run, step, &episodes, seed)?);
-            }
-            let episode_ends = info.terminated || info.truncated;
-            if episode_ends {
-                let summary = job.stepper.env.episode_summary();
-                values.extend(episode_values(&summary));
-            }
-            end_env_step(run, step, &values, evaluates, &mut job)?;
-            if episode_ends {
-                break true;
-            }
-            if step >= o.total_steps {
-                break false;
-            }
-        };
-        if !ended {
-            break;
-        }
-        job.stepper.finish();
-        job.episodes += 1;
-        run.end_step(step, &mut job)?;
-    }
+    let step = train(run, &mut job, o, seed)?;
     Ok((step, job))
 }

@@ -37,8 +37,8 @@ use crate::algo::combo::ComboConfig;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, PROTOCOL_METRICS, Policy, Protocol, end_env_step, episode_values,
-    log_evaluation,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, PROTOCOL_METRICS, Policy, Protocol, episode_values,
+    log_evaluation, train,
 };
 use crate::algo::relce::encoder::EncoderConfig;
 use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
@@ -48,15 +48,14 @@ use crate::algo::state::{load_params, read_counters, save_params, write_counters
 use crate::compute::Device;
 use crate::compute::rng::HostStream;
 use crate::data::Dataset;
-use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, Task};
+use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, StepInfo, Task};
 use crate::error::Result;
 use crate::run::names::{
     ALPHA, LOSS_ACTOR, LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER, LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, Q_MEAN,
 };
-use crate::run::signal;
 use crate::run::{
-    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate,
-    Validator,
+    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo,
+    Validate, Validator,
 };
 
 /// The ReLCE job's config: `[run]`, `[offline]`, `[encoder]`, `[residual]`, `[online]`.
@@ -110,6 +109,18 @@ impl Default for OnlineSection {
             eval_every,
             eval_episodes,
             perturbation,
+        }
+    }
+}
+
+impl OnlineSection {
+    /// The shared protocol's keys of this section (the schedule the episode loop runs).
+    pub fn protocol(&self) -> Protocol {
+        Protocol {
+            total_steps: self.total_steps,
+            eval_every: self.eval_every,
+            eval_episodes: self.eval_episodes,
+            perturbation: self.perturbation.clone(),
         }
     }
 }
@@ -343,6 +354,13 @@ pub struct Relce {
     pub items: HostStream,
     pub interaction: Interaction,
     episodes: u64,
+    /// Episodes of the offline policy before learning (`online.warmup_episodes`).
+    warmup_episodes: u64,
+    /// Whether the episode in progress is a warm-up episode.
+    warmup: bool,
+    /// Whether the run was told that updates wait for a long enough episode (and the line to tell it).
+    said_updates_wait: bool,
+    note: Option<String>,
     eval_seed: u64,
     env_config: EnvConfig,
 }
@@ -417,6 +435,10 @@ impl Relce {
             items: HostStream::new(seed, "relce.items"),
             interaction,
             episodes: 0,
+            warmup_episodes: config.online.warmup_episodes,
+            warmup: false,
+            said_updates_wait: false,
+            note: None,
             eval_seed: crate::algo::online::eval_seed(seed),
             env_config,
         };
@@ -526,6 +548,71 @@ impl Evaluable for Relce {
     }
 }
 
+impl OnlineJob for Relce {
+    fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    fn begin_episode(&mut self) -> Result<()> {
+        self.interaction.reset();
+        self.warmup = self.episodes < self.warmup_episodes;
+        Ok(())
+    }
+
+    /// The step (the stochastic offline policy during the warm-up, ReLCE after it), then the
+    /// encoder and residual update on items of the stored episodes, once one is long enough.
+    fn train_step(&mut self, _step: u64, log: bool, values: &mut Vec<(Metric, f64)>) -> Result<StepInfo> {
+        let c = &self.agent.encoder.config;
+        let (batch, windows, window) = (c.batch, c.windows, (c.context, c.horizon));
+        let info = self.interaction.step(&mut self.device, &mut self.agent, &mut self.offline_acting, self.warmup)?;
+        let items = if self.warmup { None } else { self.trajectories.sample(&mut self.items, batch, windows, window) };
+        if !self.warmup && items.is_none() && !self.said_updates_wait {
+            self.note = Some(format!(
+                "updates wait for an episode of at least H = {} steps (encoder.context): none is stored yet",
+                window.0
+            ));
+            self.said_updates_wait = true;
+        }
+        if let Some(items) = items {
+            self.agent.update(&mut self.device, &items)?;
+            if log {
+                let e = self.agent.encoder.metrics(&mut self.device)?;
+                let m = self.agent.metrics(&mut self.device)?;
+                values.extend([
+                    (LOSS_ENCODER, f64::from(e.total)),
+                    (LOSS_ENCODER_ONE_STEP, f64::from(e.one_step)),
+                    (LOSS_ENCODER_ROLLOUT, f64::from(e.rollout)),
+                    (LOSS_CONSISTENCY, f64::from(e.consistency)),
+                    (LOSS_CRITIC, f64::from(m.critic_loss)),
+                    (LOSS_ACTOR, f64::from(m.actor_loss)),
+                    (ALPHA, f64::from(m.alpha)),
+                    (Q_MEAN, f64::from(m.q)),
+                ]);
+            }
+        }
+        Ok(info)
+    }
+
+    fn take_note(&mut self) -> Option<String> {
+        self.note.take()
+    }
+
+    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
+        self.evaluate(episodes)
+    }
+
+    fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()> {
+        values.extend(episode_values(&self.interaction.env.episode_summary()));
+        Ok(())
+    }
+
+    fn store_episode(&mut self, _step: u64, _values: &mut Vec<(Metric, f64)>) -> Result<()> {
+        self.trajectories.push(self.interaction.finish())?;
+        self.episodes += 1;
+        Ok(())
+    }
+}
+
 /// Runs the ReLCE job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
     let metrics: Vec<_> = [
@@ -559,14 +646,9 @@ fn body(run: &mut Run<RelceConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, R
     let mut job = Relce::new(&config, device, ckpt)?;
     let task = job.task;
     let o = &config.online;
-    let c = job.agent.encoder.config.clone();
-    let window = (c.context, c.horizon);
-    let mut said_updates_wait = false;
-
     run.begin(o.total_steps);
-    let mut step = run.start_step();
     let eval_seed = job.eval_seed();
-    if step == 0 {
+    if run.start_step() == 0 {
         let episodes = job.evaluate_offline(o.eval_episodes)?;
         let values = log_evaluation(run, 0, &episodes, eval_seed)?;
         run.log(0, &values)?;
@@ -574,66 +656,6 @@ fn body(run: &mut Run<RelceConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, R
             task.normalized_score(episodes.iter().map(|e| e.episode_return).sum::<f64>() / episodes.len() as f64);
         run.println(&format!("offline policy alone under `{}`: normalised score {score:.1}", o.perturbation));
     }
-    let mut values = Vec::new();
-    while step < o.total_steps {
-        // ---- one episode
-        job.interaction.reset();
-        let warmup = job.episodes < o.warmup_episodes;
-        let ended = loop {
-            // Mid-episode the job cannot checkpoint (its state is restorable at episode ends only).
-            signal::check(|| format!("training episode {} (step {})", job.episodes + 1, step + 1))?;
-            let info = job.interaction.step(&mut job.device, &mut job.agent, &mut job.offline_acting, warmup)?;
-            step += 1;
-            values.clear();
-            let items = if warmup { None } else { job.trajectories.sample(&mut job.items, c.batch, c.windows, window) };
-            if !warmup && items.is_none() && !said_updates_wait {
-                run.println(&format!(
-                    "updates wait for an episode of at least H = {} steps (encoder.context): none is stored yet",
-                    c.context
-                ));
-                said_updates_wait = true;
-            }
-            if let Some(items) = items {
-                job.agent.update(&mut job.device, &items)?;
-                if run.is_log_step(step) {
-                    let e = job.agent.encoder.metrics(&mut job.device)?;
-                    let m = job.agent.metrics(&mut job.device)?;
-                    values.extend([
-                        (LOSS_ENCODER, f64::from(e.total)),
-                        (LOSS_ENCODER_ONE_STEP, f64::from(e.one_step)),
-                        (LOSS_ENCODER_ROLLOUT, f64::from(e.rollout)),
-                        (LOSS_CONSISTENCY, f64::from(e.consistency)),
-                        (LOSS_CRITIC, f64::from(m.critic_loss)),
-                        (LOSS_ACTOR, f64::from(m.actor_loss)),
-                        (ALPHA, f64::from(m.alpha)),
-                        (Q_MEAN, f64::from(m.q)),
-                    ]);
-                }
-            }
-            let evaluates = step.is_multiple_of(o.eval_every) || step == o.total_steps;
-            if evaluates {
-                let episodes = job.evaluate(o.eval_episodes)?;
-                values.extend(log_evaluation(run, step, &episodes, eval_seed)?);
-            }
-            let episode_ends = info.terminated || info.truncated;
-            if episode_ends {
-                let summary = job.interaction.env.episode_summary();
-                values.extend(episode_values(&summary));
-            }
-            end_env_step(run, step, &values, evaluates, &mut job)?;
-            if episode_ends {
-                break true;
-            }
-            if step >= o.total_steps {
-                break false;
-            }
-        };
-        if !ended {
-            break;
-        }
-        job.trajectories.push(job.interaction.finish())?;
-        job.episodes += 1;
-        run.end_step(step, &mut job)?;
-    }
+    let step = train(run, &mut job, &o.protocol(), eval_seed)?;
     Ok((step, job))
 }

@@ -486,3 +486,25 @@ fn bad_values_exit_2_naming_the_key() {
     assert_exit(&out, 2);
     assert!(stderr(&out).contains("offline.run_dir"), "{}", stderr(&out));
 }
+
+#[test]
+fn bench_rnn_sac_update_reports_updates_and_gflop_per_update() {
+    let out = bin()
+        .args(["bench", "rnn-sac-update", "--device", "cpu", "--batch", "3", "--seq-len", "5", "--gru-hidden", "4"])
+        .args(["--obs", "3", "--act", "2", "--hidden", "8", "--seconds", "0.05", "--json"])
+        .output()
+        .unwrap();
+    assert_exit(&out, 0);
+    let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((r["bench"].as_str(), r["batch"].as_u64()), (Some("rnn-sac-update"), Some(3)));
+    assert!(r["updates_per_s"].as_f64().is_some_and(|v| v > 0.0) && r["updates"].as_u64() >= Some(5), "{r}");
+    // GRU recurrences: four forward passes (actor, target critic, critic, critic at π's actions) and
+    // two backward passes (critic, actor), each B·(T + 1) steps of an (H, 3H) product.
+    let (rows, h) = (3.0 * 6.0, 4.0);
+    let want = 6.0 * 2.0 * rows * h * 3.0 * h / 1e9;
+    let gru = r["gru_gflop_per_update"].as_f64().unwrap();
+    assert!((gru - want).abs() < 1e-15, "GRU GFLOP per update {gru}, expected {want}");
+    assert!(r["gflop_per_update"].as_f64().unwrap() > 10.0 * gru, "{r}");
+    let out = bin().args(["bench", "rnn-sac-update", "--device", "cpu", "--seq-len", "0"]).output().unwrap();
+    assert_exit(&out, 2);
+}

@@ -22,7 +22,8 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{RnnSac, RnnSacConfig, push_input};
+use super::sequence::Episode;
+use super::{RecurrentActing, RnnSac, RnnSacConfig, push_input};
 use crate::algo::Dims;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
@@ -31,8 +32,6 @@ use crate::algo::online::{
     eval_seed, log_evaluation,
 };
 use crate::algo::relce::residual::{ResidualAgent, mix_actions};
-use crate::algo::rnn_sac::RecurrentActing;
-use crate::algo::rnn_sac::sequence::Episode;
 use crate::algo::sac::{Acting, Actor};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
 use crate::compute::rng::HostStream;

@@ -441,9 +441,11 @@ fn rnn_sac_update(args: RnnSacUpdateArgs) -> anyhow::Result<ExitCode> {
         hidden: args.hidden,
         ..crate::algo::rnn_sac::RnnSacConfig::default()
     };
-    if !(1..=1000).contains(&args.seq_len) || !(1..=256).contains(&config.gru_hidden) || config.batch > 1024 {
-        let detail = "--seq-len must be in 1..=1000, --gru-hidden in 1..=256 and --batch at most 1024";
-        return Err(crate::Error::Input(detail.into()).into());
+    let max_hidden = crate::compute::kernel::GRU_MAX_HIDDEN;
+    if !(1..=1000).contains(&args.seq_len) || !(1..=max_hidden).contains(&config.gru_hidden) || config.batch > 1024 {
+        let detail =
+            format!("--seq-len must be in 1..=1000, --gru-hidden in 1..={max_hidden} and --batch at most 1024");
+        return Err(crate::Error::Input(detail).into());
     }
     let mut device = open_device(args.device, args.profile)?;
     let r = crate::bench::steps::rnn_sac_update(&mut device, config, (args.obs, args.act), budget)?;

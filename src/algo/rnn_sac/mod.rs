@@ -45,7 +45,7 @@ pub struct RnnSacConfig {
     pub reward_embed: usize,
     /// Width of the observation embedding (units, 1..=1024; 32).
     pub obs_embed: usize,
-    /// GRU hidden width (units, 1..=256; 128).
+    /// GRU hidden width (units, 1..=512, the GRU kernels' limit; 128).
     pub gru_hidden: usize,
     /// Width of the actor head's current-observation embedding (units, 1..=1024; 32).
     pub actor_obs_embed: usize,
@@ -109,7 +109,7 @@ impl Validate for RnnSacConfig {
             v.in_range(key, width, 1, 1024);
         }
         v.in_range("reward_embed", self.reward_embed, 0, 1024);
-        v.in_range("gru_hidden", self.gru_hidden, 1, 256);
+        v.in_range("gru_hidden", self.gru_hidden, 1, crate::compute::kernel::GRU_MAX_HIDDEN);
         v.widths("hidden", &self.hidden);
         for (key, lr) in [("actor_lr", self.actor_lr), ("critic_lr", self.critic_lr), ("alpha_lr", self.alpha_lr)] {
             v.in_range_open_low(key, f64::from(lr), 0.0, 1.0);

@@ -1,7 +1,8 @@
 //! Recurrent SAC (SPEC §8.4): the sequence replay (sub-sequences stay inside their episode, masks
 //! cover exactly the padding, the extra GRU step is the last transition's next observation, whole
 //! episodes are forgotten first in, first out), the update's masked critic and actor losses against
-//! an f64 host reference (embedders, GRU recurrence, heads, the shifted targets), the residual
+//! an f64 host reference (embedders, GRU recurrence, heads, the shifted targets), the first Adam
+//! step of every actor and critic tensor against finite differences of those losses, the residual
 //! action's round trip, and both jobs end to end (`rnn-sac`, `residual-rnn-sac`: step-0
 //! evaluations, a resume bit-identical to an uninterrupted run, the software adapter, bad values).
 
@@ -273,20 +274,142 @@ fn read_critic(dev: &mut Device, history: &History, embed: &Mlp, heads: &Mlp) ->
     }
 }
 
+/// The agent after pushing four random episodes (two terminated), before its first update.
+fn tiny_agent(dev: &mut Device) -> RnnSac {
+    let mut agent = RnnSac::new(dev, tiny_config(), Dims { obs_dim: OBS, act_dim: ACT }, None, SEED).unwrap();
+    let mut s = HostStream::new(3, "test.rnn_sac.data");
+    for (len, terminated) in [(3, true), (8, false), (2, true), (6, false)] {
+        agent.buffer.push(dev, &random_episode(&mut s, len, terminated)).unwrap();
+    }
+    agent
+}
+
+/// One sequence of the batch as the host reference reads it.
+struct HostSeq {
+    rows: Vec<(Vec<f64>, f64, Vec<f64>)>,
+    mask: Vec<f32>,
+    weight: Vec<f64>,
+    actions: Vec<Vec<f64>>,
+    noise: Vec<Vec<f64>>,
+    reward: Vec<f64>,
+    terminated: Vec<f64>,
+    valid: usize,
+}
+
+/// The batch the last update gathered, per sequence.
+fn host_batch(
+    dev: &mut Device,
+    agent: &RnnSac,
+    drawn: &relce_gpu::algo::rnn_sac::sequence::SampledSequences,
+) -> Vec<HostSeq> {
+    let c = &agent.config;
+    let b = &agent.step.batch;
+    let [prev_a, prev_r, obs, act, rew, term] =
+        [b.prev_action, b.prev_reward, b.obs, b.action, b.reward, b.terminated].map(|t| read64(dev, t));
+    let steps = c.seq_len + 1;
+    let noise = device_normals(SEED, "rnn_sac.noise", 0, c.batch * steps * ACT);
+    (0..c.batch)
+        .map(|seq| {
+            let range = seq * steps..(seq + 1) * steps;
+            let v = |x: &[f64], r: usize, d: usize| x[r * d..(r + 1) * d].to_vec();
+            HostSeq {
+                rows: range.clone().map(|r| (v(&prev_a, r, ACT), prev_r[r], v(&obs, r, OBS))).collect(),
+                mask: drawn.gru_mask[range.clone()].to_vec(),
+                weight: drawn.weight[range.clone()].iter().map(|&w| f64::from(w)).collect(),
+                actions: range.clone().map(|r| v(&act, r, ACT)).collect(),
+                noise: range.clone().map(|r| v(&noise, r, ACT)).collect(),
+                reward: rew[range.clone()].to_vec(),
+                terminated: term[range].to_vec(),
+                valid: drawn.lengths[seq],
+            }
+        })
+        .collect()
+}
+
+/// The actor read back.
+struct HostActor {
+    history: HostHistory,
+    embed: HostMlp,
+    head: HostMlp,
+}
+
+impl HostActor {
+    fn read(dev: &mut Device, agent: &RnnSac) -> Self {
+        let a = &agent.nets.actor;
+        HostActor {
+            history: HostHistory::read(dev, &a.history),
+            embed: HostMlp::read(dev, &a.obs_embed),
+            head: HostMlp::read(dev, &a.head.mlp),
+        }
+    }
+
+    /// (action, log π) at every step of `seq`.
+    fn sample(&self, seq: &HostSeq) -> Vec<(Vec<f64>, f64)> {
+        let hs = self.history.run(&seq.rows, &seq.mask);
+        (0..seq.rows.len())
+            .map(|t| {
+                let x = [hs[t].clone(), mlp(&self.embed, 0, &seq.rows[t].2, true)].concat();
+                tanh_gaussian(&self.head.forward(0, &x), &seq.noise[t])
+            })
+            .collect()
+    }
+}
+
+/// The targets y_t of each sequence's valid steps (α = 1 before the first α step).
+fn targets(batch: &[HostSeq], actor: &HostActor, target: &HostCritic, gamma: f64) -> Vec<Vec<f64>> {
+    batch
+        .iter()
+        .map(|seq| {
+            let pi = actor.sample(seq);
+            let actions: Vec<Vec<f64>> = pi.iter().map(|p| p.0.clone()).collect();
+            let q_next = target.min_q(&seq.rows, &seq.mask, &actions);
+            (0..seq.valid)
+                .map(|t| {
+                    let v_next = q_next[t + 1][0].min(q_next[t + 1][1]) - pi[t + 1].1;
+                    seq.reward[t] + gamma * (1.0 - seq.terminated[t]) * v_next
+                })
+                .collect()
+        })
+        .collect()
+}
+
+/// Σ_t w_t Σ_i (Q_i − y_t)².
+fn critic_loss(batch: &[HostSeq], online: &HostCritic, ys: &[Vec<f64>]) -> f64 {
+    let mut loss = 0.0;
+    for (seq, y) in batch.iter().zip(ys) {
+        let q = online.min_q(&seq.rows, &seq.mask, &seq.actions);
+        for t in 0..seq.valid {
+            loss += seq.weight[t] * ((q[t][0] - y[t]).powi(2) + (q[t][1] - y[t]).powi(2));
+        }
+    }
+    loss
+}
+
+/// Σ_t w_t (α log π − min Q(a^π)) with α = 1.
+fn actor_loss(batch: &[HostSeq], actor: &HostActor, critic: &HostCritic) -> f64 {
+    let mut loss = 0.0;
+    for seq in batch {
+        let pi = actor.sample(seq);
+        let actions: Vec<Vec<f64>> = pi.iter().map(|p| p.0.clone()).collect();
+        let q = critic.min_q(&seq.rows, &seq.mask, &actions);
+        for t in 0..seq.valid {
+            loss += seq.weight[t] * (pi[t].1 - q[t][0].min(q[t][1]));
+        }
+    }
+    loss
+}
+
+fn read_all(dev: &mut Device, params: &[relce_gpu::nn::Param]) -> Vec<Vec<f32>> {
+    params.iter().map(|p| dev.read(p.value).unwrap()).collect()
+}
+
 #[test]
 fn update_losses_match_an_f64_reference_of_the_masked_recurrent_forward() {
     let mut dev = cpu();
-    let c = tiny_config();
-    let mut agent = RnnSac::new(&mut dev, c.clone(), Dims { obs_dim: OBS, act_dim: ACT }, None, SEED).unwrap();
-    let mut s = HostStream::new(3, "test.rnn_sac.data");
-    for (len, terminated) in [(3, true), (8, false), (2, true), (6, false)] {
-        agent.buffer.push(&mut dev, &random_episode(&mut s, len, terminated)).unwrap();
-    }
-    let nets = &agent.nets;
-    let actor_history = HostHistory::read(&mut dev, &nets.actor.history);
-    let actor_embed = HostMlp::read(&mut dev, &nets.actor.obs_embed);
-    let actor_head = HostMlp::read(&mut dev, &nets.actor.head.mlp);
-    let cr = &nets.critic;
+    let mut agent = tiny_agent(&mut dev);
+    let c = agent.config.clone();
+    let actor = HostActor::read(&mut dev, &agent);
+    let cr = &agent.nets.critic;
     let target = read_critic(&mut dev, &cr.target_history, &cr.target_embed, &cr.heads.target);
     let online = read_critic(&mut dev, &cr.history, &cr.embed, &cr.heads.online);
     let drawn = agent.buffer.sample(&mut agent.sequences.clone(), c.batch, c.seq_len);
@@ -295,46 +418,91 @@ fn update_losses_match_an_f64_reference_of_the_masked_recurrent_forward() {
     let m = agent.metrics(&mut dev).unwrap();
     let cr = &agent.nets.critic;
     let updated = read_critic(&mut dev, &cr.history, &cr.embed, &cr.heads.online);
+    let batch = host_batch(&mut dev, &agent, &drawn);
+    let ys = targets(&batch, &actor, &target, f64::from(c.gamma));
+    let critic = critic_loss(&batch, &online, &ys);
+    assert_close("critic loss", &[f64::from(m.critic_loss)], &[critic], 1e-5, 1e-4);
+    let actor_value = actor_loss(&batch, &actor, &updated);
+    assert_close("actor loss", &[f64::from(m.actor_loss)], &[actor_value], 1e-5, 1e-4);
+    assert!(critic > 1e-3, "a loss that could hide errors: {critic}");
+}
 
-    let b = &agent.step.batch;
-    let [prev_a, prev_r, obs, act, rew, term] =
-        [b.prev_action, b.prev_reward, b.obs, b.action, b.reward, b.terminated].map(|t| read64(&mut dev, t));
-    let steps = c.seq_len + 1;
-    let noise = device_normals(SEED, "rnn_sac.noise", 0, c.batch * steps * ACT);
-    let (gamma, alpha) = (f64::from(c.gamma), 1.0);
-    let (mut critic_loss, mut actor_loss) = (0.0, 0.0);
-    for seq in 0..c.batch {
-        let idx = |t: usize| seq * steps + t;
-        let rows: Vec<(Vec<f64>, f64, Vec<f64>)> = (0..steps)
-            .map(|t| {
-                let r = idx(t);
-                (prev_a[r * ACT..(r + 1) * ACT].to_vec(), prev_r[r], obs[r * OBS..(r + 1) * OBS].to_vec())
-            })
-            .collect();
-        let mask = &drawn.gru_mask[idx(0)..idx(steps)];
-        let hs = actor_history.run(&rows, mask);
-        let pi: Vec<(Vec<f64>, f64)> = (0..steps)
-            .map(|t| {
-                let x = [hs[t].clone(), mlp(&actor_embed, 0, &rows[t].2, true)].concat();
-                tanh_gaussian(&actor_head.forward(0, &x), &noise[idx(t) * ACT..(idx(t) + 1) * ACT])
-            })
-            .collect();
-        let pi_actions: Vec<Vec<f64>> = pi.iter().map(|p| p.0.clone()).collect();
-        let q_next = target.min_q(&rows, mask, &pi_actions);
-        let replayed: Vec<Vec<f64>> = (0..steps).map(|t| act[idx(t) * ACT..(idx(t) + 1) * ACT].to_vec()).collect();
-        let q = online.min_q(&rows, mask, &replayed);
-        let q_pi = updated.min_q(&rows, mask, &pi_actions);
-        for t in 0..drawn.lengths[seq] {
-            let w = f64::from(drawn.weight[idx(t)]);
-            let v_next = q_next[t + 1][0].min(q_next[t + 1][1]) - alpha * pi[t + 1].1;
-            let y = rew[idx(t)] + gamma * (1.0 - term[idx(t)]) * v_next;
-            critic_loss += w * ((q[t][0] - y).powi(2) + (q[t][1] - y).powi(2));
-            actor_loss += w * (alpha * pi[t].1 - q_pi[t][0].min(q_pi[t][1]));
+/// Adam's first step moves each parameter by −lr·g/(|g| + ε): the sign of every clearly nonzero
+/// gradient shows. Against central differences of the host losses, for every tensor of the critic
+/// (GRU, embedders, heads) and of the actor.
+#[test]
+fn first_update_steps_every_parameter_down_its_finite_difference_gradient() {
+    let mut dev = cpu();
+    let mut agent = tiny_agent(&mut dev);
+    let c = agent.config.clone();
+    let critic_params: Vec<_> = agent.nets.critic.online_params().cloned().collect();
+    let actor_params: Vec<_> = agent.nets.actor.params().cloned().collect();
+    let (critic_before, actor_before) = (read_all(&mut dev, &critic_params), read_all(&mut dev, &actor_params));
+    let actor = HostActor::read(&mut dev, &agent);
+    let cr = &agent.nets.critic;
+    let target = read_critic(&mut dev, &cr.target_history, &cr.target_embed, &cr.heads.target);
+    let drawn = agent.buffer.sample(&mut agent.sequences.clone(), c.batch, c.seq_len);
+    agent.update(&mut dev).unwrap();
+    let (critic_after, actor_after) = (read_all(&mut dev, &critic_params), read_all(&mut dev, &actor_params));
+    let batch = host_batch(&mut dev, &agent, &drawn);
+    let ys = targets(&batch, &actor, &target, f64::from(c.gamma));
+    // The actor's loss is taken through the updated critic: read it before the critic goes back.
+    let cr = &agent.nets.critic;
+    let updated = read_critic(&mut dev, &cr.history, &cr.embed, &cr.heads.online);
+    let check = |dev: &mut Device,
+                 params: &[relce_gpu::nn::Param],
+                 before: &[Vec<f32>],
+                 after: &[Vec<f32>],
+                 lr: f32,
+                 loss: &dyn Fn(&mut Device) -> f64| {
+        for (p, v) in params.iter().zip(before) {
+            dev.write(p.value, v).unwrap();
         }
-    }
-    assert_close("critic loss", &[f64::from(m.critic_loss)], &[critic_loss], 1e-5, 1e-4);
-    assert_close("actor loss", &[f64::from(m.actor_loss)], &[actor_loss], 1e-5, 1e-4);
-    assert!(critic_loss > 1e-3, "a loss that could hide errors: {critic_loss}");
+        let mut checked = 0;
+        for ((p, v0), v1) in params.iter().zip(before).zip(after) {
+            let mut tensor_checked = 0;
+            for i in (0..v0.len()).step_by((v0.len() / 6).max(1)) {
+                let h = 1e-3;
+                let mut v = v0.clone();
+                v[i] = v0[i] + h as f32;
+                dev.write(p.value, &v).unwrap();
+                let up = loss(dev);
+                v[i] = v0[i] - h as f32;
+                dev.write(p.value, &v).unwrap();
+                let down = loss(dev);
+                dev.write(p.value, v0).unwrap();
+                let g = (up - down) / (2.0 * h);
+                let step = f64::from(v1[i] - v0[i]) / f64::from(lr);
+                if g.abs() > 1e-4 {
+                    assert!(
+                        step * g < 0.0 && (step.abs() - 1.0).abs() < 0.05,
+                        "{}[{i}]: gradient {g}, Adam step {step}·lr",
+                        p.name
+                    );
+                    tensor_checked += 1;
+                }
+            }
+            checked += usize::from(tensor_checked > 0);
+        }
+        checked
+    };
+    let actor_loss_now = |dev: &mut Device| actor_loss(&batch, &HostActor::read(dev, &agent), &updated);
+    let checked = check(&mut dev, &actor_params, &actor_before, &actor_after, c.actor_lr, &actor_loss_now);
+    assert!(
+        checked >= actor_params.len() - 4,
+        "actor: {checked} of {} tensors had a clear gradient",
+        actor_params.len()
+    );
+    let critic_loss_now = |dev: &mut Device| {
+        let cr = &agent.nets.critic;
+        critic_loss(&batch, &read_critic(dev, &cr.history, &cr.embed, &cr.heads.online), &ys)
+    };
+    let checked = check(&mut dev, &critic_params, &critic_before, &critic_after, c.critic_lr, &critic_loss_now);
+    assert!(
+        checked >= critic_params.len() - 4,
+        "critic: {checked} of {} tensors had a clear gradient",
+        critic_params.len()
+    );
 }
 
 #[test]

@@ -28,8 +28,8 @@ use crate::algo::Dims;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, PROTOCOL_METRICS, Policy, Protocol, Stepper, end_env_step, episode_values,
-    eval_seed, log_evaluation,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, PROTOCOL_METRICS, Policy, Protocol, Stepper, episode_values,
+    eval_seed, log_evaluation, train,
 };
 use crate::algo::relce::residual::{ResidualAgent, mix_actions};
 use crate::algo::sac::{Acting, Actor};
@@ -40,10 +40,9 @@ use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, StepInfo, Task};
 use crate::error::{Error, Result};
 use crate::nn::Param;
 use crate::run::names::{ALPHA, LOSS_ACTOR, LOSS_CRITIC, Q_MEAN};
-use crate::run::signal;
 use crate::run::{
-    Checkpoint, Checkpointable, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo, Validate,
-    Validator,
+    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo,
+    Validate, Validator,
 };
 
 /// The RNN SAC job's config: `[run]` (`run.task` the environment, e.g. `hopper`, or a dataset task
@@ -477,58 +476,55 @@ fn metrics() -> Vec<crate::run::Metric> {
     [LOSS_CRITIC, LOSS_ACTOR, ALPHA, Q_MEAN].into_iter().chain(PROTOCOL_METRICS).collect()
 }
 
+impl OnlineJob for RnnSacJob {
+    fn episodes(&self) -> u64 {
+        self.episodes
+    }
+
+    fn begin_episode(&mut self) -> Result<()> {
+        self.stepper.reset();
+        Ok(())
+    }
+
+    fn train_step(&mut self, _step: u64, log: bool, values: &mut Vec<(Metric, f64)>) -> Result<StepInfo> {
+        let info = self.env_step()?;
+        if self.updates > 0 && log {
+            let m = self.agent.metrics(&mut self.device)?;
+            values.extend([
+                (LOSS_CRITIC, f64::from(m.critic_loss)),
+                (LOSS_ACTOR, f64::from(m.actor_loss)),
+                (ALPHA, f64::from(m.alpha)),
+                (Q_MEAN, f64::from(m.q)),
+            ]);
+        }
+        Ok(info)
+    }
+
+    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
+        self.evaluate(Policy::Online, episodes)
+    }
+
+    fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()> {
+        values.extend(episode_values(&self.stepper.env.episode_summary()));
+        Ok(())
+    }
+
+    fn store_episode(&mut self, step: u64, _values: &mut Vec<(Metric, f64)>) -> Result<()> {
+        self.end_episode(step)
+    }
+}
+
 /// The job in an open run; checkpoints at episode ends, a signal mid-episode or in an evaluation
 /// stops at the next environment step (`Error::Stopped`).
 fn body<C: RunConfig>(run: &mut Run<C>, mut job: RnnSacJob, o: &Protocol) -> Result<(u64, RnnSacJob)> {
     run.begin(o.total_steps);
-    let mut step = run.start_step();
     let seed = job.eval_seed;
-    if step == 0 {
+    if run.start_step() == 0 {
         let episodes = job.evaluate(job.starting_policy(), o.eval_episodes)?;
         let values = log_evaluation(run, 0, &episodes, seed)?;
         run.log(0, &values)?;
         run.println(&format!("starting policy under `{}`: normalised score {:.1}", o.perturbation, values[1].1));
     }
-    let mut values = Vec::new();
-    while step < o.total_steps {
-        job.stepper.reset();
-        let ended = loop {
-            signal::check(|| format!("training episode {} (step {})", job.episodes + 1, step + 1))?;
-            let info = job.env_step()?;
-            step += 1;
-            values.clear();
-            if job.updates > 0 && run.is_log_step(step) {
-                let m = job.agent.metrics(&mut job.device)?;
-                values.extend([
-                    (LOSS_CRITIC, f64::from(m.critic_loss)),
-                    (LOSS_ACTOR, f64::from(m.actor_loss)),
-                    (ALPHA, f64::from(m.alpha)),
-                    (Q_MEAN, f64::from(m.q)),
-                ]);
-            }
-            let evaluates = o.evaluates(step);
-            if evaluates {
-                let episodes = job.evaluate(Policy::Online, o.eval_episodes)?;
-                values.extend(log_evaluation(run, step, &episodes, seed)?);
-            }
-            let episode_ends = info.terminated || info.truncated;
-            if episode_ends {
-                let summary = job.stepper.env.episode_summary();
-                values.extend(episode_values(&summary));
-            }
-            end_env_step(run, step, &values, evaluates, &mut job)?;
-            if episode_ends {
-                break true;
-            }
-            if step >= o.total_steps {
-                break false;
-            }
-        };
-        if !ended {
-            break;
-        }
-        job.end_episode(step)?;
-        run.end_step(step, &mut job)?;
-    }
+    let step = train(run, &mut job, o, seed)?;
     Ok((step, job))
 }

@@ -13,6 +13,7 @@ use relce_gpu::algo::adaptive_bc::online::AdaptiveBcConfig;
 use relce_gpu::algo::collect::CollectConfig;
 use relce_gpu::algo::combo::offline::OfflineConfig;
 use relce_gpu::algo::pearl::online::PearlConfig;
+use relce_gpu::algo::rnn_sac::online::{ResidualRnnSacConfig, RnnSacJobConfig};
 use relce_gpu::algo::pex::offline::IqlOfflineConfig;
 use relce_gpu::algo::pex::online::PexConfig;
 use relce_gpu::algo::relce::RelceConfig;
@@ -107,6 +108,29 @@ fn tiny(algo: &str) -> Vec<String> {
             "pex.initial_steps=20",
             "pex.buffer_capacity=1000",
         ],
+        "rnn-sac" => &[
+            "online.total_steps=60",
+            "online.eval_every=60",
+            "online.eval_episodes=1",
+            "rnn_sac.gru_hidden=8",
+            "rnn_sac.hidden=[8]",
+            "rnn_sac.seq_len=4",
+            "rnn_sac.batch=2",
+            "rnn_sac.initial_episodes=1",
+            "rnn_sac.buffer_capacity=1000",
+        ],
+        "residual-rnn-sac" => &[
+            "offline.run_dir=\"{offline}\"",
+            "online.total_steps=60",
+            "online.eval_every=60",
+            "online.eval_episodes=1",
+            "rnn_sac.gru_hidden=8",
+            "rnn_sac.hidden=[8]",
+            "rnn_sac.seq_len=4",
+            "rnn_sac.batch=2",
+            "rnn_sac.initial_episodes=1",
+            "rnn_sac.buffer_capacity=1000",
+        ],
         "pearl" => &[
             "online.total_steps=60",
             "online.eval_every=60",
@@ -183,6 +207,8 @@ fn resolved(file: &Path, algo: &str, set: &[String]) -> Value {
         "iql" => json(serde_json::to_value(resolve::<IqlOfflineConfig>(&src).unwrap())),
         "pex" => json(serde_json::to_value(resolve::<PexConfig>(&src).unwrap())),
         "pearl" => json(serde_json::to_value(resolve::<PearlConfig>(&src).unwrap())),
+        "rnn-sac" => json(serde_json::to_value(resolve::<RnnSacJobConfig>(&src).unwrap())),
+        "residual-rnn-sac" => json(serde_json::to_value(resolve::<ResidualRnnSacConfig>(&src).unwrap())),
         // The pipeline file: its own numbers, as written.
         _ => serde_json::to_value(toml::from_str::<toml::Table>(&src.text).unwrap()).unwrap(),
     }
@@ -235,6 +261,8 @@ fn command(algo: &str) -> &'static str {
         "iql" => "iql",
         "pex" => "pex",
         "pearl" => "pearl",
+        "rnn-sac" => "rnn-sac",
+        "residual-rnn-sac" => "residual-rnn-sac",
         _ => "toy",
     }
 }

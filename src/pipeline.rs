@@ -74,16 +74,6 @@ pub struct Method {
     pub online: StageJob,
 }
 
-impl Method {
-    /// What the score table calls the policy evaluated at step 0.
-    pub fn start_label(&self) -> String {
-        match &self.offline {
-            Some(job) => format!("offline policy ({})", job.label),
-            None => "untrained policy (step 0)".into(),
-        }
-    }
-}
-
 /// COMBO: the offline stage of ReLCE and of Residual RNN SAC (one run serves both).
 const COMBO: StageJob = StageJob::of::<OfflineConfig>(
     "combo",
@@ -588,7 +578,7 @@ pub fn run(args: &TrainRequest) -> Result<()> {
     if best.is_dir() {
         artifacts.push(best);
     }
-    let labels = crate::report::Labels { start: method.start_label(), online: job.label };
+    let labels = crate::report::Labels { offline: method.offline.as_ref().map(|j| j.label), online: job.label };
     if status != "pending" {
         // A reused stage's plots are left as they are (its directory is never written to again),
         // unless they are missing.

@@ -44,10 +44,11 @@ fn scores(rows: &[(u64, EvalEpisode)]) -> Vec<Score> {
 
 /// What the table and plot call the two policies of a run: the one at step 0 (the offline one, `COMBO`) and the online
 /// method (`ReLCE`).
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Labels {
-    /// The policy evaluated at step 0: `offline policy (COMBO)`, or the untrained one.
-    pub start: String,
+    /// The offline policy the method starts from (`COMBO`); none for a method trained from scratch
+    /// online, whose step 0 evaluates its untrained policy.
+    pub offline: Option<&'static str>,
     pub online: &'static str,
 }
 
@@ -55,7 +56,23 @@ impl Labels {
     /// The labels of runs of the online job `algo` (`relce`, `adaptive-bc`, `pex`), if it is one.
     pub fn of(algo: &str) -> Option<Labels> {
         let method = crate::pipeline::METHODS.iter().find(|m| m.online.algo == algo)?;
-        Some(Labels { start: method.start_label(), online: method.online.label })
+        Some(Labels { offline: method.offline.as_ref().map(|j| j.label), online: method.online.label })
+    }
+
+    /// The policy evaluated at step 0, as the score table names it.
+    pub fn start(&self) -> String {
+        match self.offline {
+            Some(offline) => format!("offline policy ({offline})"),
+            None => "untrained policy (step 0)".into(),
+        }
+    }
+
+    /// The step-0 line of the learning curve.
+    fn start_line(&self) -> String {
+        match self.offline {
+            Some(offline) => format!("offline policy alone ({offline}, step 0)"),
+            None => self.start(),
+        }
     }
 }
 
@@ -72,7 +89,7 @@ pub fn score_table(dir: &Path, perturbation: &str, labels: &Labels) -> Result<St
     let offline = scores.iter().find(|s| s.step == 0);
     let last = scores.last().filter(|s| s.step > 0);
     let mut text = format!("\nnormalised score under perturbation `{perturbation}`:\n");
-    text.push_str(&line(&labels.start, offline));
+    text.push_str(&line(&labels.start(), offline));
     text.push_str(&line(labels.online, last));
     // The best evaluation's state is kept (`best/`); worth a line when the run ended below it.
     let best_step = crate::run::checkpoint::best(&dir.join(crate::run::dir::BEST_DIR))?.map(|(step, _, _)| step);
@@ -141,15 +158,15 @@ fn steps(step: u64) -> String {
 /// Stem of the learning-curve plot in the run directory.
 pub const LEARNING_CURVE: &str = "learning_curve";
 
-/// Writes `learning_curve.svg` and `.png`: the method's evaluations after step 0, and the offline
-/// policy's step-0 score as a dashed line.
+/// Writes `learning_curve.svg` and `.png`: the method's evaluations after step 0, and the step-0
+/// score (the offline policy's, or the untrained one's) as a dashed line.
 pub fn learning_curve(dir: &Path, labels: &Labels) -> Result<Vec<PathBuf>> {
     let scores = evaluations(dir)?;
     let points: Vec<(f64, f64)> = scores.iter().filter(|s| s.step > 0).map(|s| (s.step as f64, s.mean)).collect();
     let hlines = scores
         .iter()
         .find(|s| s.step == 0)
-        .map(|s| HLine { label: "offline policy alone (step 0)".into(), y: s.mean })
+        .map(|s| HLine { label: labels.start_line(), y: s.mean })
         .into_iter()
         .collect();
     let chart = LineChart {

@@ -648,6 +648,9 @@ fn rnn_sac_and_pearl_run_online_alone_and_residual_rnn_sac_reuses_relces_combo_s
     for r in &records {
         assert_stage_dir(&root, r);
     }
+    let rnn = records.iter().find(|r| r.method == "rnn-sac").unwrap();
+    let curve = std::fs::read_to_string(rnn.dir.join("learning_curve.svg")).unwrap();
+    assert!(curve.contains("untrained policy (step 0)") && !curve.contains("offline"), "the step-0 line's label");
 
     // A from-scratch method's run has no offline policy: eval evaluates the method's alone.
     let pearl = records.iter().find(|r| r.method == "pearl").unwrap();

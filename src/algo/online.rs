@@ -23,7 +23,7 @@ use crate::run::names::{
     EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN, NORMALIZED_RETURN,
 };
 use crate::run::signal;
-use crate::run::{Checkpoint, Checkpointable, Metric, Run, RunConfig, Section, Validate};
+use crate::run::{Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, Section, SystemInfo, Validate};
 
 /// `[online]` of the baselines' online jobs (ReLCE's section has these keys and its own): the
 /// interaction schedule and the dynamics.
@@ -269,6 +269,21 @@ pub trait OnlineJob: Checkpointable {
     /// counted, and the method runs what it runs at episode ends (its updates, for some), with the
     /// values of a second log row at `step` into `values`.
     fn store_episode(&mut self, step: u64, values: &mut Vec<(Metric, f64)>) -> Result<()>;
+}
+
+/// Runs an online job to completion (or until a signal or divergence stops it): opens the run of
+/// `args` with the method's own `metrics` followed by [`PROTOCOL_METRICS`], runs `body` in it (a
+/// failure is recorded as the run's stop) and finishes it with the job's final checkpoint.
+pub fn run_job<C: RunConfig, J: Checkpointable>(
+    args: &RunRequest,
+    metrics: &[Metric],
+    body: impl FnOnce(&mut Run<C>, Option<&Checkpoint>) -> Result<(u64, J)>,
+) -> Result<()> {
+    let metrics: Vec<Metric> = metrics.iter().copied().chain(PROTOCOL_METRICS).collect();
+    let (mut run, ckpt) = Run::<C>::open(args, SystemInfo::default(), &metrics)?;
+    let (step, mut job) = body(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
+    run.finish(step, &mut job)?;
+    Ok(())
 }
 
 /// Runs `job`'s training episodes from the run's start step to `protocol.total_steps`: each step's

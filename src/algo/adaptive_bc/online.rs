@@ -23,8 +23,8 @@ use super::{PdAlpha, PolicyActing, Td3Bc, Td3BcState};
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, OnlineJob, PROTOCOL_METRICS, Policy, Protocol, Stepper, episode_values,
-    eval_seed, log_evaluation, train,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, Stepper, episode_values, eval_seed,
+    log_evaluation, run_job, train,
 };
 use crate::algo::replay::{ReplayBuffer, Transitions};
 use crate::compute::Device;
@@ -35,8 +35,7 @@ use crate::error::Result;
 use crate::nn::Mlp;
 use crate::run::names::{BC_ALPHA, BC_MSE, LOSS_ACTOR, LOSS_CRITIC, Q_MEAN};
 use crate::run::{
-    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo,
-    Validate, Validator,
+    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, Validate, Validator,
 };
 
 /// The job's config: `[run]`, `[offline]`, `[online]`, `[adaptive_bc]`.
@@ -377,12 +376,7 @@ impl OnlineJob for AdaptiveBc {
 
 /// Runs the Adaptive BC job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
-    let metrics: Vec<_> =
-        [LOSS_CRITIC, LOSS_ACTOR, BC_MSE, Q_MEAN, BC_ALPHA].into_iter().chain(PROTOCOL_METRICS).collect();
-    let (mut run, ckpt) = Run::<AdaptiveBcConfig>::open(args, SystemInfo::default(), &metrics)?;
-    let (step, mut job) = body(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
-    run.finish(step, &mut job)?;
-    Ok(())
+    run_job(args, &[LOSS_CRITIC, LOSS_ACTOR, BC_MSE, Q_MEAN, BC_ALPHA], body)
 }
 
 /// The job in an open run (as `relce::body`): checkpoints at episode ends, a signal mid-episode or in

@@ -22,7 +22,7 @@ use super::buffers::TaskBuffers;
 use super::{PearlActing, PearlNets, PearlSection, PearlStep, UpdateBatch};
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OnlineJob, PROTOCOL_METRICS, Policy, Protocol, Stepper, episode_values, eval_seed, log_evaluation, train,
+    Evaluable, OnlineJob, Policy, Protocol, Stepper, episode_values, eval_seed, log_evaluation, run_job, train,
 };
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
 use crate::compute::rng::HostStream;
@@ -31,9 +31,7 @@ use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, StepInfo, Task};
 use crate::error::{Error, Result};
 use crate::nn::Param;
 use crate::run::names::{LOSS_ACTOR, LOSS_CRITIC, LOSS_KL, LOSS_VALUE, Q_MEAN};
-use crate::run::{
-    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Snapshot, SystemInfo, Validator,
-};
+use crate::run::{Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Snapshot, Validator};
 
 /// The PEARL job's config: `[run]`, `[online]`, `[pearl]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -383,12 +381,7 @@ impl OnlineJob for Pearl {
 
 /// Runs the PEARL job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
-    let metrics: Vec<_> =
-        [LOSS_CRITIC, LOSS_VALUE, LOSS_ACTOR, LOSS_KL, Q_MEAN].into_iter().chain(PROTOCOL_METRICS).collect();
-    let (mut run, ckpt) = Run::<PearlConfig>::open(args, SystemInfo::default(), &metrics)?;
-    let (step, mut job) = body(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
-    run.finish(step, &mut job)?;
-    Ok(())
+    run_job(args, &[LOSS_CRITIC, LOSS_VALUE, LOSS_ACTOR, LOSS_KL, Q_MEAN], body)
 }
 
 /// The job in an open run, from `ckpt` if there is one; checkpoints at episode ends, a signal

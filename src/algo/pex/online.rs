@@ -26,8 +26,8 @@ use super::{GaussianPolicy, IqlConfig, IqlNets, MeanActing, PexActing, PexNets, 
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, OnlineJob, PROTOCOL_METRICS, Policy, Protocol, Stepper, episode_values,
-    eval_seed, log_evaluation, train,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, Stepper, episode_values, eval_seed,
+    log_evaluation, run_job, train,
 };
 use crate::algo::replay::{Minibatch, ReplayBuffer, Transitions};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
@@ -37,8 +37,7 @@ use crate::error::Result;
 use crate::nn::Param;
 use crate::run::names::{LOSS_ACTOR, LOSS_CRITIC, LOSS_VALUE, Q_MEAN};
 use crate::run::{
-    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo,
-    Validate, Validator,
+    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, Validate, Validator,
 };
 
 /// The PEX job's config: `[run]`, `[offline]`, `[online]`, `[pex]`.
@@ -406,11 +405,7 @@ impl OnlineJob for Pex {
 
 /// Runs the PEX job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
-    let metrics: Vec<_> = [LOSS_VALUE, LOSS_CRITIC, LOSS_ACTOR, Q_MEAN].into_iter().chain(PROTOCOL_METRICS).collect();
-    let (mut run, ckpt) = Run::<PexConfig>::open(args, SystemInfo::default(), &metrics)?;
-    let (step, mut job) = body(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
-    run.finish(step, &mut job)?;
-    Ok(())
+    run_job(args, &[LOSS_VALUE, LOSS_CRITIC, LOSS_ACTOR, Q_MEAN], body)
 }
 
 /// The job in an open run, from `ckpt` if there is one; checkpoints at episode ends, a signal

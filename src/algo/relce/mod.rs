@@ -37,8 +37,7 @@ use crate::algo::combo::ComboConfig;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, OnlineJob, PROTOCOL_METRICS, Policy, Protocol, episode_values,
-    log_evaluation, train,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, episode_values, log_evaluation, run_job, train,
 };
 use crate::algo::relce::encoder::EncoderConfig;
 use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
@@ -54,8 +53,7 @@ use crate::run::names::{
     ALPHA, LOSS_ACTOR, LOSS_CONSISTENCY, LOSS_CRITIC, LOSS_ENCODER, LOSS_ENCODER_ONE_STEP, LOSS_ENCODER_ROLLOUT, Q_MEAN,
 };
 use crate::run::{
-    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo,
-    Validate, Validator,
+    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, Validate, Validator,
 };
 
 /// The ReLCE job's config: `[run]`, `[offline]`, `[encoder]`, `[residual]`, `[online]`.
@@ -615,7 +613,7 @@ impl OnlineJob for Relce {
 
 /// Runs the ReLCE job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
-    let metrics: Vec<_> = [
+    let metrics = [
         LOSS_ENCODER,
         LOSS_ENCODER_ONE_STEP,
         LOSS_ENCODER_ROLLOUT,
@@ -624,14 +622,8 @@ pub fn run(args: &RunRequest) -> Result<()> {
         LOSS_ACTOR,
         ALPHA,
         Q_MEAN,
-    ]
-    .into_iter()
-    .chain(PROTOCOL_METRICS)
-    .collect();
-    let (mut run, ckpt) = Run::<RelceConfig>::open(args, SystemInfo::default(), &metrics)?;
-    let (step, mut job) = body(&mut run, ckpt.as_ref()).map_err(|e| run.stopped(e))?;
-    run.finish(step, &mut job)?;
-    Ok(())
+    ];
+    run_job(args, &metrics, body)
 }
 
 /// The job in an open run, from the checkpoint `ckpt` if there is one; returns the last step and the

@@ -28,8 +28,8 @@ use crate::algo::Dims;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, OnlineJob, PROTOCOL_METRICS, Policy, Protocol, Stepper, episode_values,
-    eval_seed, log_evaluation, train,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, Stepper, episode_values, eval_seed,
+    log_evaluation, run_job, train,
 };
 use crate::algo::relce::residual::{ResidualAgent, mix_actions};
 use crate::algo::sac::{Acting, Actor};
@@ -41,8 +41,7 @@ use crate::error::{Error, Result};
 use crate::nn::Param;
 use crate::run::names::{ALPHA, LOSS_ACTOR, LOSS_CRITIC, Q_MEAN};
 use crate::run::{
-    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, SystemInfo,
-    Validate, Validator,
+    Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, RunSection, Section, Snapshot, Validate, Validator,
 };
 
 /// The RNN SAC job's config: `[run]` (`run.task` the environment, e.g. `hopper`, or a dataset task
@@ -446,35 +445,26 @@ impl Evaluable for RnnSacJob {
 
 /// Runs the RNN SAC job to completion (or until a signal or divergence stops it).
 pub fn run(args: &RunRequest) -> Result<()> {
-    let (mut run, ckpt) = Run::<RnnSacJobConfig>::open(args, SystemInfo::default(), &metrics())?;
-    let result = (|| {
-        let device = crate::algo::open_device(&mut run)?;
+    run_job(args, &METRICS, |run: &mut Run<RnnSacJobConfig>, ckpt| {
+        let device = crate::algo::open_device(run)?;
         let config = run.config().clone();
-        let job = RnnSacJob::new(&config, device, ckpt.as_ref())?;
-        body(&mut run, job, &config.online)
-    })();
-    let (step, mut job) = result.map_err(|e| run.stopped(e))?;
-    run.finish(step, &mut job)?;
-    Ok(())
+        let job = RnnSacJob::new(&config, device, ckpt)?;
+        body(run, job, &config.online)
+    })
 }
 
 /// Runs the Residual RNN SAC job to completion (or until a signal or divergence stops it).
 pub fn run_residual(args: &RunRequest) -> Result<()> {
-    let (mut run, ckpt) = Run::<ResidualRnnSacConfig>::open(args, SystemInfo::default(), &metrics())?;
-    let result = (|| {
-        let device = crate::algo::open_device(&mut run)?;
+    run_job(args, &METRICS, |run: &mut Run<ResidualRnnSacConfig>, ckpt| {
+        let device = crate::algo::open_device(run)?;
         let config = run.config().clone();
-        let job = RnnSacJob::new_residual(&config, device, ckpt.as_ref())?;
-        body(&mut run, job, &config.online)
-    })();
-    let (step, mut job) = result.map_err(|e| run.stopped(e))?;
-    run.finish(step, &mut job)?;
-    Ok(())
+        let job = RnnSacJob::new_residual(&config, device, ckpt)?;
+        body(run, job, &config.online)
+    })
 }
 
-fn metrics() -> Vec<crate::run::Metric> {
-    [LOSS_CRITIC, LOSS_ACTOR, ALPHA, Q_MEAN].into_iter().chain(PROTOCOL_METRICS).collect()
-}
+/// The update metrics both jobs log (before the protocol's).
+const METRICS: [Metric; 4] = [LOSS_CRITIC, LOSS_ACTOR, ALPHA, Q_MEAN];
 
 impl OnlineJob for RnnSacJob {
     fn episodes(&self) -> u64 {

@@ -8,6 +8,7 @@ mod env;
 mod eval;
 pub mod run;
 mod sac;
+mod sweep;
 
 use std::process::ExitCode;
 
@@ -62,6 +63,10 @@ enum Command {
     ResidualRnnSac(run::RunArgs),
     /// Train PEARL online from scratch (probabilistic context encoder + SAC with a V network).
     Pearl(run::RunArgs),
+    /// Experiments (`experiments/*.toml`): plan a sweep of methods × tasks × seeds, run it here, see
+    /// its state.
+    #[command(subcommand)]
+    Sweep(sweep::SweepCommand),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -157,6 +162,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
             crate::algo::pearl::online::run(&args.request("pearl")?)?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Sweep(command) => sweep::run(command),
         Command::Config(cmd) => config::run(&cmd),
         Command::Toy(args) => {
             crate::toy::run(&args.request("toy")?)?;

@@ -16,6 +16,7 @@ pub mod data;
 pub mod env;
 pub mod error;
 pub mod eval;
+pub mod experiment;
 pub mod files;
 pub mod nn;
 pub mod pipeline;

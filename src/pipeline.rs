@@ -43,6 +43,9 @@ use crate::run::{DeviceChoice, Resume, RunConfig, RunRequest, RunSection};
 /// The stages, in order.
 pub const STAGES: [&str; 3] = ["dataset", "offline", "online"];
 
+/// The file that marks a stage's directory finished.
+pub const STAGE_MARKER: &str = "stage.json";
+
 /// A job a stage runs: its `run.algo` (also its directory's prefix and its section in the pipeline
 /// file), how a config of it resolves, its entry point, and the files of its run directory that
 /// later stages and users read.
@@ -193,6 +196,24 @@ impl TrainConfig {
             _ => unreachable!("every job of METHODS has a section"),
         }
     }
+
+    /// The section of the stage `name`: `dataset` (the collect stage) or a stage job of [`METHODS`];
+    /// `None` for any other name.
+    pub fn stage_mut(&mut self, name: &str) -> Option<&mut Stage> {
+        Some(match name {
+            "dataset" => &mut self.dataset.generate,
+            "combo" => &mut self.combo,
+            "relce" => &mut self.relce,
+            "td3bc" => &mut self.td3bc,
+            "adaptive-bc" => &mut self.adaptive_bc,
+            "iql" => &mut self.iql,
+            "pex" => &mut self.pex,
+            "rnn-sac" => &mut self.rnn_sac,
+            "residual-rnn-sac" => &mut self.residual_rnn_sac,
+            "pearl" => &mut self.pearl,
+            _ => return None,
+        })
+    }
 }
 
 /// `[run]` of a pipeline: what every stage shares. `task` and `algo` are required.
@@ -259,6 +280,13 @@ pub struct DatasetStage {
     /// Candidate files in `run.data_dir`; the first that exists is used.
     #[serde(default)]
     pub files: Vec<PathBuf>,
+    /// Master seed of the collect stage (unitless; none: the pipeline's `run.seed`). A sweep sets
+    /// one seed for every pipeline of a task, so that its seeds share one dataset.
+    #[serde(default)]
+    pub seed: Option<u64>,
+    /// Where the collect stage's directory goes (path; empty: the pipeline directory).
+    #[serde(default)]
+    pub root: PathBuf,
     /// The collect config and overrides that generate the dataset.
     #[serde(flatten)]
     pub generate: Stage,
@@ -339,8 +367,8 @@ fn resolve_placed<C: RunConfig>(
 }
 
 /// The source of one stage: `base` (file text, or `default_text` when the stage names no file) with
-/// the stage's overrides, then the pipeline's seed and device and `extra` (values the pipeline
-/// decides, as TOML).
+/// the stage's overrides, then `seed` (the pipeline's, but for a dataset with its own), the
+/// pipeline's device and `extra` (values the pipeline decides, as TOML).
 fn stage_source(
     pipeline: &Path,
     name: &str,
@@ -348,6 +376,7 @@ fn stage_source(
     default_text: &str,
     extra: &[(&str, String)],
     run: &PipelineRun,
+    seed: u64,
 ) -> Result<ConfigSource> {
     let mut src = if stage.config.as_os_str().is_empty() {
         ConfigSource::from_text(pipeline, default_text)
@@ -369,7 +398,7 @@ fn stage_source(
         src.overrides.push(o);
     }
     let origin = |key: &str| format!("{}: the pipeline's {key}", pipeline.display());
-    src.overrides.push(Override { key: "run.seed".into(), value: run.seed.to_string(), origin: origin("run.seed") });
+    src.overrides.push(Override { key: "run.seed".into(), value: seed.to_string(), origin: origin("run.seed") });
     let device = toml::Value::try_from(run.device).expect("a device name").to_string();
     src.overrides.push(Override { key: "run.device".into(), value: device, origin: origin("run.device") });
     for (key, value) in extra {
@@ -379,7 +408,7 @@ fn stage_source(
 }
 
 /// Reads and checks the pipeline file, with command-line overrides.
-fn read_pipeline(file: &Path, overrides: &[Override]) -> Result<TrainConfig> {
+pub fn read_pipeline(file: &Path, overrides: &[Override]) -> Result<TrainConfig> {
     let mut src = ConfigSource::read(file)?;
     src.overrides = overrides.to_vec();
     let merged: TrainConfig = config::resolve_plain(&src)?;
@@ -413,7 +442,12 @@ pub struct Plan {
 
 /// Resolves the pipeline in `file` (with command-line overrides) and every stage's config.
 pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
-    let pipeline = read_pipeline(file, overrides)?;
+    plan_config(file, &read_pipeline(file, overrides)?)
+}
+
+/// Resolves every stage's config of `pipeline`, read from `file` ([`read_pipeline`]; stage files are
+/// relative to it).
+pub fn plan_config(file: &Path, pipeline: &TrainConfig) -> Result<Plan> {
     let run = &pipeline.run;
     let method = method(&run.method)?;
     let root = if run.run_dir.as_os_str().is_empty() {
@@ -422,7 +456,7 @@ pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
         run.run_dir.clone()
     };
     let offline = match &method.offline {
-        Some(job) => Some(plan_offline(file, &pipeline, &root, job)?),
+        Some(job) => Some(plan_offline(file, pipeline, &root, job)?),
         None => None,
     };
     let job = &method.online;
@@ -441,7 +475,7 @@ pub fn plan(file: &Path, overrides: &[Override]) -> Result<Plan> {
             (default, vec![("run.task", quoted(&run.task))])
         }
     };
-    let src = stage_source(file, job.algo, pipeline.section(job.algo), &default, &extra, run)?;
+    let src = stage_source(file, job.algo, pipeline.section(job.algo), &default, &extra, run, run.seed)?;
     let online = (job.resolve)(&src, &root, job.algo)?;
     Ok(Plan { file: file.to_path_buf(), root, method, offline, online })
 }
@@ -460,8 +494,11 @@ fn plan_offline(file: &Path, pipeline: &TrainConfig, root: &Path, job: &StageJob
                 ("run.task", quoted(&data.env)),
             ];
             let default = format!("[run]\ntask = {}\nalgo = \"collect\"\n", quoted(&data.env));
-            let src = stage_source(file, "dataset", &data.generate, &default, &extra, run)?;
-            let stage = resolve_placed::<CollectConfig>(&src, root, "dataset", |c, dir| c.run.data_dir = dir.into())?;
+            let seed = data.seed.unwrap_or(run.seed);
+            let src = stage_source(file, "dataset", &data.generate, &default, &extra, run, seed)?;
+            let dataset_root = if data.root.as_os_str().is_empty() { root } else { &data.root };
+            let stage =
+                resolve_placed::<CollectConfig>(&src, dataset_root, "dataset", |c, dir| c.run.data_dir = dir.into())?;
             let path = stage.dir.join(format!("{}-{}.hdf5", data.env, data.kind));
             DatasetPlan::Generate(stage, path)
         }
@@ -478,12 +515,70 @@ fn plan_offline(file: &Path, pipeline: &TrainConfig, root: &Path, job: &StageJob
         quoted(job.algo),
         quoted(&data.env)
     );
-    let src = stage_source(file, job.algo, pipeline.section(job.algo), &default, &extra, run)?;
+    let src = stage_source(file, job.algo, pipeline.section(job.algo), &default, &extra, run, run.seed)?;
     let offline = (job.resolve)(&src, root, job.algo)?;
     Ok((dataset, offline))
 }
 
+/// A stage of a [`Plan`] that runs (a dataset found in place is none): what a sweep schedules.
+pub struct PlannedStage<'a> {
+    /// `dataset`, `offline` or `online`.
+    pub kind: &'static str,
+    /// Its job (`collect`, `combo`, `relce`, …).
+    pub algo: &'static str,
+    resolved: &'a Resolved,
+    job: fn(&RunRequest) -> Result<()>,
+}
+
+impl PlannedStage<'_> {
+    /// Its run directory.
+    pub fn dir(&self) -> &Path {
+        &self.resolved.dir
+    }
+
+    /// Whether it finished (its directory holds `stage.json`).
+    pub fn finished(&self) -> bool {
+        self.resolved.dir.join(STAGE_MARKER).is_file()
+    }
+
+    /// Runs it (or resumes it, or finds it finished): see [`run`]. Returns `ran` or `reused`.
+    pub fn run(&self) -> Result<&'static str> {
+        run_stage(self.kind, self.algo, self.resolved, true, self.job)
+    }
+}
+
 impl Plan {
+    /// The pipeline directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The method.
+    pub fn method(&self) -> &'static Method {
+        self.method
+    }
+
+    /// The stages that run, in order (the last is the online one).
+    pub fn stages(&self) -> Vec<PlannedStage<'_>> {
+        let mut stages = Vec::new();
+        if let (Some((dataset, offline)), Some(job)) = (&self.offline, &self.method.offline) {
+            if let DatasetPlan::Generate(resolved, _) = dataset {
+                let job = crate::algo::collect::run;
+                stages.push(PlannedStage { kind: "dataset", algo: "collect", resolved, job });
+            }
+            stages.push(PlannedStage { kind: "offline", algo: job.algo, resolved: offline, job: job.run });
+        }
+        let job = &self.method.online;
+        stages.push(PlannedStage { kind: "online", algo: job.algo, resolved: &self.online, job: job.run });
+        stages
+    }
+
+    /// What the score table and plots call the method's policies.
+    pub fn labels(&self) -> crate::report::Labels {
+        let method = self.method;
+        crate::report::Labels { offline: method.offline.as_ref().map(|j| j.label), online: method.online.label }
+    }
+
     /// Each stage's resolved config as TOML under a `# stage <name>: <dir>` line (`config print`).
     pub fn describe(&self) -> Result<String> {
         let mut text =
@@ -578,7 +673,7 @@ pub fn run(args: &TrainRequest) -> Result<()> {
     if best.is_dir() {
         artifacts.push(best);
     }
-    let labels = crate::report::Labels { offline: method.offline.as_ref().map(|j| j.label), online: job.label };
+    let labels = plan.labels();
     if status != "pending" {
         // A reused stage's plots are left as they are (its directory is never written to again),
         // unless they are missing.
@@ -643,7 +738,7 @@ fn run_stage(
     wanted: bool,
     job: fn(&RunRequest) -> Result<()>,
 ) -> Result<&'static str> {
-    let done = stage.dir.join("stage.json");
+    let done = stage.dir.join(STAGE_MARKER);
     if done.is_file() {
         eprintln!("stage {name} ({algo}): config unchanged, reusing {}", stage.dir.display());
         return Ok("reused");

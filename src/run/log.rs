@@ -23,6 +23,8 @@ pub const PROGRESS_CSV: &str = "progress.csv";
 pub const METRICS_JSONL: &str = "metrics.jsonl";
 /// One row per evaluation episode.
 pub const EVAL_CSV: &str = "eval.csv";
+/// The final evaluation of an online run (the columns of `eval.csv`): what an experiment's table reads.
+pub const FINAL_EVAL_CSV: &str = "final_eval.csv";
 /// The fixed header of `eval.csv`.
 pub const EVAL_HEADER: &str = "step,episode,return,length,normalized,mass_ratio,damping_ratio,seed";
 /// The leading columns of `progress.csv`, before the metrics.

@@ -536,6 +536,11 @@ impl PlannedStage<'_> {
         &self.resolved.dir
     }
 
+    /// Its resolved config, as its run reads it (TOML).
+    pub fn config_text(&self) -> &str {
+        &self.resolved.text
+    }
+
     /// Whether it finished (its directory holds `stage.json`).
     pub fn finished(&self) -> bool {
         self.resolved.dir.join(STAGE_MARKER).is_file()

@@ -33,3 +33,6 @@ mod data;
 
 /// Figures: line charts, box plots and panel grids as SVG and PNG, box-plot statistics, errors.
 mod plot;
+
+/// Experiments (issue 26): plans of the shipped sweeps, the local executor, `sweep status`.
+mod experiment;

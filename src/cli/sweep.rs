@@ -50,12 +50,12 @@ pub fn run(command: SweepCommand) -> anyhow::Result<ExitCode> {
     match command {
         SweepCommand::Plan(args) => {
             let (exp, plan) = open(&args.experiment)?;
-            print!("{}", describe_plan(&exp, &plan));
+            emit(&describe_plan(&exp, &plan));
             Ok(ExitCode::SUCCESS)
         }
         SweepCommand::Status(args) => {
             let (_, plan) = open(&args.experiment)?;
-            print!("{}", describe_status(&plan));
+            emit(&describe_status(&plan));
             Ok(ExitCode::SUCCESS)
         }
         SweepCommand::Run(args) => {
@@ -73,7 +73,7 @@ pub fn run(command: SweepCommand) -> anyhow::Result<ExitCode> {
         SweepCommand::Task(args) => {
             let (_, plan) = open(&args.experiment)?;
             if args.log_path {
-                println!("{}", plan.stage(args.index)?.log_path().display());
+                emit(&format!("{}\n", plan.stage(args.index)?.log_path().display()));
             } else {
                 experiment::run_task(&plan, args.index)?;
             }
@@ -81,6 +81,15 @@ pub fn run(command: SweepCommand) -> anyhow::Result<ExitCode> {
         }
     }
 }
+
+/// Writes `text` to stdout; a closed pipe (`| head`) ends the output quietly.
+fn emit(text: &str) {
+    use std::io::Write;
+    let _ = std::io::stdout().lock().write_all(text.as_bytes());
+}
+
+/// Stages listed per level by `sweep plan` (the rest are counted).
+const LISTED_PER_LEVEL: usize = 8;
 
 /// Exit code of `sweep run` when some stage failed (the others ran).
 pub const EXIT_SOME_FAILED: u8 = 1;
@@ -111,14 +120,15 @@ fn describe_plan(exp: &experiment::Experiment, plan: &SweepPlan) -> String {
         let users = |i: usize| plan.runs.iter().filter(|r| r.stages.contains(&i)).count();
         let shared = level.iter().filter(|&&i| users(i) > 1).count();
         text.push_str(&format!(
-            "  level {} {kind}: {} stage(s) [{}–{}], {finished} finished{}\n",
+            "  level {} {kind}: {} stage(s) [{}–{}], {finished} finished{}{}\n",
             LEVELS.iter().position(|&k| k == kind).unwrap_or(0),
             level.len(),
             level[0],
             level[level.len() - 1],
-            if shared > 0 { format!(", {shared} shared by several runs") } else { String::new() }
+            if shared > 0 { format!(", {shared} shared by several runs") } else { String::new() },
+            cost(plan, &level).map_or(String::new(), |c| format!("; {c}"))
         ));
-        for &i in &level {
+        for &i in level.iter().take(LISTED_PER_LEVEL) {
             let s = &plan.stages[i];
             let by: Vec<String> = plan
                 .runs
@@ -135,8 +145,40 @@ fn describe_plan(exp: &experiment::Experiment, plan: &SweepPlan) -> String {
                 summarise(&by)
             ));
         }
+        if level.len() > LISTED_PER_LEVEL {
+            text.push_str(&format!("    … and {} more\n", level.len() - LISTED_PER_LEVEL));
+        }
+    }
+    let all: Vec<usize> = (0..plan.stages.len()).collect();
+    match (&exp.rates, cost(plan, &all)) {
+        (Some(rates), Some(c)) => text.push_str(&format!(
+            "estimated cost, from {}: {c}\n  (one job at a time; N jobs at once divide the time by about N while they fit the machine)\n",
+            rates.file.display()
+        )),
+        (Some(rates), None) => text.push_str(&format!("{} covers none of these stages' jobs\n", rates.file.display())),
+        (None, _) => text.push_str("no cost estimate: the experiment names no `rates` file\n"),
     }
     text
+}
+
+/// `12.3 h of job time (4.5 h unfinished)` over the stages `indices` with an estimate, naming the
+/// stages without one; `None` when none has one.
+fn cost(plan: &SweepPlan, indices: &[usize]) -> Option<String> {
+    let stages: Vec<&experiment::SweepStage> = indices.iter().map(|&i| &plan.stages[i]).collect();
+    let known: Vec<&&experiment::SweepStage> = stages.iter().filter(|s| s.cost_s.is_some()).collect();
+    if known.is_empty() {
+        return None;
+    }
+    let hours = |f: &dyn Fn(&experiment::SweepStage) -> bool| {
+        known.iter().filter(|s| f(s)).map(|s| s.cost_s.unwrap_or(0.0)).sum::<f64>() / 3600.0
+    };
+    let unknown = stages.len() - known.len();
+    Some(format!(
+        "{:.2} h of job time ({:.2} h unfinished){}",
+        hours(&|_| true),
+        hours(&|s| !s.done),
+        if unknown > 0 { format!(", {unknown} stage(s) without rates") } else { String::new() }
+    ))
 }
 
 /// At most three names, then a count.

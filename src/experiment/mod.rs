@@ -72,6 +72,13 @@ struct ExperimentSection {
     /// Master seed of every generated dataset (one dataset per task, whatever the run's seed).
     #[serde(default)]
     dataset_seed: u64,
+    /// The cost model of `sweep plan` (path, relative to the experiment file; see [`Rates`]).
+    #[serde(default)]
+    rates: Option<PathBuf>,
+    /// Where D4RL's dataset files are looked for (path, relative to the working directory; default:
+    /// the pipeline files' `run.data_dir`).
+    #[serde(default)]
+    data_dir: Option<PathBuf>,
 }
 
 /// `[tasks.<task>]`: this task's pipeline file and overrides.
@@ -136,6 +143,9 @@ pub struct Experiment {
     pub resources: Resources,
     pub ood: Option<OodSection>,
     dataset_seed: u64,
+    data_dir: Option<PathBuf>,
+    /// The cost model, when the file names one.
+    pub rates: Option<Rates>,
     /// The pipeline file of each task.
     pipelines: BTreeMap<String, PathBuf>,
     /// Per task, the overrides of each stage job (`[set]` then `[tasks.<task>.set]`).
@@ -215,6 +225,7 @@ pub fn read(file: &Path) -> Result<Experiment> {
         }
         sets.insert(task.clone(), task_sets);
     }
+    let rates = e.rates.map(|r| Rates::read(&base.join(r))).transpose()?;
     let runs_root = if e.runs_root.as_os_str().is_empty() { Path::new("runs").join(&name) } else { e.runs_root };
     let runs_root = std::path::absolute(&runs_root).map_err(|err| Error::io("resolving", &runs_root, err))?;
     Ok(Experiment {
@@ -228,6 +239,8 @@ pub fn read(file: &Path) -> Result<Experiment> {
         resources: parsed.resources,
         ood: parsed.ood,
         dataset_seed: e.dataset_seed,
+        data_dir: e.data_dir,
+        rates,
         pipelines,
         sets,
     })
@@ -258,6 +271,9 @@ pub struct SweepStage {
     pub deps: Vec<usize>,
     /// Whether it had finished when planned.
     pub done: bool,
+    /// Its estimated wall time on one job's resources (seconds), when the experiment's rates cover
+    /// its job.
+    pub cost_s: Option<f64>,
     source: Source,
 }
 
@@ -353,6 +369,9 @@ pub fn plan(exp: &Experiment) -> Result<SweepPlan> {
                 config.run.run_dir = exp.runs_root.join(task).join(format!("s{seed}"));
                 config.dataset.seed = Some(exp.dataset_seed);
                 config.dataset.root = exp.runs_root.join(task);
+                if let Some(dir) = &exp.data_dir {
+                    config.run.data_dir = dir.clone();
+                }
                 for (job, list) in &exp.sets[task] {
                     let stage = config.stage_mut(job).ok_or_else(|| Error::Config {
                         file: exp.file.clone(),
@@ -374,6 +393,7 @@ pub fn plan(exp: &Experiment) -> Result<SweepPlan> {
                             dir: stage.dir().to_path_buf(),
                             deps: own.last().copied().into_iter().collect(),
                             done: stage.finished(),
+                            cost_s: exp.rates.as_ref().and_then(|r| r.cost(stage.algo, stage.config_text())),
                             source: Source::Pipeline { pipeline: pipelines.len(), position },
                         });
                         stages.len() - 1
@@ -389,6 +409,7 @@ pub fn plan(exp: &Experiment) -> Result<SweepPlan> {
                         kind: "ood",
                         algo: "eval".into(),
                         done: dir.join(STAGE_MARKER).is_file(),
+                        cost_s: None,
                         dir,
                         deps: vec![online],
                         source: Source::Ood { run: runs.len() },
@@ -421,6 +442,44 @@ pub fn plan(exp: &Experiment) -> Result<SweepPlan> {
         }
     }
     Ok(SweepPlan { stages: sorted, runs, pipelines, ood: exp.ood.clone() })
+}
+
+/// The cost model of `sweep plan`: per stage job, seconds per unit of work, where a unit is the
+/// product of config keys of the stage's resolved config (`"online.total_steps" = 0.01`,
+/// `"train.epochs*train.steps_per_epoch" = 0.03`). A stage's cost is the sum over its job's entries.
+/// The shipped files say which machine and benches they were measured with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rates {
+    pub file: PathBuf,
+    jobs: BTreeMap<String, BTreeMap<String, f64>>,
+}
+
+impl Rates {
+    fn read(file: &Path) -> Result<Rates> {
+        let text = std::fs::read_to_string(file).map_err(|e| Error::io("reading rates", file, e))?;
+        let jobs: BTreeMap<String, BTreeMap<String, f64>> = toml::from_str(&text).map_err(|e| Error::Config {
+            file: file.to_path_buf(),
+            line: None,
+            key: "rates".into(),
+            detail: format!("expected `[job]` tables of `\"section.key*section.key\" = seconds` ({e})"),
+        })?;
+        Ok(Rates { file: file.to_path_buf(), jobs })
+    }
+
+    /// The seconds a stage of `algo` with this resolved config takes; `None` when the job has no
+    /// rates or a key is missing from the config.
+    fn cost(&self, algo: &str, config_text: &str) -> Option<f64> {
+        let config: toml::Value = toml::from_str(config_text).ok()?;
+        let value = |key: &str| -> Option<f64> {
+            let v = key.trim().split('.').try_fold(&config, |v, part| v.get(part))?;
+            v.as_float().or_else(|| v.as_integer().map(|i| i as f64))
+        };
+        self.jobs
+            .get(algo)?
+            .iter()
+            .map(|(keys, seconds)| Some(seconds * keys.split('*').map(value).product::<Option<f64>>()?))
+            .sum()
+    }
 }
 
 /// The stage jobs an experiment's `[set]` may name.

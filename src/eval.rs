@@ -57,9 +57,9 @@ struct Loaded {
     /// The run's job (`relce`, …): the online policy's name in the files written.
     algo: String,
     labels: Labels,
-    /// `online.perturbation` and the evaluation seed of the run.
+    /// `online.perturbation` and the run's seed.
     perturbation: String,
-    eval_seed: u64,
+    seed: u64,
     /// The checkpoint's step, and the suffix of the files written from it: none for the newest
     /// checkpoint, `_step<N>` for a named one (the best one too).
     step: u64,
@@ -107,7 +107,7 @@ impl Target<'_> {
         eprintln!("{}: the checkpoint at step {step}", self.dir.display());
         job.device().announce();
         let suffix = if self.checkpoint == Choice::Newest { String::new() } else { format!("_step{step}") };
-        Ok(Loaded { job, algo, labels, perturbation, eval_seed: crate::algo::online::eval_seed(seed), step, suffix })
+        Ok(Loaded { job, algo, labels, perturbation, seed, step, suffix })
     }
 
     /// The ReLCE run as the checkpoint left it (for what only ReLCE has: the decoder).
@@ -227,8 +227,8 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
             hi * 2.0
         );
     }
-    // Apart from the training (seed) and evaluation (seed + 1 000 003) environments.
-    let seed = run.eval_seed.wrapping_add(1_000_000);
+    // Apart from the training (seed) and evaluation environments.
+    let seed = crate::algo::online::eval_seed(run.seed).wrapping_add(1_000_000);
     let mut csv = String::from("factor,value,policy,episode,return,normalized,length\n");
     let policies = run.policies();
     // Per policy, per value: the episodes' normalised scores.
@@ -282,12 +282,13 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
 }
 
 /// Evaluates ReLCE and the offline policy alone with `episodes` deterministic episodes each under the
-/// run's training perturbations (the evaluation seed of the run); writes `perturbed.csv` and returns a
+/// run's training perturbations (the environments of the run's evaluation at the checkpoint's step,
+/// [`crate::algo::online::eval_seed_at`]); writes `perturbed.csv` and returns a
 /// table of mean normalised scores, overall and by (mass, damping) ratio.
 pub fn perturbed(target: Target, episodes: usize) -> Result<(PathBuf, String)> {
     let mut run = target.open()?;
     let env = crate::algo::online::env_config(&run.perturbation, run.job.task())?;
-    let seed = run.eval_seed;
+    let seed = crate::algo::online::eval_seed_at(run.seed, run.step);
     let mut csv = String::from("policy,episode,mass_ratio,damping_ratio,return,normalized,length\n");
     let mut rows: Vec<(Policy, f64, f64, f64)> = Vec::new();
     let mut policies = run.policies();
@@ -336,7 +337,8 @@ pub fn predict(target: Target) -> Result<Vec<PathBuf>> {
     let task = job.task;
     let (o, a, h) = (task.obs_dim(), task.act_dim(), job.agent.encoder.config.context);
     let env_config = config.env_config(task)?;
-    let (states, actions, perturbation) = record_episode(&mut job, task, &env_config)?;
+    let seed = crate::algo::online::eval_seed(config.run.seed);
+    let (states, actions, perturbation) = record_episode(&mut job, task, &env_config, seed)?;
     let t_len = actions.len() / a;
     if t_len <= h {
         return Err(Error::Input(format!(
@@ -426,9 +428,14 @@ pub fn predict(target: Target) -> Result<Vec<PathBuf>> {
 
 /// One deterministic ReLCE episode in an evaluation environment: its states (T + 1 rows), actions and
 /// perturbation.
-fn record_episode(job: &mut Relce, task: Task, env_config: &EnvConfig) -> Result<(Vec<f32>, Vec<f32>, Perturbation)> {
+fn record_episode(
+    job: &mut Relce,
+    task: Task,
+    env_config: &EnvConfig,
+    seed: u64,
+) -> Result<(Vec<f32>, Vec<f32>, Perturbation)> {
     let (o, a, h) = (task.obs_dim(), task.act_dim(), job.agent.encoder.config.context);
-    let mut env = Env::new(task, env_config, job.eval_seed(), 0)?;
+    let mut env = Env::new(task, env_config, seed, 0)?;
     let mut states: Vec<f32> = env.reset().iter().map(|&v| v as f32).collect();
     let perturbation = env.perturbation();
     let (mut actions, mut context, mut obs64) = (Vec::new(), Context::new(h), vec![0.0f64; o]);

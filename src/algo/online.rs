@@ -1,7 +1,15 @@
-//! The online protocol every offline-to-online method runs (ReLCE, Adaptive BC, PEX; SPEC §7.6 with
-//! Decisions 3–4), so that their scores compare: the same per-episode dynamics draws of the training
-//! environment (`Env::new(task, config, seed, 0)`), the same evaluation environments (seeded with
-//! [`eval_seed`]) and schedule, the offline policy evaluated at step 0.
+//! The online protocol every online method runs (ReLCE, Adaptive BC, PEX, RNN SAC and its residual,
+//! PEARL; SPEC §7.6 with Decisions 3–4), so that their scores compare: the same per-episode dynamics
+//! draws of the training environment (`Env::new(task, config, seed, 0)`), the same evaluations and
+//! schedule, the starting policy evaluated at step 0.
+//!
+//! Evaluations: each periodic one (step 0 and every `eval_every` steps) runs in environments seeded
+//! with [`eval_seed_at`] (seed, step), so every evaluation draws fresh dynamics and initial states and
+//! every method of a seed meets the same draws at the same step. At the end of the run the final
+//! evaluation ([`Protocol::final_episodes`] episodes, `final_eval.csv`, the table's score) spreads its
+//! episodes evenly over the training MDPs (the support of `online.perturbation`, see
+//! [`PerturbationSpec::spread`]) with initial states from [`final_eval_seed`], which depends on the
+//! seed only: common random numbers across methods.
 //!
 //! What is here: the `[online]` keys every method shares ([`Protocol`]), the offline run a method
 //! starts from ([`OfflineRun`]), one training environment stepped with its episode in progress
@@ -15,12 +23,15 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::algo::replay::Transitions;
+use crate::compute::rng::{key_of_seed, philox4x32_10, stream_id};
 use crate::compute::{Device, DeviceChoice};
 use crate::env::{Env, EnvConfig, EnvRngState, EpisodeSummary, PerturbationSpec, StepInfo, Task};
 use crate::error::{Error, Result};
 use crate::run::checkpoint::Choice;
+use crate::run::log::FINAL_EVAL_CSV;
 use crate::run::names::{
-    EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN, NORMALIZED_RETURN,
+    EPISODE_DAMPING_RATIO, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODIC_RETURN, EVAL_RETURN, FINAL_NORMALIZED_RETURN,
+    NORMALIZED_RETURN,
 };
 use crate::run::signal;
 use crate::run::{Checkpoint, Checkpointable, Metric, Run, RunConfig, RunRequest, Section, SystemInfo, Validate};
@@ -39,11 +50,20 @@ pub struct Protocol {
     /// Dynamics of training and evaluation episodes: `random` (the task's training distribution),
     /// `nominal`, or fixed ratios such as `mass=1.5,damping=0.8`.
     pub perturbation: String,
+    /// Deterministic episodes of the final evaluation, spread evenly over the training MDPs (count,
+    /// 0..=1000, 0: none; 100: 4 for each of 25 (mass, damping) pairs).
+    pub final_episodes: usize,
 }
 
 impl Default for Protocol {
     fn default() -> Self {
-        Protocol { total_steps: 250_000, eval_every: 10_000, eval_episodes: 10, perturbation: "random".into() }
+        Protocol {
+            total_steps: 250_000,
+            eval_every: 10_000,
+            eval_episodes: 10,
+            perturbation: "random".into(),
+            final_episodes: 100,
+        }
     }
 }
 
@@ -52,6 +72,7 @@ impl Validate for Protocol {
         v.rule("total_steps", self.total_steps >= 1, "expected ≥ 1 step");
         v.rule("eval_every", self.eval_every >= 1, "expected ≥ 1 step");
         v.in_range("eval_episodes", self.eval_episodes, 1, 100);
+        v.in_range("final_episodes", self.final_episodes, 0, 1000);
     }
 }
 
@@ -59,6 +80,15 @@ impl Protocol {
     /// The environments' dynamics: training and evaluation episodes draw from the same spec.
     pub fn env_config(&self, task: Task) -> Result<EnvConfig> {
         env_config(&self.perturbation, task)
+    }
+
+    /// The final evaluation's environments: one per episode, each fixed at its element of the
+    /// perturbation's support spread over `final_episodes` (the training MDPs' grid for `random`,
+    /// the one perturbation of `nominal` or fixed ratios).
+    pub fn final_env_config(&self, task: Task) -> Result<EnvConfig> {
+        let mut config = self.env_config(task)?;
+        config.per_env = config.perturbation.spread(self.final_episodes);
+        Ok(config)
     }
 
     /// Whether `step` (counted from 1) ends with an evaluation: every `eval_every` steps and at the last.
@@ -74,9 +104,29 @@ pub fn env_config(text: &str, task: Task) -> Result<EnvConfig> {
     Ok(EnvConfig { perturbation, ..EnvConfig::default() })
 }
 
-/// The environment seed of every online method's evaluations, apart from training's (`seed`).
+/// The environment seed of evaluations, apart from training's (`seed`): the offline jobs' (every
+/// evaluation alike) and the base of the online jobs' [`eval_seed_at`].
 pub fn eval_seed(seed: u64) -> u64 {
     seed.wrapping_add(1_000_003)
+}
+
+/// The environment seed of an online run's evaluation at `step` (0: the starting policy's), a hash
+/// of ([`eval_seed`], step): fresh perturbations and initial states every evaluation, the same for
+/// every method of `seed` at that step.
+pub fn eval_seed_at(seed: u64, step: u64) -> u64 {
+    derived_seed(eval_seed(seed), "online.eval", step)
+}
+
+/// The environment seed of an online run's final evaluation (its initial states; the perturbations
+/// are the grid's): of the seed only, so that every method of a seed meets the same episodes.
+pub fn final_eval_seed(seed: u64) -> u64 {
+    derived_seed(seed, "online.final_eval", 0)
+}
+
+/// Member `index` of the family of seeds `stream` of `seed`: one Philox block of the pair.
+fn derived_seed(seed: u64, stream: &str, index: u64) -> u64 {
+    let block = philox4x32_10([index as u32, (index >> 32) as u32, stream_id(stream), 0], key_of_seed(seed));
+    u64::from(block[0]) | (u64::from(block[1]) << 32)
 }
 
 /// `[offline]` of every online job: the finished offline run it starts from.
@@ -198,6 +248,9 @@ impl Stepper {
     }
 }
 
+/// An evaluation's log values: the mean return ([`EVAL_RETURN`]) and the normalised score ([`NORMALIZED_RETURN`]).
+pub type EvalValues = [(Metric, f64); 2];
+
 /// Logs an evaluation's episodes (run with `seed`) as `eval.csv` rows at `step` and returns the log
 /// row's values: the mean return and the normalised score.
 pub fn log_evaluation<C: RunConfig>(
@@ -205,15 +258,66 @@ pub fn log_evaluation<C: RunConfig>(
     step: u64,
     episodes: &[EpisodeSummary],
     seed: u64,
-) -> Result<[(Metric, f64); 2]> {
+) -> Result<EvalValues> {
     let summary = run.log_eval(step, &crate::algo::evaluation::eval_rows(episodes, seed))?;
     Ok([(EVAL_RETURN, summary.mean_return), (NORMALIZED_RETURN, summary.score())])
 }
 
-/// The metrics every online job logs after its own: a training episode's (see [`episode_values`])
-/// and an evaluation's (see [`log_evaluation`]).
-pub const PROTOCOL_METRICS: [Metric; 6] =
-    [EPISODIC_RETURN, EPISODE_LENGTH, EPISODE_MASS_RATIO, EPISODE_DAMPING_RATIO, EVAL_RETURN, NORMALIZED_RETURN];
+/// The step-0 evaluation of `policy` (the method's starting point) in the environments of evaluation
+/// 0 ([`eval_seed_at`]), logged as `eval.csv` rows: its episodes and log values (see [`log_evaluation`]).
+pub fn evaluate_start<C: RunConfig>(
+    run: &mut Run<C>,
+    job: &mut impl Evaluable,
+    policy: Policy,
+    protocol: &Protocol,
+    seed: u64,
+) -> Result<(Vec<EpisodeSummary>, EvalValues)> {
+    let (env_config, eval_seed) = (protocol.env_config(job.task())?, eval_seed_at(seed, 0));
+    let episodes = job.evaluate_in(policy, &env_config, eval_seed, protocol.eval_episodes)?;
+    let values = log_evaluation(run, 0, &episodes, eval_seed)?;
+    Ok((episodes, values))
+}
+
+/// The final evaluation at the last step (`step`): `protocol.final_episodes` episodes of the
+/// online policy over the training MDPs' grid ([`Protocol::final_env_config`], initial states from
+/// [`final_eval_seed`]), written whole to `final_eval.csv`; returns its mean score's log value (for
+/// the last step's row). A stop signal during it stops the run before it is written, and the resume
+/// (from a checkpoint before the last step) redoes it.
+fn final_evaluation<C: RunConfig>(
+    run: &mut Run<C>,
+    job: &mut impl Evaluable,
+    protocol: &Protocol,
+    seed: u64,
+    step: u64,
+) -> Result<Option<(Metric, f64)>> {
+    if protocol.final_episodes == 0 {
+        return Ok(None);
+    }
+    let (env_config, eval_seed) = (protocol.final_env_config(job.task())?, final_eval_seed(seed));
+    run.println(&format!(
+        "final evaluation: {} episodes over the {} MDPs of `{}`",
+        protocol.final_episodes,
+        env_config.perturbation.support().len(),
+        protocol.perturbation
+    ));
+    let episodes = job.evaluate_in(Policy::Online, &env_config, eval_seed, protocol.final_episodes)?;
+    let rows = crate::algo::evaluation::eval_rows(&episodes, eval_seed);
+    let summary = run.write_eval_file(FINAL_EVAL_CSV, step, &rows)?;
+    run.println(&format!("final evaluation: normalised score {:.1} ({FINAL_EVAL_CSV})", summary.score()));
+    Ok(Some((FINAL_NORMALIZED_RETURN, summary.score())))
+}
+
+/// The metrics every online job logs after its own: a training episode's (see [`episode_values`]),
+/// an evaluation's (see [`log_evaluation`]) and the final evaluation's.
+pub const PROTOCOL_METRICS: [Metric; 7] = [
+    EPISODIC_RETURN,
+    EPISODE_LENGTH,
+    EPISODE_MASS_RATIO,
+    EPISODE_DAMPING_RATIO,
+    EVAL_RETURN,
+    NORMALIZED_RETURN,
+    FINAL_NORMALIZED_RETURN,
+];
 
 /// The log values of a finished training episode: its return, length and dynamics.
 pub fn episode_values(summary: &EpisodeSummary) -> [(Metric, f64); 4] {
@@ -245,9 +349,9 @@ pub fn end_env_step<C: RunConfig>(
     Ok(())
 }
 
-/// A method's online job as [`train`] drives it: its training episodes, step by step, and the
-/// evaluations of its online policy.
-pub trait OnlineJob: Checkpointable {
+/// A method's online job as [`train`] drives it: its training episodes, step by step; its online
+/// policy's evaluations are [`Evaluable::evaluate_in`]'s.
+pub trait OnlineJob: Checkpointable + Evaluable {
     /// Training episodes finished so far.
     fn episodes(&self) -> u64;
     /// Starts a training episode (the environment reset from its saved streams).
@@ -260,8 +364,6 @@ pub trait OnlineJob: Checkpointable {
     fn take_note(&mut self) -> Option<String> {
         None
     }
-    /// `episodes` deterministic episodes of the online policy in the run's evaluation environments.
-    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>>;
     /// The log values of the training episode whose last step this was (into `values`): its
     /// summary's ([`episode_values`]) and whatever the method does at an episode's end.
     fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()>;
@@ -287,16 +389,17 @@ pub fn run_job<C: RunConfig, J: Checkpointable>(
 }
 
 /// Runs `job`'s training episodes from the run's start step to `protocol.total_steps`: each step's
-/// values (update metrics, an evaluation every `eval_every` steps and at the last, the episode's
-/// values at its end) in one log row, a checkpoint after every episode. A signal stops it at the
-/// next environment step ([`crate::Error::Stopped`]). Returns the last step.
-pub fn train<C: RunConfig>(
-    run: &mut Run<C>,
-    job: &mut impl OnlineJob,
-    protocol: &Protocol,
-    eval_seed: u64,
-) -> Result<u64> {
+/// values (update metrics, an evaluation every `eval_every` steps and at the last, the final
+/// evaluation at the last, the episode's values at its end) in one log row, a checkpoint after every
+/// episode. A run resumed before its last step holds no `final_eval.csv` until it gets there.
+/// Evaluations are seeded from the run's `seed` ([`eval_seed_at`], [`final_eval_seed`]). A signal
+/// stops it at the next environment step ([`crate::Error::Stopped`]). Returns the last step.
+pub fn train<C: RunConfig>(run: &mut Run<C>, job: &mut impl OnlineJob, protocol: &Protocol, seed: u64) -> Result<u64> {
+    let env_config = protocol.env_config(job.task())?;
     let mut step = run.start_step();
+    if step < protocol.total_steps {
+        crate::run::log::remove_final_eval(run.dir())?;
+    }
     let mut values = Vec::new();
     while step < protocol.total_steps {
         job.begin_episode()?;
@@ -311,8 +414,12 @@ pub fn train<C: RunConfig>(
             }
             let evaluates = protocol.evaluates(step);
             if evaluates {
-                let episodes = job.evaluate_online(protocol.eval_episodes)?;
+                let eval_seed = eval_seed_at(seed, step);
+                let episodes = job.evaluate_in(Policy::Online, &env_config, eval_seed, protocol.eval_episodes)?;
                 values.extend(log_evaluation(run, step, &episodes, eval_seed)?);
+            }
+            if step == protocol.total_steps {
+                values.extend(final_evaluation(run, job, protocol, seed, step)?);
             }
             let episode_ends = info.terminated || info.truncated;
             if episode_ends {

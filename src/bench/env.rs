@@ -70,7 +70,11 @@ pub fn run(bench: &EnvBench) -> Result<BenchReport> {
     }
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let threads = bench.threads.unwrap_or(bench.envs.min(cores));
-    let config = EnvConfig { models_dir: bench.models_dir.clone(), perturbation: PerturbationSpec::nominal() };
+    let config = EnvConfig {
+        models_dir: bench.models_dir.clone(),
+        perturbation: PerturbationSpec::nominal(),
+        per_env: Vec::new(),
+    };
     let model = load_task_model(task, &config, 1.0)?;
     let (frame_skip, act_dim) = (task.frame_skip(), task.act_dim());
 

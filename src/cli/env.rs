@@ -265,7 +265,7 @@ pub fn run_rollout(args: RolloutArgs) -> anyhow::Result<ExitCode> {
     let task = parse_task(&args.task)?;
     let spec = PerturbationSpec::parse(&args.perturb, task)?;
     let actions = args.actions.as_deref().map(read_actions).transpose()?;
-    let config = EnvConfig { models_dir: args.models_dir.clone(), perturbation: spec };
+    let config = EnvConfig { models_dir: args.models_dir.clone(), perturbation: spec, per_env: Vec::new() };
     let mut env = crate::env::Env::new(task, &config, args.seed, 0)?;
     let obs0 = env.reset().to_vec();
     let mut traj = Trajectory {

@@ -122,11 +122,13 @@ pub struct Env {
 
 impl Env {
     /// Builds environment `index` of a run with `seed`: loads the task's model (rebuilt with the spec's
-    /// foot length when it is not 1) and seeds its streams. Call [`Env::reset`] before stepping.
+    /// foot length when it is not 1) and seeds its streams; its perturbation spec is
+    /// [`EnvConfig::spec_of`] `index`. Call [`Env::reset`] before stepping.
     pub fn new(task: Task, config: &EnvConfig, seed: u64, index: u32) -> Result<Env> {
-        config.perturbation.validate(task)?;
-        let model = load_task_model(task, config, config.perturbation.foot)?;
-        Env::from_model(task, model, config.perturbation.clone(), seed, index)
+        let spec = config.spec_of(index as usize);
+        spec.validate(task)?;
+        let model = load_task_model(task, config, spec.foot)?;
+        Env::from_model(task, model, spec, seed, index)
     }
 
     /// Builds an environment on an already loaded model (which must be the task's model, foot length as

@@ -44,12 +44,26 @@ pub struct EnvConfig {
     pub models_dir: Option<PathBuf>,
     /// Perturbation of each episode.
     pub perturbation: PerturbationSpec,
+    /// Fixed perturbations of environments 0, 1, … of a vectorised environment, one each (empty:
+    /// every environment draws from `perturbation`); their foot ratio is `perturbation`'s, since the
+    /// environments share one model. Evaluations over a fixed grid of dynamics use it.
+    pub per_env: Vec<Perturbation>,
+}
+
+impl EnvConfig {
+    /// The perturbation spec of environment `index`: fixed at `per_env[index]` when `per_env` is set.
+    pub fn spec_of(&self, index: usize) -> PerturbationSpec {
+        match self.per_env.get(index) {
+            Some(&p) => PerturbationSpec::fixed(p),
+            None => self.perturbation.clone(),
+        }
+    }
 }
 
 impl Default for EnvConfig {
     /// Crate models, nominal dynamics.
     fn default() -> EnvConfig {
-        EnvConfig { models_dir: None, perturbation: PerturbationSpec::nominal() }
+        EnvConfig { models_dir: None, perturbation: PerturbationSpec::nominal(), per_env: Vec::new() }
     }
 }
 

@@ -151,6 +151,35 @@ impl PerturbationSpec {
         Ok(())
     }
 
+    /// Every perturbation the spec can yield: each combination of its mass, damping and friction
+    /// ratios (mass varying slowest, friction fastest); one for a fixed spec, the 25 (mass, damping)
+    /// pairs of the training distribution for hopper-style tasks, the 8 masses for the pendulum.
+    pub fn support(&self) -> Vec<Perturbation> {
+        let mut all = Vec::new();
+        for &mass in self.mass.values() {
+            for &damping in self.damping.values() {
+                for &friction in self.friction.values() {
+                    all.push(Perturbation {
+                        mass,
+                        damping,
+                        friction,
+                        foot: self.foot,
+                        scale_inertia: self.scale_inertia,
+                    });
+                }
+            }
+        }
+        all
+    }
+
+    /// `episodes` perturbations spread evenly over [`PerturbationSpec::support`], round-robin:
+    /// episode k runs under element k mod n (100 episodes over 25 pairs: 4 each; over 8 masses: 13
+    /// for the first four, 12 for the others). Nothing is drawn.
+    pub fn spread(&self, episodes: usize) -> Vec<Perturbation> {
+        let support = self.support();
+        (0..episodes).map(|k| support[k % support.len()]).collect()
+    }
+
     /// Draws the next episode's perturbation: mass, then damping, then friction; fixed factors consume
     /// no random numbers.
     pub fn draw(&self, rng: &mut HostStream) -> Perturbation {

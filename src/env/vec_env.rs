@@ -65,20 +65,32 @@ struct Outcome {
 
 impl VecEnv {
     /// `n_envs` environments of `task` for a run with `seed` (the MJCF is compiled once and copied), stepped
-    /// on `threads` threads (1: on the caller's thread). Every environment is reset.
+    /// on `threads` threads (1: on the caller's thread); environment `i` runs under
+    /// [`EnvConfig::spec_of`] `i` (`config.per_env`, when set, has one perturbation per environment).
+    /// Every environment is reset.
     pub fn new(task: Task, config: &EnvConfig, seed: u64, n_envs: usize, threads: usize) -> Result<VecEnv> {
         config.perturbation.validate(task)?;
+        let bad = |detail: String| crate::Error::Env { task: task.name().into(), detail };
         if n_envs == 0 || threads == 0 {
-            return Err(crate::Error::Env {
-                task: task.name().into(),
-                detail: format!("need at least one environment and one thread (got {n_envs} and {threads})"),
-            });
+            return Err(bad(format!("need at least one environment and one thread (got {n_envs} and {threads})")));
+        }
+        if !config.per_env.is_empty() && config.per_env.len() != n_envs {
+            return Err(bad(format!(
+                "{} fixed perturbations given for {n_envs} environments (one each, or none)",
+                config.per_env.len()
+            )));
+        }
+        if let Some(p) = config.per_env.iter().find(|p| p.foot != config.perturbation.foot) {
+            return Err(bad(format!(
+                "a fixed perturbation has foot ratio {} but the environments share the model of foot ratio {}",
+                p.foot, config.perturbation.foot
+            )));
         }
         let model = load_task_model(task, config, config.perturbation.foot)?;
         let mut envs = Vec::with_capacity(n_envs);
         for i in 0..n_envs {
             let index = u32::try_from(i).expect("should have fewer than 2^31 environments");
-            envs.push(Env::from_model(task, model.try_clone()?, config.perturbation.clone(), seed, index)?);
+            envs.push(Env::from_model(task, model.try_clone()?, config.spec_of(i), seed, index)?);
         }
         let obs_dim = task.obs_dim();
         let mut obs = vec![0.0; n_envs * obs_dim];

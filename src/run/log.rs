@@ -23,6 +23,9 @@ pub const PROGRESS_CSV: &str = "progress.csv";
 pub const METRICS_JSONL: &str = "metrics.jsonl";
 /// One row per evaluation episode.
 pub const EVAL_CSV: &str = "eval.csv";
+/// The final evaluation of an online run (`eval.csv`'s schema), written whole at its last step; a
+/// run started afresh or resumed before its last step holds none until it gets there.
+pub const FINAL_EVAL_CSV: &str = "final_eval.csv";
 /// The fixed header of `eval.csv`.
 pub const EVAL_HEADER: &str = "step,episode,return,length,normalized,mass_ratio,damping_ratio,seed";
 /// The leading columns of `progress.csv`, before the metrics.
@@ -98,6 +101,31 @@ pub fn read_eval_csv(path: &Path) -> Result<Vec<(u64, EvalEpisode)>> {
     Ok(rows)
 }
 
+/// The `eval.csv` rows of `episodes` at `step`, one line each.
+fn eval_rows_text(step: u64, episodes: &[EvalEpisode]) -> String {
+    let opt = |v: Option<f64>| v.map(csv_f64).unwrap_or_default();
+    let mut text = String::new();
+    for e in episodes {
+        text.push_str(&format!(
+            "{step},{},{},{},{},{},{},{}\n",
+            e.episode,
+            csv_f64(e.ret),
+            e.length,
+            opt(e.normalized),
+            opt(e.mass_ratio),
+            opt(e.damping_ratio),
+            e.seed.map(|s| s.to_string()).unwrap_or_default()
+        ));
+    }
+    text
+}
+
+/// Writes a whole file of `eval.csv`'s schema at `path` (header, then `episodes` at `step`),
+/// atomically: an evaluation written once rather than appended row by row (e.g. [`FINAL_EVAL_CSV`]).
+pub fn write_eval_csv(path: &Path, step: u64, episodes: &[EvalEpisode]) -> Result<()> {
+    crate::files::write_atomic(path, format!("{EVAL_HEADER}\n{}", eval_rows_text(step, episodes)))
+}
+
 /// The progress.csv header for these metrics.
 pub fn progress_header(columns: &[Metric]) -> String {
     let mut h: Vec<&str> = PROGRESS_LEADING.to_vec();
@@ -152,6 +180,7 @@ impl Logs {
     /// Starts fresh logs in `dir` (replacing any there, old event files included).
     pub fn create(dir: &Path, columns: &[Metric], tensorboard: Option<(f64, &str)>) -> Result<Self> {
         remove_event_files(dir)?;
+        remove_final_eval(dir)?;
         let progress = LogFile::create(dir.join(PROGRESS_CSV), Some(&progress_header(columns)))?;
         let metrics = LogFile::create(dir.join(METRICS_JSONL), None)?;
         let eval = LogFile::create(dir.join(EVAL_CSV), Some(EVAL_HEADER))?;
@@ -255,21 +284,7 @@ impl Logs {
 
     /// Writes one `eval.csv` row per episode.
     pub fn eval(&mut self, step: u64, episodes: &[EvalEpisode]) -> Result<()> {
-        let opt = |v: Option<f64>| v.map(csv_f64).unwrap_or_default();
-        let mut text = String::new();
-        for e in episodes {
-            text.push_str(&format!(
-                "{step},{},{},{},{},{},{},{}\n",
-                e.episode,
-                csv_f64(e.ret),
-                e.length,
-                opt(e.normalized),
-                opt(e.mass_ratio),
-                opt(e.damping_ratio),
-                e.seed.map(|s| s.to_string()).unwrap_or_default()
-            ));
-        }
-        self.eval.write(&text)
+        self.eval.write(&eval_rows_text(step, episodes))
     }
 
     /// Flushes every file to the disk (before a checkpoint records the offsets).
@@ -369,6 +384,16 @@ fn remove_event_files(dir: &Path) -> Result<()> {
         std::fs::remove_file(&path).map_err(|e| Error::io("removing", &path, e))?;
     }
     Ok(())
+}
+
+/// Removes `dir`'s final evaluation, if any: a run started afresh, or resumed before its end, writes
+/// it again at the end, so that a finished run's file is its own last evaluation's.
+pub fn remove_final_eval(dir: &Path) -> Result<()> {
+    let path = dir.join(FINAL_EVAL_CSV);
+    match std::fs::remove_file(&path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(Error::io("removing", &path, e)),
+        _ => Ok(()),
+    }
 }
 
 /// The resolved config (`config.toml`'s text) as a markdown table of `|section.key|value|` rows

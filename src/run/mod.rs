@@ -93,6 +93,14 @@ pub struct EvalSummary {
 }
 
 impl EvalSummary {
+    /// The means of `episodes`.
+    pub fn of(episodes: &[EvalEpisode]) -> EvalSummary {
+        let n = episodes.len().max(1) as f64;
+        let mean_return = episodes.iter().map(|e| e.ret).sum::<f64>() / n;
+        let mean_normalized = episodes.iter().map(|e| e.normalized).sum::<Option<f64>>().map(|s| s / n);
+        EvalSummary { mean_return, mean_normalized }
+    }
+
     /// The score the best checkpoint is chosen by: the normalised score, else the return.
     pub fn score(&self) -> f64 {
         self.mean_normalized.unwrap_or(self.mean_return)
@@ -362,12 +370,18 @@ impl<C: RunConfig> Run<C> {
     /// step carries the summary's score for the best-checkpoint choice.
     pub fn log_eval(&mut self, step: u64, episodes: &[EvalEpisode]) -> Result<EvalSummary> {
         self.start()?.eval(step, episodes)?;
-        let n = episodes.len().max(1) as f64;
-        let mean_return = episodes.iter().map(|e| e.ret).sum::<f64>() / n;
-        let mean_normalized = episodes.iter().map(|e| e.normalized).sum::<Option<f64>>().map(|s| s / n);
-        let summary = EvalSummary { mean_return, mean_normalized };
+        let summary = EvalSummary::of(episodes);
         self.last_eval = Some((step, summary.score()));
         Ok(summary)
+    }
+
+    /// Writes `episodes` at `step` as the whole of `file` in the run directory, with `eval.csv`'s
+    /// columns, atomically (e.g. [`log::FINAL_EVAL_CSV`]), and returns the means; unlike
+    /// [`Run::log_eval`] it plays no part in the best-checkpoint choice.
+    pub fn write_eval_file(&mut self, file: &str, step: u64, episodes: &[EvalEpisode]) -> Result<EvalSummary> {
+        self.start()?;
+        log::write_eval_csv(&self.dir.join(file), step, episodes)?;
+        Ok(EvalSummary::of(episodes))
     }
 
     /// Fails with [`Error::Diverged`] naming `name` unless `value` is finite.

@@ -36,6 +36,12 @@ pub const EVAL_RETURN: Metric = m("charts/eval_return", "mean return of the late
 /// Mean D4RL-normalised score (×100) over the latest evaluation's episodes; the best-checkpoint key.
 pub const NORMALIZED_RETURN: Metric =
     m("charts/normalized_return", "mean D4RL-normalised score ×100 of the latest evaluation");
+/// Mean D4RL-normalised score ×100 of an online run's final evaluation (`final_eval.csv`: the
+/// training MDPs' grid, `online.final_episodes` episodes), logged once at the last step.
+pub const FINAL_NORMALIZED_RETURN: Metric = m(
+    "charts/final_normalized_return",
+    "mean D4RL-normalised score ×100 of the final evaluation over the training MDPs' grid",
+);
 /// Critic (Q) loss.
 pub const LOSS_CRITIC: Metric = m("losses/critic", "critic TD loss, mean over the batch and both critics");
 /// Actor (policy) loss.

@@ -1,6 +1,6 @@
 //! Algorithms: SAC's replay buffer and update program on both backends; the dynamics ensemble;
 //! COMBO's gradient step; the ReLCE trajectory buffer, context encoder, residual agent and online job;
-//! PEX (IQL offline, policy expansion online); RNN SAC and Residual RNN SAC (sequence replay, recurrent update, jobs); the `train` pipeline of all three jobs; stop signals in every phase of the jobs.
+//! PEX (IQL offline, policy expansion online); RNN SAC and Residual RNN SAC (sequence replay, recurrent update, jobs); the `train` pipeline of all three jobs; the online evaluation protocol (fresh periodic draws, the final grid); stop signals in every phase of the jobs.
 
 mod adaptive_bc;
 mod combo;
@@ -10,6 +10,7 @@ mod offline;
 mod pearl;
 mod pex;
 mod pipeline;
+mod protocol;
 mod relce;
 mod rnn_sac;
 mod sac;

@@ -441,6 +441,8 @@ fn acting_in_the_job_samples_the_offline_policy_in_warm_up_then_acts_offline_for
 /// The pendulum's training mass ratios (SPEC Decisions 4).
 const PENDULUM_MASS_RATIOS: [f64; 8] = [0.25, 0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0];
 const TOTAL_STEPS: u64 = 2500;
+/// `run.seed` of [`relce_config`].
+const RUN_SEED: u64 = 5;
 
 /// Seed 5, H 3 (the pendulum under this offline policy falls within about 6 steps: a longer context
 /// would leave the residual idle), B 16, hidden widths 16, 2500 steps, one warm-up episode,
@@ -448,7 +450,7 @@ const TOTAL_STEPS: u64 = 2500;
 /// 300 steps, all kept.
 pub(super) fn relce_config(dir: &Path, offline_run: &Path) -> PathBuf {
     let text = format!(
-        "[run]\ntask = \"invertedpendulum-random\"\nalgo = \"relce\"\nseed = 5\ndevice = \"cpu\"\n\
+        "[run]\ntask = \"invertedpendulum-random\"\nalgo = \"relce\"\nseed = {RUN_SEED}\ndevice = \"cpu\"\n\
          log_interval = 100\ncheckpoint_interval = 300\nkeep_last = 100\n\n\
          [offline]\nrun_dir = \"{}\"\n\n\
          [encoder]\ncontext = 3\nhorizon = 2\nkernels = [2, 1]\nbatch = 16\ntoken_width = 4\nlatent_dim = 4\n\
@@ -517,10 +519,11 @@ fn relce_job_evaluates_the_offline_policy_first_logs_and_resumes_exactly() {
         assert!(PENDULUM_MASS_RATIOS.contains(&m), "mass ratio {m} is not a training ratio");
         assert!(r[ret].parse::<f64>().unwrap().is_finite());
     }
-    // Every evaluation runs the same environments: one seed, named in every row.
+    // Every evaluation runs its own environments: the seed of (run seed, step), named in every row.
     let seed = column(&header, "seed");
     let seeds: Vec<u64> = rows.iter().map(|r| r[seed].parse().expect("a seed in every eval.csv row")).collect();
-    assert!(seeds.iter().all(|&s| s == seeds[0]), "eval.csv seeds {seeds:?}");
+    let want: Vec<u64> = steps.iter().map(|&s| relce_gpu::algo::online::eval_seed_at(RUN_SEED, s)).collect();
+    assert_eq!(seeds, want, "eval.csv seeds");
 
     // progress.csv: the encoder and residual losses, logged with finite values.
     let (header, rows) = csv(&run.join("progress.csv"));

@@ -24,7 +24,8 @@ fn unknown_task_lists_the_known_ones() {
 #[test]
 fn missing_model_file_names_the_path() {
     let dir = temp_dir("missing");
-    let config = EnvConfig { models_dir: Some(dir.clone()), perturbation: PerturbationSpec::nominal() };
+    let config =
+        EnvConfig { models_dir: Some(dir.clone()), perturbation: PerturbationSpec::nominal(), per_env: Vec::new() };
     let err = Env::new(Task::Hopper, &config, 0, 0).unwrap_err().to_string();
     assert!(err.contains(&dir.join("hopper.xml").display().to_string()) && err.contains("not found"), "{err}");
     let err = VecEnv::new(Task::Walker2d, &config, 0, 2, 2).unwrap_err().to_string();
@@ -33,6 +34,7 @@ fn missing_model_file_names_the_path() {
     let config = EnvConfig {
         models_dir: Some(dir.clone()),
         perturbation: PerturbationSpec::parse("foot=1.1", Task::Hopper).unwrap(),
+        per_env: Vec::new(),
     };
     let err = Env::new(Task::Hopper, &config, 0, 0).unwrap_err().to_string();
     assert!(err.contains("hopper.xml") && err.contains("not found"), "{err}");
@@ -98,7 +100,7 @@ fn bad_perturbations_are_rejected() {
         assert!(err.contains(needle), "{text}: {err}");
     }
     let empty = PerturbationSpec { mass: relce_gpu::env::Ratio::Choice(vec![]), ..PerturbationSpec::nominal() };
-    let config = EnvConfig { models_dir: None, perturbation: empty };
+    let config = EnvConfig { models_dir: None, perturbation: empty, per_env: Vec::new() };
     let err = Env::new(Task::Hopper, &config, 0, 0).unwrap_err().to_string();
     assert!(err.contains("empty"), "{err}");
 }

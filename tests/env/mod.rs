@@ -19,7 +19,7 @@ pub fn env(task: Task, seed: u64) -> Env {
 
 /// An environment of `task` under `spec`, reset.
 pub fn env_with(task: Task, spec: PerturbationSpec, seed: u64) -> Env {
-    let config = EnvConfig { models_dir: None, perturbation: spec };
+    let config = EnvConfig { models_dir: None, perturbation: spec, per_env: Vec::new() };
     let mut env = Env::new(task, &config, seed, 0).expect("should build the environment");
     env.reset();
     env

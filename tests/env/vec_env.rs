@@ -14,7 +14,7 @@ struct Trace {
 }
 
 fn run(task: Task, n_envs: usize, threads: usize, steps: usize) -> Trace {
-    let config = EnvConfig { models_dir: None, perturbation: PerturbationSpec::training(task) };
+    let config = EnvConfig { models_dir: None, perturbation: PerturbationSpec::training(task), per_env: Vec::new() };
     let mut v = VecEnv::new(task, &config, 17, n_envs, threads).unwrap();
     let mut rng = HostStream::with_id(99, 0);
     let mut trace =
@@ -43,7 +43,7 @@ fn same_seed_gives_the_same_trajectories_whatever_the_thread_count() {
     assert_eq!(one, run(Task::Hopper, 5, 3, 150));
     assert_eq!(one, run(Task::Hopper, 5, 8, 150));
     let other_seed = {
-        let config = EnvConfig { models_dir: None, perturbation: PerturbationSpec::nominal() };
+        let config = EnvConfig { models_dir: None, perturbation: PerturbationSpec::nominal(), per_env: Vec::new() };
         VecEnv::new(Task::Hopper, &config, 18, 5, 1).unwrap().obs().to_vec()
     };
     assert_ne!(one.obs[0], other_seed);
@@ -58,7 +58,7 @@ fn pendulum_and_cheetah_are_thread_count_independent_too() {
 #[test]
 fn each_environment_matches_a_standalone_env_and_auto_resets() {
     let task = Task::Hopper;
-    let config = EnvConfig { models_dir: None, perturbation: PerturbationSpec::training(task) };
+    let config = EnvConfig { models_dir: None, perturbation: PerturbationSpec::training(task), per_env: Vec::new() };
     let n = 3;
     let mut v = VecEnv::new(task, &config, 5, n, 2).unwrap();
     let mut singles: Vec<Env> = (0..n as u32).map(|i| Env::new(task, &config, 5, i).unwrap()).collect();
@@ -109,7 +109,8 @@ fn a_nan_action_in_one_environment_reports_that_environment() {
 fn restored_random_streams_reproduce_the_next_episodes() {
     // Reset observations (qpos0 + noise) and perturbations depend only on the streams, so after restoring
     // a mid-run state into a run with another seed, every environment's next resets must agree.
-    let config = EnvConfig { models_dir: None, perturbation: PerturbationSpec::training(Task::Hopper) };
+    let config =
+        EnvConfig { models_dir: None, perturbation: PerturbationSpec::training(Task::Hopper), per_env: Vec::new() };
     let next_resets = |v: &mut VecEnv| {
         let mut per_env: Vec<Vec<(Vec<f64>, f64, f64)>> = vec![vec![]; v.len()];
         while per_env.iter().any(|r| r.len() < 3) {

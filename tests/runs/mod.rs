@@ -95,11 +95,18 @@ pub fn assert_same_bytes(a: &Path, b: &Path) {
 
 /// Asserts two runs of the toy job, made in the same directory path one after the other (the first
 /// moved to `reference` afterwards), produced the same bytes: every log file, `config.toml`, the
-/// TensorBoard events, and the final and best checkpoints (weights, buffers, state.json). Only
-/// `meta.json` (times, pids, resumes) and the event file's name (start time, pid) may differ.
+/// TensorBoard events, the final evaluation of an online job (`final_eval.csv`, where the reference
+/// has one), and the final and best checkpoints (weights, buffers, state.json). Only `meta.json`
+/// (times, pids, resumes) and the event file's name (start time, pid) may differ.
 pub fn assert_runs_identical(reference: &Path, run: &Path, final_step: u64) {
     for f in ["progress.csv", "metrics.jsonl", "eval.csv", "config.toml"] {
         assert_same_bytes(&reference.join(f), &run.join(f));
+    }
+    let final_eval = relce_gpu::run::log::FINAL_EVAL_CSV;
+    if reference.join(final_eval).exists() {
+        assert_same_bytes(&reference.join(final_eval), &run.join(final_eval));
+    } else {
+        assert!(!run.join(final_eval).exists(), "{final_eval} only in {}", run.display());
     }
     assert_same_bytes(&event_file(reference), &event_file(run));
     let best =

@@ -23,8 +23,8 @@ use super::{PdAlpha, PolicyActing, Td3Bc, Td3BcState};
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, Stepper, episode_values, eval_seed,
-    log_evaluation, run_job, train,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, Stepper, episode_values, evaluate_start,
+    run_job, train,
 };
 use crate::algo::replay::{ReplayBuffer, Transitions};
 use crate::compute::Device;
@@ -160,8 +160,6 @@ pub struct AdaptiveBc {
     noise: f32,
     /// Updates per environment step.
     utd: usize,
-    env_config: EnvConfig,
-    eval_seed: u64,
 }
 
 /// The JSON part of a checkpoint.
@@ -253,8 +251,6 @@ impl AdaptiveBc {
             episodes,
             noise: ab.exploration_noise,
             utd: ab.utd,
-            env_config,
-            eval_seed: eval_seed(seed),
         })
     }
 
@@ -351,11 +347,6 @@ impl OnlineJob for AdaptiveBc {
         Ok(info)
     }
 
-    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
-        self.evaluate_in(Policy::Online, &env_config, seed, episodes)
-    }
-
     /// The episode's values and the PD rule's new α, which the actor uses from the next update on.
     fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()> {
         let summary = self.stepper.env.episode_summary();
@@ -386,11 +377,10 @@ fn body(run: &mut Run<AdaptiveBcConfig>, ckpt: Option<&Checkpoint>) -> Result<(u
     let device = crate::algo::open_device(run)?;
     let mut job = AdaptiveBc::new(&config, device, ckpt)?;
     let o = &config.online;
-    let (env_config, eval_seed) = (job.env_config.clone(), job.eval_seed);
+    let seed = config.run.seed;
     run.begin(o.total_steps);
     if run.start_step() == 0 {
-        let episodes = job.evaluate_in(Policy::Offline, &env_config, eval_seed, o.eval_episodes)?;
-        let values = log_evaluation(run, 0, &episodes, eval_seed)?;
+        let (episodes, values) = evaluate_start(run, &mut job, Policy::Offline, o, seed)?;
         job.pd.last_return = episodes[0].normalized_score / 100.0;
         run.log(0, &[values[0], values[1], (BC_ALPHA, job.pd.alpha)])?;
         run.println(&format!(
@@ -398,6 +388,6 @@ fn body(run: &mut Run<AdaptiveBcConfig>, ckpt: Option<&Checkpoint>) -> Result<(u
             o.perturbation, values[1].1, job.pd.last_return
         ));
     }
-    let step = train(run, &mut job, o, eval_seed)?;
+    let step = train(run, &mut job, o, seed)?;
     Ok((step, job))
 }

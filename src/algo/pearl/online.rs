@@ -22,7 +22,7 @@ use super::buffers::TaskBuffers;
 use super::{PearlActing, PearlNets, PearlSection, PearlStep, UpdateBatch};
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OnlineJob, Policy, Protocol, Stepper, episode_values, eval_seed, log_evaluation, run_job, train,
+    Evaluable, OnlineJob, Policy, Protocol, Stepper, episode_values, evaluate_start, run_job, train,
 };
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
 use crate::compute::rng::HostStream;
@@ -124,8 +124,6 @@ pub struct Pearl {
     episodes: u64,
     /// Updates done so far.
     updates: u64,
-    eval_seed: u64,
-    env_config: EnvConfig,
 }
 
 impl Checkpointable for Pearl {
@@ -185,8 +183,6 @@ impl Pearl {
             episode_task: 0,
             episodes: 0,
             updates: 0,
-            eval_seed: eval_seed(seed),
-            env_config,
         };
         if let Some(c) = ckpt {
             job.restore(c)?;
@@ -268,12 +264,6 @@ impl Pearl {
         self.updates += 1;
         Ok(())
     }
-
-    /// An evaluation in the run's own (perturbed) evaluation environments.
-    pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
-        self.evaluate_in(Policy::Online, &env_config, seed, episodes)
-    }
 }
 
 /// Writes (s, a, r, s') of the last transition of `episode` into `context`.
@@ -353,10 +343,6 @@ impl OnlineJob for Pearl {
         self.env_step(step)
     }
 
-    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        self.evaluate(episodes)
-    }
-
     fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()> {
         values.extend(episode_values(&self.stepper.env.episode_summary()));
         Ok(())
@@ -392,10 +378,9 @@ fn body(run: &mut Run<PearlConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, P
     let mut job = Pearl::new(&config, device, ckpt)?;
     let o = &config.online;
     run.begin(o.total_steps);
-    let seed = job.eval_seed;
+    let seed = config.run.seed;
     if run.start_step() == 0 {
-        let episodes = job.evaluate(o.eval_episodes)?;
-        let values = log_evaluation(run, 0, &episodes, seed)?;
+        let (_, values) = evaluate_start(run, &mut job, Policy::Online, o, seed)?;
         run.log(0, &values)?;
         run.println(&format!("untrained policy under `{}`: normalised score {:.1}", o.perturbation, values[1].1));
     }

@@ -26,8 +26,8 @@ use super::{GaussianPolicy, IqlConfig, IqlNets, MeanActing, PexActing, PexNets, 
 use crate::algo::combo::offline::dataset_transitions;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, Stepper, episode_values, eval_seed,
-    log_evaluation, run_job, train,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, Stepper, episode_values, evaluate_start,
+    run_job, train,
 };
 use crate::algo::replay::{Minibatch, ReplayBuffer, Transitions};
 use crate::algo::state::{load_params, read_counters, save_params, write_counters};
@@ -122,8 +122,6 @@ pub struct Pex {
     offline_acting: MeanActing,
     update: Program,
     episodes: u64,
-    eval_seed: u64,
-    env_config: EnvConfig,
     initial_steps: usize,
 }
 
@@ -247,8 +245,6 @@ impl Pex {
             offline_acting: MeanActing::default(),
             update,
             episodes: 0,
-            eval_seed: eval_seed(seed),
-            env_config,
             initial_steps: p.initial_steps,
         };
         match ckpt {
@@ -307,12 +303,6 @@ impl Pex {
         let info = self.stepper.step(&action)?;
         self.online.push(&mut self.device, &last_transition(&self.stepper.episode))?;
         Ok(info)
-    }
-
-    /// An evaluation in the run's own (perturbed) evaluation environments.
-    pub fn evaluate(&mut self, policy: Policy, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
-        self.evaluate_in(policy, &env_config, seed, episodes)
     }
 }
 
@@ -387,10 +377,6 @@ impl OnlineJob for Pex {
         Ok(info)
     }
 
-    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        self.evaluate(Policy::Online, episodes)
-    }
-
     fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()> {
         values.extend(episode_values(&self.stepper.env.episode_summary()));
         Ok(())
@@ -416,10 +402,9 @@ fn body(run: &mut Run<PexConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, Pex
     let mut job = Pex::new(&config, device, ckpt)?;
     let o = &config.online;
     run.begin(o.total_steps);
-    let seed = job.eval_seed;
+    let seed = config.run.seed;
     if run.start_step() == 0 {
-        let episodes = job.evaluate(Policy::Offline, o.eval_episodes)?;
-        let values = log_evaluation(run, 0, &episodes, seed)?;
+        let (_, values) = evaluate_start(run, &mut job, Policy::Offline, o, seed)?;
         run.log(0, &values)?;
         run.println(&format!("offline policy alone under `{}`: normalised score {:.1}", o.perturbation, values[1].1));
     }

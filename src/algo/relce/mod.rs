@@ -37,7 +37,7 @@ use crate::algo::combo::ComboConfig;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, episode_values, log_evaluation, run_job, train,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, episode_values, evaluate_start, run_job, train,
 };
 use crate::algo::relce::encoder::EncoderConfig;
 use crate::algo::relce::residual::{ResidualAgent, ResidualConfig};
@@ -94,12 +94,15 @@ pub struct OnlineSection {
     /// Dynamics of training and evaluation episodes: `random` (the task's training distribution),
     /// `nominal`, or fixed ratios such as `mass=1.5,damping=0.8`.
     pub perturbation: String,
+    /// Deterministic episodes of the final evaluation over the training MDPs (count, 0..=1000, 0:
+    /// none; see [`Protocol::final_episodes`]).
+    pub final_episodes: usize,
 }
 
 impl Default for OnlineSection {
     /// The shared protocol's schedule ([`Protocol`]), 20 warm-up episodes, 1000 stored episodes.
     fn default() -> Self {
-        let Protocol { total_steps, eval_every, eval_episodes, perturbation } = Protocol::default();
+        let Protocol { total_steps, eval_every, eval_episodes, perturbation, final_episodes } = Protocol::default();
         OnlineSection {
             total_steps,
             warmup_episodes: 20,
@@ -107,6 +110,7 @@ impl Default for OnlineSection {
             eval_every,
             eval_episodes,
             perturbation,
+            final_episodes,
         }
     }
 }
@@ -119,6 +123,7 @@ impl OnlineSection {
             eval_every: self.eval_every,
             eval_episodes: self.eval_episodes,
             perturbation: self.perturbation.clone(),
+            final_episodes: self.final_episodes,
         }
     }
 }
@@ -145,6 +150,7 @@ impl Validate for OnlineSection {
         v.rule("buffer_episodes", self.buffer_episodes >= 1, "expected ≥ 1 episode");
         v.rule("eval_every", self.eval_every >= 1, "expected ≥ 1 step");
         v.in_range("eval_episodes", self.eval_episodes, 1, 100);
+        v.in_range("final_episodes", self.final_episodes, 0, 1000);
     }
 }
 
@@ -359,8 +365,6 @@ pub struct Relce {
     /// Whether the run was told that updates wait for a long enough episode (and the line to tell it).
     said_updates_wait: bool,
     note: Option<String>,
-    eval_seed: u64,
-    env_config: EnvConfig,
 }
 
 /// The JSON part of a checkpoint.
@@ -437,8 +441,6 @@ impl Relce {
             warmup: false,
             said_updates_wait: false,
             note: None,
-            eval_seed: crate::algo::online::eval_seed(seed),
-            env_config,
         };
         if let Some(c) = ckpt {
             job.restore(c)?;
@@ -477,24 +479,6 @@ impl Relce {
             }
         }
         Ok(())
-    }
-
-    /// `episodes` deterministic episodes of the offline policy alone in the perturbed evaluation
-    /// environments (the same perturbations every evaluation sees).
-    pub fn evaluate_offline(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
-        self.evaluate_in(Policy::Offline, &env_config, seed, episodes)
-    }
-
-    /// `episodes` deterministic ReLCE episodes in the perturbed evaluation environments.
-    pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
-        self.evaluate_in(Policy::Online, &env_config, seed, episodes)
-    }
-
-    /// The environment seed of evaluations, apart from training's.
-    pub fn eval_seed(&self) -> u64 {
-        self.eval_seed
     }
 }
 
@@ -595,10 +579,6 @@ impl OnlineJob for Relce {
         self.note.take()
     }
 
-    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        self.evaluate(episodes)
-    }
-
     fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()> {
         values.extend(episode_values(&self.interaction.env.episode_summary()));
         Ok(())
@@ -637,17 +617,15 @@ fn body(run: &mut Run<RelceConfig>, ckpt: Option<&Checkpoint>) -> Result<(u64, R
     let device = crate::algo::open_device(run)?;
     let mut job = Relce::new(&config, device, ckpt)?;
     let task = job.task;
-    let o = &config.online;
+    let (o, protocol, seed) = (&config.online, config.online.protocol(), config.run.seed);
     run.begin(o.total_steps);
-    let eval_seed = job.eval_seed();
     if run.start_step() == 0 {
-        let episodes = job.evaluate_offline(o.eval_episodes)?;
-        let values = log_evaluation(run, 0, &episodes, eval_seed)?;
+        let (episodes, values) = evaluate_start(run, &mut job, Policy::Offline, &protocol, seed)?;
         run.log(0, &values)?;
         let score =
             task.normalized_score(episodes.iter().map(|e| e.episode_return).sum::<f64>() / episodes.len() as f64);
         run.println(&format!("offline policy alone under `{}`: normalised score {score:.1}", o.perturbation));
     }
-    let step = train(run, &mut job, &o.protocol(), eval_seed)?;
+    let step = train(run, &mut job, &protocol, seed)?;
     Ok((step, job))
 }

@@ -28,8 +28,8 @@ use crate::algo::Dims;
 use crate::algo::combo::offline::OfflineConfig;
 use crate::algo::evaluation::run_episodes;
 use crate::algo::online::{
-    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, Stepper, episode_values, eval_seed,
-    log_evaluation, run_job, train,
+    Evaluable, OfflineRun, OfflineSection, OnlineJob, Policy, Protocol, Stepper, episode_values, evaluate_start,
+    run_job, train,
 };
 use crate::algo::relce::residual::{ResidualAgent, mix_actions};
 use crate::algo::sac::{Acting, Actor};
@@ -176,8 +176,6 @@ pub struct RnnSacJob {
     a_off: Vec<f32>,
     episodes: u64,
     updates: u64,
-    eval_seed: u64,
-    env_config: EnvConfig,
 }
 
 impl Checkpointable for RnnSacJob {
@@ -256,8 +254,6 @@ impl RnnSacJob {
             a_off: Vec::new(),
             episodes: 0,
             updates: 0,
-            eval_seed: eval_seed(seed),
-            env_config,
         };
         if let Some(c) = ckpt {
             job.restore(c)?;
@@ -364,12 +360,6 @@ impl RnnSacJob {
     /// Updates done so far.
     pub fn updates(&self) -> u64 {
         self.updates
-    }
-
-    /// An evaluation in the run's own (perturbed) evaluation environments.
-    pub fn evaluate(&mut self, policy: Policy, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        let (env_config, seed) = (self.env_config.clone(), self.eval_seed);
-        self.evaluate_in(policy, &env_config, seed, episodes)
     }
 
     /// The policy step 0 evaluates: the untrained agent (RNN SAC) or COMBO alone (residual).
@@ -490,10 +480,6 @@ impl OnlineJob for RnnSacJob {
         Ok(info)
     }
 
-    fn evaluate_online(&mut self, episodes: usize) -> Result<Vec<EpisodeSummary>> {
-        self.evaluate(Policy::Online, episodes)
-    }
-
     fn end_episode_values(&mut self, values: &mut Vec<(Metric, f64)>) -> Result<()> {
         values.extend(episode_values(&self.stepper.env.episode_summary()));
         Ok(())
@@ -508,10 +494,10 @@ impl OnlineJob for RnnSacJob {
 /// stops at the next environment step (`Error::Stopped`).
 fn body<C: RunConfig>(run: &mut Run<C>, mut job: RnnSacJob, o: &Protocol) -> Result<(u64, RnnSacJob)> {
     run.begin(o.total_steps);
-    let seed = job.eval_seed;
+    let seed = run.config().run().seed;
     if run.start_step() == 0 {
-        let episodes = job.evaluate(job.starting_policy(), o.eval_episodes)?;
-        let values = log_evaluation(run, 0, &episodes, seed)?;
+        let policy = job.starting_policy();
+        let (_, values) = evaluate_start(run, &mut job, policy, o, seed)?;
         run.log(0, &values)?;
         run.println(&format!("starting policy under `{}`: normalised score {:.1}", o.perturbation, values[1].1));
     }

@@ -54,7 +54,8 @@ pub fn run(command: SweepCommand) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         SweepCommand::Status(args) => {
-            let (_, plan) = open(&args.experiment)?;
+            let (exp, plan) = open(&args.experiment)?;
+            emit(&format!("experiment {}: runs in {}\n", exp.name, exp.runs_root.display()));
             emit(&describe_status(&plan));
             Ok(ExitCode::SUCCESS)
         }

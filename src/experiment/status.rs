@@ -1,7 +1,9 @@
 //! `relce-gpu sweep status`: the state of every run of a sweep, read from its run directories only
 //! (the same for the local and the Slurm executor): a stage is finished (`stage.json`), running (its
 //! directory's lock is held, seen in `/proc/locks` without taking it), failed (`<dir>.failed`, written
-//! by its task), interrupted (started, stopped before it finished) or not started. A run is in the
+//! by its task), interrupted (started, stopped before it finished) or not started. A stage whose lock
+//! names another host (a Slurm node) counts as running there while its log grew in the last
+//! [`REMOTE_FRESH_S`] seconds: `/proc/locks` shows this host's locks only. A run is in the
 //! state of its first unfinished stage; its step is that stage's last logged step and its score the
 //! online stage's latest (or final) evaluation.
 
@@ -38,7 +40,7 @@ impl State {
 pub fn stage_state(stage: &SweepStage) -> State {
     if stage.dir.join(STAGE_MARKER).is_file() {
         State::Done
-    } else if is_locked(&stage.dir) {
+    } else if is_locked(&stage.dir) || runs_elsewhere(stage) {
         State::Running
     } else if stage.failure_path().is_file() {
         State::Failed
@@ -88,6 +90,25 @@ fn latest_score(dir: &Path) -> Option<f64> {
         Some(rows) => Some(rows.iter().map(|(_, e)| e.normalized.unwrap_or(e.ret)).sum::<f64>() / rows.len() as f64),
         None => crate::report::evaluations(dir).ok()?.last().map(|s| s.mean),
     }
+}
+
+/// How recent (seconds) the log of a stage locked on another host must be for it to count as running.
+pub const REMOTE_FRESH_S: u64 = 600;
+
+/// Whether the stage's lock file names another host and its log was written in the last
+/// [`REMOTE_FRESH_S`] seconds.
+fn runs_elsewhere(stage: &SweepStage) -> bool {
+    let Ok(holder) = std::fs::read_to_string(stage.dir.join(crate::run::dir::LOCK_FILE)) else {
+        return false;
+    };
+    // `pid N on host H`, as `run::dir::lock` writes it.
+    let host = holder.split_whitespace().nth(4).unwrap_or_default();
+    let fresh = std::fs::metadata(stage.log_path())
+        .and_then(|m| m.modified())
+        .ok()
+        .and_then(|t| t.elapsed().ok())
+        .is_some_and(|age| age.as_secs() < REMOTE_FRESH_S);
+    !host.is_empty() && host != crate::run::dir::host_name() && fresh
 }
 
 /// Whether some process holds the lock of the run directory `dir` (`run::dir::lock`): looked up in

@@ -33,3 +33,6 @@ mod data;
 
 /// Figures: line charts, box plots and panel grids as SVG and PNG, box-plot statistics, errors.
 mod plot;
+
+/// The Slurm executor's batch scripts (issue 26), run by bash with stand-ins for relce-gpu and scontrol.
+mod slurm;

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use crate::experiment::status::{self, State};
-use crate::experiment::{self, LEVELS, SweepPlan, local};
+use crate::experiment::{self, LEVELS, SweepPlan, local, slurm};
 
 #[derive(Debug, clap::Subcommand)]
 pub enum SweepCommand {
@@ -17,6 +17,9 @@ pub enum SweepCommand {
     Run(RunArgs),
     /// Runs one stage of the plan in this process (what `sweep run` and a Slurm array task run).
     Task(TaskArgs),
+    /// Writes one sbatch job array per stage level (in `<runs_root>/slurm/`) and submits them in
+    /// level order; again, it submits only the stages not finished.
+    Slurm(SlurmArgs),
 }
 
 #[derive(Debug, clap::Args)]
@@ -44,6 +47,24 @@ pub struct TaskArgs {
     /// Print the stage's log file (`<dir>.log`) and run nothing.
     #[arg(long)]
     log_path: bool,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct SlurmArgs {
+    /// The experiment file (`experiments/*.toml`).
+    experiment: PathBuf,
+    /// The partition (default: the experiment's resources.partition, else the cluster's default).
+    #[arg(long)]
+    partition: Option<String>,
+    /// Time limit per array task, Slurm's format (default: the experiment's resources.time).
+    #[arg(long)]
+    time: Option<String>,
+    /// GPUs per array task (default: the experiment's resources.gpus_per_job).
+    #[arg(long, value_name = "G")]
+    gpus_per_job: Option<usize>,
+    /// Write the scripts, submit nothing.
+    #[arg(long)]
+    dry_run: bool,
 }
 
 pub fn run(command: SweepCommand) -> anyhow::Result<ExitCode> {
@@ -77,6 +98,17 @@ pub fn run(command: SweepCommand) -> anyhow::Result<ExitCode> {
             } else {
                 experiment::run_task(&plan, args.index)?;
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        SweepCommand::Slurm(args) => {
+            let (exp, plan) = open(&args.experiment)?;
+            let options = slurm::SlurmOptions {
+                partition: args.partition,
+                time: args.time,
+                gpus_per_job: args.gpus_per_job,
+                dry_run: args.dry_run,
+            };
+            slurm::run(&exp, &plan, &options)?;
             Ok(ExitCode::SUCCESS)
         }
     }

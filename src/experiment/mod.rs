@@ -15,6 +15,7 @@
 //! the run directories ([`status`]). The local executor is [`local`]; the Slurm one [`slurm`].
 
 pub mod local;
+pub mod slurm;
 pub mod status;
 
 use std::collections::BTreeMap;

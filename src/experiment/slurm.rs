@@ -236,6 +236,7 @@ experiment={experiment}
 index=$SLURM_ARRAY_TASK_ID
 export RAYON_NUM_THREADS=${{SLURM_CPUS_PER_TASK:-1}}
 log=$("$relce" sweep task "$experiment" --index "$index" --log-path) || exit 2
+mkdir -p -- "${{log%/*}}" || exit 2
 echo "sweep slurm: array task ${{SLURM_ARRAY_JOB_ID}}_$index (restart ${{SLURM_RESTART_COUNT:-0}}) starts stage $index on $(hostname) at $(date -u +%FT%TZ); its output goes to $log"
 
 # Slurm signals this shell only (B:USR1 before the time limit; SIGTERM on requeue, preemption or

@@ -14,11 +14,12 @@ use relce_gpu::experiment::{
 
 use crate::runs::{assert_exit, bin, scratch, stderr};
 
-/// A stand-in for relce-gpu: `--log-path` prints `<dir>/stage-I.log`; the task prints its thread
+/// A stand-in for relce-gpu: `--log-path` prints `<dir>/logs/stage-I.log` (a directory that does
+/// not exist yet, as a stage's parent before its first run); the task prints its thread
 /// count, marks itself ready and then ends as `FAKE_TASK` says: `wait` (until USR1 or SIGTERM, then
 /// exit 3, as a stopped stage does) or an exit code.
 const FAKE_RELCE: &str = r#"#!/bin/bash
-if [ "${6:-}" = --log-path ]; then echo "$FAKE_DIR/stage-$5.log"; exit 0; fi
+if [ "${6:-}" = --log-path ]; then echo "$FAKE_DIR/logs/stage-$5.log"; exit 0; fi
 echo "task $5 starts with RAYON_NUM_THREADS=$RAYON_NUM_THREADS"
 if [ "$FAKE_TASK" != wait ]; then echo "task exits $FAKE_TASK"; exit "$FAKE_TASK"; fi
 sleep 30 & sleeper=$!
@@ -112,7 +113,7 @@ fn usr1_is_forwarded_and_the_stopped_task_requeues_itself() {
         "the script exits with the task's code; output:\n{}",
         read(&dir.join("slurm.out"))
     );
-    let log = read(&dir.join("stage-0.log"));
+    let log = read(&dir.join("logs/stage-0.log"));
     assert!(log.contains("RAYON_NUM_THREADS=2") && log.contains("task got USR1"), "task log:\n{log}");
     assert_eq!(read(&dir.join("scontrol.calls")), "requeue 77_0\n");
 }
@@ -125,7 +126,7 @@ fn sigterm_is_forwarded_but_slurm_does_the_requeue() {
     wait_ready(&dir);
     signal(&child, "TERM");
     assert_eq!(child.wait().unwrap().code(), Some(3));
-    assert!(read(&dir.join("stage-0.log")).contains("task got TERM"));
+    assert!(read(&dir.join("logs/stage-0.log")).contains("task got TERM"));
     assert!(
         !dir.join("scontrol.calls").exists(),
         "after SIGTERM (requeue, preemption or scancel) the script must not requeue"
@@ -139,7 +140,7 @@ fn a_finished_or_refused_task_passes_its_exit_code_on_without_requeue() {
         let script = batch_script(&dir);
         let status = start(&dir, &script, &code.to_string()).wait().unwrap();
         assert_eq!(status.code(), Some(code));
-        assert!(read(&dir.join("stage-0.log")).contains(&format!("task exits {code}")));
+        assert!(read(&dir.join("logs/stage-0.log")).contains(&format!("task exits {code}")));
         assert!(read(&dir.join("slurm.out")).contains("starts stage 0"), "the start line goes to Slurm's output");
         assert!(!dir.join("scontrol.calls").exists());
     }

@@ -34,5 +34,8 @@ mod data;
 /// Figures: line charts, box plots and panel grids as SVG and PNG, box-plot statistics, errors.
 mod plot;
 
+/// Experiments (issue 26): plans of the shipped sweeps, the local executor, `sweep status`.
+mod experiment;
+
 /// The Slurm executor's batch scripts (issue 26), run by bash with stand-ins for relce-gpu and scontrol.
 mod slurm;

@@ -36,3 +36,6 @@ mod plot;
 
 /// Experiments (issue 26): plans of the shipped sweeps, the local executor, `sweep status`.
 mod experiment;
+
+/// The Slurm executor's batch scripts (issue 26), run by bash with stand-ins for relce-gpu and scontrol.
+mod slurm;

@@ -1,5 +1,6 @@
 //! The project's figures: line charts (learning curves with reference lines), box plots (returns per
-//! perturbation, with the training range shaded) and grids of small line charts (true vs predicted,
+//! perturbation, with the training range shaded; one box per category, or grouped: one box per
+//! series side by side at each category) and grids of small line charts (true vs predicted,
 //! one panel per state dimension), each written as `<stem>.svg` and `<stem>.png`. This module owns the
 //! layout (title, axes, ticks, a legend beside the plot), the colours, the bundled font and the
 //! box-plot statistics; it reads no run files and computes nothing else: callers pass the numbers.
@@ -89,6 +90,35 @@ pub struct BoxPlot {
     pub marked: Option<Range<usize>>,
 }
 
+/// One series of a [`GroupedBoxPlot`] (e.g. one policy or method): a sample per category.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct BoxSeries {
+    /// Legend entry; its boxes share one colour.
+    pub label: String,
+    /// `samples[i]`: the values at category `i`; non-finite values are skipped, and a missing or
+    /// empty sample leaves no box there.
+    pub samples: Vec<Vec<f64>>,
+}
+
+/// A grouped box plot: at each category, one box per series side by side (series order, left to
+/// right), each in its series' colour, with the statistics and legend of [`BoxPlot`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GroupedBoxPlot {
+    /// Figure title.
+    pub title: String,
+    /// X axis label, e.g. `mass ratio`.
+    pub x_label: String,
+    /// Y axis label, units included.
+    pub y_label: String,
+    /// The categories' tick labels, left to right, e.g. `0.75` for a mass ratio.
+    pub categories: Vec<String>,
+    /// The series, one box each per category.
+    pub series: Vec<BoxSeries>,
+    /// Categories inside the training (in-distribution) range, drawn on a shaded band with the
+    /// legend entry "in-distribution range". Must be a non-empty range within `categories`.
+    pub marked: Option<Range<usize>>,
+}
+
 /// A grid of small line charts under one title, `columns` wide, with one legend for all panels (a
 /// label has the same colour in every panel).
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -162,36 +192,67 @@ pub fn line_chart(stem: &Path, chart: &LineChart) -> Result<[PathBuf; 2]> {
 }
 
 /// Draws `plot` into `<stem>.svg` and `<stem>.png` (the directory is created if missing); returns the
-/// two paths. An `Error::Input` when no group has a finite value or `marked` is not a non-empty range
-/// within the groups.
+/// two paths: the [`GroupedBoxPlot`] of one series. An `Error::Input` when no group has a finite value
+/// or `marked` is not a non-empty range within the groups.
 pub fn box_plot(stem: &Path, plot: &BoxPlot) -> Result<[PathBuf; 2]> {
-    let stats: Vec<Option<BoxStats>> = plot.groups.iter().map(|g| box_stats(&g.values)).collect();
-    let all =
-        stats.iter().flatten().flat_map(|s| [s.whisker_low, s.whisker_high].into_iter().chain(s.outliers.clone()));
+    let grouped = GroupedBoxPlot {
+        title: plot.title.clone(),
+        x_label: plot.x_label.clone(),
+        y_label: plot.y_label.clone(),
+        categories: plot.groups.iter().map(|g| g.label.clone()).collect(),
+        series: vec![BoxSeries {
+            label: plot.series_label.clone(),
+            samples: plot.groups.iter().map(|g| g.values.clone()).collect(),
+        }],
+        marked: plot.marked.clone(),
+    };
+    grouped_box_plot(stem, &grouped)
+}
+
+/// Draws `plot` into `<stem>.svg` and `<stem>.png` (the directory is created if missing); returns the
+/// two paths. An `Error::Input` when no series has a finite value, a series has more samples than
+/// there are categories, or `marked` is not a non-empty range within the categories.
+pub fn grouped_box_plot(stem: &Path, plot: &GroupedBoxPlot) -> Result<[PathBuf; 2]> {
+    let n = plot.categories.len();
+    let bad = |what: String| Error::Input(format!("plot `{}`: box plot \"{}\": {what}", stem.display(), plot.title));
+    if let Some(s) = plot.series.iter().find(|s| s.samples.len() > n) {
+        return Err(bad(format!("series \"{}\" has {} samples for {n} categories", s.label, s.samples.len())));
+    }
+    // stats[j][i]: series j at category i.
+    let stats: Vec<Vec<Option<BoxStats>>> =
+        plot.series.iter().map(|s| (0..n).map(|i| s.samples.get(i).and_then(|v| box_stats(v))).collect()).collect();
+    let all = stats
+        .iter()
+        .flatten()
+        .flatten()
+        .flat_map(|s| [s.whisker_low, s.whisker_high].into_iter().chain(s.outliers.clone()));
     let Some(y_extent) = extent(all) else {
         return Err(no_data(stem, &format!("box plot \"{}\": no group has a finite value", plot.title)));
     };
-    let n = plot.groups.len();
     if let Some(m) = &plot.marked
         && (m.start >= m.end || m.end > n)
     {
-        return Err(Error::Input(format!(
-            "plot `{}`: box plot \"{}\": marked range {}..{} must be non-empty and within the {n} groups (0..{n})",
-            stem.display(),
-            plot.title,
-            m.start,
-            m.end
+        return Err(bad(format!(
+            "marked range {}..{} must be non-empty and within the {n} groups (0..{n})",
+            m.start, m.end
         )));
     }
-    let mut entries = vec![(plot.series_label.clone(), Swatch::Box(PALETTE[0])), ("median".into(), Swatch::Median)];
+    let mut entries: Vec<(String, Swatch)> =
+        plot.series.iter().enumerate().map(|(j, s)| (s.label.clone(), Swatch::Box(box_colour(j)))).collect();
+    entries.push(("median".into(), Swatch::Median));
     if plot.marked.is_some() {
         entries.push(("in-distribution range".into(), Swatch::Band));
     }
-    if stats.iter().flatten().any(|s| !s.outliers.is_empty()) {
-        entries.push(("outlier (beyond 1.5·IQR)".into(), Swatch::Outlier(PALETTE[0])));
+    if stats.iter().flatten().flatten().any(|s| !s.outliers.is_empty()) {
+        // In the series' colour when there is one series, neutral when several share the entry.
+        let c = if plot.series.len() == 1 { box_colour(0) } else { MUTED };
+        entries.push(("outlier (beyond 1.5·IQR)".into(), Swatch::Outlier(c)));
     }
     let legend = Legend::new(stem, entries)?;
-    let plot_w = (u64::from(BOX_SLOT) * n as u64 + 200).max(u64::from(SINGLE_PLOT.0) * 3 / 4);
+    // A category's slot widens with its boxes: one box keeps BOX_SLOT, each further one adds 60 %.
+    let k = plot.series.len().max(1) as u64;
+    let slot = u64::from(BOX_SLOT) * (5 + 3 * (k - 1)) / 5;
+    let plot_w = (slot * n as u64 + 200).max(u64::from(SINGLE_PLOT.0) * 3 / 4);
     let size = figure_size(stem, plot_w + u64::from(legend.width), u64::from(SINGLE_PLOT.1), || {
         format!("{n} groups; split them over several box plots")
     })?;
@@ -289,6 +350,13 @@ const MEDIAN: RGBColor = RGBColor(0xff, 0x7f, 0x0e);
 const BAND: RGBColor = RGBColor(0x2c, 0xa0, 0x2c);
 const BAND_ALPHA: f64 = 0.15;
 const BOX_ALPHA: f64 = 0.3;
+
+/// The colour of a box plot's series `j`: the palette without the median's orange and the band's
+/// green, so that neither reads as a series.
+fn box_colour(j: usize) -> RGBColor {
+    const BOXES: [usize; 8] = [0, 3, 4, 5, 6, 7, 8, 9];
+    PALETTE[BOXES[j % BOXES.len()]]
+}
 
 /// Registers the bundled font once per process; plotters looks fonts up by family name.
 fn register_fonts() -> Result<()> {
@@ -549,8 +617,9 @@ impl Figure for PanelsFigure<'_> {
 }
 
 struct BoxFigure<'a> {
-    plot: &'a BoxPlot,
-    stats: Vec<Option<BoxStats>>,
+    plot: &'a GroupedBoxPlot,
+    /// Per series, per category.
+    stats: Vec<Vec<Option<BoxStats>>>,
     y: Range<f64>,
     legend: Legend,
 }
@@ -559,7 +628,7 @@ impl Figure for BoxFigure<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<(), DB> {
         let body = titled(root, &self.plot.title)?;
         let (area, legend) = body.split_horizontally(body.dim_in_pixel().0 - self.legend.width);
-        let x = Axis::categories(self.plot.groups.iter().map(|g| g.label.clone()));
+        let x = Axis::categories(self.plot.categories.iter().cloned());
         let mut chart = ChartBuilder::on(&area)
             .margin(SINGLE.margin)
             .x_label_area_size(SINGLE.x_area)
@@ -581,31 +650,36 @@ impl Figure for BoxFigure<'_> {
                 Rectangle::new([(m.start as f64 - 0.5, y0), (m.end as f64 - 0.5, y1)], BAND.mix(BAND_ALPHA).filled());
             chart.draw_series(std::iter::once(band))?;
         }
-        let c = PALETTE[0];
-        let half = BOX_HALF_WIDTH;
-        for (i, stats) in self.stats.iter().enumerate() {
-            let x = i as f64;
-            let Some(s) = stats else {
+        // The series' boxes share a category's slot (0.8 of its width when there are several).
+        let k = self.stats.len();
+        let width = if k > 1 { 0.8 / k as f64 } else { 2.0 * BOX_HALF_WIDTH };
+        let half = (width / 2.0).min(BOX_HALF_WIDTH) * if k > 1 { 0.85 } else { 1.0 };
+        for i in 0..self.plot.categories.len() {
+            if self.stats.iter().all(|series| series[i].is_none()) {
                 let note = TextStyle::from((FONT, SINGLE.tick).into_font())
                     .color(&MUTED)
                     .pos(Pos::new(HPos::Center, VPos::Center));
-                chart.draw_series(std::iter::once(Text::new("no data", (x, (y0 + y1) / 2.0), note)))?;
-                continue;
-            };
-            let box_corners = [(x - half, s.q1), (x + half, s.q3)];
-            chart.draw_series([
-                Rectangle::new(box_corners, c.mix(BOX_ALPHA).filled()),
-                Rectangle::new(box_corners, c.stroke_width(2)),
-            ])?;
-            let whisker = c.stroke_width(2);
-            chart.draw_series([
-                PathElement::new(vec![(x, s.q3), (x, s.whisker_high)], whisker),
-                PathElement::new(vec![(x, s.q1), (x, s.whisker_low)], whisker),
-                PathElement::new(vec![(x - half / 2.0, s.whisker_high), (x + half / 2.0, s.whisker_high)], whisker),
-                PathElement::new(vec![(x - half / 2.0, s.whisker_low), (x + half / 2.0, s.whisker_low)], whisker),
-                PathElement::new(vec![(x - half, s.median), (x + half, s.median)], MEDIAN.stroke_width(3)),
-            ])?;
-            chart.draw_series(s.outliers.iter().map(|&v| Circle::new((x, v), 5, c.stroke_width(2))))?;
+                chart.draw_series(std::iter::once(Text::new("no data", (i as f64, (y0 + y1) / 2.0), note)))?;
+            }
+            for (j, series) in self.stats.iter().enumerate() {
+                let Some(s) = &series[i] else { continue };
+                let c = box_colour(j);
+                let x = i as f64 + (j as f64 - (k as f64 - 1.0) / 2.0) * width;
+                let box_corners = [(x - half, s.q1), (x + half, s.q3)];
+                chart.draw_series([
+                    Rectangle::new(box_corners, c.mix(BOX_ALPHA).filled()),
+                    Rectangle::new(box_corners, c.stroke_width(2)),
+                ])?;
+                let whisker = c.stroke_width(2);
+                chart.draw_series([
+                    PathElement::new(vec![(x, s.q3), (x, s.whisker_high)], whisker),
+                    PathElement::new(vec![(x, s.q1), (x, s.whisker_low)], whisker),
+                    PathElement::new(vec![(x - half / 2.0, s.whisker_high), (x + half / 2.0, s.whisker_high)], whisker),
+                    PathElement::new(vec![(x - half / 2.0, s.whisker_low), (x + half / 2.0, s.whisker_low)], whisker),
+                    PathElement::new(vec![(x - half, s.median), (x + half, s.median)], MEDIAN.stroke_width(3)),
+                ])?;
+                chart.draw_series(s.outliers.iter().map(|&v| Circle::new((x, v), 5, c.stroke_width(2))))?;
+            }
         }
         self.legend.draw(&legend, SINGLE.margin as i32)
     }

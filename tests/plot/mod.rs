@@ -8,7 +8,8 @@ use std::path::{Path, PathBuf};
 
 use relce_gpu::Error;
 use relce_gpu::plot::{
-    BoxGroup, BoxPlot, HLine, LineChart, Panels, Series, box_plot, box_stats, line_chart, panels, quantile,
+    BoxGroup, BoxPlot, BoxSeries, GroupedBoxPlot, HLine, LineChart, Panels, Series, box_plot, box_stats,
+    grouped_box_plot, line_chart, panels, quantile,
 };
 
 use crate::runs::scratch;
@@ -16,6 +17,8 @@ use crate::runs::scratch;
 /// tab10's first two colours: the first and second label's markers are drawn in exactly these.
 const BLUE: [u8; 3] = [0x1f, 0x77, 0xb4];
 const ORANGE: [u8; 3] = [0xff, 0x7f, 0x0e];
+/// tab10's red: a grouped box plot's second series (orange and green are the median's and the band's).
+const RED: [u8; 3] = [0xd6, 0x27, 0x28];
 
 /// A decoded PNG: size from the IHDR bytes, then RGB pixels from the `png` decoder.
 struct Png {
@@ -275,6 +278,41 @@ fn box_plot_writes_both_files_with_labels_legend_and_shaded_band() {
     let stem = scratch("plot-box-unmarked").join("unmarked");
     let (_, png) = read_both(&stem, &box_plot(&stem, &BoxPlot { marked: None, ..plot }).unwrap());
     assert_eq!(band_pixels(&png), 0, "without `marked` nothing should be shaded");
+}
+
+#[test]
+fn grouped_box_plot_puts_each_series_box_side_by_side_in_its_colour() {
+    let one = returns_by_mass();
+    let samples = |shift: f64| -> Vec<Vec<f64>> {
+        one.groups.iter().map(|g| g.values.iter().map(|v| v - shift).collect()).collect()
+    };
+    let plot = GroupedBoxPlot {
+        title: "Hopper, return under changed mass".into(),
+        x_label: one.x_label.clone(),
+        y_label: one.y_label.clone(),
+        categories: one.groups.iter().map(|g| g.label.clone()).collect(),
+        series: vec![
+            BoxSeries { label: "ReLCE".into(), samples: samples(0.0) },
+            BoxSeries { label: "Adaptive BC".into(), samples: samples(20.0) },
+        ],
+        marked: Some(1..4),
+    };
+    let stem = scratch("plot-grouped").join("mass");
+    let (svg, png) = read_both(&stem, &grouped_box_plot(&stem, &plot).unwrap());
+    assert_has_texts(&svg, &["ReLCE", "Adaptive BC", "median", "in-distribution range", "0.5", "2.0"]);
+    let colours = png.colours();
+    assert!(colours.contains(&BLUE) && colours.contains(&RED), "both series' colours should be drawn");
+    png.assert_legend_fits();
+    assert!(band_pixels(&png) > 10_000, "the in-distribution band is not visible");
+    // Two series' boxes need wider category slots than one series' boxes.
+    let single = scratch("plot-grouped-one").join("mass");
+    let (_, png_one) = read_both(&single, &box_plot(&single, &one).unwrap());
+    assert!(png.width >= png_one.width, "{} < {}", png.width, png_one.width);
+    // A series with more samples than categories is refused, naming it.
+    let mut bad = plot.clone();
+    bad.series[1].samples.push(vec![1.0]);
+    let err = grouped_box_plot(&scratch("plot-grouped-bad").join("x"), &bad).unwrap_err().to_string();
+    assert!(err.contains("series \"Adaptive BC\" has 7 samples for 6 categories"), "{err}");
 }
 
 #[test]

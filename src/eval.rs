@@ -5,13 +5,16 @@
 //!
 //! - Sweeps (SPEC decision 5): one factor (mass, damping, sliding friction, foot length) set to each
 //!   value of a grid (or of the user's list) while the others stay nominal; N deterministic episodes
-//!   per value for the method and for the offline policy alone; `ood_<factor>.csv` and one box plot
-//!   per policy with the training range shaded.
+//!   per value for the method and for the offline policy alone; `ood_<factor>.csv` and one grouped box
+//!   plot (`ood_<factor>.svg`/`.png`: both policies side by side at each value) with the training
+//!   range shaded. The default grid ([`grid`]) reaches beyond the training range on both sides.
 //! - Under the run's own perturbations: N deterministic episodes of each policy, by mass and damping
 //!   ratio (`perturbed.csv` and a table).
 //! - Predictions (ReLCE only): one perturbed episode of ReLCE; from step H on, every 10 steps, the decoder rolls
 //!   10 steps open loop (fewer where the episode ends) from the true state with the executed actions
-//!   and the latent of the preceding window; `predictions.csv` and one panel per state dimension.
+//!   and the latent of the preceding window; `predictions.csv` (every segment) and one panel per state
+//!   dimension over the episode's first [`PREDICTION_WINDOW`] steps, where the dynamics move (the true
+//!   line and the segments as lines, no markers).
 //!
 //! Each loads the run's newest checkpoint, or the one the user names (a step, or `best`: the state at
 //! the best evaluation); files written from a named checkpoint carry its step
@@ -30,7 +33,7 @@ use crate::compute::DeviceChoice;
 use crate::env::{Env, EnvConfig, Perturbation, PerturbationSpec, Task};
 use crate::error::{Error, Result};
 use crate::files::write_atomic;
-use crate::plot::{BoxGroup, BoxPlot, LineChart, Panels, Series, box_plot, panels};
+use crate::plot::{BoxSeries, GroupedBoxPlot, LineChart, Panels, Series, grouped_box_plot, panels};
 use crate::report::Labels;
 use crate::run::checkpoint::Choice;
 
@@ -39,6 +42,10 @@ pub const FACTORS: [&str; 4] = ["mass", "damping", "friction", "foot"];
 
 /// Steps each open-loop prediction runs.
 pub const PREDICTION_STEPS: usize = 10;
+
+/// Episode steps the prediction figure shows (from the start): a long episode's later steps settle,
+/// and a thousand steps squeeze each segment to a few pixels.
+pub const PREDICTION_WINDOW: usize = 150;
 
 /// The run an evaluation loads.
 #[derive(Clone, Copy, Debug)]
@@ -165,10 +172,24 @@ fn not_online(dir: &Path, algo: &str) -> Error {
     ))
 }
 
-/// The factor's grid: 0.5 … 1.5 by 0.1, foot length 0.75 … 1.25 by 0.05.
-pub fn grid(factor: &str) -> Vec<f64> {
-    let (lo, step) = if factor == "foot" { (0.75, 0.05) } else { (0.5, 0.1) };
-    (0..11).map(|i| ((lo + step * f64::from(i)) * 100.0).round() / 100.0).collect()
+/// The factor's default grid for a run trained on the factor's range `(lo, hi)`: SPEC's OOD grid
+/// (0.5 … 1.5 by 0.1, foot length 0.75 … 1.25 by 0.05) where it reaches beyond that range on both
+/// sides (hopper-style tasks, and any factor held nominal); else 11 values log-spaced from lo / 2
+/// to 2·hi, 3 significant digits (the pendulum's masses ×0.25–×5: 0.125 … 10).
+pub fn grid(factor: &str, (lo, hi): (f64, f64)) -> Vec<f64> {
+    let (first, step) = if factor == "foot" { (0.75, 0.05) } else { (0.5, 0.1) };
+    let spec: Vec<f64> = (0..11).map(|i| ((first + step * f64::from(i)) * 100.0).round() / 100.0).collect();
+    if spec[0] < lo - 1e-9 && spec[10] > hi + 1e-9 {
+        return spec;
+    }
+    let (a, b) = ((lo / 2.0).ln(), (2.0 * hi).ln());
+    (0..11)
+        .map(|i| {
+            let v = (a + (b - a) * f64::from(i) / 10.0).exp();
+            let scale = 10f64.powf(2.0 - v.log10().floor());
+            (v * scale).round() / scale
+        })
+        .collect()
 }
 
 /// The range of the factor the run trained under (ratios drawn per episode; a fixed factor's range is
@@ -216,7 +237,7 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
     }
     let (lo, hi) = training_range(factor, &crate::algo::online::env_config(&run.perturbation, task)?.perturbation);
     // Ascending and distinct, so that the shaded training range is one run of boxes.
-    let mut values = values.map_or_else(|| grid(factor), <[f64]>::to_vec);
+    let mut values = values.map_or_else(|| grid(factor, (lo, hi)), <[f64]>::to_vec);
     values.sort_by(f64::total_cmp);
     values.dedup();
     if values.iter().all(|&v| v >= lo - 1e-9 && v <= hi + 1e-9) {
@@ -258,26 +279,31 @@ pub fn sweep(target: Target, factor: &str, values: Option<&[f64]>, episodes: usi
         (Some(a), Some(b)) if a < b => Some(a..b),
         _ => None,
     };
-    let mut written = vec![csv_path];
     // The step goes into the method's legend entry (a longer title would not fit a narrow figure);
     // the offline policy is the same at every checkpoint.
-    for (i, &policy) in policies.iter().enumerate() {
-        let label = run.label(policy);
-        let legend = if policy == Policy::Online { format!("{label} at step {step}") } else { label.to_string() };
-        let plot = BoxPlot {
-            title: format!("{}: {label}, {factor} scaled (others nominal), {episodes} episodes each", task.name()),
-            x_label: format!("{factor} scale"),
-            y_label: "normalised score".into(),
-            groups: values
-                .iter()
-                .zip(&scores[i])
-                .map(|(&v, s)| BoxGroup { label: value_label(v), values: s.clone() })
-                .collect(),
-            series_label: legend,
-            marked: marked.clone(),
-        };
-        written.extend(box_plot(&dir.join(format!("ood_{factor}_{}{}", run.name(policy), run.suffix)), &plot)?);
-    }
+    let series = policies
+        .iter()
+        .zip(scores)
+        .map(|(&policy, samples)| {
+            let label = run.label(policy);
+            let label = if policy == Policy::Online { format!("{label} at step {step}") } else { label.to_string() };
+            BoxSeries { label, samples }
+        })
+        .collect();
+    let plot = GroupedBoxPlot {
+        title: format!(
+            "{}: {factor} scaled (others nominal), {episodes} episode{} each",
+            task.name(),
+            if episodes == 1 { "" } else { "s" }
+        ),
+        x_label: format!("{factor} scale"),
+        y_label: "normalised score".into(),
+        categories: values.iter().map(|&v| value_label(v)).collect(),
+        series,
+        marked,
+    };
+    let mut written = vec![csv_path];
+    written.extend(grouped_box_plot(&dir.join(format!("ood_{factor}{}", run.suffix)), &plot)?);
     Ok(written)
 }
 
@@ -388,12 +414,14 @@ pub fn predict(target: Target) -> Result<Vec<PathBuf>> {
     }
     let csv_path = target.dir.join(format!("predictions{suffix}.csv"));
     write_atomic(&csv_path, &csv)?;
+    // The figure: the first PREDICTION_WINDOW steps and the segments that end within them.
+    let shown = t_len.min(PREDICTION_WINDOW);
     let charts = (0..o)
         .map(|d| {
-            let truth = (0..=t_len).map(|t| (t as f64, f64::from(states[t * o + d]))).collect();
+            let truth = (0..=shown).map(|t| (t as f64, f64::from(states[t * o + d]))).collect();
             // One series with a NaN between segments, so each 10-step prediction is its own line.
             let mut points = Vec::new();
-            for (&t, rows) in starts.iter().zip(&predicted) {
+            for (&t, rows) in starts.iter().zip(&predicted).filter(|(t, rows)| **t + rows.len() / o <= shown) {
                 points.push((t as f64, f64::from(states[t * o + d])));
                 points.extend(rows.chunks(o).enumerate().map(|(k, r)| ((t + k + 1) as f64, f64::from(r[d]))));
                 points.push((t as f64, f64::NAN));
@@ -413,7 +441,7 @@ pub fn predict(target: Target) -> Result<Vec<PathBuf>> {
     let p = &perturbation;
     let figure = Panels {
         title: format!(
-            "{}: decoder predictions at step {step} along one episode (mass ×{}, damping ×{})",
+            "{}: decoder predictions at step {step}, first {shown} steps of one episode (mass ×{}, damping ×{})",
             task.name(),
             p.mass,
             p.damping
@@ -455,5 +483,24 @@ fn record_episode(
         if info.terminated || info.truncated {
             return Ok((states, actions, perturbation));
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::grid;
+
+    #[test]
+    fn the_default_grid_reaches_beyond_the_training_range_on_both_sides() {
+        // Hopper-style masses (×0.75–×1.25) and factors held nominal: SPEC's grid.
+        let spec: Vec<f64> = (0..11).map(|i| f64::from(5 + i) / 10.0).collect();
+        assert_eq!(grid("mass", (0.75, 1.25)), spec);
+        assert_eq!(grid("friction", (1.0, 1.0)), spec);
+        assert_eq!(grid("foot", (1.0, 1.0))[..2], [0.75, 0.8]);
+        // The pendulum's masses (×0.25–×5): log-spaced from half the lowest to twice the highest.
+        let pendulum = grid("mass", (0.25, 5.0));
+        assert_eq!(pendulum.len(), 11);
+        assert_eq!((pendulum[0], pendulum[10]), (0.125, 10.0));
+        assert!(pendulum.windows(2).all(|w| w[1] / w[0] > 1.5 && w[1] / w[0] < 1.6), "{pendulum:?}");
     }
 }

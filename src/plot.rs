@@ -28,7 +28,8 @@ use plotters::style::{FontStyle, register_font};
 
 use crate::{Error, Result};
 
-/// One line with a marker at every finite point.
+/// One line with a marker at every finite point; a dense series (more than 60 points) is drawn as
+/// the line alone, since markers that close would hide it and whatever it runs beside.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Series {
     /// Legend entry; series with equal labels share a colour and one entry.
@@ -325,7 +326,7 @@ const SINGLE: ChartStyle =
 const PANEL: ChartStyle =
     ChartStyle { caption: 20.0, desc: 17.0, tick: 14.0, margin: 10, x_area: 52, y_area: 84, labels: 6, marker: 3 };
 
-/// Series with more points than this get 2 px markers.
+/// Series with more points than this are drawn without markers.
 const DENSE_SERIES: usize = 60;
 
 /// matplotlib's `tab10`: distinct, familiar, and told apart by most colour-blind readers.
@@ -451,6 +452,8 @@ fn no_data(stem: &Path, what: &str) -> Error {
 struct Colours {
     series: Vec<String>,
     hlines: Vec<String>,
+    /// Series labels whose every series is dense (drawn without markers, so listed without one).
+    dense: Vec<String>,
 }
 
 impl Colours {
@@ -467,7 +470,13 @@ impl Colours {
                 hlines.push(h.label.clone());
             }
         }
-        Colours { series, hlines }
+        let all = || charts.iter().flat_map(|c| &c.series);
+        let dense = series
+            .iter()
+            .filter(|l| all().filter(|s| &s.label == *l).all(|s| s.points.len() > DENSE_SERIES))
+            .cloned()
+            .collect();
+        Colours { series, hlines, dense }
     }
 
     fn colour(&self, label: &str) -> RGBColor {
@@ -477,7 +486,7 @@ impl Colours {
 
     /// Legend entries: a marked line per series label, a dashed line per reference line.
     fn entries(&self) -> Vec<(String, Swatch)> {
-        let series = self.series.iter().map(|l| (l.clone(), Swatch::Line(self.colour(l))));
+        let series = self.series.iter().map(|l| (l.clone(), Swatch::Line(self.colour(l), !self.dense.contains(l))));
         let hlines = self.hlines.iter().map(|l| (l.clone(), Swatch::Dashed(self.colour(l))));
         series.chain(hlines).collect()
     }
@@ -496,7 +505,8 @@ const LEGEND_MAX_W: u32 = 520;
 
 #[derive(Clone, Copy)]
 enum Swatch {
-    Line(RGBColor),
+    /// A line, with a marker unless its series are dense.
+    Line(RGBColor, bool),
     Dashed(RGBColor),
     Box(RGBColor),
     Median,
@@ -544,9 +554,11 @@ impl Legend {
             let (s0, s1) = (x0 + LEGEND_PAD, x0 + LEGEND_PAD + SWATCH_W);
             let mid = (s0 + s1) / 2;
             match *swatch {
-                Swatch::Line(c) => {
+                Swatch::Line(c, marker) => {
                     area.draw(&PathElement::new(vec![(s0, y), (s1, y)], c.stroke_width(2)))?;
-                    area.draw(&Circle::new((mid, y), SINGLE.marker, c.filled()))?;
+                    if marker {
+                        area.draw(&Circle::new((mid, y), SINGLE.marker, c.filled()))?;
+                    }
                 }
                 Swatch::Dashed(c) => {
                     area.draw(&DashedPathElement::new(vec![(s0, y), (s1, y)], 8, 5, c.stroke_width(2)))?
@@ -811,10 +823,11 @@ fn draw_chart<DB: DrawingBackend>(
     }
     for s in &chart.series {
         let c = colours.colour(&s.label);
-        // Dense series get small markers, so the line stays visible between them.
-        let marker = if s.points.len() > DENSE_SERIES { style.marker.min(2) } else { style.marker };
+        let markers = s.points.len() <= DENSE_SERIES;
         for run in finite_runs(&s.points) {
-            ctx.draw_series(run.iter().map(|&p| Circle::new(p, marker, c.filled())))?;
+            if markers {
+                ctx.draw_series(run.iter().map(|&p| Circle::new(p, style.marker, c.filled())))?;
+            }
             ctx.draw_series(std::iter::once(PathElement::new(run, c.stroke_width(2))))?;
         }
     }

@@ -25,7 +25,8 @@ pub struct EvalArgs {
     #[arg(long, value_name = "FACTOR", value_parser = clap::builder::PossibleValuesParser::new(crate::eval::FACTORS))]
     sweep: Option<String>,
     /// The scales to sweep, comma-separated (e.g. 0.1,0.2,5,10), instead of the default grid: 0.5 …
-    /// 1.5 by 0.1 (foot length 0.75 … 1.25 by 0.05).
+    /// 1.5 by 0.1 (foot length 0.75 … 1.25 by 0.05) where that reaches beyond the range the run
+    /// trained on, else 11 values log-spaced from half its lowest to twice its highest ratio.
     #[arg(long, value_name = "LIST", value_delimiter = ',', requires = "sweep")]
     values: Option<Vec<f64>>,
     /// Evaluation episodes per sweep value and policy; with neither --sweep nor --predict, evaluate

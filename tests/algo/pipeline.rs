@@ -249,7 +249,7 @@ fn the_tiny_quickstart_runs_every_stage_on_the_software_adapter_and_writes_every
         let out = bin().arg("eval").arg("--run").arg(&root).args(extra).output().unwrap();
         assert_exit(&out, 0);
     }
-    for f in ["ood_mass.csv", "ood_mass_relce.svg", "ood_mass_relce.png", "ood_mass_offline.png", "predictions.csv"]
+    for f in ["ood_mass.csv", "ood_mass.svg", "ood_mass.png", "predictions.csv"]
         .into_iter()
         .chain(["predictions.svg", "predictions.png"])
     {

@@ -656,8 +656,9 @@ fn eval(run: &Path, extra: &[&str]) -> std::process::Output {
     bin().arg("eval").arg("--run").arg(run).args(extra).output().unwrap()
 }
 
-/// `relce-gpu eval` on the finished run: the sweep's CSV (every value × both policies × episodes) and
-/// its two box plots, the decoder predictions along one episode, both policies under the run's own
+/// `relce-gpu eval` on the finished run: the sweep's CSV (every value × both policies × episodes) on
+/// the default grid, which reaches beyond the pendulum's training masses (×0.25–×5) on both sides, and
+/// its one box plot of both policies, the decoder predictions along one episode's first steps, both policies under the run's own
 /// perturbations, and the errors for a factor the task lacks.
 fn check_eval(run: &Path) {
     let out = eval(run, &["--sweep", "mass", "--episodes", "2"]);
@@ -666,16 +667,19 @@ fn check_eval(run: &Path) {
     assert_eq!(header, ["factor", "value", "policy", "episode", "return", "normalized", "length"]);
     assert_eq!(rows.len(), 11 * 2 * 2, "11 mass values × 2 policies × 2 episodes");
     let values: Vec<f64> = rows.iter().map(|r| r[1].parse().unwrap()).collect();
-    assert_eq!((values[0], values[values.len() - 1]), (0.5, 1.5));
+    assert_eq!((values[0], values[values.len() - 1]), (0.125, 10.0), "half the lowest, twice the highest");
+    assert!(values[0] < 0.25 && values[values.len() - 1] > 5.0);
     assert!(rows.iter().any(|r| r[2] == "relce") && rows.iter().any(|r| r[2] == "offline"));
-    for stem in ["ood_mass_relce", "ood_mass_offline"] {
-        for ext in ["svg", "png"] {
-            assert!(run.join(format!("{stem}.{ext}")).is_file(), "{stem}.{ext} missing");
-        }
+    for ext in ["svg", "png"] {
+        assert!(run.join(format!("ood_mass.{ext}")).is_file(), "ood_mass.{ext} missing");
     }
-    let svg = std::fs::read_to_string(run.join("ood_mass_relce.svg")).unwrap();
+    for old in ["ood_mass_relce.svg", "ood_mass_offline.svg"] {
+        assert!(!run.join(old).exists(), "{old}: one figure per factor");
+    }
+    let svg = std::fs::read_to_string(run.join("ood_mass.svg")).unwrap();
     assert!(svg.contains("in-distribution range") && svg.contains("mass scale"), "the training range is marked");
-    assert!(stderr(&out).contains("inside the range the run trained under (0.25–5)"), "{}", stderr(&out));
+    assert!(svg.contains("ReLCE at step") && svg.contains("offline policy alone"), "both policies in one figure");
+    assert!(!stderr(&out).contains("inside the range"), "{}", stderr(&out));
 
     // The user's values, sorted and without repeats: one below the training range, one above.
     let out = eval(run, &["--sweep", "mass", "--values", "10,0.1,10", "--episodes", "1"]);
@@ -684,7 +688,7 @@ fn check_eval(run: &Path) {
     let values: Vec<&str> = rows.iter().map(|r| r[1].as_str()).collect();
     assert_eq!(values, ["0.1", "0.1", "10", "10"], "2 values × 2 policies × 1 episode");
     assert!(!stderr(&out).contains("inside the range"), "{}", stderr(&out));
-    let svg = std::fs::read_to_string(run.join("ood_mass_relce.svg")).unwrap();
+    let svg = std::fs::read_to_string(run.join("ood_mass.svg")).unwrap();
     assert!(svg.contains("0.10") && svg.contains("10.00"), "both values label a box");
     for bad in [&["--sweep", "mass", "--values", "0.5,-1"][..], &["--values", "0.5"][..]] {
         let out = eval(run, bad);
@@ -702,6 +706,8 @@ fn check_eval(run: &Path) {
         assert!(step > start && step <= start + 10 && start >= 3, "a prediction {step} of a segment at {start}");
     }
     assert!(run.join("predictions.svg").is_file() && run.join("predictions.png").is_file());
+    let svg = std::fs::read_to_string(run.join("predictions.svg")).unwrap();
+    assert!(svg.contains("steps of one episode"), "the title names the window shown");
 
     let out = eval(run, &["--episodes", "3"]);
     assert_exit(&out, 0);
@@ -719,7 +725,7 @@ fn check_eval(run: &Path) {
 /// into files named by its step, leaving the newest checkpoint's files as they were.
 fn check_eval_of_an_older_checkpoint(run: &Path) {
     let older = checkpoint_steps(run)[0];
-    let newest_files = ["perturbed.csv", "ood_mass.csv", "ood_mass_relce.svg"].map(|f| run.join(f));
+    let newest_files = ["perturbed.csv", "ood_mass.csv", "ood_mass.svg"].map(|f| run.join(f));
     let before = newest_files.clone().map(|p| std::fs::read(p).unwrap());
     let step = older.to_string();
     let out = eval(run, &["--episodes", "3", "--checkpoint", &step]);
@@ -729,12 +735,10 @@ fn check_eval_of_an_older_checkpoint(run: &Path) {
     assert_exit(&out, 0);
     let (_, rows) = csv(&run.join(format!("ood_mass_step{older}.csv")));
     assert_eq!(rows.len(), 2, "1 value × 2 policies × 1 episode");
-    for stem in ["ood_mass_relce", "ood_mass_offline"] {
-        for ext in ["svg", "png"] {
-            assert!(run.join(format!("{stem}_step{older}.{ext}")).is_file(), "{stem}_step{older}.{ext} missing");
-        }
+    for ext in ["svg", "png"] {
+        assert!(run.join(format!("ood_mass_step{older}.{ext}")).is_file(), "ood_mass_step{older}.{ext} missing");
     }
-    let svg = std::fs::read_to_string(run.join(format!("ood_mass_relce_step{older}.svg"))).unwrap();
+    let svg = std::fs::read_to_string(run.join(format!("ood_mass_step{older}.svg"))).unwrap();
     assert!(svg.contains(&format!("ReLCE at step {older}")), "the legend names the checkpoint's step");
     for (path, bytes) in newest_files.iter().zip(before) {
         assert_eq!(std::fs::read(path).unwrap(), bytes, "{} was rewritten", path.display());

@@ -169,6 +169,22 @@ fn line_chart_writes_both_files_with_title_axes_ticks_and_legend() {
 }
 
 #[test]
+fn dense_series_are_lines_without_markers() {
+    let wave = |n: usize| -> Vec<(f64, f64)> { (0..n).map(|t| (t as f64, (t as f64 * 0.1).sin())).collect() };
+    let chart = |n: usize| LineChart {
+        title: "wave".into(),
+        series: vec![Series { label: "true".into(), points: wave(n) }],
+        ..LineChart::default()
+    };
+    let stem = scratch("plot-dense").join("dense");
+    let (svg, _) = read_both(&stem, &line_chart(&stem, &chart(150)).unwrap());
+    assert_eq!(svg.matches("<circle").count(), 0, "a 150-point series (and its legend entry) has no markers");
+    let stem = scratch("plot-sparse").join("sparse");
+    let (svg, _) = read_both(&stem, &line_chart(&stem, &chart(20)).unwrap());
+    assert_eq!(svg.matches("<circle").count(), 20 + 1, "a marker per point and one in the legend");
+}
+
+#[test]
 fn nan_points_are_skipped_and_break_the_line() {
     let dir = scratch("plot-nan");
     let stem = dir.join("nan");

@@ -6,6 +6,7 @@ mod config;
 mod data;
 mod env;
 mod eval;
+mod report;
 pub mod run;
 mod sac;
 
@@ -62,6 +63,10 @@ enum Command {
     ResidualRnnSac(run::RunArgs),
     /// Train PEARL online from scratch (probabilistic context encoder + SAC with a V network).
     Pearl(run::RunArgs),
+    /// The experiment report over many online runs (an experiment file's, or the run directories
+    /// given): Table 1 (mean ± std, the paper's numbers), IQMs with bootstrap intervals, probability of
+    /// improvement, learning curves; CSV, Markdown, LaTeX, SVG/PNG and one self-contained HTML page.
+    Report(report::ReportArgs),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -157,6 +162,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
             crate::algo::pearl::online::run(&args.request("pearl")?)?;
             Ok(ExitCode::SUCCESS)
         }
+        Command::Report(args) => report::run(args),
         Command::Config(cmd) => config::run(&cmd),
         Command::Toy(args) => {
             crate::toy::run(&args.request("toy")?)?;

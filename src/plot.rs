@@ -1,5 +1,5 @@
-//! The project's figures: line charts (learning curves with reference lines), box plots (returns per
-//! perturbation, with the training range shaded) and grids of small line charts (true vs predicted,
+//! The project's figures: line charts (learning curves with reference lines and interval bands), box
+//! plots (returns per perturbation, with the training range shaded) and grids of small line charts (true vs predicted,
 //! one panel per state dimension), each written as `<stem>.svg` and `<stem>.png`. This module owns the
 //! layout (title, axes, ticks, a legend beside the plot), the colours, the bundled font and the
 //! box-plot statistics; it reads no run files and computes nothing else: callers pass the numbers.
@@ -43,6 +43,17 @@ pub struct HLine {
     pub label: String,
     /// Height in the chart's y units; a non-finite one is not drawn.
     pub y: f64,
+}
+
+/// A shaded band around the series of the same label, in its colour (e.g. a 95 % interval of a
+/// mean over seeds), drawn beneath the lines by [`banded_line_chart`].
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Band {
+    /// The series it belongs to.
+    pub label: String,
+    /// `(x, low, high)` in drawing order; points with a non-finite coordinate are skipped and break
+    /// the band.
+    pub points: Vec<(f64, f64, f64)>,
 }
 
 /// A line chart: series and reference lines, with a legend to the right of the plot.
@@ -151,14 +162,19 @@ pub fn box_stats(values: &[f64]) -> Option<BoxStats> {
 /// Draws `chart` into `<stem>.svg` and `<stem>.png` (the directory is created if missing); returns the
 /// two paths. An `Error::Input` when no series has a finite point.
 pub fn line_chart(stem: &Path, chart: &LineChart) -> Result<[PathBuf; 2]> {
+    banded_line_chart(stem, chart, &[])
+}
+
+/// [`line_chart`] with shaded `bands` beneath the series (the y axis spans them too).
+pub fn banded_line_chart(stem: &Path, chart: &LineChart, bands: &[Band]) -> Result<[PathBuf; 2]> {
     let colours = Colours::of(std::slice::from_ref(chart));
     if colours.series.is_empty() {
         return Err(no_data(stem, &format!("line chart \"{}\": no series has a finite point", chart.title)));
     }
-    let ranges = chart_ranges(stem, chart)?;
+    let ranges = chart_ranges(stem, chart, bands)?;
     let legend = Legend::new(stem, colours.entries())?;
     let size = (SINGLE_PLOT.0 + legend.width, SINGLE_PLOT.1);
-    write_figure(stem, size, &LineFigure { chart, ranges, colours, legend })
+    write_figure(stem, size, &LineFigure { chart, bands, ranges, colours, legend })
 }
 
 /// Draws `plot` into `<stem>.svg` and `<stem>.png` (the directory is created if missing); returns the
@@ -216,7 +232,7 @@ pub fn panels(stem: &Path, p: &Panels) -> Result<[PathBuf; 2]> {
     }
     let columns = p.columns.min(p.panels.len());
     let rows = p.panels.len().div_ceil(columns);
-    let ranges = p.panels.iter().map(|c| chart_ranges(stem, c)).collect::<Result<Vec<_>>>()?;
+    let ranges = p.panels.iter().map(|c| chart_ranges(stem, c, &[])).collect::<Result<Vec<_>>>()?;
     let legend = Legend::new(stem, colours.entries())?;
     let w = columns as u64 * u64::from(PANEL_CELL.0) + u64::from(legend.width);
     let h = u64::from(TITLE_HEIGHT) + rows as u64 * u64::from(PANEL_CELL.1);
@@ -288,6 +304,8 @@ const MEDIAN: RGBColor = RGBColor(0xff, 0x7f, 0x0e);
 /// The in-distribution band: light enough that boxes, whiskers and grid lines show through.
 const BAND: RGBColor = RGBColor(0x2c, 0xa0, 0x2c);
 const BAND_ALPHA: f64 = 0.15;
+/// An interval band of a line chart, in its series' colour: the line stays the darkest thing.
+const INTERVAL_ALPHA: f64 = 0.2;
 const BOX_ALPHA: f64 = 0.3;
 
 /// Registers the bundled font once per process; plotters looks fonts up by family name.
@@ -310,6 +328,11 @@ fn register_fonts() -> Result<()> {
 /// The runs of consecutive finite points of a series: each becomes one polyline.
 fn finite_runs(points: &[(f64, f64)]) -> Vec<Vec<(f64, f64)>> {
     points.split(|(x, y)| !(x.is_finite() && y.is_finite())).filter(|run| !run.is_empty()).map(<[_]>::to_vec).collect()
+}
+
+/// The band's points with every coordinate finite.
+fn finite_band(points: &[(f64, f64, f64)]) -> impl Iterator<Item = (f64, f64, f64)> + '_ {
+    points.iter().copied().filter(|(x, lo, hi)| x.is_finite() && lo.is_finite() && hi.is_finite())
 }
 
 fn finite_points(series: &Series) -> impl Iterator<Item = (f64, f64)> + '_ {
@@ -346,12 +369,14 @@ fn padded(stem: &Path, (lo, hi): (f64, f64)) -> Result<Range<f64>> {
     }
 }
 
-/// Axis ranges of a line chart, `None` when it has no finite point (a panel drawn as "no finite data").
-fn chart_ranges(stem: &Path, chart: &LineChart) -> Result<Option<(Range<f64>, Range<f64>)>> {
+/// Axis ranges of a line chart and its bands, `None` when it has no finite point (a panel drawn as
+/// "no finite data").
+fn chart_ranges(stem: &Path, chart: &LineChart, bands: &[Band]) -> Result<Option<(Range<f64>, Range<f64>)>> {
     let points: Vec<(f64, f64)> = chart.series.iter().flat_map(finite_points).collect();
+    let band_y = bands.iter().flat_map(|b| finite_band(&b.points)).flat_map(|(_, lo, hi)| [lo, hi]);
     let (Some(x), Some(y)) = (
         extent(points.iter().map(|p| p.0)),
-        extent(points.iter().map(|p| p.1).chain(chart.hlines.iter().map(|h| h.y))),
+        extent(points.iter().map(|p| p.1).chain(chart.hlines.iter().map(|h| h.y)).chain(band_y)),
     ) else {
         return Ok(None);
     };
@@ -512,6 +537,7 @@ trait Figure {
 
 struct LineFigure<'a> {
     chart: &'a LineChart,
+    bands: &'a [Band],
     ranges: Option<(Range<f64>, Range<f64>)>,
     colours: Colours,
     legend: Legend,
@@ -521,7 +547,7 @@ impl Figure for LineFigure<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<(), DB> {
         let body = titled(root, &self.chart.title)?;
         let (plot, legend) = body.split_horizontally(body.dim_in_pixel().0 - self.legend.width);
-        draw_chart(&plot, self.chart, None, self.ranges.clone(), &self.colours, &SINGLE)?;
+        draw_chart(&plot, self.chart, self.bands, None, self.ranges.clone(), &self.colours, &SINGLE)?;
         self.legend.draw(&legend, SINGLE.margin as i32)
     }
 }
@@ -542,7 +568,7 @@ impl Figure for PanelsFigure<'_> {
         for ((cell, chart), ranges) in
             grid.split_evenly((self.rows, self.columns)).iter().zip(&self.panels.panels).zip(&self.ranges)
         {
-            draw_chart(cell, chart, Some(&chart.title), ranges.clone(), &self.colours, &PANEL)?;
+            draw_chart(cell, chart, &[], Some(&chart.title), ranges.clone(), &self.colours, &PANEL)?;
         }
         self.legend.draw(&legend, PANEL.margin as i32)
     }
@@ -698,11 +724,12 @@ fn titled<DB: DrawingBackend>(
     Ok(body)
 }
 
-/// One line chart in `area`: optional caption, axes with ticks and labels, reference lines, series.
-/// Without `ranges` (no finite point) the axes span 0..1 and the plot says "no finite data".
+/// One line chart in `area`: optional caption, axes with ticks and labels, bands, reference lines,
+/// series. Without `ranges` (no finite point) the axes span 0..1 and the plot says "no finite data".
 fn draw_chart<DB: DrawingBackend>(
     area: &DrawingArea<DB, Shift>,
     chart: &LineChart,
+    bands: &[Band],
     caption: Option<&str>,
     ranges: Option<(Range<f64>, Range<f64>)>,
     colours: &Colours,
@@ -729,6 +756,17 @@ fn draw_chart<DB: DrawingBackend>(
             TextStyle::from((FONT, style.desc).into_font()).color(&MUTED).pos(Pos::new(HPos::Center, VPos::Center));
         ctx.draw_series(std::iter::once(Text::new("no finite data", (0.5, 0.5), note)))?;
         return Ok(());
+    }
+    for band in bands {
+        let colour = colours.colour(&band.label).mix(INTERVAL_ALPHA);
+        for run in band.points.split(|(x, lo, hi)| !(x.is_finite() && lo.is_finite() && hi.is_finite())) {
+            // The upper edge left to right, then the lower edge back: one closed polygon per run.
+            let outline: Vec<(f64, f64)> =
+                run.iter().map(|p| (p.0, p.2)).chain(run.iter().rev().map(|p| (p.0, p.1))).collect();
+            if run.len() >= 2 {
+                ctx.draw_series(std::iter::once(Polygon::new(outline, colour.filled())))?;
+            }
+        }
     }
     for h in chart.hlines.iter().filter(|h| h.y.is_finite()) {
         let line =

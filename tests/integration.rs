@@ -33,3 +33,7 @@ mod data;
 
 /// Figures: line charts, box plots and panel grids as SVG and PNG, box-plot statistics, errors.
 mod plot;
+
+/// The experiment report (`relce-gpu report`): hand-made run trees against hand-computed statistics,
+/// the HTML and LaTeX outputs, bad input.
+mod report;

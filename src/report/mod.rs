@@ -2,7 +2,16 @@
 //! score table (the offline policy alone at step 0 against the method at its last evaluation, both
 //! under the run's perturbations, by mass and damping ratio where those vary, the method's best
 //! evaluation where the run ended below it, and its score at every evaluation, so that a dip before
-//! the end shows) and the learning curve with the offline score as a reference line.
+//! the end shows) and the learning curve with the offline score as a reference line. The experiment
+//! report over many runs (`relce-gpu report`) lives in the submodules: its runs and table
+//! ([`experiment`]), statistics ([`stats`]), tables as text ([`tables`]), figures ([`figures`]) and
+//! page ([`html`]).
+
+pub mod experiment;
+pub mod figures;
+pub mod html;
+pub mod stats;
+pub mod tables;
 
 use std::path::{Path, PathBuf};
 

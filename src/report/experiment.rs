@@ -395,3 +395,23 @@ pub fn runs_of_experiment(file: &Path) -> Result<Vec<ReportRun>> {
         file.display()
     )))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn paper_table_has_ten_tasks_by_six_methods() {
+        let rows = paper_table().expect("the shipped table parses");
+        assert_eq!(rows.len(), 60);
+        let mut tasks: Vec<&str> = rows.iter().map(|r| r.0.as_str()).collect();
+        tasks.dedup();
+        assert_eq!(tasks.len(), 10);
+        assert_eq!(tasks[0], "hopper-medium");
+        // Every method is one of ours, so its column finds our runs.
+        assert!(rows.iter().all(|r| crate::pipeline::method(&r.1).is_ok()), "{rows:?}");
+        let cell = |t: &str, m: &str| rows.iter().find(|r| r.0 == t && r.1 == m).map(|r| r.2);
+        assert_eq!(cell("walker2d-expert", "relce"), Some(PaperScore { mean: 104.37, std: 3.04 }));
+        assert_eq!(cell("invertedpendulum-replay", "pearl"), Some(PaperScore { mean: 74.73, std: 16.85 }));
+    }
+}

@@ -264,3 +264,15 @@ pub fn latex(report: &Report) -> String {
     out.push_str("\\hline\n\\end{tabular}\n");
     out
 }
+
+#[cfg(test)]
+mod tests {
+    use super::latex_escape;
+
+    #[test]
+    fn latex_escape_covers_the_special_characters() {
+        assert_eq!(latex_escape("a_b%c&d#e"), "a\\_b\\%c\\&d\\#e");
+        assert_eq!(latex_escape("{x}$^~\\"), "\\{x\\}\\$\\textasciicircum{}\\textasciitilde{}\\textbackslash{}");
+        assert_eq!(latex_escape("TD3+BC"), "TD3+BC");
+    }
+}

@@ -9,6 +9,7 @@ mod eval;
 mod report;
 pub mod run;
 mod sac;
+mod sweep;
 
 use std::process::ExitCode;
 
@@ -67,6 +68,10 @@ enum Command {
     /// given): Table 1 (mean ± std, the paper's numbers), IQMs with bootstrap intervals, probability of
     /// improvement, learning curves; CSV, Markdown, LaTeX, SVG/PNG and one self-contained HTML page.
     Report(report::ReportArgs),
+    /// Experiments (`experiments/*.toml`): plan a sweep of methods × tasks × seeds, run it here, see
+    /// its state.
+    #[command(subcommand)]
+    Sweep(sweep::SweepCommand),
     /// Check or print run configs.
     #[command(subcommand)]
     Config(config::ConfigCommand),
@@ -163,6 +168,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Report(args) => report::run(args),
+        Command::Sweep(command) => sweep::run(command),
         Command::Config(cmd) => config::run(&cmd),
         Command::Toy(args) => {
             crate::toy::run(&args.request("toy")?)?;

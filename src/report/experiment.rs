@@ -15,10 +15,7 @@ use crate::pipeline::METHODS;
 use crate::report::stats::{self, Interval};
 use crate::report::{Labels, Score, score, scores};
 use crate::run::dir::CONFIG_FILE;
-use crate::run::log::{EVAL_CSV, read_eval_csv};
-
-/// The final evaluation of an online run: 100 episodes over the training MDPs, written at its end.
-pub const FINAL_EVAL_CSV: &str = "final_eval.csv";
+use crate::run::log::{EVAL_CSV, FINAL_EVAL_CSV, read_eval_csv};
 
 /// The method whose results the others are compared against (probability of improvement).
 pub const OURS: &str = "relce";
@@ -388,12 +385,21 @@ pub fn write(report: &Report, out: &Path) -> Result<Vec<PathBuf>> {
     Ok(written)
 }
 
-/// The online runs of the experiment file `file`.
+/// The online runs of the experiment file `file` (`crate::experiment`), whether they ran or not:
+/// those that did not are listed as missing.
 pub fn runs_of_experiment(file: &Path) -> Result<Vec<ReportRun>> {
-    Err(Error::Input(format!(
-        "{}: reading experiment files arrives with `crate::experiment`; give the online run directories instead",
-        file.display()
-    )))
+    let exp = crate::experiment::read(file)?;
+    let plan = crate::experiment::plan(&exp)?;
+    Ok(plan
+        .runs
+        .iter()
+        .map(|r| ReportRun {
+            method: r.method.clone(),
+            task: r.task.clone(),
+            seed: r.seed,
+            dir: plan.online_dir(r).to_path_buf(),
+        })
+        .collect())
 }
 
 #[cfg(test)]

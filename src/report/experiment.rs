@@ -130,6 +130,7 @@ impl RunResult {
                     0,
                     Source::Missing(format!("no {FINAL_EVAL_CSV}, and {EVAL_CSV} has no evaluation after step 0")),
                 ),
+                None if !run.dir.is_dir() => (None, 0, Source::Missing("not run (no directory)".into())),
                 None => (None, 0, Source::Missing(format!("neither {FINAL_EVAL_CSV} nor {EVAL_CSV}"))),
             }
         };

@@ -303,3 +303,47 @@ fn bad_input_exits_2_and_writes_nothing() {
     assert!(stderr(&run).contains("two runs of relce on hopper-medium with seed 0"), "{}", stderr(&run));
     assert!(!out.exists(), "nothing written for bad input");
 }
+
+#[test]
+fn experiment_file_reports_its_planned_runs_and_lists_those_not_run() {
+    let root = scratch("report-exp");
+    let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let exp = root.join("tiny.toml");
+    let text = format!(
+        "[experiment]\nmethods = [\"relce\", \"adaptive-bc\"]\ntasks = [\"{PENDULUM}\"]\nseeds = [0, 1]\nruns_root = {:?}\npipelines = {:?}\n",
+        root.join("runs").display().to_string(),
+        configs.display().to_string()
+    );
+    std::fs::write(&exp, text).unwrap();
+    let plan = relce_gpu::experiment::plan(&relce_gpu::experiment::read(&exp).unwrap()).unwrap();
+    assert_eq!(plan.runs.len(), 4);
+    // Three of the four runs finished (their files written by hand into the planned online
+    // directories); Adaptive BC's seed 1 did not run.
+    let scores = [("relce", 0, 90.0), ("relce", 1, 96.0), ("adaptive-bc", 0, 70.0)];
+    for run in &plan.runs {
+        let Some(&(_, _, score)) = scores.iter().find(|s| (s.0, s.1) == (run.method.as_str(), run.seed)) else {
+            continue;
+        };
+        let hand =
+            Hand { method: "relce", task: PENDULUM, seed: run.seed, score, final_eval: true, returns_only: false };
+        let made = write_runs(&root.join("made"), &[hand]);
+        let dir = plan.online_dir(run);
+        std::fs::create_dir_all(dir).unwrap();
+        for f in ["eval.csv", "final_eval.csv"] {
+            std::fs::copy(made[0].join(f), dir.join(f)).unwrap();
+        }
+        std::fs::remove_dir_all(root.join("made")).unwrap();
+    }
+    let out = root.join("report");
+    let run = bin().arg("report").arg(&exp).arg("--out").arg(&out).arg("--reps").arg("100").output().unwrap();
+    assert_exit(&run, 0);
+    let table = read_table(&out.join("table.csv"));
+    let relce = &table[&(PENDULUM.to_string(), "relce".to_string())];
+    assert_eq!(relce["seeds"], "2");
+    assert_close("relce mean", num(relce, "mean"), 93.0);
+    let abc = &table[&(PENDULUM.to_string(), "adaptive-bc".to_string())];
+    assert_eq!((abc["seeds"].as_str(), abc["std"].as_str()), ("1", ""), "one seed: no std");
+    let md = std::fs::read_to_string(out.join("table.md")).unwrap();
+    assert!(md.contains("missing: Adaptive BC on invertedpendulum-replay, seed 1"), "{md}");
+    assert!(md.contains("not run (no directory)"), "{md}");
+}

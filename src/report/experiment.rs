@@ -106,13 +106,62 @@ pub struct RunResult {
     pub source: Source,
     /// Its periodic evaluations (`eval.csv`), step 0 (the offline or untrained policy) first.
     pub evaluations: Vec<Score>,
+    /// The range of mass and damping ratios its periodic evaluations met (the training range).
+    pub trained: [Option<(f64, f64)>; 2],
+    /// Its out-of-distribution sweeps (`ood_<factor>.csv` of `relce-gpu eval --sweep`).
+    pub ood: Vec<OodEpisode>,
+}
+
+/// One episode of an out-of-distribution sweep.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OodEpisode {
+    pub factor: String,
+    pub value: f64,
+    /// The online job's name (`relce`, …) or `offline`.
+    pub policy: String,
+    pub normalized: f64,
+}
+
+/// The header of `ood_<factor>.csv` (`crate::eval::sweep`).
+const OOD_HEADER: &str = "factor,value,policy,episode,return,normalized,length";
+
+/// The episodes of the run's `ood_<factor>.csv` files (the newest checkpoint's sweeps).
+fn read_ood(dir: &Path) -> Result<Vec<OodEpisode>> {
+    let mut episodes = Vec::new();
+    for factor in crate::eval::FACTORS {
+        let path = dir.join(format!("ood_{factor}.csv"));
+        if !path.is_file() {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).map_err(|e| Error::io("reading", &path, e))?;
+        let mut lines = text.lines();
+        if lines.next() != Some(OOD_HEADER) {
+            return Err(Error::Input(format!("{}: expected the header `{OOD_HEADER}`", path.display())));
+        }
+        for (n, line) in lines.enumerate() {
+            let bad = |what: &str| Error::Input(format!("{} line {}: {what}", path.display(), n + 2));
+            let f: Vec<&str> = line.split(',').collect();
+            let [factor, value, policy, _, _, normalized, _] = f[..] else { return Err(bad("expected 7 fields")) };
+            let num = |s: &str| s.parse::<f64>().map_err(|_| bad(&format!("`{s}` is not a number")));
+            let (value, normalized) = (num(value)?, num(normalized)?);
+            episodes.push(OodEpisode { factor: factor.into(), value, policy: policy.into(), normalized });
+        }
+    }
+    Ok(episodes)
 }
 
 impl RunResult {
     /// Reads the run's `final_eval.csv` and `eval.csv`.
     pub fn read(run: ReportRun) -> Result<RunResult> {
         let eval_path = run.dir.join(EVAL_CSV);
-        let evaluations = if eval_path.is_file() { scores(&read_eval_csv(&eval_path)?) } else { Vec::new() };
+        let rows = if eval_path.is_file() { read_eval_csv(&eval_path)? } else { Vec::new() };
+        let evaluations = scores(&rows);
+        let range = |ratio: fn(&crate::run::log::EvalEpisode) -> Option<f64>| {
+            rows.iter()
+                .filter_map(|(_, e)| ratio(e))
+                .fold(None, |r: Option<(f64, f64)>, v| Some(r.map_or((v, v), |(lo, hi)| (lo.min(v), hi.max(v)))))
+        };
+        let trained = [range(|e| e.mass_ratio), range(|e| e.damping_ratio)];
         let final_path = run.dir.join(FINAL_EVAL_CSV);
         let (score, episodes, source) = if final_path.is_file() {
             let rows = read_eval_csv(&final_path)?;
@@ -134,7 +183,8 @@ impl RunResult {
                 None => (None, 0, Source::Missing(format!("neither {FINAL_EVAL_CSV} nor {EVAL_CSV}"))),
             }
         };
-        Ok(RunResult { run, score, episodes, source, evaluations })
+        let ood = read_ood(&run.dir)?;
+        Ok(RunResult { run, score, episodes, source, evaluations, trained, ood })
     }
 }
 
@@ -365,7 +415,8 @@ pub fn build(runs: Vec<ReportRun>, options: Options) -> Result<Report> {
 }
 
 /// Writes the report into `out` (created if missing): `table.csv`, `poi.csv`, `table.md`,
-/// `table.tex`, the figures and `report.html`; returns the files written.
+/// `table.tex`, the learning curves, the out-of-distribution box plots and `report.html`; returns
+/// the files written.
 pub fn write(report: &Report, out: &Path) -> Result<Vec<PathBuf>> {
     std::fs::create_dir_all(out).map_err(|e| Error::io("creating directory", out, e))?;
     let mut written = Vec::new();
@@ -380,9 +431,11 @@ pub fn write(report: &Report, out: &Path) -> Result<Vec<PathBuf>> {
     text("table.md", super::tables::markdown(report))?;
     text("table.tex", super::tables::latex(report))?;
     let curves = super::figures::learning_curves(report, out)?;
-    let sections: [(&str, &[super::figures::Figure]); 1] = [("Learning curves", &curves)];
+    let ood = super::figures::ood_plots(report, out)?;
+    let sections: [(&str, &[super::figures::Figure]); 2] =
+        [("Learning curves", &curves), ("Out-of-distribution dynamics", &ood)];
     text("report.html", super::html::page(report, &sections)?)?;
-    written.extend(curves.iter().flat_map(|f| [f.svg.clone(), f.png.clone()]));
+    written.extend(curves.iter().chain(&ood).flat_map(|f| [f.svg.clone(), f.png.clone()]));
     Ok(written)
 }
 

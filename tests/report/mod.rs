@@ -121,6 +121,25 @@ fn table_holds_hand_computed_means_iqms_and_probabilities() {
     std::fs::create_dir_all(&missing).unwrap();
     std::fs::write(missing.join("config.toml"), config(HOPPER, "relce", 3)).unwrap();
     dirs.push(missing);
+    // Mass sweeps of the hopper runs (`eval --sweep mass`): the method and the offline policy, two
+    // episodes per value; ReLCE scores 100 − |1 − mass|·100, Adaptive BC 90 − |1 − mass|·200.
+    for dir in dirs.iter().filter(|d| d.to_string_lossy().contains(HOPPER) && d.join("eval.csv").is_file()) {
+        let algo = if dir.to_string_lossy().contains("relce") { "relce" } else { "adaptive-bc" };
+        let mut csv = String::from("factor,value,policy,episode,return,normalized,length\n");
+        for value in [0.5, 1.0, 2.0] {
+            let score = if algo == "relce" {
+                100.0 - (1.0f64 - value).abs() * 100.0
+            } else {
+                90.0 - (1.0f64 - value).abs() * 200.0
+            };
+            for (policy, s) in [(algo, score), ("offline", 10.0)] {
+                for e in 0..2 {
+                    csv.push_str(&format!("mass,{value},{policy},{e},{},{},1000\n", s * 10.0, s + e as f64));
+                }
+            }
+        }
+        std::fs::write(dir.join("ood_mass.csv"), csv).unwrap();
+    }
     let out = root.join("report");
     let run = report(&dirs, &out, &["--reps", "500"]);
     assert_exit(&run, 0);
@@ -182,7 +201,13 @@ fn table_holds_hand_computed_means_iqms_and_probabilities() {
     }
     check_html(&out.join("report.html"));
     let html = std::fs::read_to_string(out.join("report.html")).unwrap();
-    assert_eq!(html.matches("<svg").count(), 2, "both curves inline");
+    assert_eq!(html.matches("<svg").count(), 3, "both curves and the mass sweep inline");
+    // The sweep: both methods side by side, the offline policy's episodes left out; the pendulum
+    // has no sweep.
+    let ood = std::fs::read_to_string(out.join("ood_hopper-medium_mass.svg")).unwrap();
+    assert!(ood.contains("ReLCE (3 seeds)") && ood.contains("Adaptive BC (3 seeds)"), "legend of both methods");
+    assert!(out.join("ood_hopper-medium_mass.png").is_file());
+    assert!(!out.join(format!("ood_{PENDULUM}_mass.svg")).exists());
     assert!(html.contains("<h2>Protocol</h2>") && html.contains("100 episodes"));
     check_latex(&std::fs::read_to_string(out.join("table.tex")).unwrap(), 2);
 

@@ -39,3 +39,7 @@ mod experiment;
 
 /// The Slurm executor's batch scripts (issue 26), run by bash with stand-ins for relce-gpu and scontrol.
 mod slurm;
+
+/// The experiment report (`relce-gpu report`): hand-made run trees against hand-computed statistics,
+/// the HTML and LaTeX outputs, bad input.
+mod report;

@@ -12,7 +12,7 @@ use super::shipped;
 use crate::runs::{assert_exit, bin, scratch, stderr};
 
 /// `experiments/<name>.toml` with its runs and data directory moved into `dir` (so that no dataset
-/// of this checkout is found, and nothing is planned under it).
+/// of this checkout is found, and nothing is planned under it), its other paths made absolute.
 fn moved(dir: &Path, name: &str) -> std::path::PathBuf {
     let text = std::fs::read_to_string(shipped("experiments").join(format!("{name}.toml"))).expect("shipped");
     let text = text.replacen(
@@ -22,7 +22,11 @@ fn moved(dir: &Path, name: &str) -> std::path::PathBuf {
     );
     let text = text
         .lines()
-        .map(|l| if l.starts_with("runs_root") { format!("runs_root = {:?}", dir.join("runs")) } else { l.to_string() })
+        .map(|l| match l.split(' ').next() {
+            Some("runs_root") => format!("runs_root = {:?}", dir.join("runs")),
+            Some("rates") => format!("rates = {:?}", shipped("experiments").join("rates-cpu.toml")),
+            _ => l.to_string(),
+        })
         .collect::<Vec<_>>()
         .join("\n");
     std::fs::create_dir_all(dir.join("data")).expect("data dir");
@@ -98,6 +102,8 @@ fn a_dataset_file_present_is_used_and_a_finished_stage_is_counted() {
     assert_exit(&out, 0);
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains("600 runs") && text.contains("909 stages, 1 finished already"), "{text}");
+    // The cost model covers every stage of table1 (experiments/rates-cpu.toml).
+    assert!(text.contains("estimated cost, from") && !text.contains("without rates"), "{text}");
 }
 
 #[test]

@@ -370,6 +370,9 @@ const BAND_ALPHA: f64 = 0.15;
 const INTERVAL_ALPHA: f64 = 0.2;
 const BOX_ALPHA: f64 = 0.3;
 
+/// The drawn height of a box whose quartiles (nearly) coincide, as a fraction of the value axis.
+const DEGENERATE_BOX: f64 = 0.015;
+
 /// The colour of a box plot's series `j`: the palette without the median's orange and the band's
 /// green, so that neither reads as a series.
 fn box_colour(j: usize) -> RGBColor {
@@ -703,7 +706,15 @@ impl Figure for BoxFigure<'_> {
                 let Some(s) = &series[i] else { continue };
                 let c = box_colour(j);
                 let x = i as f64 + (j as f64 - (k as f64 - 1.0) / 2.0) * width;
-                let box_corners = [(x - half, s.q1), (x + half, s.q3)];
+                // A box of equal values (every episode scored 100) keeps a sliver of its colour
+                // around the median, so that it still says whose box it is.
+                let sliver = DEGENERATE_BOX * (y1 - y0);
+                let (low, high) = if s.q3 - s.q1 < sliver {
+                    (s.median - sliver / 2.0, s.median + sliver / 2.0)
+                } else {
+                    (s.q1, s.q3)
+                };
+                let box_corners = [(x - half, low), (x + half, high)];
                 chart.draw_series([
                     Rectangle::new(box_corners, c.mix(BOX_ALPHA).filled()),
                     Rectangle::new(box_corners, c.stroke_width(2)),

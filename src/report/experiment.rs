@@ -5,7 +5,7 @@
 //! written, so bad input leaves the output directory untouched.
 //!
 //! A run's score is the mean normalised score (else return) of its final evaluation,
-//! `final_eval.csv`; a run without one (older runs) is scored by its last evaluation in `eval.csv`
+//! `final_eval.csv`; a run without one (an older run, or one not finished) is scored by its last evaluation in `eval.csv`
 //! after step 0, and the report names it; a run with neither is listed as missing.
 
 use std::path::{Path, PathBuf};
@@ -89,7 +89,8 @@ pub fn label(method: &str) -> String {
 pub enum Source {
     /// Its final evaluation (`final_eval.csv`).
     Final,
-    /// Its last periodic evaluation (`eval.csv`), at this step: an older run without a final one.
+    /// Its last periodic evaluation (`eval.csv`), at this step: a run without a final one (older, or not
+    /// finished).
     LastEvaluation(u64),
     /// No evaluation after step 0: the reason.
     Missing(String),

@@ -186,8 +186,8 @@ pub fn protocol(report: &Report) -> String {
          D4RL-normalised score (the return where the task has no normalisation) of its final evaluation: at the \
          end of every run, 100 episodes spread evenly over the training MDPs (4 for each of the 25 (mass, \
          damping) pairs; the pendulum's masses evenly), drawn from an evaluation stream that depends on the seed \
-         only, so that all methods of a seed meet the same MDPs. {finals} runs have one; {} older runs without \
-         it are scored by their last periodic evaluation (named in the notes). Mean ± sample std (n − 1) over seeds; \
+         only, so that all methods of a seed meet the same MDPs. {finals} runs have one; {} runs without \
+         it (older runs, or runs not finished) are scored by their last periodic evaluation (named in the notes). Mean ± sample std (n − 1) over seeds; \
          interquartile mean as scipy's trim_mean(x, 0.25) (⌊n/4⌋ cut from each end), per task and over all \
          task × seed scores; 95 % percentile intervals from {} stratified-bootstrap replications (seeds resampled \
          with replacement within each task; bootstrap seed {}); probability of improvement as rliable defines it \

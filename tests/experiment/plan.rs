@@ -24,7 +24,10 @@ fn moved(dir: &Path, name: &str) -> std::path::PathBuf {
         .lines()
         .map(|l| match l.split(' ').next() {
             Some("runs_root") => format!("runs_root = {:?}", dir.join("runs")),
-            Some("rates") => format!("rates = {:?}", shipped("experiments").join("rates-cpu.toml")),
+            Some("rates") => {
+                let name = l.split('"').nth(1).expect("rates = \"FILE\"");
+                format!("rates = {:?}", shipped("experiments").join(name))
+            }
             _ => l.to_string(),
         })
         .collect::<Vec<_>>()

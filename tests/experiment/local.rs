@@ -155,3 +155,29 @@ fn a_failed_stage_skips_its_dependents_only() {
     assert_eq!(states, ["done", "done", "failed", "done"], "{status}");
     assert!(status.contains("log: "), "{status}");
 }
+
+#[test]
+fn an_ood_stage_sweeps_each_finished_online_run_and_the_report_draws_it() {
+    let dir = scratch("sweep-ood");
+    let file = write_tiny(&dir, "ood", &[0], 300);
+    let mut text = std::fs::read_to_string(&file).expect("written");
+    text.push_str("\n[ood]\nfactors = [\"mass\"]\nepisodes = 1\n\n[ood.values]\nmass = [0.5, 2.0]\n");
+    std::fs::write(&file, text).expect("should write");
+    let out = run_to_end(&file);
+    assert_exit(&out, 0);
+    let plan = plan_of(&file);
+    assert_eq!(plan.stages.iter().filter(|s| s.kind == "ood").count(), 2);
+    for run in &plan.runs {
+        let online = plan.online_dir(run);
+        let csv = std::fs::read_to_string(online.join("ood_mass.csv")).expect("the sweep's csv");
+        // Both values, for the method (and for ReLCE its offline policy), one episode each.
+        let rows = csv.lines().skip(1).count();
+        let policies = if run.method == "relce" { 2 } else { 1 };
+        assert_eq!(rows, 2 * policies, "{}: {csv}", run.method);
+        assert!(online.join("ood").join("stage.json").is_file());
+    }
+    let report = dir.join("report");
+    let out = bin().arg("report").arg(&file).arg("--out").arg(&report).output().expect("should start relce-gpu");
+    assert_exit(&out, 0);
+    assert!(report.join("ood_invertedpendulum-replay_mass.png").is_file(), "{}", stderr(&out));
+}

@@ -87,7 +87,7 @@ fn latest_score(dir: &Path) -> Option<f64> {
     let final_eval = dir.join(crate::run::log::FINAL_EVAL_CSV);
     let rows = crate::run::log::read_eval_csv(&final_eval).ok().filter(|r| !r.is_empty());
     match rows {
-        Some(rows) => Some(rows.iter().map(|(_, e)| e.normalized.unwrap_or(e.ret)).sum::<f64>() / rows.len() as f64),
+        Some(rows) => Some(rows.iter().map(|(_, e)| crate::report::score(e)).sum::<f64>() / rows.len() as f64),
         None => crate::report::evaluations(dir).ok()?.last().map(|s| s.mean),
     }
 }

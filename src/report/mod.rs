@@ -29,7 +29,7 @@ pub struct Score {
 }
 
 /// An episode's score: the D4RL-normalised one, else its return.
-fn score(e: &EvalEpisode) -> f64 {
+pub(crate) fn score(e: &EvalEpisode) -> f64 {
     e.normalized.unwrap_or(e.ret)
 }
 

@@ -181,3 +181,18 @@ fn an_ood_stage_sweeps_each_finished_online_run_and_the_report_draws_it() {
     assert_exit(&out, 0);
     assert!(report.join("ood_invertedpendulum-replay_mass.png").is_file(), "{}", stderr(&out));
 }
+
+#[test]
+fn a_task_out_of_range_or_before_its_dependencies_exits_2_and_writes_nothing() {
+    let dir = scratch("sweep-task-bad");
+    let file = write_tiny(&dir, "bad", &[0], 300);
+    let plan = plan_of(&file);
+    let out = sweep(&["task", "--index", "99"], &file).output().expect("should start relce-gpu");
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("--index 99: the experiment has stages 0..4"), "{}", stderr(&out));
+    let relce = plan.stages.iter().find(|s| s.algo == "relce").expect("relce");
+    let out = sweep(&["task", "--index", &relce.index.to_string()], &file).output().expect("should start relce-gpu");
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains("finished first; it has not"), "{}", stderr(&out));
+    assert!(!dir.join("bad-runs").exists(), "a refused task writes nothing");
+}

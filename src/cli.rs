@@ -16,6 +16,7 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 use crate::error::Error;
+use crate::run::Override;
 
 /// Exit code for bad input: an invalid flag, config, file or an unusable device.
 pub const EXIT_BAD_INPUT: u8 = 2;
@@ -119,7 +120,11 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Bench(command) => bench::run(command),
         Command::Collect(args) => {
-            crate::algo::collect::run(&args.request("collect")?)?;
+            // Each seed of a group writes its datasets in its own run directory, not all in `run.data_dir`.
+            crate::run::group::run_with(&args.request("collect")?, crate::algo::collect::run, |dir| {
+                let data = dir.join(crate::data::DEFAULT_DATA_DIR);
+                vec![Override::string("run.data_dir", &data.to_string_lossy(), "the group".into())]
+            })?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Offline(mut args) => {
@@ -127,7 +132,7 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
                 let quoted = toml::Value::String(path.to_string_lossy().into_owned()).to_string();
                 args.run.overrides.set.push(format!("dynamics.path={quoted}"));
             }
-            crate::algo::combo::offline::run(&args.run.request("combo")?)?;
+            crate::run::group::run(&args.run.request("combo")?, crate::algo::combo::offline::run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Train(args) => {
@@ -136,42 +141,42 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         Command::Eval(args) => eval::run(args),
         Command::Relce(args) => {
-            crate::algo::relce::run(&args.request("relce")?)?;
+            crate::run::group::run(&args.request("relce")?, crate::algo::relce::run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Td3bc(args) => {
-            crate::algo::adaptive_bc::offline::run(&args.request("td3bc")?)?;
+            crate::run::group::run(&args.request("td3bc")?, crate::algo::adaptive_bc::offline::run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::AdaptiveBc(args) => {
-            crate::algo::adaptive_bc::online::run(&args.request("adaptive-bc")?)?;
+            crate::run::group::run(&args.request("adaptive-bc")?, crate::algo::adaptive_bc::online::run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Iql(args) => {
-            crate::algo::pex::offline::run(&args.request("iql")?)?;
+            crate::run::group::run(&args.request("iql")?, crate::algo::pex::offline::run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Pex(args) => {
-            crate::algo::pex::online::run(&args.request("pex")?)?;
+            crate::run::group::run(&args.request("pex")?, crate::algo::pex::online::run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::RnnSac(args) => {
-            crate::algo::rnn_sac::online::run(&args.request("rnn-sac")?)?;
+            crate::run::group::run(&args.request("rnn-sac")?, crate::algo::rnn_sac::online::run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::ResidualRnnSac(args) => {
-            crate::algo::rnn_sac::online::run_residual(&args.request("residual-rnn-sac")?)?;
+            crate::run::group::run(&args.request("residual-rnn-sac")?, crate::algo::rnn_sac::online::run_residual)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Pearl(args) => {
-            crate::algo::pearl::online::run(&args.request("pearl")?)?;
+            crate::run::group::run(&args.request("pearl")?, crate::algo::pearl::online::run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Report(args) => report::run(args),
         Command::Sweep(command) => sweep::run(command),
         Command::Config(cmd) => config::run(&cmd),
         Command::Toy(args) => {
-            crate::toy::run(&args.request("toy")?)?;
+            crate::run::group::run(&args.request("toy")?, crate::toy::run)?;
             Ok(ExitCode::SUCCESS)
         }
         Command::Data(args) => data::run(args),
@@ -183,9 +188,18 @@ fn dispatch(cli: Cli) -> anyhow::Result<ExitCode> {
 
 /// The exit code for an error that reached `main`.
 pub fn exit_code_for(err: &anyhow::Error) -> u8 {
-    match err.downcast_ref::<Error>() {
-        Some(Error::Interrupted { .. } | Error::Stopped { .. }) => EXIT_INTERRUPTED,
-        Some(Error::Diverged { .. }) => EXIT_DIVERGED,
+    err.downcast_ref::<Error>().map_or(EXIT_BAD_INPUT, exit_code_of)
+}
+
+/// The exit code of one of our errors (a group's: its most serious seed's).
+fn exit_code_of(err: &Error) -> u8 {
+    match err {
+        Error::Interrupted { .. } | Error::Stopped { .. } => EXIT_INTERRUPTED,
+        Error::Diverged { .. } => EXIT_DIVERGED,
+        Error::Seeds { failures, .. } => {
+            let codes: Vec<u8> = failures.iter().map(|(_, e)| exit_code_of(e)).collect();
+            [EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_INTERRUPTED].into_iter().find(|c| codes.contains(c)).unwrap_or(EXIT_BAD_INPUT)
+        }
         _ => EXIT_BAD_INPUT,
     }
 }

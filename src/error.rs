@@ -120,6 +120,20 @@ pub enum Error {
         /// The newest complete checkpoint, if any.
         last_good: Option<PathBuf>,
     },
+    /// Some seeds of a group did not finish (the others did); each failed seed's error, in seed order.
+    /// The exit code is the most serious of theirs: bad input (2), then divergence (4), then a stop (3).
+    #[error(
+        "{} of the group in {} did not finish:\n{}\n`--resume {}` continues every seed from its newest checkpoint",
+        failures.len(),
+        group.display(),
+        failures.iter().map(|(seed, e)| format!("  seed {seed}: {e}")).collect::<Vec<_>>().join("\n"),
+        group.display()
+    )]
+    Seeds {
+        /// The group directory.
+        group: PathBuf,
+        failures: Vec<(u64, Error)>,
+    },
 
     // === Environments (src/env) ===
     /// An MJCF model file is missing, unreadable or does not compile (MuJoCo's message included).

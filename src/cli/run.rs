@@ -49,6 +49,10 @@ pub struct OverrideArgs {
     /// Master seed (overrides `run.seed`).
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Seeds trained together in this process, one run directory each (overrides `run.seeds`):
+    /// `0..10` (end excluded), `0..=9`, `1,4,7`.
+    #[arg(long, value_name = "SEEDS", conflicts_with = "seed")]
+    pub seeds: Option<String>,
     /// Device (overrides `run.device`).
     #[arg(long, value_enum)]
     pub device: Option<DeviceChoice>,
@@ -58,11 +62,15 @@ pub struct OverrideArgs {
 }
 
 impl OverrideArgs {
-    /// The overrides in the order they apply: `--set` first, then `--seed`, `--device`, `--run-dir`.
+    /// The overrides in the order they apply: `--set` first, then `--seed`, `--seeds`, `--device`, `--run-dir`.
     pub fn overrides(&self) -> crate::Result<Vec<Override>> {
         let mut out = self.set.iter().map(|s| Override::parse_set(s)).collect::<crate::Result<Vec<_>>>()?;
         if let Some(seed) = self.seed {
             out.push(Override { key: "run.seed".into(), value: seed.to_string(), origin: format!("--seed {seed}") });
+        }
+        if let Some(text) = &self.seeds {
+            let seeds = crate::run::group::parse_seeds(text)?;
+            out.push(Override { key: "run.seeds".into(), value: format!("{seeds:?}"), origin: format!("--seeds {text}") });
         }
         if let Some(device) = self.device {
             out.push(Override::string("run.device", device.as_str(), format!("--device {}", device.as_str())));
@@ -108,6 +116,7 @@ impl RunArgs {
                 "auto" => Resume::Auto,
                 path => Resume::Path(PathBuf::from(path)),
             }),
+            member: None,
         })
     }
 }

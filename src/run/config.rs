@@ -47,6 +47,11 @@ pub struct RunSection {
     pub algo: String,
     /// Master seed (unitless); every RNG stream of the run is derived from it.
     pub seed: u64,
+    /// Seeds trained together in one process (`--seeds 0..10`): one run directory per seed, each as
+    /// that seed alone would write it, under one group directory (see `run::group`); empty: one run of `seed`. Left out of
+    /// the TOML when empty, so a run alone and a group's member write the same `config.toml`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub seeds: Vec<u64>,
     /// Device: `auto`, `gpu`, `software` or `cpu`.
     pub device: DeviceChoice,
     /// Directory holding datasets (path, relative to the working directory).
@@ -75,6 +80,7 @@ impl Default for RunSection {
             task: String::new(),
             algo: String::new(),
             seed: 0,
+            seeds: Vec::new(),
             device: DeviceChoice::default(),
             data_dir: PathBuf::from("data"),
             runs_root: PathBuf::from("runs"),
@@ -97,6 +103,10 @@ impl Validate for RunSection {
         let name_ok =
             !self.task.is_empty() && self.task.chars().all(|c| c.is_ascii_alphanumeric() || "._-".contains(c));
         v.rule("task", name_ok, "expected a non-empty name of letters, digits, `.`, `_`, `-`");
+        let mut sorted = self.seeds.clone();
+        sorted.sort_unstable();
+        sorted.dedup();
+        v.rule("seeds", sorted.len() == self.seeds.len(), "expected distinct seeds");
         v.rule("log_interval", self.log_interval >= 1, "expected ≥ 1 step");
         v.rule("keep_last", self.keep_last >= 1, "expected ≥ 1 checkpoint");
         v.in_range_open_low("console_interval_s", self.console_interval_s, 0.0, 86_400.0);

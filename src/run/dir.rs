@@ -152,14 +152,15 @@ pub fn utc_iso(unix: u64) -> String {
     format!("{y:04}-{mo:02}-{d:02}T{h:02}:{mi:02}:{s:02}Z")
 }
 
-/// The prefix shared by every run directory of one task, algorithm and seed.
-pub fn name_prefix(task: &str, algo: &str, seed: u64) -> String {
-    format!("{task}__{algo}__s{seed}__")
+/// The prefix shared by every run directory of one task, algorithm and seed (`seeds`: `s<seed>`), or
+/// of one group of seeds (`g<seeds>`, see `run::group`).
+pub fn name_prefix(task: &str, algo: &str, seeds: &str) -> String {
+    format!("{task}__{algo}__{seeds}__")
 }
 
-/// A new, not yet existing run directory under `root` for this task/algo/seed.
-pub fn new_auto_dir(root: &Path, task: &str, algo: &str, seed: u64) -> PathBuf {
-    let base = format!("{}{}", name_prefix(task, algo, seed), utc_stamp(unix_now()));
+/// A new, not yet existing directory under `root` whose name starts with `prefix` ([`name_prefix`]).
+pub fn new_auto_dir(root: &Path, prefix: &str) -> PathBuf {
+    let base = format!("{prefix}{}", utc_stamp(unix_now()));
     let mut dir = root.join(&base);
     let mut n = 2;
     while dir.exists() {
@@ -169,16 +170,15 @@ pub fn new_auto_dir(root: &Path, task: &str, algo: &str, seed: u64) -> PathBuf {
     dir
 }
 
-/// The newest existing run directory under `root` for this task/algo/seed (by name, i.e. start time).
-pub fn newest_auto_dir(root: &Path, task: &str, algo: &str, seed: u64) -> Result<Option<PathBuf>> {
+/// The newest existing directory under `root` whose name starts with `prefix` (by name, i.e. start time).
+pub fn newest_auto_dir(root: &Path, prefix: &str) -> Result<Option<PathBuf>> {
     if !root.exists() {
         return Ok(None);
     }
-    let prefix = name_prefix(task, algo, seed);
     let mut found: Vec<PathBuf> = std::fs::read_dir(root)
         .map_err(|e| Error::io("listing", root, e))?
         .flatten()
-        .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix) && e.path().is_dir())
+        .filter(|e| e.file_name().to_string_lossy().starts_with(prefix) && e.path().is_dir())
         .map(|e| e.path())
         .collect();
     found.sort();

@@ -31,6 +31,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod dir;
+pub mod group;
 pub mod log;
 pub mod names;
 pub mod progress;
@@ -71,6 +72,8 @@ pub struct RunRequest {
     pub run_dir: Option<PathBuf>,
     /// Continue a run instead of starting one.
     pub resume: Option<Resume>,
+    /// The seed group this run belongs to ([`group::run`] sets it); `None`: a run alone.
+    pub member: Option<group::Member>,
 }
 
 /// How to continue a run.
@@ -165,6 +168,8 @@ pub struct Run<C: RunConfig> {
     last_good: Option<PathBuf>,
     /// The step of the newest checkpoint (the start step before the first).
     last_checkpoint: u64,
+    /// The group this run belongs to, and since when it holds its compute slot.
+    member: Option<(group::Member, Instant)>,
 }
 
 impl<C: RunConfig> Run<C> {
@@ -182,6 +187,12 @@ impl<C: RunConfig> Run<C> {
             _ => None,
         };
         let mut config: C = resolve_config(args, named.as_ref())?;
+        if !config.run().seeds.is_empty() {
+            return Err(Error::Input(format!(
+                "run.seeds = {:?} asks for a group of runs, which `run::group::run` starts, not `Run::open`",
+                config.run().seeds
+            )));
+        }
         let dir = choose_dir(config.run(), args.resume.as_ref())?;
         let created = !dir.exists();
         // Before anything in the directory is looked at: another process may be writing it.
@@ -229,6 +240,7 @@ impl<C: RunConfig> Run<C> {
             epoch: None,
             last_good: ckpt.as_ref().map(|c| c.dir.clone()),
             last_checkpoint: start_step,
+            member: args.member.clone().map(|m| (m, Instant::now())),
             config,
         };
         Ok((run, ckpt))
@@ -307,7 +319,8 @@ impl<C: RunConfig> Run<C> {
 
     /// Starts the console progress for a run of `total` steps.
     pub fn begin(&mut self, total: u64) {
-        self.progress = Some(Progress::new(self.start_step, total, self.config.run().console_interval_s));
+        let label = self.member.as_ref().map(|(m, _)| m.label.clone());
+        self.progress = Some(Progress::new(self.start_step, total, self.config.run().console_interval_s, label));
         self.last_log = (self.start_step, Instant::now());
     }
 
@@ -321,11 +334,12 @@ impl<C: RunConfig> Run<C> {
         self.epoch = epoch;
     }
 
-    /// Prints a line to the console without breaking the progress bar.
+    /// Prints a line to the console without breaking the progress bar (a group's run: after its label).
     pub fn println(&self, text: &str) {
-        match &self.progress {
-            Some(p) => p.println(text),
-            None => eprintln!("{text}"),
+        match (&self.progress, &self.member) {
+            (Some(p), _) => p.println(text),
+            (None, Some((m, _))) => eprintln!("{}: {text}", m.label),
+            (None, None) => eprintln!("{text}"),
         }
     }
 
@@ -333,6 +347,9 @@ impl<C: RunConfig> Run<C> {
     pub fn advance(&mut self, step: u64) {
         if let Some(p) = &mut self.progress {
             p.step(step);
+        }
+        if let Some((m, since)) = &mut self.member {
+            m.step_boundary(since);
         }
     }
 
@@ -406,9 +423,7 @@ impl<C: RunConfig> Run<C> {
     /// checkpoint and returns [`Error::Interrupted`]. Steps in between only advance the progress bar
     /// ([`Run::advance`]).
     pub fn end_step(&mut self, step: u64, job: &mut impl Checkpointable) -> Result<()> {
-        if let Some(p) = &mut self.progress {
-            p.step(step);
-        }
+        self.advance(step);
         if let Some(signal) = self.signals.pending() {
             let checkpoint = self.checkpoint(step, job)?;
             if let Some(p) = &mut self.progress {
@@ -485,7 +500,7 @@ impl<C: RunConfig> Run<C> {
         if let Some(p) = &mut self.progress {
             p.finish();
         }
-        eprintln!("run finished at step {step}: {}", self.dir.display());
+        self.println(&format!("run finished at step {step}: {}", self.dir.display()));
         Ok(dir)
     }
 }
@@ -526,15 +541,15 @@ fn resolve_config<C: RunConfig>(args: &RunRequest, named: Option<&(PathBuf, Opti
 /// The run directory: `run.run_dir`, else for `--resume auto` the newest of this task/algo/seed, else
 /// a new one.
 fn choose_dir(section: &RunSection, resume: Option<&Resume>) -> Result<PathBuf> {
-    let (root, task, algo, seed) = (&section.runs_root, &section.task, &section.algo, section.seed);
     if !section.run_dir.as_os_str().is_empty() {
         return Ok(section.run_dir.clone());
     }
+    let prefix = dir::name_prefix(&section.task, &section.algo, &format!("s{}", section.seed));
     let newest = match resume {
-        Some(Resume::Auto) => dir::newest_auto_dir(root, task, algo, seed)?,
+        Some(Resume::Auto) => dir::newest_auto_dir(&section.runs_root, &prefix)?,
         _ => None,
     };
-    Ok(newest.unwrap_or_else(|| dir::new_auto_dir(root, task, algo, seed)))
+    Ok(newest.unwrap_or_else(|| dir::new_auto_dir(&section.runs_root, &prefix)))
 }
 
 /// The checkpoint the run continues from (`None`: a fresh start): `named` (from `--resume

@@ -16,12 +16,15 @@ pub struct Progress {
     started: Instant,
     last_line: Option<Instant>,
     interval: Duration,
+    /// The run's name in a group (`s3`): its lines start with it, and it has no bar.
+    label: Option<String>,
 }
 
 impl Progress {
-    /// A reporter for steps `start_step..=total`; plain lines at most every `interval_s` seconds.
-    pub fn new(start_step: u64, total: u64, interval_s: f64) -> Self {
-        let bar = std::io::stderr().is_terminal().then(|| {
+    /// A reporter for steps `start_step..=total`; plain lines at most every `interval_s` seconds, after
+    /// `label` if given (the runs of a group share the console, where bars would overwrite each other).
+    pub fn new(start_step: u64, total: u64, interval_s: f64, label: Option<String>) -> Self {
+        let bar = (std::io::stderr().is_terminal() && label.is_none()).then(|| {
             let bar = ProgressBar::new(total);
             let style =
                 ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {per_sec} ETA {eta} {msg}")
@@ -39,6 +42,7 @@ impl Progress {
             started: Instant::now(),
             last_line: None,
             interval: Duration::from_secs_f64(interval_s),
+            label,
         }
     }
 
@@ -65,9 +69,10 @@ impl Progress {
 
     /// Prints a message without breaking the bar.
     pub fn println(&self, text: &str) {
-        match &self.bar {
-            Some(bar) => bar.println(text),
-            None => eprintln!("{text}"),
+        match (&self.bar, &self.label) {
+            (Some(bar), _) => bar.println(text),
+            (None, Some(label)) => eprintln!("{label}: {text}"),
+            (None, None) => eprintln!("{text}"),
         }
     }
 
@@ -85,7 +90,8 @@ impl Progress {
         let pct = if self.total > 0 { 100.0 * step as f64 / self.total as f64 } else { 100.0 };
         let eta = if rate > 0.0 { hms((self.total.saturating_sub(step)) as f64 / rate) } else { "?".to_string() };
         let sep = if summary.is_empty() { "" } else { " | " };
-        format!("step {step}/{} ({pct:.1}%) {rate:.1} steps/s ETA {eta}{sep}{summary}", self.total)
+        let label = self.label.as_ref().map_or(String::new(), |l| format!("{l}: "));
+        format!("{label}step {step}/{} ({pct:.1}%) {rate:.1} steps/s ETA {eta}{sep}{summary}", self.total)
     }
 }
 

@@ -198,7 +198,10 @@ fn exit_code_of(err: &Error) -> u8 {
         Error::Diverged { .. } => EXIT_DIVERGED,
         Error::Seeds { failures, .. } => {
             let codes: Vec<u8> = failures.iter().map(|(_, e)| exit_code_of(e)).collect();
-            [EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_INTERRUPTED].into_iter().find(|c| codes.contains(c)).unwrap_or(EXIT_BAD_INPUT)
+            [EXIT_BAD_INPUT, EXIT_DIVERGED, EXIT_INTERRUPTED]
+                .into_iter()
+                .find(|c| codes.contains(c))
+                .unwrap_or(EXIT_BAD_INPUT)
         }
         _ => EXIT_BAD_INPUT,
     }

@@ -70,7 +70,11 @@ impl OverrideArgs {
         }
         if let Some(text) = &self.seeds {
             let seeds = crate::run::group::parse_seeds(text)?;
-            out.push(Override { key: "run.seeds".into(), value: format!("{seeds:?}"), origin: format!("--seeds {text}") });
+            out.push(Override {
+                key: "run.seeds".into(),
+                value: format!("{seeds:?}"),
+                origin: format!("--seeds {text}"),
+            });
         }
         if let Some(device) = self.device {
             out.push(Override::string("run.device", device.as_str(), format!("--device {}", device.as_str())));

@@ -165,8 +165,11 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
     };
     let (config, mut overrides) = match &resumed_group {
         Some((_, g)) => {
-            let mut overrides: Vec<Override> =
-                g.overrides.iter().map(|(k, v)| Override { key: k.clone(), value: v.clone(), origin: format!("the group's `{k}`") }).collect();
+            let mut overrides: Vec<Override> = g
+                .overrides
+                .iter()
+                .map(|(k, v)| Override { key: k.clone(), value: v.clone(), origin: format!("the group's `{k}`") })
+                .collect();
             overrides.extend(request.overrides.iter().cloned());
             (request.config.clone().unwrap_or_else(|| g.config.clone()), overrides)
         }
@@ -204,13 +207,18 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
         algo: section.algo.clone(),
         seeds: seeds.clone(),
         config: config.clone(),
-        overrides: overrides.iter().filter(|o| o.key != "run.run_dir").map(|o| (o.key.clone(), o.value.clone())).collect(),
+        overrides: overrides
+            .iter()
+            .filter(|o| o.key != "run.run_dir")
+            .map(|o| (o.key.clone(), o.value.clone()))
+            .collect(),
         members: seeds
             .iter()
             .map(|&s| MemberRecord { seed: s, dir: member_dir(s), status: "running".into(), message: String::new() })
             .collect(),
     };
     check_existing(&root, &file, request.resume.is_some())?;
+    let created = !root.exists();
     std::fs::create_dir_all(&root).map_err(|e| Error::io("creating directory", &root, e))?;
     write_group(&root, &file)?;
     overrides.retain(|o| o.key != "run.run_dir");
@@ -259,6 +267,12 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
             .collect()
     });
 
+    // No seed got as far as its run directory (a config error): the group leaves nothing behind.
+    let started = seeds.iter().any(|&s| root.join(member_dir(s)).exists());
+    if created && !started {
+        let _ = std::fs::remove_file(root.join(GROUP_FILE));
+        let _ = std::fs::remove_dir(&root);
+    }
     let mut failures = Vec::new();
     for ((member, seed), result) in file.members.iter_mut().zip(&seeds).zip(results) {
         let (status, message) = match &result {
@@ -273,7 +287,9 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
             failures.push((*seed, e));
         }
     }
-    write_group(&root, &file)?;
+    if started || !created {
+        write_group(&root, &file)?;
+    }
     if failures.is_empty() {
         eprintln!("group finished: {} runs in {}", seeds.len(), root.display());
         return Ok(());
@@ -327,7 +343,9 @@ fn check_existing(root: &Path, file: &GroupFile, resume: bool) -> Result<()> {
         ));
     }
     if !resume {
-        return refuse("holds this group already; pass `--resume auto` to continue it, or choose another --run-dir".into());
+        return refuse(
+            "holds this group already; pass `--resume auto` to continue it, or choose another --run-dir".into(),
+        );
     }
     Ok(())
 }
@@ -346,7 +364,9 @@ fn write_group(dir: &Path, file: &GroupFile) -> Result<()> {
 /// Parses `--seeds`: ranges `0..10` (end excluded) or `0..=9`, single seeds, comma-separated.
 pub fn parse_seeds(text: &str) -> Result<Vec<u64>> {
     let bad = |part: &str| {
-        Error::Input(format!("--seeds {text}: `{part}` is not a seed or a range (expected e.g. `0..10`, `0..=9`, `1,4,7`)"))
+        Error::Input(format!(
+            "--seeds {text}: `{part}` is not a seed or a range (expected e.g. `0..10`, `0..=9`, `1,4,7`)"
+        ))
     };
     let mut seeds = Vec::new();
     for part in text.split(',').map(str::trim) {

@@ -6,6 +6,7 @@ mod adaptive_bc;
 mod combo;
 mod dynamics;
 mod encoder;
+mod group;
 mod offline;
 mod pearl;
 mod pex;

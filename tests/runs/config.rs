@@ -88,6 +88,7 @@ fn overrides_apply_over_the_file_and_later_ones_win() {
     let args = OverrideArgs {
         set: vec!["toy.lr=0.5".into(), "toy.steps=9".into(), "toy.lr=0.25".into(), "run.seed=4".into()],
         seed: Some(11),
+        seeds: None,
         device: Some(DeviceChoice::Cpu),
         run_dir: Some("somewhere/else".into()),
     };

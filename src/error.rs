@@ -123,16 +123,16 @@ pub enum Error {
     /// Some seeds of a group did not finish (the others did); each failed seed's error, in seed order.
     /// The exit code is the most serious of theirs: bad input (2), then divergence (4), then a stop (3).
     #[error(
-        "{} of the group in {} did not finish:\n{}\n`--resume {}` continues every seed from its newest checkpoint",
+        "{} of {group} did not finish:\n{}\n{retry}",
         failures.len(),
-        group.display(),
-        failures.iter().map(|(seed, e)| format!("  seed {seed}: {e}")).collect::<Vec<_>>().join("\n"),
-        group.display()
+        failures.iter().map(|(seed, e)| format!("  seed {seed}: {e}")).collect::<Vec<_>>().join("\n")
     )]
     Seeds {
-        /// The group directory.
-        group: PathBuf,
+        /// What the seeds are, e.g. `the group in runs/g`.
+        group: String,
         failures: Vec<(u64, Error)>,
+        /// How to continue them.
+        retry: String,
     },
 
     // === Environments (src/env) ===

@@ -38,6 +38,7 @@ use crate::error::{Error, Result};
 use crate::files::write_atomic;
 use crate::run::config::{self, ConfigSource, Override};
 use crate::run::dir::CONFIG_FILE;
+use crate::run::group::Member;
 use crate::run::{DeviceChoice, Resume, RunConfig, RunRequest, RunSection};
 
 /// The stages, in order.
@@ -229,6 +230,10 @@ pub struct PipelineRun {
     pub method: String,
     /// Master seed of every stage (unitless).
     pub seed: u64,
+    /// Seeds whose pipelines run together (`--seeds 0..10`), each the pipeline of its seed alone in
+    /// its own directory (`<run_dir>/s<seed>`, or the seed's default one); empty: the pipeline of `seed`.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub seeds: Vec<u64>,
     /// Device of every stage: `auto`, `gpu`, `software` or `cpu`.
     pub device: DeviceChoice,
     /// Where existing datasets are looked for (path).
@@ -249,6 +254,7 @@ impl Default for PipelineRun {
             algo: run.algo,
             method: METHODS[0].name.to_string(),
             seed: run.seed,
+            seeds: Vec::new(),
             device: run.device,
             data_dir: run.data_dir,
             runs_root: run.runs_root,
@@ -301,6 +307,8 @@ pub struct TrainRequest {
     pub stage: Option<String>,
     /// Overrides of the pipeline file, later ones winning (`--method` is one, of `run.method`).
     pub overrides: Vec<Override>,
+    /// The seed group this pipeline is one of ([`run`] sets it for `run.seeds`); `None`: alone.
+    pub member: Option<Member>,
 }
 
 /// What `stages.json` says about one stage.
@@ -546,9 +554,10 @@ impl PlannedStage<'_> {
         self.resolved.dir.join(STAGE_MARKER).is_file()
     }
 
-    /// Runs it (or resumes it, or finds it finished): see [`run`]. Returns `ran` or `reused`.
-    pub fn run(&self) -> Result<&'static str> {
-        run_stage(self.kind, self.algo, self.resolved, true, self.job)
+    /// Runs it (or resumes it, or finds it finished), as one of a seed group when `member` says so:
+    /// see [`run`]. Returns `ran` or `reused`.
+    pub fn run(&self, member: Option<&Member>) -> Result<&'static str> {
+        run_stage(self.kind, self.algo, self.resolved, true, self.job, member)
     }
 }
 
@@ -603,12 +612,20 @@ impl Plan {
     }
 }
 
-/// Runs the pipeline (or one stage of it) and prints the final table.
+/// Runs the pipeline (or one stage of it) and prints the final table; with `run.seeds`, the pipeline
+/// of every seed ([`run_seeds`]).
 pub fn run(args: &TrainRequest) -> Result<()> {
     let file = args.config.clone().unwrap_or_else(quickstart_config);
+    if args.member.is_none() {
+        let pipeline = read_pipeline(&file, &args.overrides)?;
+        if !pipeline.run.seeds.is_empty() {
+            return run_seeds(args, &file, &pipeline.run);
+        }
+    }
     let plan = plan(&file, &args.overrides)?;
     let (root, method) = (&plan.root, plan.method);
     let only = args.stage.as_deref();
+    let member = args.member.as_ref();
     let wanted = |stage: &str| only.is_none_or(|s| s == stage);
     let needs = |stage: &str, records: &[StageRecord]| -> Result<()> {
         match records.iter().find(|r| r.stage == stage) {
@@ -640,7 +657,8 @@ pub fn run(args: &TrainRequest) -> Result<()> {
                     records.push(record("dataset", "", dir, "", "found", vec![path.clone()]));
                 }
                 DatasetPlan::Generate(stage, path) => {
-                    let status = run_stage("dataset", "collect", stage, wanted("dataset"), crate::algo::collect::run)?;
+                    let status =
+                        run_stage("dataset", "collect", stage, wanted("dataset"), crate::algo::collect::run, member)?;
                     records.push(record(
                         "dataset",
                         "collect",
@@ -654,7 +672,7 @@ pub fn run(args: &TrainRequest) -> Result<()> {
             if wanted("offline") {
                 needs("dataset", &records)?;
             }
-            let status = run_stage("offline", job.algo, offline, wanted("offline"), job.run)?;
+            let status = run_stage("offline", job.algo, offline, wanted("offline"), job.run, member)?;
             let artifacts = job.artifacts.iter().map(|a| offline.dir.join(a)).collect();
             records.push(record("offline", job.algo, offline.dir.clone(), &offline.hash, status, artifacts));
             if wanted("online") {
@@ -672,7 +690,7 @@ pub fn run(args: &TrainRequest) -> Result<()> {
     }
 
     let (online, job) = (&plan.online, &method.online);
-    let status = run_stage("online", job.algo, online, wanted("online"), job.run)?;
+    let status = run_stage("online", job.algo, online, wanted("online"), job.run, member)?;
     let mut artifacts: Vec<PathBuf> = job.artifacts.iter().map(|a| online.dir.join(a)).collect();
     let best = online.dir.join(crate::run::dir::BEST_DIR);
     if best.is_dir() {
@@ -697,6 +715,60 @@ pub fn run(args: &TrainRequest) -> Result<()> {
         eprintln!("stages and artifacts: {}", root.join("stages.json").display());
     }
     Ok(())
+}
+
+/// The pipelines of `run.seeds` together, as a seed group runs its runs (`run::group`): each is the
+/// pipeline of its seed alone, in `<run_dir>/s<seed>` (or that seed's default directory). Dataset
+/// stages that seeds share (one `[dataset] seed`) run first, once each; then every seed's stages.
+fn run_seeds(args: &TrainRequest, file: &Path, run: &PipelineRun) -> Result<()> {
+    let requests: Vec<TrainRequest> = run
+        .seeds
+        .iter()
+        .map(|&seed| {
+            let mut overrides = args.overrides.clone();
+            overrides.extend([
+                Override { key: "run.seeds".into(), value: "[]".into(), origin: "the seeds' group".into() },
+                Override { key: "run.seed".into(), value: seed.to_string(), origin: "the seeds' group".into() },
+            ]);
+            if !run.run_dir.as_os_str().is_empty() {
+                let dir = run.run_dir.join(crate::run::group::member_dir(seed));
+                overrides.push(Override::string("run.run_dir", &dir.to_string_lossy(), "the seeds' group".into()));
+            }
+            TrainRequest { config: Some(file.to_path_buf()), stage: args.stage.clone(), overrides, member: None }
+        })
+        .collect();
+    let mut shared = Vec::new();
+    let mut firsts = Vec::new();
+    for (i, r) in requests.iter().enumerate() {
+        if let Some((DatasetPlan::Generate(stage, _), _)) = &plan(file, &r.overrides)?.offline
+            && !shared.contains(&stage.dir)
+        {
+            shared.push(stage.dir.clone());
+            firsts.push(i);
+        }
+    }
+    let together = |members: &[usize], stage: Option<&str>| -> Result<()> {
+        let labels: Vec<String> = members.iter().map(|&i| format!("s{}", run.seeds[i])).collect();
+        let results = crate::run::group::run_concurrently(&labels, |k, member| {
+            let r = &requests[members[k]];
+            let stage = stage.map(str::to_string).or(r.stage.clone());
+            crate::pipeline::run(&TrainRequest { stage, member: Some(member.clone()), ..r.clone() })
+        });
+        let failures: Vec<(u64, Error)> =
+            members.iter().zip(results).filter_map(|(&i, r)| r.err().map(|e| (run.seeds[i], e))).collect();
+        if failures.is_empty() {
+            return Ok(());
+        }
+        Err(Error::Seeds {
+            group: format!("the pipelines of seeds {:?}", run.seeds),
+            failures,
+            retry: "the same `relce-gpu train` command continues them (finished stages are reused)".into(),
+        })
+    };
+    if firsts.len() < requests.len() && args.stage.as_deref().is_none_or(|s| s == "dataset") {
+        together(&firsts, Some("dataset"))?;
+    }
+    together(&(0..requests.len()).collect::<Vec<_>>(), None)
 }
 
 /// Writes `stages.json`: the stages of `method` just run and, from the listing there before, those
@@ -742,6 +814,7 @@ fn run_stage(
     stage: &Resolved,
     wanted: bool,
     job: fn(&RunRequest) -> Result<()>,
+    member: Option<&Member>,
 ) -> Result<&'static str> {
     let done = stage.dir.join(STAGE_MARKER);
     if done.is_file() {
@@ -752,12 +825,17 @@ fn run_stage(
         return Ok("pending");
     }
     let file = stage.dir.with_extension("toml");
+    // A dataset stage's `[dataset] root` may not exist yet.
+    if let Some(parent) = file.parent() {
+        std::fs::create_dir_all(parent).map_err(|e| Error::io("creating directory", parent, e))?;
+    }
     write_atomic(&file, &stage.text)?;
     // A signal that came while the previous stage finished stops here, before this one starts.
     crate::run::signal::check(|| format!("the pipeline, before stage {name}"))?;
     let resuming = stage.dir.join(CONFIG_FILE).is_file();
     eprintln!("stage {name} ({algo}): {} in {}", if resuming { "resuming" } else { "running" }, stage.dir.display());
-    let args = RunRequest { config: Some(file), resume: Some(Resume::Auto), ..RunRequest::default() };
+    let args =
+        RunRequest { config: Some(file), resume: Some(Resume::Auto), member: member.cloned(), ..RunRequest::default() };
     job(&args).inspect_err(|e| {
         if matches!(e, Error::Interrupted { .. } | Error::Stopped { .. }) {
             eprintln!(

@@ -7,6 +7,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
+use super::groups::Window;
 use crate::algo::combo::dynamics::{DynamicsConfig, EnsembleDynamics};
 use crate::algo::combo::rollout::UniformActions;
 use crate::algo::combo::{Combo, ComboConfig};
@@ -54,44 +55,20 @@ pub fn random_transitions(
     }
 }
 
-/// Runs `step` for at least 5 times and `budget` after 3 warm-up runs, syncing every 8 runs (so
-/// the queue stays short) and before the clock stops; returns the runs and the seconds they took.
-fn time_steps(
-    device: &mut Device,
-    budget: Duration,
-    mut step: impl FnMut(&mut Device) -> Result<()>,
-) -> Result<(usize, f64)> {
-    for _ in 0..3 {
-        step(device)?;
-    }
-    device.sync()?;
-    let start = Instant::now();
-    let mut steps = 0;
-    while steps < 5 || start.elapsed() < budget {
-        step(device)?;
-        steps += 1;
-        if steps % 8 == 0 {
-            device.sync()?;
-        }
-    }
-    device.sync()?;
-    Ok((steps, start.elapsed().as_secs_f64()))
-}
-
 /// SAC updates per second at `config`'s shapes over a buffer of 10k random transitions.
-pub fn sac_update(device: &mut Device, mut config: SacConfig, budget: Duration) -> Result<UpdateRecord> {
+pub fn sac_update(device: &mut Device, mut config: SacConfig, window: &Window<'_>) -> Result<UpdateRecord> {
     config.buffer_capacity = 10_000;
     let (obs, act) = (config.obs_dim, config.act_dim);
     let mut sac = Sac::new(device, "bench.sac", config.clone(), 0)?;
     let mut stream = HostStream::new(0, "bench.transitions");
     sac.buffer.push(device, &random_transitions(&mut stream, 10_000, (obs, act), 50))?;
-    let (updates, seconds) = time_steps(device, budget, |device| sac.update(device))?;
+    let (updates, seconds) = window.time(device, |device| sac.update(device))?;
     Ok(record(device, "sac-update", config.batch, obs, act, config.hidden, updates, seconds))
 }
 
 /// COMBO gradient steps per second at `config`'s shapes, real and model buffers of 10k random
 /// transitions each.
-pub fn combo_update(device: &mut Device, config: ComboConfig, budget: Duration) -> Result<UpdateRecord> {
+pub fn combo_update(device: &mut Device, config: ComboConfig, window: &Window<'_>) -> Result<UpdateRecord> {
     let (obs, act) = (config.obs_dim, config.act_dim);
     let mut stream = HostStream::new(0, "bench.transitions");
     let mut buffer = |device: &mut Device, name: &str| -> Result<ReplayBuffer> {
@@ -101,7 +78,7 @@ pub fn combo_update(device: &mut Device, config: ComboConfig, budget: Duration) 
     };
     let (real, model) = (buffer(device, "bench.real")?, buffer(device, "bench.model")?);
     let combo = Combo::new(device, "bench.combo", config.clone(), &real, &model, 0)?;
-    let (steps, seconds) = time_steps(device, budget, |device| combo.update(device))?;
+    let (steps, seconds) = window.time(device, |device| combo.update(device))?;
     Ok(record(device, "combo-update", config.batch, obs, act, config.hidden, steps, seconds))
 }
 
@@ -114,7 +91,7 @@ pub fn relce_step(
     device: &mut Device,
     task: Task,
     (encoder, residual, offline_hidden): (EncoderConfig, ResidualConfig, Vec<usize>),
-    budget: Duration,
+    window: &Window<'_>,
 ) -> Result<UpdateRecord> {
     let (obs, act) = (task.obs_dim(), task.act_dim());
     let offline_config = SacConfig { hidden: offline_hidden, ..SacConfig::new(obs, act) };
@@ -136,7 +113,7 @@ pub fn relce_step(
     let mut interaction = Interaction::new(Env::new(task, &env_config, 0, 0)?, c.context);
     interaction.reset();
     let mut items = HostStream::new(0, "bench.items");
-    let (steps, seconds) = time_steps(device, budget, |device| {
+    let (steps, seconds) = window.time(device, |device| {
         let info = interaction.step(device, &mut agent, &mut acting, false)?;
         if info.terminated || info.truncated {
             interaction.finish();
@@ -331,7 +308,7 @@ pub fn adaptive_bc_step(
     let mut stepper = crate::algo::online::Stepper::new(Env::new(task, &env_config, 0, 0)?);
     stepper.reset();
     let mut explore = HostStream::new(0, "bench.explore");
-    let (steps, seconds) = time_steps(device, budget, |device| {
+    let (steps, seconds) = Window::Alone(budget).time(device, |device| {
         let info = explore_step(device, &mut agent, &mut buffer, &mut stepper, (&mut explore, 0.1), utd)?;
         if info.terminated || info.truncated {
             stepper.finish();
@@ -406,7 +383,7 @@ pub fn pex_step(device: &mut Device, config: crate::algo::pex::IqlConfig, budget
     let update = device.compile("bench.pex.update", kernels)?;
     let mut acting = PexActing::new(device, 0, 10.0, 0.1)?;
     let state = vec![0.1; obs];
-    let (steps, seconds) = time_steps(device, budget, |device| {
+    let (steps, seconds) = Window::Alone(budget).time(device, |device| {
         acting.act(device, &nets, &state, false)?;
         device.run(&update)
     })?;
@@ -462,7 +439,7 @@ pub fn rnn_sac_update(
             k => gru_flops += gru_kernel_flops(&k),
         }
     }
-    let (steps, seconds) = time_steps(device, budget, |device| agent.update(device))?;
+    let (steps, seconds) = Window::Alone(budget).time(device, |device| agent.update(device))?;
     let timing = record(device, "rnn-sac-update", config.batch, obs, act, config.hidden.clone(), steps, seconds);
     let gflop_per_update = (flops + gru_flops) / 1e9;
     Ok(RnnSacUpdateRecord {
@@ -543,7 +520,7 @@ pub fn pearl_update(
         let task = draws.index(25);
         (0..n).map(|_| task * 400 + draws.index(400)).collect()
     };
-    let (steps, seconds) = time_steps(device, budget, |device| {
+    let (steps, seconds) = Window::Alone(budget).time(device, |device| {
         let (mut rl, mut context) = (Vec::with_capacity(t * b), Vec::with_capacity(t * c));
         for _ in 0..t {
             rl.extend(rows(b, &mut draws));

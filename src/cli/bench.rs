@@ -7,6 +7,7 @@ use std::time::Duration;
 use clap::{Args, Subcommand};
 
 use crate::algo::combo::dynamics::DynamicsConfig;
+use crate::bench::groups::Window;
 use crate::bench::steps::UpdateRecord;
 use crate::bench::{Shapes, kernels as bench};
 use crate::compute::{Device, DeviceChoice};
@@ -60,6 +61,10 @@ pub struct SacUpdateArgs {
     /// goes, largest first.
     #[arg(long)]
     profile: bool,
+    /// Seed groups to measure instead, by size (e.g. `1,2,4,8,16`): E copies at once, each on its own
+    /// device, run as `--seeds` runs a group; prints their steps/s in all and per seed.
+    #[arg(long, value_delimiter = ',', value_name = "E,...")]
+    seeds: Vec<usize>,
     /// Print one JSON record instead of a line of text.
     #[arg(long)]
     json: bool,
@@ -80,6 +85,10 @@ pub struct RelceStepArgs {
     /// goes, largest first.
     #[arg(long)]
     profile: bool,
+    /// Seed groups to measure instead, by size (e.g. `1,2,4,8,16`): E copies at once, each on its own
+    /// device, run as `--seeds` runs a group; prints their steps/s in all and per seed.
+    #[arg(long, value_delimiter = ',', value_name = "E,...")]
+    seeds: Vec<usize>,
     /// Print one JSON record instead of a line of text.
     #[arg(long)]
     json: bool,
@@ -208,6 +217,10 @@ pub struct ComboUpdateArgs {
     /// goes, largest first.
     #[arg(long)]
     profile: bool,
+    /// Seed groups to measure instead, by size (e.g. `1,2,4,8,16`): E copies at once, each on its own
+    /// device, run as `--seeds` runs a group; prints their steps/s in all and per seed.
+    #[arg(long, value_delimiter = ',', value_name = "E,...")]
+    seeds: Vec<usize>,
     /// Print one JSON record instead of a line of text.
     #[arg(long)]
     json: bool,
@@ -280,6 +293,34 @@ fn print_record(record: &UpdateRecord, json: bool, unit: &str) -> anyhow::Result
     Ok(())
 }
 
+/// Measures seed groups of each size in `sizes` and prints a line (or a JSON record) per size.
+fn seed_groups(
+    sizes: &[usize],
+    choice: DeviceChoice,
+    profile: bool,
+    budget: Duration,
+    json: bool,
+    unit: &str,
+    bench: impl Fn(&mut Device, &Window<'_>) -> crate::Result<UpdateRecord> + Sync,
+) -> anyhow::Result<ExitCode> {
+    if profile {
+        return Err(crate::Error::Input("--profile times one seed's kernels: leave out --seeds".into()).into());
+    }
+    Device::new(choice)?.announce();
+    for r in crate::bench::groups::seed_groups(sizes, budget, || Device::new(choice), bench)? {
+        if json {
+            println!("{}", serde_json::to_string(&r)?);
+        } else {
+            let ratio = r.vs_one_seed.map_or(String::new(), |x| format!(", {x:.2}× E = 1"));
+            println!(
+                "{} E = {}: {:.1} {unit}s/s in all, {:.1} per seed{ratio} ({} {unit}s in {:.1} s)",
+                r.bench, r.seeds, r.steps_per_s, r.per_seed_steps_per_s, r.steps, r.seconds
+            );
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 /// Opens the device, starting its kernel profile when asked.
 fn open_device(choice: DeviceChoice, profile: bool) -> anyhow::Result<Device> {
     let mut device = Device::new(choice)?;
@@ -316,9 +357,14 @@ fn print_profile(device: &Device, json: bool) -> anyhow::Result<()> {
 fn sac_update(args: SacUpdateArgs) -> anyhow::Result<ExitCode> {
     let budget = positive_seconds(args.seconds)?;
     check_shapes(args.batch, args.obs, args.act, &args.hidden)?;
-    let mut device = open_device(args.device, args.profile)?;
     let shapes = Shapes { batch: args.batch, obs: args.obs, act: args.act, hidden: args.hidden };
-    let record = crate::bench::sac_update(&mut device, shapes, budget)?;
+    if !args.seeds.is_empty() {
+        return seed_groups(&args.seeds, args.device, args.profile, budget, args.json, "update", |device, window| {
+            crate::bench::sac_update(device, shapes.clone(), window)
+        });
+    }
+    let mut device = open_device(args.device, args.profile)?;
+    let record = crate::bench::sac_update(&mut device, shapes, &Window::Alone(budget))?;
     print_record(&record, args.json, "update")?;
     if args.profile {
         print_profile(&device, args.json)?;
@@ -335,9 +381,18 @@ fn combo_update(args: ComboUpdateArgs) -> anyhow::Result<ExitCode> {
         )
         .into());
     }
-    let mut device = open_device(args.device, args.profile)?;
     let shapes = Shapes { batch: args.batch, obs: args.obs, act: args.act, hidden: args.hidden };
-    let record = crate::bench::combo_update(&mut device, shapes, args.repeat, budget)?;
+    if !args.seeds.is_empty() {
+        if args.dynamics_rows > 0 || args.rollout_rows > 0 {
+            let detail = "--seeds measures the gradient step only: leave out --dynamics-rows and --rollout-rows";
+            return Err(crate::Error::Input(detail.into()).into());
+        }
+        return seed_groups(&args.seeds, args.device, args.profile, budget, args.json, "step", |device, window| {
+            crate::bench::combo_update(device, shapes.clone(), args.repeat, window)
+        });
+    }
+    let mut device = open_device(args.device, args.profile)?;
+    let record = crate::bench::combo_update(&mut device, shapes, args.repeat, &Window::Alone(budget))?;
     print_record(&record, args.json, "step")?;
     if args.profile {
         print_profile(&device, args.json)?;
@@ -372,8 +427,13 @@ fn combo_update(args: ComboUpdateArgs) -> anyhow::Result<ExitCode> {
 fn relce_step(args: RelceStepArgs) -> anyhow::Result<ExitCode> {
     let budget = positive_seconds(args.seconds)?;
     let task: crate::env::Task = args.task.parse()?;
+    if !args.seeds.is_empty() {
+        return seed_groups(&args.seeds, args.device, args.profile, budget, args.json, "step", |device, window| {
+            crate::bench::relce_step(device, task, window)
+        });
+    }
     let mut device = open_device(args.device, args.profile)?;
-    let record = crate::bench::relce_step(&mut device, task, budget)?;
+    let record = crate::bench::relce_step(&mut device, task, &Window::Alone(budget))?;
     print_record(&record, args.json, "step")?;
     if args.profile {
         print_profile(&device, args.json)?;

@@ -153,7 +153,7 @@ impl TrainArgs {
         if let Some(file) = &self.config {
             require_algo(file, overrides.clone(), "train")?;
         }
-        Ok(TrainRequest { config: self.config.clone(), stage: self.stage.clone(), overrides })
+        Ok(TrainRequest { config: self.config.clone(), stage: self.stage.clone(), overrides, member: None })
     }
 }
 

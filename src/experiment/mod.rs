@@ -529,7 +529,7 @@ pub fn run_task(plan: &SweepPlan, index: usize) -> Result<()> {
         Source::Pipeline { pipeline, position } => {
             let plan = &plan.pipelines[pipeline];
             let planned = &plan.stages()[position];
-            planned.run().and_then(|_| {
+            planned.run(None).and_then(|_| {
                 if stage.kind == "online" {
                     crate::report::learning_curve(&stage.dir, &plan.labels())?;
                 }

@@ -224,48 +224,30 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
     overrides.retain(|o| o.key != "run.run_dir");
     eprintln!("group of {} seeds {seeds:?} in {}", seeds.len(), root.display());
 
-    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let slots = Arc::new(Slots::new(seeds.len().min(cores)));
-    let threads = (cores / seeds.len()).max(1);
-    let results: Vec<Result<()>> = std::thread::scope(|scope| {
-        let handles: Vec<_> = seeds
-            .iter()
-            .map(|&seed| {
-                let mut member_overrides = overrides.clone();
-                let dir = root.join(member_dir(seed));
-                member_overrides.extend([
-                    Override { key: "run.seeds".into(), value: "[]".into(), origin: "the group".into() },
-                    Override { key: "run.seed".into(), value: seed.to_string(), origin: "the group".into() },
-                    Override::string("run.run_dir", &dir.to_string_lossy(), "the group".into()),
-                ]);
-                member_overrides.extend(own(&dir));
-                let member = Member { label: format!("s{seed}"), slots: Arc::clone(&slots) };
-                let request = RunRequest {
-                    config: Some(config.clone()),
-                    overrides: member_overrides,
-                    run_dir: Some(dir),
-                    resume: request.resume.as_ref().map(|_| Resume::Auto),
-                    member: Some(member),
-                };
-                let slots = Arc::clone(&slots);
-                scope.spawn(move || {
-                    let pool = rayon::ThreadPoolBuilder::new()
-                        .num_threads(threads)
-                        .thread_name(move |i| format!("seed-{seed}-{i}"))
-                        .build()
-                        .map_err(|e| Error::Input(format!("seed {seed}: cannot start its threads: {e}")))?;
-                    slots.acquire();
-                    let _slot = SlotGuard(&slots);
-                    pool.install(|| job(&request))
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .zip(&seeds)
-            .map(|(h, seed)| h.join().unwrap_or_else(|_| Err(Error::Input(format!("seed {seed}: its job panicked")))))
-            .collect()
-    });
+    let resume = request.resume.as_ref().map(|_| Resume::Auto);
+    let requests: Vec<RunRequest> = seeds
+        .iter()
+        .map(|&seed| {
+            let mut member_overrides = overrides.clone();
+            let dir = root.join(member_dir(seed));
+            member_overrides.extend([
+                Override { key: "run.seeds".into(), value: "[]".into(), origin: "the group".into() },
+                Override { key: "run.seed".into(), value: seed.to_string(), origin: "the group".into() },
+                Override::string("run.run_dir", &dir.to_string_lossy(), "the group".into()),
+            ]);
+            member_overrides.extend(own(&dir));
+            RunRequest {
+                config: Some(config.clone()),
+                overrides: member_overrides,
+                run_dir: Some(dir),
+                resume: resume.clone(),
+                member: None,
+            }
+        })
+        .collect();
+    let labels: Vec<String> = seeds.iter().map(|s| format!("s{s}")).collect();
+    let results =
+        run_concurrently(&labels, |i, member| job(&RunRequest { member: Some(member.clone()), ..requests[i].clone() }));
 
     // No seed got as far as its run directory (a config error): the group leaves nothing behind.
     let started = seeds.iter().any(|&s| root.join(member_dir(s)).exists());
@@ -299,7 +281,51 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
     if failures.len() == seeds.len() && failures.iter().all(|(_, e)| e.to_string() == first) {
         return Err(failures.swap_remove(0).1);
     }
-    Err(Error::Seeds { group: root, failures })
+    Err(Error::Seeds {
+        group: format!("the group in {}", root.display()),
+        failures,
+        retry: format!("`--resume {}` continues every seed from its newest checkpoint", root.display()),
+    })
+}
+
+/// Runs `work(i, member)` for every label `i` on a thread of its own, as a group runs its seeds: each
+/// on a rayon pool of `cores / n` threads (at least one), at most `min(n, cores)` computing at once
+/// (each holds a slot, handed on at its step boundaries, see [`Member`]). The results come in order;
+/// a worker that panics gives an error naming its label.
+pub fn run_concurrently<T: Send>(
+    labels: &[String],
+    work: impl Fn(usize, &Member) -> Result<T> + Sync,
+) -> Vec<Result<T>> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let n = labels.len().max(1);
+    let slots = Arc::new(Slots::new(n.min(cores)));
+    let threads = (cores / n).max(1);
+    let work = &work;
+    std::thread::scope(|scope| {
+        let handles: Vec<_> = labels
+            .iter()
+            .enumerate()
+            .map(|(i, label)| {
+                let member = Member { label: label.clone(), slots: Arc::clone(&slots) };
+                scope.spawn(move || {
+                    let name = member.label.clone();
+                    let pool = rayon::ThreadPoolBuilder::new()
+                        .num_threads(threads)
+                        .thread_name(move |t| format!("{name}-{t}"))
+                        .build()
+                        .map_err(|e| Error::Input(format!("{}: cannot start its threads: {e}", member.label)))?;
+                    member.slots.acquire();
+                    let _slot = SlotGuard(&member.slots);
+                    pool.install(|| work(i, &member))
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .zip(labels)
+            .map(|(h, label)| h.join().unwrap_or_else(|_| Err(Error::Input(format!("{label}: its work panicked")))))
+            .collect()
+    })
 }
 
 /// A seed's run directory in its group directory.

@@ -54,7 +54,7 @@ fn compared(run: &Path) -> Vec<PathBuf> {
 }
 
 /// The seed's run in `group` holds the same compared files as `alone`, byte for byte.
-fn assert_same_run(alone: &Path, member: &Path) {
+pub(super) fn assert_same_run(alone: &Path, member: &Path) {
     let (a, m) = (compared(alone), compared(member));
     assert!(a.iter().any(|p| p.ends_with("eval.csv")), "no eval.csv in {}", alone.display());
     assert!(a.iter().any(|p| p.to_string_lossy().contains("ckpt/")), "no checkpoint in {}", alone.display());

@@ -659,3 +659,30 @@ fn rnn_sac_and_pearl_run_online_alone_and_residual_rnn_sac_reuses_relces_combo_s
     let csv = std::fs::read_to_string(pearl.dir.join("perturbed.csv")).unwrap();
     assert!(csv.lines().skip(1).all(|l| l.starts_with("pearl,")), "{csv}");
 }
+
+#[test]
+fn train_with_seeds_runs_each_seeds_pipeline_as_that_seed_alone() {
+    let dir = scratch("pipeline-seeds");
+    let pipeline = write_pipeline(&dir, &Tiny { relce_steps: 200, ..Tiny::default() });
+    let out = train(&pipeline, &["--seeds", "1..3"]);
+    assert_exit(&out, 0);
+    let alone = dir.join("alone");
+    assert_exit(&train(&pipeline, &["--seed", "2", "--run-dir", alone.to_str().unwrap()]), 0);
+    let (group, single) = (stages(&dir.join("pipe/s2")), stages(&alone));
+    assert_eq!(statuses(&group), vec![("dataset", "ran"), ("offline", "ran"), ("online", "ran")]);
+    assert_eq!(stages(&dir.join("pipe/s1")).len(), 3, "seed 1's pipeline ran too");
+    for (g, a) in group.iter().zip(&single) {
+        // (The stage configs name paths in their own pipeline directory, so their hashes differ.)
+        assert_eq!(g.stage, a.stage);
+        super::group::assert_same_run(&a.dir, &g.dir);
+    }
+    // Seeds that share one dataset (`[dataset] seed`, as sweeps set it): it is collected once.
+    let shared = dir.join("shared");
+    let set = ["dataset.seed=7".to_string(), format!("dataset.root={:?}", shared.to_str().unwrap())];
+    let out = train(&pipeline, &["--seeds", "3,4", "--set", &set[0], "--set", &set[1]]);
+    assert_exit(&out, 0);
+    let datasets: Vec<PathBuf> =
+        ["s3", "s4"].iter().map(|s| stage(&stages(&dir.join("pipe").join(s)), "dataset").dir.clone()).collect();
+    assert_eq!(datasets[0], datasets[1]);
+    assert_eq!(entries(&shared).iter().filter(|e| !e.ends_with(".toml")).count(), 1, "{:?}", entries(&shared));
+}

@@ -35,7 +35,7 @@ pub fn write_atomic(path: &Path, contents: impl AsRef<[u8]>) -> Result<()> {
     })
 }
 
-/// Removes the temporaries ([`temporary`]) that writers which died left in `dir`: all of them, or with
+/// Removes the temporaries ([`temporary`], files or directories) that writers which died left in `dir`: all of them, or with
 /// `of`, only those of that file name. Call it where no other process writes: in a run directory
 /// while holding its lock, or for the files this process is about to write.
 pub fn remove_temporaries(dir: &Path, of: Option<&str>) -> Result<()> {
@@ -50,8 +50,11 @@ pub fn remove_temporaries(dir: &Path, of: Option<&str>) -> Result<()> {
             continue;
         };
         let ours = of.is_none_or(|of| of == file);
-        if ours && !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()) && entry.path().is_file() {
-            std::fs::remove_file(entry.path()).map_err(|e| Error::io("removing", entry.path(), e))?;
+        if ours && !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()) {
+            // A temporary directory is a Minari dataset being written (`data::minari::write`).
+            let path = entry.path();
+            let removed = if path.is_dir() { std::fs::remove_dir_all(&path) } else { std::fs::remove_file(&path) };
+            removed.map_err(|e| Error::io("removing", &path, e))?;
         }
     }
     Ok(())

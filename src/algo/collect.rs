@@ -11,7 +11,11 @@
 //!    the final actor's (D4RL: "about one third of the expert"); `<name>-expert`: rollouts of the final
 //!    actor. Rollouts sample the stochastic policy, as D4RL's did; episodes are stored contiguously.
 //!
-//! Each file is written atomically and never overwrites an existing one unless `collect.overwrite`.
+//! `collect.formats` chooses the layouts written: `d4rl` (`<data_dir>/<name>-<kind>.hdf5`, what the
+//! offline stages' configs name) and `minari` (the Minari dataset `relce-gpu/<name>/<kind>-v0` in
+//! `<data_dir>/relce-gpu/<name>/<kind>-v0/`, so `MINARI_DATASETS_PATH=<data_dir>` lets any Minari
+//! client load it; `algorithm_name` and its metadata name the behaviour policy); both by default.
+//! Each dataset is written atomically and never overwrites an existing one unless `collect.overwrite`.
 //! Resumable: training checkpoints only at episode ends (so the environment's state is the reset state,
 //! which the checkpoint restores exactly). Before a dataset is made, a checkpoint records its kind as
 //! pending; once its file is written, the next checkpoint records it as written, and a resume skips it.
@@ -85,7 +89,15 @@ pub struct CollectSection {
     pub rollout_envs: usize,
     /// Replace dataset files that already exist (bool).
     pub overwrite: bool,
+    /// Layouts written: `d4rl` (one HDF5 file per dataset) and/or `minari` (a Minari dataset directory).
+    pub formats: Vec<String>,
 }
+
+/// The dataset layouts `collect.formats` may name.
+pub const FORMATS: [&str; 2] = ["d4rl", "minari"];
+
+/// The namespace of the Minari datasets collect writes.
+pub const MINARI_NAMESPACE: &str = "relce-gpu";
 
 impl Default for CollectSection {
     fn default() -> Self {
@@ -100,6 +112,9 @@ impl Default for CollectSection {
             medium_fraction: 1.0 / 3.0,
             rollout_envs: 10,
             overwrite: false,
+            // Both: the D4RL file is what our offline configs read, the Minari copy what other
+            // libraries (CORL, TorchRL, d3rlpy, `minari.load_dataset`) read to check our results.
+            formats: FORMATS.map(String::from).to_vec(),
         }
     }
 }
@@ -121,6 +136,8 @@ impl Validate for CollectSection {
         let fraction_ok = self.medium_fraction > 0.0 && self.medium_fraction < 1.0;
         v.rule("medium_fraction", fraction_ok, "expected a fraction in (0, 1)");
         v.in_range("rollout_envs", self.rollout_envs, 1, 256);
+        let formats_ok = !self.formats.is_empty() && self.formats.iter().all(|f| FORMATS.contains(&f.as_str()));
+        v.rule("formats", formats_ok, "expected one or both of \"d4rl\", \"minari\"");
     }
 }
 
@@ -164,8 +181,30 @@ impl CollectConfig {
         format!("{base}-{kind}")
     }
 
+    fn writes(&self, format: &str) -> bool {
+        self.collect.formats.iter().any(|f| f == format)
+    }
+
     fn path(&self, kind: &str) -> PathBuf {
         self.run.data_dir.join(format!("{}.hdf5", self.dataset_name(kind)))
+    }
+
+    /// The Minari id of dataset `kind`: `relce-gpu/<collect.name or run.task>/<kind>-v0`.
+    fn minari_id(&self, kind: &str) -> String {
+        let base = if self.collect.name.is_empty() { &self.run.task } else { &self.collect.name };
+        format!("{MINARI_NAMESPACE}/{base}/{kind}-v0")
+    }
+
+    /// Where dataset `kind` is written, in each format of `collect.formats`.
+    fn paths(&self, kind: &str) -> Vec<PathBuf> {
+        let mut out = Vec::new();
+        if self.writes("d4rl") {
+            out.push(self.path(kind));
+        }
+        if self.writes("minari") {
+            out.push(self.run.data_dir.join(self.minari_id(kind)));
+        }
+        out
     }
 
     fn online(&self) -> OnlineConfig {
@@ -390,18 +429,26 @@ impl Collect {
         m.insert(meta::BEHAVIOUR_SCORE, task.normalized_score(behaviour));
         m.insert(meta::MUJOCO_VERSION, i64::from(crate::env::mujoco_version()));
         m.insert(meta::GIT_COMMIT, crate::run::dir::GIT_COMMIT);
-        let path = config.path(kind);
-        if let Some(parent) = path.parent() {
-            std::fs::create_dir_all(parent).map_err(|e| Error::io("creating directory", parent, e))?;
-            // A write of this file that a kill cut short (this run is the file's only writer: an
-            // existing file of a kind it has not made is refused at the start).
-            let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
-            crate::files::remove_temporaries(parent, name.as_deref())?;
+        let paths = config.paths(kind);
+        if config.writes("d4rl") {
+            let path = config.path(kind);
+            if let Some(parent) = path.parent() {
+                std::fs::create_dir_all(parent).map_err(|e| Error::io("creating directory", parent, e))?;
+                // A write of this file that a kill cut short (this run is the file's only writer: an
+                // existing file of a kind it has not made is refused at the start).
+                let name = path.file_name().map(|n| n.to_string_lossy().into_owned());
+                crate::files::remove_temporaries(parent, name.as_deref())?;
+            }
+            ds.write(&path)?;
         }
-        ds.write(&path)?;
+        if config.writes("minari") {
+            let id = config.minari_id(kind);
+            crate::data::minari::write(&ds, &config.run.data_dir.join(&id), &id)?;
+        }
+        let shown: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
         run.println(&format!(
             "wrote {}: {} transitions, {} episodes, behaviour return {behaviour:.1} (normalised {:.1})",
-            path.display(),
+            shown.join(" and "),
             ds.len(),
             stats.episodes,
             task.normalized_score(behaviour)
@@ -547,8 +594,8 @@ fn collect(run: &mut Run<CollectConfig>, ckpt: Option<&Checkpoint>) -> Result<Co
     // Nothing already on disk is replaced unless asked; the files this run wrote are skipped, and the
     // pending kind's file is this run's own (see the module doc).
     for kind in config.collect.datasets.iter().filter(|k| !job.is_written(k)) {
-        let path = config.path(kind);
-        if !path.exists() || config.collect.overwrite {
+        let Some(path) = config.paths(kind).into_iter().find(|p| p.exists()) else { continue };
+        if config.collect.overwrite {
             continue;
         }
         if job.pending.as_deref() == Some(kind.as_str()) {

@@ -75,23 +75,26 @@ const MAX_ELEMENTS: usize = 1 << 33;
 type FixedStr = FixedAscii<4096>;
 type FixedUtf8 = FixedUnicode<4096>;
 
-fn dataset_err(path: &Path, key: &str, detail: impl Into<String>) -> Error {
+pub(crate) fn dataset_err(path: &Path, key: &str, detail: impl Into<String>) -> Error {
     Error::Dataset { path: path.to_path_buf(), key: key.to_string(), detail: detail.into() }
 }
 
-fn shape_err(path: &Path, key: &str, got: &[usize], expected: impl Into<String>) -> Error {
+pub(crate) fn shape_err(path: &Path, key: &str, got: &[usize], expected: impl Into<String>) -> Error {
     Error::DatasetShape { path: path.to_path_buf(), key: key.to_string(), got: got.to_vec(), expected: expected.into() }
 }
 
-/// Reads a whole file through one open handle.
-struct Reader<'a> {
-    path: &'a Path,
-    file: hdf5::File,
+/// Reads a whole file through one open handle (`minari.rs` reads its episode groups through it too).
+pub(crate) struct Reader<'a> {
+    pub(crate) path: &'a Path,
+    pub(crate) file: hdf5::File,
 }
+
+/// What [`Reader::find`] returns: the dataset, its shape and its dtype.
+pub(crate) type Found = (hdf5::Dataset, Vec<usize>, TypeDescriptor);
 
 impl Reader<'_> {
     /// The dataset at `key`, its shape and dtype; `None` when the key is absent.
-    fn find(&self, key: &str) -> Result<Option<(hdf5::Dataset, Vec<usize>, TypeDescriptor)>> {
+    pub(crate) fn find(&self, key: &str) -> Result<Option<Found>> {
         // `link_exists` on a nested key needs every parent group to exist.
         let mut prefix = String::new();
         for part in key.split('/') {
@@ -114,7 +117,7 @@ impl Reader<'_> {
         Ok(Some((ds, shape, dtype)))
     }
 
-    fn require(&self, key: &str) -> Result<(hdf5::Dataset, Vec<usize>, TypeDescriptor)> {
+    fn require(&self, key: &str) -> Result<Found> {
         self.find(key)?.ok_or_else(|| {
             dataset_err(
                 self.path,
@@ -151,7 +154,7 @@ impl Reader<'_> {
     }
 
     /// A 2-D float table of `n` rows (`n = None`: any).
-    fn table(&self, key: &str, found: (hdf5::Dataset, Vec<usize>, TypeDescriptor), n: Option<usize>) -> Result<Table> {
+    pub(crate) fn table(&self, key: &str, found: Found, n: Option<usize>) -> Result<Table> {
         let (ds, shape, dtype) = found;
         let rows = n.map(|n| n.to_string()).unwrap_or_else(|| "N".into());
         if shape.len() != 2 || shape[1] == 0 || n.is_some_and(|n| shape[0] != n) {
@@ -161,7 +164,7 @@ impl Reader<'_> {
     }
 
     /// A vector of `n` floats stored as (N) or (N, 1).
-    fn vector(&self, key: &str, found: (hdf5::Dataset, Vec<usize>, TypeDescriptor), n: usize) -> Result<Vec<f32>> {
+    pub(crate) fn vector(&self, key: &str, found: Found, n: usize) -> Result<Vec<f32>> {
         let (ds, shape, dtype) = found;
         check_vector_shape(self.path, key, &shape, n)?;
         self.floats(key, &ds, &shape, &dtype)
@@ -169,7 +172,12 @@ impl Reader<'_> {
 
     /// `n` flags stored as (N) or (N, 1): h5py's bool, any integer or float holding 0 or 1.
     fn flags(&self, key: &str, n: usize) -> Result<Vec<bool>> {
-        let (ds, shape, dtype) = self.require(key)?;
+        self.flags_of(key, self.require(key)?, n)
+    }
+
+    /// The flags of a found dataset (see [`Reader::flags`]).
+    pub(crate) fn flags_of(&self, key: &str, found: Found, n: usize) -> Result<Vec<bool>> {
+        let (ds, shape, dtype) = found;
         check_vector_shape(self.path, key, &shape, n)?;
         self.plausible(key, &shape)?;
         let not_01 = |i: usize, v: String| {
@@ -210,7 +218,7 @@ impl Reader<'_> {
     }
 
     /// Every HDF5 dataset under `group` (recursively), with shapes and dtypes.
-    fn list(&self, group: &hdf5::Group, out: &mut Vec<KeyInfo>) -> Result<()> {
+    pub(crate) fn list(&self, group: &hdf5::Group, out: &mut Vec<KeyInfo>) -> Result<()> {
         let names = group.member_names().map_err(|e| dataset_err(self.path, &group.name(), format!("{e}")))?;
         for name in names {
             if let Ok(ds) = group.dataset(&name) {
@@ -524,7 +532,7 @@ pub(crate) fn write(ds: &Dataset, path: &Path) -> Result<()> {
 /// `flock` is missing (network filesystems on clusters) or held by another process through an
 /// inherited descriptor (HDF5 opens without close-on-exec, so a child process started meanwhile
 /// keeps the lock: seen as "unable to lock file, errno = 11" in the parallel test suite).
-fn without_file_locks() -> hdf5::FileBuilder {
+pub(crate) fn without_file_locks() -> hdf5::FileBuilder {
     let mut builder = hdf5::File::with_options();
     builder.with_fapl(|fapl| fapl.file_locking(false));
     builder
@@ -648,7 +656,7 @@ fn verify(ds: &Dataset, metadata: &Metadata, tmp: &Path, path: &Path) -> Result<
 
 /// Writes one array, chunked by [`CHUNK_ROWS`] rows, with shuffle + deflate (level 4) when libhdf5 has
 /// deflate (Debian's has).
-fn put<T: hdf5::H5Type, D: ndarray::Dimension>(
+pub(crate) fn put<T: hdf5::H5Type, D: ndarray::Dimension>(
     group: &hdf5::Group,
     name: &str,
     data: ndarray::ArrayView<'_, T, D>,

@@ -1,6 +1,7 @@
 //! Offline datasets in D4RL's schema: the in-memory [`Dataset`] (flat row-major `f32` tables and `bool`
-//! flags), its validation against a task's dimensions, and how a file's rows become transitions. HDF5
-//! reading and writing live in `d4rl.rs`, episode statistics in `stats.rs`. This module knows nothing
+//! flags), its validation against a task's dimensions, how a file's rows become transitions, and where
+//! a named dataset is found ([`locate`], for D4RL files and Minari datasets alike). HDF5 reading and
+//! writing live in `d4rl.rs`, Minari's layout in `minari.rs`, episode statistics in `stats.rs`. This module knows nothing
 //! of how a dataset was generated (that is the collector's) and computes no learning quantity.
 //!
 //! **Schema** (D4RL v2 locomotion, SPEC §3): at the file root `observations` (N, obs_dim) f32,
@@ -24,6 +25,7 @@
 //! through [`RawDataset`] and reports both instead.
 
 pub mod d4rl;
+pub mod minari;
 pub mod stats;
 
 use std::collections::BTreeMap;
@@ -302,7 +304,12 @@ impl Dataset {
     /// else dimensions from the file. See the module docs for files without `next_observations`.
     /// Refuses what training cannot use: NaN or ±inf values ([`RawDataset::check_finite`]) and a file
     /// whose rows leave no transition.
+    /// A directory is read as a Minari dataset ([`minari::read`]: its task from `env_spec`, which `task`
+    /// must match).
     pub fn load(path: &Path, task: Option<Task>) -> Result<Dataset> {
+        if path.is_dir() {
+            return minari::read(path, task).map(|(ds, _)| ds);
+        }
         let raw = RawDataset::read(path)?;
         raw.check_finite()?;
         let ds = raw.into_dataset(task)?;
@@ -465,16 +472,23 @@ pub fn task_from_name(name: &str) -> Option<Task> {
     Task::ALL.into_iter().find(|t| key.starts_with(t.name()))
 }
 
-/// The file a user means by `name`: `name` itself when it exists or names a directory part, else
-/// `<data_dir>/<name>` and `<data_dir>/<name>.hdf5`, the first that exists (else `name` unchanged, so the
-/// error names what was asked for).
+/// Where the dataset `name` is, for every command and stage that reads one (the one resolver): the
+/// first that exists of `<data_dir>/<name>`, `<data_dir>/<name>.hdf5` and `<Minari root>/<name>` (a
+/// Minari id such as `mujoco/hopper/medium-v0`, under `$MINARI_DATASETS_PATH`, default
+/// `~/.minari/datasets`: [`minari::root`]). An absolute `name` is itself. A file is a D4RL-schema
+/// dataset, a directory a Minari one ([`Dataset::load`]).
+pub fn locate(name: &Path, data_dir: &Path) -> Option<PathBuf> {
+    let with_ext = data_dir.join(format!("{}.hdf5", name.display()));
+    [data_dir.join(name), with_ext, minari::root().join(name)].into_iter().find(|p| p.exists())
+}
+
+/// The dataset a user means by `name` on the command line: `name` itself when it exists, else
+/// [`locate`]'s, else `name` unchanged (so the error names what was asked for).
 pub fn resolve_path(name: &Path, data_dir: &Path) -> PathBuf {
-    if name.exists() || name.components().count() > 1 {
+    if name.exists() {
         return name.to_path_buf();
     }
-    let in_dir = data_dir.join(name);
-    let with_ext = data_dir.join(format!("{}.hdf5", name.display()));
-    [in_dir, with_ext].into_iter().find(|p| p.exists()).unwrap_or_else(|| name.to_path_buf())
+    locate(name, data_dir).unwrap_or_else(|| name.to_path_buf())
 }
 
 /// Builds `next_observations` for a file without them (see the module docs): returns which rows to keep

@@ -63,19 +63,22 @@ pub struct OfflineConfig {
 pub struct DatasetSection {
     /// Environment: hopper, walker2d, halfcheetah or invertedpendulum.
     pub env: String,
-    /// Candidate files, relative to `run.data_dir` (or absolute); the first that exists is used.
+    /// Candidate datasets, relative to `run.data_dir` (or absolute): D4RL files, or Minari datasets by
+    /// directory or id (also looked up under the Minari root); the first that exists is used.
     pub files: Vec<PathBuf>,
 }
 
 impl DatasetSection {
-    /// The dataset file: the first candidate (relative to `data_dir`) that exists.
+    /// The dataset: the first candidate that [`crate::data::locate`] finds (a D4RL file in `data_dir`,
+    /// or a Minari dataset by directory or id, in `data_dir` or under the Minari root).
     pub fn path(&self, data_dir: &std::path::Path) -> Result<PathBuf> {
-        let candidates: Vec<PathBuf> = self.files.iter().map(|f| data_dir.join(f)).collect();
-        candidates.iter().find(|p| p.is_file()).cloned().ok_or_else(|| {
-            let list: Vec<String> = candidates.iter().map(|p| format!("`{}`", p.display())).collect();
+        self.files.iter().find_map(|f| crate::data::locate(f, data_dir)).ok_or_else(|| {
+            let list: Vec<String> = self.files.iter().map(|f| format!("`{}`", f.display())).collect();
             Error::Input(format!(
-                "dataset.files: none of {} exists; generate ours with `relce-gpu collect --config configs/collect/{}.toml`, or put D4RL's file there",
+                "dataset.files: none of {} exists in `{}` (nor as a Minari id under `{}`); generate ours with `relce-gpu collect --config configs/collect/{}.toml`, or put D4RL's file there",
                 list.join(", "),
+                data_dir.display(),
+                crate::data::minari::root().display(),
                 self.env
             ))
         })

@@ -13,6 +13,7 @@ use relce_gpu::env::Task;
 use crate::runs::{assert_exit, bin, python_with, scratch, stderr};
 
 mod collect;
+mod minari;
 mod safety;
 
 /// Runs a Python script with h5py, `args` as `sys.argv[1:]`; returns its stdout, panicking with its stderr.

@@ -287,8 +287,9 @@ pub fn read(path: &Path, task: Option<Task>) -> Result<(Dataset, MinariInfo)> {
             path,
             "",
             format!(
-                "is a directory but not a Minari dataset: no {DATA_DIR}/{METADATA_FILE} or {DATA_DIR}/{MAIN_FILE} \
-                 in it (a Minari dataset is <namespace>/<name>-v<N>/{DATA_DIR}/; a D4RL dataset is one .hdf5 file)"
+                "is a directory; expected an HDF5 file (a D4RL-schema dataset such as hopper-medium-v2.hdf5) or \
+                 a Minari dataset directory (<namespace>/<name>-v<N>/ holding {DATA_DIR}/{METADATA_FILE} and \
+                 {DATA_DIR}/{MAIN_FILE}): it holds neither"
             ),
         )
     })?;

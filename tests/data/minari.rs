@@ -14,49 +14,55 @@ use relce_gpu::env::Task;
 use super::hopper_dataset;
 use crate::runs::{assert_exit, assert_same_bytes, bin, python_with, scratch, stderr};
 
-/// h5py, in Minari 0.5.4's layout, under `sys.argv[1]` (the dataset's directory): InvertedPendulum of
-/// `sys.argv[2]` (e.g. `InvertedPendulum-v5`), float64 observations, float32 actions in [-3, 3].
-/// Episode 0: 4 steps, terminated; episode 1: 3 steps, truncated; episode 2: 2 steps, neither (cut).
-/// `sys.argv[3]` spoils one thing (`ok`: nothing).
+/// h5py, in Minari 0.5.4's layout: InvertedPendulum of `sys.argv[1]` (e.g. `InvertedPendulum-v5`),
+/// float64 observations, float32 actions in [-3, 3]; episode 0: 4 steps, terminated; episode 1: 3
+/// steps, truncated; episode 2: 2 steps, neither (cut). Then pairs of arguments: a dataset's directory
+/// and what to spoil in it (`ok`: nothing).
 const MINARI_STYLE: &str = r#"
 import sys, os, json, h5py, numpy as np
-root, env_id, case = sys.argv[1], sys.argv[2], sys.argv[3]
-data = os.path.join(root, 'data'); os.makedirs(data)
-lengths = [4, 3, 2]
-low, high = (-1.0, 1.0) if case == 'action_range' else (-3.0, 3.0)
-meta = {
-    'dataset_id': 'test/pendulum/mixed-v0', 'total_episodes': len(lengths), 'total_steps': sum(lengths),
-    'data_format': 'hdf5', 'minari_version': '0.5.4', 'algorithm_name': 'hand-made',
-    'observation_space': json.dumps({'type': 'Box', 'dtype': 'float64', 'shape': [4],
-                                     'low': [-np.inf] * 4, 'high': [np.inf] * 4}),
-    'action_space': json.dumps({'type': 'Box', 'dtype': 'float32', 'shape': [1], 'low': [low], 'high': [high]}),
-    'env_spec': json.dumps({'id': 'Ant-v4' if case == 'unknown_env' else env_id, 'max_episode_steps': 1000}),
-}
-if case == 'no_env_spec':
-    del meta['env_spec']
-json.dump(meta, open(os.path.join(data, 'metadata.json'), 'w'))
-with h5py.File(os.path.join(data, 'main_data.hdf5'), 'w') as f:
-    for e, T in enumerate(lengths):
-        g = f.create_group(f'episode_{e}')
-        g.attrs['id'] = e; g.attrs['total_steps'] = T
-        rows = T if (case == 'short_obs' and e == 1) else T + 1
-        cols = 5 if (case == 'wide_obs' and e == 2) else 4
-        obs = np.array([[e * 100 + t + j / 3 for j in range(cols)] for t in range(rows)], dtype=np.float64)
-        g['observations'] = obs
-        g['actions'] = np.array([[(t - 1.5) * 1.1] for t in range(T)], dtype=np.float32)
-        g['rewards'] = np.arange(T, dtype=np.float64) + e
-        term = np.zeros(T, dtype=bool); trunc = np.zeros(T, dtype=bool)
-        if e == 0: term[-1] = True
-        if e == 1: trunc[-1] = True
-        g['terminations'] = term
-        if not (case == 'no_truncations' and e == 1):
-            g['truncations'] = trunc
-        g.create_group('infos')
+env_id = sys.argv[1]
+for root, case in zip(sys.argv[2::2], sys.argv[3::2]):
+  data = os.path.join(root, 'data'); os.makedirs(data)
+  lengths = [4, 3, 2]
+  low, high = (-1.0, 1.0) if case == 'action_range' else (-3.0, 3.0)
+  meta = {
+      'dataset_id': 'test/pendulum/mixed-v0', 'total_episodes': len(lengths), 'total_steps': sum(lengths),
+      'data_format': 'hdf5', 'minari_version': '0.5.4', 'algorithm_name': 'hand-made',
+      'observation_space': json.dumps({'type': 'Box', 'dtype': 'float64', 'shape': [4],
+                                       'low': [-np.inf] * 4, 'high': [np.inf] * 4}),
+      'action_space': json.dumps({'type': 'Box', 'dtype': 'float32', 'shape': [1], 'low': [low], 'high': [high]}),
+      'env_spec': json.dumps({'id': 'Ant-v4' if case == 'unknown_env' else env_id, 'max_episode_steps': 1000}),
+  }
+  if case == 'no_env_spec':
+      del meta['env_spec']
+  json.dump(meta, open(os.path.join(data, 'metadata.json'), 'w'))
+  with h5py.File(os.path.join(data, 'main_data.hdf5'), 'w') as f:
+      for e, T in enumerate(lengths):
+          g = f.create_group(f'episode_{e}')
+          g.attrs['id'] = e; g.attrs['total_steps'] = T
+          rows = T if (case == 'short_obs' and e == 1) else T + 1
+          cols = 5 if (case == 'wide_obs' and e == 2) else 4
+          obs = np.array([[e * 100 + t + j / 3 for j in range(cols)] for t in range(rows)], dtype=np.float64)
+          g['observations'] = obs
+          g['actions'] = np.array([[(t - 1.5) * 1.1] for t in range(T)], dtype=np.float32)
+          g['rewards'] = np.arange(T, dtype=np.float64) + e
+          term = np.zeros(T, dtype=bool); trunc = np.zeros(T, dtype=bool)
+          if e == 0: term[-1] = True
+          if e == 1: trunc[-1] = True
+          g['terminations'] = term
+          if not (case == 'no_truncations' and e == 1):
+              g['truncations'] = trunc
+          g.create_group('infos')
 "#;
 
-/// Writes [`MINARI_STYLE`] to `dir`.
-fn minari_style(dir: &Path, env_id: &str, case: &str) {
-    let out = Command::new(python_with("h5py")).arg("-c").arg(MINARI_STYLE).arg(dir).arg(env_id).arg(case).output();
+/// Writes [`MINARI_STYLE`] datasets of `env_id`: each of `cases` is a directory and what to spoil.
+fn minari_style(env_id: &str, cases: &[(&Path, &str)]) {
+    let mut cmd = Command::new(python_with("h5py"));
+    cmd.arg("-c").arg(MINARI_STYLE).arg(env_id);
+    for (dir, case) in cases {
+        cmd.arg(dir).arg(case);
+    }
+    let out = cmd.output();
     let out = out.expect("should run python");
     assert!(out.status.success(), "python failed:\n{}", String::from_utf8_lossy(&out.stderr));
 }
@@ -65,7 +71,7 @@ fn minari_style(dir: &Path, env_id: &str, case: &str) {
 fn h5py_minari_datasets_load_with_counts_flags_and_dtypes() {
     let root = scratch("minari-h5py");
     let dir = root.join("test/pendulum/mixed-v0");
-    minari_style(&dir, "InvertedPendulum-v5", "ok");
+    minari_style("InvertedPendulum-v5", &[(&dir, "ok")]);
     let ds = Dataset::load(&dir, None).unwrap();
     assert_eq!(ds.task, Some(Task::InvertedPendulum));
     assert_eq!(ds.notes.task_source, Some("env_spec"));
@@ -113,7 +119,7 @@ fn h5py_minari_datasets_load_with_counts_flags_and_dtypes() {
         assert!(keys.contains(&want), "{want:?} in {keys:?}");
     }
     // A v4 dataset is the v2 model on other bindings; a v2 one is ours.
-    minari_style(&root.join("v4/p-v0"), "InvertedPendulum-v4", "ok");
+    minari_style("InvertedPendulum-v4", &[(&root.join("v4/p-v0"), "ok")]);
     let out = bin().args(["data", "inspect"]).arg(root.join("v4/p-v0")).output().unwrap();
     assert_exit(&out, 0);
     assert!(String::from_utf8_lossy(&out.stdout).contains("InvertedPendulum-v4: the v2/v3 model"), "{}", stderr(&out));
@@ -127,29 +133,31 @@ fn h5py_minari_datasets_load_with_counts_flags_and_dtypes() {
 #[test]
 fn malformed_minari_datasets_exit_2_naming_the_group_and_key() {
     let root = scratch("minari-bad");
-    for (case, want) in [
+    let cases = [
         ("no_truncations", ["main_data.hdf5", "episode_1/truncations", "missing"]),
         ("short_obs", ["main_data.hdf5", "episode_1/observations", "T + 1 rows, T = 3"]),
         ("wide_obs", ["main_data.hdf5", "episode_2/observations", "obs_dim 4"]),
         ("unknown_env", ["metadata.json", "env_spec", "Ant-v4"]),
         ("no_env_spec", ["metadata.json", "env_spec", "missing"]),
         ("action_range", ["metadata.json", "action_space", "[-3, 3]"]),
-    ] {
-        let dir = root.join(format!("{case}-v0"));
-        minari_style(&dir, "InvertedPendulum-v5", case);
-        let out = bin().args(["data", "inspect"]).arg(&dir).output().unwrap();
+    ];
+    let dirs: Vec<_> = cases.iter().map(|(case, _)| root.join(format!("{case}-v0"))).collect();
+    let spoiled: Vec<(&Path, &str)> = dirs.iter().zip(&cases).map(|(d, (case, _))| (d.as_path(), *case)).collect();
+    minari_style("InvertedPendulum-v5", &spoiled);
+    for (dir, (case, want)) in dirs.iter().zip(cases) {
+        let out = bin().args(["data", "inspect"]).arg(dir).output().unwrap();
         assert_exit(&out, 2);
         let err = stderr(&out);
         for w in want {
             assert!(err.contains(w), "{case}: `{w}` missing from: {err}");
         }
         // Training stages read through the same loader.
-        assert!(Dataset::load(&dir, Some(Task::InvertedPendulum)).is_err(), "{case}");
+        assert!(Dataset::load(dir, Some(Task::InvertedPendulum)).is_err(), "{case}");
     }
     // A directory that is no dataset says what one looks like.
     let out = bin().args(["data", "inspect"]).arg(&root).output().unwrap();
     assert_exit(&out, 2);
-    assert!(stderr(&out).contains("not a Minari dataset"), "{}", stderr(&out));
+    assert!(stderr(&out).contains("a Minari dataset directory"), "{}", stderr(&out));
 }
 
 /// Reads the Minari dataset `id` under `root` with the real `minari.load_dataset` and prints its

@@ -31,7 +31,11 @@ for root, case in zip(sys.argv[2::2], sys.argv[3::2]):
       'observation_space': json.dumps({'type': 'Box', 'dtype': 'float64', 'shape': [4],
                                        'low': [-np.inf] * 4, 'high': [np.inf] * 4}),
       'action_space': json.dumps({'type': 'Box', 'dtype': 'float32', 'shape': [1], 'low': [low], 'high': [high]}),
-      'env_spec': json.dumps({'id': 'Ant-v4' if case == 'unknown_env' else env_id, 'max_episode_steps': 1000}),
+      'env_spec': json.dumps({'id': 'Ant-v4' if case == 'unknown_env' else env_id,
+                              'entry_point': 'gymnasium.envs.mujoco.inverted_pendulum_' + env_id[-2:] + ':InvertedPendulumEnv',
+                              'reward_threshold': 950.0, 'nondeterministic': False, 'max_episode_steps': 1000,
+                              'order_enforce': True, 'disable_env_checker': False, 'kwargs': {},
+                              'additional_wrappers': [], 'vector_entry_point': None}),
   }
   if case == 'no_env_spec':
       del meta['env_spec']
@@ -96,6 +100,10 @@ fn h5py_minari_datasets_load_with_counts_flags_and_dtypes() {
     }
     let stats = ds.episode_stats();
     assert_eq!((stats.episodes, stats.terminated, stats.timed_out, stats.unfinished_last), (3, 1, 1, true));
+    // The fixture is a dataset the real `minari` loads, with the same steps.
+    let j = minari_read(&root, "test/pendulum/mixed-v0");
+    assert_eq!(j["lengths"], serde_json::json!([4, 3, 2]));
+    assert_eq!(j["rewards"], serde_json::json!(ds.rewards.iter().map(|&r| f64::from(r)).collect::<Vec<_>>()));
 
     // `data inspect` finds it by id under $MINARI_DATASETS_PATH and names the env's version.
     let out = bin().args(["data", "inspect", "--json", "test/pendulum/mixed-v0"]).env(minari::ROOT_ENV, &root).output();

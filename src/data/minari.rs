@@ -136,7 +136,7 @@ impl GymEnv {
             Task::Walker2d => {
                 "both feet have friction 1.9 (v2–v4: left 1.9, right 0.9), and healthy_reward only while healthy"
             }
-            Task::HalfCheetah => "same model and reward; new mujoco (≥ 2.3.3) numerics",
+            Task::HalfCheetah => "the v2 model and reward, on newer MuJoCo",
             Task::InvertedPendulum => "no reward on the terminating step (v2–v4 paid 1 there too)",
         };
         match self.version {
@@ -148,8 +148,8 @@ impl GymEnv {
                 mujoco_text()
             ),
             _ => format!(
-                "{}: differs from the v2 model we simulate: {v5}; mujoco ≥ 2.3.3; reset infos. A policy trained \
-                 on it is evaluated in our v2 environment, and scores use D4RL's v2 reference returns",
+                "{}: Gymnasium's v5 ({v5}; mujoco ≥ 2.3.3), not the v2 classes we simulate. A policy trained on \
+                 it is evaluated in our v2 environment, and scores use D4RL's v2 reference returns",
                 self.id
             ),
         }

@@ -114,7 +114,7 @@ fn h5py_minari_datasets_load_with_counts_flags_and_dtypes() {
     assert_eq!(j["task"], "invertedpendulum");
     assert_eq!(j["minari"]["env"]["version"], 5);
     assert_eq!(j["minari"]["episodes"], 3);
-    assert!(j["minari"]["dynamics"].as_str().unwrap().contains("differs from the v2 model"), "{}", j["minari"]);
+    assert!(j["minari"]["dynamics"].as_str().unwrap().contains("not the v2 classes we simulate"), "{}", j["minari"]);
     let keys: Vec<(&str, &str)> = j["keys"]
         .as_array()
         .unwrap()

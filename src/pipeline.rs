@@ -283,7 +283,8 @@ pub struct DatasetStage {
     pub env: String,
     /// The kind `collect` generates when no file is found (`replay`, `medium-replay`, …).
     pub kind: String,
-    /// Candidate files in `run.data_dir`; the first that exists is used.
+    /// Candidate datasets in `run.data_dir` (D4RL files, Minari ids or directories, see
+    /// `data::locate`); the first that exists is used.
     #[serde(default)]
     pub files: Vec<PathBuf>,
     /// Master seed of the collect stage (unitless; none: the pipeline's `run.seed`). A sweep sets
@@ -492,7 +493,8 @@ pub fn plan_config(file: &Path, pipeline: &TrainConfig) -> Result<Plan> {
 fn plan_offline(file: &Path, pipeline: &TrainConfig, root: &Path, job: &StageJob) -> Result<(DatasetPlan, Resolved)> {
     let run = &pipeline.run;
     let data = &pipeline.dataset;
-    let found = data.files.iter().map(|f| run.data_dir.join(f)).find(|p| p.is_file());
+    // A D4RL file or a Minari dataset (its id or directory), found as every dataset-reading stage finds it.
+    let found = data.files.iter().find_map(|f| crate::data::locate(f, &run.data_dir));
     let dataset = match found {
         Some(path) => DatasetPlan::Found(path),
         None => {

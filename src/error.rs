@@ -125,12 +125,13 @@ pub enum Error {
     #[error(
         "{} of {group} did not finish:\n{}\n{retry}",
         failures.len(),
-        failures.iter().map(|(seed, e)| format!("  seed {seed}: {e}")).collect::<Vec<_>>().join("\n")
+        failures.iter().map(|(name, e)| format!("  {name}: {e}")).collect::<Vec<_>>().join("\n")
     )]
     Seeds {
         /// What the seeds are, e.g. `the group in runs/g`.
         group: String,
-        failures: Vec<(u64, Error)>,
+        /// Each failed seed (`seed 3`, `stage 12`) and its error.
+        failures: Vec<(String, Error)>,
         /// How to continue them.
         retry: String,
     },

@@ -756,8 +756,11 @@ fn run_seeds(args: &TrainRequest, file: &Path, run: &PipelineRun) -> Result<()> 
             let stage = stage.map(str::to_string).or(r.stage.clone());
             crate::pipeline::run(&TrainRequest { stage, member: Some(member.clone()), ..r.clone() })
         });
-        let failures: Vec<(u64, Error)> =
-            members.iter().zip(results).filter_map(|(&i, r)| r.err().map(|e| (run.seeds[i], e))).collect();
+        let failures: Vec<(String, Error)> = members
+            .iter()
+            .zip(results)
+            .filter_map(|(&i, r)| r.err().map(|e| (format!("seed {}", run.seeds[i]), e)))
+            .collect();
         if failures.is_empty() {
             return Ok(());
         }

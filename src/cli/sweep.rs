@@ -146,7 +146,16 @@ fn describe_plan(exp: &experiment::Experiment, plan: &SweepPlan) -> String {
         exp.runs_root.display()
     );
     let done = plan.stages.iter().filter(|s| s.done).count();
-    text.push_str(&format!("{} stages, {done} finished already:\n", plan.stages.len()));
+    let jobs = plan.jobs().len();
+    let in_jobs = if jobs < plan.stages.len() {
+        format!(
+            " in {jobs} jobs (up to {} seeds' stages together, `sweep task --index` of a job's first stage)",
+            exp.seeds_per_job
+        )
+    } else {
+        String::new()
+    };
+    text.push_str(&format!("{} stages{in_jobs}, {done} finished already:\n", plan.stages.len()));
     for level in plan.levels() {
         let kind = plan.stages[level[0]].kind;
         let finished = level.iter().filter(|&&i| plan.stages[i].done).count();
@@ -170,11 +179,12 @@ fn describe_plan(exp: &experiment::Experiment, plan: &SweepPlan) -> String {
                 .map(|r| format!("{}/{}/s{}", r.method, r.task, r.seed))
                 .collect();
             text.push_str(&format!(
-                "    {:>4} {:<17} {}{}  ← {}\n",
+                "    {:>4} {:<17} {}{}{}  ← {}\n",
                 i,
                 s.algo,
                 s.dir.strip_prefix(&exp.runs_root).unwrap_or(&s.dir).display(),
                 if s.done { " (finished)" } else { "" },
+                if s.job != i { format!(" (in job {})", s.job) } else { String::new() },
                 summarise(&by)
             ));
         }
@@ -265,7 +275,11 @@ fn describe_outcome(plan: &SweepPlan, outcome: &local::Outcome) -> String {
     );
     for (i, how) in &outcome.failed {
         let stage = &plan.stages[*i];
-        text.push_str(&format!("  failed: {} ({how}); log {}\n", local::describe(stage), stage.log_path().display()));
+        text.push_str(&format!(
+            "  failed: {} ({how}); log {}\n",
+            local::describe(plan, stage),
+            stage.log_path().display()
+        ));
     }
     if !outcome.skipped.is_empty() {
         text.push_str("  skipped (a stage they need failed or stopped): ");

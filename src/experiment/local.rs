@@ -52,7 +52,8 @@ pub fn threads_per_job(jobs: usize) -> usize {
     (cores / jobs.max(1)).max(1)
 }
 
-/// Runs every unfinished stage of `plan` with at most `jobs` at once.
+/// Runs every unfinished stage of `plan` with at most `jobs` jobs at once (a job: one stage, or
+/// `seeds_per_job` stages together).
 pub fn run(exp: &Experiment, plan: &SweepPlan, jobs: usize) -> Result<Outcome> {
     if jobs == 0 {
         return Err(Error::Input("--jobs 0: expected at least one job".into()));
@@ -75,42 +76,56 @@ pub fn run(exp: &Experiment, plan: &SweepPlan, jobs: usize) -> Result<Outcome> {
     let mut running: Vec<(usize, Child, Instant)> = Vec::new();
     loop {
         let mut still = Vec::new();
-        for (index, mut child, started) in running.drain(..) {
-            match child.try_wait().map_err(|e| Error::Input(format!("waiting for stage {index}: {e}")))? {
-                None => still.push((index, child, started)),
+        for (job, mut child, started) in running.drain(..) {
+            match child.try_wait().map_err(|e| Error::Input(format!("waiting for stage {job}: {e}")))? {
+                None => still.push((job, child, started)),
                 Some(status) => {
-                    let stage = &plan.stages[index];
-                    let seconds = started.elapsed().as_secs();
+                    let (stage, seconds) = (&plan.stages[job], started.elapsed().as_secs());
+                    let members: Vec<usize> =
+                        plan.members(job).into_iter().filter(|&m| slots[m] == Slot::Running).collect();
                     match status.code() {
                         Some(0) => {
-                            slots[index] = Slot::Done;
-                            outcome.ran.push(index);
-                            eprintln!("{}  done    {} ({seconds} s)", clock(), describe(stage));
+                            for &m in &members {
+                                slots[m] = Slot::Done;
+                                outcome.ran.push(m);
+                            }
+                            eprintln!("{}  done    {} ({seconds} s)", clock(), describe(plan, stage));
                         }
                         Some(3) => {
-                            slots[index] = Slot::Blocked;
-                            outcome.interrupted.push(index);
+                            for &m in &members {
+                                slots[m] = Slot::Blocked;
+                                outcome.interrupted.push(m);
+                            }
                             eprintln!(
                                 "{}  stopped {} (checkpointed; it resumes on the next run)",
                                 clock(),
-                                describe(stage)
+                                describe(plan, stage)
                             );
                         }
                         code => {
-                            slots[index] = Slot::Blocked;
                             let how = match (code, status.signal()) {
                                 (Some(c), _) => format!("exit code {c}"),
                                 (None, Some(s)) => format!("killed by signal {s}"),
                                 (None, None) => "ended".into(),
                             };
-                            record_failure(stage, &how)?;
+                            // In a job of several seeds, those that finished count as done.
+                            for &m in &members {
+                                let member = &plan.stages[m];
+                                if member.finished() {
+                                    slots[m] = Slot::Done;
+                                    outcome.ran.push(m);
+                                } else {
+                                    slots[m] = Slot::Blocked;
+                                    record_failure(member, &how)?;
+                                    outcome.failed.push((m, how.clone()));
+                                }
+                            }
                             eprintln!(
                                 "{}  FAILED  {} ({how}): see {}",
                                 clock(),
-                                describe(stage),
+                                describe(plan, stage),
                                 stage.log_path().display()
                             );
-                            outcome.failed.push((index, how));
                         }
                     }
                 }
@@ -121,29 +136,37 @@ pub fn run(exp: &Experiment, plan: &SweepPlan, jobs: usize) -> Result<Outcome> {
             && let Some(signal) = signals.pending()
         {
             outcome.stopped_by = Some(signal);
-            eprintln!("{}: stopping {} running stage(s) (each writes a checkpoint)", signal, running.len());
+            eprintln!("{}: stopping {} running job(s) (each writes a checkpoint)", signal, running.len());
             for (_, child, _) in &running {
                 forward(signal, child.id());
             }
         }
         if outcome.stopped_by.is_none() {
-            for stage in &plan.stages {
+            for job in plan.jobs() {
                 if running.len() >= jobs {
                     break;
                 }
-                if slots[stage.index] != Slot::Waiting {
+                let waiting: Vec<usize> =
+                    plan.members(job).into_iter().filter(|&m| slots[m] == Slot::Waiting).collect();
+                if waiting.is_empty() {
                     continue;
                 }
-                if stage.deps.iter().any(|&d| slots[d] == Slot::Blocked) {
-                    slots[stage.index] = Slot::Blocked;
-                    outcome.skipped.push(stage.index);
+                let deps = plan.job_deps(job);
+                if deps.iter().any(|&d| slots[d] == Slot::Blocked) {
+                    for m in waiting {
+                        slots[m] = Slot::Blocked;
+                        outcome.skipped.push(m);
+                    }
                     continue;
                 }
-                if stage.deps.iter().all(|&d| slots[d] == Slot::Done) {
+                if deps.iter().all(|&d| slots[d] == Slot::Done) {
+                    let stage = &plan.stages[job];
                     let child = spawn(&exe, &file, stage, threads)?;
-                    eprintln!("{}  start   {} → {}", clock(), describe(stage), stage.log_path().display());
-                    slots[stage.index] = Slot::Running;
-                    running.push((stage.index, child, Instant::now()));
+                    eprintln!("{}  start   {} → {}", clock(), describe(plan, stage), stage.log_path().display());
+                    for m in waiting {
+                        slots[m] = Slot::Running;
+                    }
+                    running.push((job, child, Instant::now()));
                 }
             }
         }
@@ -200,11 +223,14 @@ fn record_failure(stage: &SweepStage, how: &str) -> Result<()> {
     write_atomic(&path, serde_json::to_string_pretty(&record).expect("json"))
 }
 
-/// `stage 3 (offline combo, s1/combo-…)`.
-pub fn describe(stage: &SweepStage) -> String {
+/// `stage 3 (offline combo, s1/combo-…)`, and the job's other stages (`+ stages 4, 5`).
+pub fn describe(plan: &SweepPlan, stage: &SweepStage) -> String {
     let tail: Vec<String> = stage.dir.iter().rev().take(3).map(|p| p.to_string_lossy().into_owned()).collect();
     let tail: Vec<&str> = tail.iter().rev().map(String::as_str).collect();
-    format!("stage {} ({} {}, {})", stage.index, stage.kind, stage.algo, tail.join("/"))
+    let others: Vec<String> =
+        plan.members(stage.job).into_iter().filter(|&m| m != stage.index).map(|m| m.to_string()).collect();
+    let with = if others.is_empty() { String::new() } else { format!(" + stages {}", others.join(", ")) };
+    format!("stage {} ({} {}, {}){with}", stage.index, stage.kind, stage.algo, tail.join("/"))
 }
 
 /// The time of day, UTC, for the executor's lines.

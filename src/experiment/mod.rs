@@ -28,6 +28,7 @@ use crate::files::write_atomic;
 use crate::pipeline::{self, METHODS, STAGE_MARKER};
 use crate::run::DeviceChoice;
 use crate::run::config::{self, ConfigSource};
+use crate::run::group::Member;
 
 /// The stage kinds, by level.
 pub const LEVELS: [&str; 4] = ["dataset", "offline", "online", "ood"];
@@ -80,6 +81,14 @@ struct ExperimentSection {
     /// the pipeline files' `run.data_dir`).
     #[serde(default)]
     data_dir: Option<PathBuf>,
+    /// Stages of one level, job and task but different seeds that run together as one job, a seed
+    /// group (count, 1..=1024; 1: every stage a job of its own).
+    #[serde(default = "one")]
+    seeds_per_job: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// `[tasks.<task>]`: this task's pipeline file and overrides.
@@ -142,6 +151,8 @@ pub struct Experiment {
     /// Where every run of the sweep lives (absolute).
     pub runs_root: PathBuf,
     pub resources: Resources,
+    /// How many stages one job runs together (`seeds_per_job`).
+    pub seeds_per_job: usize,
     pub ood: Option<OodSection>,
     dataset_seed: u64,
     data_dir: Option<PathBuf>,
@@ -179,6 +190,9 @@ pub fn read(file: &Path) -> Result<Experiment> {
     }
     if let Some(twice) = e.seeds.iter().enumerate().find(|(i, x)| e.seeds[..*i].contains(x)) {
         return Err(refuse("experiment.seeds", format!("seed {} is listed twice", twice.1)));
+    }
+    if !(1..=1024).contains(&e.seeds_per_job) {
+        return Err(refuse("experiment.seeds_per_job", format!("expected 1..=1024, got {}", e.seeds_per_job)));
     }
     if parsed.resources.cpus_per_job == 0 {
         return Err(refuse("resources.cpus_per_job", "expected ≥ 1".into()));
@@ -238,6 +252,7 @@ pub fn read(file: &Path) -> Result<Experiment> {
         device: e.device,
         runs_root,
         resources: parsed.resources,
+        seeds_per_job: e.seeds_per_job,
         ood: parsed.ood,
         dataset_seed: e.dataset_seed,
         data_dir: e.data_dir,
@@ -275,13 +290,20 @@ pub struct SweepStage {
     /// Its estimated wall time on one job's resources (seconds), when the experiment's rates cover
     /// its job.
     pub cost_s: Option<f64>,
+    /// The first stage of the job it runs in (itself when alone): `sweep task --index` names jobs
+    /// by their first stage, whose log is the job's.
+    pub job: usize,
+    /// Its task.
+    pub task: String,
     source: Source,
+    /// The directory beside which the job's log is (its first stage's).
+    log_dir: PathBuf,
 }
 
 impl SweepStage {
-    /// The console output of its task: `<dir>.log`.
+    /// The console output of its job's task: `<dir>.log` of the job's first stage.
     pub fn log_path(&self) -> PathBuf {
-        sibling(&self.dir, "log")
+        sibling(&self.log_dir, "log")
     }
 
     /// What its task wrote when it failed: `<dir>.failed`.
@@ -340,6 +362,26 @@ impl SweepPlan {
         })
     }
 
+    /// The stages of the job whose first stage is `job`, in order (just `job` when it runs alone).
+    pub fn members(&self, job: usize) -> Vec<usize> {
+        self.stages.iter().filter(|s| s.job == job).map(|s| s.index).collect()
+    }
+
+    /// The first stage of every job, in order.
+    pub fn jobs(&self) -> Vec<usize> {
+        self.stages.iter().filter(|s| s.job == s.index).map(|s| s.index).collect()
+    }
+
+    /// The stages the job of `job` needs finished, outside the job.
+    pub fn job_deps(&self, job: usize) -> Vec<usize> {
+        let members = self.members(job);
+        let mut deps: Vec<usize> =
+            members.iter().flat_map(|&m| self.stages[m].deps.clone()).filter(|d| !members.contains(d)).collect();
+        deps.sort_unstable();
+        deps.dedup();
+        deps
+    }
+
     /// The online run directory of `run`.
     pub fn online_dir(&self, run: &SweepRun) -> &Path {
         &self.stages[run.online].dir
@@ -395,7 +437,10 @@ pub fn plan(exp: &Experiment) -> Result<SweepPlan> {
                             deps: own.last().copied().into_iter().collect(),
                             done: stage.finished(),
                             cost_s: exp.rates.as_ref().and_then(|r| r.cost(stage.algo, stage.config_text())),
+                            job: 0,
+                            task: task.clone(),
                             source: Source::Pipeline { pipeline: pipelines.len(), position },
+                            log_dir: stage.dir().to_path_buf(),
                         });
                         stages.len() - 1
                     });
@@ -411,8 +456,11 @@ pub fn plan(exp: &Experiment) -> Result<SweepPlan> {
                         algo: "eval".into(),
                         done: dir.join(STAGE_MARKER).is_file(),
                         cost_s: None,
+                        log_dir: dir.clone(),
                         dir,
                         deps: vec![online],
+                        job: 0,
+                        task: task.clone(),
                         source: Source::Ood { run: runs.len() },
                     });
                     own.push(stages.len() - 1);
@@ -440,6 +488,20 @@ pub fn plan(exp: &Experiment) -> Result<SweepPlan> {
         r.online = new_index[r.online];
         for s in &mut r.stages {
             *s = new_index[*s];
+        }
+    }
+    // Jobs: the stages of one level, job and task, `seeds_per_job` at a time in plan order.
+    let mut kinds: BTreeMap<(usize, String, String), Vec<usize>> = BTreeMap::new();
+    for s in &sorted {
+        kinds.entry((s.level, s.algo.clone(), s.task.clone())).or_default().push(s.index);
+    }
+    for members in kinds.values() {
+        for chunk in members.chunks(exp.seeds_per_job) {
+            let log_dir = sorted[chunk[0]].dir.clone();
+            for &m in chunk {
+                sorted[m].job = chunk[0];
+                sorted[m].log_dir = log_dir.clone();
+            }
         }
     }
     Ok(SweepPlan { stages: sorted, runs, pipelines, ood: exp.ood.clone() })
@@ -494,11 +556,40 @@ fn stage_jobs() -> Vec<&'static str> {
     jobs
 }
 
-/// Runs stage `index` of `plan` in this process (what `sweep task` and both executors run): refuses
-/// when a stage it needs has not finished; a finished stage is left as it is. A failure other than a
+/// Runs the job whose first stage is `index` in this process (what `sweep task` and both executors
+/// run): its one stage, or its stages together as a seed group (`seeds_per_job`, see
+/// `run::group::run_concurrently`), after checking that every stage they need has finished.
+pub fn run_task(plan: &SweepPlan, index: usize) -> Result<()> {
+    let stage = plan.stage(index)?;
+    if stage.job != index {
+        return Err(Error::Input(format!(
+            "stage {index} runs in the job of stage {} (experiment.seeds_per_job): run `sweep task --index {}`",
+            stage.job, stage.job
+        )));
+    }
+    let members = plan.members(index);
+    if members.len() == 1 {
+        return run_stage(plan, index, None);
+    }
+    let labels: Vec<String> = members.iter().map(|m| format!("stage {m}")).collect();
+    let results = crate::run::group::run_concurrently(&labels, |k, member| run_stage(plan, members[k], Some(member)));
+    let failures: Vec<(String, Error)> =
+        labels.into_iter().zip(results).filter_map(|(label, r)| r.err().map(|e| (label, e))).collect();
+    if failures.is_empty() {
+        return Ok(());
+    }
+    Err(Error::Seeds {
+        group: format!("the job of stages {members:?}"),
+        failures,
+        retry: format!("`sweep task --index {index}` (or the executor again) continues them"),
+    })
+}
+
+/// Runs stage `index` of `plan` in this process (as one of a seed group when `member` says so):
+/// refuses when a stage it needs has not finished; a finished stage is left as it is. A failure other than a
 /// stop signal is recorded in `<dir>.failed` (removed when the stage next starts), so that `sweep
 /// status` reads it whichever executor ran the stage.
-pub fn run_task(plan: &SweepPlan, index: usize) -> Result<()> {
+fn run_stage(plan: &SweepPlan, index: usize, member: Option<&Member>) -> Result<()> {
     let stage = plan.stage(index)?;
     if let Some(missing) = stage.deps.iter().map(|&d| &plan.stages[d]).find(|d| !d.finished()) {
         return Err(Error::Input(format!(
@@ -529,7 +620,7 @@ pub fn run_task(plan: &SweepPlan, index: usize) -> Result<()> {
         Source::Pipeline { pipeline, position } => {
             let plan = &plan.pipelines[pipeline];
             let planned = &plan.stages()[position];
-            planned.run(None).and_then(|_| {
+            planned.run(member).and_then(|_| {
                 if stage.kind == "online" {
                     crate::report::learning_curve(&stage.dir, &plan.labels())?;
                 }

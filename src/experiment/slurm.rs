@@ -103,11 +103,14 @@ pub fn scripts(
     let experiment = std::path::absolute(&exp.file).map_err(|e| Error::io("resolving", &exp.file, e))?;
     let mut scripts = Vec::new();
     for level in plan.levels() {
-        let stages: Vec<&SweepStage> = level.iter().map(|&i| &plan.stages[i]).filter(|s| !s.done).collect();
+        // One array task per job (named by its first stage) with a stage unfinished.
+        let unfinished = |job: usize| plan.members(job).iter().any(|&m| !plan.stages[m].done);
+        let stages: Vec<&SweepStage> =
+            level.iter().map(|&i| &plan.stages[i]).filter(|s| s.job == s.index && unfinished(s.index)).collect();
         let Some(first) = stages.first() else { continue };
         let (level, kind) = (first.level, first.kind);
         let path = slurm_dir(exp).join(format!("{level}-{kind}.sbatch"));
-        let text = script_text(exp, &directives, &stages, relce, &experiment)?;
+        let text = script_text(exp, plan, &directives, &stages, relce, &experiment)?;
         scripts.push(BatchScript { level, kind, path, text, stages: stages.iter().map(|s| s.index).collect() });
     }
     Ok(scripts)
@@ -180,9 +183,10 @@ fn directive_path(path: &Path, what: &str) -> Result<String> {
     Ok(text.to_string())
 }
 
-/// The batch script of one level's unfinished `stages`.
+/// The batch script of one level's unfinished jobs, by their first `stages`.
 fn script_text(
     exp: &Experiment,
+    plan: &SweepPlan,
     d: &Directives,
     stages: &[&SweepStage],
     relce: &Path,
@@ -224,9 +228,12 @@ fn script_text(
     directive(format!("--chdir={}", d.chdir));
     directive(format!("--output={}", d.output));
     directive("--open-mode=append".to_string());
-    t.push_str("#\n# array task id → stage (algo, run directory):\n");
+    t.push_str("#\n# array task id → stage (algo, run directory), with the stages its job runs beside it:\n");
     for s in stages {
-        t.push_str(&format!("#   {:>4}  {:<8} {}\n", s.index, s.algo, s.dir.display()));
+        let others: Vec<String> =
+            plan.members(s.index).into_iter().filter(|&m| m != s.index).map(|m| m.to_string()).collect();
+        let with = if others.is_empty() { String::new() } else { format!("  + stages {}", others.join(", ")) };
+        t.push_str(&format!("#   {:>4}  {:<8} {}{with}\n", s.index, s.algo, s.dir.display()));
     }
     t.push_str(&format!(
         r#"
@@ -425,6 +432,22 @@ mod tests {
             scripts[1].text.contains(&plan.stages[6].dir.display().to_string()),
             "the script lists its stages' dirs"
         );
+    }
+
+    #[test]
+    fn with_seeds_per_job_an_array_task_runs_a_job_of_several_seeds_stages() {
+        let dir = scratch("grouped");
+        let mut exp = experiment_in(&dir, "");
+        exp.seeds_per_job = 2;
+        let plan = plan_of(&exp);
+        let jobs: Vec<Vec<usize>> = plan.jobs().into_iter().map(|j| plan.members(j)).collect();
+        assert_eq!(jobs, vec![vec![0], vec![1, 2], vec![3, 5], vec![4, 6]]);
+        let scripts = scripts_of(&exp, &SlurmOptions::default()).unwrap();
+        let summary: Vec<(usize, Vec<usize>)> = scripts.iter().map(|s| (s.level, s.stages.clone())).collect();
+        // Seed 1's COMBO (2) and ReLCE (5) finished, but their jobs did not.
+        assert_eq!(summary, vec![(1, vec![1]), (2, vec![3, 4])]);
+        assert!(directives(&scripts[1].text).contains(&"--array=3-4"));
+        assert!(scripts[1].text.contains("+ stages 5"), "{}", scripts[1].text);
     }
 
     #[test]

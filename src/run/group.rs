@@ -266,7 +266,7 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
         member.status = status.into();
         member.message = message;
         if let Err(e) = result {
-            failures.push((*seed, e));
+            failures.push((format!("seed {seed}"), e));
         }
     }
     if started || !created {

@@ -196,3 +196,42 @@ fn a_task_out_of_range_or_before_its_dependencies_exits_2_and_writes_nothing() {
     assert!(stderr(&out).contains("finished first; it has not"), "{}", stderr(&out));
     assert!(!dir.join("bad-runs").exists(), "a refused task writes nothing");
 }
+
+#[test]
+fn seeds_per_job_runs_the_seeds_stages_of_a_kind_together_with_the_results_of_jobs_alone() {
+    let dir = scratch("sweep-grouped");
+    let reference = write_tiny(&dir, "alone", &[0, 1], 300);
+    assert_exit(&run_to_end(&reference), 0);
+    let grouped = write_tiny(&dir, "grouped", &[0, 1], 300);
+    let text = std::fs::read_to_string(&grouped)
+        .expect("written")
+        .replace("[experiment]\n", "[experiment]\nseeds_per_job = 2\n");
+    std::fs::write(&grouped, text).expect("should write");
+    let plan = plan_of(&grouped);
+    // One dataset; COMBO, ReLCE and RNN SAC each one job of both seeds.
+    assert_eq!(plan.stages.len(), 7);
+    let jobs: Vec<Vec<usize>> = plan.jobs().into_iter().map(|j| plan.members(j)).collect();
+    assert_eq!(jobs.iter().map(Vec::len).collect::<Vec<_>>(), [1, 2, 2, 2], "{jobs:?}");
+    let member = jobs[1][1];
+    let out = sweep(&["task", "--index", &member.to_string()], &grouped).output().expect("should start relce-gpu");
+    assert_exit(&out, 2);
+    assert!(stderr(&out).contains(&format!("--index {}", jobs[1][0])), "{}", stderr(&out));
+    let shown = sweep(&["plan"], &grouped).output().expect("should start relce-gpu");
+    assert!(
+        String::from_utf8_lossy(&shown.stdout).contains("7 stages in 4 jobs"),
+        "{}",
+        String::from_utf8_lossy(&shown.stdout)
+    );
+
+    let out = run_to_end(&grouped);
+    assert_exit(&out, 0);
+    assert!(stderr(&out).contains("7 stage(s) ran now"), "{}", stderr(&out));
+    // A job's stages write one log, its first stage's.
+    assert!(plan.stages[jobs[1][0]].log_path().is_file() && !sibling_log(&plan.stages[member].dir).is_file());
+    assert_eq!(results(&plan), results(&plan_of(&reference)), "stages run together ≠ stages run alone");
+}
+
+/// `<dir>.log` beside a stage's directory.
+fn sibling_log(dir: &Path) -> PathBuf {
+    dir.with_file_name(format!("{}.log", dir.file_name().expect("a name").to_string_lossy()))
+}

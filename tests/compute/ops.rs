@@ -313,6 +313,9 @@ fn binary_every_op_and_broadcast(choice: DeviceChoice) {
     let (e, r, c) = (3, 37, 5);
     let mut s = stream("binary");
     let a = random(&mut s, e * r * c, -2.0, 2.0);
+    // A second whole operand in [0.5, 2) (a safe divisor), and earlier values of an accumulated output.
+    let whole = random(&mut s, e * r * c, 0.5, 2.0);
+    let before = random(&mut s, e * r * c, -1.0, 1.0);
     // b in [0.5, 2): safe for Div; shapes: full, scalar, row vector (c), per-member rows (r, c), column (e, r, 1).
     let shapes: [&[usize]; 5] = [&[e, r, c], &[1], &[c], &[r, c], &[e, r, 1]];
     for (op, f) in ops {
@@ -322,21 +325,33 @@ fn binary_every_op_and_broadcast(choice: DeviceChoice) {
             let mut dev = device(choice);
             let at = upload(&mut dev, "a", &[e, r, c], &a);
             let bt = upload(&mut dev, "b", shape, &b);
+            let wt = upload(&mut dev, "whole", &[e, r, c], &whole);
             let y = dev.tensor("y", &[e, r, c]).unwrap();
-            let program = dev.program("binary", |p| p.binary(at, bt, y, op, 0.5, Accumulate::Overwrite)).unwrap();
-            dev.run(&program).unwrap();
-            let want: Vec<f64> = (0..e * r * c)
-                .map(|i| {
-                    let bi = match shape.len() {
-                        _ if n == e * r * c => i,
-                        _ if n == 1 => 0,
-                        _ if shape == [e, r, 1] => i / c,
-                        _ => i % n,
-                    };
-                    0.5 * f(a[i], b[bi])
+            // The broadcast operand first, and an accumulated output.
+            let y_first = dev.tensor("y_first", &[e, r, c]).unwrap();
+            let y_acc = upload(&mut dev, "y_acc", &[e, r, c], &before);
+            let program = dev
+                .program("binary", |p| {
+                    p.binary(at, bt, y, op, 0.5, Accumulate::Overwrite)?;
+                    p.binary(bt, wt, y_first, op, 0.5, Accumulate::Overwrite)?;
+                    p.binary(at, bt, y_acc, op, 0.5, Accumulate::Add)
                 })
-                .collect();
+                .unwrap();
+            dev.run(&program).unwrap();
+            let bi = |i: usize| match shape.len() {
+                _ if n == e * r * c => i,
+                _ if n == 1 => 0,
+                _ if shape == [e, r, 1] => i / c,
+                _ => i % n,
+            };
+            let want: Vec<f64> = (0..e * r * c).map(|i| 0.5 * f(a[i], b[bi(i)])).collect();
+            let want_first: Vec<f64> = (0..e * r * c).map(|i| 0.5 * f(b[bi(i)], whole[i])).collect();
+            let want_acc: Vec<f64> = (0..e * r * c).map(|i| before[i] + 0.5 * f(a[i], b[bi(i)])).collect();
             assert_close(&format!("binary {op:?} b{shape:?}"), &read(&mut dev, y), &want, Tolerance::FORWARD);
+            let first = read(&mut dev, y_first);
+            assert_close(&format!("binary {op:?} a{shape:?} first"), &first, &want_first, Tolerance::FORWARD);
+            let acc = read(&mut dev, y_acc);
+            assert_close(&format!("binary {op:?} b{shape:?} accumulated"), &acc, &want_acc, Tolerance::FORWARD);
         }
     }
 }

@@ -5,7 +5,7 @@ use serde::Serialize;
 
 use super::KernelOp;
 use crate::Result;
-use crate::compute::cpu::{Worker, store};
+use crate::compute::cpu::Worker;
 use crate::compute::device::{DType, Tensor};
 use crate::compute::kernel::{Accumulate, BufferId, Kernel};
 use crate::compute::program::ProgramBuilder;
@@ -158,11 +158,15 @@ impl KernelOp for CopyColumns {
     fn execute(&self, worker: &mut Worker) {
         let CopyColumns { x, y, rows, width, x_stride, x_off, y_stride, y_off, accumulate } = *self;
         worker.with_outputs([y], |w, [ys]| {
-            let xs = w.floats(x);
+            let (xs, width) = (w.floats(x), width as usize);
+            // One row's columns at a time as slices (a bounds check and an `accumulate` test per
+            // value made these few-column copies cost several microseconds each).
             for r in 0..rows as usize {
-                for j in 0..width as usize {
-                    let v = xs[r * x_stride as usize + x_off as usize + j];
-                    store(&mut ys[r * y_stride as usize + y_off as usize + j], v, accumulate);
+                let from = &xs[r * x_stride as usize + x_off as usize..][..width];
+                let to = &mut ys[r * y_stride as usize + y_off as usize..][..width];
+                match accumulate {
+                    Accumulate::Overwrite => to.copy_from_slice(from),
+                    Accumulate::Add => to.iter_mut().zip(from).for_each(|(y, &v)| *y += v),
                 }
             }
         });

@@ -276,25 +276,17 @@ impl KernelOp for Binary {
         let Binary { a, b, y, len, op, a_bcast, b_bcast, scale, accumulate } = *self;
         worker.with_outputs([y], |w, [ys]| {
             let (a, b, ys) = (w.floats(a), w.floats(b), &mut ys[..len as usize]);
-            let n = ys.len();
-            let whole = |x: Broadcast| x.div == 1 && x.len as usize >= n;
-            if !(whole(a_bcast) && whole(b_bcast)) {
-                let (mut ia, mut ib) = (BroadcastIndex::new(a_bcast), BroadcastIndex::new(b_bcast));
-                for y in ys.iter_mut() {
-                    store(y, scale * binary(op, a[ia.next()], b[ib.next()]), accumulate);
-                }
-                return;
-            }
+            let operands = [(a, a_bcast), (b, b_bcast)];
             let f = |op: BinaryOp| move |x: f32, y: f32| scale * binary(op, x, y);
             match op {
-                BinaryOp::Add => map2(ys, a, b, accumulate, f(BinaryOp::Add)),
-                BinaryOp::Sub => map2(ys, a, b, accumulate, f(BinaryOp::Sub)),
-                BinaryOp::Mul => map2(ys, a, b, accumulate, f(BinaryOp::Mul)),
-                BinaryOp::Div => map2(ys, a, b, accumulate, f(BinaryOp::Div)),
-                BinaryOp::Min => map2(ys, a, b, accumulate, f(BinaryOp::Min)),
-                BinaryOp::Max => map2(ys, a, b, accumulate, f(BinaryOp::Max)),
-                BinaryOp::SquaredDiff => map2(ys, a, b, accumulate, f(BinaryOp::SquaredDiff)),
-                BinaryOp::Greater => map2(ys, a, b, accumulate, f(BinaryOp::Greater)),
+                BinaryOp::Add => broadcast_map2(ys, operands, accumulate, f(BinaryOp::Add)),
+                BinaryOp::Sub => broadcast_map2(ys, operands, accumulate, f(BinaryOp::Sub)),
+                BinaryOp::Mul => broadcast_map2(ys, operands, accumulate, f(BinaryOp::Mul)),
+                BinaryOp::Div => broadcast_map2(ys, operands, accumulate, f(BinaryOp::Div)),
+                BinaryOp::Min => broadcast_map2(ys, operands, accumulate, f(BinaryOp::Min)),
+                BinaryOp::Max => broadcast_map2(ys, operands, accumulate, f(BinaryOp::Max)),
+                BinaryOp::SquaredDiff => broadcast_map2(ys, operands, accumulate, f(BinaryOp::SquaredDiff)),
+                BinaryOp::Greater => broadcast_map2(ys, operands, accumulate, f(BinaryOp::Greater)),
             }
         });
     }
@@ -344,6 +336,69 @@ impl KernelOp for Fill {
     fn lower(&self, tuning: &Tuning) -> Launch {
         let Fill { y, len, bits } = *self;
         flat(Entry::Fill, FillParams { len, bits, _pad: [0; 2] }, vec![slot(y)], len, tuning)
+    }
+}
+
+/// An input of an element-wise kernel with its broadcast.
+type Operand<'a> = (&'a [f32], Broadcast);
+
+/// `y[i] (+)= f(a[ia], b[ib])` over `ys` with the broadcasts' indices. Two whole operands go through
+/// `map2`; one whole operand beside a row broadcast (`div` > 1: one value per output row, such as
+/// a per-row loss weight) or beside a shorter repeating block runs one such piece at a time, the
+/// broadcast value fixed over it (a vectorised loop instead of an index step per element); any
+/// other pair steps both indices per element. Each value is `f` of the same two inputs either way.
+fn broadcast_map2(
+    ys: &mut [f32],
+    [(a, ab), (b, bb)]: [Operand<'_>; 2],
+    accumulate: Accumulate,
+    f: impl Fn(f32, f32) -> f32 + Sync,
+) {
+    let n = ys.len();
+    let whole = |x: Broadcast| x.div == 1 && x.len as usize >= n;
+    match (whole(ab), whole(bb)) {
+        (true, true) => map2(ys, a, b, accumulate, f),
+        (true, false) => pieces(ys, a, (b, bb), accumulate, &f),
+        (false, true) => pieces(ys, b, (a, ab), accumulate, |y, x| f(x, y)),
+        (false, false) => {
+            let (mut ia, mut ib) = (BroadcastIndex::new(ab), BroadcastIndex::new(bb));
+            for y in ys.iter_mut() {
+                store(y, f(a[ia.next()], b[ib.next()]), accumulate);
+            }
+        }
+    }
+}
+
+/// `broadcast_map2` with `full` whole and `(part, bcast)` broadcast, `f(full value, part value)`:
+/// a scalar or row broadcast one run of equal values at a time (all of `ys`, or an output row of
+/// `div` values), a repeating block one block at a time.
+fn pieces(
+    ys: &mut [f32],
+    full: &[f32],
+    (part, bcast): Operand<'_>,
+    accumulate: Accumulate,
+    f: impl Fn(f32, f32) -> f32,
+) {
+    let (div, len) = (bcast.div as usize, bcast.len as usize);
+    let add = accumulate == Accumulate::Add;
+    if div > 1 || len == 1 {
+        let run = if len == 1 { ys.len().max(1) } else { div };
+        for (row, (ys, full)) in ys.chunks_mut(run).zip(full.chunks(run)).enumerate() {
+            let v = part[row % len];
+            if add {
+                ys.iter_mut().zip(full).for_each(|(y, &x)| *y += f(x, v));
+            } else {
+                ys.iter_mut().zip(full).for_each(|(y, &x)| *y = f(x, v));
+            }
+        }
+    } else {
+        let block = &part[..len];
+        for (ys, full) in ys.chunks_mut(len).zip(full.chunks(len)) {
+            if add {
+                ys.iter_mut().zip(full).zip(block).for_each(|((y, &x), &p)| *y += f(x, p));
+            } else {
+                ys.iter_mut().zip(full).zip(block).for_each(|((y, &x), &p)| *y = f(x, p));
+            }
+        }
     }
 }
 

@@ -467,6 +467,22 @@ fn reduce_outputs(
     op: ReduceOp,
     accumulate: Accumulate,
 ) {
+    let finish = |a: f32| if op == ReduceOp::Mean { a / n as f32 } else { a };
+    if inner == 1 {
+        // Each output folds one contiguous run of n values (a loss's sum): the same order, without
+        // a one-value row step per element.
+        for (y, o) in ys.iter_mut().zip(start..) {
+            let run = &xs[o * n..(o + 1) * n];
+            let first = run[0];
+            let folded = match op {
+                ReduceOp::Sum | ReduceOp::Mean => run[1..].iter().fold(first, |a, &v| a + v),
+                ReduceOp::Max => run[1..].iter().fold(first, |a, &v| a.max(v)),
+                ReduceOp::Min => run[1..].iter().fold(first, |a, &v| a.min(v)),
+            };
+            store(y, finish(folded), accumulate);
+        }
+        return;
+    }
     let mut acc = Vec::with_capacity(inner.min(ys.len()));
     let mut done = 0;
     while done < ys.len() {
@@ -479,7 +495,7 @@ fn reduce_outputs(
             combine_row(&mut acc, &row[j..j + width], op);
         }
         for (y, &a) in ys[done..done + width].iter_mut().zip(&acc) {
-            store(y, if op == ReduceOp::Mean { a / n as f32 } else { a }, accumulate);
+            store(y, finish(a), accumulate);
         }
         done += width;
     }

@@ -491,9 +491,7 @@ fn reduce_outputs(
         let block = &xs[o * n * inner..(o + 1) * n * inner];
         acc.clear();
         acc.extend_from_slice(&block[j..j + width]);
-        for row in block.chunks_exact(inner).skip(1) {
-            combine_row(&mut acc, &row[j..j + width], op);
-        }
+        combine_rows(&mut acc, block, inner, j, op);
         for (y, &a) in ys[done..done + width].iter_mut().zip(&acc) {
             store(y, finish(a), accumulate);
         }
@@ -501,12 +499,37 @@ fn reduce_outputs(
     }
 }
 
-/// `acc[j] = op(acc[j], row[j])`, one loop per op so each vectorises.
-fn combine_row(acc: &mut [f32], row: &[f32], op: ReduceOp) {
-    match op {
-        ReduceOp::Sum | ReduceOp::Mean => acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v),
-        ReduceOp::Max => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.max(v)),
-        ReduceOp::Min => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.min(v)),
+/// `acc[i] = op(acc[i], row[at + i])` for every row of `block` after the first (rows `inner` long),
+/// in order; one loop per op so each vectorises, as a pulp operation so that the loops are compiled
+/// into the AVX2+FMA code (as a closure under `wide` they stayed SSE2; see `EpilogueBlock` in
+/// `cpu.rs`). The same element-wise arithmetic either way.
+fn combine_rows(acc: &mut [f32], block: &[f32], inner: usize, at: usize, op: ReduceOp) {
+    pulp::Arch::new().dispatch(CombineRows { acc, block, inner, at, op })
+}
+
+struct CombineRows<'a> {
+    acc: &'a mut [f32],
+    block: &'a [f32],
+    inner: usize,
+    at: usize,
+    op: ReduceOp,
+}
+
+impl pulp::WithSimd for CombineRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let CombineRows { acc, block, inner, at, op } = self;
+        let width = acc.len();
+        for row in block.chunks_exact(inner).skip(1) {
+            let row = &row[at..at + width];
+            match op {
+                ReduceOp::Sum | ReduceOp::Mean => acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v),
+                ReduceOp::Max => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.max(v)),
+                ReduceOp::Min => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.min(v)),
+            }
+        }
     }
 }
 

@@ -333,8 +333,9 @@ pub(crate) fn in_halves<T: Send>(out: &mut [T], unit: usize, work: usize, f: imp
 /// Runs `f` compiled for AVX2 and FMA when the CPU has them (pulp's runtime dispatch), so that its
 /// loops vectorise eight values wide. That holds only where the compiler inlines `f` into the AVX2
 /// code: it does for Adam's update, not for the reductions' or the conv copies' closures (seen in
-/// `perf annotate`), which stay SSE2; the epilogue and `map2` are pulp operations instead, which
-/// always are. The arithmetic is the same: Rust fuses or reorders nothing on its own.
+/// `perf annotate`), which stay SSE2; the epilogue, `map2` and the reductions' row combines
+/// (`reduce.rs`) are pulp operations instead, which always are. The arithmetic is the same: Rust
+/// fuses or reorders nothing on its own.
 #[inline(always)]
 pub(crate) fn wide<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]

@@ -467,6 +467,22 @@ fn reduce_outputs(
     op: ReduceOp,
     accumulate: Accumulate,
 ) {
+    let finish = |a: f32| if op == ReduceOp::Mean { a / n as f32 } else { a };
+    if inner == 1 {
+        // Each output folds one contiguous run of n values (a loss's sum): the same order, without
+        // a one-value row step per element.
+        for (y, o) in ys.iter_mut().zip(start..) {
+            let run = &xs[o * n..(o + 1) * n];
+            let first = run[0];
+            let folded = match op {
+                ReduceOp::Sum | ReduceOp::Mean => run[1..].iter().fold(first, |a, &v| a + v),
+                ReduceOp::Max => run[1..].iter().fold(first, |a, &v| a.max(v)),
+                ReduceOp::Min => run[1..].iter().fold(first, |a, &v| a.min(v)),
+            };
+            store(y, finish(folded), accumulate);
+        }
+        return;
+    }
     let mut acc = Vec::with_capacity(inner.min(ys.len()));
     let mut done = 0;
     while done < ys.len() {
@@ -475,22 +491,45 @@ fn reduce_outputs(
         let block = &xs[o * n * inner..(o + 1) * n * inner];
         acc.clear();
         acc.extend_from_slice(&block[j..j + width]);
-        for row in block.chunks_exact(inner).skip(1) {
-            combine_row(&mut acc, &row[j..j + width], op);
-        }
+        combine_rows(&mut acc, block, inner, j, op);
         for (y, &a) in ys[done..done + width].iter_mut().zip(&acc) {
-            store(y, if op == ReduceOp::Mean { a / n as f32 } else { a }, accumulate);
+            store(y, finish(a), accumulate);
         }
         done += width;
     }
 }
 
-/// `acc[j] = op(acc[j], row[j])`, one loop per op so each vectorises.
-fn combine_row(acc: &mut [f32], row: &[f32], op: ReduceOp) {
-    match op {
-        ReduceOp::Sum | ReduceOp::Mean => acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v),
-        ReduceOp::Max => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.max(v)),
-        ReduceOp::Min => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.min(v)),
+/// `acc[i] = op(acc[i], row[at + i])` for every row of `block` after the first (rows `inner` long),
+/// in order; one loop per op so each vectorises, as a pulp operation so that the loops are compiled
+/// into the AVX2+FMA code (as a closure under `wide` they stayed SSE2; see `EpilogueBlock` in
+/// `cpu.rs`). The same element-wise arithmetic either way.
+fn combine_rows(acc: &mut [f32], block: &[f32], inner: usize, at: usize, op: ReduceOp) {
+    pulp::Arch::new().dispatch(CombineRows { acc, block, inner, at, op })
+}
+
+struct CombineRows<'a> {
+    acc: &'a mut [f32],
+    block: &'a [f32],
+    inner: usize,
+    at: usize,
+    op: ReduceOp,
+}
+
+impl pulp::WithSimd for CombineRows<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: pulp::Simd>(self, _: S) {
+        let CombineRows { acc, block, inner, at, op } = self;
+        let width = acc.len();
+        for row in block.chunks_exact(inner).skip(1) {
+            let row = &row[at..at + width];
+            match op {
+                ReduceOp::Sum | ReduceOp::Mean => acc.iter_mut().zip(row).for_each(|(a, &v)| *a += v),
+                ReduceOp::Max => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.max(v)),
+                ReduceOp::Min => acc.iter_mut().zip(row).for_each(|(a, &v)| *a = a.min(v)),
+            }
+        }
     }
 }
 

@@ -1,6 +1,7 @@
-//! Seed groups (issue 27): each seed of a group of 3 writes what the same seed writes alone, bit for
-//! bit (`eval.csv`, `progress.csv` with the fixed clock, every checkpoint's tensors, collect's dataset)
-//! for SAC (`collect`), COMBO (`offline`) and ReLCE, on the cpu backend and on the software adapter; a
+//! Seed groups (issue 27): each seed of a group writes what the same seed writes alone, bit for bit
+//! (`eval.csv`, `progress.csv` with the fixed clock, every checkpoint's tensors, collect's dataset) for
+//! SAC (`collect`), COMBO (`offline`) and ReLCE, on the cpu backend (groups of 3) and on the software
+//! adapter (groups of 2, the adapter being slow); a
 //! group stopped by SIGTERM and resumed equals the uninterrupted group; a seed that fails leaves the
 //! others going, and the group's exit status and `group.json` say which.
 
@@ -120,16 +121,34 @@ fn sac_combo_and_relce_groups_of_3_write_what_each_seed_writes_alone_on_cpu() {
 }
 
 #[test]
-fn a_relce_group_on_the_software_adapter_writes_what_each_seed_writes_alone_there() {
+fn sac_combo_and_relce_groups_on_the_software_adapter_write_what_each_seed_writes_alone_there() {
     let dir = scratch("group-software");
+    let software = ["--device", "software"];
+    let cfg = collect_config(&dir);
+    let short = [&software[..], &["--set", "collect.train_steps=350", "--set", "collect.warmup_steps=300"]].concat();
+    assert_exit(&job("collect", &cfg, &dir.join("collect-alone"), &[&short[..], &["--seed", "1"]].concat()), 0);
+    assert_exit(&job("collect", &cfg, &dir.join("collect-group"), &[&short[..], &["--seeds", "0..2"]].concat()), 0);
+    assert_same_run(&dir.join("collect-alone"), &dir.join("collect-group/s1"));
+
     super::offline::dataset(&dir);
     let offline = super::offline::config(&dir);
-    assert_exit(&job("offline", &offline, &dir.join("combo"), &["--set", "train.epochs=1"]), 0);
-    let relce = super::relce::relce_config(&dir, &dir.join("combo"));
+    let one_epoch = [
+        &software[..],
+        &["--set", "train.epochs=1", "--set", "train.steps_per_epoch=30", "--set", "dynamics.max_epochs=1"],
+    ]
+    .concat();
+    assert_exit(&job("offline", &offline, &dir.join("combo-alone"), &[&one_epoch[..], &["--seed", "5"]].concat()), 0);
+    assert_exit(
+        &job("offline", &offline, &dir.join("combo-group"), &[&one_epoch[..], &["--seeds", "4,5"]].concat()),
+        0,
+    );
+    assert_same_run(&dir.join("combo-alone"), &dir.join("combo-group/s5"));
+
+    let relce = super::relce::relce_config(&dir, &dir.join("combo-alone"));
     let set = ["--device", "software", "--set", "online.total_steps=300", "--set", "online.eval_every=150"];
     assert_exit(&job("relce", &relce, &dir.join("alone"), &[&set[..], &["--seed", "2"]].concat()), 0);
-    assert_exit(&job("relce", &relce, &dir.join("group"), &[&set[..], &["--seeds", "1..4"]].concat()), 0);
-    assert_eq!(statuses(&dir.join("group")), finished(&[1, 2, 3]));
+    assert_exit(&job("relce", &relce, &dir.join("group"), &[&set[..], &["--seeds", "2..4"]].concat()), 0);
+    assert_eq!(statuses(&dir.join("group")), finished(&[2, 3]));
     assert_same_run(&dir.join("alone"), &dir.join("group/s2"));
 }
 

@@ -221,3 +221,47 @@ fn a_seed_that_fails_leaves_the_others_going_and_the_group_names_it() {
     assert_exit(&again, 2);
     assert!(stderr(&again).contains("--resume auto"), "{}", stderr(&again));
 }
+
+/// Overwrites every tensor value of a checkpoint's `model.safetensors` with NaN (the header stays).
+fn poison(checkpoint: &Path) {
+    let path = checkpoint.join("model.safetensors");
+    let mut bytes = std::fs::read(&path).unwrap();
+    let header = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    for value in bytes[8 + header..].chunks_exact_mut(4) {
+        value.copy_from_slice(&f32::NAN.to_le_bytes());
+    }
+    std::fs::write(&path, bytes).unwrap();
+}
+
+#[test]
+fn a_seed_that_diverges_stops_with_its_message_while_the_others_finish() {
+    let dir = scratch("group-nan");
+    let cfg = crate::runs::toy_config(&dir, "step_sleep_ms = 5");
+    let group = dir.join("group");
+    let mut child = crate::runs::toy_command(&cfg, &group, &["--seeds", "0..3"])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let newest = |s: &str| {
+        let mut steps: Vec<PathBuf> = std::fs::read_dir(group.join(s).join("ckpt"))
+            .map(|d| d.flatten().map(|e| e.path()).filter(|p| p.join("state.json").is_file()).collect())
+            .unwrap_or_default();
+        steps.sort();
+        steps.pop()
+    };
+    let start = Instant::now();
+    while ["s0", "s1", "s2"].iter().any(|s| newest(s).is_none()) {
+        assert!(start.elapsed() < Duration::from_secs(60), "no checkpoints in {}", group.display());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap().success());
+    assert_eq!(child.wait().unwrap().code(), Some(3));
+    // Seed 1 goes on from parameters that are NaN: it diverges at its first log row.
+    poison(&newest("s1").unwrap());
+    let out = crate::runs::toy_command(&cfg, &group, &["--seeds", "0..3", "--resume", "auto"]).output().unwrap();
+    assert_exit(&out, 4);
+    let err = stderr(&out);
+    assert!(err.contains("1 of the group") && err.contains("seed 1: `losses/toy` is NaN"), "{err}");
+    assert_eq!(statuses(&group), vec![(0, "finished".into()), (1, "diverged".into()), (2, "finished".into())]);
+    assert!(group.join("s0/ckpt/step_0000000120").is_dir() && group.join("s2/ckpt/step_0000000120").is_dir());
+}

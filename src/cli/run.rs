@@ -112,6 +112,23 @@ impl RunArgs {
         if let Some(file) = self.config.clone().or(stored.filter(|_| self.resume.is_some())) {
             require_algo(&file, overrides.clone(), algo)?;
         }
+        // A seed group resumed without a config: its `group.json` names the job.
+        let group = match self.resume.as_deref() {
+            Some("auto") => self.overrides.run_dir.clone(),
+            other => other.map(PathBuf::from),
+        };
+        if let Some(dir) = group.filter(|d| self.config.is_none() && d.join(crate::run::group::GROUP_FILE).is_file()) {
+            let g = crate::run::group::read_group(&dir)?;
+            if g.algo != algo {
+                let command = command_for(&g.algo).unwrap_or(&g.algo);
+                return Err(crate::Error::Input(format!(
+                    "{} holds a group of `{}` runs: continue it with `relce-gpu {command} --resume {}`",
+                    dir.display(),
+                    g.algo,
+                    dir.display()
+                )));
+            }
+        }
         Ok(RunRequest {
             config: self.config.clone(),
             overrides,

@@ -159,8 +159,14 @@ pub fn run(request: &RunRequest, job: Job) -> Result<()> {
 /// files outside its run directory, which would otherwise be every seed's same file (`collect`'s
 /// datasets in `run.data_dir`).
 pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Override> + Sync) -> Result<()> {
-    let resumed_group = match &request.resume {
-        Some(Resume::Path(p)) if p.join(GROUP_FILE).is_file() => Some((p.clone(), read_group(p)?)),
+    // `--resume <group dir>`, or `--resume auto --run-dir <group dir>` without a config.
+    let named = match (&request.resume, &request.run_dir) {
+        (Some(Resume::Path(p)), _) => Some(p),
+        (Some(Resume::Auto), Some(d)) if request.config.is_none() => Some(d),
+        _ => None,
+    };
+    let resumed_group = match named {
+        Some(p) if p.join(GROUP_FILE).is_file() => Some((p.clone(), read_group(p)?)),
         _ => None,
     };
     let (config, mut overrides) = match &resumed_group {

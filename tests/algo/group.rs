@@ -258,10 +258,15 @@ fn a_seed_that_diverges_stops_with_its_message_while_the_others_finish() {
     assert_eq!(child.wait().unwrap().code(), Some(3));
     // Seed 1 goes on from parameters that are NaN: it diverges at its first log row.
     poison(&newest("s1").unwrap());
-    let out = crate::runs::toy_command(&cfg, &group, &["--seeds", "0..3", "--resume", "auto"]).output().unwrap();
+    // As for a run alone, `--resume auto --run-dir DIR` needs no config: the group's file names it.
+    let out = bin().arg("toy").arg("--run-dir").arg(&group).args(["--resume", "auto"]).output().unwrap();
     assert_exit(&out, 4);
     let err = stderr(&out);
     assert!(err.contains("1 of the group") && err.contains("seed 1: `losses/toy` is NaN"), "{err}");
     assert_eq!(statuses(&group), vec![(0, "finished".into()), (1, "diverged".into()), (2, "finished".into())]);
     assert!(group.join("s0/ckpt/step_0000000120").is_dir() && group.join("s2/ckpt/step_0000000120").is_dir());
+    // Another job's command refuses the group, naming the right one.
+    let other = bin().arg("relce").arg("--resume").arg(&group).output().unwrap();
+    assert_exit(&other, 2);
+    assert!(stderr(&other).contains("relce-gpu toy --resume"), "{}", stderr(&other));
 }

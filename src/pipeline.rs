@@ -756,19 +756,12 @@ fn run_seeds(args: &TrainRequest, file: &Path, run: &PipelineRun) -> Result<()> 
             let stage = stage.map(str::to_string).or(r.stage.clone());
             crate::pipeline::run(&TrainRequest { stage, member: Some(member.clone()), ..r.clone() })
         });
-        let failures: Vec<(String, Error)> = members
-            .iter()
-            .zip(results)
-            .filter_map(|(&i, r)| r.err().map(|e| (format!("seed {}", run.seeds[i]), e)))
-            .collect();
-        if failures.is_empty() {
-            return Ok(());
-        }
-        Err(Error::Seeds {
-            group: format!("the pipelines of seeds {:?}", run.seeds),
-            failures,
-            retry: "the same `relce-gpu train` command continues them (finished stages are reused)".into(),
-        })
+        crate::run::group::all_finished(
+            members.iter().map(|&i| format!("seed {}", run.seeds[i])),
+            results,
+            format!("the pipelines of seeds {:?}", run.seeds),
+            "the same `relce-gpu train` command continues them (finished stages are reused)".into(),
+        )
     };
     if firsts.len() < requests.len() && args.stage.as_deref().is_none_or(|s| s == "dataset") {
         together(&firsts, Some("dataset"))?;

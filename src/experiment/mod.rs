@@ -573,16 +573,12 @@ pub fn run_task(plan: &SweepPlan, index: usize) -> Result<()> {
     }
     let labels: Vec<String> = members.iter().map(|m| format!("stage {m}")).collect();
     let results = crate::run::group::run_concurrently(&labels, |k, member| run_stage(plan, members[k], Some(member)));
-    let failures: Vec<(String, Error)> =
-        labels.into_iter().zip(results).filter_map(|(label, r)| r.err().map(|e| (label, e))).collect();
-    if failures.is_empty() {
-        return Ok(());
-    }
-    Err(Error::Seeds {
-        group: format!("the job of stages {members:?}"),
-        failures,
-        retry: format!("`sweep task --index {index}` (or the executor again) continues them"),
-    })
+    crate::run::group::all_finished(
+        labels,
+        results,
+        format!("the job of stages {members:?}"),
+        format!("`sweep task --index {index}` (or the executor again) continues them"),
+    )
 }
 
 /// Runs stage `index` of `plan` in this process (as one of a seed group when `member` says so):

@@ -103,10 +103,7 @@ impl Validate for RunSection {
         let name_ok =
             !self.task.is_empty() && self.task.chars().all(|c| c.is_ascii_alphanumeric() || "._-".contains(c));
         v.rule("task", name_ok, "expected a non-empty name of letters, digits, `.`, `_`, `-`");
-        let mut sorted = self.seeds.clone();
-        sorted.sort_unstable();
-        sorted.dedup();
-        v.rule("seeds", sorted.len() == self.seeds.len(), "expected distinct seeds");
+        v.rule("seeds", super::group::distinct(&self.seeds), "expected distinct seeds");
         v.rule("log_interval", self.log_interval >= 1, "expected ≥ 1 step");
         v.rule("keep_last", self.keep_last >= 1, "expected ≥ 1 checkpoint");
         v.in_range_open_low("console_interval_s", self.console_interval_s, 0.0, 86_400.0);

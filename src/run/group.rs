@@ -26,7 +26,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::config::{self, ConfigSource, Override, RunSection};
-use super::{Resume, RunRequest, dir};
+use super::{Resume, RunRequest};
 use crate::error::{Error, Result};
 use crate::files::write_atomic;
 
@@ -197,15 +197,12 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
         };
     }
     let seeds = section.seeds.clone();
-    let mut sorted = seeds.clone();
-    sorted.sort_unstable();
-    sorted.dedup();
-    if sorted.len() != seeds.len() {
+    if !distinct(&seeds) {
         return Err(Error::Input(format!("run.seeds: expected distinct seeds, got {seeds:?}")));
     }
     let root = match &resumed_group {
         Some((dir, _)) => dir.clone(),
-        None => group_dir(&section, request.resume.as_ref())?,
+        None => super::choose_dir(&section, &seeds_tag(&section.seeds), request.resume.as_ref())?,
     };
     let config = std::path::absolute(&config).map_err(|e| Error::io("resolving", &config, e))?;
     let mut file = GroupFile {
@@ -261,9 +258,8 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
         let _ = std::fs::remove_file(root.join(GROUP_FILE));
         let _ = std::fs::remove_dir(&root);
     }
-    let mut failures = Vec::new();
-    for ((member, seed), result) in file.members.iter_mut().zip(&seeds).zip(results) {
-        let (status, message) = match &result {
+    for (member, result) in file.members.iter_mut().zip(&results) {
+        let (status, message) = match result {
             Ok(()) => ("finished", String::new()),
             Err(e @ (Error::Interrupted { .. } | Error::Stopped { .. })) => ("interrupted", e.to_string()),
             Err(e @ Error::Diverged { .. }) => ("diverged", e.to_string()),
@@ -271,27 +267,36 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
         };
         member.status = status.into();
         member.message = message;
-        if let Err(e) = result {
-            failures.push((format!("seed {seed}"), e));
-        }
     }
     if started || !created {
         write_group(&root, &file)?;
     }
-    if failures.is_empty() {
-        eprintln!("group finished: {} runs in {}", seeds.len(), root.display());
+    let names = seeds.iter().map(|s| format!("seed {s}"));
+    let retry = format!("`--resume {}` continues every seed from its newest checkpoint", root.display());
+    all_finished(names, results, format!("the group in {}", root.display()), retry)?;
+    eprintln!("group finished: {} runs in {}", seeds.len(), root.display());
+    Ok(())
+}
+
+/// `Ok` when every one of a group's `results` is, else [`Error::Seeds`] naming each that failed by
+/// its name (`seed 3`), what the group is and how to continue it; when every one failed with the
+/// same message (a config error), that error alone.
+pub fn all_finished(
+    names: impl IntoIterator<Item = String>,
+    results: Vec<Result<()>>,
+    group: String,
+    retry: String,
+) -> Result<()> {
+    let count = results.len();
+    let mut failures: Vec<(String, Error)> =
+        names.into_iter().zip(results).filter_map(|(name, r)| r.err().map(|e| (name, e))).collect();
+    let Some(first) = failures.first().map(|(_, e)| e.to_string()) else {
         return Ok(());
-    }
-    // Every seed refused the same input (a config error): one message says it.
-    let first = failures[0].1.to_string();
-    if failures.len() == seeds.len() && failures.iter().all(|(_, e)| e.to_string() == first) {
+    };
+    if failures.len() == count && failures.iter().all(|(_, e)| e.to_string() == first) {
         return Err(failures.swap_remove(0).1);
     }
-    Err(Error::Seeds {
-        group: format!("the group in {}", root.display()),
-        failures,
-        retry: format!("`--resume {}` continues every seed from its newest checkpoint", root.display()),
-    })
+    Err(Error::Seeds { group, failures, retry })
 }
 
 /// Runs `work(i, member)` for every label `i` on a thread of its own, as a group runs its seeds: each
@@ -339,6 +344,14 @@ pub fn member_dir(seed: u64) -> PathBuf {
     PathBuf::from(format!("s{seed}"))
 }
 
+/// Whether no seed is listed twice.
+pub fn distinct(seeds: &[u64]) -> bool {
+    let mut sorted = seeds.to_vec();
+    sorted.sort_unstable();
+    sorted.dedup();
+    sorted.len() == seeds.len()
+}
+
 /// The seeds in a directory name: `0-9` for a run of consecutive seeds, else `3_5_8`.
 fn seeds_tag(seeds: &[u64]) -> String {
     let consecutive = seeds.windows(2).all(|w| w[1] == w[0] + 1);
@@ -346,19 +359,6 @@ fn seeds_tag(seeds: &[u64]) -> String {
         (true, [first, .., last]) => format!("g{first}-{last}"),
         _ => format!("g{}", seeds.iter().map(u64::to_string).collect::<Vec<_>>().join("_")),
     }
-}
-
-/// `run.run_dir`, else for `--resume auto` the newest group of these seeds, else a new one.
-fn group_dir(section: &RunSection, resume: Option<&Resume>) -> Result<PathBuf> {
-    if !section.run_dir.as_os_str().is_empty() {
-        return Ok(section.run_dir.clone());
-    }
-    let prefix = dir::name_prefix(&section.task, &section.algo, &seeds_tag(&section.seeds));
-    let newest = match resume {
-        Some(Resume::Auto) => dir::newest_auto_dir(&section.runs_root, &prefix)?,
-        _ => None,
-    };
-    Ok(newest.unwrap_or_else(|| dir::new_auto_dir(&section.runs_root, &prefix)))
 }
 
 /// Refuses a directory whose `group.json` is another group's, or (without `--resume`) any group's.
@@ -411,10 +411,7 @@ pub fn parse_seeds(text: &str) -> Result<Vec<u64>> {
             seeds.push(number(part)?);
         }
     }
-    let mut sorted = seeds.clone();
-    sorted.sort_unstable();
-    sorted.dedup();
-    if seeds.is_empty() || sorted.len() != seeds.len() || seeds.len() > 1024 {
+    if seeds.is_empty() || !distinct(&seeds) || seeds.len() > 1024 {
         return Err(Error::Input(format!("--seeds {text}: expected 1 to 1024 distinct seeds")));
     }
     Ok(seeds)

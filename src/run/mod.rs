@@ -193,7 +193,7 @@ impl<C: RunConfig> Run<C> {
                 config.run().seeds
             )));
         }
-        let dir = choose_dir(config.run(), args.resume.as_ref())?;
+        let dir = choose_dir(config.run(), &format!("s{}", config.run().seed), args.resume.as_ref())?;
         let created = !dir.exists();
         // Before anything in the directory is looked at: another process may be writing it.
         let lock = dir::lock(&dir)?;
@@ -538,13 +538,13 @@ fn resolve_config<C: RunConfig>(args: &RunRequest, named: Option<&(PathBuf, Opti
     config::resolve(&src)
 }
 
-/// The run directory: `run.run_dir`, else for `--resume auto` the newest of this task/algo/seed, else
-/// a new one.
-fn choose_dir(section: &RunSection, resume: Option<&Resume>) -> Result<PathBuf> {
+/// The run (or group) directory: `run.run_dir`, else for `--resume auto` the newest of this
+/// task/algo and `tag` (`s<seed>`, a group's `g<seeds>`), else a new one.
+fn choose_dir(section: &RunSection, tag: &str, resume: Option<&Resume>) -> Result<PathBuf> {
     if !section.run_dir.as_os_str().is_empty() {
         return Ok(section.run_dir.clone());
     }
-    let prefix = dir::name_prefix(&section.task, &section.algo, &format!("s{}", section.seed));
+    let prefix = dir::name_prefix(&section.task, &section.algo, tag);
     let newest = match resume {
         Some(Resume::Auto) => dir::newest_auto_dir(&section.runs_root, &prefix)?,
         _ => None,

@@ -220,6 +220,12 @@ fn a_seed_that_fails_leaves_the_others_going_and_the_group_names_it() {
     let again = crate::runs::run_toy(&cfg, &group, &["--seeds", "0..3"]);
     assert_exit(&again, 2);
     assert!(stderr(&again).contains("--resume auto"), "{}", stderr(&again));
+    // Other seeds in a group's directory are refused, naming both groups, and change nothing.
+    let before = std::fs::read_to_string(group.join("group.json")).unwrap();
+    let other = crate::runs::run_toy(&cfg, &group, &["--seeds", "0..4", "--resume", "auto"]);
+    assert_exit(&other, 2);
+    assert!(stderr(&other).contains("seeds [0, 1, 2], not of toy toy seeds [0, 1, 2, 3]"), "{}", stderr(&other));
+    assert_eq!(std::fs::read_to_string(group.join("group.json")).unwrap(), before);
 }
 
 /// Overwrites every tensor value of a checkpoint's `model.safetensors` with NaN (the header stays).
@@ -269,4 +275,35 @@ fn a_seed_that_diverges_stops_with_its_message_while_the_others_finish() {
     let other = bin().arg("relce").arg("--resume").arg(&group).output().unwrap();
     assert_exit(&other, 2);
     assert!(stderr(&other).contains("relce-gpu toy --resume"), "{}", stderr(&other));
+}
+
+#[test]
+fn bench_with_seeds_measures_each_group_size_over_one_window_and_refuses_what_it_cannot() {
+    let bench = |extra: &[&str]| {
+        bin()
+            .args(["bench", "sac-update", "--device", "cpu", "--batch", "32", "--hidden", "16,16", "--seconds", "0.2"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let out = bench(&["--seeds", "1,3", "--json"]);
+    assert_exit(&out, 0);
+    let records: Vec<serde_json::Value> =
+        String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(records.iter().map(|r| r["seeds"].as_u64().unwrap()).collect::<Vec<_>>(), [1, 3]);
+    for r in &records {
+        let (total, per_seed, seeds) = (
+            r["steps_per_s"].as_f64().unwrap(),
+            r["per_seed_steps_per_s"].as_f64().unwrap(),
+            r["seeds"].as_f64().unwrap(),
+        );
+        assert!(r["steps"].as_u64().unwrap() > 0 && r["seconds"].as_f64().unwrap() >= 0.2, "{r}");
+        assert!((total - per_seed * seeds).abs() < 1e-6 * total, "{r}");
+    }
+    assert!(records[0]["vs_one_seed"].is_null() && records[1]["vs_one_seed"].as_f64().is_some_and(|x| x > 0.0));
+    let text = bench(&["--seeds", "2"]);
+    assert!(String::from_utf8_lossy(&text.stdout).contains("sac-update E = 2: "), "{}", stderr(&text));
+    for bad in [&["--seeds", "0"][..], &["--seeds", "1", "--profile"]] {
+        assert_exit(&bench(bad), 2);
+    }
 }

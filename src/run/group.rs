@@ -272,7 +272,10 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
         write_group(&root, &file)?;
     }
     let names = seeds.iter().map(|s| format!("seed {s}"));
-    let retry = format!("`--resume {}` continues every seed from its newest checkpoint", root.display());
+    let retry = format!(
+        "once what stopped them is fixed, `--resume {}` continues every seed from its newest checkpoint",
+        root.display()
+    );
     all_finished(names, results, format!("the group in {}", root.display()), retry)?;
     eprintln!("group finished: {} runs in {}", seeds.len(), root.display());
     Ok(())

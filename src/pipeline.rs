@@ -751,7 +751,7 @@ fn run_seeds(args: &TrainRequest, file: &Path, run: &PipelineRun) -> Result<()> 
     }
     let together = |members: &[usize], stage: Option<&str>| -> Result<()> {
         let labels: Vec<String> = members.iter().map(|&i| format!("s{}", run.seeds[i])).collect();
-        let results = crate::run::group::run_concurrently(&labels, |k, member| {
+        let results = crate::run::group::run_concurrently(&labels, Vec::new(), |k, member| {
             let r = &requests[members[k]];
             let stage = stage.map(str::to_string).or(r.stage.clone());
             crate::pipeline::run(&TrainRequest { stage, member: Some(member.clone()), ..r.clone() })

@@ -28,10 +28,14 @@ use crate::env::Task;
 use crate::error::Result;
 use crate::run::{Run, RunConfig, SystemInfo};
 
-/// Opens the device the run's config names, prints its line and records it, with MuJoCo's version,
-/// in `meta.json`: the first thing every MuJoCo job does after opening its run.
+/// Opens the device the run's config names (a seed of a group takes the one its group opened),
+/// prints its line and records it, with MuJoCo's version, in `meta.json`: the first thing every
+/// MuJoCo job does after opening its run.
 pub fn open_device<C: RunConfig>(run: &mut Run<C>) -> Result<Device> {
-    let device = Device::new(run.config().run().device)?;
+    let device = match run.member().and_then(|m| m.take_device()) {
+        Some(device) => device,
+        None => Device::new(run.config().run().device)?,
+    };
     device.announce();
     let info = device.info();
     run.set_system(SystemInfo {

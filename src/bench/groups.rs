@@ -1,5 +1,6 @@
 //! Seed-group benchmarks (`bench relce-step --seeds 1,2,4,8,16`, also `sac-update`, `combo-update`):
-//! E copies of one benchmark at once, each on its own device, run as a seed group runs its seeds
+//! E copies of one benchmark at once, on the devices a seed group's seeds get (`Device::group`: on
+//! wgpu one shared device, on the cpu backend a device each), run as a seed group runs its seeds
 //! (`run::group::run_concurrently`: the same thread pools and compute slots), timed over one
 //! common window, so that the total is the group's throughput in seed-steps per second.
 
@@ -92,12 +93,12 @@ pub struct GroupRecord {
     pub seconds: f64,
 }
 
-/// Measures each group size in `sizes`: `bench(device, window)` E times at once, each on a device of
-/// its own from `open`, over one common window of `budget`.
+/// Measures each group size in `sizes`: `bench(device, window)` E times at once, each on one of the
+/// E devices `open(E)` gives, over one common window of `budget`.
 pub fn seed_groups(
     sizes: &[usize],
     budget: Duration,
-    open: impl Fn() -> Result<Device> + Sync,
+    open: impl Fn(usize) -> Result<Vec<Device>>,
     bench: impl Fn(&mut Device, &Window<'_>) -> Result<UpdateRecord> + Sync,
 ) -> Result<Vec<GroupRecord>> {
     let mut records: Vec<GroupRecord> = Vec::new();
@@ -107,6 +108,7 @@ pub fn seed_groups(
         }
         let clock = GroupClock::default();
         let labels: Vec<String> = (0..e).map(|i| format!("s{i}")).collect();
+        let devices = open(e)?;
         let (results, seconds) = std::thread::scope(|scope| {
             let timer = scope.spawn(|| {
                 while clock.ready.load(Ordering::SeqCst) < e {
@@ -118,8 +120,10 @@ pub fn seed_groups(
                 clock.stopped.store(true, Ordering::SeqCst);
                 start.elapsed().as_secs_f64()
             });
-            let results = run_concurrently(&labels, |_, member| {
-                let result = open().and_then(|mut device| bench(&mut device, &Window::Group(&clock, member)));
+            let results = run_concurrently(&labels, devices, |_, member| {
+                let mut device = member.take_device().expect("one device per seed");
+                let result = bench(&mut device, &Window::Group(&clock, member));
+                drop(device);
                 if result.is_err() {
                     // The timer must not wait for a seed that will never be ready.
                     clock.ready.fetch_add(e, Ordering::SeqCst);

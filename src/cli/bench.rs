@@ -61,8 +61,9 @@ pub struct SacUpdateArgs {
     /// goes, largest first.
     #[arg(long)]
     profile: bool,
-    /// Seed groups to measure instead, by size (e.g. `1,2,4,8,16`): E copies at once, each on its own
-    /// device, run as `--seeds` runs a group; prints their steps/s in all and per seed.
+    /// Seed groups to measure instead, by size (e.g. `1,2,4,8,16`): E copies at once, on the devices
+    /// `--seeds` gives a group (one shared device on wgpu, one each on cpu); prints their steps/s in
+    /// all and per seed.
     #[arg(long, value_delimiter = ',', value_name = "E,...")]
     seeds: Vec<usize>,
     /// Print one JSON record instead of a line of text.
@@ -85,8 +86,9 @@ pub struct RelceStepArgs {
     /// goes, largest first.
     #[arg(long)]
     profile: bool,
-    /// Seed groups to measure instead, by size (e.g. `1,2,4,8,16`): E copies at once, each on its own
-    /// device, run as `--seeds` runs a group; prints their steps/s in all and per seed.
+    /// Seed groups to measure instead, by size (e.g. `1,2,4,8,16`): E copies at once, on the devices
+    /// `--seeds` gives a group (one shared device on wgpu, one each on cpu); prints their steps/s in
+    /// all and per seed.
     #[arg(long, value_delimiter = ',', value_name = "E,...")]
     seeds: Vec<usize>,
     /// Print one JSON record instead of a line of text.
@@ -217,8 +219,9 @@ pub struct ComboUpdateArgs {
     /// goes, largest first.
     #[arg(long)]
     profile: bool,
-    /// Seed groups to measure instead, by size (e.g. `1,2,4,8,16`): E copies at once, each on its own
-    /// device, run as `--seeds` runs a group; prints their steps/s in all and per seed.
+    /// Seed groups to measure instead, by size (e.g. `1,2,4,8,16`): E copies at once, on the devices
+    /// `--seeds` gives a group (one shared device on wgpu, one each on cpu); prints their steps/s in
+    /// all and per seed.
     #[arg(long, value_delimiter = ',', value_name = "E,...")]
     seeds: Vec<usize>,
     /// Print one JSON record instead of a line of text.
@@ -307,7 +310,7 @@ fn seed_groups(
         return Err(crate::Error::Input("--profile times one seed's kernels: leave out --seeds".into()).into());
     }
     Device::new(choice)?.announce();
-    for r in crate::bench::groups::seed_groups(sizes, budget, || Device::new(choice), bench)? {
+    for r in crate::bench::groups::seed_groups(sizes, budget, |e| Device::group(choice, e), bench)? {
         if json {
             println!("{}", serde_json::to_string(&r)?);
         } else {

@@ -156,9 +156,11 @@ impl Program {
 
 /// A compute device: the tensor table and a backend.
 pub struct Device {
-    backend: Box<dyn Backend>,
+    backend: Box<dyn Backend + Send>,
     tensors: Vec<TensorInfo>,
     device_id: usize,
+    /// Whether this is a member of a device shared by a group's seeds (`Device::group`).
+    shared: bool,
     /// Why `DeviceChoice::Auto` opened the cpu backend (no usable hardware GPU adapter).
     fallback: Option<String>,
 }
@@ -175,7 +177,7 @@ impl Device {
     /// Opens the device the user chose (see `DeviceChoice`).
     pub fn new(choice: DeviceChoice) -> Result<Device> {
         let mut fallback = None;
-        let backend: Box<dyn Backend> = match choice {
+        let backend: Box<dyn Backend + Send> = match choice {
             DeviceChoice::Cpu => Box::new(super::cpu::CpuBackend::new()),
             DeviceChoice::Software => Box::new(super::wgpu_backend::WgpuBackend::new(true)?),
             DeviceChoice::Gpu => Box::new(super::wgpu_backend::WgpuBackend::new(false)?),
@@ -190,8 +192,39 @@ impl Device {
                 }
             },
         };
+        Ok(Device::with_backend(backend, fallback))
+    }
+
+    /// Devices for the `count` seeds of a group: on wgpu, the members of one shared device (one
+    /// submission per step for every seed, `shared.rs`); on the cpu backend, a device of its own each.
+    pub fn group(choice: DeviceChoice, count: usize) -> Result<Vec<Device>> {
+        let software = match choice {
+            DeviceChoice::Cpu => None,
+            DeviceChoice::Software => Some(true),
+            DeviceChoice::Gpu | DeviceChoice::Auto => Some(false),
+        };
+        let own = || (0..count).map(|_| Device::new(choice)).collect();
+        let Some(software) = software.filter(|_| count > 1) else { return own() };
+        match super::shared::open(software, count) {
+            Ok(members) => Ok(members
+                .into_iter()
+                .map(|m| Device { shared: true, ..Device::with_backend(Box::new(m), None) })
+                .collect()),
+            // No hardware adapter: each seed falls back to a cpu device of its own, saying why.
+            Err(_) if choice == DeviceChoice::Auto => own(),
+            Err(e) => Err(e),
+        }
+    }
+
+    fn with_backend(backend: Box<dyn Backend + Send>, fallback: Option<String>) -> Device {
         let device_id = NEXT_DEVICE_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        Ok(Device { backend, tensors: Vec::new(), device_id, fallback })
+        Device { backend, tensors: Vec::new(), device_id, shared: false, fallback }
+    }
+
+    /// Whether this device is one seed's share of a device (`Device::group`): its `run` waits for
+    /// the other seeds' runs, so every seed must keep running (none may wait for another's turn).
+    pub fn is_shared(&self) -> bool {
+        self.shared
     }
 
     pub fn info(&self) -> BackendInfo {

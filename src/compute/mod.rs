@@ -4,6 +4,8 @@
 //!
 //! Use: open a `Device`, create tensors, record a `Program` once with `Device::program`, then
 //! `run` it every step (one submission on wgpu, nothing read back) and `read` only what you log.
+//! The seeds of a group get their devices from `Device::group`: on wgpu, members of one shared
+//! device (`shared.rs`), whose runs meet in one submission.
 //!
 //! Where an op lives: `kernel.rs` is the table of every kernel (`Kernel`). `ops/<family>.rs` holds
 //! a family whole, beside `shaders/<family>.wgsl`: its kernel payloads with their exact semantics,
@@ -70,6 +72,7 @@ pub mod program;
 pub mod rng;
 pub mod schedule;
 pub mod shaders;
+mod shared;
 pub mod wgpu_backend;
 
 pub use device::{BackendInfo, DType, Device, DeviceChoice, Program, Tensor, TensorInfo, announce};

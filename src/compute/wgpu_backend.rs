@@ -9,6 +9,12 @@
 //! storage is exclusive, so wgpu-core's `skip_barrier` never skips it), which is what dependent
 //! kernels need. The tests check dependent chains against the CPU backend.
 //!
+//! Instances (`shared.rs`, the device a seed group's seeds share): a backend opened for N instances
+//! keeps N copies of every tensor in one buffer, instance i's at offset i·stride (the stride
+//! rounded up to the adapter's storage offset alignment), and compiles each program for one
+//! instance, its bindings that instance's ranges; `submit` records the programs of several
+//! instances into one pass and one submission. A backend of one instance is the plain backend.
+//!
 //! Profiling (`bench … --profile`, adapters with timestamp queries): each dispatch then runs in a
 //! compute pass of its own that writes a timestamp at its start and end, and each run waits for its
 //! timestamps (a program's query sets and their buffers are created at its first profiled run); so a
@@ -44,6 +50,15 @@ struct CompiledProgram {
     summaries: Vec<String>,
 }
 
+/// One copy of a tensor in its buffer: `len` 32-bit words padded to `size` bytes, copy i at byte
+/// i · `stride`.
+#[derive(Clone, Copy)]
+struct Slice {
+    len: usize,
+    size: u64,
+    stride: u64,
+}
+
 /// Timestamps per query set: two per dispatch.
 const QUERIES_PER_SET: u32 = wgpu::QUERY_SET_MAX_QUERIES;
 
@@ -67,8 +82,10 @@ pub(crate) struct WgpuBackend {
     limits: wgpu::Limits,
     tuning: Tuning,
     buffers: Vec<wgpu::Buffer>,
-    /// Tensor lengths in 32-bit words (buffers may be padded beyond).
-    lens: Vec<usize>,
+    /// Copies of every tensor (one per seed of a shared device, else 1).
+    instances: usize,
+    /// Where each tensor's copies lie in its buffer.
+    slices: Vec<Slice>,
     labels: Vec<String>,
     dummy_read: wgpu::Buffer,
     dummy_write: wgpu::Buffer,
@@ -97,6 +114,11 @@ fn describe(info: &wgpu::AdapterInfo) -> String {
 impl WgpuBackend {
     /// Opens the software adapter (lavapipe) when `software`, else a hardware GPU adapter.
     pub(crate) fn new(software: bool) -> Result<Self> {
+        Self::with_instances(software, 1)
+    }
+
+    /// [`WgpuBackend::new`] holding `instances` copies of every tensor (see the module doc).
+    pub(crate) fn with_instances(software: bool, instances: usize) -> Result<Self> {
         let instance = wgpu::Instance::new(wgpu::InstanceDescriptor::new_without_display_handle_from_env());
         let adapter = if software {
             pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
@@ -193,7 +215,8 @@ impl WgpuBackend {
             info,
             limits,
             buffers: Vec::new(),
-            lens: Vec::new(),
+            instances: instances.max(1),
+            slices: Vec::new(),
             labels: Vec::new(),
             dummy_read,
             dummy_write,
@@ -312,7 +335,7 @@ impl WgpuBackend {
         pipeline
     }
 
-    fn dispatch(&mut self, program: &str, index: usize, launch: &Launch) -> Dispatch {
+    fn dispatch(&mut self, program: &str, index: usize, launch: &Launch, instance: usize) -> Dispatch {
         let spec = launch.entry.spec();
         let name = format!("{program}/{}#{index}", spec.entry_point);
         let pipeline = self.pipeline(launch.entry, &launch.constants);
@@ -324,12 +347,19 @@ impl WgpuBackend {
         });
         let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params.as_entire_binding() }];
         for (i, slot) in launch.slots.iter().enumerate() {
-            let buffer = match *slot {
-                Slot::Tensor(id) => &self.buffers[id as usize],
-                Slot::DummyRead => &self.dummy_read,
-                Slot::DummyWrite => &self.dummy_write,
+            let resource = match *slot {
+                Slot::Tensor(id) => {
+                    let slice = self.slices[id as usize];
+                    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &self.buffers[id as usize],
+                        offset: instance as u64 * slice.stride,
+                        size: wgpu::BufferSize::new(slice.size),
+                    })
+                }
+                Slot::DummyRead => self.dummy_read.as_entire_binding(),
+                Slot::DummyWrite => self.dummy_write.as_entire_binding(),
             };
-            entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource: buffer.as_entire_binding() });
+            entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource });
         }
         let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(&format!("{name}.bind_group")),
@@ -454,57 +484,19 @@ impl WgpuBackend {
         }
     }
 
-    /// The workgroup shapes this backend uses (chosen per adapter kind).
-    #[allow(dead_code)]
-    pub(crate) fn tuning(&self) -> Tuning {
-        self.tuning
-    }
-}
-
-impl Backend for WgpuBackend {
-    fn info(&self) -> BackendInfo {
-        self.info.clone()
-    }
-
-    fn create(&mut self, id: BufferId, info: &TensorInfo) -> Result<()> {
-        debug_assert_eq!(id as usize, self.buffers.len(), "ids are assigned densely");
-        let bytes = (info.len() as u64 * 4).div_ceil(BUFFER_ALIGN) * BUFFER_ALIGN;
-        let max = self.limits.max_storage_buffer_binding_size.min(self.limits.max_buffer_size);
-        if bytes > max {
-            return Err(Error::Tensor {
-                label: info.label.clone(),
-                detail: format!(
-                    "shape {:?} needs {bytes} bytes, more than the adapter's largest storage binding ({max} bytes) on `{}`",
-                    info.shape, self.info.adapter
-                ),
-            });
-        }
-        let label = info.label.clone();
-        let buffer = self.scoped(&format!("creating buffer `{label}`"), |s| {
-            Ok(s.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some(&label),
-                size: bytes,
-                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
-                mapped_at_creation: false,
-            }))
-        })?;
-        self.buffers.push(buffer);
-        self.lens.push(info.len());
-        self.labels.push(info.label.clone());
-        Ok(())
-    }
-
-    fn write(&mut self, id: BufferId, offset: usize, words: &[u32]) -> Result<()> {
+    /// Writes 32-bit words at a word offset of instance `instance`'s copy of tensor `id`.
+    pub(crate) fn write_to(&mut self, instance: usize, id: BufferId, offset: usize, words: &[u32]) -> Result<()> {
         if words.is_empty() {
             return Ok(());
         }
-        self.queue.write_buffer(&self.buffers[id as usize], offset as u64 * 4, bytemuck::cast_slice(words));
+        let at = instance as u64 * self.slices[id as usize].stride + offset as u64 * 4;
+        self.queue.write_buffer(&self.buffers[id as usize], at, bytemuck::cast_slice(words));
         Ok(())
     }
 
-    fn read(&mut self, id: BufferId) -> Result<Vec<u32>> {
-        let len = self.lens[id as usize];
-        let size = (len as u64 * 4).div_ceil(BUFFER_ALIGN) * BUFFER_ALIGN;
+    /// Reads instance `instance`'s copy of tensor `id` (waits for queued work).
+    pub(crate) fn read_from(&mut self, instance: usize, id: BufferId) -> Result<Vec<u32>> {
+        let Slice { len, size, stride } = self.slices[id as usize];
         let label = self.labels[id as usize].clone();
         let what = format!("reading `{label}`");
         let device = self.device.clone();
@@ -523,20 +515,21 @@ impl Backend for WgpuBackend {
         let mut encoder = self
             .device
             .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(&format!("{label}.read")) });
-        encoder.copy_buffer_to_buffer(&self.buffers[id as usize], 0, &staging, 0, size);
+        encoder.copy_buffer_to_buffer(&self.buffers[id as usize], instance as u64 * stride, &staging, 0, size);
         self.queue.submit([encoder.finish()]);
         let words = self.mapped(&staging, &what, |bytes| bytemuck::cast_slice::<u8, u32>(bytes)[..len].to_vec())?;
         self.check_uncaptured(&what)?;
         Ok(words)
     }
 
-    fn compile(&mut self, label: &str, kernels: &[Kernel], _tensors: &[TensorInfo]) -> Result<usize> {
+    /// Compiles a program over instance `instance`'s copies of its tensors; returns its index.
+    pub(crate) fn compile_for(&mut self, instance: usize, label: &str, kernels: &[Kernel]) -> Result<usize> {
         let tuning = self.tuning;
         let dispatches = self.scoped(&format!("compiling program `{label}`"), |s| {
             Ok(kernels
                 .iter()
                 .enumerate()
-                .map(|(i, k)| s.dispatch(label, i, &shaders::lower(k, &tuning)))
+                .map(|(i, k)| s.dispatch(label, i, &shaders::lower(k, &tuning), instance))
                 .collect::<Vec<_>>())
         })?;
         let summaries = kernels.iter().map(Kernel::summary).collect();
@@ -544,19 +537,16 @@ impl Backend for WgpuBackend {
         Ok(self.programs.len() - 1)
     }
 
-    fn run(&mut self, program: usize) -> Result<()> {
-        if self.profile.is_some() {
-            return self.run_profiled(program);
-        }
-        let label = self.programs[program].label.clone();
+    /// Queues one run of each of `programs`, in order, as one pass in one submission.
+    pub(crate) fn submit(&mut self, programs: &[usize]) -> Result<()> {
+        let labels: Vec<&str> = programs.iter().map(|&p| self.programs[p].label.as_str()).collect();
+        let label = labels.join(" + ");
         self.scoped(&format!("running program `{label}`"), |s| {
-            let p = &s.programs[program];
-            let mut encoder =
-                s.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(&p.label) });
+            let mut encoder = s.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(&label) });
             {
                 let mut pass = encoder
-                    .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&p.label), timestamp_writes: None });
-                for d in &p.dispatches {
+                    .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(&label), timestamp_writes: None });
+                for d in programs.iter().flat_map(|&p| &s.programs[p].dispatches) {
                     pass.set_pipeline(&d.pipeline);
                     pass.set_bind_group(0, &d.bind_group, &[]);
                     pass.dispatch_workgroups(d.groups[0], d.groups[1], d.groups[2]);
@@ -565,6 +555,70 @@ impl Backend for WgpuBackend {
             s.queue.submit([encoder.finish()]);
             Ok(())
         })
+    }
+
+    /// The workgroup shapes this backend uses (chosen per adapter kind).
+    #[allow(dead_code)]
+    pub(crate) fn tuning(&self) -> Tuning {
+        self.tuning
+    }
+}
+
+impl Backend for WgpuBackend {
+    fn info(&self) -> BackendInfo {
+        self.info.clone()
+    }
+
+    fn create(&mut self, id: BufferId, info: &TensorInfo) -> Result<()> {
+        debug_assert_eq!(id as usize, self.buffers.len(), "ids are assigned densely");
+        let size = (info.len() as u64 * 4).div_ceil(BUFFER_ALIGN) * BUFFER_ALIGN;
+        let align = u64::from(self.limits.min_storage_buffer_offset_alignment).max(BUFFER_ALIGN);
+        let stride = if self.instances == 1 { size } else { size.div_ceil(align) * align };
+        let bytes = stride * (self.instances as u64 - 1) + size;
+        let (binding, buffer) = (self.limits.max_storage_buffer_binding_size, self.limits.max_buffer_size);
+        if size > binding.min(buffer) || bytes > buffer {
+            let copies = if self.instances == 1 { String::new() } else { format!(" ({} copies)", self.instances) };
+            return Err(Error::Tensor {
+                label: info.label.clone(),
+                detail: format!(
+                    "shape {:?}{copies} needs {bytes} bytes, more than the adapter's largest storage binding \
+                     ({binding} bytes) or buffer ({buffer} bytes) on `{}`",
+                    info.shape, self.info.adapter
+                ),
+            });
+        }
+        let label = info.label.clone();
+        let buffer = self.scoped(&format!("creating buffer `{label}`"), |s| {
+            Ok(s.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(&label),
+                size: bytes,
+                usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            }))
+        })?;
+        self.buffers.push(buffer);
+        self.slices.push(Slice { len: info.len(), size, stride });
+        self.labels.push(info.label.clone());
+        Ok(())
+    }
+
+    fn write(&mut self, id: BufferId, offset: usize, words: &[u32]) -> Result<()> {
+        self.write_to(0, id, offset, words)
+    }
+
+    fn read(&mut self, id: BufferId) -> Result<Vec<u32>> {
+        self.read_from(0, id)
+    }
+
+    fn compile(&mut self, label: &str, kernels: &[Kernel], _tensors: &[TensorInfo]) -> Result<usize> {
+        self.compile_for(0, label, kernels)
+    }
+
+    fn run(&mut self, program: usize) -> Result<()> {
+        if self.profile.is_some() {
+            return self.run_profiled(program);
+        }
+        self.submit(&[program])
     }
 
     fn sync(&mut self) -> Result<()> {

@@ -572,7 +572,8 @@ pub fn run_task(plan: &SweepPlan, index: usize) -> Result<()> {
         return run_stage(plan, index, None);
     }
     let labels: Vec<String> = members.iter().map(|m| format!("stage {m}")).collect();
-    let results = crate::run::group::run_concurrently(&labels, |k, member| run_stage(plan, members[k], Some(member)));
+    let results =
+        crate::run::group::run_concurrently(&labels, Vec::new(), |k, member| run_stage(plan, members[k], Some(member)));
     crate::run::group::all_finished(
         labels,
         results,

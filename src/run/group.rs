@@ -8,9 +8,10 @@
 //! (the cpu backend's second thread) has `cores / E` threads, at least one; at most `min(E, cores)`
 //! seeds compute at once ([`Slots`]), each handing its slot on at a step boundary once it has held
 //! it for [`TURN`], so the seeds advance together. A run's values do not depend on its thread count
-//! (the cpu backend splits work by shape only; the group tests check it). Each seed keeps its own
-//! device: on a GPU the seeds' kernels are separate dispatches, not yet one dispatch per op over all
-//! seeds.
+//! (the cpu backend splits work by shape only; the group tests check it). On wgpu (`gpu`,
+//! `software`) the seeds share one device instead (`Device::group`, `compute/shared.rs`): each
+//! seed's run of a program waits for the other seeds' runs, and all of them go to the GPU in one
+//! submission, so every seed computes at once and none holds a slot.
 //!
 //! Ending: a seed that fails (divergence, bad input) stops with its own message and checkpoint, as
 //! it would alone, while the others go on; the group then ends with [`Error::Seeds`] naming each
@@ -27,6 +28,7 @@ use serde::{Deserialize, Serialize};
 
 use super::config::{self, ConfigSource, Override, RunSection};
 use super::{Resume, RunRequest};
+use crate::compute::Device;
 use crate::error::{Error, Result};
 use crate::files::write_atomic;
 
@@ -122,15 +124,23 @@ impl Drop for SlotGuard<'_> {
     }
 }
 
-/// What a run of a group knows of it: its name on the console and the slots it shares.
+/// What a run of a group knows of it: its name on the console, the slots it shares and the device
+/// the group opened for it.
 #[derive(Debug, Clone)]
 pub struct Member {
     /// `s<seed>`: the prefix of the run's console lines.
     pub label: String,
     slots: Arc<Slots>,
+    device: Arc<Mutex<Option<Device>>>,
 }
 
 impl Member {
+    /// The device the group opened for this seed (`Device::group`), the first time it is asked for;
+    /// `None` when the seed opens its own.
+    pub fn take_device(&self) -> Option<Device> {
+        self.device.lock().unwrap_or_else(|e| e.into_inner()).take()
+    }
+
     /// At a step boundary: hands the slot on if it was held for [`TURN`] since `since` (then reset).
     pub(crate) fn step_boundary(&self, since: &mut Instant) {
         if since.elapsed() >= TURN {
@@ -221,11 +231,13 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
             .collect(),
     };
     check_existing(&root, &file, request.resume.is_some())?;
+    let devices = Device::group(section.device, seeds.len())?;
     let created = !root.exists();
     std::fs::create_dir_all(&root).map_err(|e| Error::io("creating directory", &root, e))?;
     write_group(&root, &file)?;
     overrides.retain(|o| o.key != "run.run_dir");
-    eprintln!("group of {} seeds {seeds:?} in {}", seeds.len(), root.display());
+    let shared = if devices.iter().any(Device::is_shared) { ", sharing one device" } else { "" };
+    eprintln!("group of {} seeds {seeds:?} in {}{shared}", seeds.len(), root.display());
 
     let resume = request.resume.as_ref().map(|_| Resume::Auto);
     let requests: Vec<RunRequest> = seeds
@@ -249,8 +261,9 @@ pub fn run_with(request: &RunRequest, job: Job, own: impl Fn(&Path) -> Vec<Overr
         })
         .collect();
     let labels: Vec<String> = seeds.iter().map(|s| format!("s{s}")).collect();
-    let results =
-        run_concurrently(&labels, |i, member| job(&RunRequest { member: Some(member.clone()), ..requests[i].clone() }));
+    let results = run_concurrently(&labels, devices, |i, member| {
+        job(&RunRequest { member: Some(member.clone()), ..requests[i].clone() })
+    });
 
     // No seed got as far as its run directory (a config error): the group leaves nothing behind.
     let started = seeds.iter().any(|&s| root.join(member_dir(s)).exists());
@@ -304,23 +317,29 @@ pub fn all_finished(
 
 /// Runs `work(i, member)` for every label `i` on a thread of its own, as a group runs its seeds: each
 /// on a rayon pool of `cores / n` threads (at least one), at most `min(n, cores)` computing at once
-/// (each holds a slot, handed on at its step boundaries, see [`Member`]). The results come in order;
-/// a worker that panics gives an error naming its label.
+/// (each holds a slot, handed on at its step boundaries, see [`Member`]). `devices` (none, or one
+/// per label) are handed to the members (`Member::take_device`); members of a shared device all
+/// compute at once, since each of their runs waits for the others'. The results come in order; a
+/// worker that panics gives an error naming its label.
 pub fn run_concurrently<T: Send>(
     labels: &[String],
+    devices: Vec<Device>,
     work: impl Fn(usize, &Member) -> Result<T> + Sync,
 ) -> Vec<Result<T>> {
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let n = labels.len().max(1);
-    let slots = Arc::new(Slots::new(n.min(cores)));
+    let shared = devices.iter().any(Device::is_shared);
+    let slots = Arc::new(Slots::new(if shared { n } else { n.min(cores) }));
     let threads = (cores / n).max(1);
+    let mut devices = devices.into_iter();
     let work = &work;
     std::thread::scope(|scope| {
         let handles: Vec<_> = labels
             .iter()
             .enumerate()
             .map(|(i, label)| {
-                let member = Member { label: label.clone(), slots: Arc::clone(&slots) };
+                let device = Arc::new(Mutex::new(devices.next()));
+                let member = Member { label: label.clone(), slots: Arc::clone(&slots), device };
                 scope.spawn(move || {
                     let name = member.label.clone();
                     let pool = rayon::ThreadPoolBuilder::new()

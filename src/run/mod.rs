@@ -312,6 +312,11 @@ impl<C: RunConfig> Run<C> {
         &self.dir
     }
 
+    /// The group this run is a seed of, if any.
+    pub fn member(&self) -> Option<&group::Member> {
+        self.member.as_ref().map(|(m, _)| m)
+    }
+
     /// The step the run continues from (0 for a fresh run): the loop's next step is this + 1.
     pub fn start_step(&self) -> u64 {
         self.start_step

@@ -190,7 +190,20 @@ fn a_group_stopped_by_sigterm_and_resumed_equals_the_uninterrupted_group() {
     assert_exit(&out, 0);
     assert_eq!(statuses(&group), finished(&[0, 1]));
     for seed in ["s0", "s1"] {
-        assert_same_run(&dir.join("whole").join(seed), &group.join(seed));
+        // The stop may have written a checkpoint of its own (at an episode end past the signal),
+        // which the uninterrupted run does not have; everything else is the same, byte for byte.
+        let stopped = group.join(seed);
+        let (whole, resumed) = (compared(&dir.join("whole").join(seed)), compared(&stopped));
+        let extra: Vec<&PathBuf> = resumed.iter().filter(|p| !whole.contains(p)).collect();
+        let steps: std::collections::BTreeSet<_> = extra.iter().map(|p| p.parent().unwrap()).collect();
+        assert!(
+            steps.len() <= 1 && steps.iter().all(|s| s.starts_with("ckpt")),
+            "{seed}: beyond the stop's checkpoint the resumed run has {extra:?}"
+        );
+        assert!(whole.iter().all(|p| resumed.contains(p)), "{seed}: the resumed run lacks files of the whole one");
+        for f in &whole {
+            assert_same_bytes(&dir.join("whole").join(seed).join(f), &stopped.join(f));
+        }
     }
 }
 

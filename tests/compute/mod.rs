@@ -6,5 +6,6 @@ mod gru;
 mod layers;
 mod ops;
 mod reference;
+mod shared;
 mod threads;
 pub mod util;

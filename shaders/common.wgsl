@@ -1,5 +1,6 @@
 // common: math shared by every kernel file; the shader registry (src/compute/shaders.rs) prepends
-// this file to each of them (WGSL has no include). Only functions here: no bindings, no overrides.
+// this file to each of them (WGSL has no include). Only functions and structs here: no bindings, no
+// overrides.
 // Activation codes (kernel.rs `Activation::code`): 0 identity, 1 relu, 2 swish, 3 tanh.
 
 fn sigmoid(x: f32) -> f32 {
@@ -39,4 +40,22 @@ fn activate(act: u32, x: f32) -> f32 {
         case 3u: { return tanh_f(x); }
         default: { return x; }
     }
+}
+
+// A dispatch over several seeds' copies of its tensors (src/compute/shared.rs): grid axis z is the
+// copy (matmul folds it into its member axis), and storage binding b (1, 2, …) of copy z starts at
+// word z · stride(b). A plain dispatch has count 1 and zero strides. Entries that take it bind it
+// right after their outputs.
+struct Instances {
+    count: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
+    strides: array<vec4<u32>, 4>,
+}
+
+// The first word of storage binding `binding` in copy z.
+fn instance_base(inst: Instances, z: u32, binding: u32) -> u32 {
+    let k = binding - 1u;
+    return z * inst.strides[k / 4u][k % 4u];
 }

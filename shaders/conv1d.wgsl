@@ -40,6 +40,7 @@ struct ConvParams {
 @group(0) @binding(3) var<storage, read> fwd_bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> fwd_y: array<f32>;
 @group(0) @binding(5) var<storage, read_write> fwd_pre: array<f32>;
+@group(0) @binding(6) var<uniform> fwd_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn conv1d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -52,21 +53,23 @@ fn conv1d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     let l = idx % l_out;
     let o = (idx / l_out) % fwd_p.c_out;
     let b = idx / (l_out * fwd_p.c_out);
+    let x0 = instance_base(fwd_inst, wid.z, 1u);
+    let w0 = instance_base(fwd_inst, wid.z, 2u);
     var acc = 0.0;
     for (var i = 0u; i < fwd_p.c_in; i++) {
-        let xb = (b * fwd_p.c_in + i) * fwd_p.len_in + l;
-        let wb = (o * fwd_p.c_in + i) * fwd_p.kernel;
+        let xb = x0 + (b * fwd_p.c_in + i) * fwd_p.len_in + l;
+        let wb = w0 + (o * fwd_p.c_in + i) * fwd_p.kernel;
         for (var k = 0u; k < fwd_p.kernel; k++) {
             acc = fma(fwd_x[xb + k], fwd_w[wb + k], acc);
         }
     }
     if (fwd_p.flags & FLAG_BIAS) != 0u {
-        acc += fwd_bias[o];
+        acc += fwd_bias[instance_base(fwd_inst, wid.z, 3u) + o];
     }
     if (fwd_p.flags & FLAG_PRE) != 0u {
-        fwd_pre[idx] = acc;
+        fwd_pre[instance_base(fwd_inst, wid.z, 5u) + idx] = acc;
     }
-    fwd_y[idx] = activate(fwd_p.act, acc);
+    fwd_y[instance_base(fwd_inst, wid.z, 4u) + idx] = activate(fwd_p.act, acc);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -77,6 +80,7 @@ fn conv1d(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
 @group(0) @binding(1) var<storage, read> bwi_dy: array<f32>;
 @group(0) @binding(2) var<storage, read> bwi_w: array<f32>;
 @group(0) @binding(3) var<storage, read_write> bwi_dx: array<f32>;
+@group(0) @binding(4) var<uniform> bwi_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn conv1d_backward_input(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -91,10 +95,13 @@ fn conv1d_backward_input(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_wor
     let l = idx % l_in;
     let i = (idx / l_in) % bwi_p.c_in;
     let b = idx / (l_in * bwi_p.c_in);
+    let g0 = instance_base(bwi_inst, wid.z, 1u);
+    let w0 = instance_base(bwi_inst, wid.z, 2u);
+    let dx = instance_base(bwi_inst, wid.z, 3u) + idx;
     var acc = 0.0;
     for (var o = 0u; o < bwi_p.c_out; o++) {
-        let gb = (b * bwi_p.c_out + o) * l_out;
-        let wb = (o * bwi_p.c_in + i) * kk;
+        let gb = g0 + (b * bwi_p.c_out + o) * l_out;
+        let wb = w0 + (o * bwi_p.c_in + i) * kk;
         for (var k = 0u; k < kk; k++) {
             if l >= k && l - k < l_out {
                 acc = fma(bwi_dy[gb + l - k], bwi_w[wb + k], acc);
@@ -102,9 +109,9 @@ fn conv1d_backward_input(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_wor
         }
     }
     if bwi_p.accumulate != 0u {
-        acc += bwi_dx[idx];
+        acc += bwi_dx[dx];
     }
-    bwi_dx[idx] = acc;
+    bwi_dx[dx] = acc;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -116,6 +123,7 @@ fn conv1d_backward_input(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_wor
 @group(0) @binding(2) var<storage, read> bww_x: array<f32>;
 @group(0) @binding(3) var<storage, read_write> bww_dw: array<f32>;
 @group(0) @binding(4) var<storage, read_write> bww_dbias: array<f32>;
+@group(0) @binding(5) var<uniform> bww_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn conv1d_backward_weight(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -127,34 +135,38 @@ fn conv1d_backward_weight(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_wo
     let l_in = bww_p.len_in;
     let l_out = l_in - kk + 1u;
     let n_w = co * ci * kk;
+    let g0 = instance_base(bww_inst, wid.z, 1u);
+    let x0 = instance_base(bww_inst, wid.z, 2u);
     if idx < n_w {
         let k = idx % kk;
         let i = (idx / kk) % ci;
         let o = idx / (kk * ci);
         var acc = 0.0;
         for (var b = 0u; b < bww_p.batch; b++) {
-            let gb = (b * co + o) * l_out;
-            let xb = (b * ci + i) * l_in + k;
+            let gb = g0 + (b * co + o) * l_out;
+            let xb = x0 + (b * ci + i) * l_in + k;
             for (var l = 0u; l < l_out; l++) {
                 acc = fma(bww_dy[gb + l], bww_x[xb + l], acc);
             }
         }
+        let dw = instance_base(bww_inst, wid.z, 3u) + idx;
         if bww_p.accumulate != 0u {
-            acc += bww_dw[idx];
+            acc += bww_dw[dw];
         }
-        bww_dw[idx] = acc;
+        bww_dw[dw] = acc;
     } else if idx < n_w + co && (bww_p.flags & FLAG_BIAS) != 0u {
         let o = idx - n_w;
         var acc = 0.0;
         for (var b = 0u; b < bww_p.batch; b++) {
-            let gb = (b * co + o) * l_out;
+            let gb = g0 + (b * co + o) * l_out;
             for (var l = 0u; l < l_out; l++) {
                 acc += bww_dy[gb + l];
             }
         }
+        let db = instance_base(bww_inst, wid.z, 4u) + o;
         if bww_p.accumulate != 0u {
-            acc += bww_dbias[o];
+            acc += bww_dbias[db];
         }
-        bww_dbias[o] = acc;
+        bww_dbias[db] = acc;
     }
 }

@@ -25,6 +25,7 @@ struct CopyColumnsParams {
 @group(0) @binding(0) var<uniform> cc_p: CopyColumnsParams;
 @group(0) @binding(1) var<storage, read> cc_x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> cc_y: array<f32>;
+@group(0) @binding(3) var<uniform> cc_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn copy_columns(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -35,8 +36,8 @@ fn copy_columns(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     }
     let r = i / cc_p.width;
     let j = i % cc_p.width;
-    var v = cc_x[r * cc_p.x_stride + cc_p.x_off + j];
-    let dst = r * cc_p.y_stride + cc_p.y_off + j;
+    var v = cc_x[instance_base(cc_inst, wid.z, 1u) + r * cc_p.x_stride + cc_p.x_off + j];
+    let dst = instance_base(cc_inst, wid.z, 2u) + r * cc_p.y_stride + cc_p.y_off + j;
     if cc_p.accumulate != 0u {
         v += cc_y[dst];
     }
@@ -54,6 +55,7 @@ struct GatherRowsParams {
 @group(0) @binding(1) var<storage, read> gr_x: array<f32>;
 @group(0) @binding(2) var<storage, read> gr_index: array<u32>;
 @group(0) @binding(3) var<storage, read_write> gr_y: array<f32>;
+@group(0) @binding(4) var<uniform> gr_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn gather_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -64,10 +66,10 @@ fn gather_rows(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) n
     }
     let r = i / gr_p.cols;
     let j = i % gr_p.cols;
-    let src = gr_index[r];
+    let src = gr_index[instance_base(gr_inst, wid.z, 2u) + r];
     var v = 0.0;
     if src < gr_p.x_rows {
-        v = gr_x[src * gr_p.cols + j];
+        v = gr_x[instance_base(gr_inst, wid.z, 1u) + src * gr_p.cols + j];
     }
-    gr_y[i] = v;
+    gr_y[instance_base(gr_inst, wid.z, 3u) + i] = v;
 }

@@ -31,6 +31,7 @@ struct UnaryParams {
 @group(0) @binding(0) var<uniform> unary_p: UnaryParams;
 @group(0) @binding(1) var<storage, read> unary_x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> unary_y: array<f32>;
+@group(0) @binding(3) var<uniform> unary_inst: Instances;
 
 fn unary_f(op: u32, x: f32, p0: f32, p1: f32) -> f32 {
     switch op {
@@ -56,11 +57,13 @@ fn unary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: ve
     if i >= unary_p.len {
         return;
     }
-    var v = unary_f(unary_p.op, unary_x[i], unary_p.p0, unary_p.p1);
+    let x = instance_base(unary_inst, wid.z, 1u) + i;
+    let y = instance_base(unary_inst, wid.z, 2u) + i;
+    var v = unary_f(unary_p.op, unary_x[x], unary_p.p0, unary_p.p1);
     if unary_p.accumulate != 0u {
-        v += unary_y[i];
+        v += unary_y[y];
     }
-    unary_y[i] = v;
+    unary_y[y] = v;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -82,6 +85,7 @@ struct BinaryParams {
 @group(0) @binding(1) var<storage, read> binary_a: array<f32>;
 @group(0) @binding(2) var<storage, read> binary_b: array<f32>;
 @group(0) @binding(3) var<storage, read_write> binary_y: array<f32>;
+@group(0) @binding(4) var<uniform> binary_inst: Instances;
 
 fn binary_f(op: u32, a: f32, b: f32) -> f32 {
     switch op {
@@ -104,13 +108,14 @@ fn binary(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     if i >= binary_p.len {
         return;
     }
-    let av = binary_a[(i / binary_p.a_div) % binary_p.a_len];
-    let bv = binary_b[(i / binary_p.b_div) % binary_p.b_len];
+    let av = binary_a[instance_base(binary_inst, wid.z, 1u) + (i / binary_p.a_div) % binary_p.a_len];
+    let bv = binary_b[instance_base(binary_inst, wid.z, 2u) + (i / binary_p.b_div) % binary_p.b_len];
+    let y = instance_base(binary_inst, wid.z, 3u) + i;
     var v = binary_p.scale * binary_f(binary_p.op, av, bv);
     if binary_p.accumulate != 0u {
-        v += binary_y[i];
+        v += binary_y[y];
     }
-    binary_y[i] = v;
+    binary_y[y] = v;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -128,6 +133,7 @@ struct ActivationBackwardParams {
 @group(0) @binding(1) var<storage, read> actb_dy: array<f32>;
 @group(0) @binding(2) var<storage, read> actb_saved: array<f32>;
 @group(0) @binding(3) var<storage, read_write> actb_dx: array<f32>;
+@group(0) @binding(4) var<uniform> actb_inst: Instances;
 
 fn activation_derivative(act: u32, saved: f32) -> f32 {
     switch act {
@@ -148,11 +154,14 @@ fn activation_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workg
     if i >= actb_p.len {
         return;
     }
-    var v = actb_dy[i] * activation_derivative(actb_p.act, actb_saved[i]);
+    let dy = instance_base(actb_inst, wid.z, 1u) + i;
+    let saved = instance_base(actb_inst, wid.z, 2u) + i;
+    let dx = instance_base(actb_inst, wid.z, 3u) + i;
+    var v = actb_dy[dy] * activation_derivative(actb_p.act, actb_saved[saved]);
     if actb_p.accumulate != 0u {
-        v += actb_dx[i];
+        v += actb_dx[dx];
     }
-    actb_dx[i] = v;
+    actb_dx[dx] = v;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -168,6 +177,7 @@ struct FillParams {
 
 @group(0) @binding(0) var<uniform> fill_p: FillParams;
 @group(0) @binding(1) var<storage, read_write> fill_y: array<u32>;
+@group(0) @binding(2) var<uniform> fill_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -176,5 +186,5 @@ fn fill(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     if i >= fill_p.len {
         return;
     }
-    fill_y[i] = fill_p.bits;
+    fill_y[instance_base(fill_inst, wid.z, 1u) + i] = fill_p.bits;
 }

@@ -7,8 +7,8 @@
 // Epilogue: + bias (flag 1), store the pre-activation into `pre` (flag 2), activation `act`,
 // or accumulate into c (flag 4; only with identity and no bias).
 // Each invocation computes a 4×4 tile of c in registers (no shared memory: barriers and workgroup
-// memory are slow on lavapipe). Dispatch (ceil(N / 4·WG_X), ceil(M / 4·WG_Y), E), each axis capped
-// at 65535 groups; the loops below stride over any remainder.
+// memory are slow on lavapipe). Dispatch (ceil(N / 4·WG_X), ceil(M / 4·WG_Y), E·copies), each axis
+// capped at 65535 groups; the loops below stride over any remainder.
 
 struct MatmulParams {
     rows: u32,
@@ -39,13 +39,18 @@ const FLAG_ACCUMULATE: u32 = 4u;
 @group(0) @binding(3) var<storage, read> bias: array<f32>;
 @group(0) @binding(4) var<storage, read_write> c: array<f32>;
 @group(0) @binding(5) var<storage, read_write> pre: array<f32>;
+@group(0) @binding(6) var<uniform> inst: Instances;
 
 override WG_X: u32 = 8u;
 override WG_Y: u32 = 8u;
 
-// Writes the 4×4 tile at (m0, n0) of member e through the epilogue, skipping the out-of-range part.
-fn store_tile(e: u32, m0: u32, n0: u32, acc: array<vec4<f32>, 4>) {
+// Writes the 4×4 tile at (m0, n0) of member e of copy z through the epilogue, skipping the
+// out-of-range part.
+fn store_tile(z: u32, e: u32, m0: u32, n0: u32, acc: array<vec4<f32>, 4>) {
     let c_base = p.c_off + e * p.c_se;
+    let c_copy = instance_base(inst, z, 4u);
+    let bias_copy = instance_base(inst, z, 3u);
+    let pre_copy = instance_base(inst, z, 5u);
     for (var i = 0u; i < 4u; i++) {
         let m = m0 + i;
         if m >= p.rows {
@@ -60,16 +65,16 @@ fn store_tile(e: u32, m0: u32, n0: u32, acc: array<vec4<f32>, 4>) {
             let idx = c_base + m * p.cols + n;
             var v = row[j];
             if (p.flags & FLAG_BIAS) != 0u {
-                v += bias[e * p.cols + n];
+                v += bias[bias_copy + e * p.cols + n];
             }
             if (p.flags & FLAG_PRE) != 0u {
-                pre[idx] = v;
+                pre[pre_copy + idx] = v;
             }
             v = activate(p.act, v);
             if (p.flags & FLAG_ACCUMULATE) != 0u {
-                v += c[idx];
+                v += c[c_copy + idx];
             }
-            c[idx] = v;
+            c[c_copy + idx] = v;
         }
     }
 }
@@ -143,9 +148,9 @@ fn b_block(b_base: u32, n0: u32, c: vec4<u32>, k: u32) -> array<vec4<f32>, 4> {
     return blk;
 }
 
-fn tile(e: u32, m0: u32, n0: u32) {
-    let a_base = p.a_off + e * p.a_se;
-    let b_base = p.b_off + e * p.b_se;
+fn tile(z: u32, e: u32, m0: u32, n0: u32) {
+    let a_base = instance_base(inst, z, 1u) + p.a_off + e * p.a_se;
+    let b_base = instance_base(inst, z, 2u) + p.b_off + e * p.b_se;
     let last_m = p.rows - 1u;
     let last_n = p.cols - 1u;
     let r = vec4<u32>(a_base) + min(vec4<u32>(m0) + vec4<u32>(0u, 1u, 2u, 3u), vec4<u32>(last_m)) * p.a_sm;
@@ -168,7 +173,7 @@ fn tile(e: u32, m0: u32, n0: u32) {
             acc[i] = fma(vec4<f32>(a_at(r[i] + k * p.a_sk)), bv, acc[i]);
         }
     }
-    store_tile(e, m0, n0, acc);
+    store_tile(z, e, m0, n0, acc);
 }
 
 @compute @workgroup_size(WG_X, WG_Y, 1)
@@ -179,13 +184,16 @@ fn matmul(
 ) {
     let tiles_n = (p.cols + 4u * WG_X - 1u) / (4u * WG_X);
     let tiles_m = (p.rows + 4u * WG_Y - 1u) / (4u * WG_Y);
-    for (var e = wid.z; e < p.batch; e += nwg.z) {
+    // Axis z runs over member e of copy z' as e' = z'·batch + e.
+    for (var ez = wid.z; ez < p.batch * inst.count; ez += nwg.z) {
+        let z = ez / p.batch;
+        let e = ez % p.batch;
         for (var tm = wid.y; tm < tiles_m; tm += nwg.y) {
             for (var tn = wid.x; tn < tiles_n; tn += nwg.x) {
                 let m0 = (tm * WG_Y + lid.y) * 4u;
                 let n0 = (tn * WG_X + lid.x) * 4u;
                 if m0 < p.rows && n0 < p.cols {
-                    tile(e, m0, n0);
+                    tile(z, e, m0, n0);
                 }
             }
         }

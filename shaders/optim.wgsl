@@ -49,6 +49,7 @@ struct AdamParams {
 @group(0) @binding(3) var<storage, read_write> adam_param: array<f32>;
 @group(0) @binding(4) var<storage, read_write> adam_m: array<f32>;
 @group(0) @binding(5) var<storage, read_write> adam_v: array<f32>;
+@group(0) @binding(6) var<uniform> adam_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn adam(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -57,7 +58,7 @@ fn adam(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
     if i >= adam_p.len {
         return;
     }
-    let t = adam_step[0];
+    let t = adam_step[instance_base(adam_inst, wid.z, 2u)];
     let b1 = adam_p.beta1;
     let b2 = adam_p.beta2;
     let bc1 = 1.0 - powi(b1, t);
@@ -67,12 +68,16 @@ fn adam(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec
         let phase = PI * f32(max(t, 1u) - 1u) / f32(adam_p.cosine_steps);
         lr = adam_p.lr * 0.5 * (1.0 + cos(phase));
     }
-    let g = adam_grad[i];
-    let m = b1 * adam_m[i] + (1.0 - b1) * g;
-    let v = b2 * adam_v[i] + (1.0 - b2) * g * g;
-    adam_m[i] = m;
-    adam_v[i] = v;
-    adam_param[i] = adam_param[i] - lr * (m / bc1) / (sqrt(v / bc2) + adam_p.eps);
+    let gi = instance_base(adam_inst, wid.z, 1u) + i;
+    let pi = instance_base(adam_inst, wid.z, 3u) + i;
+    let mi = instance_base(adam_inst, wid.z, 4u) + i;
+    let vi = instance_base(adam_inst, wid.z, 5u) + i;
+    let g = adam_grad[gi];
+    let m = b1 * adam_m[mi] + (1.0 - b1) * g;
+    let v = b2 * adam_v[vi] + (1.0 - b2) * g * g;
+    adam_m[mi] = m;
+    adam_v[vi] = v;
+    adam_param[pi] = adam_param[pi] - lr * (m / bc1) / (sqrt(v / bc2) + adam_p.eps);
 }
 
 struct PolyakParams {
@@ -85,6 +90,7 @@ struct PolyakParams {
 @group(0) @binding(0) var<uniform> polyak_p: PolyakParams;
 @group(0) @binding(1) var<storage, read> polyak_source: array<f32>;
 @group(0) @binding(2) var<storage, read_write> polyak_target: array<f32>;
+@group(0) @binding(3) var<uniform> polyak_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn polyak(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -93,5 +99,7 @@ fn polyak(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     if i >= polyak_p.len {
         return;
     }
-    polyak_target[i] = (1.0 - polyak_p.tau) * polyak_target[i] + polyak_p.tau * polyak_source[i];
+    let s = instance_base(polyak_inst, wid.z, 1u) + i;
+    let t = instance_base(polyak_inst, wid.z, 2u) + i;
+    polyak_target[t] = (1.0 - polyak_p.tau) * polyak_target[t] + polyak_p.tau * polyak_source[s];
 }

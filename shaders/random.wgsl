@@ -107,8 +107,10 @@ struct IncrementParams {
 
 @group(0) @binding(0) var<uniform> inc_p: IncrementParams;
 @group(0) @binding(1) var<storage, read_write> inc_counter: array<u32>;
+@group(0) @binding(2) var<uniform> inc_inst: Instances;
 
 @compute @workgroup_size(1)
-fn increment() {
-    inc_counter[0] = inc_counter[0] + 1u;
+fn increment(@builtin(workgroup_id) wid: vec3<u32>) {
+    let c = instance_base(inc_inst, wid.z, 1u);
+    inc_counter[c] = inc_counter[c] + 1u;
 }

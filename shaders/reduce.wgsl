@@ -37,6 +37,7 @@ struct ReduceParams {
 @group(0) @binding(0) var<uniform> red_p: ReduceParams;
 @group(0) @binding(1) var<storage, read> red_x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> red_y: array<f32>;
+@group(0) @binding(3) var<uniform> red_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -47,7 +48,8 @@ fn reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
     }
     let o = t / red_p.inner;
     let j = t % red_p.inner;
-    let base = o * red_p.n * red_p.inner + j;
+    let base = instance_base(red_inst, wid.z, 1u) + o * red_p.n * red_p.inner + j;
+    let y = instance_base(red_inst, wid.z, 2u) + t;
     var acc = red_x[base];
     for (var k = 1u; k < red_p.n; k++) {
         let v = red_x[base + k * red_p.inner];
@@ -61,9 +63,9 @@ fn reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
         acc = acc / f32(red_p.n);
     }
     if red_p.accumulate != 0u {
-        acc += red_y[t];
+        acc += red_y[y];
     }
-    red_y[t] = acc;
+    red_y[y] = acc;
 }
 
 @group(0) @binding(0) var<uniform> redb_p: ReduceParams;
@@ -71,6 +73,7 @@ fn reduce(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: v
 @group(0) @binding(2) var<storage, read> redb_y: array<f32>;
 @group(0) @binding(3) var<storage, read> redb_dy: array<f32>;
 @group(0) @binding(4) var<storage, read_write> redb_dx: array<f32>;
+@group(0) @binding(5) var<uniform> redb_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn reduce_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -81,14 +84,16 @@ fn reduce_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
     }
     let o = t / redb_p.inner;
     let j = t % redb_p.inner;
+    let x0 = instance_base(redb_inst, wid.z, 1u);
+    let dx0 = instance_base(redb_inst, wid.z, 4u);
     let base = o * redb_p.n * redb_p.inner + j;
-    let up = redb_dy[t];
+    let up = redb_dy[instance_base(redb_inst, wid.z, 3u) + t];
     // Max/min: the gradient goes to the first k where x equals the reduced value.
     var chosen = redb_p.n;
     if redb_p.op >= 2u {
-        let target_value = redb_y[t];
+        let target_value = redb_y[instance_base(redb_inst, wid.z, 2u) + t];
         for (var k = 0u; k < redb_p.n; k++) {
-            if redb_x[base + k * redb_p.inner] == target_value {
+            if redb_x[x0 + base + k * redb_p.inner] == target_value {
                 chosen = k;
                 break;
             }
@@ -101,7 +106,7 @@ fn reduce_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroup
             case 1u: { v = up / f32(redb_p.n); }
             default: { v = select(0.0, up, k == chosen); }
         }
-        let idx = base + k * redb_p.inner;
+        let idx = dx0 + base + k * redb_p.inner;
         if redb_p.accumulate != 0u {
             v += redb_dx[idx];
         }
@@ -123,26 +128,29 @@ struct RowParams {
 @group(0) @binding(0) var<uniform> lse_p: RowParams;
 @group(0) @binding(1) var<storage, read> lse_x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> lse_y: array<f32>;
+@group(0) @binding(3) var<uniform> lse_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn logsumexp(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
              @builtin(local_invocation_id) lid: vec3<u32>) {
+    let x_at = instance_base(lse_inst, wid.z, 1u);
+    let y_at = instance_base(lse_inst, wid.z, 2u);
     let r = flat_index(wid, nwg, lid);
     if r >= lse_p.rows {
         return;
     }
     let base = r * lse_p.cols;
     let t = lse_p.temperature;
-    var m = lse_x[base];
+    var m = lse_x[x_at + base];
     for (var j = 1u; j < lse_p.cols; j++) {
-        m = max(m, lse_x[base + j]);
+        m = max(m, lse_x[x_at + base + j]);
     }
     m = m / t;
     var sum = 0.0;
     for (var j = 0u; j < lse_p.cols; j++) {
-        sum += exp(lse_x[base + j] / t - m);
+        sum += exp(lse_x[x_at + base + j] / t - m);
     }
-    lse_y[r] = t * (m + log(sum));
+    lse_y[y_at + r] = t * (m + log(sum));
 }
 
 @group(0) @binding(0) var<uniform> lseb_p: RowParams;
@@ -150,20 +158,25 @@ fn logsumexp(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg
 @group(0) @binding(2) var<storage, read> lseb_y: array<f32>;
 @group(0) @binding(3) var<storage, read> lseb_dy: array<f32>;
 @group(0) @binding(4) var<storage, read_write> lseb_dx: array<f32>;
+@group(0) @binding(5) var<uniform> lseb_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn logsumexp_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
                       @builtin(local_invocation_id) lid: vec3<u32>) {
+    let x_at = instance_base(lseb_inst, wid.z, 1u);
+    let y_at = instance_base(lseb_inst, wid.z, 2u);
+    let dy_at = instance_base(lseb_inst, wid.z, 3u);
+    let dx_at = instance_base(lseb_inst, wid.z, 4u);
     let i = flat_index(wid, nwg, lid);
     if i >= lseb_p.rows * lseb_p.cols {
         return;
     }
     let r = i / lseb_p.cols;
-    var v = lseb_dy[r] * exp((lseb_x[i] - lseb_y[r]) / lseb_p.temperature);
+    var v = lseb_dy[dy_at + r] * exp((lseb_x[x_at + i] - lseb_y[y_at + r]) / lseb_p.temperature);
     if lseb_p.accumulate != 0u {
-        v += lseb_dx[i];
+        v += lseb_dx[dx_at + i];
     }
-    lseb_dx[i] = v;
+    lseb_dx[dx_at + i] = v;
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -173,6 +186,7 @@ fn logsumexp_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgr
 @group(0) @binding(0) var<uniform> l2_p: RowParams;
 @group(0) @binding(1) var<storage, read> l2_x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> l2_y: array<f32>;
+@group(0) @binding(3) var<uniform> l2_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn l2_normalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -181,15 +195,16 @@ fn l2_normalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
     if r >= l2_p.rows {
         return;
     }
-    let base = r * l2_p.cols;
+    let x = instance_base(l2_inst, wid.z, 1u) + r * l2_p.cols;
+    let y = instance_base(l2_inst, wid.z, 2u) + r * l2_p.cols;
     var sq = 0.0;
     for (var j = 0u; j < l2_p.cols; j++) {
-        let v = l2_x[base + j];
+        let v = l2_x[x + j];
         sq += v * v;
     }
     let norm = max(sqrt(sq), L2_EPS);
     for (var j = 0u; j < l2_p.cols; j++) {
-        l2_y[base + j] = l2_x[base + j] / norm;
+        l2_y[y + j] = l2_x[x + j] / norm;
     }
 }
 
@@ -198,6 +213,7 @@ fn l2_normalize(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) 
 @group(0) @binding(2) var<storage, read> l2b_y: array<f32>;
 @group(0) @binding(3) var<storage, read> l2b_dy: array<f32>;
 @group(0) @binding(4) var<storage, read_write> l2b_dx: array<f32>;
+@group(0) @binding(5) var<uniform> l2b_inst: Instances;
 
 @compute @workgroup_size(WG)
 fn l2_normalize_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
@@ -207,29 +223,32 @@ fn l2_normalize_backward(@builtin(workgroup_id) wid: vec3<u32>, @builtin(num_wor
         return;
     }
     let base = r * l2b_p.cols;
+    let x = instance_base(l2b_inst, wid.z, 1u) + base;
+    let y = instance_base(l2b_inst, wid.z, 2u) + base;
+    let dy = instance_base(l2b_inst, wid.z, 3u) + base;
+    let dx = instance_base(l2b_inst, wid.z, 4u) + base;
     var sq = 0.0;
     for (var j = 0u; j < l2b_p.cols; j++) {
-        let v = l2b_x[base + j];
+        let v = l2b_x[x + j];
         sq += v * v;
     }
     let norm = sqrt(sq);
     var dot = 0.0;
     if norm > L2_EPS {
         for (var j = 0u; j < l2b_p.cols; j++) {
-            dot += l2b_y[base + j] * l2b_dy[base + j];
+            dot += l2b_y[y + j] * l2b_dy[dy + j];
         }
     }
     for (var j = 0u; j < l2b_p.cols; j++) {
-        let i = base + j;
         var v: f32;
         if norm > L2_EPS {
-            v = (l2b_dy[i] - l2b_y[i] * dot) / norm;
+            v = (l2b_dy[dy + j] - l2b_y[y + j] * dot) / norm;
         } else {
-            v = l2b_dy[i] / L2_EPS;
+            v = l2b_dy[dy + j] / L2_EPS;
         }
         if l2b_p.accumulate != 0u {
-            v += l2b_dx[i];
+            v += l2b_dx[dx + j];
         }
-        l2b_dx[i] = v;
+        l2b_dx[dx + j] = v;
     }
 }

@@ -51,7 +51,8 @@
 //!    ```
 //! 2. `shaders/elementwise.wgsl`: the entry point `softsign` and its `struct SoftsignParams`, field
 //!    for field the Rust one; binding 0 the params, then the inputs (`read`), then the outputs
-//!    (`read_write`), as `shaders/README.md` sets out. A new family is a new pair
+//!    (`read_write`), as `shaders/README.md` sets out; an entry listed in `Entry::instanced` also
+//!    binds the `Instances` uniform after them and offsets every access by its copy's base. A new family is a new pair
 //!    `ops/<family>.rs` + `shaders/<family>.wgsl`, named in `ops/mod.rs` and in `shaders.rs`'s `FILES`.
 //! 3. One line in each table: `Softsign(Softsign)` in `Kernel` and its arm in `Kernel::op`
 //!    (`kernel.rs`); `Entry::Softsign`, its row in `Entry::spec` and its place in `Entry::ALL`

@@ -167,6 +167,42 @@ impl Entry {
         Entry::Polyak,
     ];
 
+    /// Whether the entry runs over several copies of its tensors in one dispatch (the seeds of a
+    /// shared device, `shared.rs`): it takes the `Instances` uniform (`shaders/common.wgsl`) at the
+    /// binding after its outputs and reads grid axis z as the copy.
+    pub fn instanced(self) -> bool {
+        matches!(
+            self,
+            Entry::Matmul
+                | Entry::Unary
+                | Entry::Binary
+                | Entry::ActivationBackward
+                | Entry::Fill
+                | Entry::Reduce
+                | Entry::ReduceBackward
+                | Entry::L2Normalize
+                | Entry::L2NormalizeBackward
+                | Entry::LogSumExp
+                | Entry::LogSumExpBackward
+                | Entry::Conv1d
+                | Entry::Conv1dBackwardInput
+                | Entry::Conv1dBackwardWeight
+                | Entry::CopyColumns
+                | Entry::GatherRows
+                | Entry::TanhGaussian
+                | Entry::TanhGaussianBackward
+                | Entry::SoftClamp
+                | Entry::SoftClampBackward
+                | Entry::GaussianNll
+                | Entry::GaussianNllBackward
+                | Entry::GaussianLogProb
+                | Entry::GaussianLogProbBackward
+                | Entry::Increment
+                | Entry::Adam
+                | Entry::Polyak
+        )
+    }
+
     /// The registry row of this entry.
     pub fn spec(self) -> EntrySpec {
         match self {
@@ -264,6 +300,16 @@ pub struct Launch {
     /// Bindings 1, 2, … in the order of `entry.spec().bindings`.
     pub slots: Vec<Slot>,
     pub groups: [u32; 3],
+}
+
+/// The `Instances` uniform of an instanced entry (`shaders/common.wgsl`): how many copies a
+/// dispatch covers and, per storage binding, the words from one copy to the next.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct InstancesParams {
+    pub count: u32,
+    pub _pad: [u32; 3],
+    pub strides: [u32; 16],
 }
 
 /// Largest workgroup count per dispatch dimension that wgpu's default limits allow.

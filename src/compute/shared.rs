@@ -3,14 +3,19 @@
 //! backend's buffers (`wgpu_backend.rs`, instances) and compiles its programs over them. The
 //! members' runs meet at a barrier: a member's `run` waits until every member still attached has
 //! queued a run, and then the last to arrive records all of them, in member order, into one pass
-//! and one submission. So E seeds cost one submission per step instead of E, and a seed's kernels
-//! see exactly the inputs they see alone (the same shaders on the same values, at an offset).
+//! and one submission. Neighbouring members that queued the same program (their k-th) run it as
+//! one program over their copies, compiled once per such run of members: a kernel the same for each
+//! of them is one dispatch over all their copies where its entry is instanced
+//! (`Entry::instanced`), else one dispatch per copy (`WgpuBackend::compile_copies`). So E seeds in
+//! step cost one submission and about one dispatch per kernel, and a seed's kernels see exactly the
+//! inputs they see alone (the same shaders on the same values, at an offset).
 //!
 //! A member that has not queued a run yet is waited for (it may be stepping its environment); one
 //! that drops its device (finished, failed or stopped) leaves the barrier, so the others go on. Every
 //! member must create the same tensors in the same order (the seeds of one job do); a mismatch is
 //! an error naming both shapes.
 
+use std::collections::HashMap;
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
 use super::backend::Backend;
@@ -32,7 +37,11 @@ struct State {
     tensors: Vec<TensorInfo>,
     /// Per member: whether it still holds its device.
     attached: Vec<bool>,
-    /// Per member: the program it waits to run.
+    /// Per member: its programs' kernels and their index in the backend, by the member's numbering.
+    programs: Vec<Vec<(Vec<Kernel>, usize)>>,
+    /// The backend's program for (member program k, first member, member count).
+    together: HashMap<(usize, usize, usize), usize>,
+    /// Per member: the program (its numbering) it waits to run.
     queued: Vec<Option<usize>>,
     /// Per member: the outcome of its last queued run, once submitted.
     outcome: Vec<Option<std::result::Result<(), String>>>,
@@ -45,13 +54,44 @@ impl State {
         if !ready || self.queued.iter().all(Option::is_none) {
             return false;
         }
-        let members: Vec<usize> = (0..self.queued.len()).filter(|&m| self.queued[m].is_some()).collect();
-        let programs: Vec<usize> = members.iter().filter_map(|&m| self.queued[m].take()).collect();
-        let outcome = self.backend.submit(&programs).map_err(|e| e.to_string());
-        for m in members {
-            self.outcome[m] = Some(outcome.clone());
+        let outcome = self.runs().and_then(|programs| self.backend.submit(&programs)).map_err(|e| e.to_string());
+        for m in 0..self.queued.len() {
+            if self.queued[m].take().is_some() {
+                self.outcome[m] = Some(outcome.clone());
+            }
         }
         true
+    }
+
+    /// The backend programs that run what the members queued: neighbours that queued their k-th
+    /// program, with kernel lists of one length, together; any other alone.
+    fn runs(&mut self) -> Result<Vec<usize>> {
+        let mut programs = Vec::new();
+        let mut m = 0;
+        while m < self.queued.len() {
+            let Some(k) = self.queued[m] else {
+                m += 1;
+                continue;
+            };
+            let len = self.programs[m][k].0.len();
+            let mut count = 1;
+            while self.queued.get(m + count) == Some(&Some(k)) && self.programs[m + count][k].0.len() == len {
+                count += 1;
+            }
+            if count == 1 {
+                programs.push(self.programs[m][k].1);
+            } else if let Some(&p) = self.together.get(&(k, m, count)) {
+                programs.push(p);
+            } else {
+                let kernels: Vec<&[Kernel]> = (m..m + count).map(|i| self.programs[i][k].0.as_slice()).collect();
+                let label = format!("{}×{count}", self.backend.program_label(self.programs[m][k].1));
+                let p = self.backend.compile_copies(&label, &kernels, m)?;
+                self.together.insert((k, m, count), p);
+                programs.push(p);
+            }
+            m += count;
+        }
+        Ok(programs)
     }
 }
 
@@ -59,8 +99,6 @@ impl State {
 pub(crate) struct MemberBackend {
     shared: Arc<Shared>,
     member: usize,
-    /// This member's program k is the shared backend's program `programs[k]`.
-    programs: Vec<usize>,
 }
 
 /// `count` members of one shared wgpu device (the software adapter when `software`).
@@ -70,11 +108,13 @@ pub(crate) fn open(software: bool, count: usize) -> Result<Vec<MemberBackend>> {
         backend,
         tensors: Vec::new(),
         attached: vec![true; count],
+        programs: vec![Vec::new(); count],
+        together: HashMap::new(),
         queued: vec![None; count],
         outcome: vec![None; count],
     };
     let shared = Arc::new(Shared { state: Mutex::new(state), submitted: Condvar::new() });
-    Ok((0..count).map(|member| MemberBackend { shared: Arc::clone(&shared), member, programs: Vec::new() }).collect())
+    Ok((0..count).map(|member| MemberBackend { shared: Arc::clone(&shared), member }).collect())
 }
 
 impl MemberBackend {
@@ -121,16 +161,17 @@ impl Backend for MemberBackend {
 
     fn compile(&mut self, label: &str, kernels: &[Kernel], _tensors: &[TensorInfo]) -> Result<usize> {
         let member = self.member;
-        let index = self.state().backend.compile_for(member, label, kernels)?;
-        self.programs.push(index);
-        Ok(self.programs.len() - 1)
+        let mut s = self.state();
+        let index = s.backend.compile_for(member, label, kernels)?;
+        s.programs[member].push((kernels.to_vec(), index));
+        Ok(s.programs[member].len() - 1)
     }
 
     /// Queues the run, then waits until a submission has taken it (see the module doc).
     fn run(&mut self, program: usize) -> Result<()> {
-        let (member, index) = (self.member, self.programs[program]);
+        let member = self.member;
         let mut s = self.state();
-        s.queued[member] = Some(index);
+        s.queued[member] = Some(program);
         if s.submit_when_all_queued() {
             self.shared.submitted.notify_all();
         }

@@ -28,7 +28,7 @@ use wgpu::util::DeviceExt;
 use super::backend::Backend;
 use super::device::{BackendInfo, TensorInfo};
 use super::kernel::{BufferId, Kernel};
-use super::shaders::{self, Access, Entry, Launch, Slot, Tuning};
+use super::shaders::{self, Access, Entry, InstancesParams, Launch, MAX_GROUPS, Slot, Tuning};
 use crate::{Error, Result};
 
 /// Tensors are padded to this many bytes so vector views of a buffer cover every element.
@@ -39,8 +39,10 @@ struct Dispatch {
     pipeline: wgpu::ComputePipeline,
     bind_group: wgpu::BindGroup,
     groups: [u32; 3],
-    /// Kept alive for the bind group.
+    /// Kept alive for the bind group: the params, and the `Instances` uniform of a dispatch over
+    /// several copies.
     _params: wgpu::Buffer,
+    _instances: Option<wgpu::Buffer>,
 }
 
 struct CompiledProgram {
@@ -89,6 +91,8 @@ pub(crate) struct WgpuBackend {
     labels: Vec<String>,
     dummy_read: wgpu::Buffer,
     dummy_write: wgpu::Buffer,
+    /// The `Instances` uniform of a dispatch over one copy (count 1, zero strides).
+    one_copy: wgpu::Buffer,
     modules: HashMap<usize, wgpu::ShaderModule>,
     layouts: HashMap<Entry, (wgpu::BindGroupLayout, wgpu::PipelineLayout)>,
     pipelines: HashMap<PipelineKey, wgpu::ComputePipeline>,
@@ -198,6 +202,11 @@ impl WgpuBackend {
                 mapped_at_creation: false,
             })
         };
+        let one_copy = device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            label: Some("instances.one_copy"),
+            contents: bytemuck::bytes_of(&InstancesParams { count: 1, _pad: [0; 3], strides: [0; 16] }),
+            usage: wgpu::BufferUsages::UNIFORM,
+        });
         let dummy_read = dummy("dummy.absent_input");
         let dummy_write = dummy("dummy.absent_output");
         let mut tuning = if is_software { Tuning::software() } else { Tuning::hardware() };
@@ -220,6 +229,7 @@ impl WgpuBackend {
             labels: Vec::new(),
             dummy_read,
             dummy_write,
+            one_copy,
             modules: HashMap::new(),
             layouts: HashMap::new(),
             pipelines: HashMap::new(),
@@ -282,6 +292,18 @@ impl WgpuBackend {
                     count: None,
                 });
             }
+            if entry.instanced() {
+                entries.push(wgpu::BindGroupLayoutEntry {
+                    binding: spec.bindings.len() as u32 + 1,
+                    visibility: wgpu::ShaderStages::COMPUTE,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: wgpu::BufferSize::new(std::mem::size_of::<InstancesParams>() as u64),
+                    },
+                    count: None,
+                });
+            }
             let bgl = device
                 .create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor { label: Some(&label), entries: &entries });
             let pl = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -335,7 +357,9 @@ impl WgpuBackend {
         pipeline
     }
 
-    fn dispatch(&mut self, program: &str, index: usize, launch: &Launch, instance: usize) -> Dispatch {
+    /// The dispatch of `launch` over copies `first .. first + count` of its tensors (one copy: the
+    /// plain dispatch of that copy).
+    fn dispatch(&mut self, program: &str, index: usize, launch: &Launch, first: usize, count: usize) -> Dispatch {
         let spec = launch.entry.spec();
         let name = format!("{program}/{}#{index}", spec.entry_point);
         let pipeline = self.pipeline(launch.entry, &launch.constants);
@@ -345,15 +369,17 @@ impl WgpuBackend {
             contents: &launch.params,
             usage: wgpu::BufferUsages::UNIFORM,
         });
+        let mut copies = InstancesParams { count: count as u32, _pad: [0; 3], strides: [0; 16] };
         let mut entries = vec![wgpu::BindGroupEntry { binding: 0, resource: params.as_entire_binding() }];
         for (i, slot) in launch.slots.iter().enumerate() {
             let resource = match *slot {
                 Slot::Tensor(id) => {
                     let slice = self.slices[id as usize];
+                    copies.strides[i] = (slice.stride / 4) as u32;
                     wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                         buffer: &self.buffers[id as usize],
-                        offset: instance as u64 * slice.stride,
-                        size: wgpu::BufferSize::new(slice.size),
+                        offset: first as u64 * slice.stride,
+                        size: wgpu::BufferSize::new((count as u64 - 1) * slice.stride + slice.size),
                     })
                 }
                 Slot::DummyRead => self.dummy_read.as_entire_binding(),
@@ -361,12 +387,28 @@ impl WgpuBackend {
             };
             entries.push(wgpu::BindGroupEntry { binding: i as u32 + 1, resource });
         }
+        let mut groups = launch.groups;
+        let instances = (count > 1).then(|| {
+            groups[2] = (groups[2] * count as u32).min(MAX_GROUPS);
+            self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(&format!("{name}.instances")),
+                contents: bytemuck::bytes_of(&copies),
+                usage: wgpu::BufferUsages::UNIFORM,
+            })
+        });
+        if launch.entry.instanced() {
+            let table = instances.as_ref().unwrap_or(&self.one_copy);
+            entries.push(wgpu::BindGroupEntry {
+                binding: spec.bindings.len() as u32 + 1,
+                resource: table.as_entire_binding(),
+            });
+        }
         let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some(&format!("{name}.bind_group")),
             layout: &bgl,
             entries: &entries,
         });
-        Dispatch { pipeline, bind_group, groups: launch.groups, _params: params }
+        Dispatch { pipeline, bind_group, groups, _params: params, _instances: instances }
     }
 
     fn wait(&self, what: &str) -> Result<()> {
@@ -529,12 +571,43 @@ impl WgpuBackend {
             Ok(kernels
                 .iter()
                 .enumerate()
-                .map(|(i, k)| s.dispatch(label, i, &shaders::lower(k, &tuning), instance))
+                .map(|(i, k)| s.dispatch(label, i, &shaders::lower(k, &tuning), instance, 1))
                 .collect::<Vec<_>>())
         })?;
         let summaries = kernels.iter().map(Kernel::summary).collect();
         self.programs.push(CompiledProgram { label: label.to_string(), dispatches, summaries });
         Ok(self.programs.len() - 1)
+    }
+
+    /// Compiles one program for copies `first ..` of `members.len()` seeds, `members[i]` being the
+    /// kernels of copy `first + i`, each list the same length: a kernel that is the same for every
+    /// copy (the same ids and constants) and whose entry is instanced is one dispatch over all of
+    /// them; any other is one dispatch per copy, in copy order. Each copy's kernels keep their order.
+    pub(crate) fn compile_copies(&mut self, label: &str, members: &[&[Kernel]], first: usize) -> Result<usize> {
+        let tuning = self.tuning;
+        let (mut dispatches, mut summaries) = (Vec::new(), Vec::new());
+        self.scoped(&format!("compiling program `{label}` for {} seeds", members.len()), |s| {
+            for (j, kernel) in members[0].iter().enumerate() {
+                let launch = shaders::lower(kernel, &tuning);
+                if launch.entry.instanced() && members.iter().all(|m| m[j] == *kernel) {
+                    dispatches.push(s.dispatch(label, j, &launch, first, members.len()));
+                    summaries.push(kernel.summary());
+                    continue;
+                }
+                for (i, m) in members.iter().enumerate() {
+                    dispatches.push(s.dispatch(label, j, &shaders::lower(&m[j], &tuning), first + i, 1));
+                    summaries.push(m[j].summary());
+                }
+            }
+            Ok(())
+        })?;
+        self.programs.push(CompiledProgram { label: label.to_string(), dispatches, summaries });
+        Ok(self.programs.len() - 1)
+    }
+
+    /// The label program `program` was compiled with.
+    pub(crate) fn program_label(&self, program: usize) -> &str {
+        &self.programs[program].label
     }
 
     /// Queues one run of each of `programs`, in order, as one pass in one submission.

@@ -11,7 +11,8 @@
 //! (the cpu backend splits work by shape only; the group tests check it). On wgpu (`gpu`,
 //! `software`) the seeds share one device instead (`Device::group`, `compute/shared.rs`): each
 //! seed's run of a program waits for the other seeds' runs, and all of them go to the GPU in one
-//! submission, so every seed computes at once and none holds a slot.
+//! submission (a kernel the same for neighbouring seeds in step one dispatch over their copies), so
+//! every seed computes at once and none holds a slot.
 //!
 //! Ending: a seed that fails (divergence, bad input) stops with its own message and checkpoint, as
 //! it would alone, while the others go on; the group then ends with [`Error::Seeds`] naming each

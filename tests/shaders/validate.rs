@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use relce_gpu::Error;
-use relce_gpu::compute::shaders::{Access, COMMON, Entry, FILES};
+use relce_gpu::compute::shaders::{Access, COMMON, Entry, FILES, InstancesParams};
 use relce_gpu::compute::{Device, DeviceChoice};
 
 fn shader_dir() -> PathBuf {
@@ -56,7 +56,7 @@ fn every_shader_file_is_registered_and_embedded_as_on_disk() {
 
 /// For every registry entry: the entry point exists, binding 0 is the named params struct with the
 /// Rust struct's size (a multiple of 16), and every storage binding the shader uses has the
-/// registry's access mode.
+/// registry's access mode; an instanced entry binds the `Instances` uniform after its outputs.
 #[test]
 fn registry_matches_shader_interfaces() {
     for entry in Entry::ALL {
@@ -77,6 +77,7 @@ fn registry_matches_shader_interfaces() {
             .unwrap_or_else(|| panic!("{}: no entry point `{}`", file.name, spec.entry_point));
         let ep_info = info.get_entry_point(ep_index);
         let mut used = Vec::new();
+        let mut instances = false;
         for (handle, var) in module.global_variables.iter() {
             let Some(binding) = &var.binding else {
                 continue;
@@ -101,6 +102,15 @@ fn registry_matches_shader_interfaces() {
                     "{}/{}: WGSL {} is {size} bytes, Rust twin {} bytes",
                     file.name, spec.entry_point, spec.params_struct, spec.params_size
                 );
+                continue;
+            }
+            if entry.instanced() && binding.binding as usize == spec.bindings.len() + 1 {
+                let ty = &module.types[var.ty];
+                assert_eq!(ty.name.as_deref(), Some("Instances"), "{entry:?}: the binding after the outputs");
+                assert!(matches!(var.space, naga::AddressSpace::Uniform), "{entry:?}: Instances is a uniform");
+                let size = ty.inner.size(module.to_ctx()) as usize;
+                assert_eq!(size, std::mem::size_of::<InstancesParams>(), "{entry:?}: Instances size");
+                instances = true;
                 continue;
             }
             let access = spec.bindings.get(binding.binding as usize - 1).unwrap_or_else(|| {
@@ -137,6 +147,7 @@ fn registry_matches_shader_interfaces() {
             );
         }
         assert!(!used.is_empty(), "{entry:?} uses no bindings");
+        assert_eq!(instances, entry.instanced(), "{entry:?}: an instanced entry binds Instances, no other does");
     }
 }
 

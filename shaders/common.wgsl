@@ -1,6 +1,6 @@
 // common: math shared by every kernel file; the shader registry (src/compute/shaders.rs) prepends
-// this file to each of them (WGSL has no include). Only functions and structs here: no bindings, no
-// overrides.
+// this file to each of them (WGSL has no include). Only functions, structs and the one override
+// `COPIES` here: no bindings.
 // Activation codes (kernel.rs `Activation::code`): 0 identity, 1 relu, 2 swish, 3 tanh.
 
 fn sigmoid(x: f32) -> f32 {
@@ -45,7 +45,8 @@ fn activate(act: u32, x: f32) -> f32 {
 // A dispatch over several seeds' copies of its tensors (src/compute/shared.rs): grid axis z is the
 // copy (matmul folds it into its member axis), and storage binding b (1, 2, …) of copy z starts at
 // word z · stride(b). A plain dispatch has count 1 and zero strides. Entries that take it bind it
-// right after their outputs.
+// right after their outputs. The pipelines of plain dispatches have `COPIES` false, so the offsets
+// compile away (lavapipe pays for every uniform load).
 struct Instances {
     count: u32,
     _pad0: u32,
@@ -54,8 +55,13 @@ struct Instances {
     strides: array<vec4<u32>, 4>,
 }
 
+override COPIES: bool = false;
+
 // The first word of storage binding `binding` in copy z.
 fn instance_base(inst: Instances, z: u32, binding: u32) -> u32 {
+    if !COPIES {
+        return 0u;
+    }
     let k = binding - 1u;
     return z * inst.strides[k / 4u][k % 4u];
 }

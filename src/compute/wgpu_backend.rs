@@ -362,7 +362,11 @@ impl WgpuBackend {
     fn dispatch(&mut self, program: &str, index: usize, launch: &Launch, first: usize, count: usize) -> Dispatch {
         let spec = launch.entry.spec();
         let name = format!("{program}/{}#{index}", spec.entry_point);
-        let pipeline = self.pipeline(launch.entry, &launch.constants);
+        let mut constants = launch.constants.clone();
+        if count > 1 {
+            constants.push(("COPIES", 1));
+        }
+        let pipeline = self.pipeline(launch.entry, &constants);
         let bgl = self.layout(launch.entry).0.clone();
         let params = self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
             label: Some(&format!("{name}.params")),

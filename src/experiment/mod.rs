@@ -341,6 +341,8 @@ pub struct SweepPlan {
     pub runs: Vec<SweepRun>,
     pipelines: Vec<pipeline::Plan>,
     ood: Option<OodSection>,
+    /// Where every stage runs (`experiment.device`): a job's seeds share one device there.
+    device: DeviceChoice,
 }
 
 impl SweepPlan {
@@ -504,7 +506,7 @@ pub fn plan(exp: &Experiment) -> Result<SweepPlan> {
             }
         }
     }
-    Ok(SweepPlan { stages: sorted, runs, pipelines, ood: exp.ood.clone() })
+    Ok(SweepPlan { stages: sorted, runs, pipelines, ood: exp.ood.clone(), device: exp.device })
 }
 
 /// The cost model of `sweep plan`: per stage job, seconds per unit of work, where a unit is the
@@ -558,7 +560,8 @@ fn stage_jobs() -> Vec<&'static str> {
 
 /// Runs the job whose first stage is `index` in this process (what `sweep task` and both executors
 /// run): its one stage, or its stages together as a seed group (`seeds_per_job`, see
-/// `run::group::run_concurrently`), after checking that every stage they need has finished.
+/// `run::group::run_concurrently`; on wgpu they share one device, `Device::group`), after checking
+/// that every stage they need has finished.
 pub fn run_task(plan: &SweepPlan, index: usize) -> Result<()> {
     let stage = plan.stage(index)?;
     if stage.job != index {
@@ -572,8 +575,9 @@ pub fn run_task(plan: &SweepPlan, index: usize) -> Result<()> {
         return run_stage(plan, index, None);
     }
     let labels: Vec<String> = members.iter().map(|m| format!("stage {m}")).collect();
+    let devices = crate::compute::Device::group(plan.device, members.len())?;
     let results =
-        crate::run::group::run_concurrently(&labels, Vec::new(), |k, member| run_stage(plan, members[k], Some(member)));
+        crate::run::group::run_concurrently(&labels, devices, |k, member| run_stage(plan, members[k], Some(member)));
     crate::run::group::all_finished(
         labels,
         results,

@@ -585,15 +585,16 @@ impl WgpuBackend {
 
     /// Compiles one program for copies `first ..` of `members.len()` seeds, `members[i]` being the
     /// kernels of copy `first + i`, each list the same length: a kernel that is the same for every
-    /// copy (the same ids and constants) and whose entry is instanced is one dispatch over all of
-    /// them; any other is one dispatch per copy, in copy order. Each copy's kernels keep their order.
+    /// copy (the same ids and constants), whose entry is instanced and whose tensors' copies fit one
+    /// binding is one dispatch over all of them; any other is one dispatch per copy, in copy order. Each copy's kernels keep their order.
     pub(crate) fn compile_copies(&mut self, label: &str, members: &[&[Kernel]], first: usize) -> Result<usize> {
         let tuning = self.tuning;
         let (mut dispatches, mut summaries) = (Vec::new(), Vec::new());
         self.scoped(&format!("compiling program `{label}` for {} seeds", members.len()), |s| {
             for (j, kernel) in members[0].iter().enumerate() {
                 let launch = shaders::lower(kernel, &tuning);
-                if launch.entry.instanced() && members.iter().all(|m| m[j] == *kernel) {
+                if launch.entry.instanced() && members.iter().all(|m| m[j] == *kernel) && s.fits(&launch, members.len())
+                {
                     dispatches.push(s.dispatch(label, j, &launch, first, members.len()));
                     summaries.push(kernel.summary());
                     continue;
@@ -612,6 +613,19 @@ impl WgpuBackend {
     /// The label program `program` was compiled with.
     pub(crate) fn program_label(&self, program: usize) -> &str {
         &self.programs[program].label
+    }
+
+    /// Whether one binding can cover `count` copies of every tensor of `launch` (a large replay
+    /// buffer of many seeds may not: its kernels then run one dispatch per copy).
+    fn fits(&self, launch: &Launch, count: usize) -> bool {
+        let max = self.limits.max_storage_buffer_binding_size;
+        launch.slots.iter().all(|slot| match *slot {
+            Slot::Tensor(id) => {
+                let slice = self.slices[id as usize];
+                (count as u64 - 1) * slice.stride + slice.size <= max
+            }
+            Slot::DummyRead | Slot::DummyWrite => true,
+        })
     }
 
     /// Queues one run of each of `programs`, in order, as one pass in one submission.

@@ -178,3 +178,32 @@ fn on_the_cpu_backend_each_seed_keeps_a_device_of_its_own() {
     assert_eq!(devices.len(), 3);
     assert!(devices.iter().all(|d| !d.is_shared()));
 }
+
+#[test]
+fn copies_too_large_for_one_binding_are_dispatched_one_by_one() {
+    // Three copies of a 48 MB table exceed lavapipe's 128 MiB storage binding: the gather from it
+    // runs once per copy, and still reads each seed's own table.
+    let rows = 3 << 20;
+    let gather = |device: &mut Device, seed: u32| {
+        let table: Vec<f32> = (0..rows * 4).map(|i| (i as u32 ^ seed) as f32).collect();
+        let x = device.tensor_from("table", &[rows, 4], &table).unwrap();
+        let index = device.tensor_u32("index", &[5]).unwrap();
+        device.write_u32(index, &[0, 7, rows as u32 - 1, 12_345 + seed, 3]).unwrap();
+        let y = device.tensor("y", &[5, 4]).unwrap();
+        let program = device.program("gather", |p| p.gather_rows(x, index, y)).unwrap();
+        device.run(&program).unwrap();
+        device.read(y).unwrap()
+    };
+    let devices = Device::group(DeviceChoice::Software, 3).unwrap();
+    let together: Vec<Vec<f32>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = devices
+            .into_iter()
+            .zip(1u32..)
+            .map(|(mut device, seed)| scope.spawn(move || gather(&mut device, seed)))
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    for (seed, got) in (1u32..).zip(together) {
+        assert_eq!(got, gather(&mut Device::new(DeviceChoice::Software).unwrap(), seed), "seed {seed}");
+    }
+}

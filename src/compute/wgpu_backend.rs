@@ -61,6 +61,13 @@ struct Slice {
     stride: u64,
 }
 
+impl Slice {
+    /// The bytes from the start of one copy to the end of the `count`-th from it.
+    fn span(&self, count: usize) -> u64 {
+        (count as u64 - 1) * self.stride + self.size
+    }
+}
+
 /// Timestamps per query set: two per dispatch.
 const QUERIES_PER_SET: u32 = wgpu::QUERY_SET_MAX_QUERIES;
 
@@ -383,7 +390,7 @@ impl WgpuBackend {
                     wgpu::BindingResource::Buffer(wgpu::BufferBinding {
                         buffer: &self.buffers[id as usize],
                         offset: first as u64 * slice.stride,
-                        size: wgpu::BufferSize::new((count as u64 - 1) * slice.stride + slice.size),
+                        size: wgpu::BufferSize::new(slice.span(count)),
                     })
                 }
                 Slot::DummyRead => self.dummy_read.as_entire_binding(),
@@ -622,7 +629,7 @@ impl WgpuBackend {
         launch.slots.iter().all(|slot| match *slot {
             Slot::Tensor(id) => {
                 let slice = self.slices[id as usize];
-                (count as u64 - 1) * slice.stride + slice.size <= max
+                slice.span(count) <= max
             }
             Slot::DummyRead | Slot::DummyWrite => true,
         })
@@ -665,7 +672,8 @@ impl Backend for WgpuBackend {
         let size = (info.len() as u64 * 4).div_ceil(BUFFER_ALIGN) * BUFFER_ALIGN;
         let align = u64::from(self.limits.min_storage_buffer_offset_alignment).max(BUFFER_ALIGN);
         let stride = if self.instances == 1 { size } else { size.div_ceil(align) * align };
-        let bytes = stride * (self.instances as u64 - 1) + size;
+        let slice = Slice { len: info.len(), size, stride };
+        let bytes = slice.span(self.instances);
         let (binding, buffer) = (self.limits.max_storage_buffer_binding_size, self.limits.max_buffer_size);
         if size > binding.min(buffer) || bytes > buffer {
             let copies = if self.instances == 1 { String::new() } else { format!(" ({} copies)", self.instances) };
@@ -688,7 +696,7 @@ impl Backend for WgpuBackend {
             }))
         })?;
         self.buffers.push(buffer);
-        self.slices.push(Slice { len: info.len(), size, stride });
+        self.slices.push(slice);
         self.labels.push(info.label.clone());
         Ok(())
     }
